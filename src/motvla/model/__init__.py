@@ -1,0 +1,22 @@
+"""MoTVLA model code: plain ``torch.nn``; imports nothing of training, data, simulator or CLI."""
+
+from motvla.model.config import PRESETS, MoTVLAConfig, VisionConfig, preset
+from motvla.model.masks import TokenLayout, dense_mask, segment_mask_mod
+from motvla.model.motvla import FastOutput, FastReasoning, KVCache, MoTVLA, SlowReasoning
+from motvla.model.weights import CheckpointError
+
+__all__ = [
+    "PRESETS",
+    "CheckpointError",
+    "FastOutput",
+    "FastReasoning",
+    "KVCache",
+    "MoTVLA",
+    "MoTVLAConfig",
+    "SlowReasoning",
+    "TokenLayout",
+    "VisionConfig",
+    "dense_mask",
+    "preset",
+    "segment_mask_mod",
+]

@@ -1,0 +1,241 @@
+"""Configuration of the MoTVLA reasoning backbone and its named size presets.
+
+The generalist follows the Qwen2/Qwen2.5 architecture (optionally with BAGEL's QK-norm); the domain
+expert mirrors every decoder weight of it. All presets live in :data:`PRESETS`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from transformers import Qwen2Config, SiglipVisionConfig
+
+AttnBackend = Literal["auto", "sdpa", "flex"]
+
+
+@dataclass
+class VisionConfig:
+    """SigLIP vision tower (transformers ``SiglipVisionModel``) and the connector into the LLM width."""
+
+    image_size: int = 384
+    """Input resolution in pixels (square). Images of another size are rejected, not resized silently."""
+    patch_size: int = 14
+    hidden_size: int = 1152
+    intermediate_size: int = 4304
+    num_hidden_layers: int = 27
+    num_attention_heads: int = 16
+    layer_norm_eps: float = 1e-6
+    hidden_act: str = "gelu_pytorch_tanh"
+    connector_act: str = "gelu_pytorch_tanh"
+    """Activation of the two-layer connector MLP (vision width -> LLM width -> LLM width)."""
+    pos_embed_grid: int = 0
+    """If > 0, a fixed 2D position table of ``pos_embed_grid**2`` rows is added after the connector
+    (BAGEL's ``vit_pos_embed``). 0 disables it (SigLIP's own learned position embedding is used alone)."""
+
+    @property
+    def num_image_tokens(self) -> int:
+        return (self.image_size // self.patch_size) ** 2
+
+    def to_hf(self) -> SiglipVisionConfig:
+        return SiglipVisionConfig(
+            hidden_size=self.hidden_size,
+            intermediate_size=self.intermediate_size,
+            num_hidden_layers=self.num_hidden_layers,
+            num_attention_heads=self.num_attention_heads,
+            num_channels=3,
+            image_size=self.image_size,
+            patch_size=self.patch_size,
+            hidden_act=self.hidden_act,
+            layer_norm_eps=self.layer_norm_eps,
+            vision_use_head=False,
+        )
+
+
+@dataclass
+class MoTVLAConfig:
+    """Reasoning backbone: Qwen2-style generalist + mirrored domain expert + learnable queries + vision."""
+
+    vocab_size: int = 151936
+    hidden_size: int = 896
+    intermediate_size: int = 4864
+    num_hidden_layers: int = 24
+    num_attention_heads: int = 14
+    num_key_value_heads: int = 2
+    head_dim: int | None = None
+    """Per-head width; ``None`` means ``hidden_size // num_attention_heads`` (Qwen2's rule)."""
+    max_position_embeddings: int = 32768
+    """Longest token sequence (prompt + image tokens + queries or generated tokens) accepted."""
+    rope_theta: float = 1000000.0
+    rms_norm_eps: float = 1e-6
+    hidden_act: str = "silu"
+    tie_word_embeddings: bool = True
+    generalist_qk_norm: bool = False
+    """Per-head RMSNorm on queries/keys before RoPE in the generalist (BAGEL's Qwen2 has it, HF Qwen2.5 not)."""
+    expert_qk_norm: bool | None = None
+    """QK-norm in the domain expert; ``None`` mirrors the generalist. The paper's expert has it."""
+    num_queries: int = 16
+    """Learnable query tokens decoded by the domain expert in one pass (the fast-reasoning length)."""
+    vision: VisionConfig | None = field(default_factory=VisionConfig)
+    attn_backend: AttnBackend = "auto"
+    """``sdpa``: dense bool mask (CPU and GPU); ``flex``: flex-attention block mask (forward-only on CPU);
+    ``auto``: flex on CUDA, sdpa elsewhere."""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.vision, dict):
+            self.vision = VisionConfig(**self.vision)
+        if self.head_dim is None:
+            if self.hidden_size % self.num_attention_heads:
+                raise ValueError(
+                    f"hidden_size={self.hidden_size} is not divisible by num_attention_heads="
+                    f"{self.num_attention_heads}; set head_dim explicitly."
+                )
+            self.head_dim = self.hidden_size // self.num_attention_heads
+        if self.num_attention_heads % self.num_key_value_heads:
+            raise ValueError(
+                f"num_attention_heads={self.num_attention_heads} must be a multiple of "
+                f"num_key_value_heads={self.num_key_value_heads} (grouped-query attention)."
+            )
+        if self.num_queries < 1:
+            raise ValueError(f"num_queries must be >= 1, got {self.num_queries}.")
+        if self.attn_backend not in ("auto", "sdpa", "flex"):
+            raise ValueError(f"attn_backend must be 'auto', 'sdpa' or 'flex', got {self.attn_backend!r}.")
+
+    @property
+    def expert_has_qk_norm(self) -> bool:
+        return self.generalist_qk_norm if self.expert_qk_norm is None else self.expert_qk_norm
+
+    def to_qwen2(self) -> Qwen2Config:
+        """The transformers ``Qwen2Config`` the decoder components are built from."""
+        cfg = Qwen2Config(
+            vocab_size=self.vocab_size,
+            hidden_size=self.hidden_size,
+            intermediate_size=self.intermediate_size,
+            num_hidden_layers=self.num_hidden_layers,
+            num_attention_heads=self.num_attention_heads,
+            num_key_value_heads=self.num_key_value_heads,
+            head_dim=self.head_dim,
+            max_position_embeddings=self.max_position_embeddings,
+            rope_theta=self.rope_theta,
+            rms_norm_eps=self.rms_norm_eps,
+            hidden_act=self.hidden_act,
+            tie_word_embeddings=self.tie_word_embeddings,
+            use_sliding_window=False,
+        )
+        cfg._attn_implementation = "sdpa"
+        return cfg
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> MoTVLAConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown MoTVLAConfig fields {unknown}; known fields: {sorted(names)}")
+        return cls(**d)
+
+    def replace(self, **overrides: Any) -> MoTVLAConfig:
+        """A copy with ``overrides`` applied; ``vision`` may be given as a dict of VisionConfig fields."""
+        names = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(set(overrides) - names)
+        if unknown:
+            raise ValueError(f"unknown MoTVLAConfig overrides {unknown}; known fields: {sorted(names)}")
+        vision = overrides.pop("vision", self.vision)
+        if isinstance(vision, dict):
+            base = self.vision if self.vision is not None else VisionConfig()
+            vision = dataclasses.replace(base, **vision)
+        return dataclasses.replace(self, vision=vision, **overrides)
+
+
+def _debug() -> MoTVLAConfig:
+    # Tiny, but with every feature a real preset has: GQA, QK-norm (BAGEL-style, mirrored into the
+    # expert), vision, tied head.
+    return MoTVLAConfig(
+        hidden_size=64,
+        intermediate_size=128,
+        num_hidden_layers=2,
+        num_attention_heads=4,
+        num_key_value_heads=2,
+        max_position_embeddings=512,
+        generalist_qk_norm=True,
+        num_queries=16,
+        vision=VisionConfig(
+            image_size=32,
+            patch_size=8,
+            hidden_size=32,
+            intermediate_size=64,
+            num_hidden_layers=2,
+            num_attention_heads=2,
+        ),
+    )
+
+
+def _small() -> MoTVLAConfig:
+    # The CPU default workload of the latency benchmark: a ~100M-parameter generalist (with the
+    # Qwen2 vocabulary tied) and 256 image tokens.
+    return MoTVLAConfig(
+        hidden_size=512,
+        intermediate_size=1536,
+        num_hidden_layers=8,
+        num_attention_heads=8,
+        num_key_value_heads=2,
+        max_position_embeddings=4096,
+        num_queries=16,
+        vision=VisionConfig(
+            image_size=128,
+            patch_size=8,
+            hidden_size=256,
+            intermediate_size=1024,
+            num_hidden_layers=4,
+            num_attention_heads=4,
+        ),
+    )
+
+
+def _qwen25_05b() -> MoTVLAConfig:
+    # Qwen2.5-0.5B dimensions (the paper's MoTVLA-1B) with SigLIP2-so400m/14 at 384 px. QK-norm as in
+    # BAGEL's generalist, which the paper starts from; the expert mirrors it.
+    return MoTVLAConfig(
+        hidden_size=896,
+        intermediate_size=4864,
+        num_hidden_layers=24,
+        num_attention_heads=14,
+        num_key_value_heads=2,
+        tie_word_embeddings=True,
+        generalist_qk_norm=True,
+        vision=VisionConfig(),
+    )
+
+
+def _qwen25_7b() -> MoTVLAConfig:
+    # Qwen2.5-7B dimensions: the paper's MoTVLA-14B (two 7B decoders sharing global attention).
+    return MoTVLAConfig(
+        vocab_size=152064,
+        hidden_size=3584,
+        intermediate_size=18944,
+        num_hidden_layers=28,
+        num_attention_heads=28,
+        num_key_value_heads=4,
+        tie_word_embeddings=False,
+        generalist_qk_norm=True,
+        vision=VisionConfig(),
+    )
+
+
+PRESETS = {
+    "debug": _debug,
+    "small": _small,
+    "0.5b": _qwen25_05b,
+    "7b": _qwen25_7b,
+}
+"""Named size presets. ``debug`` is what tests and CI use; ``small`` is the CPU benchmark workload."""
+
+
+def preset(name: str, **overrides: Any) -> MoTVLAConfig:
+    """The config of preset ``name`` with ``overrides`` applied."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+    return PRESETS[name]().replace(**overrides)

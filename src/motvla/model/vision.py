@@ -1,0 +1,104 @@
+"""Vision tower: transformers' ``SiglipVisionModel`` + a two-layer connector MLP into the LLM width.
+
+Axis legend: ``N`` images, ``P`` patches (image tokens) per image, ``C`` vision width, ``D`` LLM width.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import nn
+from transformers import SiglipVisionModel
+from transformers.activations import ACT2FN
+
+from motvla.model.config import VisionConfig
+
+# SigLIP's preprocessing: pixel values in [0, 1] normalised with mean 0.5, std 0.5 -> [-1, 1].
+_MEAN = 0.5
+_STD = 0.5
+
+
+class Connector(nn.Module):
+    """``fc1`` (C -> D), activation, ``fc2`` (D -> D): BAGEL's MLP connector layout."""
+
+    def __init__(self, in_dim: int, out_dim: int, act: str) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(in_dim, out_dim)
+        self.act = ACT2FN[act]
+        self.fc2 = nn.Linear(out_dim, out_dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc2(self.act(self.fc1(x)))
+
+
+class VisionTower(nn.Module):
+    """Images (N, 3, S, S) in SigLIP's normalisation -> image tokens (N, P, D)."""
+
+    def __init__(self, config: VisionConfig, llm_width: int) -> None:
+        super().__init__()
+        self.config = config
+        self.encoder = SiglipVisionModel(config.to_hf())
+        self.connector = Connector(config.hidden_size, llm_width, config.connector_act)
+        if config.pos_embed_grid > 0:
+            # A fixed table in BAGEL; kept as a frozen parameter so checkpoints carry it.
+            self.pos_embed = nn.Parameter(
+                torch.zeros(config.pos_embed_grid**2, llm_width), requires_grad=False
+            )
+        else:
+            self.pos_embed = None
+
+    def forward(self, pixel_values: torch.Tensor) -> torch.Tensor:
+        feats = self.encoder(pixel_values=pixel_values).last_hidden_state
+        tokens = self.connector(feats)
+        if self.pos_embed is not None:
+            side = self.config.image_size // self.config.patch_size
+            grid = self.config.pos_embed_grid
+            if side > grid:
+                raise ValueError(
+                    f"image grid {side}x{side} exceeds the position table {grid}x{grid}; "
+                    f"use image_size <= {grid * self.config.patch_size}."
+                )
+            r = torch.arange(side, device=tokens.device)
+            ids = (r[:, None] * grid + r[None, :]).reshape(-1)
+            tokens = tokens + self.pos_embed[ids].to(tokens.dtype)
+        return tokens
+
+    def preprocess(self, images: Sequence) -> torch.Tensor:
+        """Images -> pixel values (N, 3, S, S) in SigLIP's normalisation.
+
+        Accepts PIL images, uint8 arrays (H, W, 3), or float tensors (3, H, W) with values in [0, 1].
+        Every image must already have the encoder's resolution (``image_size``); nothing is resized
+        silently, because a silent resize changes what the model sees (aspect ratio, detail).
+        """
+        size = self.config.image_size
+        out = []
+        for i, img in enumerate(images):
+            t = _to_chw_float(img, i)
+            if t.shape[1:] != (size, size):
+                raise ValueError(
+                    f"image {i} is {t.shape[2]}x{t.shape[1]} (WxH) but the vision encoder expects "
+                    f"{size}x{size}; resize or crop it to {size}x{size} first (e.g. "
+                    f"PIL.Image.resize(({size}, {size}))), or build the model with vision.image_size={t.shape[1]}."
+                )
+            out.append((t - _MEAN) / _STD)
+        return torch.stack(out)
+
+
+def _to_chw_float(img, index: int) -> torch.Tensor:
+    if isinstance(img, torch.Tensor):
+        t = img
+        if t.dtype == torch.uint8:
+            t = t.float() / 255.0
+        if t.ndim != 3 or t.shape[0] != 3:
+            raise ValueError(f"image {index}: a tensor image must be (3, H, W), got {tuple(t.shape)}.")
+        return t.float()
+    if hasattr(img, "convert"):  # PIL
+        img = np.asarray(img.convert("RGB"))
+    arr = np.asarray(img)
+    if arr.ndim != 3 or arr.shape[2] != 3:
+        raise ValueError(f"image {index}: an array image must be (H, W, 3), got {arr.shape}.")
+    if arr.dtype != np.uint8:
+        raise ValueError(f"image {index}: an array image must be uint8, got {arr.dtype}.")
+    return torch.from_numpy(arr.copy()).permute(2, 0, 1).float() / 255.0

@@ -1,0 +1,203 @@
+"""Checkpoint layouts -> MoTVLA parameter names, through explicit key maps.
+
+Every key of a source checkpoint is either mapped to a MoTVLA parameter or dropped on purpose (with
+the reason in the map); anything else raises with the key names, and so does a MoTVLA parameter that
+no source key fills (except the ones the caller initialises itself, e.g. the domain expert, which is
+mirrored from the generalist by an explicit call).
+
+Layouts:
+- HF Qwen2/Qwen2.5 (``Qwen2ForCausalLM.save_pretrained``): ``model.layers.{i}.*`` -> ``layers.{i}.gen.*``.
+- HF SigLIP (``SiglipVisionModel`` or the full ``SiglipModel``): ``[vision_model.]*`` ->
+  ``vision.encoder.*``; the text tower and the pooling head are dropped.
+- BAGEL (``ema.safetensors`` + ``llm_config.json`` + ``vit_config.json``): the understanding weights
+  -> generalist, ``*_moe_gen`` (BAGEL's image-generation expert) and the VAE/latent modules dropped.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file
+
+# Per-layer parameter suffixes of one expert (transformers' Qwen2DecoderLayer names + QK-norm).
+LAYER_SUFFIXES = (
+    "self_attn.q_proj.weight",
+    "self_attn.q_proj.bias",
+    "self_attn.k_proj.weight",
+    "self_attn.k_proj.bias",
+    "self_attn.v_proj.weight",
+    "self_attn.v_proj.bias",
+    "self_attn.o_proj.weight",
+    "mlp.gate_proj.weight",
+    "mlp.up_proj.weight",
+    "mlp.down_proj.weight",
+    "input_layernorm.weight",
+    "post_attention_layernorm.weight",
+)
+QK_NORM_SUFFIXES = ("q_norm.weight", "k_norm.weight")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that does not match what MoTVLA expects (layout, keys, shapes)."""
+
+
+def load_safetensors_dir(path: Path, filename: str = "model.safetensors") -> dict[str, torch.Tensor]:
+    """All tensors of ``filename`` in ``path``, or of the shards its ``.index.json`` lists."""
+    single = path / filename
+    index = path / f"{filename}.index.json"
+    if single.is_file():
+        return load_file(str(single))
+    if index.is_file():
+        shards = sorted(set(json.loads(index.read_text())["weight_map"].values()))
+        out: dict[str, torch.Tensor] = {}
+        for shard in shards:
+            if not (path / shard).is_file():
+                raise CheckpointError(f"{index} lists the shard {shard}, which is missing from {path}.")
+            out.update(load_file(str(path / shard)))
+        return out
+    bins = sorted(p.name for p in path.glob("*.bin"))
+    hint = (
+        f" It holds {bins}: convert them to safetensors first (load with torch and save with "
+        "safetensors.torch.save_file, or re-save with transformers' save_pretrained)."
+        if bins
+        else ""
+    )
+    raise CheckpointError(f"no {filename} or {filename}.index.json in {path}.{hint}")
+
+
+Rule = tuple[str, str | None, str]
+"""(source regex, target template or None to drop, why)."""
+
+
+def apply_key_map(
+    source: dict[str, torch.Tensor],
+    rules: list[Rule],
+    transforms: dict[str, Callable[[torch.Tensor], torch.Tensor]] | None = None,
+    what: str = "checkpoint",
+) -> dict[str, torch.Tensor]:
+    """Renames ``source`` keys by the first matching rule; raises on keys no rule covers."""
+    compiled = [(re.compile(f"^{src}$"), tgt) for src, tgt, _ in rules]
+    out: dict[str, torch.Tensor] = {}
+    unknown = []
+    for key, value in source.items():
+        for rx, tgt in compiled:
+            m = rx.match(key)
+            if m:
+                if tgt is not None:
+                    new = m.expand(tgt)
+                    if transforms and new in transforms:
+                        value = transforms[new](value)
+                    out[new] = value
+                break
+        else:
+            unknown.append(key)
+    if unknown:
+        raise CheckpointError(
+            f"{len(unknown)} unexpected key(s) in the {what}: {_names(unknown)}. The checkpoint does not have "
+            "the layout this loader expects (wrong model family, or a modified architecture)."
+        )
+    return out
+
+
+def check_keys(
+    loaded: dict[str, torch.Tensor],
+    model_state: dict[str, torch.Tensor],
+    what: str,
+    allow_missing: Callable[[str], bool] = lambda k: False,
+) -> None:
+    """Raises if ``loaded`` misses a model key (beyond ``allow_missing``), has extra ones, or a shape differs."""
+    missing = sorted(k for k in model_state if k not in loaded and not allow_missing(k))
+    extra = sorted(k for k in loaded if k not in model_state)
+    if missing:
+        raise CheckpointError(
+            f"the {what} lacks {len(missing)} key(s) the model needs: {_names(missing)}. It is truncated, "
+            "from a different configuration, or not this kind of checkpoint."
+        )
+    if extra:
+        raise CheckpointError(
+            f"the {what} has {len(extra)} key(s) the model does not: {_names(extra)}. Check that its "
+            "config matches (number of layers, QK-norm, tied embeddings)."
+        )
+    bad = [
+        f"{k}: checkpoint {tuple(v.shape)} vs model {tuple(model_state[k].shape)}"
+        for k, v in loaded.items()
+        if tuple(v.shape) != tuple(model_state[k].shape)
+    ]
+    if bad:
+        raise CheckpointError(f"shape mismatch in the {what}: {_names(bad)}")
+
+
+def _names(keys: list[str], limit: int = 12) -> str:
+    shown = ", ".join(keys[:limit])
+    return shown + (f", ... (+{len(keys) - limit} more)" if len(keys) > limit else "")
+
+
+def qwen2_rules(prefix: str = "") -> list[Rule]:
+    """HF ``Qwen2ForCausalLM`` keys (under ``prefix``) -> the generalist."""
+    p = re.escape(prefix)
+    return [
+        (rf"{p}model\.embed_tokens\.weight", "embed_tokens.weight", "token embeddings"),
+        (rf"{p}model\.layers\.(\d+)\.(self_attn\.[qkvo]_proj\.(?:weight|bias))", r"layers.\1.gen.\2", "attention"),
+        (rf"{p}model\.layers\.(\d+)\.(mlp\.(?:gate|up|down)_proj\.weight)", r"layers.\1.gen.\2", "MLP"),
+        (
+            rf"{p}model\.layers\.(\d+)\.((?:input|post_attention)_layernorm\.weight)",
+            r"layers.\1.gen.\2",
+            "layer norms",
+        ),
+        (rf"{p}model\.norm\.weight", "norm.weight", "final norm"),
+        (rf"{p}lm_head\.weight", "lm_head.weight", "output head"),
+        (rf"{p}model\.rotary_emb\.inv_freq", None, "RoPE frequencies are recomputed from the config"),
+    ]
+
+
+def siglip_rules(prefix: str = "") -> list[Rule]:
+    """HF SigLIP vision keys (under ``prefix``) -> the vision encoder."""
+    p = re.escape(prefix)
+    # Hub checkpoints nest the tower under ``vision_model.``; transformers 5 writes it flat.
+    vm = rf"{p}(?:vision_model\.)?"
+    return [
+        (rf"{vm}head\..*", None, "SigLIP's attention-pooling head: MoTVLA uses patch tokens"),
+        (rf"{vm}((?:embeddings|encoder|post_layernorm)\..*)", r"vision.encoder.\1", "vision encoder"),
+        (rf"{p}text_model\..*", None, "SigLIP's text tower is not part of MoTVLA"),
+        (rf"{p}logit_(?:scale|bias)", None, "SigLIP's contrastive-loss scalars"),
+    ]
+
+
+def bagel_rules() -> list[Rule]:
+    """BAGEL's ``ema.safetensors`` keys -> generalist, vision, connector."""
+    lm = r"language_model\."
+    return [
+        (rf"{lm}model\.layers\.\d+\..*_moe_gen\..*", None, "BAGEL's generation expert (image synthesis)"),
+        (rf"{lm}model\.norm_moe_gen\.weight", None, "BAGEL's generation expert final norm"),
+        (rf"{lm}model\.layers\.(\d+)\.self_attn\.([qk]_norm\.weight)", r"layers.\1.gen.\2", "QK-norm"),
+        *qwen2_rules("language_model."),
+        *siglip_rules("vit_model."),
+        (r"connector\.(fc[12]\.(?:weight|bias))", r"vision.connector.\1", "vision connector"),
+        (r"vit_pos_embed\.pos_embed", "vision.pos_embed", "2D position table after the connector"),
+        (r"(?:time_embedder|vae2llm|llm2vae|latent_pos_embed)\..*", None, "BAGEL's VAE-latent generation path"),
+    ]
+
+
+def bagel_transforms(patch_size: int) -> dict[str, Callable[[torch.Tensor], torch.Tensor]]:
+    """BAGEL stores the patch embedding as a Linear over flattened patches; SigLIP's is a Conv2d."""
+    key = "vision.encoder.embeddings.patch_embedding.weight"
+
+    def to_conv(w: torch.Tensor) -> torch.Tensor:
+        if w.ndim == 2:
+            return w.view(w.shape[0], 3, patch_size, patch_size)
+        return w
+
+    return {key: to_conv}
+
+
+def read_json(path: Path, what: str) -> dict:
+    if not path.is_file():
+        raise CheckpointError(f"{path} not found: {what}")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{path} is not valid JSON ({e}).") from e

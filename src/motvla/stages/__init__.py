@@ -1,0 +1,1 @@
+"""Training stages (LightningModules) joining the model and the data."""
