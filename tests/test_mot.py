@@ -9,7 +9,10 @@ from motvla.model.masks import TokenLayout, block_mask, dense_mask, segment_mask
 
 
 def _batch(model, with_images=True):
-    prompts = ["Your meta task is: stack the red cube on the green cube.", "Your meta task is: pick up the cube."]
+    prompts = [
+        "Your meta task is: stack the red cube on the green cube.",
+        "Your meta task is: pick up the cube.",
+    ]
     images = None
     if with_images:
         s = model.config.vision.image_size
@@ -47,13 +50,15 @@ def test_mirrored_expert_computes_the_generalist_function(model):
         exp = model.expert_norm(x)
     assert torch.allclose(gen[layout.valid], exp[layout.valid], atol=1e-6)
     # And it is a copy, not a shared tensor: training the expert must not move the generalist.
-    assert model.layers[0].exp.mlp.up_proj.weight.data_ptr() != model.layers[0].gen.mlp.up_proj.weight.data_ptr()
+    assert (
+        model.layers[0].exp.mlp.up_proj.weight.data_ptr() != model.layers[0].gen.mlp.up_proj.weight.data_ptr()
+    )
 
 
 def test_mirror_detects_difference_when_expert_changes(model):
     with torch.no_grad():
         model.layers[0].exp.mlp.up_proj.weight.add_(0.1)
-    input_ids, layout, pv = _batch(model, with_images=False)
+    input_ids, layout, _ = _batch(model, with_images=False)
     with torch.no_grad():
         fast = model(input_ids, layout)
         model.mirror_expert()
@@ -65,7 +70,9 @@ def test_fast_path_equals_joint_reference_outputs_and_expert_grads(model):
     input_ids, layout, pv = _batch(model)
     for p in model.parameters():
         p.requires_grad_(False)
-    expert = [p for n, p in model.named_parameters() if ".exp." in n or n in ("expert_norm.weight", "queries")]
+    expert = [
+        p for n, p in model.named_parameters() if ".exp." in n or n in ("expert_norm.weight", "queries")
+    ]
     for p in expert:
         p.requires_grad_(True)
 
@@ -79,7 +86,7 @@ def test_fast_path_equals_joint_reference_outputs_and_expert_grads(model):
     assert torch.allclose(fast.hidden, joint.hidden, atol=1e-5)
     assert torch.allclose(fast.logits, joint.logits, atol=1e-5)
     gf, gj = grads(fast), grads(model.joint_forward(input_ids, layout, pv)[0])
-    for p, a, b in zip(expert, gf, gj, strict=True):
+    for a, b in zip(gf, gj, strict=True):
         assert a.abs().sum() > 0, "expert parameter got no gradient"
         rel = ((a - b).norm() / a.norm()).item()
         assert rel < 1e-5, rel
@@ -147,10 +154,16 @@ def test_segment_mask_rules():
 def test_flex_block_mask_matches_dense_sdpa():
     from torch.nn.attention.flex_attention import flex_attention
 
-    lay = _layout([0] * 3 + [1] * 140 + [2] * 5 + [3] * 16, [True] * 3 + [False] * 140 + [True] * 5 + [False] * 16, [False] * 2 + [True] * 162)
+    lay = _layout(
+        [0] * 3 + [1] * 140 + [2] * 5 + [3] * 16,
+        [True] * 3 + [False] * 140 + [True] * 5 + [False] * 16,
+        [False] * 2 + [True] * 162,
+    )
     T = lay.shape[1]
     q, k, v = torch.randn(1, 4, T, 8), torch.randn(1, 2, T, 8), torch.randn(1, 2, T, 8)
-    dense = torch.nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=dense_mask(lay), enable_gqa=True)
+    dense = torch.nn.functional.scaled_dot_product_attention(
+        q, k, v, attn_mask=dense_mask(lay), enable_gqa=True
+    )
     flex = flex_attention(q, k, v, block_mask=block_mask(lay), enable_gqa=True)
     assert torch.allclose(dense, flex, atol=1e-5)
     # the mask_mod itself is the single source: evaluating it gives the dense mask

@@ -60,7 +60,9 @@ class TokenLayout:
         )
 
     def to(self, device: torch.device | str) -> TokenLayout:
-        return TokenLayout(*(t.to(device) for t in (self.segment, self.causal, self.valid, self.position_ids)))
+        return TokenLayout(
+            *(t.to(device) for t in (self.segment, self.causal, self.valid, self.position_ids))
+        )
 
 
 def segment_mask_mod(layout: TokenLayout, q_offset: int = 0) -> MaskMod:

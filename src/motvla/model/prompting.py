@@ -68,7 +68,9 @@ class PromptEncoder:
         ids["<|image_pad|>"] = tokenizer.convert_tokens_to_ids("<|image_pad|>")
         missing = [t for t, i in ids.items() if i is None or i == tokenizer.unk_token_id]
         if missing:
-            raise ValueError(f"tokenizer lacks the Qwen2 special tokens {missing}; use a Qwen2/Qwen2.5 tokenizer.")
+            raise ValueError(
+                f"tokenizer lacks the Qwen2 special tokens {missing}; use a Qwen2/Qwen2.5 tokenizer."
+            )
         self.im_start = ids["<|im_start|>"]
         self.im_end = ids["<|im_end|>"]
         self.vision_start = ids["<|vision_start|>"]

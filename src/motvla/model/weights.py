@@ -141,7 +141,11 @@ def qwen2_rules(prefix: str = "") -> list[Rule]:
     p = re.escape(prefix)
     return [
         (rf"{p}model\.embed_tokens\.weight", "embed_tokens.weight", "token embeddings"),
-        (rf"{p}model\.layers\.(\d+)\.(self_attn\.[qkvo]_proj\.(?:weight|bias))", r"layers.\1.gen.\2", "attention"),
+        (
+            rf"{p}model\.layers\.(\d+)\.(self_attn\.[qkvo]_proj\.(?:weight|bias))",
+            r"layers.\1.gen.\2",
+            "attention",
+        ),
         (rf"{p}model\.layers\.(\d+)\.(mlp\.(?:gate|up|down)_proj\.weight)", r"layers.\1.gen.\2", "MLP"),
         (
             rf"{p}model\.layers\.(\d+)\.((?:input|post_attention)_layernorm\.weight)",
@@ -178,7 +182,11 @@ def bagel_rules() -> list[Rule]:
         *siglip_rules("vit_model."),
         (r"connector\.(fc[12]\.(?:weight|bias))", r"vision.connector.\1", "vision connector"),
         (r"vit_pos_embed\.pos_embed", "vision.pos_embed", "2D position table after the connector"),
-        (r"(?:time_embedder|vae2llm|llm2vae|latent_pos_embed)\..*", None, "BAGEL's VAE-latent generation path"),
+        (
+            r"(?:time_embedder|vae2llm|llm2vae|latent_pos_embed)\..*",
+            None,
+            "BAGEL's VAE-latent generation path",
+        ),
     ]
 
 

@@ -23,10 +23,7 @@ def set_trainable(model: MoTVLA, trainable: list[str]) -> list[str]:
     names = [n for n, _ in model.named_parameters()]
     chosen: set[str] = set()
     for entry in trainable:
-        if entry in groups:
-            hit = set(groups[entry])
-        else:
-            hit = {n for n in names if fnmatch.fnmatchcase(n, entry)}
+        hit = set(groups[entry]) if entry in groups else {n for n in names if fnmatch.fnmatchcase(n, entry)}
         if not hit:
             raise ValueError(
                 f"trainable entry {entry!r} matches no parameter; use one of {list(GROUPS)} or a glob over "

@@ -1,0 +1,158 @@
+"""The ``motvla`` command.
+
+``motvla fit|validate|test|predict --config stages/<stage>.yaml`` runs LightningCLI (jsonargparse, with
+omegaconf interpolation); typed ``__init__`` signatures of the stage modules and data modules are the
+schema, and ``--print_config`` shows a run's whole configuration. The other subcommands are motvla's
+own: ``demo`` (the embedded default) and ``reason`` (fast or slow reasoning from the command line).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Callable
+
+LIGHTNING_SUBCOMMANDS = ("fit", "validate", "test", "predict")
+
+
+def lightning_cli(args: list[str] | None) -> None:
+    """LightningCLI over any LightningModule / LightningDataModule named by ``class_path`` in the YAML."""
+    from lightning.pytorch import LightningDataModule, LightningModule
+    from lightning.pytorch.cli import LightningCLI
+
+    LightningCLI(
+        LightningModule,
+        LightningDataModule,
+        subclass_mode_model=True,
+        subclass_mode_data=True,
+        parser_kwargs={"parser_mode": "omegaconf"},
+        save_config_kwargs={"overwrite": True},
+        args=args,
+        auto_configure_optimizers=False,
+    )
+
+
+def _load_model(checkpoint: str | None, preset: str):
+    from motvla import MoTVLA
+
+    if checkpoint:
+        return MoTVLA.from_pretrained(checkpoint)
+    return MoTVLA.from_preset(preset)
+
+
+def _demo_image(size: int):
+    """A deterministic test scene: a red and a green square on a grey table."""
+    import numpy as np
+
+    img = np.full((size, size, 3), 128, np.uint8)
+    s = max(size // 6, 1)
+    img[size // 2 : size // 2 + s, size // 5 : size // 5 + s] = (200, 30, 30)
+    img[size // 2 : size // 2 + s, 3 * size // 5 : 3 * size // 5 + s] = (30, 180, 40)
+    return img
+
+
+def cmd_demo(ns: argparse.Namespace) -> None:
+    """Fast vs slow reasoning on the debug preset (random weights): the machinery, end to end, on CPU."""
+    import torch
+
+    torch.manual_seed(ns.seed)
+    t0 = time.perf_counter()
+    model = _load_model(ns.checkpoint, ns.preset).eval()
+    n_params = sum(p.numel() for p in model.parameters())
+    print(
+        f"[motvla demo] model: {ns.checkpoint or 'preset ' + ns.preset} ({n_params / 1e6:.1f}M params, built in {time.perf_counter() - t0:.1f}s)"
+    )
+    img = _demo_image(model.config.vision.image_size) if model.config.vision is not None else None
+    task = "Your meta task is: stack the red cube on top of the green cube."
+    question = "What do you see in the image?"
+    model.fast_reason(task, img)  # warm-up
+    t = time.perf_counter()
+    fast = model.fast_reason(task, img)
+    t_fast = time.perf_counter() - t
+    t = time.perf_counter()
+    slow = model.slow_reason(question, img, max_new_tokens=ns.max_new_tokens, stop_at_eos=False)
+    t_slow = time.perf_counter() - t
+    print(f"[fast reasoning] prompt: {task!r}")
+    print(f"  one forward, {model.config.num_queries} queries -> {fast.text[0]!r}")
+    print(f"  h^DE {tuple(fast.hidden.shape)}, valid queries {int(fast.mask.sum())}, {t_fast * 1e3:.1f} ms")
+    print(f"[slow reasoning] prompt: {question!r}")
+    print(f"  {len(slow.token_ids[0])} tokens autoregressively -> {slow.text[0]!r}, {t_slow * 1e3:.1f} ms")
+    print(
+        f"[motvla demo] fast is {t_slow / t_fast:.1f}x the speed of {ns.max_new_tokens}-token slow reasoning"
+    )
+    if ns.checkpoint is None:
+        print("  (random weights: the text is noise until the stages are trained; see README.md)")
+
+
+def cmd_reason(ns: argparse.Namespace) -> None:
+    """One fast or slow reasoning call on a prompt (and optional image file)."""
+    model = _load_model(ns.checkpoint, ns.preset).eval()
+    images = None
+    if ns.image:
+        from PIL import Image
+
+        images = Image.open(ns.image)
+    if ns.mode == "fast":
+        r = model.fast_reason(ns.prompt, images)
+        print(r.text[0])
+    else:
+        r = model.slow_reason(ns.prompt, images, max_new_tokens=ns.max_new_tokens)
+        print(r.text[0])
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="motvla",
+        description="MoTVLA: train, evaluate and deploy. Lightning subcommands: "
+        + ", ".join(LIGHTNING_SUBCOMMANDS)
+        + " (e.g. `motvla fit --config stages/de_sft.yaml`; `motvla fit --help`).",
+    )
+    sub = p.add_subparsers(
+        dest="command", metavar="{" + ",".join((*LIGHTNING_SUBCOMMANDS, "demo", "reason")) + "}"
+    )
+    for name in LIGHTNING_SUBCOMMANDS:
+        sub.add_parser(name, help=f"LightningCLI {name} (see `motvla {name} --help`)", add_help=False)
+    d = sub.add_parser("demo", help="fast vs slow reasoning on the embedded default (debug preset, CPU)")
+    d.add_argument("--preset", default="debug")
+    d.add_argument("--checkpoint", default=None, help="a directory written by MoTVLA.save_pretrained")
+    d.add_argument("--max-new-tokens", type=int, default=16)
+    d.add_argument("--seed", type=int, default=0)
+    d.set_defaults(func=cmd_demo)
+    r = sub.add_parser("reason", help="fast (domain expert) or slow (generalist) reasoning on one prompt")
+    r.add_argument("prompt")
+    r.add_argument("--mode", choices=("fast", "slow"), default="fast")
+    r.add_argument("--image", default=None, help="an image file at the vision encoder's resolution")
+    r.add_argument("--preset", default="debug")
+    r.add_argument("--checkpoint", default=None)
+    r.add_argument("--max-new-tokens", type=int, default=16)
+    r.set_defaults(func=cmd_reason)
+    return p
+
+
+def main(argv: list[str] | None = None) -> None:
+    explicit = argv is not None
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in LIGHTNING_SUBCOMMANDS:
+        # From the console LightningCLI reads sys.argv itself (passing both makes it warn).
+        try:
+            lightning_cli(argv if explicit else None)
+        except Exception as e:
+            from omegaconf.errors import OmegaConfBaseException
+
+            if not isinstance(e, OmegaConfBaseException):
+                raise
+            # An interpolation that cannot be resolved: say which, not a traceback from deep in omegaconf.
+            print(f"motvla {argv[0]}: error in the configuration: {e}", file=sys.stderr)
+            raise SystemExit(2) from None
+        return
+    ns = _parser().parse_args(argv)
+    func: Callable | None = getattr(ns, "func", None)
+    if func is None:
+        _parser().print_help()
+        raise SystemExit(2)
+    func(ns)
+
+
+if __name__ == "__main__":
+    main()

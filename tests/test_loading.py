@@ -1,0 +1,223 @@
+"""Loading from HF Qwen2, SigLIP and BAGEL layouts, save/load round trip, and clear errors."""
+
+import json
+import shutil
+
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+from motvla import CheckpointError, MoTVLA
+from motvla.model.config import VisionConfig
+
+
+def _same_fast(a, b, prompt="Your meta task is: pick up the cube.", images=None):
+    ra, rb = a.fast_reason(prompt, images), b.fast_reason(prompt, images)
+    return torch.allclose(ra.hidden, rb.hidden, atol=1e-6)
+
+
+def test_from_generalist_loads_every_generalist_weight(hf_qwen2_dir):
+    model = MoTVLA.from_generalist(hf_qwen2_dir)
+    hf = load_file(str(hf_qwen2_dir / "model.safetensors"))
+    assert torch.equal(model.layers[1].gen.self_attn.k_proj.bias, hf["model.layers.1.self_attn.k_proj.bias"])
+    assert torch.equal(model.norm.weight, hf["model.norm.weight"])
+    # mirrored, not shared
+    assert torch.equal(model.layers[1].exp.mlp.down_proj.weight, hf["model.layers.1.mlp.down_proj.weight"])
+    assert model.config.num_key_value_heads == 2 and not model.config.generalist_qk_norm
+
+
+def test_sharded_checkpoint_loads_the_same(hf_qwen2_dir, tmp_path):
+    from transformers import Qwen2ForCausalLM
+
+    ref = Qwen2ForCausalLM.from_pretrained(hf_qwen2_dir)
+    ref.save_pretrained(tmp_path, max_shard_size="2MB")
+    assert (tmp_path / "model.safetensors.index.json").is_file()
+    for f in ("tokenizer.json", "tokenizer_config.json", "vocab.json", "merges.txt"):
+        if (hf_qwen2_dir / f).exists():
+            shutil.copy(hf_qwen2_dir / f, tmp_path / f)
+    torch.manual_seed(0)
+    a = MoTVLA.from_generalist(hf_qwen2_dir)
+    torch.manual_seed(0)
+    b = MoTVLA.from_generalist(tmp_path)
+    assert _same_fast(a, b)
+
+
+def test_not_a_qwen2_directory(tmp_path, hf_qwen2_dir):
+    with pytest.raises(CheckpointError, match=r"config\.json"):
+        MoTVLA.from_generalist(tmp_path)
+    (tmp_path / "config.json").write_text(json.dumps({"model_type": "llama"}))
+    with pytest.raises(CheckpointError, match=r"not a Qwen2/Qwen2\.5 checkpoint.*llama"):
+        MoTVLA.from_generalist(tmp_path)
+    with pytest.raises(CheckpointError, match="not a directory"):
+        MoTVLA.from_generalist(tmp_path / "nope")
+
+
+def _copy_dir_with(hf_qwen2_dir, tmp_path, edit):
+    for f in hf_qwen2_dir.iterdir():
+        shutil.copy(f, tmp_path / f.name)
+    sd = load_file(str(tmp_path / "model.safetensors"))
+    edit(sd)
+    save_file(sd, str(tmp_path / "model.safetensors"))
+    return tmp_path
+
+
+def test_missing_key_is_named(hf_qwen2_dir, tmp_path):
+    d = _copy_dir_with(hf_qwen2_dir, tmp_path, lambda sd: sd.pop("model.layers.1.mlp.up_proj.weight"))
+    with pytest.raises(CheckpointError, match=r"lacks 1 key.*layers\.1\.gen\.mlp\.up_proj\.weight"):
+        MoTVLA.from_generalist(d)
+
+
+def test_unexpected_key_is_named(hf_qwen2_dir, tmp_path):
+    d = _copy_dir_with(
+        hf_qwen2_dir, tmp_path, lambda sd: sd.__setitem__("model.layers.0.adapter.weight", torch.zeros(2))
+    )
+    with pytest.raises(CheckpointError, match=r"unexpected key.*model\.layers\.0\.adapter\.weight"):
+        MoTVLA.from_generalist(d)
+
+
+def test_wrong_shape_is_named(hf_qwen2_dir, tmp_path):
+    d = _copy_dir_with(hf_qwen2_dir, tmp_path, lambda sd: sd.__setitem__("model.norm.weight", torch.ones(65)))
+    with pytest.raises(CheckpointError, match=r"shape mismatch.*norm\.weight"):
+        MoTVLA.from_generalist(d)
+
+
+def test_no_weights_and_no_tokenizer(hf_qwen2_dir, tmp_path):
+    shutil.copy(hf_qwen2_dir / "config.json", tmp_path / "config.json")
+    with pytest.raises(CheckpointError, match="tokenizer"):
+        MoTVLA.from_generalist(tmp_path)
+    with pytest.raises(CheckpointError, match=r"no model\.safetensors"):
+        MoTVLA.from_generalist(tmp_path, tokenizer_dir=hf_qwen2_dir)
+
+
+def test_save_pretrained_round_trip(tmp_path):
+    model = MoTVLA.from_preset("debug")
+    with torch.no_grad():
+        model.queries.add_(1.0)
+        model.layers[0].exp.mlp.up_proj.weight.mul_(2.0)
+    model.save_pretrained(tmp_path)
+    loaded = MoTVLA.from_pretrained(tmp_path)
+    for (n, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items(), strict=True):
+        assert torch.equal(a, b), n
+    s = model.config.vision.image_size
+    img = torch.rand(3, s, s)
+    assert _same_fast(model, loaded, images=img)
+    assert (
+        loaded.slow_reason("hi", max_new_tokens=4).token_ids
+        == model.slow_reason("hi", max_new_tokens=4).token_ids
+    )
+
+
+def test_from_pretrained_rejects_other_layouts(tmp_path, hf_qwen2_dir):
+    with pytest.raises(CheckpointError, match=r"use MoTVLA\.from_generalist"):
+        MoTVLA.from_pretrained(hf_qwen2_dir)
+    model = MoTVLA.from_preset("debug")
+    model.save_pretrained(tmp_path)
+    sd = load_file(str(tmp_path / "model.safetensors"))
+    sd.pop("queries")
+    save_file(sd, str(tmp_path / "model.safetensors"))
+    with pytest.raises(CheckpointError, match="queries"):
+        MoTVLA.from_pretrained(tmp_path)
+
+
+def _tiny_siglip_dir(tmp_path, full=False):
+    from transformers import SiglipConfig, SiglipModel, SiglipVisionModel
+
+    v = VisionConfig(
+        image_size=32,
+        patch_size=8,
+        hidden_size=32,
+        intermediate_size=64,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+    )
+    if full:
+        m = SiglipModel(
+            SiglipConfig(
+                vision_config=v.to_hf().to_dict(),
+                text_config=dict(
+                    hidden_size=32,
+                    intermediate_size=64,
+                    num_hidden_layers=1,
+                    num_attention_heads=2,
+                    vocab_size=100,
+                ),
+            )
+        )
+        vis = m.vision_model
+    else:
+        m = SiglipVisionModel(v.to_hf())
+        vis = m
+    m.save_pretrained(tmp_path)
+    return tmp_path, vis
+
+
+@pytest.mark.parametrize("full", [False, True], ids=["vision-model", "full-siglip"])
+def test_siglip_directory(hf_qwen2_dir, tmp_path, full):
+    d, vis = _tiny_siglip_dir(tmp_path, full)
+    with pytest.warns(UserWarning, match="connector is randomly initialised"):
+        model = MoTVLA.from_generalist(hf_qwen2_dir, vision_dir=d)
+    px = torch.rand(1, 3, 32, 32)
+    with torch.no_grad():
+        want = vis(pixel_values=px).last_hidden_state
+        got = model.vision.encoder(pixel_values=px).last_hidden_state
+    assert torch.allclose(got, want, atol=1e-6)
+
+
+def test_bagel_layout(tmp_path):
+    """A checkpoint in BAGEL's layout (understanding + generation experts, VAE path) loads the right parts."""
+    src = MoTVLA.from_preset("debug", vision={"pos_embed_grid": 6})
+    with torch.no_grad():
+        for p in src.parameters():
+            p.add_(torch.randn_like(p) * 0.02)
+    sd = src.state_dict()
+    bagel = {}
+    for k, v in sd.items():
+        if k.startswith("layers.") and ".gen." in k:
+            i, rest = k.split(".gen.")[0].split(".")[1], k.split(".gen.")[1]
+            rest = "self_attn." + rest if rest.startswith(("q_norm", "k_norm")) else rest
+            bagel[f"language_model.model.layers.{i}.{rest}"] = v
+            # BAGEL's generation expert: must be dropped, never loaded into the domain expert
+            name, _, leaf = rest.rpartition(".")
+            bagel[f"language_model.model.layers.{i}.{name}_moe_gen.{leaf}"] = torch.randn_like(v)
+        elif k == "embed_tokens.weight":
+            bagel["language_model.model.embed_tokens.weight"] = v
+        elif k == "norm.weight":
+            bagel["language_model.model.norm.weight"] = v
+            bagel["language_model.model.norm_moe_gen.weight"] = torch.randn_like(v)
+        elif k.startswith("vision.encoder."):
+            key = "vit_model.vision_model." + k[len("vision.encoder.") :]
+            if key.endswith("patch_embedding.weight"):
+                v = v.reshape(v.shape[0], -1)  # BAGEL's Linear patch embedding
+            bagel[key] = v
+        elif k.startswith("vision.connector."):
+            bagel["connector." + k[len("vision.connector.") :]] = v
+        elif k == "vision.pos_embed":
+            bagel["vit_pos_embed.pos_embed"] = v
+    bagel["time_embedder.mlp.0.weight"] = torch.zeros(4, 4)
+    bagel["vae2llm.weight"] = torch.zeros(4, 4)
+    save_file({k: v.contiguous() for k, v in bagel.items()}, str(tmp_path / "ema.safetensors"))
+    c = src.config
+    llm = dict(
+        model_type="qwen2", vocab_size=c.vocab_size, hidden_size=c.hidden_size, intermediate_size=c.intermediate_size,
+        num_hidden_layers=c.num_hidden_layers, num_attention_heads=c.num_attention_heads,
+        num_key_value_heads=c.num_key_value_heads, max_position_embeddings=c.max_position_embeddings,
+        rms_norm_eps=c.rms_norm_eps, hidden_act="silu", rope_theta=c.rope_theta, tie_word_embeddings=True,
+        qk_norm=True, layer_module="Qwen2MoTDecoderLayer",
+    )  # fmt: skip
+    (tmp_path / "llm_config.json").write_text(json.dumps(llm))
+    (tmp_path / "vit_config.json").write_text(
+        json.dumps({"model_type": "siglip_vision_model", **c.vision.to_hf().to_dict()})
+    )
+    src.tokenizer.save_pretrained(tmp_path)
+    loaded = MoTVLA.from_bagel(tmp_path)
+    assert loaded.config.generalist_qk_norm and loaded.config.vision.pos_embed_grid == 6
+    src.mirror_expert()
+    with torch.no_grad():  # BAGEL has no queries: they start random, so use the same ones to compare
+        loaded.queries.copy_(src.queries)
+    img = torch.rand(3, 32, 32)
+    assert _same_fast(src, loaded, images=img)
+    (tmp_path / "llm_config.json").write_text(json.dumps({**llm, "qk_norm": False}))
+    with pytest.raises(
+        CheckpointError, match=r"key\(s\) the model does not: layers\.0\.gen\.k_norm.*QK-norm"
+    ):
+        MoTVLA.from_bagel(tmp_path)
