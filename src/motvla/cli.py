@@ -101,6 +101,72 @@ def cmd_reason(ns: argparse.Namespace) -> None:
         print(r.text[0])
 
 
+def cmd_data(ns: argparse.Namespace) -> None:
+    """``motvla data <kind>``: build or inspect shard sets."""
+    import json
+
+    from motvla.data.formats import VQA_FORMAT
+    from motvla.data.shards import write_shards
+
+    if ns.kind == "procedural":
+        from functools import partial
+
+        from motvla.data.procedural import procedural_sample
+
+        make = partial(procedural_sample, split=ns.split, seed=ns.seed, image_size=ns.image_size)
+        m = write_shards(
+            ns.out,
+            make,
+            ns.num,
+            fmt=VQA_FORMAT,
+            prefix=f"procedural-{ns.split}",
+            samples_per_shard=ns.samples_per_shard,
+            extra={"split": ns.split, "seed": ns.seed, "image_size": ns.image_size},
+            desc=f"procedural VQA ({ns.split})",
+        )
+    elif ns.kind == "llava":
+        from motvla.data.llava import llava_maker, read_items
+        from motvla.model.prompting import load_tokenizer
+
+        items = read_items(ns.json)
+        make = llava_maker(
+            items,
+            ns.image_root,
+            load_tokenizer(ns.tokenizer_dir),
+            max_answer_tokens=ns.max_answer_tokens,
+            long_answers=ns.long_answers,
+            source=ns.source,
+        )
+        m = write_shards(
+            ns.out,
+            make,
+            len(items),
+            fmt=VQA_FORMAT,
+            prefix=ns.source,
+            samples_per_shard=ns.samples_per_shard,
+            extra={"input": str(ns.json), "max_answer_tokens": ns.max_answer_tokens},
+            desc=f"LLaVA-OV {ns.json}",
+        )
+    elif ns.kind == "stats":
+        from motvla.data.stats import compute_episode_stats
+
+        stats = compute_episode_stats(ns.dir)
+        print(
+            f"[motvla data stats] {stats['num_episodes']} episodes, {stats['num_frames']} frames -> {ns.dir}/manifest.json"
+        )
+        return
+    else:  # inspect
+        from motvla.data.shards import load_manifest
+
+        m = load_manifest(ns.dir)
+    summary = {
+        k: m[k] for k in ("format", "num_samples", "num_shards", "sources", "modes", "filtered") if k in m
+    }
+    print(json.dumps(summary, indent=2))
+    if m.get("filtered"):
+        print(f"[motvla data] filtered out {sum(m['filtered'].values())} input(s); reasons above")
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="motvla",
@@ -127,6 +193,33 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--checkpoint", default=None)
     r.add_argument("--max-new-tokens", type=int, default=16)
     r.set_defaults(func=cmd_reason)
+
+    data = sub.add_parser("data", help="build or inspect webdataset shard sets (see docs/data_format.md)")
+    dsub = data.add_subparsers(dest="kind", required=True)
+    pr = dsub.add_parser("procedural", help="the procedural shapes VQA set (the embedded general data)")
+    pr.add_argument("--out", required=True)
+    pr.add_argument("--num", type=int, default=2000)
+    pr.add_argument("--split", choices=("train", "val", "test"), default="train")
+    pr.add_argument("--seed", type=int, default=0)
+    pr.add_argument("--image-size", type=int, default=64)
+    pr.add_argument("--samples-per-shard", type=int, default=256)
+    ll = dsub.add_parser("llava", help="LLaVA-OneVision-style JSON -> VQA shards")
+    ll.add_argument("--json", required=True)
+    ll.add_argument("--image-root", required=True)
+    ll.add_argument("--out", required=True)
+    ll.add_argument(
+        "--max-answer-tokens", type=int, default=16, help="answers (+EOS) up to this are fast samples"
+    )
+    ll.add_argument("--long-answers", choices=("slow", "drop"), default="slow")
+    ll.add_argument("--source", default="llava_ov")
+    ll.add_argument("--tokenizer-dir", default=None)
+    ll.add_argument("--samples-per-shard", type=int, default=256)
+    st = dsub.add_parser("stats", help="normalisation statistics of an episode shard set (into its manifest)")
+    st.add_argument("dir")
+    ins = dsub.add_parser("inspect", help="print a shard set's manifest summary")
+    ins.add_argument("dir")
+    for sp in (pr, ll, st, ins):
+        sp.set_defaults(func=cmd_data)
     return p
 
 

@@ -66,24 +66,28 @@ class VisionTower(nn.Module):
         return tokens
 
     def preprocess(self, images: Sequence) -> torch.Tensor:
-        """Images -> pixel values (N, 3, S, S) in SigLIP's normalisation.
+        """Images -> pixel values (N, 3, S, S); see :func:`preprocess_images`."""
+        return preprocess_images(images, self.config.image_size)
 
-        Accepts PIL images, uint8 arrays (H, W, 3), or float tensors (3, H, W) with values in [0, 1].
-        Every image must already have the encoder's resolution (``image_size``); nothing is resized
-        silently, because a silent resize changes what the model sees (aspect ratio, detail).
-        """
-        size = self.config.image_size
-        out = []
-        for i, img in enumerate(images):
-            t = _to_chw_float(img, i)
-            if t.shape[1:] != (size, size):
-                raise ValueError(
-                    f"image {i} is {t.shape[2]}x{t.shape[1]} (WxH) but the vision encoder expects "
-                    f"{size}x{size}; resize or crop it to {size}x{size} first (e.g. "
-                    f"PIL.Image.resize(({size}, {size}))), or build the model with vision.image_size={t.shape[1]}."
-                )
-            out.append((t - _MEAN) / _STD)
-        return torch.stack(out)
+
+def preprocess_images(images: Sequence, size: int) -> torch.Tensor:
+    """Images -> pixel values (N, 3, size, size) in SigLIP's normalisation.
+
+    Accepts PIL images, uint8 arrays (H, W, 3), or float tensors (3, H, W) with values in [0, 1].
+    Every image must already have the encoder's resolution; nothing is resized silently, because a
+    silent resize changes what the model sees (aspect ratio, detail).
+    """
+    out = []
+    for i, img in enumerate(images):
+        t = _to_chw_float(img, i)
+        if t.shape[1:] != (size, size):
+            raise ValueError(
+                f"image {i} is {t.shape[2]}x{t.shape[1]} (WxH) but the vision encoder expects "
+                f"{size}x{size}; resize or crop it to {size}x{size} first (e.g. "
+                f"PIL.Image.resize(({size}, {size}))), or build the model with vision.image_size={t.shape[1]}."
+            )
+        out.append((t - _MEAN) / _STD)
+    return torch.stack(out)
 
 
 def _to_chw_float(img, index: int) -> torch.Tensor:

@@ -1,0 +1,232 @@
+"""Stage-2 data: episode shards -> observation/action windows, normalised.
+
+A window at frame ``t`` of an episode of ``T`` frames holds the observations of frames
+``t - H_I + 1 .. t`` and the actions of frames ``t .. t + H_A - 1``. At the episode start the first
+observation is repeated, at the end the last action is repeated (diffusion_policy's padding);
+``action_mask`` marks the real actions. Axis legend: ``H_I`` observation horizon, ``H_A`` action
+horizon, ``D_s`` / ``D_a`` state / action dims, ``Q`` queries, ``D`` model width::
+
+    rgb           (H_I, H, W, 3) uint8      (when ``use_rgb``)
+    state         (H_I, D_s) float32        normalised to [-1, 1]
+    actions       (H_A, D_a) float32        normalised to [-1, 1]
+    action_mask   (H_A,) bool
+    frame         (H, W, 3) uint8           the current frame (fast-reasoning input)
+    task_prompt   str                       one of the episode's task prompts
+    step_text     str                       the motion step at frame t
+    hde, hde_mask (Q, D) float16, (Q,) bool (when ``use_hde``: the cached h^DE of frame t)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, default_collate
+
+from motvla.data.formats import EPISODE_FORMAT, BadSample, Episode
+from motvla.data.pipeline import BadDataTracker, Mixture, shard_pipeline
+from motvla.data.shards import load_manifest, shard_counts, shard_urls
+from motvla.data.stats import Normalizer
+
+
+def window_indices(
+    T: int, t: int, obs_horizon: int, action_horizon: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(observation frame indices (H_I,), action frame indices (H_A,), action mask (H_A,)) at frame ``t``."""
+    obs = np.clip(np.arange(t - obs_horizon + 1, t + 1), 0, T - 1)
+    act = np.arange(t, t + action_horizon)
+    mask = act < T
+    return obs, np.clip(act, 0, T - 1), mask
+
+
+class WindowCutter:
+    """Pipeline stage: episodes -> windows (every frame of every episode is a window start)."""
+
+    def __init__(
+        self,
+        obs_horizon: int,
+        action_horizon: int,
+        state_norm: Normalizer | None,
+        action_norm: Normalizer | None,
+        use_rgb: bool,
+        use_hde: bool,
+        seed: int = 0,
+    ) -> None:
+        self.obs_horizon = obs_horizon
+        self.action_horizon = action_horizon
+        self.state_norm = state_norm
+        self.action_norm = action_norm
+        self.use_rgb = use_rgb
+        self.use_hde = use_hde
+        self.rng = np.random.default_rng(seed)
+
+    def __call__(self, episodes: Iterator[Episode]) -> Iterator[dict[str, Any]]:
+        for ep in episodes:
+            state = self.state_norm.normalize(ep.state, "episode state") if self.state_norm else ep.state
+            actions = (
+                self.action_norm.normalize(ep.actions, "episode actions") if self.action_norm else ep.actions
+            )
+            T = len(ep.state)
+            for t in range(T):
+                obs, act, mask = window_indices(T, t, self.obs_horizon, self.action_horizon)
+                w: dict[str, Any] = {
+                    "state": state[obs],
+                    "actions": actions[act],
+                    "action_mask": mask,
+                    "task_prompt": ep.task_prompts[int(self.rng.integers(len(ep.task_prompts)))],
+                    "step_text": ep.step_texts[int(ep.step[t])],
+                    "key": ep.key,
+                    "t": t,
+                }
+                if self.use_rgb:
+                    w["rgb"] = ep.rgb[obs]
+                    w["frame"] = ep.rgb[t]
+                if self.use_hde:
+                    w["hde"] = ep.hde[t]
+                    w["hde_mask"] = ep.hde_mask[t]
+                yield w
+
+
+class _DecodeEpisode:
+    def __init__(self, use_rgb: bool, use_hde: bool, state_dim: int | None, action_dim: int | None) -> None:
+        self.use_rgb = use_rgb
+        self.use_hde = use_hde
+        self.state_dim = state_dim
+        self.action_dim = action_dim
+
+    def __call__(self, raw: dict[str, Any]) -> Episode:
+        ep = Episode.from_wds(raw, load_rgb=self.use_rgb)
+        if self.use_hde and ep.hde is None:
+            raise BadSample(
+                "use_hde=True but the episode has no cached h^DE (run `motvla data cache-features`)"
+            )
+        if self.state_dim is not None and ep.state.shape[1] != self.state_dim:
+            raise BadSample(
+                f"state has {ep.state.shape[1]} dims, the shard set's statistics have {self.state_dim}"
+            )
+        if self.action_dim is not None and ep.actions.shape[1] != self.action_dim:
+            raise BadSample(f"actions have {ep.actions.shape[1]} dims, the statistics have {self.action_dim}")
+        return ep
+
+
+def collate_windows(samples: list[dict[str, Any]]) -> dict[str, Any]:
+    out = {}
+    for k in samples[0]:
+        vals = [s[k] for s in samples]
+        if isinstance(vals[0], str):
+            out[k] = vals
+        elif isinstance(vals[0], np.ndarray):
+            out[k] = torch.from_numpy(np.stack(vals))
+        else:
+            out[k] = default_collate(vals)
+    return out
+
+
+class EpisodeDataModule(L.LightningDataModule):
+    """Episode shards cut into observation/action windows for stage 2."""
+
+    def __init__(
+        self,
+        train: str,
+        val: str | None = None,
+        obs_horizon: int = 5,
+        action_horizon: int = 16,
+        use_rgb: bool = True,
+        use_hde: bool = False,
+        normalize: bool = True,
+        batch_size: int = 32,
+        num_workers: int = 2,
+        shuffle_buffer: int = 2000,
+        samples_per_epoch: int | None = 4096,
+        resample: bool = True,
+        max_bad_fraction: float = 0.01,
+        seed: int = 0,
+    ) -> None:
+        """
+        Args:
+            train: episode shard set (a directory with a manifest holding normalisation statistics).
+            obs_horizon: H_I, observation frames per window (the paper: 5).
+            action_horizon: H_A, actions per window.
+            normalize: scale state and actions to [-1, 1] with the manifest's statistics
+                (``motvla data stats DIR`` computes them).
+            samples_per_epoch: windows per rank and epoch; ``None`` reads every window once (``resample: false``).
+        """
+        super().__init__()
+        self.save_hyperparameters()
+        if samples_per_epoch is None and resample:
+            raise ValueError("samples_per_epoch=None (one pass over the shards) needs resample=False")
+        if obs_horizon < 1 or action_horizon < 1:
+            raise ValueError(
+                f"obs_horizon and action_horizon must be >= 1, got {obs_horizon}, {action_horizon}"
+            )
+        self.state_norm: Normalizer | None = None
+        self.action_norm: Normalizer | None = None
+
+    def setup(self, stage: str | None = None) -> None:
+        manifest = load_manifest(self.hparams.train)
+        if manifest.get("format") != EPISODE_FORMAT:
+            raise ValueError(f"{self.hparams.train} holds {manifest.get('format')!r} shards, not episodes.")
+        stats = manifest.get("stats")
+        if self.hparams.normalize:
+            if stats is None:
+                raise ValueError(
+                    f"{self.hparams.train}/manifest.json has no normalisation statistics; run "
+                    f"`motvla data stats {self.hparams.train}` first (or set normalize: false)."
+                )
+            self.state_norm = Normalizer(stats["state"])
+            self.action_norm = Normalizer(stats["actions"])
+        self.stats = stats
+
+    def _dataset(self, spec: str, train: bool) -> Mixture:
+        hp = self.hparams
+        t = getattr(self, "trainer", None)
+        rank, world = (t.global_rank, t.world_size) if t is not None else (0, 1)
+        cutter = WindowCutter(
+            hp.obs_horizon,
+            hp.action_horizon,
+            self.state_norm,
+            self.action_norm,
+            hp.use_rgb,
+            hp.use_hde,
+            hp.seed + rank,
+        )
+        decode = _DecodeEpisode(
+            hp.use_rgb,
+            hp.use_hde,
+            self.state_norm.dim if self.state_norm else None,
+            self.action_norm.dim if self.action_norm else None,
+        )
+        pipe = shard_pipeline(
+            shard_urls(spec, EPISODE_FORMAT),
+            tracker=BadDataTracker(hp.max_bad_fraction, min_samples=10, name=str(spec)),
+            decode=decode,
+            resample=hp.resample and train,
+            shuffle_buffer=hp.shuffle_buffer if train else 0,
+            seed=hp.seed + (rank if hp.resample and train else 0),
+            post=[cutter],
+            expected=shard_counts(spec),
+        )
+        n = hp.samples_per_epoch if train else None
+        if n is not None:
+            unit = hp.batch_size * max(1, hp.num_workers)
+            n = max(unit, n // unit * unit)
+        return Mixture([pipe], [1.0], n, seed=hp.seed, world_size=world, rank=rank)
+
+    def _loader(self, ds) -> DataLoader:
+        nw = self.hparams.num_workers
+        return DataLoader(
+            ds,
+            batch_size=self.hparams.batch_size,
+            num_workers=nw,
+            collate_fn=collate_windows,
+            prefetch_factor=4 if nw else None,
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader(self._dataset(self.hparams.train, train=True))
+
+    def val_dataloader(self) -> DataLoader | list:
+        return [] if self.hparams.val is None else self._loader(self._dataset(self.hparams.val, train=False))

@@ -1,0 +1,274 @@
+"""The shard formats (version 1): VQA samples and episode samples, as webdataset tar members.
+
+See ``docs/data_format.md`` for the full specification. In short, every sample is a group of tar
+members sharing a key:
+
+VQA sample (stage 1)::
+
+    <key>.json       {"format": "motvla.vqa", "version": 1, "prompt", "answer", "source",
+                      "mode": "fast"|"slow", "num_images", "conversation"?: [{"role", "content"}, ...]}
+    <key>.img0.png   image 0 (RGB, uint8), <key>.img1.png, ...
+
+Episode sample (stage 2)::
+
+    <key>.json         {"format": "motvla.episode", "version": 1, "env_id", "control_mode", "seed",
+                        "success", "task_prompts": [...], "step_texts": [...], "num_frames"}
+    <key>.rgb.npy      (T, H, W, 3) uint8, per-frame camera images
+    <key>.state.npy    (T, D_s) float32, robot state (+ privileged object poses in that variant)
+    <key>.actions.npy  (T, D_a) float32, the action taken at each frame
+    <key>.step.npy     (T,) int64, index into step_texts of the motion step at each frame
+    <key>.hde.npy      optional (T, Q, D) float16, cached domain-expert hidden states per frame
+    <key>.hde_mask.npy optional (T, Q) bool
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+FORMAT_VERSION = 1
+VQA_FORMAT = "motvla.vqa"
+EPISODE_FORMAT = "motvla.episode"
+Mode = Literal["fast", "slow"]
+
+
+class BadSample(ValueError):
+    """A sample that cannot be used; the message says what is wrong with it."""
+
+
+def _png(img: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, format="PNG", compress_level=1)
+    return buf.getvalue()
+
+
+def _unpng(data: bytes, what: str) -> np.ndarray:
+    from PIL import Image
+
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            return np.asarray(im.convert("RGB"))
+    except Exception as e:
+        raise BadSample(f"{what} is not a decodable image ({type(e).__name__}: {e})") from e
+
+
+def _npy(a: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, a, allow_pickle=False)
+    return buf.getvalue()
+
+
+def _unnpy(data: bytes, what: str) -> np.ndarray:
+    try:
+        return np.load(io.BytesIO(data), allow_pickle=False)
+    except Exception as e:
+        raise BadSample(f"{what} is not a valid .npy array ({type(e).__name__}: {e})") from e
+
+
+def _meta(sample: dict[str, Any], fmt: str) -> dict[str, Any]:
+    if "json" not in sample:
+        raise BadSample(
+            f"missing the 'json' member (has {sorted(k for k in sample if not k.startswith('__'))})"
+        )
+    try:
+        meta = json.loads(sample["json"])
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise BadSample(f"the 'json' member is not valid JSON ({e})") from e
+    if meta.get("format") != fmt:
+        raise BadSample(f"format is {meta.get('format')!r}, expected {fmt!r}")
+    if meta.get("version") != FORMAT_VERSION:
+        raise BadSample(f"format version {meta.get('version')!r}, this motvla reads version {FORMAT_VERSION}")
+    return meta
+
+
+def _require(meta: dict, keys: dict[str, type | tuple[type, ...]]) -> None:
+    for k, t in keys.items():
+        if k not in meta:
+            raise BadSample(f"json lacks the key {k!r}")
+        if not isinstance(meta[k], t):
+            raise BadSample(f"json key {k!r} is {type(meta[k]).__name__}, expected {t}")
+
+
+@dataclass
+class VQASample:
+    """One question-answer pair with its images."""
+
+    key: str
+    prompt: str
+    answer: str
+    source: str
+    mode: Mode
+    images: list[np.ndarray] = field(default_factory=list)
+    """(H, W, 3) uint8 each."""
+    conversation: list[dict[str, str]] | None = None
+    """Earlier turns (multi-turn dialogue), before ``prompt``."""
+
+    def to_wds(self) -> dict[str, Any]:
+        meta = {
+            "format": VQA_FORMAT,
+            "version": FORMAT_VERSION,
+            "prompt": self.prompt,
+            "answer": self.answer,
+            "source": self.source,
+            "mode": self.mode,
+            "num_images": len(self.images),
+        }
+        if self.conversation:
+            meta["conversation"] = self.conversation
+        out: dict[str, Any] = {"__key__": self.key, "json": json.dumps(meta).encode()}
+        for i, img in enumerate(self.images):
+            out[f"img{i}.png"] = _png(img)
+        return out
+
+    @classmethod
+    def from_wds(cls, sample: dict[str, Any]) -> VQASample:
+        meta = _meta(sample, VQA_FORMAT)
+        _require(meta, {"prompt": str, "answer": str, "source": str, "mode": str, "num_images": int})
+        if meta["mode"] not in ("fast", "slow"):
+            raise BadSample(f"mode is {meta['mode']!r}, expected 'fast' or 'slow'")
+        images = []
+        for i in range(meta["num_images"]):
+            k = f"img{i}.png"
+            if k not in sample:
+                raise BadSample(f"json says {meta['num_images']} image(s) but member {k!r} is missing")
+            images.append(_unpng(sample[k], k))
+        return cls(
+            key=sample.get("__key__", "?"),
+            prompt=meta["prompt"],
+            answer=meta["answer"],
+            source=meta["source"],
+            mode=meta["mode"],
+            images=images,
+            conversation=meta.get("conversation"),
+        )
+
+
+@dataclass
+class Episode:
+    """One demonstration: per-frame observations, actions and motion-step labels."""
+
+    key: str
+    rgb: np.ndarray
+    """(T, H, W, 3) uint8."""
+    state: np.ndarray
+    """(T, D_s) float32."""
+    actions: np.ndarray
+    """(T, D_a) float32."""
+    step: np.ndarray
+    """(T,) int64 index into ``step_texts``."""
+    step_texts: list[str]
+    task_prompts: list[str]
+    env_id: str
+    control_mode: str
+    seed: int
+    success: bool
+    hde: np.ndarray | None = None
+    """(T, Q, D) float16 cached h^DE, optional."""
+    hde_mask: np.ndarray | None = None
+    """(T, Q) bool, with ``hde``."""
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        T = len(self.rgb)
+        if self.rgb.ndim != 4 or self.rgb.shape[-1] != 3 or self.rgb.dtype != np.uint8:
+            raise BadSample(f"rgb must be (T, H, W, 3) uint8, got {self.rgb.shape} {self.rgb.dtype}")
+        for name in ("state", "actions"):
+            a = getattr(self, name)
+            if a.ndim != 2 or len(a) != T:
+                raise BadSample(f"{name} must be (T={T}, D), got {a.shape}")
+        if self.step.shape != (T,):
+            raise BadSample(f"step must be (T={T},), got {self.step.shape}")
+        if T == 0:
+            raise BadSample("episode has no frames")
+        if self.step.min() < 0 or self.step.max() >= len(self.step_texts):
+            raise BadSample(
+                f"step indices span [{self.step.min()}, {self.step.max()}] but there are {len(self.step_texts)} step texts"
+            )
+        if not self.task_prompts:
+            raise BadSample("episode has no task prompt")
+        if (self.hde is None) != (self.hde_mask is None):
+            raise BadSample("hde and hde_mask come together")
+        if self.hde is not None and (
+            self.hde.ndim != 3 or len(self.hde) != T or self.hde_mask.shape != self.hde.shape[:2]
+        ):
+            raise BadSample(
+                f"hde must be (T={T}, Q, D) with hde_mask (T, Q), got {self.hde.shape} / {self.hde_mask.shape}"
+            )
+
+    def to_wds(self) -> dict[str, Any]:
+        meta = {
+            "format": EPISODE_FORMAT,
+            "version": FORMAT_VERSION,
+            "env_id": self.env_id,
+            "control_mode": self.control_mode,
+            "seed": int(self.seed),
+            "success": bool(self.success),
+            "task_prompts": self.task_prompts,
+            "step_texts": self.step_texts,
+            "num_frames": len(self.rgb),
+        }
+        out = {
+            "__key__": self.key,
+            "json": json.dumps(meta).encode(),
+            "rgb.npy": _npy(self.rgb),
+            "state.npy": _npy(self.state.astype(np.float32)),
+            "actions.npy": _npy(self.actions.astype(np.float32)),
+            "step.npy": _npy(self.step.astype(np.int64)),
+        }
+        if self.hde is not None:
+            out["hde.npy"] = _npy(self.hde.astype(np.float16))
+            out["hde_mask.npy"] = _npy(self.hde_mask.astype(bool))
+        return out
+
+    @classmethod
+    def from_wds(cls, sample: dict[str, Any], load_rgb: bool = True) -> Episode:
+        meta = _meta(sample, EPISODE_FORMAT)
+        _require(
+            meta,
+            {
+                "env_id": str,
+                "control_mode": str,
+                "seed": int,
+                "success": bool,
+                "task_prompts": list,
+                "step_texts": list,
+                "num_frames": int,
+            },
+        )
+        arrays = {}
+        for name in ("rgb", "state", "actions", "step"):
+            k = f"{name}.npy"
+            if k not in sample:
+                raise BadSample(f"member {k!r} is missing")
+            if name == "rgb" and not load_rgb:
+                continue
+            arrays[name] = _unnpy(sample[k], k)
+        if not load_rgb:
+            arrays["rgb"] = np.zeros((meta["num_frames"], 1, 1, 3), np.uint8)
+        hde = _unnpy(sample["hde.npy"], "hde.npy") if "hde.npy" in sample else None
+        hde_mask = _unnpy(sample["hde_mask.npy"], "hde_mask.npy") if "hde_mask.npy" in sample else None
+        if len(arrays["rgb"]) != meta["num_frames"]:
+            raise BadSample(f"json says {meta['num_frames']} frames but rgb has {len(arrays['rgb'])}")
+        return cls(
+            key=sample.get("__key__", "?"),
+            rgb=arrays["rgb"],
+            state=arrays["state"].astype(np.float32),
+            actions=arrays["actions"].astype(np.float32),
+            step=arrays["step"].astype(np.int64),
+            step_texts=meta["step_texts"],
+            task_prompts=meta["task_prompts"],
+            env_id=meta["env_id"],
+            control_mode=meta["control_mode"],
+            seed=meta["seed"],
+            success=meta["success"],
+            hde=hde,
+            hde_mask=hde_mask,
+        )

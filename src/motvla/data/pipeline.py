@@ -1,0 +1,227 @@
+"""webdataset pipelines: shard splitting, shuffling, resampling, mixtures, and bad-data accounting.
+
+Splitting across nodes and workers, shuffling and resampling are webdataset's (``split_by_node`` and
+``split_by_worker`` passed explicitly). A sample that cannot be used (corrupt tar member, missing key,
+undecodable image, over-long prompt, wrong-shaped array) is skipped, counted and logged with its key
+and shard; once more than ``max_bad_fraction`` of the samples seen are bad, the run stops with an
+error that says so. Nothing is dropped silently.
+"""
+
+from __future__ import annotations
+
+import logging
+import random
+from collections import Counter
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Any
+
+from torch.utils.data import IterableDataset, get_worker_info
+
+from motvla.data.formats import BadSample
+
+log = logging.getLogger("motvla.data")
+
+
+class BadDataError(RuntimeError):
+    """Too many bad samples: the data, not the run, needs fixing."""
+
+
+class BadDataTracker:
+    """Counts good and bad samples of one pipeline (per dataloader worker) and enforces a limit."""
+
+    def __init__(self, max_bad_fraction: float = 0.01, min_samples: int = 50, name: str = "data") -> None:
+        if not 0 <= max_bad_fraction <= 1:
+            raise ValueError(f"max_bad_fraction must be in [0, 1], got {max_bad_fraction}")
+        self.max_bad_fraction = max_bad_fraction
+        self.min_samples = min_samples
+        self.name = name
+        self.good = 0
+        self.bad = 0
+        self.reasons: Counter = Counter()
+        self.examples: list[str] = []
+
+    def ok(self) -> None:
+        self.good += 1
+
+    def record(self, key: str, shard: str, reason: str, count: int = 1) -> None:
+        self.bad += count
+        self.reasons[reason.split(":")[0][:80]] += 1
+        msg = f"[{self.name}] skipped bad sample {key!r} in {shard}: {reason}"
+        if len(self.examples) < 20:
+            self.examples.append(msg)
+        if self.bad <= 20 or self.bad % 100 == 0:
+            log.warning("%s (%d bad of %d so far)", msg, self.bad, self.good + self.bad)
+        self.check()
+
+    def tar_error(self, exn: Exception) -> bool:
+        """webdataset handler for tar-level errors (corrupt member, truncated shard): record, continue."""
+        shard = next((a for a in reversed(exn.args) if isinstance(a, str) and ".tar" in a), "?")
+        self.record("<tar member>", shard, f"{type(exn).__name__}: {exn.args[0] if exn.args else exn}")
+        return True
+
+    def check(self, final: bool = False) -> None:
+        """Raises once the bad fraction exceeds the limit (after ``min_samples``, or at the end of the stream)."""
+        seen = self.good + self.bad
+        if (final or seen >= self.min_samples) and self.bad > self.max_bad_fraction * seen:
+            raise BadDataError(
+                f"[{self.name}] {self.bad} of {seen} samples were bad ({self.bad / seen:.1%} > "
+                f"max_bad_fraction={self.max_bad_fraction:.1%}). Reasons: {dict(self.reasons)}. "
+                f"First ones: {self.examples[:3]}. Fix or regenerate the shards, or raise max_bad_fraction."
+            )
+
+    def summary(self) -> dict[str, Any]:
+        return {"good": self.good, "bad": self.bad, "reasons": dict(self.reasons)}
+
+
+def decode_stage(
+    fn: Callable[[dict[str, Any]], Any], tracker: BadDataTracker
+) -> Callable[[Iterator[dict]], Iterator[Any]]:
+    """A pipeline stage applying ``fn`` to raw samples; ``BadSample`` (or any decode error) is recorded."""
+
+    def stage(src: Iterator[dict]) -> Iterator[Any]:
+        for raw in src:
+            try:
+                out = fn(raw)
+            except (BadSample, ValueError, KeyError, OSError) as e:
+                tracker.record(raw.get("__key__", "?"), raw.get("__url__", "?"), f"{type(e).__name__}: {e}")
+                continue
+            tracker.ok()
+            yield out
+        tracker.check(final=True)
+
+    return stage
+
+
+def read_shards(tracker: BadDataTracker, expected: dict[str, int] | None) -> Callable:
+    """Stage: shard urls -> raw samples, shard by shard, checking each shard's sample count.
+
+    Python's tarfile ends a stream quietly at a corrupt header, so a damaged shard would lose its
+    remaining samples without a word; comparing with the manifest's count makes that loss a recorded
+    bad-data event.
+    """
+    import webdataset as wds
+
+    expand = wds.tarfile_to_samples(handler=tracker.tar_error)
+
+    def stage(src: Iterator[dict]) -> Iterator[dict]:
+        for shard in src:
+            n = 0
+            for sample in expand(iter([shard])):
+                n += 1
+                yield sample
+            want = (expected or {}).get(shard["url"])
+            if want is not None and n < want:
+                tracker.record(
+                    "<shard end>",
+                    shard["url"],
+                    f"shard ended after {n} of the {want} samples its manifest lists (corrupt or truncated tar)",
+                    count=want - n,
+                )
+
+    return stage
+
+
+def shard_pipeline(
+    urls: list[str],
+    *,
+    tracker: BadDataTracker,
+    decode: Callable[[dict[str, Any]], Any],
+    resample: bool,
+    shuffle_buffer: int,
+    seed: int,
+    post: list[Callable] | None = None,
+    expected: dict[str, int] | None = None,
+):
+    """``wds.DataPipeline``: shards -> split by node and worker (or resampled) -> samples -> decode.
+
+    ``post`` stages run after decoding (e.g. cutting episodes into windows), before the shuffle.
+    ``expected`` maps shard urls to their sample counts (from the manifests) to detect truncation.
+    """
+    import webdataset as wds
+
+    if resample:
+        # Each rank and worker draws shards with replacement from its own seeded stream.
+        stages: list = [wds.ResampledShards(urls, seed=seed)]
+    else:
+        stages = [wds.SimpleShardList(urls), wds.split_by_node, wds.split_by_worker]
+        if shuffle_buffer:
+            stages.insert(1, wds.shuffle(len(urls), rng=random.Random(seed)))
+    stages.append(read_shards(tracker, expected))
+    stages.append(decode_stage(decode, tracker))
+    stages.extend(post or [])
+    if shuffle_buffer:
+        stages.append(
+            wds.shuffle(shuffle_buffer, initial=min(shuffle_buffer, 100), rng=random.Random(seed + 1))
+        )
+    return wds.DataPipeline(*stages)
+
+
+@dataclass
+class Source:
+    """One data source of a mixture: a shard set (directory, glob or brace pattern) and its weight."""
+
+    shards: str
+    weight: float = 1.0
+    name: str | None = None
+
+
+class Mixture(IterableDataset):
+    """Draws from several pipelines with probabilities proportional to their weights.
+
+    ``samples_per_epoch`` is the epoch length of one rank; each dataloader worker yields its share.
+    """
+
+    def __init__(
+        self,
+        pipelines: list,
+        weights: list[float],
+        samples_per_epoch: int | None,
+        seed: int = 0,
+        world_size: int = 1,
+        rank: int = 0,
+    ) -> None:
+        super().__init__()
+        if len(pipelines) != len(weights) or not pipelines:
+            raise ValueError("a mixture needs one weight per source and at least one source")
+        if any(w < 0 for w in weights) or sum(weights) <= 0:
+            raise ValueError(f"mixture weights must be >= 0 with a positive sum, got {weights}")
+        self.pipelines = pipelines
+        self.weights = [w / sum(weights) for w in weights]
+        self.samples_per_epoch = samples_per_epoch
+        self.seed = seed
+        self.rank = rank
+        self.world_size = world_size
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __iter__(self):
+        info = get_worker_info()
+        worker, n_workers = (info.id, info.num_workers) if info else (0, 1)
+        rng = random.Random(hash((self.seed, self.epoch, self.rank, worker)))
+        its = [iter(p) for p in self.pipelines]
+        alive = list(range(len(its)))
+        if self.samples_per_epoch is None:
+            limit = None
+        else:
+            limit = self.samples_per_epoch // n_workers + (worker < self.samples_per_epoch % n_workers)
+        n = 0
+        while alive and (limit is None or n < limit):
+            i = (
+                rng.choices(alive, weights=[self.weights[j] for j in alive])[0]
+                if len(alive) > 1
+                else alive[0]
+            )
+            try:
+                yield next(its[i])
+                n += 1
+            except StopIteration:
+                alive.remove(i)
+        self.epoch += 1
+
+    def __len__(self) -> int:
+        if self.samples_per_epoch is None:
+            raise TypeError("an unbounded mixture has no length; set samples_per_epoch")
+        return self.samples_per_epoch

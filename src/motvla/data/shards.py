@@ -1,0 +1,174 @@
+"""Writing and finding shard sets: deterministic, resumable, with a manifest.
+
+A shard set is a directory ``<dir>/`` holding ``<prefix>-000000.tar, ...`` and ``manifest.json``
+(format, version, counts per source and mode, what was filtered and why, normalisation statistics for
+episodes). Sample ``i`` is made by ``make(i)`` and lands in shard ``i // samples_per_shard``, so a rerun
+writes the same bytes, and an interrupted run resumes at the first shard that is not complete: each
+shard is written to a temporary name and renamed when done, with a small ``.info.json`` beside it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from motvla.data.formats import FORMAT_VERSION
+
+MANIFEST = "manifest.json"
+
+
+@dataclass
+class Skip:
+    """``make(i)`` returns this for an input it filters out; ``reason`` is counted in the manifest."""
+
+    reason: str
+
+
+def write_shards(
+    out_dir: str | os.PathLike,
+    make: Callable[[int], Any],
+    num_samples: int,
+    *,
+    fmt: str,
+    prefix: str = "shard",
+    samples_per_shard: int = 256,
+    extra: dict[str, Any] | None = None,
+    desc: str = "writing shards",
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Writes samples ``make(0) .. make(num_samples - 1)`` (VQASample / Episode / Skip) into shards.
+
+    Returns the manifest (also written to ``out_dir/manifest.json``).
+    """
+    import webdataset as wds
+    from tqdm.auto import tqdm
+
+    if samples_per_shard < 1:
+        raise ValueError(f"samples_per_shard must be >= 1, got {samples_per_shard}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    n_shards = max(1, -(-num_samples // samples_per_shard))
+    infos = []
+    bar = tqdm(total=num_samples, desc=desc, unit="sample", disable=not progress)
+    for s in range(n_shards):
+        name = f"{prefix}-{s:06d}.tar"
+        info_path = out / f".{name}.info.json"
+        lo, hi = s * samples_per_shard, min(num_samples, (s + 1) * samples_per_shard)
+        if (out / name).is_file() and info_path.is_file():
+            info = json.loads(info_path.read_text())
+            if info.get("range") == [lo, hi]:
+                infos.append(info)
+                bar.update(hi - lo)
+                continue
+        sources: Counter = Counter()
+        modes: Counter = Counter()
+        filtered: Counter = Counter()
+        count = 0
+        tmp = out / f"{name}.tmp"
+        # A fixed mtime makes the shard bytes a function of the samples alone (reproducible sets).
+        with wds.TarWriter(str(tmp), mtime=0.0) as w:
+            for i in range(lo, hi):
+                sample = make(i)
+                bar.update(1)
+                if isinstance(sample, Skip):
+                    filtered[sample.reason] += 1
+                    continue
+                w.write(sample.to_wds())
+                count += 1
+                sources[getattr(sample, "source", None) or getattr(sample, "env_id", "?")] += 1
+                if hasattr(sample, "mode"):
+                    modes[sample.mode] += 1
+        info = {
+            "name": name,
+            "range": [lo, hi],
+            "count": count,
+            "sources": dict(sources),
+            "modes": dict(modes),
+            "filtered": dict(filtered),
+        }
+        os.replace(tmp, out / name)
+        _atomic_json(info_path, info)
+        infos.append(info)
+    bar.close()
+    manifest = {
+        "format": fmt,
+        "version": FORMAT_VERSION,
+        "num_samples": sum(i["count"] for i in infos),
+        "num_shards": len(infos),
+        "shards": [{"name": i["name"], "count": i["count"]} for i in infos],
+        "sources": dict(sum((Counter(i["sources"]) for i in infos), Counter())),
+        "modes": dict(sum((Counter(i["modes"]) for i in infos), Counter())),
+        "filtered": dict(sum((Counter(i["filtered"]) for i in infos), Counter())),
+        **(extra or {}),
+    }
+    _atomic_json(out / MANIFEST, manifest)
+    return manifest
+
+
+def _atomic_json(path: Path, obj: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2))
+    os.replace(tmp, path)
+
+
+def load_manifest(shard_dir: str | os.PathLike) -> dict[str, Any]:
+    path = Path(shard_dir) / MANIFEST
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"{path} not found: {shard_dir} is not a motvla shard set (write one with `motvla data ...`)."
+        )
+    m = json.loads(path.read_text())
+    if m.get("version") != FORMAT_VERSION:
+        raise ValueError(f"{path} has format version {m.get('version')}; this motvla reads {FORMAT_VERSION}.")
+    return m
+
+
+def update_manifest(shard_dir: str | os.PathLike, **fields: Any) -> dict[str, Any]:
+    m = load_manifest(shard_dir)
+    m.update(fields)
+    _atomic_json(Path(shard_dir) / MANIFEST, m)
+    return m
+
+
+def shard_counts(spec: str | os.PathLike | list[str]) -> dict[str, int]:
+    """Sample count of every shard of the shard-set directories in ``spec`` (others are unknown)."""
+    if isinstance(spec, list | tuple):
+        out: dict[str, int] = {}
+        for s in spec:
+            out.update(shard_counts(s))
+        return out
+    spec = str(spec)
+    if not os.path.isdir(spec):
+        return {}
+    return {os.path.join(spec, s["name"]): s["count"] for s in load_manifest(spec)["shards"]}
+
+
+def shard_urls(spec: str | os.PathLike | list[str], fmt: str | None = None) -> list[str]:
+    """Shard paths from a shard-set directory (its manifest), a glob, a brace pattern or a list."""
+    import glob
+
+    import webdataset as wds
+
+    if isinstance(spec, list | tuple):
+        return [u for s in spec for u in shard_urls(s, fmt)]
+    spec = str(spec)
+    if os.path.isdir(spec):
+        m = load_manifest(spec)
+        if fmt is not None and m.get("format") != fmt:
+            raise ValueError(f"{spec} holds {m.get('format')!r} shards, expected {fmt!r}.")
+        urls = [os.path.join(spec, s["name"]) for s in m["shards"] if s["count"] > 0]
+    elif any(c in spec for c in "*?["):
+        urls = sorted(glob.glob(spec))
+    else:
+        urls = list(wds.shardlists.expand_urls(spec))
+    if not urls:
+        raise FileNotFoundError(f"no shards found for {spec!r}.")
+    missing = [u for u in urls if "://" not in u and not os.path.exists(u)]
+    if missing:
+        raise FileNotFoundError(f"shards not found: {missing[:5]}{' ...' if len(missing) > 5 else ''}")
+    return urls

@@ -1,0 +1,118 @@
+"""Normalisation statistics of episode shards, and the normaliser that uses them.
+
+``motvla data stats DIR`` computes per-dimension min / max / mean / std of the robot state and the
+actions over every frame of an episode shard set and stores them in its manifest. The same numbers
+travel inside stage-2 checkpoints, and the policy refuses observations whose dimensions differ.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import numpy as np
+
+from motvla.data.formats import EPISODE_FORMAT, Episode
+from motvla.data.shards import load_manifest, shard_urls, update_manifest
+
+
+class RunningStats:
+    """Per-dimension min, max, mean and std over rows of (N, D) arrays, in float64."""
+
+    def __init__(self) -> None:
+        self.n = 0
+        self.sum: np.ndarray | None = None
+        self.sq: np.ndarray | None = None
+        self.min: np.ndarray | None = None
+        self.max: np.ndarray | None = None
+
+    def update(self, x: np.ndarray) -> None:
+        x = np.asarray(x, np.float64)
+        if self.sum is None:
+            self.sum = x.sum(0)
+            self.sq = (x**2).sum(0)
+            self.min = x.min(0)
+            self.max = x.max(0)
+        else:
+            if x.shape[1] != self.sum.shape[0]:
+                raise ValueError(
+                    f"dimension changed from {self.sum.shape[0]} to {x.shape[1]} between episodes"
+                )
+            self.sum += x.sum(0)
+            self.sq += (x**2).sum(0)
+            self.min = np.minimum(self.min, x.min(0))
+            self.max = np.maximum(self.max, x.max(0))
+        self.n += len(x)
+
+    def to_dict(self) -> dict[str, list[float]]:
+        mean = self.sum / self.n
+        std = np.sqrt(np.maximum(self.sq / self.n - mean**2, 0.0))
+        return {
+            "min": self.min.tolist(),
+            "max": self.max.tolist(),
+            "mean": mean.tolist(),
+            "std": std.tolist(),
+        }
+
+
+def compute_episode_stats(shard_dir: str | os.PathLike, progress: bool = True) -> dict[str, Any]:
+    """Reads every episode of a shard set (images skipped) and stores the statistics in its manifest."""
+    import webdataset as wds
+    from tqdm.auto import tqdm
+
+    manifest = load_manifest(shard_dir)
+    urls = shard_urls(shard_dir, EPISODE_FORMAT)
+    state, actions = RunningStats(), RunningStats()
+    n_eps = 0
+    bar = tqdm(total=manifest.get("num_samples"), desc="episode stats", unit="episode", disable=not progress)
+    for url in urls:
+        for raw in wds.DataPipeline(wds.SimpleShardList([url]), wds.tarfile_to_samples()):
+            ep = Episode.from_wds(raw, load_rgb=False)
+            state.update(ep.state)
+            actions.update(ep.actions)
+            n_eps += 1
+            bar.update(1)
+    bar.close()
+    if n_eps == 0:
+        raise ValueError(f"{shard_dir} holds no episodes.")
+    stats = {
+        "state": state.to_dict(),
+        "actions": actions.to_dict(),
+        "num_frames": state.n,
+        "num_episodes": n_eps,
+    }
+    update_manifest(shard_dir, stats=stats)
+    return stats
+
+
+class Normalizer:
+    """Per-dimension min-max scaling to [-1, 1] with a floor on the range (near-constant dims stay finite)."""
+
+    def __init__(self, stats: dict[str, list[float]], min_range: float = 1e-2) -> None:
+        self.lo = np.asarray(stats["min"], np.float32)
+        hi = np.asarray(stats["max"], np.float32)
+        rng = np.maximum(hi - self.lo, min_range)
+        # Centre the floored range on the data so a constant dim maps to 0.
+        centre = (hi + self.lo) / 2
+        self.lo = centre - rng / 2
+        self.scale = rng
+        self.stats = stats
+
+    @property
+    def dim(self) -> int:
+        return len(self.lo)
+
+    def _check(self, x: np.ndarray, what: str) -> None:
+        if x.shape[-1] != self.dim:
+            raise ValueError(
+                f"{what} has {x.shape[-1]} dimensions but the normalisation statistics have {self.dim}; the data "
+                "(or the policy's observations) come from a different robot, control mode or state layout."
+            )
+
+    def normalize(self, x: np.ndarray, what: str = "array") -> np.ndarray:
+        self._check(x, what)
+        return ((x - self.lo) / self.scale * 2 - 1).astype(np.float32)
+
+    def unnormalize(self, y: np.ndarray, what: str = "array") -> np.ndarray:
+        self._check(y, what)
+        return ((y + 1) / 2 * self.scale + self.lo).astype(np.float32)

@@ -1,0 +1,445 @@
+"""Shard formats, writers, loaders, windows, mixtures and bad-data accounting."""
+
+import io
+import json
+import logging
+import os
+import tarfile
+
+import numpy as np
+import pytest
+import torch
+import webdataset as wds
+from PIL import Image
+
+from motvla.data import (
+    BadDataError,
+    Episode,
+    EpisodeDataModule,
+    Mixture,
+    Skip,
+    Source,
+    VQADataModule,
+    VQASample,
+    compute_episode_stats,
+    load_manifest,
+    window_indices,
+    write_shards,
+)
+from motvla.data.formats import EPISODE_FORMAT, VQA_FORMAT
+from motvla.data.pipeline import BadDataTracker, shard_pipeline
+from motvla.data.procedural import procedural_sample
+from motvla.data.vqa import IGNORE, VQAEncoder
+
+
+def _proc_set(path, n=64, per_shard=8, split="train", size=32):
+    make = lambda i: procedural_sample(i, split=split, image_size=size)  # noqa: E731
+    return write_shards(
+        path, make, n, fmt=VQA_FORMAT, prefix=f"p-{split}", samples_per_shard=per_shard, progress=False
+    )
+
+
+def _episode(i, T=None, ds=7, da=4, hw=8, hde=False):
+    rng = np.random.default_rng(i)
+    T = T or int(rng.integers(5, 12))
+    step = np.sort(rng.integers(0, 3, T))
+    return Episode(
+        key=f"ep-{i:04d}",
+        rgb=rng.integers(0, 255, (T, hw, hw, 3), dtype=np.uint8),
+        state=rng.normal(size=(T, ds)).astype(np.float32),
+        actions=(np.arange(T)[:, None] + np.zeros((1, da))).astype(np.float32),  # action t == t
+        step=step,
+        step_texts=["Move toward the red cube.", "Pick up the red cube.", "Stack it on the green cube."],
+        task_prompts=["Stack the red cube on the green cube.", "Put the red cube on top of the green one."],
+        env_id="StackCube-v1",
+        control_mode="pd_ee_delta_pos",
+        seed=1000 + i,
+        success=True,
+        hde=rng.normal(size=(T, 4, 6)).astype(np.float16) if hde else None,
+        hde_mask=np.ones((T, 4), bool) if hde else None,
+    )
+
+
+def _episode_set(path, n=6, **kw):
+    m = write_shards(
+        path,
+        lambda i: _episode(i, **kw),
+        n,
+        fmt=EPISODE_FORMAT,
+        prefix="ep",
+        samples_per_shard=2,
+        progress=False,
+    )
+    compute_episode_stats(path, progress=False)
+    return m
+
+
+def _raw_samples(path):
+    urls = [os.path.join(path, s["name"]) for s in load_manifest(path)["shards"]]
+    return list(wds.DataPipeline(wds.SimpleShardList(urls), wds.tarfile_to_samples()))
+
+
+def test_vqa_round_trip(tmp_path):
+    s = VQASample(
+        key="k1",
+        prompt="<image> What colour is the cube?",
+        answer="Red.",
+        source="unit",
+        mode="fast",
+        images=[np.random.default_rng(0).integers(0, 255, (16, 24, 3), dtype=np.uint8)],
+        conversation=[{"role": "user", "content": "Hi"}, {"role": "assistant", "content": "Hello."}],
+    )
+    m = write_shards(tmp_path, lambda i: s, 1, fmt=VQA_FORMAT, progress=False)
+    assert m["num_samples"] == 1 and m["sources"] == {"unit": 1} and m["modes"] == {"fast": 1}
+    back = VQASample.from_wds(_raw_samples(tmp_path)[0])
+    assert back.prompt == s.prompt and back.answer == s.answer and back.conversation == s.conversation
+    assert np.array_equal(back.images[0], s.images[0])  # PNG is lossless
+
+
+def test_episode_round_trip(tmp_path):
+    ep = _episode(3, hde=True)
+    write_shards(tmp_path, lambda i: ep, 1, fmt=EPISODE_FORMAT, progress=False)
+    back = Episode.from_wds(_raw_samples(tmp_path)[0])
+    for k in ("rgb", "state", "actions", "step", "hde", "hde_mask"):
+        assert np.array_equal(getattr(back, k), getattr(ep, k)), k
+    assert back.step_texts == ep.step_texts and back.seed == ep.seed and back.env_id == "StackCube-v1"
+
+
+class Crash(Exception):
+    pass
+
+
+def test_writer_is_deterministic_and_resumes(tmp_path):
+    _proc_set(tmp_path / "a", n=40)
+    calls = []
+    crashed = []
+
+    def make(i):
+        calls.append(i)
+        if i == 25 and not crashed:
+            crashed.append(i)
+            raise Crash  # the first run dies in shard 3
+        return procedural_sample(i, image_size=32)
+
+    with pytest.raises(Crash):
+        write_shards(
+            tmp_path / "b", make, 40, fmt=VQA_FORMAT, prefix="p-train", samples_per_shard=8, progress=False
+        )
+    assert not (tmp_path / "b" / "manifest.json").exists()
+    calls.clear()
+    write_shards(
+        tmp_path / "b", make, 40, fmt=VQA_FORMAT, prefix="p-train", samples_per_shard=8, progress=False
+    )
+    assert min(calls) == 24  # shards 0-2 were complete and not rewritten
+    for name in sorted(os.listdir(tmp_path / "a")):
+        if name.endswith(".tar"):
+            assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
+
+
+def test_procedural_splits_are_disjoint_and_varied():
+    train = {procedural_sample(i, split="train").images[0].tobytes() for i in range(50)}
+    val = {procedural_sample(i, split="val").images[0].tobytes() for i in range(50)}
+    assert not train & val and len(train) == 50
+    modes = {procedural_sample(i).mode for i in range(60)}
+    assert modes == {"fast", "slow"}
+
+
+def _keys(dm, which="train"):
+    dm.setup()
+    loader = dm.train_dataloader() if which == "train" else dm.val_dataloader()
+    return [k for b in loader for k in b["key"]]
+
+
+def test_two_ranks_two_workers_read_every_sample_once(tmp_path, monkeypatch):
+    _proc_set(tmp_path, n=64, per_shard=8)
+    seen = []
+    for rank in (0, 1):
+        monkeypatch.setenv("RANK", str(rank))
+        monkeypatch.setenv("WORLD_SIZE", "2")
+        dm = VQADataModule(
+            train=[Source(str(tmp_path))], batch_size=4, num_workers=2, resample=False, samples_per_epoch=None
+        )
+        seen.append(_keys(dm))
+    a, b = seen
+    assert len(a) == len(set(a)) == 32 and len(b) == len(set(b)) == 32
+    assert not set(a) & set(b)
+    assert set(a) | set(b) == {f"procedural_shapes-train-{i:08d}" for i in range(64)}
+
+
+def test_resampled_epoch_length_is_what_lightning_sees(tmp_path):
+    _proc_set(tmp_path, n=32)
+    dm = VQADataModule(train=[Source(str(tmp_path))], batch_size=4, num_workers=2, samples_per_epoch=40)
+    dm.setup()
+    loader = dm.train_dataloader()
+    assert len(loader) == 10 and sum(len(b["key"]) for b in loader) == 40
+
+
+def test_vqa_batches_targets_and_labels(tmp_path):
+    _proc_set(tmp_path, n=32)
+    dm = VQADataModule(
+        train=[Source(str(tmp_path))],
+        batch_size=32,
+        num_workers=0,
+        resample=False,
+        samples_per_epoch=None,
+        shuffle_buffer=0,
+    )
+    dm.setup()
+    b = next(iter(dm.train_dataloader()))
+    tok = dm.tokenizer
+    im_end = tok.convert_tokens_to_ids("<|im_end|>")
+    for i in range(32):
+        if b["is_fast"][i]:
+            t = b["query_targets"][i]
+            want = [*tok(b["answer"][i], add_special_tokens=False).input_ids, im_end]
+            assert t[: len(want)].tolist() == want and (t[len(want) :] == IGNORE).all()
+            assert (b["labels"][i] == IGNORE).all()
+        else:
+            lab = b["labels"][i][b["labels"][i] != IGNORE].tolist()
+            assert lab == [*tok(b["answer"][i], add_special_tokens=False).input_ids, im_end]
+            assert (b["query_targets"][i] == IGNORE).all()
+            # the answer sits at the end of the (left-padded) sequence, after the prompt
+            assert b["input_ids"][i, -len(lab) :].tolist() == lab
+    assert b["pixel_values"].shape == (32, 3, 32, 32)  # 64 px scenes resized to the encoder's 32 px
+
+
+def test_window_indices_at_episode_edges():
+    obs, act, mask = window_indices(T=10, t=0, obs_horizon=5, action_horizon=4)
+    assert obs.tolist() == [0, 0, 0, 0, 0] and act.tolist() == [0, 1, 2, 3] and mask.all()
+    obs, act, mask = window_indices(T=10, t=8, obs_horizon=5, action_horizon=4)
+    assert (
+        obs.tolist() == [4, 5, 6, 7, 8]
+        and act.tolist() == [8, 9, 9, 9]
+        and mask.tolist() == [True, True, False, False]
+    )
+    obs, act, mask = window_indices(T=10, t=2, obs_horizon=5, action_horizon=4)
+    assert obs.tolist() == [0, 0, 0, 1, 2]
+
+
+def test_episode_loader_windows_every_frame_and_normalises(tmp_path):
+    _episode_set(tmp_path, n=6)
+    dm = EpisodeDataModule(
+        train=str(tmp_path), obs_horizon=3, action_horizon=4, batch_size=8, num_workers=0, resample=False,
+        samples_per_epoch=None, shuffle_buffer=0,
+    )  # fmt: skip
+    dm.setup()
+    windows = [(k, int(t)) for b in dm.train_dataloader() for k, t in zip(b["key"], b["t"], strict=True)]
+    total = sum(len(_episode(i).state) for i in range(6))
+    assert len(windows) == total == len(set(windows))
+    b = next(iter(dm.train_dataloader()))
+    assert b["rgb"].shape[1:] == (3, 8, 8, 3) and b["rgb"].dtype == torch.uint8
+    assert b["state"].shape[1:] == (3, 7) and b["actions"].shape[1:] == (4, 4)
+    assert b["state"].min() >= -1 - 1e-6 and b["state"].max() <= 1 + 1e-6
+    # actions are the frame index: un-normalised, a window at t reads t, t+1, ... clamped at the end
+    a = dm.action_norm.unnormalize(b["actions"][0].numpy())[:, 0]
+    t, T = int(b["t"][0]), len(_episode(int(b["key"][0][3:])).state)
+    assert np.allclose(a, np.minimum(np.arange(t, t + 4), T - 1), atol=1e-4)
+    assert b["step_text"][0] in _episode(0).step_texts and b["task_prompt"][0] in _episode(0).task_prompts
+
+
+def test_episode_loader_needs_stats_and_cached_hde(tmp_path):
+    write_shards(tmp_path, lambda i: _episode(i), 2, fmt=EPISODE_FORMAT, progress=False)
+    with pytest.raises(ValueError, match="motvla data stats"):
+        EpisodeDataModule(train=str(tmp_path)).setup()
+    compute_episode_stats(tmp_path, progress=False)
+    dm = EpisodeDataModule(
+        train=str(tmp_path),
+        use_hde=True,
+        num_workers=0,
+        resample=False,
+        samples_per_epoch=None,
+        max_bad_fraction=0.5,
+    )
+    dm.setup()
+    with pytest.raises(BadDataError, match="no cached h\\^DE"):
+        list(dm.train_dataloader())
+
+
+def test_mixture_proportions(tmp_path):
+    class Forever:
+        def __init__(self, tag):
+            self.tag = tag
+
+        def __iter__(self):
+            while True:
+                yield self.tag
+
+    mix = Mixture(
+        [Forever("a"), Forever("b"), Forever("c")], [0.6, 0.3, 0.1], samples_per_epoch=20000, seed=1
+    )
+    got = list(mix)
+    assert len(got) == 20000
+    for tag, w in zip("abc", (0.6, 0.3, 0.1), strict=True):
+        assert abs(got.count(tag) / len(got) - w) < 0.015
+
+
+def test_mixture_of_shard_sets(tmp_path):
+    _proc_set(tmp_path / "a", n=16, split="train")
+    _proc_set(tmp_path / "b", n=16, split="val")
+    dm = VQADataModule(
+        train=[Source(str(tmp_path / "a"), 3.0), Source(str(tmp_path / "b"), 1.0)],
+        batch_size=8, num_workers=0, samples_per_epoch=800,
+    )  # fmt: skip
+    keys = _keys(dm)
+    frac = sum("-train-" in k for k in keys) / len(keys)
+    assert len(keys) == 800 and abs(frac - 0.75) < 0.06
+
+
+# ---------------------------------------------------------------------------------------- bad data
+
+
+def _tar_with(path, members):
+    with tarfile.open(path, "w") as tf:
+        for name, data in members:
+            info = tarfile.TarInfo(name)
+            info.size = len(data)
+            tf.addfile(info, io.BytesIO(data))
+
+
+def _good_members(i, size=32):
+    s = procedural_sample(i, image_size=size).to_wds()
+    return [(f"{s['__key__']}.{k}", v) for k, v in s.items() if k != "__key__"]
+
+
+def _encoder(tokenizer, max_tokens=512):
+    return VQAEncoder(tokenizer, image_size=32, num_image_tokens=16, num_queries=16, max_tokens=max_tokens)
+
+
+def _run(tokenizer, url, max_bad_fraction=1.0, max_tokens=512, expected=None):
+    tracker = BadDataTracker(max_bad_fraction, min_samples=1, name="t")
+    pipe = shard_pipeline(
+        [str(url)],
+        tracker=tracker,
+        decode=_encoder(tokenizer, max_tokens),
+        resample=False,
+        shuffle_buffer=0,
+        seed=0,
+        expected=expected,
+    )
+    return [s["key"] for s in pipe], tracker
+
+
+def test_bad_samples_are_skipped_counted_and_named(tmp_path, tokenizer, caplog):
+    members = []
+    for i in range(6):
+        members += _good_members(i)
+    meta = json.loads(members[0][1])
+    members += [("bad-missing.json", json.dumps(meta).encode())]  # json says 1 image, none present
+    members += [("bad-img.json", json.dumps(meta).encode()), ("bad-img.img0.png", b"not a png")]
+    members += [("bad-json.json", b"{not json")]
+    long = {**meta, "prompt": "cube " * 600}
+    members += [("bad-long.json", json.dumps(long).encode()), ("bad-long.img0.png", members[1][1])]
+    members += [("bad-nojson.img0.png", members[1][1])]
+    url = tmp_path / "mixed-000000.tar"
+    _tar_with(url, members)
+    with caplog.at_level(logging.WARNING, logger="motvla.data"):
+        keys, tracker = _run(tokenizer, url)
+    assert len(keys) == 6 and tracker.good == 6 and tracker.bad == 5
+    log = caplog.text
+    for key, why in [
+        ("bad-missing", "member 'img0.png' is missing"),
+        ("bad-img", "not a decodable image"),
+        ("bad-json", "not valid JSON"),
+        ("bad-long", "over max_tokens=512"),
+        ("bad-nojson", "missing the 'json' member"),
+    ]:
+        assert key in log and why in log, (key, why)
+    assert str(url) in log
+
+
+def test_wrong_shaped_episode_array_is_a_bad_sample(tmp_path):
+    good = _episode(0).to_wds()
+    bad = dict(_episode(1).to_wds())
+    arr = np.zeros((3, 2), np.float32)  # wrong T
+    buf = io.BytesIO()
+    np.save(buf, arr)
+    bad["actions.npy"] = buf.getvalue()
+    members = [(f"{s['__key__']}.{k}", v) for s in (good, bad) for k, v in s.items() if k != "__key__"]
+    url = tmp_path / "ep-000000.tar"
+    _tar_with(url, members)
+    tracker = BadDataTracker(1.0, min_samples=1)
+    pipe = shard_pipeline(
+        [str(url)],
+        tracker=tracker,
+        decode=lambda r: Episode.from_wds(r),
+        resample=False,
+        shuffle_buffer=0,
+        seed=0,
+    )
+    assert [e.key for e in pipe] == ["ep-0000"] and tracker.bad == 1
+    assert "actions must be (T=" in tracker.examples[0] and "ep-0001" in tracker.examples[0]
+
+
+def test_corrupt_tar_member_is_reported_not_fatal(tmp_path, tokenizer):
+    members = []
+    for i in range(4):
+        members += _good_members(i)
+    url = tmp_path / "c-000000.tar"
+    _tar_with(url, members)
+    data = bytearray(url.read_bytes())
+    # Corrupt the header checksum of the 5th member (3rd sample): the rest of the shard is unreadable.
+    off = 0
+    for _ in range(4):
+        size = int(data[off + 124 : off + 136].rstrip(b"\0 ") or b"0", 8)
+        off += 512 + -(-size // 512) * 512
+    data[off + 148 : off + 156] = b"9999999\0"
+    url.write_bytes(bytes(data))
+    keys, tracker = _run(tokenizer, url, expected={str(url): 4})
+    assert keys == [f"procedural_shapes-train-{i:08d}" for i in range(2)]
+    # tarfile stops quietly at the bad header; the manifest count turns that into 2 recorded bad samples
+    assert tracker.bad == 2
+    assert str(url) in tracker.examples[0] and "ended after 2 of the 4 samples" in tracker.examples[0]
+
+
+def test_too_many_bad_samples_stop_the_run(tmp_path, tokenizer):
+    members = []
+    for i in range(4):
+        members += _good_members(i)
+    for i in range(4):
+        members.append((f"junk{i}.json", b"{"))
+    url = tmp_path / "j-000000.tar"
+    _tar_with(url, members)
+    with pytest.raises(BadDataError, match=r"samples were bad .* max_bad_fraction=10\.0%"):
+        _run(tokenizer, url, max_bad_fraction=0.1)
+
+
+def test_llava_conversion_filters_long_answers(tmp_path, tokenizer):
+    from motvla.data.llava import llava_maker
+
+    Image.fromarray(np.zeros((20, 20, 3), np.uint8)).save(tmp_path / "a.png")
+    items = [
+        {"id": 0, "image": "a.png", "conversations": [{"from": "human", "value": "<image>\nWhat?"}, {"from": "gpt", "value": "A square."}]},
+        {"id": 1, "image": "a.png", "conversations": [{"from": "human", "value": "<image>\nDescribe."}, {"from": "gpt", "value": "word " * 40}]},
+        {"id": 2, "image": "missing.png", "conversations": [{"from": "human", "value": "<image>\nQ"}, {"from": "gpt", "value": "A"}]},
+        {"id": 3, "conversations": [{"from": "human", "value": "Hi"}]},
+        {"id": 4, "conversations": [{"from": "human", "value": "Hi"}, {"from": "gpt", "value": "Hello."}, {"from": "human", "value": "Name?"}, {"from": "gpt", "value": "MoTVLA."}]},
+    ]  # fmt: skip
+    make = llava_maker(items, tmp_path, tokenizer, max_answer_tokens=16, long_answers="drop")
+    m = write_shards(tmp_path / "out", make, len(items), fmt=VQA_FORMAT, progress=False)
+    assert m["num_samples"] == 2 and m["modes"] == {"fast": 2}
+    assert m["filtered"] == {
+        "answer longer than 16 tokens": 1,
+        "image file not found": 1,
+        "no conversation (needs at least one human and one gpt turn)": 1,
+    }
+    multi = make(4)
+    assert multi.prompt == "Name?" and multi.conversation[1] == {"role": "assistant", "content": "Hello."}
+    assert llava_maker(items, tmp_path, tokenizer, long_answers="slow")(1).mode == "slow"
+    assert isinstance(make(2), Skip)
+
+
+def test_stats_and_normaliser(tmp_path):
+    _episode_set(tmp_path, n=4)
+    stats = load_manifest(tmp_path)["stats"]
+    allstate = np.concatenate([_episode(i).state for i in range(4)])
+    assert np.allclose(stats["state"]["min"], allstate.min(0), atol=1e-6)
+    assert np.allclose(stats["state"]["mean"], allstate.mean(0), atol=1e-5)
+    assert stats["num_frames"] == len(allstate)
+    from motvla.data import Normalizer
+
+    n = Normalizer(stats["state"])
+    assert np.allclose(n.unnormalize(n.normalize(allstate)), allstate, atol=1e-5)
+    with pytest.raises(ValueError, match="has 6 dimensions but the normalisation statistics have 7"):
+        n.normalize(np.zeros((2, 6)))
+    const = Normalizer({"min": [1.0], "max": [1.0]})  # a constant dim maps to 0, not inf
+    assert np.allclose(const.normalize(np.ones((3, 1))), 0, atol=1e-5)
