@@ -23,11 +23,9 @@ from typing import Any
 
 import lightning as L
 import numpy as np
-import torch
-from torch.utils.data import DataLoader, default_collate
 
 from motvla.data.formats import EPISODE_FORMAT, BadSample, Episode
-from motvla.data.pipeline import BadDataTracker, Mixture, shard_pipeline
+from motvla.data.pipeline import BadDataTracker, Loader, Mixture, shard_pipeline
 from motvla.data.shards import load_manifest, shard_counts, shard_urls
 from motvla.data.stats import Normalizer
 
@@ -113,15 +111,11 @@ class _DecodeEpisode:
 
 
 def collate_windows(samples: list[dict[str, Any]]) -> dict[str, Any]:
+    """Stacks windows into numpy arrays (``Loader`` turns them into tensors); strings stay lists."""
     out = {}
     for k in samples[0]:
         vals = [s[k] for s in samples]
-        if isinstance(vals[0], str):
-            out[k] = vals
-        elif isinstance(vals[0], np.ndarray):
-            out[k] = torch.from_numpy(np.stack(vals))
-        else:
-            out[k] = default_collate(vals)
+        out[k] = vals if isinstance(vals[0], str) else np.stack([np.asarray(v) for v in vals])
     return out
 
 
@@ -215,9 +209,9 @@ class EpisodeDataModule(L.LightningDataModule):
             n = max(unit, n // unit * unit)
         return Mixture([pipe], [1.0], n, seed=hp.seed, world_size=world, rank=rank)
 
-    def _loader(self, ds) -> DataLoader:
+    def _loader(self, ds) -> Loader:
         nw = self.hparams.num_workers
-        return DataLoader(
+        return Loader(
             ds,
             batch_size=self.hparams.batch_size,
             num_workers=nw,
@@ -225,8 +219,8 @@ class EpisodeDataModule(L.LightningDataModule):
             prefetch_factor=4 if nw else None,
         )
 
-    def train_dataloader(self) -> DataLoader:
+    def train_dataloader(self) -> Loader:
         return self._loader(self._dataset(self.hparams.train, train=True))
 
-    def val_dataloader(self) -> DataLoader | list:
+    def val_dataloader(self) -> Loader | list:
         return [] if self.hparams.val is None else self._loader(self._dataset(self.hparams.val, train=False))

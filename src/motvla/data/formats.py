@@ -53,7 +53,7 @@ def _unpng(data: bytes, what: str) -> np.ndarray:
 
     try:
         with Image.open(io.BytesIO(data)) as im:
-            return np.asarray(im.convert("RGB"))
+            return np.asarray(im if im.mode == "RGB" else im.convert("RGB"))
     except Exception as e:
         raise BadSample(f"{what} is not a decodable image ({type(e).__name__}: {e})") from e
 

@@ -70,8 +70,9 @@ def write_shards(
         filtered: Counter = Counter()
         count = 0
         tmp = out / f"{name}.tmp"
-        # A fixed mtime makes the shard bytes a function of the samples alone (reproducible sets).
-        with wds.TarWriter(str(tmp), mtime=0.0) as w:
+        # A fixed integer mtime: the shard bytes are a function of the samples alone (reproducible sets),
+        # and no PAX header per member (a float mtime needs one, which doubles the header parsing on read).
+        with wds.TarWriter(str(tmp), mtime=0) as w:
             for i in range(lo, hi):
                 sample = make(i)
                 bar.update(1)

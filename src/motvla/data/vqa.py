@@ -18,15 +18,13 @@ from typing import Any
 
 import lightning as L
 import numpy as np
-import torch
-from torch.utils.data import DataLoader
 
 from motvla.data.formats import BadSample, VQASample
-from motvla.data.pipeline import BadDataTracker, Mixture, Source, shard_pipeline
+from motvla.data.pipeline import BadDataTracker, Loader, Mixture, Source, shard_pipeline
 from motvla.data.shards import shard_counts, shard_urls
 from motvla.model.masks import TokenLayout
 from motvla.model.prompting import IMAGE_PLACEHOLDER, EncodedPrompt, PromptEncoder, collate, load_tokenizer
-from motvla.model.vision import preprocess_images
+from motvla.model.vision import normalize_uint8
 
 IGNORE = -100
 
@@ -51,7 +49,8 @@ class VQAEncoder:
         self.max_tokens = max_tokens
         self.resize_images = resize_images
 
-    def _images(self, images: list[np.ndarray]) -> torch.Tensor | None:
+    def _images(self, images: list[np.ndarray]) -> np.ndarray | None:
+        """(N, S, S, 3) uint8 at the encoder's resolution (resized when allowed); normalised per batch."""
         if not images:
             return None
         s = self.image_size
@@ -66,7 +65,7 @@ class VQAEncoder:
 
                 img = np.asarray(Image.fromarray(img).resize((s, s), Image.BICUBIC))
             out.append(img)
-        return preprocess_images(out, s)
+        return np.stack(out)
 
     def __call__(self, raw: dict[str, Any]) -> dict[str, Any]:
         s = VQASample.from_wds(raw)
@@ -84,7 +83,7 @@ class VQAEncoder:
             enc = self.prompts.encode(conv)
         except ValueError as e:
             raise BadSample(str(e)) from e
-        answer = [*self.tokenizer(s.answer, add_special_tokens=False).input_ids, self.prompts.im_end]
+        answer = [*self.prompts.text_ids(s.answer), self.prompts.im_end]
         Q = self.num_queries
         if s.mode == "fast":
             if len(answer) > Q:
@@ -125,24 +124,25 @@ class VQAEncoder:
 
 
 def collate_vqa(samples: list[dict[str, Any]], pad_id: int) -> dict[str, Any]:
+    """Collates examples into a batch of numpy arrays (``Loader`` turns them into tensors)."""
     input_ids, layout = collate([s["enc"] for s in samples], pad_id)
     B, T = input_ids.shape
-    labels = torch.full((B, T), IGNORE, dtype=torch.long)
+    labels = np.full((B, T), IGNORE, dtype=np.int64)
     for b, s in enumerate(samples):
         if s["labels"] is not None:
             n = len(s["labels"])
-            labels[b, T - n :] = torch.tensor(s["labels"])
+            labels[b, T - n :] = s["labels"]
     pix = [s["pixel_values"] for s in samples if s["pixel_values"] is not None]
     return {
-        "input_ids": input_ids,
-        "segment": layout.segment,
-        "causal": layout.causal,
-        "valid": layout.valid,
-        "position_ids": layout.position_ids,
-        "pixel_values": torch.cat(pix) if pix else None,
-        "query_targets": torch.tensor([s["query_targets"] for s in samples], dtype=torch.long),
+        "input_ids": input_ids.numpy(),
+        "segment": layout.segment.numpy(),
+        "causal": layout.causal.numpy(),
+        "valid": layout.valid.numpy(),
+        "position_ids": layout.position_ids.numpy(),
+        "pixel_values": normalize_uint8(np.concatenate(pix)) if pix else None,
+        "query_targets": np.asarray([s["query_targets"] for s in samples], dtype=np.int64),
         "labels": labels,
-        "is_fast": torch.tensor([s["mode"] == "fast" for s in samples]),
+        "is_fast": np.asarray([s["mode"] == "fast" for s in samples]),
         **{k: [s[k] for s in samples] for k in ("source", "mode", "key", "prompt", "answer")},
     }
 
@@ -262,9 +262,9 @@ class VQADataModule(L.LightningDataModule):
             rank=rank,
         )
 
-    def _loader(self, dataset, batch_size: int) -> DataLoader:
+    def _loader(self, dataset, batch_size: int) -> Loader:
         nw = self.hparams.num_workers
-        return DataLoader(
+        return Loader(
             dataset,
             batch_size=batch_size,
             num_workers=nw,
@@ -273,10 +273,10 @@ class VQADataModule(L.LightningDataModule):
             prefetch_factor=4 if nw else None,
         )
 
-    def train_dataloader(self) -> DataLoader:
+    def train_dataloader(self) -> Loader:
         return self._loader(self._dataset(self.train_sources, train=True), self.hparams.batch_size)
 
-    def val_dataloader(self) -> DataLoader | list:
+    def val_dataloader(self) -> Loader | list:
         if not self.val_sources:
             return []
         return self._loader(

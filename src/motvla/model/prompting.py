@@ -12,6 +12,7 @@ import importlib.util
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from motvla.model.masks import TokenLayout
@@ -78,9 +79,27 @@ class PromptEncoder:
         self.image_pad = ids["<|image_pad|>"]
         self.pad_id = ids["<|endoftext|>"]
         self.eos_ids = (self.im_end, ids["<|endoftext|>"])
+        self._cache: dict[str, list[int]] = {}
 
     def _text(self, s: str) -> list[int]:
-        return self.tokenizer(s, add_special_tokens=False).input_ids if s else []
+        """Token ids of plain text (no special tokens added)."""
+        if not s:
+            return []
+        ids = self._cache.get(s)
+        if ids is None:
+            # The Rust tokenizer directly: the Python wrapper costs 4x the encoding itself, per call.
+            backend = getattr(self.tokenizer, "backend_tokenizer", None)
+            if backend is not None:
+                ids = backend.encode(s, add_special_tokens=False).ids
+            else:
+                ids = self.tokenizer(s, add_special_tokens=False).input_ids
+            if len(self._cache) < 4096:  # template pieces and repeated prompts
+                self._cache[s] = ids
+        return list(ids)
+
+    def text_ids(self, s: str) -> list[int]:
+        """Token ids of ``s`` as it appears inside a message (e.g. an answer)."""
+        return self._text(s)
 
     def encode(self, messages: list[Message], add_generation_prompt: bool = True) -> EncodedPrompt:
         """Tokenise a conversation (``[{"role": "user", "content": "<image> What is this?"}, ...]``)."""
@@ -127,18 +146,19 @@ def collate(prompts: list[EncodedPrompt], pad_id: int) -> tuple[torch.Tensor, To
     """Left-pads a batch: ``input_ids`` (B, T) and its :class:`TokenLayout`."""
     T = max(len(p.ids) for p in prompts)
     B = len(prompts)
-    input_ids = torch.full((B, T), pad_id, dtype=torch.long)
-    segment = torch.zeros((B, T), dtype=torch.long)
-    causal = torch.ones((B, T), dtype=torch.bool)
-    valid = torch.zeros((B, T), dtype=torch.bool)
+    input_ids = np.full((B, T), pad_id, dtype=np.int64)
+    segment = np.zeros((B, T), dtype=np.int64)
+    causal = np.ones((B, T), dtype=bool)
+    valid = np.zeros((B, T), dtype=bool)
     for b, p in enumerate(prompts):
         n = len(p.ids)
-        input_ids[b, T - n :] = torch.tensor(p.ids)
-        segment[b, T - n :] = torch.tensor(p.segment)
-        causal[b, T - n :] = torch.tensor(p.causal)
+        input_ids[b, T - n :] = p.ids
+        segment[b, T - n :] = p.segment
+        causal[b, T - n :] = p.causal
         valid[b, T - n :] = True
-    position_ids = (valid.long().cumsum(1) - 1).clamp(min=0)
-    return input_ids, TokenLayout(segment, causal, valid, position_ids)
+    position_ids = np.maximum(valid.cumsum(1) - 1, 0)
+    t = torch.from_numpy
+    return t(input_ids), TokenLayout(t(segment), t(causal), t(valid), t(position_ids))
 
 
 def append_layout(layout: TokenLayout, n: int, *, causal: bool, new_segment: bool) -> TokenLayout:

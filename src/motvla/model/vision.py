@@ -90,6 +90,15 @@ def preprocess_images(images: Sequence, size: int) -> torch.Tensor:
     return torch.stack(out)
 
 
+def normalize_uint8(images: np.ndarray) -> np.ndarray:
+    """uint8 images (..., H, W, 3) -> float32 pixel values (..., 3, H, W) in SigLIP's normalisation.
+
+    The numpy twin of :func:`preprocess_images` for data loaders (no torch ops in the workers).
+    """
+    x = np.moveaxis(images, -1, -3).astype(np.float32)
+    return x * np.float32(1 / (255.0 * _STD)) - np.float32(_MEAN / _STD)
+
+
 def _to_chw_float(img, index: int) -> torch.Tensor:
     if isinstance(img, torch.Tensor):
         t = img
