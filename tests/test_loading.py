@@ -7,8 +7,7 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from motvla import CheckpointError, MoTVLA
-from motvla.model.config import VisionConfig
+from motvla import CheckpointError, MoTVLA, preset
 
 
 def _same_fast(a, b, prompt="Your meta task is: pick up the cube.", images=None):
@@ -122,14 +121,7 @@ def test_from_pretrained_rejects_other_layouts(tmp_path, hf_qwen2_dir):
 def _tiny_siglip_dir(tmp_path, full=False):
     from transformers import SiglipConfig, SiglipModel, SiglipVisionModel
 
-    v = VisionConfig(
-        image_size=32,
-        patch_size=8,
-        hidden_size=32,
-        intermediate_size=64,
-        num_hidden_layers=2,
-        num_attention_heads=2,
-    )
+    v = preset("debug").vision  # the tower the debug preset builds
     if full:
         m = SiglipModel(
             SiglipConfig(

@@ -19,7 +19,14 @@ LIGHTNING_SUBCOMMANDS = ("fit", "validate", "test", "predict")
 def lightning_cli(args: list[str] | None) -> None:
     """LightningCLI over any LightningModule / LightningDataModule named by ``class_path`` in the YAML."""
     from lightning.pytorch import LightningDataModule, LightningModule
-    from lightning.pytorch.cli import LightningCLI
+    from lightning.pytorch.cli import LightningCLI, SaveConfigCallback
+
+    class SaveAndLogConfig(SaveConfigCallback):
+        """Writes the resolved config next to the run (LightningCLI's own) and logs it to the logger (W&B)."""
+
+        def save_config(self, trainer, pl_module, stage: str) -> None:
+            if trainer.logger is not None:
+                trainer.logger.log_hyperparams({"config": self.config.as_dict()})
 
     LightningCLI(
         LightningModule,
@@ -27,6 +34,7 @@ def lightning_cli(args: list[str] | None) -> None:
         subclass_mode_model=True,
         subclass_mode_data=True,
         parser_kwargs={"parser_mode": "omegaconf"},
+        save_config_callback=SaveAndLogConfig,
         save_config_kwargs={"overwrite": True},
         args=args,
         auto_configure_optimizers=False,
@@ -147,6 +155,44 @@ def cmd_data(ns: argparse.Namespace) -> None:
             extra={"input": str(ns.json), "max_answer_tokens": ns.max_answer_tokens},
             desc=f"LLaVA-OV {ns.json}",
         )
+    elif ns.kind == "maniskill":
+        from motvla.data.shards import worker_pool
+        from motvla.sim.dataset import build_task_data
+
+        pool = worker_pool(ns.workers) if ns.workers > 1 else None
+        try:
+            for env_id in ns.env:
+                summary = build_task_data(
+                    ns.out,
+                    env_id,
+                    ns.episodes,
+                    val_episodes=ns.val_episodes,
+                    image_size=ns.image_size,
+                    seed=ns.seed,
+                    workers=ns.workers,
+                    vqa_stride=ns.vqa_stride,
+                    pool=pool,
+                )
+                print(json.dumps(summary, indent=2))
+        finally:
+            if pool is not None:
+                pool.terminate()
+        return
+    elif ns.kind == "default":
+        import time
+
+        from motvla.sim.dataset import build_default_data
+
+        t = time.perf_counter()
+        root = build_default_data(ns.out, workers=ns.workers)
+        print(f"[motvla data default] embedded default data ready in {root} ({time.perf_counter() - t:.0f}s)")
+        for f in sorted(root.glob("maniskill/*/summary.json")):
+            s = json.loads(f.read_text())
+            print(
+                f"  {s['env_id']}: kept {s['train']['kept']}/{s['train']['attempted']} train, "
+                f"{s['val']['kept']}/{s['val']['attempted']} val demos"
+            )
+        return
     elif ns.kind == "stats":
         from motvla.data.stats import compute_episode_stats
 
@@ -165,6 +211,46 @@ def cmd_data(ns: argparse.Namespace) -> None:
     print(json.dumps(summary, indent=2))
     if m.get("filtered"):
         print(f"[motvla data] filtered out {sum(m['filtered'].values())} input(s); reasons above")
+
+
+def cmd_doctor(ns: argparse.Namespace) -> None:
+    """Checks what the optional parts need (simulator, CPU rendering, Java for METEOR); says the fix for each."""
+    import shutil
+    import subprocess
+
+    ok = True
+
+    def report(name: str, good: bool, detail: str) -> None:
+        nonlocal ok
+        ok &= good
+        print(f"[{'ok' if good else 'FAIL'}] {name}: {detail}")
+
+    try:
+        from motvla.sim.env import check_rendering, require_maniskill
+
+        require_maniskill()
+        import mani_skill
+
+        report("ManiSkill", True, f"mani-skill {mani_skill.__version__}")
+        try:
+            info = check_rendering()
+            report("CPU rendering", True, f"{info['env_id']} camera {info['image_shape']}")
+        except Exception as e:
+            report("CPU rendering", False, str(e))
+    except Exception as e:
+        report("ManiSkill", False, str(e))
+    java = shutil.which("java")
+    if java:
+        v = subprocess.run([java, "-version"], capture_output=True, text=True).stderr.splitlines()[:1]
+        report("Java (METEOR)", True, v[0] if v else java)
+    else:
+        report(
+            "Java (METEOR)",
+            False,
+            "java not found; METEOR needs a JRE: apt-get install -y openjdk-17-jre-headless",
+        )
+    if not ok:
+        raise SystemExit(1)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -193,6 +279,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--checkpoint", default=None)
     r.add_argument("--max-new-tokens", type=int, default=16)
     r.set_defaults(func=cmd_reason)
+    doc = sub.add_parser("doctor", help="check the simulator, CPU rendering and Java, with the fix for each")
+    doc.set_defaults(func=cmd_doctor)
 
     data = sub.add_parser("data", help="build or inspect webdataset shard sets (see docs/data_format.md)")
     dsub = data.add_subparsers(dest="kind", required=True)
@@ -214,11 +302,25 @@ def _parser() -> argparse.ArgumentParser:
     ll.add_argument("--source", default="llava_ov")
     ll.add_argument("--tokenizer-dir", default=None)
     ll.add_argument("--samples-per-shard", type=int, default=256)
+    ms = dsub.add_parser("maniskill", help="motion-planned ManiSkill demos -> episode + robot VQA shards")
+    ms.add_argument("--env", nargs="+", required=True, help="e.g. StackCube-v1 PickCube-v1")
+    ms.add_argument("--episodes", type=int, required=True, help="demos attempted per task (train + val)")
+    ms.add_argument("--val-episodes", type=int, default=None, help="of which validation (default 10%%)")
+    ms.add_argument("--out", required=True)
+    ms.add_argument("--image-size", type=int, default=64)
+    ms.add_argument("--seed", type=int, default=0)
+    ms.add_argument("--workers", type=int, default=2)
+    ms.add_argument("--vqa-stride", type=int, default=2, help="one robot VQA sample every N frames")
+    de = dsub.add_parser(
+        "default", help="the embedded default data (shapes VQA + StackCube/PickCube demos), cached"
+    )
+    de.add_argument("--out", default="data/default")
+    de.add_argument("--workers", type=int, default=2)
     st = dsub.add_parser("stats", help="normalisation statistics of an episode shard set (into its manifest)")
     st.add_argument("dir")
     ins = dsub.add_parser("inspect", help="print a shard set's manifest summary")
     ins.add_argument("dir")
-    for sp in (pr, ll, st, ins):
+    for sp in (pr, ll, ms, de, st, ins):
         sp.set_defaults(func=cmd_data)
     return p
 

@@ -30,9 +30,19 @@ class KeyRecorder(L.LightningModule):
 if __name__ == "__main__":
     shards, out = sys.argv[1], sys.argv[2]
     dm = VQADataModule(
-        train=[Source(shards)], val=[Source(shards)], batch_size=4, num_workers=2, resample=False, samples_per_epoch=None
+        train=[Source(shards)],
+        val=[Source(shards)],
+        batch_size=4,
+        num_workers=2,
+        resample=False,
+        samples_per_epoch=None,
     )
     trainer = L.Trainer(
-        accelerator="cpu", devices=2, strategy="ddp", logger=False, enable_progress_bar=False, enable_model_summary=False
+        accelerator="cpu",
+        devices=2,
+        strategy="ddp",
+        logger=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
     )
     trainer.validate(KeyRecorder(out), datamodule=dm)

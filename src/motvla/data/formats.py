@@ -17,6 +17,7 @@ Episode sample (stage 2)::
     <key>.state.npy    (T, D_s) float32, robot state (+ privileged object poses in that variant)
     <key>.actions.npy  (T, D_a) float32, the action taken at each frame
     <key>.step.npy     (T,) int64, index into step_texts of the motion step at each frame
+    <key>.privileged.npy optional (T, D_p) float32, full simulator state (object poses: the quick-validation variant)
     <key>.hde.npy      optional (T, Q, D) float16, cached domain-expert hidden states per frame
     <key>.hde_mask.npy optional (T, Q) bool
 """
@@ -168,6 +169,8 @@ class Episode:
     control_mode: str
     seed: int
     success: bool
+    privileged: np.ndarray | None = None
+    """(T, D_p) float32 full simulator state (robot + object poses), optional."""
     hde: np.ndarray | None = None
     """(T, Q, D) float16 cached h^DE, optional."""
     hde_mask: np.ndarray | None = None
@@ -194,6 +197,8 @@ class Episode:
             )
         if not self.task_prompts:
             raise BadSample("episode has no task prompt")
+        if self.privileged is not None and (self.privileged.ndim != 2 or len(self.privileged) != T):
+            raise BadSample(f"privileged must be (T={T}, D), got {self.privileged.shape}")
         if (self.hde is None) != (self.hde_mask is None):
             raise BadSample("hde and hde_mask come together")
         if self.hde is not None and (
@@ -223,6 +228,8 @@ class Episode:
             "actions.npy": _npy(self.actions.astype(np.float32)),
             "step.npy": _npy(self.step.astype(np.int64)),
         }
+        if self.privileged is not None:
+            out["privileged.npy"] = _npy(self.privileged.astype(np.float32))
         if self.hde is not None:
             out["hde.npy"] = _npy(self.hde.astype(np.float16))
             out["hde_mask.npy"] = _npy(self.hde_mask.astype(bool))
@@ -253,6 +260,7 @@ class Episode:
             arrays[name] = _unnpy(sample[k], k)
         if not load_rgb:
             arrays["rgb"] = np.zeros((meta["num_frames"], 1, 1, 3), np.uint8)
+        priv = _unnpy(sample["privileged.npy"], "privileged.npy") if "privileged.npy" in sample else None
         hde = _unnpy(sample["hde.npy"], "hde.npy") if "hde.npy" in sample else None
         hde_mask = _unnpy(sample["hde_mask.npy"], "hde_mask.npy") if "hde_mask.npy" in sample else None
         if len(arrays["rgb"]) != meta["num_frames"]:
@@ -269,6 +277,7 @@ class Episode:
             control_mode=meta["control_mode"],
             seed=meta["seed"],
             success=meta["success"],
+            privileged=None if priv is None else priv.astype(np.float32),
             hde=hde,
             hde_mask=hde_mask,
         )

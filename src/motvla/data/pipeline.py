@@ -161,7 +161,10 @@ def shard_pipeline(
 
 @dataclass
 class Source:
-    """One data source of a mixture: a shard set (directory, glob or brace pattern) and its weight."""
+    """One data source of a mixture: a shard set (directory, glob or brace pattern) and its weight.
+
+    ``name``, when given, replaces the samples' own source label (metrics are reported per source).
+    """
 
     shards: str
     weight: float = 1.0

@@ -40,12 +40,17 @@ def write_shards(
     extra: dict[str, Any] | None = None,
     desc: str = "writing shards",
     progress: bool = True,
+    workers: int = 1,
+    pool: Any = None,
 ) -> dict[str, Any]:
     """Writes samples ``make(0) .. make(num_samples - 1)`` (VQASample / Episode / Skip) into shards.
 
-    Returns the manifest (also written to ``out_dir/manifest.json``).
+    With ``workers > 1``, samples are made in that many spawned processes (``make`` must be picklable,
+    e.g. a ``functools.partial`` of a module-level function) and written in index order, so the output
+    is the same as with one worker. ``pool`` (a ``multiprocessing`` pool from :func:`worker_pool`) is
+    used instead of starting one, so several shard sets share the workers' start-up (and their cached
+    simulators). Returns the manifest (also written to ``out_dir/manifest.json``).
     """
-    import webdataset as wds
     from tqdm.auto import tqdm
 
     if samples_per_shard < 1:
@@ -55,6 +60,41 @@ def write_shards(
     n_shards = max(1, -(-num_samples // samples_per_shard))
     infos = []
     bar = tqdm(total=num_samples, desc=desc, unit="sample", disable=not progress)
+    own = pool is None and workers > 1
+    if own:
+        pool = worker_pool(workers)
+    try:
+        _write_all(out, make, num_samples, n_shards, prefix, samples_per_shard, infos, bar, pool)
+    finally:
+        if own:
+            pool.terminate()
+    bar.close()
+    manifest = {
+        "format": fmt,
+        "version": FORMAT_VERSION,
+        "num_samples": sum(i["count"] for i in infos),
+        "num_shards": len(infos),
+        "shards": [{"name": i["name"], "count": i["count"]} for i in infos],
+        "sources": dict(sum((Counter(i["sources"]) for i in infos), Counter())),
+        "modes": dict(sum((Counter(i["modes"]) for i in infos), Counter())),
+        "filtered": dict(sum((Counter(i["filtered"]) for i in infos), Counter())),
+        **(extra or {}),
+    }
+    _atomic_json(out / MANIFEST, manifest)
+    return manifest
+
+
+def worker_pool(workers: int):
+    """A process pool for :func:`write_shards`; spawn, not fork: simulators and renderers do not survive a
+    fork of an initialised parent."""
+    import multiprocessing as mp
+
+    return mp.get_context("spawn").Pool(workers)
+
+
+def _write_all(out, make, num_samples, n_shards, prefix, samples_per_shard, infos, bar, pool) -> None:
+    import webdataset as wds
+
     for s in range(n_shards):
         name = f"{prefix}-{s:06d}.tar"
         info_path = out / f".{name}.info.json"
@@ -72,9 +112,9 @@ def write_shards(
         tmp = out / f"{name}.tmp"
         # A fixed integer mtime: the shard bytes are a function of the samples alone (reproducible sets),
         # and no PAX header per member (a float mtime needs one, which doubles the header parsing on read).
+        samples = pool.imap(make, range(lo, hi)) if pool is not None else map(make, range(lo, hi))
         with wds.TarWriter(str(tmp), mtime=0) as w:
-            for i in range(lo, hi):
-                sample = make(i)
+            for sample in samples:
                 bar.update(1)
                 if isinstance(sample, Skip):
                     filtered[sample.reason] += 1
@@ -95,20 +135,6 @@ def write_shards(
         os.replace(tmp, out / name)
         _atomic_json(info_path, info)
         infos.append(info)
-    bar.close()
-    manifest = {
-        "format": fmt,
-        "version": FORMAT_VERSION,
-        "num_samples": sum(i["count"] for i in infos),
-        "num_shards": len(infos),
-        "shards": [{"name": i["name"], "count": i["count"]} for i in infos],
-        "sources": dict(sum((Counter(i["sources"]) for i in infos), Counter())),
-        "modes": dict(sum((Counter(i["modes"]) for i in infos), Counter())),
-        "filtered": dict(sum((Counter(i["filtered"]) for i in infos), Counter())),
-        **(extra or {}),
-    }
-    _atomic_json(out / MANIFEST, manifest)
-    return manifest
 
 
 def _atomic_json(path: Path, obj: Any) -> None:

@@ -9,6 +9,7 @@ Batch (``collate_vqa``), axis legend ``B`` batch, ``T`` prompt tokens (left-padd
     query_targets   (B, Q) long     fast samples: answer tokens + EOS, then -100; slow rows all -100
     labels          (B, T) long     slow samples: answer tokens + EOS at their positions, else -100
     is_fast         (B,) bool
+    num_images      (B,) long       images of each sample (they are consecutive in pixel_values)
     source, mode, key, prompt, answer   lists of str
 """
 
@@ -143,6 +144,9 @@ def collate_vqa(samples: list[dict[str, Any]], pad_id: int) -> dict[str, Any]:
         "query_targets": np.asarray([s["query_targets"] for s in samples], dtype=np.int64),
         "labels": labels,
         "is_fast": np.asarray([s["mode"] == "fast" for s in samples]),
+        "num_images": np.asarray(
+            [0 if s["pixel_values"] is None else len(s["pixel_values"]) for s in samples]
+        ),
         **{k: [s[k] for s in samples] for k in ("source", "mode", "key", "prompt", "answer")},
     }
 
@@ -150,6 +154,19 @@ def collate_vqa(samples: list[dict[str, Any]], pad_id: int) -> dict[str, Any]:
 def batch_layout(batch: dict[str, Any]) -> TokenLayout:
     """The TokenLayout of a collated batch (kept as flat tensors so Lightning moves them to the device)."""
     return TokenLayout(batch["segment"], batch["causal"], batch["valid"], batch["position_ids"])
+
+
+class _Renamed:
+    """An encoder whose examples carry the source's configured name (e.g. to tell val from val_alt)."""
+
+    def __init__(self, encoder: VQAEncoder, name: str) -> None:
+        self.encoder = encoder
+        self.name = name
+
+    def __call__(self, raw: dict[str, Any]) -> dict[str, Any]:
+        out = self.encoder(raw)
+        out["source"] = self.name
+        return out
 
 
 class _Collate:
@@ -242,12 +259,13 @@ class VQADataModule(L.LightningDataModule):
         pipes = []
         for i, src in enumerate(sources):
             tracker = BadDataTracker(hp.max_bad_fraction, name=src.name or str(src.shards))
+            decode = self.encoder if src.name is None else _Renamed(self.encoder, src.name)
             pipes.append(
                 shard_pipeline(
                     shard_urls(src.shards),
                     tracker=tracker,
                     expected=shard_counts(src.shards),
-                    decode=self.encoder,
+                    decode=decode,
                     resample=hp.resample and train,
                     shuffle_buffer=hp.shuffle_buffer if train else 0,
                     seed=hp.seed + 1000 * i + (rank if hp.resample and train else 0),

@@ -1,0 +1,1 @@
+"""Lightning callbacks: thin adapters over the metrics and the simulator code."""

@@ -1,0 +1,164 @@
+"""Reasoning metrics on held-out shards, per source: BLEU-4, CIDEr, METEOR and token accuracy.
+
+The stage's ``validation_step`` keeps one record per fast-mode sample (prompt, target, prediction, token
+counts); this callback scores them at the end of each validation with pycocoevalcap (the paper's metrics
+and scales: BLEU-4 and METEOR in [0, 1], CIDEr in [0, 10]), logs ``val/<source>/{bleu4,cider,meteor,token_acc}``
+and a W&B table of prompt, target and prediction. It also checks that slow reasoning of the frozen
+generalist on a fixed held-out set is unchanged by training (``val/generalist_unchanged``).
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections import defaultdict
+from typing import Any
+
+import lightning as L
+import torch
+
+
+def caption_scores(
+    targets: dict[str, str], predictions: dict[str, str], meteor: bool = True
+) -> dict[str, float]:
+    """BLEU-4, CIDEr (and METEOR) of ``predictions`` against ``targets`` (one reference each), pycocoevalcap."""
+    try:
+        from pycocoevalcap.bleu.bleu import Bleu
+        from pycocoevalcap.cider.cider import Cider
+        from pycocoevalcap.tokenizer.ptbtokenizer import PTBTokenizer
+    except ImportError as e:
+        raise ImportError(f"reasoning metrics need pycocoevalcap: pip install -e '.[metrics]' ({e})") from e
+    tok = PTBTokenizer()
+    gts = tok.tokenize({k: [{"caption": v}] for k, v in targets.items()})
+    res = tok.tokenize({k: [{"caption": predictions[k] or "empty"}] for k in targets})
+    bleu, _ = Bleu(4).compute_score(gts, res, verbose=0)
+    cider, _ = Cider().compute_score(gts, res)
+    out = {"bleu4": float(bleu[3]), "cider": float(cider)}
+    if meteor:
+        from pycocoevalcap.meteor.meteor import Meteor
+
+        m = Meteor()
+        try:
+            out["meteor"] = float(m.compute_score(gts, res)[0])
+        finally:
+            m.close() if hasattr(m, "close") else None
+    return out
+
+
+def _gather(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        parts: list[Any] = [None] * torch.distributed.get_world_size()
+        torch.distributed.all_gather_object(parts, records)
+        return [r for p in parts for r in p]
+    return records
+
+
+class ReasoningMetrics(L.Callback):
+    """Scores the stage's validation records; logs per-source metrics, a W&B table, and the generalist check."""
+
+    def __init__(
+        self,
+        meteor: bool = True,
+        table_rows: int = 32,
+        check_generalist: bool = True,
+        check_prompts: int = 4,
+        check_tokens: int = 8,
+    ) -> None:
+        """
+        Args:
+            meteor: compute METEOR (Java; 6-10 s per call, so once per source and validation).
+            table_rows: rows of the W&B table of prompt / target / prediction.
+            check_generalist: compare slow reasoning of the generalist on ``check_prompts`` held-out prompts
+                (``check_tokens`` greedy tokens, and the logits bit for bit) with the outputs before training.
+        """
+        self.meteor = meteor
+        self.table_rows = table_rows
+        self.check_generalist = check_generalist
+        self.check_prompts = check_prompts
+        self.check_tokens = check_tokens
+        self._reference: dict[str, Any] | None = None
+        self.last: dict[str, float] = {}
+
+    # -------------------------------------------------------------- generalist check
+
+    def _probe(self, pl_module) -> dict[str, Any]:
+        model = pl_module.model
+        prompts = self._probe_prompts
+        was_training = model.training
+        model.eval()
+        with torch.no_grad():
+            ids, layout, pv = model.encode(prompts)
+            logits = model.generalist_logits(ids, layout, pv).float().cpu()
+            slow = model.slow_reason(prompts, max_new_tokens=self.check_tokens, stop_at_eos=False)
+        model.train(was_training)
+        return {"logits": logits, "tokens": slow.token_ids}
+
+    def on_fit_start(self, trainer, pl_module) -> None:
+        if not self.check_generalist:
+            return
+        self._probe_prompts = [
+            "Describe the scene in detail.",
+            "Your meta task is: stack the red cube on top of the green cube.",
+            "What colour is the cube?",
+            "How many objects are there?",
+        ][: self.check_prompts]
+        self._reference = self._probe(pl_module)
+
+    # -------------------------------------------------------------- metrics
+
+    def on_validation_epoch_end(self, trainer, pl_module) -> None:
+        records = _gather(list(getattr(pl_module, "val_records", [])))
+        if trainer.sanity_checking or not records:
+            return
+        by_source: dict[str, list[dict]] = defaultdict(list)
+        for r in records:
+            by_source[r["source"]].append(r)
+        metrics: dict[str, float] = {}
+        if trainer.is_global_zero:
+            for src, rs in sorted(by_source.items()):
+                acc = sum(r["correct"] for r in rs) / max(1, sum(r["total"] for r in rs))
+                metrics[f"val/{src}/token_acc"] = acc
+                metrics[f"val/{src}/exact_match"] = sum(r["prediction"] == r["target"] for r in rs) / len(rs)
+                try:
+                    scores = caption_scores(
+                        {str(i): r["target"] for i, r in enumerate(rs)},
+                        {str(i): r["prediction"] for i, r in enumerate(rs)},
+                        meteor=self.meteor,
+                    )
+                    for k, v in scores.items():
+                        metrics[f"val/{src}/{k}"] = v
+                except Exception as e:  # a missing JRE must not kill a long run; say so instead
+                    warnings.warn(f"caption metrics for {src} failed ({type(e).__name__}: {e})", stacklevel=2)
+        if self._reference is not None:
+            now = self._probe(pl_module)
+            same = (
+                torch.equal(now["logits"], self._reference["logits"])
+                and now["tokens"] == self._reference["tokens"]
+            )
+            metrics["val/generalist_unchanged"] = float(same)
+            frozen = not any(".gen." in n for n in getattr(pl_module, "trainable_names", []))
+            if frozen and not same:
+                warnings.warn("the frozen generalist's outputs changed during training", stacklevel=2)
+        self.last = metrics
+        for k, v in metrics.items():
+            pl_module.log(k, v, rank_zero_only=True)
+        if trainer.is_global_zero:
+            self._table(trainer, records)
+
+    def _table(self, trainer, records: list[dict]) -> None:
+        logger = trainer.logger
+        if logger is None or not hasattr(logger, "log_table"):
+            return
+        import wandb
+
+        rows = []
+        per_src = defaultdict(int)
+        for r in records:
+            if per_src[r["source"]] < max(1, self.table_rows // 4):
+                per_src[r["source"]] += 1
+                img = wandb.Image(r["image"]) if r.get("image") is not None else None
+                rows.append([r["source"], img, r["prompt"], r["target"], r["prediction"]])
+        logger.log_table(
+            key="val/predictions",
+            columns=["source", "image", "prompt", "target", "prediction"],
+            data=rows[: self.table_rows],
+        )

@@ -1,0 +1,208 @@
+"""``motvla data maniskill``: demonstration episodes and robot VQA shards for one task.
+
+Layout under ``<out>/<env_id>/``::
+
+    episodes/train, episodes/val      episode shard sets (stage 2); train holds the normalisation stats
+    vqa/train                         "Your meta task is: <paraphrase>" + frame -> motion step (stage 1),
+                                      paraphrases cycled, the last one held out
+    vqa/val                           the same on the held-out (val) episodes, canonical prompt
+    vqa/val_alt                       the val episodes with the held-out paraphrase (steerability, Table 1 †)
+
+Train and val episodes come from disjoint seed ranges, and both lie below the evaluation seeds
+(``EVAL_SEED_START``); all of them are recorded in the manifests.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from motvla.data.formats import EPISODE_FORMAT, VQA_FORMAT, Episode, VQASample
+from motvla.data.shards import load_manifest, shard_urls, write_shards
+from motvla.data.stats import compute_episode_stats
+from motvla.sim.demos import EVAL_SEED_START, demo_maker, episode_vqa_samples
+from motvla.sim.tasks import task
+
+VAL_SEED_OFFSET = 500_000
+"""Validation demos use seeds from ``seed_start + VAL_SEED_OFFSET``: disjoint from the training demos."""
+
+
+def _episodes(ep_dir: Path, load_rgb: bool = True) -> Iterator[Episode]:
+    import webdataset as wds
+
+    for raw in wds.DataPipeline(
+        wds.SimpleShardList(shard_urls(ep_dir, EPISODE_FORMAT)), wds.tarfile_to_samples()
+    ):
+        yield Episode.from_wds(raw, load_rgb=load_rgb)
+
+
+class _Stream:
+    """``make(i)`` over a stream of samples produced in index order (restarted if asked to go back)."""
+
+    def __init__(self, factory) -> None:
+        self.factory = factory
+        self.it = None
+        self.pos = 0
+
+    def __call__(self, i: int) -> VQASample:
+        if self.it is None or i < self.pos:
+            self.it, self.pos = self.factory(), 0
+        while self.pos < i:
+            next(self.it)
+            self.pos += 1
+        self.pos += 1
+        return next(self.it)
+
+
+def write_robot_vqa(
+    ep_dir: Path, out: Path, stride: int, prompt_indices: list[int], progress: bool = True
+) -> dict:
+    """Robot VQA shards from an episode shard set: one sample every ``stride`` frames of every episode."""
+
+    def stream() -> Iterator[VQASample]:
+        for ep in _episodes(ep_dir):
+            yield from episode_vqa_samples(ep, stride, prompt_indices)
+
+    n = sum(-(-ep.state.shape[0] // stride) for ep in _episodes(ep_dir, load_rgb=False))
+    return write_shards(
+        out,
+        _Stream(stream),
+        n,
+        fmt=VQA_FORMAT,
+        prefix="robot",
+        samples_per_shard=512,
+        extra={"episodes": str(ep_dir), "stride": stride, "prompt_indices": prompt_indices},
+        desc=f"robot VQA {out.parent.parent.name}/{out.name}",
+        progress=progress,
+    )
+
+
+def build_task_data(
+    out: str | os.PathLike,
+    env_id: str,
+    episodes: int,
+    *,
+    val_episodes: int | None = None,
+    image_size: int = 64,
+    seed: int = 0,
+    workers: int = 2,
+    vqa_stride: int = 2,
+    control_mode: str | None = None,
+    progress: bool = True,
+    pool: Any = None,
+) -> dict[str, Any]:
+    """Plans, converts and renders ``episodes`` demos of ``env_id`` and writes episode + VQA shards.
+
+    Resumable: rerunning with the same arguments skips every shard already complete.
+    Returns a summary (kept / attempted per split, seconds, shard sizes).
+    """
+    import time
+
+    spec = task(env_id)
+    control_mode = control_mode or spec.control_mode
+    root = Path(out) / env_id
+    n_val = val_episodes if val_episodes is not None else max(1, round(0.1 * episodes))
+    n_train = episodes - n_val
+    if n_train < 1:
+        raise ValueError(f"episodes={episodes} leaves no training demos after {n_val} validation demos")
+    seed_start = seed * 1_000 if seed else 0
+    if seed_start + VAL_SEED_OFFSET + n_val >= EVAL_SEED_START:
+        raise ValueError(f"seed={seed} pushes demo seeds into the evaluation seeds (>= {EVAL_SEED_START})")
+    summary: dict[str, Any] = {"env_id": env_id}
+    t0 = time.perf_counter()
+    for split, n, start in (("train", n_train, seed_start), ("val", n_val, seed_start + VAL_SEED_OFFSET)):
+        m = write_shards(
+            root / "episodes" / split,
+            demo_maker(env_id, start, image_size, control_mode),
+            n,
+            fmt=EPISODE_FORMAT,
+            prefix="demo",
+            samples_per_shard=8,
+            workers=workers,
+            pool=pool,
+            extra={
+                "env_id": env_id,
+                "split": split,
+                "seeds": [start, start + n],
+                "eval_seed_start": EVAL_SEED_START,
+                "image_size": image_size,
+                "control_mode": control_mode,
+                "steps": list(spec.steps),
+                "prompts": list(spec.prompts),
+            },
+            desc=f"{env_id} demos ({split})",
+            progress=progress,
+        )
+        summary[split] = {"kept": m["num_samples"], "attempted": n, "filtered": m["filtered"]}
+    summary["demo_seconds"] = round(time.perf_counter() - t0, 1)
+    compute_episode_stats(root / "episodes" / "train", progress=False)
+    last = len(spec.prompts) - 1
+    train_prompts = list(range(last)) if last > 0 else [0]
+    write_robot_vqa(root / "episodes" / "train", root / "vqa" / "train", vqa_stride, train_prompts, progress)
+    write_robot_vqa(root / "episodes" / "val", root / "vqa" / "val", vqa_stride, [0], progress)
+    if last > 0:
+        write_robot_vqa(root / "episodes" / "val", root / "vqa" / "val_alt", vqa_stride, [last], progress)
+    summary["seconds"] = round(time.perf_counter() - t0, 1)
+    summary["bytes"] = {
+        str(p.relative_to(root)): sum(f.stat().st_size for f in p.glob("*.tar"))
+        for p in sorted(root.glob("*/*"))
+        if p.is_dir()
+    }
+    (root / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def is_complete(out: str | os.PathLike, env_id: str) -> bool:
+    """Whether ``build_task_data`` finished for ``env_id`` under ``out`` (its summary is written last)."""
+    root = Path(out) / env_id
+    try:
+        load_manifest(root / "vqa" / "val")
+    except (FileNotFoundError, ValueError):
+        return False
+    return (root / "summary.json").is_file()
+
+
+def build_default_data(
+    out: str | os.PathLike = "data/default", workers: int = 2, progress: bool = True
+) -> Path:
+    """The embedded default data set, generated once and cached: procedural shapes VQA (general data) and
+    motion-planned StackCube-v1 / PickCube-v1 demos with their robot VQA (about 6 minutes on 2 cores)."""
+    from functools import partial
+
+    from motvla.data.procedural import procedural_sample
+    from motvla.data.shards import worker_pool
+
+    root = Path(out)
+    for split, n in (("train", DEFAULT_SHAPES[0]), ("val", DEFAULT_SHAPES[1])):
+        d = root / "shapes" / split
+        if not (d / "manifest.json").is_file():
+            write_shards(
+                d,
+                partial(procedural_sample, split=split, image_size=64),
+                n,
+                fmt=VQA_FORMAT,
+                prefix=f"shapes-{split}",
+                samples_per_shard=500,
+                extra={"split": split, "image_size": 64},
+                desc=f"shapes VQA ({split})",
+                progress=progress,
+            )
+    todo = [(e, n) for e, n in DEFAULT_DEMOS.items() if not is_complete(root / "maniskill", e)]
+    if todo:
+        pool = worker_pool(workers) if workers > 1 else None
+        try:
+            for env_id, n in todo:
+                build_task_data(root / "maniskill", env_id, n, workers=workers, pool=pool, progress=progress)
+        finally:
+            if pool is not None:
+                pool.terminate()
+    return root
+
+
+DEFAULT_SHAPES = (4000, 400)
+"""Train / val samples of the procedural shapes set in the embedded default."""
+DEFAULT_DEMOS = {"PickCube-v1": 60, "StackCube-v1": 40}
+"""Demos attempted per task in the embedded default (10% of them held out for validation)."""

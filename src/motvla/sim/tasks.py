@@ -1,0 +1,123 @@
+"""The ManiSkill tasks of the paper, their motion decomposition and their prompt paraphrases.
+
+Each motion-planning solution of ManiSkill issues a fixed sequence of planner calls (moves, gripper
+closes and opens). ``call_steps`` maps the i-th call of a successful solution to the index of the motion
+step it belongs to, in the paper's words; pick-up and move-to-destination are merged where the arm does
+them in one motion, as the paper does.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    env_id: str
+    solution: str
+    """Module of ManiSkill's motion-planning solution (its ``solve(env, seed)``)."""
+    steps: tuple[str, ...]
+    """Motion steps, in order."""
+    call_steps: tuple[int, ...]
+    """Motion-step index of each (non-dry-run) planner call of a full solution."""
+    prompts: tuple[str, ...]
+    """Task prompt paraphrases; the first is the canonical one, the others test steerability (Table 1 †)."""
+    eval_steps: int
+    """Episode length for closed-loop evaluation (the registered limit is shorter than the demos)."""
+    control_mode: str = "pd_ee_delta_pos"
+    """The policy's control mode. Position-only deltas learn best where the plan keeps the gripper's
+    orientation (PickCube, StackCube); the peg and the tool are re-oriented on the way, which position
+    deltas cannot follow (their replays fail), so those tasks use ``pd_ee_delta_pose``."""
+
+
+_SOL = "mani_skill.examples.motionplanning.panda.solutions."
+
+TASKS: dict[str, TaskSpec] = {
+    t.env_id: t
+    for t in (
+        TaskSpec(
+            env_id="StackCube-v1",
+            solution=_SOL + "stack_cube",
+            steps=(
+                "Move toward the red cube.",
+                "Pick up the red cube.",
+                "Move it to the green cube.",
+                "Stack the red cube on top of the green cube.",
+            ),
+            # reach, grasp | close, lift | align over the green cube | open
+            call_steps=(0, 0, 1, 1, 2, 3),
+            prompts=(
+                "Stack the red cube on top of the green cube.",
+                "Put the red cube on the green cube.",
+                "Place the red block onto the green block.",
+                "Pick up the red cube and stack it on the green one.",
+            ),
+            eval_steps=200,
+        ),
+        TaskSpec(
+            env_id="PickCube-v1",
+            solution=_SOL + "pick_cube",
+            steps=(
+                "Move toward the red cube.",
+                "Grasp the red cube.",
+                "Pick it up and move it to the green goal.",
+            ),
+            # reach, grasp | close | lift-and-move to the goal (one motion)
+            call_steps=(0, 0, 1, 2),
+            prompts=(
+                "Pick up the red cube and move it to the green goal.",
+                "Lift the red cube to the green target.",
+                "Grab the red block and bring it to the green marker.",
+            ),
+            eval_steps=150,
+        ),
+        TaskSpec(
+            env_id="PegInsertionSide-v1",
+            solution=_SOL + "peg_insertion_side",
+            steps=(
+                "Move toward the peg.",
+                "Grasp the peg.",
+                "Align the peg with the hole.",
+                "Insert the peg into the hole.",
+            ),
+            # reach, grasp | close | pre-insert + 3 refinements | insert
+            call_steps=(0, 0, 1, 2, 2, 2, 2, 3),
+            prompts=(
+                "Insert the peg into the hole on the side of the box.",
+                "Put the peg into the hole.",
+                "Pick up the peg and push it into the side hole.",
+            ),
+            eval_steps=300,
+            control_mode="pd_ee_delta_pose",
+        ),
+        TaskSpec(
+            env_id="PullCubeTool-v1",
+            solution=_SOL + "pull_cube_tool",
+            steps=(
+                "Move toward the L-shaped tool.",
+                "Pick up the tool.",
+                "Move the tool behind the red cube.",
+                "Pull the red cube back with the tool.",
+            ),
+            # reach, grasp | close, lift | approach, hook | pull
+            call_steps=(0, 0, 1, 1, 2, 2, 3),
+            prompts=(
+                "Use the L-shaped tool to pull the red cube closer.",
+                "Grab the tool and pull the red cube toward the robot.",
+                "Pull the red cube back with the hook-shaped tool.",
+            ),
+            eval_steps=300,
+            control_mode="pd_ee_delta_pose",
+        ),
+    )
+}
+
+
+def task(env_id: str) -> TaskSpec:
+    if env_id not in TASKS:
+        raise ValueError(f"no motion decomposition for {env_id!r}; supported tasks: {sorted(TASKS)}")
+    return TASKS[env_id]
+
+
+META_TEMPLATE = "Your meta task is: {task}"
+"""The paper's question template for robot samples."""

@@ -1,0 +1,312 @@
+"""Stage 1: domain-expert supervised fine-tuning (the paper's section 3.2).
+
+The generalist and the vision tower are frozen (eval mode, no grad, no optimizer state); the domain
+expert and the learnable queries train with the negative log-likelihood of the target tokens at the
+query positions (token-wise prediction, pads ignored). ``variant`` selects the paper's ablations:
+``generalist`` also fine-tunes the generalist (the forgetting ablation) and ``scratch`` starts from a
+randomly initialised generalist.
+
+Batch keys: see :mod:`motvla.data.vqa`. Logged: ``train/loss``, ``train/token_acc``,
+``train/<source>/loss``, ``val/loss``, ``val/<source>/token_acc`` (+ BLEU-4 / CIDEr / METEOR from
+:class:`motvla.callbacks.reasoning_metrics.ReasoningMetrics`).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections import defaultdict
+from typing import Any, Literal
+
+import lightning as L
+import torch
+import torch.nn.functional as F
+
+from motvla.data.vqa import IGNORE, batch_layout
+from motvla.model import MoTVLA
+from motvla.stages.checkpointing import fingerprint
+from motvla.stages.freezing import keep_frozen_in_eval, set_trainable
+
+Variant = Literal["expert", "generalist", "scratch"]
+DEFAULT_TRAINABLE = {
+    "expert": ["expert", "queries"],
+    "generalist": ["generalist", "expert", "queries"],
+    "scratch": ["expert", "queries"],
+}
+LORA_TARGETS = r".*\.exp\.(self_attn\.[qkvo]_proj|mlp\.(gate|up|down)_proj)"
+
+
+class DomainExpertSFT(L.LightningModule):
+    """Domain-expert SFT over the shared MoTVLA backbone."""
+
+    def __init__(
+        self,
+        preset: str | None = "debug",
+        generalist_dir: str | None = None,
+        vision_dir: str | None = None,
+        bagel_dir: str | None = None,
+        init_dir: str | None = None,
+        model_overrides: dict[str, Any] | None = None,
+        variant: Variant = "expert",
+        trainable: list[str] | None = None,
+        lora_rank: int = 0,
+        lora_alpha: int = 16,
+        lr: float = 3e-4,
+        weight_decay: float = 0.0,
+        betas: tuple[float, float] = (0.9, 0.95),
+        warmup_steps: int = 100,
+        total_steps: int | None = None,
+        min_lr_ratio: float = 0.1,
+        slow_loss_weight: float = 0.0,
+        init_seed: int = 0,
+        max_val_records: int = 2000,
+    ) -> None:
+        """
+        Args:
+            preset: random init of a named preset (``debug``, ``small``, ``0.5b``, ``7b``); the weights are a
+                function of ``init_seed``. Exactly one of preset / generalist_dir / bagel_dir / init_dir.
+            generalist_dir: local HF Qwen2/Qwen2.5 directory (``vision_dir``: optional local SigLIP).
+            bagel_dir: local BAGEL checkpoint directory.
+            init_dir: a directory written by ``MoTVLA.save_pretrained`` (e.g. an exported stage-1 model).
+            model_overrides: MoTVLAConfig fields applied on top (e.g. ``{num_queries: 24}``).
+            variant: ``expert`` (the paper), ``generalist`` (also fine-tune the generalist: the forgetting
+                ablation) or ``scratch`` (randomly initialised generalist).
+            trainable: parts to train (components ``generalist|expert|queries|vision|connector`` or globs over
+                parameter names); default by variant. Everything else is frozen.
+            lora_rank: > 0 trains LoRA adapters (peft) on the expert's linear layers instead of the expert.
+            warmup_steps, total_steps, min_lr_ratio: linear warm-up then cosine decay to ``min_lr_ratio * lr``
+                over ``total_steps`` (default: the trainer's ``max_steps``).
+            slow_loss_weight: weight of the next-token loss on ``slow`` samples (generalist dialogue targets);
+                only meaningful when the generalist trains (ignored, with a warning, otherwise).
+            max_val_records: validation predictions kept per run for the metrics callback.
+        """
+        super().__init__()
+        self.save_hyperparameters()
+        sources = [s for s in ("generalist_dir", "bagel_dir", "init_dir") if getattr(self.hparams, s)]
+        if len(sources) > 1 or (sources and preset not in (None, "debug")):
+            raise ValueError(f"give exactly one model source, got preset={preset!r} and {sources}")
+        if not sources and preset is None:
+            raise ValueError("no model source: set preset, generalist_dir, bagel_dir or init_dir")
+        if lora_rank < 0:
+            raise ValueError(f"lora_rank must be >= 0, got {lora_rank}")
+        self.model: MoTVLA | None = None
+        self.val_records: list[dict[str, Any]] = []
+        self.trainable_names: list[str] = []
+        self.base_hash: str | None = None
+
+    # ------------------------------------------------------------------ model
+
+    def _source(self) -> str:
+        hp = self.hparams
+        for k in ("generalist_dir", "bagel_dir", "init_dir"):
+            if hp[k]:
+                return f"{k}={hp[k]}"
+        return f"preset={hp.preset},init_seed={hp.init_seed}"
+
+    def configure_model(self) -> None:
+        if self.model is not None:
+            return
+        hp = self.hparams
+        overrides = dict(hp.model_overrides or {})
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(hp.init_seed)
+            if hp.generalist_dir:
+                model = MoTVLA.from_generalist(hp.generalist_dir, vision_dir=hp.vision_dir, **overrides)
+            elif hp.bagel_dir:
+                model = MoTVLA.from_bagel(hp.bagel_dir, **overrides)
+            elif hp.init_dir:
+                model = MoTVLA.from_pretrained(hp.init_dir, **overrides)
+            else:
+                model = MoTVLA.from_preset(hp.preset, **overrides)
+            if hp.variant == "scratch":
+                _reinit_generalist(model)
+        trainable = list(hp.trainable) if hp.trainable is not None else list(DEFAULT_TRAINABLE[hp.variant])
+        if hp.lora_rank > 0:
+            trainable = _add_lora(model, hp.lora_rank, hp.lora_alpha, trainable)
+        self.trainable_names = set_trainable(model, trainable)
+        if hp.slow_loss_weight > 0 and not any(".gen." in n for n in self.trainable_names):
+            warnings.warn(
+                "slow_loss_weight > 0 is ignored: the generalist is frozen (variant='expert'), so the "
+                "next-token loss on slow samples would train nothing.",
+                stacklevel=2,
+            )
+        frozen = [(n, p) for n, p in model.named_parameters() if not p.requires_grad]
+        self.base_hash = fingerprint(frozen) if hp.variant != "generalist" else None
+        self.model = model
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if mode and self.model is not None:
+            keep_frozen_in_eval(self.model)  # frozen parts stay in eval mode
+        return self
+
+    # ------------------------------------------------------------------ steps
+
+    def _fast_loss(self, batch) -> tuple[torch.Tensor, dict[str, Any]]:
+        out = self.model(batch["input_ids"], batch_layout(batch), batch["pixel_values"])
+        targets = batch["query_targets"]
+        logits = out.logits.float()
+        per_tok = F.cross_entropy(
+            logits.flatten(0, 1), targets.flatten(), ignore_index=IGNORE, reduction="none"
+        )
+        per_tok = per_tok.view_as(targets)
+        valid = targets != IGNORE
+        n = valid.sum()
+        loss = per_tok.sum() / n.clamp(min=1)
+        pred = logits.argmax(-1)
+        correct = (pred == targets) & valid
+        return loss, {"per_tok": per_tok, "valid": valid, "correct": correct, "pred": pred, "n": n}
+
+    def _slow_loss(self, batch) -> torch.Tensor:
+        labels = batch["labels"]
+        if not (labels != IGNORE).any():
+            return torch.zeros((), device=labels.device)
+        logits = self.model.generalist_logits(batch["input_ids"], batch_layout(batch), batch["pixel_values"])
+        return F.cross_entropy(
+            logits[:, :-1].float().flatten(0, 1), labels[:, 1:].flatten(), ignore_index=IGNORE
+        )
+
+    def training_step(self, batch, batch_idx):
+        loss, st = self._fast_loss(batch)
+        B = len(batch["source"])
+        if self.hparams.slow_loss_weight > 0 and any(".gen." in n for n in self.trainable_names):
+            slow = self._slow_loss(batch)
+            loss = loss + self.hparams.slow_loss_weight * slow
+            self.log("train/slow_loss", slow, batch_size=B)
+        self.log("train/loss", loss, prog_bar=True, batch_size=B)
+        self.log("train/token_acc", st["correct"].sum() / st["n"].clamp(min=1), prog_bar=True, batch_size=B)
+        per_sample = st["per_tok"].sum(1) / st["valid"].sum(1).clamp(min=1)
+        by_source = defaultdict(list)
+        for i, s in enumerate(batch["source"]):
+            if st["valid"][i].any():
+                by_source[s].append(per_sample[i])
+        for s, v in by_source.items():
+            self.log(f"train/{s}/loss", torch.stack(v).mean().detach(), batch_size=len(v))
+        if st["n"] == 0:
+            return None  # a batch of slow samples only: nothing for the expert to learn
+        return loss
+
+    def validation_step(self, batch, batch_idx, dataloader_idx: int = 0):
+        loss, st = self._fast_loss(batch)
+        B = len(batch["source"])
+        self.log("val/loss", loss, batch_size=B, sync_dist=True)
+        tok = self.model.tokenizer
+        eos = set(self.model.prompts.eos_ids)
+        first_image = torch.cumsum(batch["num_images"], 0) - batch["num_images"]
+        for i in range(B):
+            if batch["mode"][i] != "fast" or len(self.val_records) >= self.hparams.max_val_records:
+                continue
+            ids = []
+            for t in st["pred"][i].tolist():
+                if t in eos:
+                    break
+                ids.append(t)
+            self.val_records.append(
+                {
+                    "source": batch["source"][i],
+                    "key": batch["key"][i],
+                    "prompt": batch["prompt"][i],
+                    "target": batch["answer"][i],
+                    "prediction": tok.decode(ids, skip_special_tokens=True).strip(),
+                    "correct": int(st["correct"][i].sum()),
+                    "total": int(st["valid"][i].sum()),
+                    "image": _image(batch, i, first_image) if len(self.val_records) < 256 else None,
+                }
+            )
+
+    def on_validation_epoch_start(self) -> None:
+        self.val_records = []
+
+    # ------------------------------------------------------------------ optimisation
+
+    def configure_optimizers(self):
+        hp = self.hparams
+        params = [p for p in self.model.parameters() if p.requires_grad]
+        decay = [p for p in params if p.ndim >= 2]
+        no_decay = [p for p in params if p.ndim < 2]
+        opt = torch.optim.AdamW(
+            [{"params": decay, "weight_decay": hp.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+            lr=hp.lr,
+            betas=tuple(hp.betas),
+        )
+        total = hp.total_steps or (self.trainer.max_steps if self.trainer.max_steps > 0 else None)
+        if total is None:
+            raise ValueError("set model.total_steps or trainer.max_steps: the cosine schedule needs a length")
+
+        def lr_lambda(step: int) -> float:
+            if step < hp.warmup_steps:
+                return (step + 1) / max(1, hp.warmup_steps)
+            progress = min(1.0, (step - hp.warmup_steps) / max(1, total - hp.warmup_steps))
+            return hp.min_lr_ratio + (1 - hp.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        # Only what was trained, plus the identity of the frozen base it was trained on.
+        trained = set(self.trainable_names)
+        checkpoint["state_dict"] = {
+            k: v for k, v in checkpoint["state_dict"].items() if k.removeprefix("model.") in trained
+        }
+        checkpoint["motvla"] = {
+            "stage": "de_sft",
+            "base_source": self._source(),
+            "base_hash": self.base_hash,
+            "trainable": sorted(trained),
+            "config": self.model.config.to_dict(),
+        }
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        meta = checkpoint.get("motvla")
+        if meta is None or meta.get("stage") != "de_sft":
+            raise ValueError(
+                "this checkpoint was not written by the de_sft stage (no 'motvla' section with stage 'de_sft'); "
+                "pass a checkpoint from `motvla fit --config stages/de_sft.yaml`."
+            )
+        if meta["base_hash"] != self.base_hash:
+            raise ValueError(
+                f"the checkpoint was trained on another frozen base ({meta['base_source']}, hash "
+                f"{str(meta['base_hash'])[:12]}) than this run builds ({self._source()}, hash {str(self.base_hash)[:12]}); "
+                "use the same model source and init_seed as the run that wrote it."
+            )
+        want = {f"model.{n}" for n in self.trainable_names}
+        have = set(checkpoint["state_dict"])
+        if want != have:
+            missing, extra = sorted(want - have), sorted(have - want)
+            raise ValueError(
+                f"the checkpoint's trained parameters differ from this run's: missing {missing[:5]}, unexpected "
+                f"{extra[:5]}. Was it trained with another `trainable` / `lora_rank` setting?"
+            )
+        # The frozen base is rebuilt by configure_model; fill it in so that loading is strict.
+        full = {f"model.{k}": v for k, v in self.model.state_dict().items()}
+        full.update(checkpoint["state_dict"])
+        checkpoint["state_dict"] = full
+
+
+def _image(batch, i: int, first_image: torch.Tensor):
+    """The first image of sample ``i`` as uint8 (H, W, 3), for the predictions table."""
+    if batch["pixel_values"] is None or int(batch["num_images"][i]) == 0:
+        return None
+    x = batch["pixel_values"][int(first_image[i])].float()
+    return ((x * 0.5 + 0.5).clamp(0, 1) * 255).byte().permute(1, 2, 0).cpu().numpy()
+
+
+def _reinit_generalist(model: MoTVLA) -> None:
+    """The ``scratch`` ablation: a randomly initialised generalist (and vision), expert mirrored from it."""
+    model.init_weights()
+    if model.vision is not None:
+        model.vision.encoder.apply(model.vision.encoder._init_weights)
+    model.mirror_expert()
+
+
+def _add_lora(model: MoTVLA, rank: int, alpha: int, trainable: list[str]) -> list[str]:
+    """LoRA adapters (peft) on the expert's linear layers; they replace 'expert' in the trainable list."""
+    from peft import LoraConfig, inject_adapter_in_model
+
+    inject_adapter_in_model(
+        LoraConfig(r=rank, lora_alpha=alpha, target_modules=LORA_TARGETS, lora_dropout=0.0), model
+    )
+    out = [t for t in trainable if t != "expert"]
+    return [*out, "*lora_A*", "*lora_B*", "expert_norm.weight"]

@@ -1,0 +1,109 @@
+"""ManiSkill demonstrations with motion-step labels (marker ``sim``: needs ManiSkill + CPU rendering)."""
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.sim
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _maniskill():
+    pytest.importorskip("mani_skill", reason="ManiSkill is an optional extra: pip install -e '.[sim]'")
+
+
+def _first_demo(env_id, tries=8):
+    from motvla.data.shards import Skip
+    from motvla.sim.demos import demo_episode
+
+    reasons = []
+    for i in range(tries):
+        ep = demo_episode(i, env_id=env_id, seed_start=0, image_size=32)
+        if not isinstance(ep, Skip):
+            return ep
+        reasons.append(ep.reason)
+    pytest.fail(f"no successful {env_id} demo in {tries} seeds: {reasons}")
+
+
+@pytest.mark.parametrize("env_id", ["PickCube-v1", "StackCube-v1", "PegInsertionSide-v1", "PullCubeTool-v1"])
+def test_demo_has_contiguous_motion_segments_with_the_task_phrases(env_id):
+    from motvla.sim.tasks import TASKS
+
+    ep = _first_demo(env_id)
+    spec = TASKS[env_id]
+    T = len(ep.rgb)
+    assert ep.rgb.shape == (T, 32, 32, 3) and ep.rgb.dtype == np.uint8 and ep.rgb.std() > 0
+    # pd_ee_delta_pos: xyz + gripper; pd_ee_delta_pose: xyz + axis-angle + gripper
+    assert ep.actions.shape == (T, 4 if spec.control_mode == "pd_ee_delta_pos" else 7)
+    assert ep.control_mode == spec.control_mode
+    assert ep.state.shape == (T, 25) and ep.privileged.shape[0] == T
+    assert len(ep.step) == T  # every frame is labelled
+    # contiguous, in order, all of them: 0, 0, ..., 1, 1, ..., K-1
+    changes = np.flatnonzero(np.diff(ep.step)) + 1
+    runs = np.split(ep.step, changes)
+    assert [int(r[0]) for r in runs] == list(range(len(spec.steps)))
+    assert ep.step_texts == list(spec.steps) and ep.task_prompts == list(spec.prompts)
+    assert ep.success and ep.seed < 1_000_000
+
+
+def test_both_shard_kinds_load_through_the_datamodules(tmp_path):
+    from motvla.data import EpisodeDataModule, Source, VQADataModule
+    from motvla.sim.dataset import build_task_data
+
+    summary = build_task_data(
+        tmp_path, "PickCube-v1", 3, val_episodes=1, image_size=32, workers=1, progress=False
+    )
+    assert summary["train"]["kept"] >= 1 and summary["val"]["kept"] == 1
+    root = tmp_path / "PickCube-v1"
+    ep = EpisodeDataModule(
+        train=str(root / "episodes" / "train"),
+        batch_size=8,
+        num_workers=0,
+        resample=False,
+        samples_per_epoch=None,
+    )
+    ep.setup()
+    b = next(iter(ep.train_dataloader()))
+    assert b["rgb"].shape[1:] == (5, 32, 32, 3) and b["actions"].shape[1:] == (16, 4)
+    from motvla.sim.tasks import TASKS
+
+    assert set(b["step_text"]) <= set(TASKS["PickCube-v1"].steps)
+    vqa = VQADataModule(
+        train=[Source(str(root / "vqa" / "train"))],
+        val=[Source(str(root / "vqa" / "val_alt"))],
+        batch_size=4,
+        num_workers=0,
+        resample=False,
+        samples_per_epoch=None,
+    )
+    vqa.setup()
+    b = next(iter(vqa.train_dataloader()))
+    assert all(p.startswith("Your meta task is: ") for p in b["prompt"])
+    assert b["is_fast"].all() and b["pixel_values"].shape[1:] == (3, 32, 32)
+    alt = next(iter(vqa.val_dataloader()))
+    # the held-out paraphrase is only in val_alt
+    from motvla.sim.tasks import TASKS
+
+    held_out = TASKS["PickCube-v1"].prompts[-1]
+    assert all(held_out in p for p in alt["prompt"]) and not any(held_out in p for p in b["prompt"])
+
+
+def test_missing_renderer_gives_the_doctor_message():
+    env = dict(os.environ, VK_ICD_FILENAMES="/nonexistent/icd.json")
+    code = (
+        "from motvla.sim.env import make_env, SimulatorUnavailable\n"
+        "try:\n"
+        "    e = make_env('PickCube-v1', obs_mode='rgb', image_size=32); e.reset(seed=0)\n"
+        "except SimulatorUnavailable as err:\n"
+        "    print('MSG', err)\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert "MSG ManiSkill cannot render on this machine" in r.stdout, r.stdout + r.stderr
+    assert "scripts/setup_sim_system.sh" in r.stdout
+    d = subprocess.run(
+        [sys.executable, "-m", "motvla.cli", "doctor"], env=env, capture_output=True, text=True, timeout=120
+    )
+    assert d.returncode == 1 and "[FAIL] CPU rendering" in d.stdout and "setup_sim_system.sh" in d.stdout
