@@ -325,6 +325,20 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _ckpt_arg(argv: list[str]) -> str | None:
+    for i, a in enumerate(argv):
+        if a.startswith("--ckpt_path="):
+            return a.split("=", 1)[1]
+        if a == "--ckpt_path" and i + 1 < len(argv):
+            return argv[i + 1]
+    return None
+
+
+def _looks_corrupt(e: BaseException) -> bool:
+    msg = str(e).lower()
+    return any(k in msg for k in ("zip archive", "corrupt", "unpickling", "ran out of input", "truncated"))
+
+
 def main(argv: list[str] | None = None) -> None:
     explicit = argv is not None
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -335,6 +349,13 @@ def main(argv: list[str] | None = None) -> None:
         except Exception as e:
             from omegaconf.errors import OmegaConfBaseException
 
+            ckpt = _ckpt_arg(argv)
+            if ckpt and isinstance(e, RuntimeError | EOFError) and _looks_corrupt(e):
+                # LightningCLI reads the checkpoint's hyper-parameters itself, before any checkpoint IO of ours.
+                raise RuntimeError(
+                    f"cannot read the checkpoint {ckpt} ({e}); it is corrupt or truncated. Resume from an "
+                    "earlier one (the checkpoint directory keeps the last ones) or start afresh."
+                ) from e
             if not isinstance(e, OmegaConfBaseException):
                 raise
             # An interpolation that cannot be resolved: say which, not a traceback from deep in omegaconf.

@@ -16,32 +16,94 @@ from typing import Any
 import lightning as L
 import torch
 
+# pycocoevalcap's PTBTokenizer drops these punctuation tokens.
+_PUNCT = {
+    "''",
+    "'",
+    "``",
+    "`",
+    "-LRB-",
+    "-RRB-",
+    "-LCB-",
+    "-RCB-",
+    ".",
+    "?",
+    "!",
+    ",",
+    ":",
+    "-",
+    "--",
+    "...",
+    ";",
+}
 
-def caption_scores(
-    targets: dict[str, str], predictions: dict[str, str], meteor: bool = True
-) -> dict[str, float]:
-    """BLEU-4, CIDEr (and METEOR) of ``predictions`` against ``targets`` (one reference each), pycocoevalcap."""
-    try:
-        from pycocoevalcap.bleu.bleu import Bleu
-        from pycocoevalcap.cider.cider import Cider
-        from pycocoevalcap.tokenizer.ptbtokenizer import PTBTokenizer
-    except ImportError as e:
-        raise ImportError(f"reasoning metrics need pycocoevalcap: pip install -e '.[metrics]' ({e})") from e
-    tok = PTBTokenizer()
-    gts = tok.tokenize({k: [{"caption": v}] for k, v in targets.items()})
-    res = tok.tokenize({k: [{"caption": predictions[k] or "empty"}] for k in targets})
-    bleu, _ = Bleu(4).compute_score(gts, res, verbose=0)
-    cider, _ = Cider().compute_score(gts, res)
-    out = {"bleu4": float(bleu[3]), "cider": float(cider)}
-    if meteor:
-        from pycocoevalcap.meteor.meteor import Meteor
 
-        m = Meteor()
+def tokenize(text: str) -> str:
+    """COCO-caption tokenisation in Python: lower case, punctuation split off and dropped.
+
+    Close to what pycocoevalcap's Java PTBTokenizer yields for short English answers (it also splits
+    clitics: "isn't" -> "is n't"), without a JVM start per call, which cost seconds per source.
+    """
+    import re
+
+    words = re.findall(r"[a-z0-9]+(?:'[a-z]+)?|[^\sa-z0-9]", text.lower())
+    return " ".join(w for w in words if w not in _PUNCT and w.strip())
+
+
+class CaptionScorer:
+    """BLEU-4, CIDEr and METEOR (pycocoevalcap; the paper's metrics), with one METEOR JVM for all calls."""
+
+    def __init__(self, meteor: bool = True) -> None:
         try:
-            out["meteor"] = float(m.compute_score(gts, res)[0])
-        finally:
-            m.close() if hasattr(m, "close") else None
-    return out
+            from pycocoevalcap.bleu.bleu import Bleu
+            from pycocoevalcap.cider.cider import Cider
+        except ImportError as e:
+            raise ImportError(
+                f"reasoning metrics need pycocoevalcap: pip install -e '.[metrics]' ({e})"
+            ) from e
+        self.bleu = Bleu(4)
+        self.cider = Cider()
+        self.meteor = None
+        if meteor:
+            from pycocoevalcap.meteor.meteor import Meteor
+
+            self.meteor = Meteor()
+
+    def __call__(self, targets: dict[str, str], predictions: dict[str, str]) -> dict[str, float]:
+        gts = {k: [tokenize(v)] for k, v in targets.items()}
+        res = {k: [tokenize(predictions[k]) or "empty"] for k in targets}
+        bleu, _ = self.bleu.compute_score(gts, res, verbose=0)
+        cider, _ = self.cider.compute_score(gts, res)
+        out = {"bleu4": float(bleu[3]), "cider": float(cider)}
+        if self.meteor is not None:
+            out["meteor"] = float(self.meteor.compute_score(gts, res)[0])
+        return out
+
+    def close(self) -> None:
+        if self.meteor is not None:
+            with self.meteor.lock:
+                self.meteor.meteor_p.stdin.close()
+                self.meteor.meteor_p.kill()
+                self.meteor.meteor_p.wait()
+            self.meteor = None
+
+
+def format_metrics(metrics: dict[str, float], title: str) -> str:
+    """A per-source table of ``val/<source>/<metric>`` values (what the main command ends by printing)."""
+    rows: dict[str, dict[str, float]] = defaultdict(dict)
+    extra = []
+    for k, v in metrics.items():
+        parts = k.split("/")
+        if len(parts) >= 3:
+            rows["/".join(parts[1:-1])][parts[-1]] = v
+        else:
+            extra.append(f"{k} = {v:g}")
+    cols = ["token_acc", "exact_match", "bleu4", "cider", "meteor"]
+    lines = [f"[motvla] {title}", f"  {'source':<32}" + "".join(f"{c:>12}" for c in cols)]
+    for src in sorted(rows):
+        lines.append(f"  {src:<32}" + "".join(f"{rows[src].get(c, float('nan')):>12.3f}" for c in cols))
+    lines += [f"  {e}" for e in extra]
+    return "\n".join(lines)
 
 
 def _gather(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -76,6 +138,7 @@ class ReasoningMetrics(L.Callback):
         self.check_prompts = check_prompts
         self.check_tokens = check_tokens
         self._reference: dict[str, Any] | None = None
+        self._scorer: CaptionScorer | None = None
         self.last: dict[str, float] = {}
 
     # -------------------------------------------------------------- generalist check
@@ -103,6 +166,19 @@ class ReasoningMetrics(L.Callback):
         ][: self.check_prompts]
         self._reference = self._probe(pl_module)
 
+    def on_fit_end(self, trainer, pl_module) -> None:
+        if trainer.is_global_zero and self.last:
+            print(format_metrics(self.last, title=f"reasoning metrics after {trainer.global_step} steps"))
+
+    def on_validation_end(self, trainer, pl_module) -> None:
+        if trainer.is_global_zero and self.last and not trainer.sanity_checking:
+            print(format_metrics(self.last, title=f"reasoning metrics at step {trainer.global_step}"))
+
+    def teardown(self, trainer, pl_module, stage: str) -> None:
+        if self._scorer is not None:
+            self._scorer.close()
+            self._scorer = None
+
     # -------------------------------------------------------------- metrics
 
     def on_validation_epoch_end(self, trainer, pl_module) -> None:
@@ -119,10 +195,11 @@ class ReasoningMetrics(L.Callback):
                 metrics[f"val/{src}/token_acc"] = acc
                 metrics[f"val/{src}/exact_match"] = sum(r["prediction"] == r["target"] for r in rs) / len(rs)
                 try:
-                    scores = caption_scores(
+                    if self._scorer is None:
+                        self._scorer = CaptionScorer(meteor=self.meteor)
+                    scores = self._scorer(
                         {str(i): r["target"] for i, r in enumerate(rs)},
                         {str(i): r["prediction"] for i, r in enumerate(rs)},
-                        meteor=self.meteor,
                     )
                     for k, v in scores.items():
                         metrics[f"val/{src}/{k}"] = v

@@ -56,8 +56,8 @@ class FastOutput:
 
     hidden: torch.Tensor
     """(B, Q, D) final hidden states of the expert (after its final norm): h^DE."""
-    logits: torch.Tensor
-    """(B, Q, V) token-wise predictions."""
+    logits: torch.Tensor | None
+    """(B, Q, V) token-wise predictions (None when not asked for)."""
 
 
 @dataclass
@@ -146,11 +146,16 @@ class MoTVLA(nn.Module):
         ========================== ===========================
         parameter                  init
         ========================== ===========================
-        Linear weights, embeddings normal(0, 0.02)
+        Linear weights             normal(0, 0.02)
+        token embeddings (+ head)  normal(0, D ** -0.5)
         Linear biases              0
         RMSNorm weights (incl. QK) 1
         queries                    normal(0, 0.02)
         ========================== ===========================
+
+        Embeddings scale with the width so that a (tied) output head gives logits of a useful range at any
+        width: with 0.02 at D = 64 the logits of a 152k vocabulary span about +-1.3 and token-wise
+        prediction cannot become confident.
         """
         if self.queries.is_meta:
             return
@@ -159,11 +164,12 @@ class MoTVLA(nn.Module):
             if name.startswith("vision.encoder"):
                 continue
             if isinstance(m, nn.Linear):
-                nn.init.normal_(m.weight, std=std)
+                head = m is self.lm_head
+                nn.init.normal_(m.weight, std=self.config.hidden_size**-0.5 if head else std)
                 if m.bias is not None:
                     nn.init.zeros_(m.bias)
             elif isinstance(m, nn.Embedding):
-                nn.init.normal_(m.weight, std=std)
+                nn.init.normal_(m.weight, std=self.config.hidden_size**-0.5)
             elif isinstance(m, Qwen2RMSNorm):
                 nn.init.ones_(m.weight)
         nn.init.normal_(self.queries, std=std)
@@ -307,9 +313,17 @@ class MoTVLA(nn.Module):
         return append_layout(layout, self.config.num_queries, causal=False, new_segment=True)
 
     def forward(
-        self, input_ids: torch.Tensor, layout: TokenLayout, pixel_values: torch.Tensor | None = None
+        self,
+        input_ids: torch.Tensor,
+        layout: TokenLayout,
+        pixel_values: torch.Tensor | None = None,
+        with_logits: bool = True,
     ) -> FastOutput:
-        """Fast path: ``input_ids`` (B, T) prefix, ``pixel_values`` (N, 3, S, S) -> expert outputs at the queries."""
+        """Fast path: ``input_ids`` (B, T) prefix, ``pixel_values`` (N, 3, S, S) -> expert outputs at the queries.
+
+        ``with_logits=False`` leaves ``logits`` None: a training loss that needs them only at the target
+        positions applies ``lm_head`` there (the (B, Q, V) tensor is the largest of a small model's step).
+        """
         self._check_length(input_ids.shape[1] + self.config.num_queries, "prompt + queries")
         with torch.set_grad_enabled(self._generalist_needs_grad()):
             h = self.embed(input_ids, pixel_values)
@@ -319,7 +333,7 @@ class MoTVLA(nn.Module):
         hq = self.queries[None].expand(B, -1, -1).to(h.dtype)
         hq = self.expert(hq, self.query_layout(layout), cache)
         hidden = self.expert_norm(hq)
-        return FastOutput(hidden=hidden, logits=self.lm_head(hidden))
+        return FastOutput(hidden=hidden, logits=self.lm_head(hidden) if with_logits else None)
 
     def joint_forward(
         self,

@@ -142,18 +142,27 @@ class DomainExpertSFT(L.LightningModule):
 
     # ------------------------------------------------------------------ steps
 
-    def _fast_loss(self, batch) -> tuple[torch.Tensor, dict[str, Any]]:
-        out = self.model(batch["input_ids"], batch_layout(batch), batch["pixel_values"])
-        targets = batch["query_targets"]
-        logits = out.logits.float()
-        per_tok = F.cross_entropy(
-            logits.flatten(0, 1), targets.flatten(), ignore_index=IGNORE, reduction="none"
+    def _fast_loss(self, batch, full_logits: bool = False) -> tuple[torch.Tensor, dict[str, Any]]:
+        """Token-wise NLL at the query positions that have a target. The head is applied only there
+        (the (B, Q, V) logits are the largest tensor of a small model's step), unless ``full_logits``:
+        validation decodes every query."""
+        out = self.model(
+            batch["input_ids"], batch_layout(batch), batch["pixel_values"], with_logits=full_logits
         )
-        per_tok = per_tok.view_as(targets)
+        targets = batch["query_targets"]
         valid = targets != IGNORE
         n = valid.sum()
+        if full_logits:
+            logits = out.logits.float()
+            pred = logits.argmax(-1)
+            sel_logits = logits[valid]
+        else:
+            sel_logits = self.model.lm_head(out.hidden[valid]).float()
+            pred = torch.full_like(targets, IGNORE)
+            pred[valid] = sel_logits.argmax(-1)
+        per_tok = torch.zeros(targets.shape, device=targets.device, dtype=sel_logits.dtype)
+        per_tok = per_tok.masked_scatter(valid, F.cross_entropy(sel_logits, targets[valid], reduction="none"))
         loss = per_tok.sum() / n.clamp(min=1)
-        pred = logits.argmax(-1)
         correct = (pred == targets) & valid
         return loss, {"per_tok": per_tok, "valid": valid, "correct": correct, "pred": pred, "n": n}
 
@@ -187,7 +196,7 @@ class DomainExpertSFT(L.LightningModule):
         return loss
 
     def validation_step(self, batch, batch_idx, dataloader_idx: int = 0):
-        loss, st = self._fast_loss(batch)
+        loss, st = self._fast_loss(batch, full_logits=True)
         B = len(batch["source"])
         self.log("val/loss", loss, batch_size=B, sync_dist=True)
         tok = self.model.tokenizer

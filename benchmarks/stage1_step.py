@@ -1,0 +1,171 @@
+"""Stage-1 training step beside its floor (a no-grad pass of the frozen generalist) and beside
+backpropagating through the joint reference, on the same batch.
+
+    python benchmarks/stage1_step.py [--preset debug] [--batch-size 16] [--iters 20]
+
+Each mode runs in a fresh process so that its peak memory is its own (peak RSS minus the RSS after the
+model and batch are built; ``torch.cuda.max_memory_allocated`` on a GPU):
+
+- ``prefix``: embed + generalist over the prefix under no_grad (the frozen part of a step; inference);
+- ``fast_nograd``: the whole fast-path forward under no_grad (fast reasoning);
+- ``step``: the stage-1 step: fast path, token-wise cross-entropy, backward, AdamW (expert + queries);
+- ``joint_step``: the same step through the joint single-pass reference.
+
+Goal: ``step`` <= 1.5x ``prefix`` on the CPU default.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+
+def _batch(preset: str, batch_size: int):
+    from motvla.data import Source, VQADataModule, write_shards
+    from motvla.data.formats import VQA_FORMAT
+    from motvla.data.procedural import procedural_sample
+    from motvla.model.config import preset as cfg
+
+    c = cfg(preset)
+    d = tempfile.mkdtemp(prefix="motvla-s1-")
+    size = c.vision.image_size
+    write_shards(
+        d, lambda i: procedural_sample(i, image_size=size), batch_size * 2, fmt=VQA_FORMAT, progress=False
+    )
+    dm = VQADataModule(
+        train=[Source(d)],
+        batch_size=batch_size,
+        num_workers=0,
+        image_size=size,
+        num_image_tokens=c.vision.num_image_tokens,
+        num_queries=c.num_queries,
+        resample=False,
+        samples_per_epoch=None,
+        shuffle_buffer=0,
+    )
+    dm.setup()
+    return next(iter(dm.train_dataloader()))
+
+
+def run_mode(mode: str, preset: str, batch_size: int, iters: int, device: str) -> dict:
+    import torch
+    import torch.nn.functional as F
+
+    from motvla.data.vqa import IGNORE, batch_layout
+    from motvla.stages.de_sft import DomainExpertSFT
+
+    torch.manual_seed(0)
+    module = DomainExpertSFT(preset=preset)
+    module.configure_model()
+    model = module.model.to(device)
+    batch = _batch(preset, batch_size)
+    batch = {k: (v.to(device) if hasattr(v, "to") else v) for k, v in batch.items()}
+    layout = batch_layout(batch)
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=1e-4)
+    autocast = torch.autocast(device_type=device, dtype=torch.bfloat16)
+    sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
+
+    def loss_of(out):
+        t = batch["query_targets"]
+        return F.cross_entropy(out.logits.float().flatten(0, 1), t.flatten(), ignore_index=IGNORE)
+
+    def prefix():
+        with torch.no_grad(), autocast:
+            from motvla.model.motvla import KVCache
+
+            model.generalist(
+                model.embed(batch["input_ids"], batch["pixel_values"]), layout, KVCache(), need_output=False
+            )
+
+    def fast_nograd():
+        with torch.no_grad(), autocast:
+            model(batch["input_ids"], layout, batch["pixel_values"])
+
+    def step():
+        with autocast:
+            loss = loss_of(model(batch["input_ids"], layout, batch["pixel_values"]))
+        loss.backward()
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+
+    def joint_step():
+        with autocast:
+            loss = loss_of(model.joint_forward(batch["input_ids"], layout, batch["pixel_values"])[0])
+        loss.backward()
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+
+    fn = {"prefix": prefix, "fast_nograd": fast_nograd, "step": step, "joint_step": joint_step}[mode]
+    base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    if device == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+        base_cuda = torch.cuda.memory_allocated()
+    for _ in range(3):
+        fn()
+    times = []
+    for _ in range(iters):
+        sync()
+        t = time.perf_counter()
+        fn()
+        sync()
+        times.append(time.perf_counter() - t)
+    peak = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base_rss) / 1024  # MiB (ru_maxrss is KiB)
+    if device == "cuda":
+        peak = (torch.cuda.max_memory_allocated() - base_cuda) / 2**20
+    return {
+        "mode": mode,
+        "p50_ms": statistics.median(times) * 1e3,
+        "peak_mib": peak,
+        "T": batch["input_ids"].shape[1],
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--preset", default="debug")
+    ap.add_argument("--batch-size", type=int, default=16)
+    ap.add_argument("--iters", type=int, default=20)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--mode", default=None, help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.mode:
+        print(json.dumps(run_mode(a.mode, a.preset, a.batch_size, a.iters, a.device)))
+        return
+    res = {}
+    for mode in ("prefix", "fast_nograd", "step", "joint_step"):
+        out = subprocess.run(
+            [sys.executable, __file__, "--mode", mode, "--preset", a.preset, "--batch-size", str(a.batch_size),
+             "--iters", str(a.iters), "--device", a.device],
+            capture_output=True, text=True, check=True,
+        )  # fmt: skip
+        res[mode] = json.loads(out.stdout.strip().splitlines()[-1])
+    T = res["step"]["T"]
+    print(
+        f"preset {a.preset} | batch {a.batch_size} x {T} prefix tokens | bf16 autocast | {a.device} | p50 of {a.iters}"
+    )
+    print(f"{'mode':<34}{'p50 ms':>10}{'peak MiB':>10}")
+    labels = {
+        "prefix": "no-grad generalist prefix (floor)",
+        "fast_nograd": "no-grad fast-path forward",
+        "step": "stage-1 step (fast path)",
+        "joint_step": "step through the joint reference",
+    }
+    for m, r in res.items():
+        print(f"{labels[m]:<34}{r['p50_ms']:>10.1f}{r['peak_mib']:>10.1f}")
+    ratio = res["step"]["p50_ms"] / res["prefix"]["p50_ms"]
+    print(f"step / no-grad prefix: {ratio:.2f}x (goal <= 1.5x: {'PASS' if ratio <= 1.5 else 'FAIL'})")
+    print(
+        f"step / joint-reference step: time {res['step']['p50_ms'] / res['joint_step']['p50_ms']:.2f}x, "
+        f"peak memory {res['step']['peak_mib'] / max(res['joint_step']['peak_mib'], 1e-9):.2f}x"
+    )
+
+
+if __name__ == "__main__":
+    main()

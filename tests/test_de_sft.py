@@ -1,0 +1,242 @@
+"""Stage 1 (domain-expert SFT): configs, frozen sets, loss, resume, checkpoints, the generalist check."""
+
+import io
+from contextlib import redirect_stdout
+from pathlib import Path
+
+import lightning as L
+import pytest
+import torch
+import yaml
+
+from motvla.cli import main
+from motvla.data import Source, VQADataModule, write_shards
+from motvla.data.formats import VQA_FORMAT
+from motvla.data.procedural import procedural_sample
+from motvla.stages.de_sft import DomainExpertSFT
+
+ROOT = Path(__file__).parents[1]
+
+
+@pytest.fixture(scope="module")
+def shapes(tmp_path_factory):
+    d = tmp_path_factory.mktemp("shapes")
+    for split, n in (("train", 96), ("val", 32)):
+        write_shards(
+            d / split,
+            lambda i, split=split: procedural_sample(i, split=split, image_size=32),
+            n,
+            fmt=VQA_FORMAT,
+            samples_per_shard=32,
+            progress=False,
+        )
+    return d
+
+
+def _print_config(*configs):
+    buf = io.StringIO()
+    args = ["fit"] + [a for c in configs for a in ("--config", str(c))] + ["--print_config"]
+    with redirect_stdout(buf), pytest.raises(SystemExit) as e:
+        main(args)
+    assert e.value.code in (0, None)
+    return yaml.safe_load(buf.getvalue())
+
+
+@pytest.mark.parametrize(
+    "path", sorted(p.relative_to(ROOT) for p in (ROOT / "stages").glob("*.yaml")), ids=str
+)
+def test_every_stage_yaml_parses(path, monkeypatch):
+    monkeypatch.chdir(ROOT)
+    cfg = _print_config(path)
+    assert cfg["model"]["class_path"].startswith("motvla.stages.")
+
+
+def test_callback_fragments_append(monkeypatch):
+    monkeypatch.chdir(ROOT)
+    frags = sorted((ROOT / "callbacks").glob("*.yaml"))
+    assert frags, "no callback fragments"
+    cfg = _print_config("stages/de_sft.yaml", *(f.relative_to(ROOT) for f in frags))
+    names = [c["class_path"].rsplit(".", 1)[-1] for c in cfg["trainer"]["callbacks"]]
+    assert names == ["ModelCheckpoint", "LearningRateMonitor", "ReasoningMetrics", "ReasoningMetrics"]
+
+
+def _dm(shapes, **kw):
+    return VQADataModule(
+        train=[Source(str(shapes / "train"))],
+        val=[Source(str(shapes / "val"), name="shapes")],
+        batch_size=8,
+        val_batch_size=16,
+        num_workers=0,
+        samples_per_epoch=kw.pop("samples_per_epoch", 64),
+        **kw,
+    )
+
+
+def _trainer(tmp_path, max_steps, **kw):
+    return L.Trainer(
+        accelerator="cpu",
+        max_steps=max_steps,
+        logger=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        default_root_dir=tmp_path,
+        **kw,
+    )
+
+
+PROBE_IMAGE = torch.rand(3, 32, 32, generator=torch.Generator().manual_seed(0))
+
+
+def _probe(module):
+    m = module.model
+    ids, layout, pv = m.encode(
+        ["Describe the scene.", "<image> What colour is the circle?"], [[], [PROBE_IMAGE]]
+    )
+    with torch.no_grad():
+        return m.generalist_logits(ids, layout, pv)
+
+
+def test_exact_trainable_set_and_optimizer_state(shapes, tmp_path):
+    module = DomainExpertSFT(lr=1e-3, warmup_steps=1)
+    module.configure_model()
+    want = {
+        n
+        for n, _ in module.model.named_parameters()
+        if ".exp." in n or n in ("expert_norm.weight", "queries")
+    }
+    assert set(module.trainable_names) == want
+    assert {n for n, p in module.model.named_parameters() if p.requires_grad} == want
+    trainer = _trainer(tmp_path, 2, enable_checkpointing=False)
+    trainer.fit(module, datamodule=_dm(shapes))
+    opt = trainer.optimizers[0]
+    in_opt = {id(p) for g in opt.param_groups for p in g["params"]}
+    named = dict(module.model.named_parameters())
+    assert in_opt == {id(named[n]) for n in want}
+    assert all(id(p) in in_opt for p in opt.state)  # no optimizer state for a frozen parameter
+    assert not module.model.vision.training and not module.model.layers[0].gen.training
+
+
+def test_loss_falls_and_frozen_generalist_is_bit_identical(shapes, tmp_path):
+    torch.manual_seed(0)
+    module = DomainExpertSFT(lr=2e-3, warmup_steps=5)
+    module.configure_model()
+    before = _probe(module)
+    trainer = _trainer(tmp_path, 60, enable_checkpointing=False, log_every_n_steps=1)
+    losses = []
+
+    class Record(L.Callback):
+        def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+            losses.append(float(outputs["loss"]))
+
+    trainer.callbacks.append(Record())
+    trainer.fit(module, datamodule=_dm(shapes, samples_per_epoch=480))
+    assert len(losses) == 60
+    first, last = sum(losses[:10]) / 10, sum(losses[-10:]) / 10
+    assert last < 0.8 * first, (first, last)  # an untrained model stays at ~10.2 (ln V is 11.9)
+    assert torch.equal(_probe(module), before)
+
+
+def test_generalist_variant_changes_the_generalist(shapes, tmp_path):
+    module = DomainExpertSFT(variant="generalist", lr=1e-3, warmup_steps=1)
+    module.configure_model()
+    assert any(".gen." in n for n in module.trainable_names)
+    before = _probe(module)
+    _trainer(tmp_path, 3, enable_checkpointing=False).fit(module, datamodule=_dm(shapes))
+    assert not torch.equal(_probe(module), before)
+
+
+def test_lora_trains_adapters_only(shapes, tmp_path):
+    module = DomainExpertSFT(lora_rank=4, lr=1e-3, warmup_steps=1)
+    module.configure_model()
+    names = set(module.trainable_names)
+    assert names and all("lora_" in n or n in ("queries", "expert_norm.weight") for n in names)
+    assert any(".exp.self_attn.q_proj.lora_A" in n for n in names)
+    assert not any(".gen." in n for n in names)
+    _trainer(tmp_path, 2, enable_checkpointing=False).fit(module, datamodule=_dm(shapes))
+
+
+def _stage_yaml(tmp_path, shapes, max_steps, **model):
+    """stages/de_sft.yaml as shipped, pointed at tiny data and a temporary run directory."""
+    cfg = yaml.safe_load((ROOT / "stages" / "de_sft.yaml").read_text())
+    t = cfg["trainer"]
+    t.update(
+        max_steps=max_steps,
+        val_check_interval=2,
+        limit_val_batches=1,
+        logger={
+            "class_path": "lightning.pytorch.loggers.CSVLogger",
+            "init_args": {"save_dir": str(tmp_path)},
+        },
+        enable_progress_bar=False,
+        default_root_dir=str(tmp_path),
+    )
+    t["callbacks"][0]["init_args"].update(dirpath=str(tmp_path / "ckpt"), every_n_train_steps=2)
+    t["callbacks"][2]["init_args"] = {"meteor": False}
+    d = cfg["data"]["init_args"]
+    d.update(
+        train=[{"shards": str(shapes / "train")}],
+        val=[{"shards": str(shapes / "val"), "name": "shapes"}],
+        num_workers=0,
+        samples_per_epoch=32,
+    )
+    cfg["model"]["init_args"].update(total_steps=8, **model)
+    path = tmp_path / f"de_sft-{max_steps}.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+def _fit_cli(tmp_path, shapes, max_steps, *extra, **model):
+    main(["fit", "--config", str(_stage_yaml(tmp_path, shapes, max_steps, **model)), *extra])
+
+
+def test_cli_fit_then_resume_from_last(shapes, tmp_path):
+    _fit_cli(tmp_path, shapes, 2)
+    last = tmp_path / "ckpt" / "last.ckpt"
+    ck = torch.load(last, weights_only=False)
+    assert ck["global_step"] == 2
+    assert ck["motvla"]["stage"] == "de_sft" and ck["motvla"]["base_hash"]
+    assert set(ck["state_dict"]) == {f"model.{n}" for n in ck["motvla"]["trainable"]}  # only what trained
+    _fit_cli(tmp_path, shapes, 4, "--ckpt_path=last")
+    ck = torch.load(last, weights_only=False)
+    assert ck["global_step"] == 4
+
+
+def test_corrupt_or_foreign_checkpoint_is_refused(shapes, tmp_path):
+    _fit_cli(tmp_path, shapes, 2)
+    last = tmp_path / "ckpt" / "last.ckpt"
+    # (Through the CLI, LightningCLI re-applies the checkpoint's own hyper-parameters on resume, so a
+    # different base comes from changed weights on disk; a module built differently shows the same check.)
+    foreign = DomainExpertSFT(init_seed=1, total_steps=8)
+    with pytest.raises(ValueError, match="trained on another frozen base"):
+        _trainer(tmp_path, 4, enable_checkpointing=False).fit(foreign, datamodule=_dm(shapes), ckpt_path=last)
+    bad = tmp_path / "bad.ckpt"
+    bad.write_bytes(last.read_bytes()[:1000])
+    with pytest.raises(RuntimeError, match="corrupt or truncated"):
+        _fit_cli(tmp_path, shapes, 4, f"--ckpt_path={bad}")
+
+
+@pytest.mark.slow
+def test_killed_run_resumes_to_the_same_final_step(shapes, tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cfg = _stage_yaml(tmp_path, shapes, 40)
+    # Checkpoint every 2 steps; 32 samples per epoch = 4 steps, so the kill lands mid-epoch.
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "motvla.cli", "fit", "--config", str(cfg)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    target = tmp_path / "ckpt" / "step000006.ckpt"
+    deadline = time.time() + 240
+    while not target.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert target.exists(), "the run never reached step 6"
+    killed_at = torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=False)["global_step"]
+    assert 6 <= killed_at < 40
+    main(["fit", "--config", str(cfg), "--ckpt_path=last"])
+    assert torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=False)["global_step"] == 40
