@@ -212,8 +212,7 @@ class ReasoningMetrics(L.Callback):
                 and now["tokens"] == self._reference["tokens"]
             )
             metrics["val/generalist_unchanged"] = float(same)
-            frozen = not any(".gen." in n for n in getattr(pl_module, "trainable_names", []))
-            if frozen and not same:
+            if not getattr(pl_module, "trains_generalist", False) and not same:
                 warnings.warn("the frozen generalist's outputs changed during training", stacklevel=2)
         self.last = metrics
         for k, v in metrics.items():

@@ -44,7 +44,6 @@ class VQAEncoder:
         resize_images: bool = True,
     ) -> None:
         self.prompts = PromptEncoder(tokenizer, num_image_tokens)
-        self.tokenizer = tokenizer
         self.image_size = image_size
         self.num_queries = num_queries
         self.max_tokens = max_tokens

@@ -96,16 +96,12 @@ def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask) -> torch.Ten
 _FLEX = None
 
 
-def _flex(*args, **kwargs):
+def _flex(q: torch.Tensor, *args, **kwargs):
+    from torch.nn.attention.flex_attention import flex_attention
+
+    if q.device.type != "cuda":
+        return flex_attention(q, *args, **kwargs)  # eager: a forward-only reference off the GPU
     global _FLEX
     if _FLEX is None:
-        from torch.nn.attention.flex_attention import flex_attention
-
-        # Compiled on CUDA (the fused kernel); eager elsewhere, where flex is a forward-only reference.
-        _FLEX = torch.compile(flex_attention, dynamic=False) if torch.cuda.is_available() else flex_attention
-    q = args[0]
-    if q.device.type != "cuda":
-        from torch.nn.attention.flex_attention import flex_attention
-
-        return flex_attention(*args, **kwargs)
-    return _FLEX(*args, **kwargs)
+        _FLEX = torch.compile(flex_attention, dynamic=False)  # the fused kernel, compiled once
+    return _FLEX(q, *args, **kwargs)

@@ -92,6 +92,7 @@ class DomainExpertSFT(L.LightningModule):
         self.model: MoTVLA | None = None
         self.val_records: list[dict[str, Any]] = []
         self.trainable_names: list[str] = []
+        self.trains_generalist = False
         self.base_hash: str | None = None
 
     # ------------------------------------------------------------------ model
@@ -124,7 +125,8 @@ class DomainExpertSFT(L.LightningModule):
         if hp.lora_rank > 0:
             trainable = _add_lora(model, hp.lora_rank, hp.lora_alpha, trainable)
         self.trainable_names = set_trainable(model, trainable)
-        if hp.slow_loss_weight > 0 and not any(".gen." in n for n in self.trainable_names):
+        self.trains_generalist = any(".gen." in n for n in self.trainable_names)
+        if hp.slow_loss_weight > 0 and not self.trains_generalist:
             warnings.warn(
                 "slow_loss_weight > 0 is ignored: the generalist is frozen (variant='expert'), so the "
                 "next-token loss on slow samples would train nothing.",
@@ -178,7 +180,7 @@ class DomainExpertSFT(L.LightningModule):
     def training_step(self, batch, batch_idx):
         loss, st = self._fast_loss(batch)
         B = len(batch["source"])
-        if self.hparams.slow_loss_weight > 0 and any(".gen." in n for n in self.trainable_names):
+        if self.hparams.slow_loss_weight > 0 and self.trains_generalist:
             slow = self._slow_loss(batch)
             loss = loss + self.hparams.slow_loss_weight * slow
             self.log("train/slow_loss", slow, batch_size=B)
