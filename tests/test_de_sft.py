@@ -51,13 +51,24 @@ def test_every_stage_yaml_parses(path, monkeypatch):
     assert cfg["model"]["class_path"].startswith("motvla.stages.")
 
 
-def test_callback_fragments_append(monkeypatch):
+@pytest.mark.parametrize(
+    "stage, fragment, added",
+    [
+        ("stages/de_sft.yaml", "callbacks/reasoning_metrics.yaml", "ReasoningMetrics"),
+        ("stages/ae_dp.yaml", "callbacks/rollout.yaml", "RolloutEvaluation"),
+    ],
+)
+def test_callback_fragments_append(monkeypatch, stage, fragment, added):
     monkeypatch.chdir(ROOT)
-    frags = sorted((ROOT / "callbacks").glob("*.yaml"))
-    assert frags, "no callback fragments"
-    cfg = _print_config("stages/de_sft.yaml", *(f.relative_to(ROOT) for f in frags))
+    base = [c["class_path"].rsplit(".", 1)[-1] for c in _print_config(stage)["trainer"]["callbacks"]]
+    cfg = _print_config(stage, fragment)
     names = [c["class_path"].rsplit(".", 1)[-1] for c in cfg["trainer"]["callbacks"]]
-    assert names == ["ModelCheckpoint", "LearningRateMonitor", "ReasoningMetrics", "ReasoningMetrics"]
+    assert names == [*base, added]
+
+
+def test_every_callback_fragment_is_tested():
+    frags = {f"callbacks/{f.name}" for f in (ROOT / "callbacks").glob("*.yaml")}
+    assert frags == {"callbacks/reasoning_metrics.yaml", "callbacks/rollout.yaml"}
 
 
 def _dm(shapes, **kw):

@@ -193,6 +193,15 @@ def cmd_data(ns: argparse.Namespace) -> None:
                 f"{s['val']['kept']}/{s['val']['attempted']} val demos"
             )
         return
+    elif ns.kind == "cache-features":
+        from motvla.stages.features import cache_features
+
+        m = cache_features(ns.ckpt, ns.episodes, ns.out, batch_size=ns.batch_size)
+        print(
+            f"[motvla data cache-features] {m['num_samples']} episodes with h^DE "
+            f"({m['features']['num_queries']} x {m['features']['hde_dim']}) -> {ns.out}"
+        )
+        return
     elif ns.kind == "stats":
         from motvla.data.stats import compute_episode_stats
 
@@ -211,6 +220,55 @@ def cmd_data(ns: argparse.Namespace) -> None:
     print(json.dumps(summary, indent=2))
     if m.get("filtered"):
         print(f"[motvla data] filtered out {sum(m['filtered'].values())} input(s); reasons above")
+
+
+def cmd_evaluate(ns: argparse.Namespace) -> None:
+    """``motvla evaluate CKPT``: success_once / success_at_end per task on unseen seeds, with a progress bar."""
+    import json
+    from pathlib import Path
+
+    import torch
+
+    from motvla.policy import Policy
+    from motvla.sim.demos import EVAL_SEED_START
+    from motvla.sim.rollout import eval_seeds, format_results, rollout
+
+    torch.set_grad_enabled(False)
+    policy = Policy.from_checkpoint(
+        ns.checkpoint,
+        backbone_ckpt=ns.backbone_ckpt,
+        n_action_steps=ns.n_action_steps,
+        reason_every=ns.reason_every,
+        sampler=ns.sampler,
+        num_inference_steps=ns.num_inference_steps,
+    )
+    envs = ns.env or [policy.env_id]
+    seeds = eval_seeds(ns.episodes, ns.seed_start if ns.seed_start is not None else EVAL_SEED_START)
+    results = []
+    for env_id in envs:
+        res = rollout(policy, env_id, seeds, max_steps=ns.max_steps, video_episodes=ns.videos)
+        results.append(res)
+        for e in res["per_episode"]:
+            if e["error"]:
+                print(f"[motvla evaluate] {env_id} seed {e['seed']}: {e['error']}", file=sys.stderr)
+    print(format_results(results))
+    if ns.out:
+        out = Path(ns.out)
+        out.mkdir(parents=True, exist_ok=True)
+        for r in results:
+            for i, v in enumerate(r.pop("videos")):
+                _write_video(out / f"{r['env_id']}-{i}.mp4", v)
+        (out / "results.json").write_text(json.dumps(results, indent=2))
+        print(f"[motvla evaluate] results -> {out / 'results.json'}")
+
+
+def _write_video(path, frames) -> None:
+    try:
+        import imageio.v2 as imageio
+
+        imageio.mimsave(path, list(frames), fps=20)
+    except Exception as e:  # no ffmpeg backend: keep the numbers, say why the video is missing
+        print(f"[motvla evaluate] could not write {path}: {e}", file=sys.stderr)
 
 
 def cmd_doctor(ns: argparse.Namespace) -> None:
@@ -261,7 +319,10 @@ def _parser() -> argparse.ArgumentParser:
         + " (e.g. `motvla fit --config stages/de_sft.yaml`; `motvla fit --help`).",
     )
     sub = p.add_subparsers(
-        dest="command", metavar="{" + ",".join((*LIGHTNING_SUBCOMMANDS, "demo", "reason")) + "}"
+        dest="command",
+        metavar="{"
+        + ",".join((*LIGHTNING_SUBCOMMANDS, "evaluate", "demo", "reason", "data", "doctor"))
+        + "}",
     )
     for name in LIGHTNING_SUBCOMMANDS:
         sub.add_parser(name, help=f"LightningCLI {name} (see `motvla {name} --help`)", add_help=False)
@@ -279,6 +340,22 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--checkpoint", default=None)
     r.add_argument("--max-new-tokens", type=int, default=16)
     r.set_defaults(func=cmd_reason)
+    ev = sub.add_parser(
+        "evaluate", help="closed-loop success of a stage-2 checkpoint on unseen ManiSkill seeds"
+    )
+    ev.add_argument("checkpoint", help="a stage-2 checkpoint (runs/ae_dp*/checkpoints/last.ckpt)")
+    ev.add_argument("--env", nargs="+", default=None, help="tasks (default: the one it was trained on)")
+    ev.add_argument("--episodes", type=int, default=50)
+    ev.add_argument("--seed-start", type=int, default=None, help="first evaluation seed (default 1,000,000)")
+    ev.add_argument("--max-steps", type=int, default=None, help="episode length (default: the task's)")
+    ev.add_argument("--n-action-steps", type=int, default=None)
+    ev.add_argument("--reason-every", type=int, default=None)
+    ev.add_argument("--sampler", choices=("ddim", "ddpm"), default=None)
+    ev.add_argument("--num-inference-steps", type=int, default=None)
+    ev.add_argument("--backbone-ckpt", default=None, help="stage-1 checkpoint (default: the recorded one)")
+    ev.add_argument("--videos", type=int, default=0, help="save the first N episodes as mp4 into --out")
+    ev.add_argument("--out", default=None, help="write results.json (and videos) here")
+    ev.set_defaults(func=cmd_evaluate)
     doc = sub.add_parser("doctor", help="check the simulator, CPU rendering and Java, with the fix for each")
     doc.set_defaults(func=cmd_doctor)
 
@@ -318,9 +395,21 @@ def _parser() -> argparse.ArgumentParser:
     de.add_argument("--workers", type=int, default=2)
     st = dsub.add_parser("stats", help="normalisation statistics of an episode shard set (into its manifest)")
     st.add_argument("dir")
+    cf = dsub.add_parser(
+        "cache-features",
+        help="h^DE of every episode frame from a stage-1 checkpoint (stage 2's feature cache)",
+    )
+    cf.add_argument("--ckpt", required=True, help="stage-1 checkpoint (runs/de_sft/checkpoints/last.ckpt)")
+    cf.add_argument(
+        "--episodes",
+        required=True,
+        help="episode shard set, e.g. data/default/maniskill/PickCube-v1/episodes/train",
+    )
+    cf.add_argument("--out", required=True)
+    cf.add_argument("--batch-size", type=int, default=64)
     ins = dsub.add_parser("inspect", help="print a shard set's manifest summary")
     ins.add_argument("dir")
-    for sp in (pr, ll, ms, de, st, ins):
+    for sp in (pr, ll, ms, de, st, cf, ins):
         sp.set_defaults(func=cmd_data)
     return p
 
@@ -340,6 +429,11 @@ def _looks_corrupt(e: BaseException) -> bool:
 
 
 def main(argv: list[str] | None = None) -> None:
+    import torch
+
+    # Denormal floats (they appear in optimiser / EMA state after some hundred steps) make CPU matmuls several
+    # times slower; flush them to zero before torch starts its thread pool, whose threads inherit the setting.
+    torch.set_flush_denormal(True)
     explicit = argv is not None
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in LIGHTNING_SUBCOMMANDS:

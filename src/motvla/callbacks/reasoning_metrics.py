@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import warnings
 from collections import defaultdict
+from pathlib import Path
 from typing import Any
 
 import lightning as L
@@ -168,7 +169,12 @@ class ReasoningMetrics(L.Callback):
 
     def on_fit_end(self, trainer, pl_module) -> None:
         if trainer.is_global_zero and self.last:
-            print(format_metrics(self.last, title=f"reasoning metrics after {trainer.global_step} steps"))
+            table = format_metrics(self.last, title=f"reasoning metrics after {trainer.global_step} steps")
+            print(table)
+            # kept beside the run so that a pipeline (scripts/demo.sh) can show it again at its end
+            out = Path(trainer.default_root_dir) / "reasoning_metrics.txt"
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(table + "\n")
 
     def on_validation_end(self, trainer, pl_module) -> None:
         if trainer.is_global_zero and self.last and not trainer.sanity_checking:

@@ -7,7 +7,8 @@ observation is repeated, at the end the last action is repeated (diffusion_polic
 horizon, ``D_s`` / ``D_a`` state / action dims, ``Q`` queries, ``D`` model width::
 
     rgb           (H_I, H, W, 3) uint8      (when ``use_rgb``)
-    state         (H_I, D_s) float32        normalised to [-1, 1]
+    state         (H_I, D_s) float32        normalised to [-1, 1]; the ``state_keys`` concatenated
+                                            (``state`` = robot, ``privileged`` = full simulator state)
     actions       (H_A, D_a) float32        normalised to [-1, 1]
     action_mask   (H_A,) bool
     frame         (H, W, 3) uint8           the current frame (fast-reasoning input)
@@ -19,7 +20,7 @@ horizon, ``D_s`` / ``D_a`` state / action dims, ``Q`` queries, ``D`` model width
 from __future__ import annotations
 
 from collections.abc import Iterator
-from typing import Any
+from typing import Any, Literal
 
 import lightning as L
 import numpy as np
@@ -47,12 +48,16 @@ class WindowCutter:
         self,
         obs_horizon: int,
         action_horizon: int,
-        state_norm: Normalizer | None,
+        state_norm: dict[str, Normalizer] | None,
         action_norm: Normalizer | None,
         use_rgb: bool,
         use_hde: bool,
         seed: int = 0,
+        state_keys: tuple[str, ...] = ("state",),
+        prompt_choice: str = "random",
     ) -> None:
+        self.state_keys = tuple(state_keys)
+        self.prompt_choice = prompt_choice
         self.obs_horizon = obs_horizon
         self.action_horizon = action_horizon
         self.state_norm = state_norm
@@ -63,7 +68,13 @@ class WindowCutter:
 
     def __call__(self, episodes: Iterator[Episode]) -> Iterator[dict[str, Any]]:
         for ep in episodes:
-            state = self.state_norm.normalize(ep.state, "episode state") if self.state_norm else ep.state
+            parts = []
+            for k in self.state_keys:
+                x = getattr(ep, k)
+                if x is None:
+                    raise BadSample(f"state_keys asks for {k!r} but episode {ep.key} has none")
+                parts.append(self.state_norm[k].normalize(x, f"episode {k}") if self.state_norm else x)
+            state = np.concatenate(parts, axis=1) if len(parts) > 1 else parts[0]
             actions = (
                 self.action_norm.normalize(ep.actions, "episode actions") if self.action_norm else ep.actions
             )
@@ -74,7 +85,9 @@ class WindowCutter:
                     "state": state[obs],
                     "actions": actions[act],
                     "action_mask": mask,
-                    "task_prompt": ep.task_prompts[int(self.rng.integers(len(ep.task_prompts)))],
+                    "task_prompt": ep.task_prompts[
+                        0 if self.prompt_choice == "first" else int(self.rng.integers(len(ep.task_prompts)))
+                    ],
                     "step_text": ep.step_texts[int(ep.step[t])],
                     "key": ep.key,
                     "t": t,
@@ -89,7 +102,13 @@ class WindowCutter:
 
 
 class _DecodeEpisode:
-    def __init__(self, use_rgb: bool, use_hde: bool, state_dim: int | None, action_dim: int | None) -> None:
+    def __init__(
+        self,
+        use_rgb: bool,
+        use_hde: bool,
+        state_dim: dict[str, int] | None,
+        action_dim: int | None,
+    ) -> None:
         self.use_rgb = use_rgb
         self.use_hde = use_hde
         self.state_dim = state_dim
@@ -101,10 +120,12 @@ class _DecodeEpisode:
             raise BadSample(
                 "use_hde=True but the episode has no cached h^DE (run `motvla data cache-features`)"
             )
-        if self.state_dim is not None and ep.state.shape[1] != self.state_dim:
-            raise BadSample(
-                f"state has {ep.state.shape[1]} dims, the shard set's statistics have {self.state_dim}"
-            )
+        for k, d in (self.state_dim or {}).items():
+            x = getattr(ep, k)
+            if x is None:
+                raise BadSample(f"the episode has no {k!r} array (state_keys asks for it)")
+            if x.shape[1] != d:
+                raise BadSample(f"{k} has {x.shape[1]} dims, the shard set's statistics have {d}")
         if self.action_dim is not None and ep.actions.shape[1] != self.action_dim:
             raise BadSample(f"actions have {ep.actions.shape[1]} dims, the statistics have {self.action_dim}")
         return ep
@@ -130,6 +151,8 @@ class EpisodeDataModule(L.LightningDataModule):
         action_horizon: int = 16,
         use_rgb: bool = True,
         use_hde: bool = False,
+        state_keys: list[str] | None = None,
+        prompt_choice: Literal["random", "first"] = "random",
         normalize: bool = True,
         batch_size: int = 32,
         num_workers: int = 2,
@@ -144,6 +167,11 @@ class EpisodeDataModule(L.LightningDataModule):
             train: episode shard set (a directory with a manifest holding normalisation statistics).
             obs_horizon: H_I, observation frames per window (the paper: 5).
             action_horizon: H_A, actions per window.
+            state_keys: episode arrays concatenated into the state vector: ``state`` (the robot's joint
+                positions / velocities and end-effector pose) and/or ``privileged`` (the simulator's full
+                state with object poses: the quick-validation variant). Default ``[state]``.
+            prompt_choice: which task prompt paraphrase a window carries: ``random`` or ``first`` (the
+                canonical one, as the feature cache uses).
             normalize: scale state and actions to [-1, 1] with the manifest's statistics
                 (``motvla data stats DIR`` computes them).
             samples_per_epoch: windows per rank and epoch; ``None`` reads every window once (``resample: false``).
@@ -156,11 +184,25 @@ class EpisodeDataModule(L.LightningDataModule):
             raise ValueError(
                 f"obs_horizon and action_horizon must be >= 1, got {obs_horizon}, {action_horizon}"
             )
-        self.state_norm: Normalizer | None = None
+        if prompt_choice not in ("random", "first"):
+            raise ValueError(f"prompt_choice must be 'random' or 'first', got {prompt_choice!r}")
+        self.state_keys = tuple(state_keys or ["state"])
+        bad = [k for k in self.state_keys if k not in ("state", "privileged")]
+        if bad or not self.state_keys:
+            raise ValueError(
+                f"state_keys must be a non-empty list of 'state' / 'privileged', got {state_keys}"
+            )
+        self.state_norm: dict[str, Normalizer] | None = None
         self.action_norm: Normalizer | None = None
+
+    @property
+    def state_dim(self) -> int:
+        """Width of the concatenated state vector (after :meth:`setup`)."""
+        return sum(len(self.stats[k]["min"]) for k in self.state_keys)
 
     def setup(self, stage: str | None = None) -> None:
         manifest = load_manifest(self.hparams.train)
+        self.manifest = manifest
         if manifest.get("format") != EPISODE_FORMAT:
             raise ValueError(f"{self.hparams.train} holds {manifest.get('format')!r} shards, not episodes.")
         stats = manifest.get("stats")
@@ -170,7 +212,13 @@ class EpisodeDataModule(L.LightningDataModule):
                     f"{self.hparams.train}/manifest.json has no normalisation statistics; run "
                     f"`motvla data stats {self.hparams.train}` first (or set normalize: false)."
                 )
-            self.state_norm = Normalizer(stats["state"])
+            missing = [k for k in self.state_keys if k not in stats]
+            if missing:
+                raise ValueError(
+                    f"{self.hparams.train}/manifest.json has no statistics for {missing}; the episodes were "
+                    f"written without them or before they were computed: run `motvla data stats {self.hparams.train}`."
+                )
+            self.state_norm = {k: Normalizer(stats[k]) for k in self.state_keys}
             self.action_norm = Normalizer(stats["actions"])
         self.stats = stats
 
@@ -186,11 +234,13 @@ class EpisodeDataModule(L.LightningDataModule):
             hp.use_rgb,
             hp.use_hde,
             hp.seed + rank,
+            self.state_keys,
+            hp.prompt_choice,
         )
         decode = _DecodeEpisode(
             hp.use_rgb,
             hp.use_hde,
-            self.state_norm.dim if self.state_norm else None,
+            {k: n.dim for k, n in self.state_norm.items()} if self.state_norm else None,
             self.action_norm.dim if self.action_norm else None,
         )
         pipe = shard_pipeline(

@@ -1,7 +1,8 @@
 """Normalisation statistics of episode shards, and the normaliser that uses them.
 
-``motvla data stats DIR`` computes per-dimension min / max / mean / std of the robot state and the
-actions over every frame of an episode shard set and stores them in its manifest. The same numbers
+``motvla data stats DIR`` computes per-dimension min / max / mean / std of the robot state, the
+privileged simulator state (when the episodes carry it) and the actions over every frame of an
+episode shard set and stores them in its manifest. The same numbers
 travel inside stage-2 checkpoints, and the policy refuses observations whose dimensions differ.
 """
 
@@ -62,7 +63,7 @@ def compute_episode_stats(shard_dir: str | os.PathLike, progress: bool = True) -
 
     manifest = load_manifest(shard_dir)
     urls = shard_urls(shard_dir, EPISODE_FORMAT)
-    state, actions = RunningStats(), RunningStats()
+    state, actions, priv = RunningStats(), RunningStats(), RunningStats()
     n_eps = 0
     bar = tqdm(total=manifest.get("num_samples"), desc="episode stats", unit="episode", disable=not progress)
     for url in urls:
@@ -70,6 +71,8 @@ def compute_episode_stats(shard_dir: str | os.PathLike, progress: bool = True) -
             ep = Episode.from_wds(raw, load_rgb=False)
             state.update(ep.state)
             actions.update(ep.actions)
+            if ep.privileged is not None:
+                priv.update(ep.privileged)
             n_eps += 1
             bar.update(1)
     bar.close()
@@ -79,6 +82,7 @@ def compute_episode_stats(shard_dir: str | os.PathLike, progress: bool = True) -
         "state": state.to_dict(),
         "actions": actions.to_dict(),
         "num_frames": state.n,
+        **({"privileged": priv.to_dict()} if priv.n == state.n else {}),
         "num_episodes": n_eps,
     }
     update_manifest(shard_dir, stats=stats)

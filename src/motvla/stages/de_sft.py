@@ -14,8 +14,10 @@ Batch keys: see :mod:`motvla.data.vqa`. Logged: ``train/loss``, ``train/token_ac
 from __future__ import annotations
 
 import math
+import os
 import warnings
 from collections import defaultdict
+from pathlib import Path
 from typing import Any, Literal
 
 import lightning as L
@@ -24,7 +26,7 @@ import torch.nn.functional as F
 
 from motvla.data.vqa import IGNORE, batch_layout
 from motvla.model import MoTVLA
-from motvla.stages.checkpointing import fingerprint
+from motvla.stages.checkpointing import AtomicCheckpointIO, fingerprint
 from motvla.stages.freezing import keep_frozen_in_eval, set_trainable
 
 Variant = Literal["expert", "generalist", "scratch"]
@@ -321,3 +323,38 @@ def _add_lora(model: MoTVLA, rank: int, alpha: int, trainable: list[str]) -> lis
     )
     out = [t for t in trainable if t != "expert"]
     return [*out, "*lora_A*", "*lora_B*", "expert_norm.weight"]
+
+
+def load_stage1(path: str | os.PathLike) -> tuple[MoTVLA, dict[str, Any]]:
+    """The backbone of a stage-1 checkpoint: the frozen base rebuilt from its recorded source, checked against
+    the recorded fingerprint, with the trained tensors loaded. Returns (model in eval mode, the checkpoint's
+    ``motvla`` section + ``path``, ``global_step`` and ``trained_hash``, the fingerprint of the trained tensors)."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(
+            f"no stage-1 checkpoint at {p}; train stage 1 first (`motvla fit --config stages/de_sft.yaml`, which "
+            "writes runs/de_sft/checkpoints/last.ckpt) or point the option at an existing one."
+        )
+    ckpt = AtomicCheckpointIO().load_checkpoint(p, map_location="cpu")
+    if "hyper_parameters" not in ckpt or ckpt.get("motvla", {}).get("stage") != "de_sft":
+        raise ValueError(
+            f"{p} is not a stage-1 (de_sft) checkpoint (it has no 'motvla' section with stage 'de_sft'); pass the "
+            "checkpoint of `motvla fit --config stages/de_sft.yaml`."
+        )
+    import inspect
+
+    known = set(inspect.signature(DomainExpertSFT.__init__).parameters) - {"self"}
+    # LightningCLI adds _class_path / _instantiator to the saved hyper-parameters
+    module = DomainExpertSFT(**{k: v for k, v in ckpt["hyper_parameters"].items() if k in known})
+    module.configure_model()
+    module.on_load_checkpoint(ckpt)  # checks the base fingerprint and the trained key set
+    module.load_state_dict(ckpt["state_dict"])
+    model = module.model.eval().requires_grad_(False)
+    trained = fingerprint(sorted(ckpt["state_dict"].items()))
+    ref = {"path": str(p.resolve()), "global_step": ckpt.get("global_step"), "trained_hash": trained}
+    return model, {**ckpt["motvla"], **ref}
+
+
+def backbone_ref(meta: dict[str, Any]) -> dict[str, Any]:
+    """What a stage-2 checkpoint or feature cache records about the stage-1 backbone it used."""
+    return {k: meta[k] for k in ("path", "base_hash", "trained_hash", "global_step")}

@@ -1,0 +1,215 @@
+"""The action expert: a diffusion transformer (DiT) over ``H_A`` noisy action tokens.
+
+The diffusion timestep enters every block through adaptive layer norm (shift / scale / gate per
+sub-layer, produced by a zero-initialised linear layer: adaLN-Zero, so every block starts as the
+identity and the output starts at zero). The action tokens attend to themselves and, through
+cross-attention, to the conditioning tokens (the paper's state space, section 3.1):
+
+* h^DE: the domain expert's hidden states at the Q query positions (fast reasoning), projected, with
+  their mask (queries after the first EOS are ignored);
+* visual features of the last ``H_I`` frames (a small trainable CNN, ``image_grid**2`` tokens per frame);
+* robot-state tokens of the same ``H_I`` frames.
+
+Attention and feed-forward layers, the sinusoidal timestep projection and its MLP are diffusers'
+building blocks. Axis legend: ``B`` batch, ``H_A`` action horizon, ``H_I`` observation horizon,
+``D_a`` / ``D_s`` action / state dims, ``Q`` queries, ``D`` backbone width, ``W`` expert width.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import asdict, dataclass, fields
+
+import torch
+import torch.nn as nn
+from diffusers.models.attention import FeedForward
+from diffusers.models.attention_processor import Attention
+from diffusers.models.embeddings import TimestepEmbedding, Timesteps
+
+
+@dataclass
+class ActionExpertConfig:
+    action_dim: int
+    """D_a: action dimensions (e.g. 4 for pd_ee_delta_pos, 7 for pd_ee_delta_pose)."""
+    state_dim: int
+    """D_s: the state vector's width (robot state, plus object poses in the privileged variant)."""
+    action_horizon: int = 16
+    obs_horizon: int = 5
+    hde_dim: int | None = None
+    """D: width of h^DE (the backbone's hidden size); None = no fast-reasoning conditioning."""
+    num_queries: int = 16
+    use_images: bool = True
+    image_size: int = 64
+    image_grid: int = 2
+    """Each frame becomes image_grid x image_grid visual tokens."""
+    width: int = 256
+    depth: int = 6
+    heads: int = 4
+    mlp_ratio: float = 4.0
+    dropout: float = 0.0
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ActionExpertConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown action-expert option(s) {unknown}; known: {sorted(known)}")
+        return cls(**d)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def __post_init__(self) -> None:
+        if self.width % self.heads:
+            raise ValueError(f"width {self.width} is not divisible by heads {self.heads}")
+        if self.use_images and self.image_size % 16:
+            raise ValueError(
+                f"image_size must be a multiple of 16 (four stride-2 convolutions), got {self.image_size}"
+            )
+
+
+class FrameEncoder(nn.Module):
+    """(N, H, W, 3) uint8 frames -> (N, image_grid**2, W) tokens: four stride-2 convolutions, then a grid pool."""
+
+    def __init__(self, width: int, grid: int) -> None:
+        super().__init__()
+        chans = [3, 32, 64, 128, width]
+        layers: list[nn.Module] = []
+        for cin, cout in itertools.pairwise(chans):
+            layers += [nn.Conv2d(cin, cout, 3, stride=2, padding=1), nn.GroupNorm(8, cout), nn.SiLU()]
+        self.net = nn.Sequential(*layers)
+        self.pool = nn.AdaptiveAvgPool2d(grid)
+        self.proj = nn.Linear(width, width)
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        x = frames.permute(0, 3, 1, 2).to(self.proj.weight.dtype) / 127.5 - 1.0
+        x = self.pool(self.net(x)).flatten(2).transpose(1, 2)
+        return self.proj(x)
+
+
+def _modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    return x * (1 + scale[:, None]) + shift[:, None]
+
+
+class DiTBlock(nn.Module):
+    """Self-attention, cross-attention to the conditioning tokens, feed-forward; each adaLN-Zero modulated."""
+
+    def __init__(self, width: int, heads: int, mlp_ratio: float, dropout: float) -> None:
+        super().__init__()
+        self.norm1 = nn.LayerNorm(width, elementwise_affine=False, eps=1e-6)
+        self.attn = Attention(width, heads=heads, dim_head=width // heads, dropout=dropout, bias=True)
+        self.norm2 = nn.LayerNorm(width, elementwise_affine=False, eps=1e-6)
+        self.cross = Attention(
+            width, cross_attention_dim=width, heads=heads, dim_head=width // heads, dropout=dropout, bias=True
+        )
+        self.norm3 = nn.LayerNorm(width, elementwise_affine=False, eps=1e-6)
+        self.ff = FeedForward(width, mult=mlp_ratio, dropout=dropout, activation_fn="gelu-approximate")
+        self.ada = nn.Sequential(nn.SiLU(), nn.Linear(width, 9 * width))
+        nn.init.zeros_(self.ada[1].weight)
+        nn.init.zeros_(self.ada[1].bias)
+
+    def forward(
+        self, x: torch.Tensor, c: torch.Tensor, cond: torch.Tensor, cond_mask: torch.Tensor
+    ) -> torch.Tensor:
+        s1, b1, g1, s2, b2, g2, s3, b3, g3 = self.ada(c).chunk(9, dim=-1)
+        x = x + g1[:, None] * self.attn(_modulate(self.norm1(x), s1, b1))
+        # cond_mask (B, L) bool -> (B, 1, L): diffusers repeats it over heads; True = attend
+        x = x + g2[:, None] * self.cross(
+            _modulate(self.norm2(x), s2, b2), encoder_hidden_states=cond, attention_mask=cond_mask[:, None]
+        )
+        return x + g3[:, None] * self.ff(_modulate(self.norm3(x), s3, b3))
+
+
+class ActionExpert(nn.Module):
+    """epsilon_theta(A_k, k | images, state, h^DE): predicts the noise of a noisy (B, H_A, D_a) action chunk."""
+
+    def __init__(self, config: ActionExpertConfig) -> None:
+        super().__init__()
+        self.config = c = config
+        W = c.width
+        self.action_in = nn.Linear(c.action_dim, W)
+        self.action_pos = nn.Parameter(torch.randn(c.action_horizon, W) * 0.02)
+        self.time_proj = Timesteps(W, flip_sin_to_cos=True, downscale_freq_shift=0)
+        self.time_embed = TimestepEmbedding(W, W)
+        self.frame_pos = nn.Parameter(torch.randn(c.obs_horizon, W) * 0.02)
+        self.state_in = nn.Sequential(nn.Linear(c.state_dim, W), nn.SiLU(), nn.Linear(W, W))
+        self.images = FrameEncoder(W, c.image_grid) if c.use_images else None
+        if c.use_images:
+            self.image_pos = nn.Parameter(torch.randn(c.image_grid**2, W) * 0.02)
+        if c.hde_dim is not None:
+            self.hde_in = nn.Sequential(nn.LayerNorm(c.hde_dim), nn.Linear(c.hde_dim, W))
+            self.hde_pos = nn.Parameter(torch.randn(c.num_queries, W) * 0.02)
+        self.type_embed = nn.Parameter(torch.randn(3, W) * 0.02)  # state, image, h^DE tokens
+        self.cond_norm = nn.LayerNorm(W)
+        self.blocks = nn.ModuleList([DiTBlock(W, c.heads, c.mlp_ratio, c.dropout) for _ in range(c.depth)])
+        self.norm_out = nn.LayerNorm(W, elementwise_affine=False, eps=1e-6)
+        self.ada_out = nn.Sequential(nn.SiLU(), nn.Linear(W, 2 * W))
+        self.out = nn.Linear(W, c.action_dim)
+        for m in (self.ada_out[1], self.out):
+            nn.init.zeros_(m.weight)
+            nn.init.zeros_(m.bias)
+
+    def _check(self, name: str, x: torch.Tensor | None, shape: tuple) -> None:
+        if x is None:
+            raise ValueError(f"the action expert needs {name!r} ({shape}) but got None")
+        if tuple(x.shape[1:]) != shape:
+            raise ValueError(
+                f"{name} has shape {tuple(x.shape)}, expected (B, {', '.join(map(str, shape))}); the data do not "
+                "match the action expert's configuration (obs_horizon, state_keys, image size, backbone width)."
+            )
+
+    def encode_condition(
+        self,
+        state: torch.Tensor,
+        rgb: torch.Tensor | None = None,
+        hde: torch.Tensor | None = None,
+        hde_mask: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Conditioning tokens (B, L, W) and their mask (B, L), computed once per action chunk.
+
+        Args:
+            state: (B, H_I, D_s) normalised state window.
+            rgb: (B, H_I, H, W, 3) uint8 frames (when ``use_images``).
+            hde, hde_mask: (B, Q, D) h^DE and (B, Q) bool (when ``hde_dim`` is set).
+        """
+        c = self.config
+        self._check("state", state, (c.obs_horizon, c.state_dim))
+        B = state.shape[0]
+        dt = self.action_in.weight.dtype
+        toks = [self.state_in(state.to(dt)) + self.frame_pos + self.type_embed[0]]
+        masks = [torch.ones(B, c.obs_horizon, dtype=torch.bool, device=state.device)]
+        if self.images is not None:
+            self._check("rgb", rgb, (c.obs_horizon, c.image_size, c.image_size, 3))
+            f = self.images(rgb.flatten(0, 1)).view(B, c.obs_horizon, c.image_grid**2, -1)
+            f = f + self.frame_pos[:, None] + self.image_pos[None] + self.type_embed[1]
+            toks.append(f.flatten(1, 2))
+            masks.append(torch.ones(B, f.shape[1] * f.shape[2], dtype=torch.bool, device=state.device))
+        if c.hde_dim is not None:
+            self._check("hde", hde, (c.num_queries, c.hde_dim))
+            toks.append(self.hde_in(hde.to(dt)) + self.hde_pos + self.type_embed[2])
+            masks.append(
+                hde_mask.bool()
+                if hde_mask is not None
+                else torch.ones(B, c.num_queries, dtype=torch.bool, device=state.device)
+            )
+        return self.cond_norm(torch.cat(toks, 1)), torch.cat(masks, 1)
+
+    def forward(
+        self,
+        noisy_actions: torch.Tensor,
+        timesteps: torch.Tensor,
+        cond: torch.Tensor,
+        cond_mask: torch.Tensor,
+    ) -> torch.Tensor:
+        """(B, H_A, D_a) noisy actions, (B,) or () timesteps, conditioning from :meth:`encode_condition` -> (B, H_A, D_a)."""
+        c = self.config
+        self._check("noisy_actions", noisy_actions, (c.action_horizon, c.action_dim))
+        B = noisy_actions.shape[0]
+        dt = self.action_in.weight.dtype
+        t = timesteps.to(noisy_actions.device).reshape(-1).expand(B) if timesteps.numel() == 1 else timesteps
+        emb = self.time_embed(self.time_proj(t).to(dt))
+        x = self.action_in(noisy_actions.to(dt)) + self.action_pos
+        for blk in self.blocks:
+            x = blk(x, emb, cond, cond_mask)
+        shift, scale = self.ada_out(emb).chunk(2, dim=-1)
+        return self.out(_modulate(self.norm_out(x), shift, scale))

@@ -1,0 +1,69 @@
+"""Noise schedules and the denoising loop of the action expert (diffusers' DDPM / DDIM schedulers).
+
+Training uses :class:`diffusers.DDPMScheduler` (epsilon prediction, 100 steps, ``squaredcos_cap_v2``
+by default, as diffusion_policy and the paper); sampling uses DDPM or DDIM built from the same
+configuration, with a configurable number of steps.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import torch
+from diffusers import DDIMScheduler, DDPMScheduler
+
+Sampler = Literal["ddpm", "ddim"]
+
+
+def scheduler_config(
+    num_train_timesteps: int = 100,
+    beta_schedule: str = "squaredcos_cap_v2",
+    prediction_type: str = "epsilon",
+    clip_sample: bool = True,
+) -> dict[str, Any]:
+    if prediction_type not in ("epsilon", "sample"):
+        raise ValueError(f"prediction_type must be 'epsilon' or 'sample', got {prediction_type!r}")
+    return {
+        "num_train_timesteps": int(num_train_timesteps),
+        "beta_schedule": beta_schedule,
+        "prediction_type": prediction_type,
+        "clip_sample": bool(clip_sample),
+    }
+
+
+def train_scheduler(config: dict[str, Any]) -> DDPMScheduler:
+    return DDPMScheduler(**config)
+
+
+def sample_scheduler(
+    config: dict[str, Any], sampler: Sampler, num_steps: int
+) -> DDPMScheduler | DDIMScheduler:
+    if sampler not in ("ddpm", "ddim"):
+        raise ValueError(f"sampler must be 'ddpm' or 'ddim', got {sampler!r}")
+    if not 1 <= num_steps <= config["num_train_timesteps"]:
+        raise ValueError(
+            f"num_inference_steps must be in [1, {config['num_train_timesteps']}], got {num_steps}"
+        )
+    sched = DDPMScheduler(**config) if sampler == "ddpm" else DDIMScheduler(**config)
+    sched.set_timesteps(num_steps)
+    return sched
+
+
+@torch.no_grad()
+def denoise(
+    expert,
+    scheduler: DDPMScheduler | DDIMScheduler,
+    cond: torch.Tensor,
+    cond_mask: torch.Tensor,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """Samples (B, H_A, D_a) normalised action chunks from pure noise, conditioned on ``cond``."""
+    c = expert.config
+    B = cond.shape[0]
+    x = torch.randn(
+        (B, c.action_horizon, c.action_dim), generator=generator, device=cond.device, dtype=torch.float32
+    )
+    for t in scheduler.timesteps:
+        eps = expert(x, t.to(cond.device), cond, cond_mask).float()
+        x = scheduler.step(eps, t, x, generator=generator).prev_sample
+    return x

@@ -1,0 +1,274 @@
+"""``Policy``: MoTVLA's inference loop (Algorithm 1), one interface for rollouts, servers and tests.
+
+Two modes, as in the paper: given a general prompt, :meth:`Policy.dialogue` answers through the
+generalist's slow reasoning and no action is taken; given a task prompt (:meth:`Policy.reset`),
+:meth:`Policy.act` runs the action mode: it keeps sliding windows of the last ``H_I`` frames and
+robot states, reasons fast on the current frame (every ``reason_every`` steps) to get h^DE, denoises
+an action chunk with the action expert (EMA weights; DDIM or DDPM) and executes its first
+``n_action_steps`` actions before planning the next chunk.
+
+Observations are dicts with ``state`` (the robot state vector as recorded in the demos), optionally
+``privileged`` (the simulator state) and ``rgb`` ((H, W, 3) uint8, the demo camera's view).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from motvla.data.stats import Normalizer
+from motvla.model.action_expert import ActionExpert, ActionExpertConfig
+from motvla.model.diffusion import Sampler, denoise, sample_scheduler
+
+
+class Policy:
+    def __init__(
+        self,
+        expert: ActionExpert,
+        *,
+        scheduler_config: dict[str, Any],
+        normalization: dict[str, dict[str, list[float]]],
+        state_keys: list[str],
+        backbone=None,
+        hde: str = "online",
+        task_prompts: list[str] | None = None,
+        control_mode: str | None = None,
+        env_id: str | None = None,
+        image_size: int | None = None,
+        sampler: Sampler = "ddim",
+        num_inference_steps: int = 10,
+        n_action_steps: int = 8,
+        reason_every: int | None = None,
+        seed: int = 0,
+    ) -> None:
+        """
+        Args:
+            expert: the action expert (EMA weights), in eval mode.
+            normalization: per-key statistics (``state_keys`` + ``actions``) from the training data.
+            backbone: the frozen stage-1 MoTVLA (needed unless ``hde == 'none'``).
+            n_action_steps: actions executed per denoised chunk (<= the action horizon).
+            reason_every: environment steps between fast-reasoning calls (default: once per chunk).
+        """
+        c = expert.config
+        if not 1 <= n_action_steps <= c.action_horizon:
+            raise ValueError(
+                f"n_action_steps must be in [1, {c.action_horizon}] (the action horizon), got {n_action_steps}"
+            )
+        if hde != "none" and backbone is None:
+            raise ValueError("this policy reasons with the stage-1 backbone (h^DE) but none was given")
+        torch.set_flush_denormal(True)  # denormals slow CPU matmuls several-fold (see ActionExpertDP.setup)
+        self.expert = expert.eval()
+        self.backbone = backbone
+        self.hde = hde
+        self.state_keys = list(state_keys)
+        self.state_norm = {k: Normalizer(normalization[k]) for k in self.state_keys}
+        self.action_norm = Normalizer(normalization["actions"])
+        self.scheduler_config = scheduler_config
+        self.sampler = sampler
+        self.num_inference_steps = num_inference_steps
+        self.scheduler = sample_scheduler(scheduler_config, sampler, num_inference_steps)
+        self.n_action_steps = n_action_steps
+        self.reason_every = reason_every or n_action_steps
+        self.task_prompts = list(task_prompts or [])
+        self.control_mode = control_mode
+        self.env_id = env_id
+        self.image_size = image_size
+        self.seed = seed
+        self.device = next(expert.parameters()).device
+        self.timings: dict[str, list[float]] = {"reason": [], "denoise": []}
+        self.reset()
+
+    # ------------------------------------------------------------------ construction
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, backbone_ckpt: str | None = None, **overrides: Any) -> Policy:
+        """A policy from a stage-2 checkpoint (EMA weights); the backbone is loaded from the recorded stage-1
+        checkpoint (or ``backbone_ckpt``)."""
+        from motvla.stages.checkpointing import AtomicCheckpointIO
+
+        p = Path(path)
+        if not p.is_file():
+            raise FileNotFoundError(
+                f"no stage-2 checkpoint at {p}; train one with `motvla fit --config stages/ae_dp.yaml`"
+            )
+        ckpt = AtomicCheckpointIO().load_checkpoint(p, map_location="cpu")
+        meta = ckpt.get("motvla")
+        if meta is None or meta.get("stage") != "ae_dp":
+            raise ValueError(
+                f"{p} is not a stage-2 (ae_dp) checkpoint; pass one written by `motvla fit --config stages/ae_dp.yaml`"
+            )
+        return cls.from_meta(meta, backbone_ckpt=backbone_ckpt, **overrides)
+
+    @classmethod
+    def from_meta(
+        cls, meta: dict[str, Any], backbone=None, backbone_ckpt: str | None = None, **overrides: Any
+    ) -> Policy:
+        expert = ActionExpert(ActionExpertConfig.from_dict(meta["action_expert"]))
+        missing, unexpected = expert.load_state_dict(meta["ema_state_dict"], strict=False)
+        if missing or unexpected:
+            raise ValueError(
+                f"the checkpoint's action expert does not match its config: missing {missing[:5]}, unexpected {unexpected[:5]}"
+            )
+        if meta["hde"] != "none" and backbone is None:
+            ref = backbone_ckpt or (meta.get("backbone") or {}).get("path")
+            if ref is None:
+                raise ValueError("the checkpoint records no stage-1 backbone; pass backbone_ckpt")
+            backbone = _load_backbone(ref, (meta.get("backbone") or {}).get("trained_hash"))
+        kw = dict(
+            scheduler_config=meta["scheduler"],
+            normalization=meta["normalization"],
+            state_keys=meta["state_keys"],
+            backbone=backbone,
+            hde=meta["hde"],
+            task_prompts=meta.get("task_prompts"),
+            control_mode=meta.get("control_mode"),
+            env_id=meta.get("env_id"),
+            image_size=meta.get("image_size"),
+            sampler=meta.get("sampler", "ddim"),
+            num_inference_steps=meta.get("num_inference_steps", 10),
+        )
+        kw.update({k: v for k, v in overrides.items() if v is not None})
+        return cls(expert.eval(), **kw)
+
+    @classmethod
+    def from_module(cls, module, **overrides: Any) -> Policy:
+        """A policy from a live :class:`motvla.stages.ae_dp.ActionExpertDP` (EMA weights; used by the rollout callback)."""
+        meta = {**module.meta, "ema_state_dict": module.ema_expert().state_dict()}
+        backbone = module.backbone
+        return cls.from_meta(meta, backbone=backbone, **overrides)
+
+    # ------------------------------------------------------------------ action mode
+
+    def reset(self, task_prompt: str | None = None, seed: int | None = None) -> None:
+        """Starts an episode: empties the windows and the action queue; ``task_prompt`` defaults to the canonical one."""
+        if task_prompt is None and self.hde != "none" and not self.task_prompts:
+            raise ValueError("no task prompt: pass reset(task_prompt=...)")
+        self.task_prompt = task_prompt or (self.task_prompts[0] if self.task_prompts else "")
+        self.states: deque = deque(maxlen=self.expert.config.obs_horizon)
+        self.frames: deque = deque(maxlen=self.expert.config.obs_horizon)
+        self.queue: deque = deque()
+        self.t = 0
+        self.last_reason_t: int | None = None
+        self.hde_cache: tuple[torch.Tensor, torch.Tensor] | None = None
+        self.reasoning: str | None = None
+        self.generator = torch.Generator(device=self.device).manual_seed(self.seed if seed is None else seed)
+
+    def needs_image(self) -> bool:
+        """Whether the next :meth:`act` call needs ``obs['rgb']`` (image windows, or fast reasoning due)."""
+        return self.expert.config.use_images or (not self.queue and self._reason_due())
+
+    def _reason_due(self) -> bool:
+        return self.hde != "none" and (
+            self.last_reason_t is None or self.t - self.last_reason_t >= self.reason_every
+        )
+
+    def _state(self, obs: dict[str, Any]) -> np.ndarray:
+        parts = []
+        for k in self.state_keys:
+            if obs.get(k) is None:
+                raise ValueError(
+                    f"the observation has no {k!r} (the policy's state_keys are {self.state_keys})"
+                )
+            parts.append(
+                self.state_norm[k].normalize(np.asarray(obs[k], np.float32).reshape(-1), f"observation {k}")
+            )
+        return np.concatenate(parts)
+
+    def _check_rgb(self, rgb) -> np.ndarray:
+        rgb = np.asarray(rgb)
+        s = self.expert.config.image_size
+        want = (s, s, 3) if self.expert.config.use_images else None
+        if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[-1] != 3 or (want and rgb.shape != want):
+            raise ValueError(
+                f"obs['rgb'] must be a ({s}, {s}, 3) uint8 image (the demos' camera), got {rgb.shape} {rgb.dtype}"
+            )
+        return rgb
+
+    @torch.no_grad()
+    def act(self, obs: dict[str, Any]) -> np.ndarray:
+        """One environment step: the next action (D_a,) in the environment's units."""
+        state = self._state(obs)
+        rgb = obs.get("rgb")
+        if rgb is not None:
+            rgb = self._check_rgb(rgb)
+        elif self.needs_image():
+            raise ValueError(
+                "this step needs obs['rgb'] (image window or fast reasoning); see Policy.needs_image()"
+            )
+        if not self.states:  # the episode start: the window is padded with the first observation
+            for _ in range(self.states.maxlen):
+                self.states.append(state)
+                self.frames.append(rgb)
+        else:
+            self.states.append(state)
+            self.frames.append(rgb)
+        if not self.queue:
+            for a in self._plan(rgb):
+                self.queue.append(a)
+        self.t += 1
+        return self.queue.popleft()
+
+    def _plan(self, rgb) -> np.ndarray:
+        c = self.expert.config
+        dev = self.device
+        hde = hde_mask = None
+        if self.hde != "none":
+            if self._reason_due():
+                t0 = time.perf_counter()
+                hde, hde_mask, text = self._reason(rgb)
+                self.timings["reason"].append(time.perf_counter() - t0)
+                self.hde_cache, self.reasoning, self.last_reason_t = (hde, hde_mask), text, self.t
+            hde, hde_mask = self.hde_cache
+        t0 = time.perf_counter()
+        state = torch.from_numpy(np.stack(self.states))[None].to(dev)
+        frames = torch.from_numpy(np.stack(self.frames))[None].to(dev) if c.use_images else None
+        cond, cond_mask = self.expert.encode_condition(state, frames, hde, hde_mask)
+        chunk = denoise(self.expert, self.scheduler, cond, cond_mask, self.generator)[0].float().cpu().numpy()
+        self.timings["denoise"].append(time.perf_counter() - t0)
+        actions = self.action_norm.unnormalize(chunk, "predicted actions")
+        return actions[: self.n_action_steps]
+
+    def _reason(self, rgb) -> tuple[torch.Tensor, torch.Tensor, str]:
+        from motvla.sim.tasks import META_TEMPLATE
+        from motvla.stages.ae_dp import resize_frames
+
+        size = self.backbone.config.vision.image_size
+        img = resize_frames(rgb[None], size)
+        out = self.backbone.fast_reason([META_TEMPLATE.format(task=self.task_prompt)], images=img)
+        return out.hidden.to(self.device), out.mask.to(self.device), out.text[0]
+
+    # ------------------------------------------------------------------ dialogue mode
+
+    def dialogue(self, prompt: str, image=None, max_new_tokens: int = 64) -> str:
+        """Slow reasoning by the generalist (Algorithm 1's dialogue mode); no action is taken."""
+        if self.backbone is None:
+            raise ValueError("dialogue needs the stage-1 backbone")
+        images = None
+        if image is not None:
+            from motvla.stages.ae_dp import resize_frames
+
+            images = resize_frames(np.asarray(image)[None], self.backbone.config.vision.image_size)
+        return self.backbone.slow_reason(prompt, images=images, max_new_tokens=max_new_tokens).text[0]
+
+
+_BACKBONES: dict[str, Any] = {}
+
+
+def _load_backbone(path: str, trained_hash: str | None):
+    from motvla.stages.de_sft import load_stage1
+
+    if path not in _BACKBONES:
+        _BACKBONES[path] = load_stage1(path)
+    model, meta = _BACKBONES[path]
+    if trained_hash is not None and meta["trained_hash"] != trained_hash:
+        raise ValueError(
+            f"the stage-1 checkpoint {path} holds other weights (hash {meta['trained_hash'][:12]}) than the backbone "
+            f"the policy was trained with ({trained_hash[:12]}); pass the stage-1 checkpoint it was trained on "
+            "(backbone_ckpt)."
+        )
+    return model

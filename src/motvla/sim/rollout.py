@@ -1,0 +1,202 @@
+"""Closed-loop evaluation on ManiSkill: ``rollout(policy, env_id, seeds) -> metrics (+ videos)``.
+
+The environment runs the CPU simulation in ``state`` observation mode; the demo camera is rendered
+only when the policy needs a frame (its image window, or a fast-reasoning step), so a policy that
+reasons once per chunk does not pay for rendering every step. The observations are built exactly as
+the demonstrations recorded them (:func:`motvla.sim.demos._frame`).
+
+Per episode: ``success_once`` (success at any step), ``success_at_end`` (at the last step), the
+number of steps, actions outside the action space (clipped and counted), and an ``error`` when the
+policy or the simulator failed; a failed episode counts as unsuccessful and the evaluation goes on
+(the environment is rebuilt after a crash). Evaluation seeds start at
+:data:`motvla.sim.demos.EVAL_SEED_START`, disjoint from every demonstration seed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from motvla.sim.demos import EVAL_SEED_START
+from motvla.sim.env import RENDER_HINT, SimulatorUnavailable, make_env
+from motvla.sim.tasks import task
+
+
+@dataclass
+class EpisodeResult:
+    seed: int
+    success_once: bool = False
+    success_at_end: bool = False
+    steps: int = 0
+    clipped_steps: int = 0
+    error: str | None = None
+    reasoning: list[str] = field(default_factory=list)
+    """The fast-reasoning text each time it changed (the motion steps the policy went through)."""
+
+
+def eval_seeds(n: int, start: int = EVAL_SEED_START) -> list[int]:
+    if start < EVAL_SEED_START:
+        raise ValueError(
+            f"evaluation seeds must be >= {EVAL_SEED_START} (below are demonstration seeds), got {start}"
+        )
+    return list(range(start, start + n))
+
+
+def observe(env, obs, render: bool) -> dict[str, Any]:
+    """The policy's observation from a ``state``-mode ManiSkill env: robot state, privileged state, rgb."""
+    u = env.unwrapped
+    out: dict[str, Any] = {
+        "state": np.concatenate(
+            [
+                u.agent.robot.get_qpos()[0].cpu().numpy(),
+                u.agent.robot.get_qvel()[0].cpu().numpy(),
+                u.agent.tcp.pose.raw_pose[0].cpu().numpy(),
+            ]
+        ).astype(np.float32),
+        "privileged": np.asarray(obs[0].cpu().numpy() if hasattr(obs, "cpu") else obs, np.float32).reshape(
+            -1
+        ),
+        "rgb": None,
+    }
+    if render:
+        try:
+            data = u._get_obs_sensor_data()
+        except RuntimeError as e:
+            raise SimulatorUnavailable(f"rendering failed: {e}. {RENDER_HINT}") from e
+        out["rgb"] = next(iter(data.values()))["rgb"][0].cpu().numpy().astype(np.uint8)
+    return out
+
+
+def _item(x) -> Any:
+    return x.item() if hasattr(x, "item") else x
+
+
+def rollout(
+    policy,
+    env_id: str,
+    seeds: Iterable[int],
+    *,
+    max_steps: int | None = None,
+    image_size: int | None = None,
+    control_mode: str | None = None,
+    video_episodes: int = 0,
+    progress: bool = True,
+    make: Callable[..., Any] | None = None,
+) -> dict[str, Any]:
+    """Runs one episode per seed; returns aggregate metrics, the per-episode results and videos.
+
+    Args:
+        policy: a :class:`motvla.policy.Policy` (anything with ``reset(seed=)``, ``needs_image()``, ``act(obs)``).
+        max_steps: episode length (default: the task's ``eval_steps``; ManiSkill's registered limit is
+            shorter than the demos).
+        image_size: camera resolution (default: the policy's, i.e. the demos').
+        video_episodes: the first N episodes are rendered every step and returned as (T, H, W, 3) videos.
+        make: environment factory (default :func:`motvla.sim.env.make_env`); tests inject failures here.
+    """
+    from tqdm.auto import tqdm
+
+    seeds = list(seeds)
+    spec = task(env_id)
+    max_steps = max_steps or spec.eval_steps
+    image_size = image_size or getattr(policy, "image_size", None) or 64
+    control_mode = control_mode or getattr(policy, "control_mode", None) or spec.control_mode
+    make = make or make_env
+
+    def build():
+        return make(
+            env_id,
+            obs_mode="state",
+            control_mode=control_mode,
+            image_size=image_size,
+            max_episode_steps=max_steps,
+        )
+
+    env = build()  # an unusable simulator fails here, with the doctor's message
+    results: list[EpisodeResult] = []
+    videos: list[np.ndarray] = []
+    env_steps, t_start = 0, time.perf_counter()
+    bar = tqdm(seeds, desc=f"rollout {env_id}", unit="episode", disable=not progress)
+    for i, seed in enumerate(bar):
+        res = EpisodeResult(seed=seed)
+        record = i < video_episodes
+        frames: list[np.ndarray] = []
+        try:
+            if env is None:
+                env = build()
+            obs, info = env.reset(seed=seed)
+            policy.reset(seed=seed)
+            low, high = env.action_space.low, env.action_space.high
+            for _ in range(max_steps):
+                o = observe(env, obs, render=record or policy.needs_image())
+                if record:
+                    frames.append(o["rgb"])
+                action = np.asarray(policy.act(o), np.float32).reshape(low.shape)
+                if not np.all(np.isfinite(action)):
+                    raise FloatingPointError(
+                        f"the policy returned a non-finite action at step {res.steps}: {action}"
+                    )
+                clipped = np.clip(action, low, high)
+                res.clipped_steps += int(not np.array_equal(clipped, action))
+                obs, _, terminated, truncated, info = env.step(clipped)
+                res.steps += 1
+                env_steps += 1
+                text = getattr(policy, "reasoning", None)
+                if text is not None and (not res.reasoning or res.reasoning[-1] != text):
+                    res.reasoning.append(text)
+                res.success_once |= bool(_item(info.get("success", False)))
+                if bool(_item(terminated)) and not bool(_item(info.get("success", False))):
+                    break  # a failure state ends the episode
+                if bool(_item(truncated)):
+                    break
+            res.success_at_end = bool(_item(info.get("success", False)))
+        except FloatingPointError as e:
+            res.error = f"policy: {e}"
+        except Exception as e:  # a crashed simulator, renderer or policy: report it, rebuild the env, go on
+            res.error = f"render: {e}" if isinstance(e, SimulatorUnavailable) else f"{type(e).__name__}: {e}"
+            if env is not None:
+                with contextlib.suppress(Exception):
+                    env.close()
+            env = None
+        if res.error:
+            res.success_once = res.success_at_end = False
+        results.append(res)
+        if record and frames:
+            videos.append(np.stack(frames))
+        n = len(results)
+        bar.set_postfix(
+            success=f"{sum(r.success_once for r in results) / n:.2f}",
+            errors=sum(bool(r.error) for r in results),
+        )
+    bar.close()
+    if env is not None:
+        env.close()
+    seconds = time.perf_counter() - t_start
+    n = max(1, len(results))
+    return {
+        "env_id": env_id,
+        "episodes": len(results),
+        "success_once": sum(r.success_once for r in results) / n,
+        "success_at_end": sum(r.success_at_end for r in results) / n,
+        "errors": sum(bool(r.error) for r in results),
+        "clipped_steps": sum(r.clipped_steps for r in results),
+        "env_steps": env_steps,
+        "seconds": seconds,
+        "env_steps_per_s": env_steps / seconds if seconds > 0 else 0.0,
+        "per_episode": [asdict(r) for r in results],
+        "videos": videos,
+    }
+
+
+def format_results(results: list[dict[str, Any]]) -> str:
+    """A small table: task, episodes, success_once, success_at_end, errors."""
+    lines = [f"{'task':24s} {'episodes':>8s} {'success_once':>13s} {'success_at_end':>15s} {'errors':>7s}"]
+    for r in results:
+        lines.append(
+            f"{r['env_id']:24s} {r['episodes']:8d} {r['success_once']:13.2f} {r['success_at_end']:15.2f} {r['errors']:7d}"
+        )
+    return "\n".join(lines)

@@ -1,0 +1,369 @@
+"""Stage 2: the action expert's diffusion policy (the paper's section 3.2, Algorithm 1).
+
+The reasoning backbone (generalist + domain expert) is frozen and comes from a stage-1 checkpoint.
+The action expert (:class:`motvla.model.action_expert.ActionExpert`) learns to predict the noise
+added by diffusers' ``DDPMScheduler`` to normalised action chunks, conditioned on the last ``H_I``
+frames, the robot state of those frames and h^DE. h^DE is either
+
+* ``online``: computed by the frozen backbone from the current frame and the task prompt every step, or
+* ``cache``: read from episode shards written once by ``motvla data cache-features`` (the scale
+  path: training never loads the backbone; evaluation does, to reason on live frames), or
+* ``none``: no fast-reasoning conditioning (the "w/o reasoning" ablation).
+
+EMA weights (diffusers ``EMAModel``) are used for validation sampling, rollouts and the exported
+policy. A checkpoint holds the action expert, its EMA, the optimiser state, the normalisation
+statistics, the scheduler configuration and a reference (path + hash) to the stage-1 backbone.
+
+Logged: ``train/loss``, ``val/loss``, ``val/action_mse`` (open-loop, EMA weights, normalised units).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from typing import Any, Literal
+
+import lightning as L
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from motvla.model.action_expert import ActionExpert, ActionExpertConfig
+from motvla.model.diffusion import Sampler, denoise, sample_scheduler, scheduler_config, train_scheduler
+from motvla.stages.de_sft import backbone_ref, load_stage1
+
+HdeSource = Literal["online", "cache", "none"]
+
+
+class ActionExpertDP(L.LightningModule):
+    """Diffusion-policy training of the action expert over a frozen MoTVLA reasoning backbone."""
+
+    def __init__(
+        self,
+        backbone_ckpt: str | None = "runs/de_sft/checkpoints/last.ckpt",
+        hde: HdeSource = "online",
+        expert: dict[str, Any] | None = None,
+        num_train_timesteps: int = 100,
+        beta_schedule: str = "squaredcos_cap_v2",
+        prediction_type: Literal["epsilon", "sample"] = "epsilon",
+        clip_sample: bool = True,
+        sampler: Sampler = "ddim",
+        num_inference_steps: int = 10,
+        use_ema: bool = True,
+        ema_decay: float = 0.9999,
+        ema_power: float = 0.75,
+        lr: float = 3e-4,
+        weight_decay: float = 1e-6,
+        betas: tuple[float, float] = (0.95, 0.999),
+        warmup_steps: int = 200,
+        total_steps: int | None = None,
+        min_lr_ratio: float = 0.0,
+        open_loop_batches: int = 2,
+        init_seed: int = 0,
+    ) -> None:
+        """
+        Args:
+            backbone_ckpt: the stage-1 checkpoint (``motvla fit --config stages/de_sft.yaml`` writes
+                runs/de_sft/checkpoints/last.ckpt). Needed for ``hde: online`` and recorded for evaluation; with
+                ``hde: cache`` the feature cache's own reference is used when this is unset.
+            hde: where h^DE comes from: ``online`` (the frozen backbone, every step), ``cache`` (episode shards
+                from ``motvla data cache-features``; set ``data.use_hde: true``) or ``none``.
+            expert: ActionExpertConfig options (width, depth, heads, image_grid, use_images, ...); the action /
+                state dims, horizons and h^DE width come from the data and the backbone.
+            num_train_timesteps, beta_schedule, prediction_type, clip_sample: the DDPMScheduler.
+            sampler, num_inference_steps: sampling for validation and rollouts (DDIM 10 by default).
+            use_ema, ema_decay, ema_power: EMA of the expert's weights (diffusers EMAModel with warm-up).
+            warmup_steps, total_steps, min_lr_ratio: linear warm-up then cosine decay (``total_steps`` defaults
+                to the trainer's ``max_steps``).
+            open_loop_batches: validation batches sampled end to end (EMA weights) for ``val/action_mse``.
+        """
+        super().__init__()
+        self.save_hyperparameters()
+        if hde not in ("online", "cache", "none"):
+            raise ValueError(f"hde must be 'online', 'cache' or 'none', got {hde!r}")
+        if hde == "online" and not backbone_ckpt:
+            raise ValueError("hde: online needs backbone_ckpt (a stage-1 checkpoint)")
+        self.sched_config = scheduler_config(num_train_timesteps, beta_schedule, prediction_type, clip_sample)
+        self.noise_scheduler = train_scheduler(self.sched_config)
+        sample_scheduler(self.sched_config, sampler, num_inference_steps)  # validates the options now
+        self.expert: ActionExpert | None = None
+        self.backbone = None
+        self.ema = None
+        self.meta: dict[str, Any] = {}
+
+    # ------------------------------------------------------------------ model
+
+    def _datamodule(self):
+        dm = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
+        if dm is None or not hasattr(dm, "stats"):
+            raise ValueError(
+                "ActionExpertDP needs an EpisodeDataModule (data.class_path: motvla.data.EpisodeDataModule)"
+            )
+        if dm.stats is None:
+            raise ValueError("the action expert needs normalised data: set data.normalize: true")
+        return dm
+
+    def setup(self, stage: str) -> None:
+        # Denormal floats appear in the optimiser / EMA state after a few hundred steps and make CPU matmuls
+        # several times slower (measured: 100 -> 565 ms per step); flushing them to zero costs nothing.
+        torch.set_flush_denormal(True)
+
+    def configure_model(self) -> None:
+        if self.expert is not None:
+            return
+        hp = self.hparams
+        dm = self._datamodule()
+        dh = dm.hparams
+        hde_dim, num_queries, ref, backbone_image = None, 16, None, None
+        if hp.hde == "online":
+            if not dh.use_rgb:
+                raise ValueError("hde: online reasons on the current frame: set data.use_rgb: true")
+            self.backbone, meta = load_stage1(hp.backbone_ckpt)
+            cfg = self.backbone.config
+            hde_dim, num_queries = cfg.hidden_size, cfg.num_queries
+            ref = backbone_ref(meta)
+            backbone_image = cfg.vision.image_size if cfg.vision is not None else None
+        elif hp.hde == "cache":
+            if not dh.use_hde:
+                raise ValueError(
+                    "hde: cache reads h^DE from the episode shards: set data.use_hde: true and point data.train at "
+                    "the output of `motvla data cache-features`."
+                )
+            cache = dm.manifest.get("features")
+            if cache is None:
+                raise ValueError(
+                    f"{dh.train} holds no feature cache (its manifest has no 'features' entry); write one with "
+                    "`motvla data cache-features`."
+                )
+            hde_dim, num_queries = cache["hde_dim"], cache["num_queries"]
+            ref = cache["backbone"]
+            backbone_image = cache.get("image_size")
+        overrides = dict(hp.expert or {})
+        use_images = overrides.pop("use_images", True)
+        if use_images and not dh.use_rgb:
+            raise ValueError(
+                "the action expert sees images (expert.use_images: true) but data.use_rgb is false"
+            )
+        cfg = ActionExpertConfig.from_dict(
+            {
+                "action_dim": len(dm.stats["actions"]["min"]),
+                "state_dim": dm.state_dim,
+                "action_horizon": dh.action_horizon,
+                "obs_horizon": dh.obs_horizon,
+                "hde_dim": hde_dim,
+                "num_queries": num_queries,
+                "use_images": use_images,
+                "image_size": dm.manifest.get("image_size", 64),
+                **overrides,
+            }
+        )
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(hp.init_seed)
+            self.expert = ActionExpert(cfg)
+        if hp.use_ema:
+            from diffusers.training_utils import EMAModel
+
+            self.ema = EMAModel(
+                self.expert.parameters(), decay=hp.ema_decay, use_ema_warmup=True, power=hp.ema_power
+            )
+        self.meta = {
+            "stage": "ae_dp",
+            "action_expert": cfg.to_dict(),
+            "scheduler": self.sched_config,
+            "sampler": hp.sampler,
+            "num_inference_steps": hp.num_inference_steps,
+            "hde": hp.hde,
+            "backbone": ref,
+            "backbone_image_size": backbone_image,
+            "normalization": {k: dm.stats[k] for k in (*dm.state_keys, "actions")},
+            "state_keys": list(dm.state_keys),
+            "env_id": dm.manifest.get("env_id"),
+            "control_mode": dm.manifest.get("control_mode"),
+            "image_size": dm.manifest.get("image_size"),
+            "task_prompts": dm.manifest.get("prompts"),
+        }
+
+    def state_dict(self, *args, **kwargs):
+        # the frozen backbone is not part of this stage's state (the checkpoint references it)
+        sd = super().state_dict(*args, **kwargs)
+        return {k: v for k, v in sd.items() if not k.startswith("backbone.")}
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        if self.backbone is not None:
+            state_dict = {**state_dict, **{f"backbone.{k}": v for k, v in self.backbone.state_dict().items()}}
+        return super().load_state_dict(state_dict, strict=strict, assign=assign)
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if self.backbone is not None:
+            self.backbone.eval()
+        return self
+
+    # ------------------------------------------------------------------ conditioning
+
+    @torch.no_grad()
+    def online_hde(self, frames: torch.Tensor, prompts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        """h^DE (B, Q, D) and its mask (B, Q) of the frozen backbone for (B, H, W, 3) uint8 frames + task prompts."""
+        return hde_features(self.backbone, frames, prompts)
+
+    def condition(self, batch: dict[str, Any], expert: ActionExpert | None = None):
+        expert = expert or self.expert
+        hde = hde_mask = None
+        if self.hparams.hde == "online":
+            hde, hde_mask = self.online_hde(batch["frame"], batch["task_prompt"])
+        elif self.hparams.hde == "cache":
+            hde, hde_mask = batch["hde"], batch["hde_mask"]
+        rgb = batch.get("rgb") if expert.config.use_images else None
+        return expert.encode_condition(batch["state"], rgb, hde, hde_mask)
+
+    # ------------------------------------------------------------------ steps
+
+    def _loss(self, batch, generator: torch.Generator | None = None) -> torch.Tensor:
+        actions = batch["actions"].float()
+        B = actions.shape[0]
+        noise = torch.randn(actions.shape, generator=generator, device=actions.device)
+        k = torch.randint(
+            0,
+            self.noise_scheduler.config.num_train_timesteps,
+            (B,),
+            generator=generator,
+            device=actions.device,
+        )
+        noisy = self.noise_scheduler.add_noise(actions, noise, k)
+        cond, cond_mask = self.condition(batch)
+        pred = self.expert(noisy, k, cond, cond_mask).float()
+        target = noise if self.hparams.prediction_type == "epsilon" else actions
+        mask = batch["action_mask"].to(pred.dtype)[..., None]
+        return (F.mse_loss(pred, target, reduction="none") * mask).sum() / (
+            mask.sum() * pred.shape[-1]
+        ).clamp(min=1)
+
+    def training_step(self, batch, batch_idx):
+        loss = self._loss(batch)
+        self.log("train/loss", loss, prog_bar=True, batch_size=batch["actions"].shape[0])
+        return loss
+
+    def on_train_batch_end(self, outputs, batch, batch_idx) -> None:
+        if self.ema is not None:
+            self.ema.step(self.expert.parameters())
+
+    def ema_expert(self) -> ActionExpert:
+        """A copy of the action expert holding the EMA weights (the weights used for evaluation)."""
+        m = copy.deepcopy(self.expert)
+        if self.ema is not None:
+            self.ema.copy_to(m.parameters())
+        return m.eval()
+
+    def on_validation_epoch_start(self) -> None:
+        self._eval_expert = self.ema_expert()
+
+    def validation_step(self, batch, batch_idx, dataloader_idx: int = 0):
+        B = batch["actions"].shape[0]
+        g = torch.Generator(device=batch["actions"].device).manual_seed(batch_idx)
+        self.log("val/loss", self._loss(batch, g), batch_size=B, sync_dist=True)
+        if batch_idx < self.hparams.open_loop_batches:
+            mse = self.open_loop_mse(batch, self._eval_expert, g)
+            self.log("val/action_mse", mse, batch_size=B, sync_dist=True)
+
+    @torch.no_grad()
+    def sample(self, batch, expert: ActionExpert | None = None, generator=None) -> torch.Tensor:
+        """Normalised action chunks (B, H_A, D_a) sampled with the configured sampler."""
+        expert = expert or self.ema_expert()
+        cond, cond_mask = self.condition(batch, expert)
+        sched = sample_scheduler(self.sched_config, self.hparams.sampler, self.hparams.num_inference_steps)
+        return denoise(expert, sched, cond, cond_mask, generator)
+
+    def open_loop_mse(self, batch, expert=None, generator=None) -> torch.Tensor:
+        pred = self.sample(batch, expert, generator)
+        mask = batch["action_mask"].to(pred.dtype)[..., None]
+        err = (pred - batch["actions"].float()) ** 2 * mask
+        return err.sum() / (mask.sum() * pred.shape[-1]).clamp(min=1)
+
+    # ------------------------------------------------------------------ optimisation
+
+    def configure_optimizers(self):
+        hp = self.hparams
+        params = list(self.expert.parameters())
+        decay = [p for p in params if p.ndim >= 2]
+        no_decay = [p for p in params if p.ndim < 2]
+        opt = torch.optim.AdamW(
+            [{"params": decay, "weight_decay": hp.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+            lr=hp.lr,
+            betas=tuple(hp.betas),
+        )
+        total = hp.total_steps or (self.trainer.max_steps if self.trainer.max_steps > 0 else None)
+        if total is None:
+            raise ValueError("set model.total_steps or trainer.max_steps: the cosine schedule needs a length")
+
+        def lr_lambda(step: int) -> float:
+            if step < hp.warmup_steps:
+                return (step + 1) / max(1, hp.warmup_steps)
+            progress = min(1.0, (step - hp.warmup_steps) / max(1, total - hp.warmup_steps))
+            return hp.min_lr_ratio + (1 - hp.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        checkpoint["motvla"] = {
+            **self.meta,
+            "ema_state_dict": {k: v.detach().clone() for k, v in self.ema_expert().state_dict().items()},
+        }
+        if self.ema is not None:
+            checkpoint["ema"] = self.ema.state_dict()
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        meta = checkpoint.get("motvla")
+        if meta is None or meta.get("stage") != "ae_dp":
+            raise ValueError(
+                "this checkpoint was not written by the ae_dp stage (no 'motvla' section with stage 'ae_dp'); "
+                "resume with a checkpoint of `motvla fit --config stages/ae_dp.yaml`."
+            )
+        for key in ("action_expert", "normalization", "state_keys"):
+            if meta[key] != self.meta.get(key):
+                raise ValueError(
+                    f"the checkpoint's {key} differs from this run's: checkpoint {_short(meta[key])} vs run "
+                    f"{_short(self.meta.get(key))}. Resume with the same data and expert options."
+                )
+        theirs, ours = (meta.get("backbone") or {}), (self.meta.get("backbone") or {})
+        if theirs.get("trained_hash") != ours.get("trained_hash"):
+            raise ValueError(
+                f"the checkpoint was trained on another stage-1 backbone ({theirs.get('path')}, hash "
+                f"{str(theirs.get('trained_hash'))[:12]}) than this run uses ({ours.get('path')}, hash "
+                f"{str(ours.get('trained_hash'))[:12]}); use the same backbone_ckpt / feature cache."
+            )
+        if self.ema is not None:
+            if "ema" not in checkpoint:
+                raise ValueError(
+                    "the checkpoint has no EMA state but this run uses EMA (model.use_ema: true)"
+                )
+            self.ema.load_state_dict(checkpoint["ema"])
+
+
+def _short(x: Any) -> str:
+    s = repr(x)
+    return s if len(s) < 120 else s[:117] + "..."
+
+
+def resize_frames(frames: np.ndarray | torch.Tensor, size: int) -> list[np.ndarray]:
+    """(B, H, W, 3) uint8 -> list of (size, size, 3) uint8, resized as the VQA loader does (PIL bicubic)."""
+    from PIL import Image
+
+    arr = frames.cpu().numpy() if isinstance(frames, torch.Tensor) else np.asarray(frames)
+    if arr.shape[1:3] == (size, size):
+        return list(arr)
+    return [np.asarray(Image.fromarray(f).resize((size, size), Image.BICUBIC)) for f in arr]
+
+
+@torch.no_grad()
+def hde_features(backbone, frames, prompts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Fast reasoning of ``backbone`` on frames (B, H, W, 3) uint8 with one task prompt each -> (h^DE, mask)."""
+    from motvla.sim.tasks import META_TEMPLATE
+
+    size = backbone.config.vision.image_size
+    out = backbone.fast_reason(
+        [META_TEMPLATE.format(task=p) for p in prompts], images=resize_frames(frames, size)
+    )
+    return out.hidden, out.mask

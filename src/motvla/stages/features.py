@@ -1,0 +1,122 @@
+"""``motvla data cache-features``: h^DE of every frame of an episode shard set, written once.
+
+Stage 2 at scale never loads the (14B) reasoning backbone: the frozen stage-1 model reasons once over
+every frame with the episode's canonical task prompt, and the episodes are rewritten with ``hde``
+(float16) and ``hde_mask`` members. The manifest keeps the source's normalisation statistics and
+records the backbone (checkpoint path + base hash) so that evaluation reasons with the same model.
+Online h^DE with ``data.prompt_choice: first`` gives the same conditioning (tested).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from motvla.data.formats import EPISODE_FORMAT, Episode
+from motvla.data.shards import load_manifest, write_shards
+
+COPY_KEYS = (
+    "env_id",
+    "split",
+    "seeds",
+    "eval_seed_start",
+    "image_size",
+    "control_mode",
+    "steps",
+    "prompts",
+    "stats",
+)
+
+
+def episode_features(backbone, ep: Episode, batch_size: int = 64) -> tuple[np.ndarray, np.ndarray]:
+    """(T, Q, D) float16 h^DE and (T, Q) mask of every frame of ``ep`` with its first task prompt."""
+    from motvla.stages.ae_dp import hde_features
+
+    hs, ms = [], []
+    for i in range(0, len(ep.rgb), batch_size):
+        frames = ep.rgb[i : i + batch_size]
+        h, m = hde_features(backbone, frames, [ep.task_prompts[0]] * len(frames))
+        hs.append(h.float().cpu().numpy().astype(np.float16))
+        ms.append(m.cpu().numpy())
+    return np.concatenate(hs), np.concatenate(ms)
+
+
+class _WithFeatures:
+    """``make(i)``: episode i of the source set (read in order) with its h^DE added."""
+
+    def __init__(self, backbone, src: Path, batch_size: int) -> None:
+        from motvla.sim.dataset import _episodes, _Stream
+
+        self.backbone = backbone
+        self.batch_size = batch_size
+        self.stream = _Stream(lambda: _episodes(src))
+
+    def __call__(self, i: int) -> Episode:
+        ep = self.stream(i)
+        ep.hde, ep.hde_mask = episode_features(self.backbone, ep, self.batch_size)
+        ep.validate()
+        return ep
+
+
+def cache_features(
+    backbone_ckpt: str | os.PathLike,
+    episodes: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    batch_size: int = 64,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Writes ``out``: the episodes of ``episodes`` with per-frame h^DE from the stage-1 checkpoint. Resumable."""
+    from motvla.stages.de_sft import backbone_ref, load_stage1
+
+    src = Path(episodes)
+    manifest = load_manifest(src)
+    if manifest.get("format") != EPISODE_FORMAT:
+        raise ValueError(f"{src} holds {manifest.get('format')!r} shards, not episodes")
+    if Path(out).resolve() == src.resolve():
+        raise ValueError("--out must differ from --episodes (the source shards are read while writing)")
+    backbone, meta = load_stage1(backbone_ckpt)
+    torch.set_grad_enabled(False)
+    features = {
+        "hde_dim": backbone.config.hidden_size,
+        "num_queries": backbone.config.num_queries,
+        "prompt": "first",
+        "image_size": backbone.config.vision.image_size,
+        "backbone": backbone_ref(meta),
+    }
+    _invalidate_stale(Path(out), features["backbone"])
+    per_shard = max(s["count"] for s in manifest["shards"])
+    return write_shards(
+        out,
+        _WithFeatures(backbone, src, batch_size),
+        manifest["num_samples"],
+        fmt=EPISODE_FORMAT,
+        prefix="features",
+        samples_per_shard=per_shard,
+        extra={
+            **{k: manifest[k] for k in COPY_KEYS if k in manifest},
+            "source": str(src),
+            "features": features,
+        },
+        desc=f"h^DE cache {src.parent.name}/{src.name}",
+        progress=progress,
+    )
+
+
+def _invalidate_stale(out: Path, ref: dict[str, Any]) -> None:
+    """A rerun resumes complete shards, but only those written with the same backbone: shards cached from
+    another stage-1 checkpoint are removed first (they are derived data)."""
+    import json
+
+    stamp = out / ".features-backbone.json"
+    if stamp.is_file() and json.loads(stamp.read_text()).get("trained_hash") != ref["trained_hash"]:
+        stale = [*out.glob("*.tar"), *out.glob(".*.info.json"), out / "manifest.json"]
+        print(f"[motvla data cache-features] {out} was cached from another stage-1 checkpoint; rewriting it")
+        for f in stale:
+            f.unlink(missing_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
+    stamp.write_text(json.dumps(ref))

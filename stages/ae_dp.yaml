@@ -1,0 +1,76 @@
+# Stage 2: the action expert's diffusion policy (paper section 3.2, Algorithm 1), the paper's visual setting:
+# the DiT sees the last 5 camera frames, the robot state of those frames and h^DE, computed online by the frozen
+# stage-1 backbone from the current frame and the task prompt. `motvla fit --config stages/ae_dp.yaml`
+# Needs stage 1 first (`motvla fit --config stages/de_sft.yaml` writes runs/de_sft/checkpoints/last.ckpt).
+# At scale, cache h^DE once (`motvla data cache-features`) and set model.hde: cache + data.use_hde: true, as
+# stages/ae_dp_privileged.yaml does; that variant also adds the object poses to the state for a quick CPU check.
+seed_everything: 0
+trainer:
+  accelerator: auto
+  devices: 1
+  precision: 32-true  # bf16 autocast is 2-4x slower than fp32 for this small DiT on CPU (measured); use bf16-mixed on GPU
+  max_steps: 6000
+  val_check_interval: 1000
+  check_val_every_n_epoch: null
+  limit_val_batches: 8
+  num_sanity_val_steps: 0
+  gradient_clip_val: 1.0
+  log_every_n_steps: 20
+  default_root_dir: runs/ae_dp
+  logger:
+    class_path: lightning.pytorch.loggers.WandbLogger
+    init_args:
+      project: motvla
+      group: default
+      job_type: ae_dp
+      save_dir: runs/ae_dp
+      offline: true  # set false (and `wandb login`) to sync to an account
+  plugins:
+    - class_path: motvla.stages.checkpointing.AtomicCheckpointIO
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        dirpath: runs/ae_dp/checkpoints
+        filename: "step{step:06d}"
+        auto_insert_metric_name: false
+        every_n_train_steps: 500
+        save_last: true
+        save_top_k: -1
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+      init_args:
+        logging_interval: step
+    - class_path: motvla.callbacks.rollout.RolloutEvaluation
+      init_args:
+        num_episodes: 20
+        every_n_validations: 0  # only at the end of fit; `motvla evaluate` runs the 50-seed figure
+        video_episodes: 1
+model:
+  class_path: motvla.stages.ae_dp.ActionExpertDP
+  init_args:
+    backbone_ckpt: runs/de_sft/checkpoints/last.ckpt
+    hde: online
+    expert:
+      use_images: true
+      image_grid: 2
+      width: 128
+      depth: 4
+      heads: 4
+    num_train_timesteps: 100
+    beta_schedule: squaredcos_cap_v2
+    prediction_type: epsilon
+    sampler: ddim
+    num_inference_steps: 10
+    lr: 3.0e-4
+    warmup_steps: 200
+data:
+  class_path: motvla.data.EpisodeDataModule
+  init_args:
+    train: data/default/maniskill/PickCube-v1/episodes/train
+    val: data/default/maniskill/PickCube-v1/episodes/val
+    obs_horizon: 5
+    action_horizon: 16
+    use_rgb: true
+    state_keys: [state]
+    batch_size: 64
+    num_workers: 1
+    samples_per_epoch: 16384

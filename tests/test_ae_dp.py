@@ -1,0 +1,321 @@
+"""Stage 2 (action-expert diffusion policy): the DiT, the feature cache, fit + resume, the Policy, overfitting."""
+
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from motvla.cli import main
+from motvla.data import EpisodeDataModule, write_shards
+from motvla.data.formats import EPISODE_FORMAT, VQA_FORMAT, Episode
+from motvla.data.procedural import procedural_sample
+from motvla.data.stats import compute_episode_stats
+from motvla.model.action_expert import ActionExpert, ActionExpertConfig
+from motvla.policy import Policy
+from motvla.stages.ae_dp import ActionExpertDP
+from motvla.stages.checkpointing import AtomicCheckpointIO
+from motvla.stages.de_sft import DomainExpertSFT
+from motvla.stages.features import cache_features
+
+ROOT = Path(__file__).parents[1]
+STEPS = ["Move toward the red cube.", "Grasp the red cube.", "Pick it up and move it to the green goal."]
+PROMPTS = ["Pick up the red cube and move it to the green goal.", "Lift the red cube to the green target."]
+
+
+def demo_like_episode(i: int, T: int = 12, hw: int = 64) -> Episode:
+    """A smooth synthetic trajectory with PickCube's dimensions (robot state 25, privileged 42, actions 4)."""
+    rng = np.random.default_rng(i)
+    t = np.linspace(0, 1, T)[:, None]
+    phase = rng.uniform(0, np.pi)
+    actions = np.concatenate([np.sin(2 * np.pi * t + phase + k) for k in range(4)], 1).astype(np.float32)
+    state = (np.cumsum(actions, 0) @ rng.normal(size=(4, 25))).astype(np.float32)
+    priv = np.concatenate([state, np.full((T, 17), phase, np.float32)], 1)
+    return Episode(
+        key=f"demo-{i:03d}",
+        rgb=rng.integers(0, 255, (T, hw, hw, 3), dtype=np.uint8),
+        state=state,
+        actions=actions,
+        step=np.minimum((t[:, 0] * 3).astype(np.int64), 2),
+        step_texts=STEPS,
+        task_prompts=PROMPTS,
+        env_id="PickCube-v1",
+        control_mode="pd_ee_delta_pos",
+        seed=i,
+        success=True,
+        privileged=priv,
+    )
+
+
+def _episodes(path, n, start=0, **kw):
+    write_shards(
+        path,
+        lambda i: demo_like_episode(start + i, **kw),
+        n,
+        fmt=EPISODE_FORMAT,
+        prefix="demo",
+        samples_per_shard=2,
+        progress=False,
+        extra={
+            "env_id": "PickCube-v1",
+            "control_mode": "pd_ee_delta_pos",
+            "image_size": 64,
+            "prompts": PROMPTS,
+        },
+    )
+    compute_episode_stats(path, progress=False)
+    return path
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ae")
+    _episodes(d / "train", 4)
+    _episodes(d / "val", 2, start=100)
+    return d
+
+
+@pytest.fixture(scope="module")
+def stage1(tmp_path_factory):
+    """A stage-1 checkpoint of the debug preset after 2 steps (the shape of what stage 2 loads)."""
+    d = tmp_path_factory.mktemp("stage1")
+    write_shards(
+        d / "vqa",
+        lambda i: procedural_sample(i, split="train", image_size=32),
+        32,
+        fmt=VQA_FORMAT,
+        samples_per_shard=32,
+        progress=False,
+    )
+    from motvla.data import Source, VQADataModule
+
+    dm = VQADataModule(train=[Source(str(d / "vqa"))], batch_size=8, num_workers=0, samples_per_epoch=16)
+    trainer = _trainer(d, 2, plugins=[AtomicCheckpointIO()])
+    trainer.fit(DomainExpertSFT(lr=1e-3, warmup_steps=1, total_steps=2), datamodule=dm)
+    trainer.save_checkpoint(d / "last.ckpt")
+    return d / "last.ckpt"
+
+
+def _trainer(root, max_steps, **kw):
+    kw.setdefault("enable_checkpointing", False)
+    return L.Trainer(
+        accelerator="cpu",
+        max_steps=max_steps,
+        logger=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        default_root_dir=root,
+        num_sanity_val_steps=0,
+        **kw,
+    )
+
+
+def _dm(train, val=None, **kw):
+    kw = {
+        "batch_size": 8,
+        "num_workers": 0,
+        "samples_per_epoch": 32,
+        "obs_horizon": 2,
+        "action_horizon": 4,
+        **kw,
+    }
+    return EpisodeDataModule(str(train), None if val is None else str(val), **kw)
+
+
+SMALL = {"width": 32, "depth": 1, "heads": 2}
+
+
+# ---------------------------------------------------------------------------------------------- the DiT
+
+
+def test_action_expert_starts_at_zero_and_respects_the_hde_mask():
+    cfg = ActionExpertConfig(action_dim=4, state_dim=6, action_horizon=8, obs_horizon=3, hde_dim=12, num_queries=5,
+                             image_size=32, width=32, depth=2, heads=2)  # fmt: skip
+    m = ActionExpert(cfg)
+    B = 3
+    state, rgb = torch.randn(B, 3, 6), torch.randint(0, 255, (B, 3, 32, 32, 3), dtype=torch.uint8)
+    hde, mask = torch.randn(B, 5, 12), torch.tensor([[1, 1, 0, 0, 0]] * B, dtype=torch.bool)
+    x, k = torch.randn(B, 8, 4), torch.randint(0, 100, (B,))
+    assert torch.equal(
+        m(x, k, *m.encode_condition(state, rgb, hde, mask)), torch.zeros(B, 8, 4)
+    )  # adaLN-Zero
+    with torch.no_grad():
+        for p in m.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    y = m(x, k, *m.encode_condition(state, rgb, hde, mask))
+    hde2 = hde.clone()
+    hde2[:, 2:] = torch.randn(B, 3, 12)  # only masked-out queries change
+    assert torch.allclose(m(x, k, *m.encode_condition(state, rgb, hde2, mask)), y, atol=1e-6)
+    hde2[:, 0] = torch.randn(B, 12)  # an unmasked query changes
+    assert not torch.allclose(m(x, k, *m.encode_condition(state, rgb, hde2, mask)), y, atol=1e-4)
+    assert not torch.allclose(m(x, (k + 50) % 100, *m.encode_condition(state, rgb, hde, mask)), y, atol=1e-4)
+    with pytest.raises(ValueError, match="state has shape"):
+        m.encode_condition(torch.randn(B, 3, 7), rgb, hde, mask)
+    with pytest.raises(ValueError, match="rgb has shape"):
+        m.encode_condition(state, rgb[:, :, :16, :16], hde, mask)
+    with pytest.raises(ValueError, match="unknown action-expert option"):
+        ActionExpertConfig.from_dict({"action_dim": 4, "state_dim": 6, "widht": 3})
+
+
+# ---------------------------------------------------------------------------------------------- h^DE cache
+
+
+def test_feature_cache_gives_the_same_conditioning_as_online(data, stage1, tmp_path):
+    cache = tmp_path / "cache"
+    m = cache_features(stage1, data / "train", cache, progress=False)
+    assert m["features"]["num_queries"] == 16 and m["features"]["backbone"]["trained_hash"]
+    kw = {"prompt_choice": "first", "resample": False, "samples_per_epoch": None, "shuffle_buffer": 0}
+    cached = _dm(cache, use_hde=True, **kw)
+    online = _dm(data / "train", **kw)
+    cached.setup(), online.setup()
+    assert cached.stats == online.stats
+    module = ActionExpertDP(backbone_ckpt=str(stage1), hde="online", expert=SMALL)
+    module._trainer = type("T", (), {"datamodule": online})()
+    module.configure_model()
+    n, first = 0, None
+    for a, b in zip(cached.train_dataloader(), online.train_dataloader(), strict=True):
+        first = a["hde"] if first is None else first
+        assert a["key"] == b["key"] and a["t"].tolist() == b["t"].tolist()
+        h, mask = module.online_hde(b["frame"], b["task_prompt"])
+        assert torch.equal(a["hde_mask"], mask)
+        # the cache stores float16: equal up to its rounding
+        torch.testing.assert_close(a["hde"].float(), h.float(), atol=2e-3, rtol=2e-3)
+        n += len(b["key"])
+    assert n == sum(len(demo_like_episode(i).state) for i in range(4))
+    # a cache from another stage-1 checkpoint is rewritten, not resumed
+    other = tmp_path / "other.ckpt"
+    ck = torch.load(stage1, weights_only=False)
+    k0 = next(iter(ck["state_dict"]))
+    ck["state_dict"][k0] = ck["state_dict"][k0] + 1
+    torch.save(ck, other)
+    m2 = cache_features(other, data / "train", cache, progress=False)
+    assert m2["features"]["backbone"]["trained_hash"] != m["features"]["backbone"]["trained_hash"]
+    again = _dm(cache, use_hde=True, **kw)
+    again.setup()
+    assert not torch.equal(next(iter(again.train_dataloader()))["hde"], first)
+
+
+# ---------------------------------------------------------------------------------------------- fit, resume, checkpoints
+
+
+def _stage_yaml(tmp_path, data, stage1, max_steps, name="ae_dp.yaml", **model):
+    """A shipped stage-2 YAML pointed at tiny data, a tiny expert and a temporary run directory."""
+    cfg = yaml.safe_load((ROOT / "stages" / name).read_text())
+    t = cfg["trainer"]
+    t.update(
+        max_steps=max_steps,
+        val_check_interval=2,
+        limit_val_batches=1,
+        logger={
+            "class_path": "lightning.pytorch.loggers.CSVLogger",
+            "init_args": {"save_dir": str(tmp_path)},
+        },
+        enable_progress_bar=False,
+        default_root_dir=str(tmp_path),
+    )
+    t["callbacks"] = [c for c in t["callbacks"] if "RolloutEvaluation" not in c["class_path"]]
+    t["callbacks"][0]["init_args"].update(dirpath=str(tmp_path / "ckpt"), every_n_train_steps=2)
+    d = cfg["data"]["init_args"]
+    d.update(
+        train=str(data / "train"), val=str(data / "val"), num_workers=0, samples_per_epoch=16, batch_size=4
+    )
+    init = cfg["model"]["init_args"]
+    init.update(backbone_ckpt=str(stage1), total_steps=8, expert={**init.get("expert", {}), **SMALL}, **model)
+    path = tmp_path / f"{name}-{max_steps}"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+def test_cli_fit_then_resume_continues_with_ema_and_stats(data, stage1, tmp_path):
+    main(["fit", "--config", str(_stage_yaml(tmp_path, data, stage1, 2))])
+    last = tmp_path / "ckpt" / "last.ckpt"
+    ck = torch.load(last, weights_only=False)
+    meta = ck["motvla"]
+    assert ck["global_step"] == 2 and meta["stage"] == "ae_dp" and meta["hde"] == "online"
+    assert not any(k.startswith("backbone.") for k in ck["state_dict"])  # the frozen backbone is referenced
+    assert meta["backbone"]["path"] == str(stage1.resolve()) and meta["backbone"]["trained_hash"]
+    assert (
+        set(meta["normalization"]) == {"state", "actions"} and meta["scheduler"]["num_train_timesteps"] == 100
+    )
+    assert ck["ema"]["optimization_step"] == 2
+    main(["fit", "--config", str(_stage_yaml(tmp_path, data, stage1, 4)), "--ckpt_path=last"])
+    ck = torch.load(last, weights_only=False)
+    assert ck["global_step"] == 4 and ck["ema"]["optimization_step"] == 4
+
+
+def test_resume_refuses_another_backbone_or_state_layout(data, stage1, tmp_path):
+    main(["fit", "--config", str(_stage_yaml(tmp_path, data, stage1, 2))])
+    last = tmp_path / "ckpt" / "last.ckpt"
+    ck = torch.load(last, weights_only=False)
+    ck["motvla"]["backbone"]["trained_hash"] = "0" * 64
+    torch.save(ck, tmp_path / "other_backbone.ckpt")
+    module = ActionExpertDP(backbone_ckpt=str(stage1), expert=SMALL, total_steps=8)
+    dm = _dm(data / "train", data / "val", obs_horizon=5, action_horizon=16)
+    with pytest.raises(ValueError, match="another stage-1 backbone"):
+        _trainer(tmp_path, 4).fit(module, datamodule=dm, ckpt_path=tmp_path / "other_backbone.ckpt")
+    module = ActionExpertDP(backbone_ckpt=str(stage1), expert=SMALL, total_steps=8)
+    dm = _dm(
+        data / "train", data / "val", obs_horizon=5, action_horizon=16, state_keys=["state", "privileged"]
+    )
+    with pytest.raises(ValueError, match="action_expert differs"):
+        _trainer(tmp_path, 4).fit(module, datamodule=dm, ckpt_path=last)
+
+
+def test_missing_stage1_checkpoint_and_mismatched_options_say_what_to_do(data, tmp_path):
+    module = ActionExpertDP(backbone_ckpt=str(tmp_path / "nope.ckpt"), expert=SMALL, total_steps=2)
+    with pytest.raises(FileNotFoundError, match="train stage 1 first"):
+        _trainer(tmp_path, 2).fit(module, datamodule=_dm(data / "train"))
+    module = ActionExpertDP(hde="cache", backbone_ckpt=None, expert=SMALL, total_steps=2)
+    with pytest.raises(ValueError, match=r"data\.use_hde: true"):
+        _trainer(tmp_path, 2).fit(module, datamodule=_dm(data / "train"))
+    with pytest.raises(ValueError, match="num_inference_steps"):
+        ActionExpertDP(num_inference_steps=0)
+
+
+def test_policy_from_checkpoint_acts_and_checks_its_inputs(data, stage1, tmp_path):
+    main(["fit", "--config", str(_stage_yaml(tmp_path, data, stage1, 2))])
+    policy = Policy.from_checkpoint(tmp_path / "ckpt" / "last.ckpt", n_action_steps=4, num_inference_steps=3)
+    ep = demo_like_episode(7)
+    policy.reset()
+    assert policy.needs_image()  # the visual variant sees an image window every step
+    acts = [policy.act({"state": ep.state[t], "rgb": ep.rgb[t]}) for t in range(9)]
+    assert all(a.shape == (4,) and np.isfinite(a).all() for a in acts)
+    assert len(policy.timings["reason"]) == 3 and len(policy.timings["denoise"]) == 3  # chunks at t = 0, 4, 8
+    assert isinstance(policy.reasoning, str)
+    with pytest.raises(ValueError, match="observation state has 24 dimensions"):
+        policy.act({"state": ep.state[0, :24], "rgb": ep.rgb[0]})
+    with pytest.raises(ValueError, match=r"obs\['rgb'\] must be a \(64, 64, 3\) uint8"):
+        policy.act({"state": ep.state[0], "rgb": ep.rgb[0, :32]})
+    with pytest.raises(ValueError, match="n_action_steps must be"):
+        Policy.from_checkpoint(tmp_path / "ckpt" / "last.ckpt", n_action_steps=99)
+    assert isinstance(policy.dialogue("What do you see?", ep.rgb[0], max_new_tokens=3), str)  # dialogue mode
+
+
+def test_overfits_a_few_episodes(data, tmp_path):
+    """On 4 short episodes with privileged state, open-loop DDIM samples from the EMA policy approach the demos.
+
+    Threshold: an action chunk sampled by the untrained policy is pure noise through the sampler (MSE ~1 in
+    the normalised [-1, 1] units); we require a 10x lower error, well below the spread of the actions
+    themselves (their variance in normalised units is ~0.3-0.5), i.e. the chunk follows the demo.
+    """
+    torch.manual_seed(0)
+    dm = _dm(data / "train", data / "train", use_rgb=False, state_keys=["state", "privileged"], batch_size=16,
+             samples_per_epoch=16 * 40, action_horizon=8)  # fmt: skip
+    module = ActionExpertDP(
+        hde="none", backbone_ckpt=None, expert={"use_images": False, "width": 64, "depth": 2, "heads": 4},
+        lr=1e-3, warmup_steps=20, ema_decay=0.99, total_steps=400, num_inference_steps=10, open_loop_batches=4,
+    )  # fmt: skip
+    dm.setup()
+    module._trainer = type("T", (), {"datamodule": dm})()
+    module.configure_model()
+    val = next(iter(dm.val_dataloader()))
+    g = torch.Generator().manual_seed(0)
+    before = float(module.open_loop_mse(val, module.ema_expert(), g))
+    module._trainer = None
+    _trainer(tmp_path, 400, limit_val_batches=0).fit(module, datamodule=dm)
+    after = float(module.open_loop_mse(val, module.ema_expert(), torch.Generator().manual_seed(0)))
+    var = float(val["actions"].var())
+    assert before > 0.5, before
+    assert after < 0.1 * before and after < 0.3 * var, (before, after, var)

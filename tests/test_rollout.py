@@ -1,0 +1,115 @@
+"""Closed-loop rollouts on real ManiSkill (CPU sim + render): metrics, seeds, and failures reported per episode."""
+
+import numpy as np
+import pytest
+import torch
+
+from motvla.model.action_expert import ActionExpert, ActionExpertConfig
+from motvla.policy import Policy
+from motvla.sim.demos import EVAL_SEED_START
+from motvla.sim.rollout import eval_seeds, rollout
+
+pytestmark = pytest.mark.sim
+
+
+def _stats(d, lo=-1.0, hi=1.0):
+    return {"min": [lo] * d, "max": [hi] * d, "mean": [0.0] * d, "std": [1.0] * d}
+
+
+def _untrained_policy(use_images=True, **kw):
+    """A real Policy around an untrained action expert with PickCube's dimensions (no backbone: hde none)."""
+    torch.manual_seed(0)
+    cfg = ActionExpertConfig(action_dim=4, state_dim=25, action_horizon=8, obs_horizon=2, use_images=use_images,
+                             image_size=64, width=32, depth=1, heads=2)  # fmt: skip
+    expert = ActionExpert(cfg)
+    with torch.no_grad():
+        for p in expert.parameters():
+            p.add_(torch.randn_like(p) * 0.02)  # move off the zero init so actions vary
+    return Policy(expert, scheduler_config={"num_train_timesteps": 100, "beta_schedule": "squaredcos_cap_v2",
+                                            "prediction_type": "epsilon", "clip_sample": True},
+                  normalization={"state": _stats(25, -3, 3), "actions": _stats(4)}, state_keys=["state"],
+                  hde="none", control_mode="pd_ee_delta_pos", image_size=64, num_inference_steps=2,
+                  n_action_steps=4, **kw)  # fmt: skip
+
+
+def test_rollout_of_a_real_policy_reports_per_episode_metrics():
+    policy = _untrained_policy()
+    res = rollout(policy, "PickCube-v1", eval_seeds(2), max_steps=12, video_episodes=1, progress=False)
+    assert res["episodes"] == 2 and res["errors"] == 0
+    assert [e["seed"] for e in res["per_episode"]] == [EVAL_SEED_START, EVAL_SEED_START + 1]
+    assert all(e["steps"] == 12 for e in res["per_episode"])
+    assert 0.0 <= res["success_once"] <= 1.0 and res["success_at_end"] <= res["success_once"]
+    assert len(res["videos"]) == 1 and res["videos"][0].shape == (12, 64, 64, 3)
+    assert res["env_steps"] == 24 and res["env_steps_per_s"] > 0
+    with pytest.raises(ValueError, match="demonstration seeds"):
+        eval_seeds(3, start=5)
+
+
+class _Scripted:
+    """A policy that outputs fixed actions (tests the loop's handling of what a policy may return)."""
+
+    image_size = 64
+    control_mode = "pd_ee_delta_pos"
+
+    def __init__(self, action):
+        self.action = np.asarray(action, np.float32)
+
+    def reset(self, seed=None):
+        pass
+
+    def needs_image(self):
+        return False
+
+    def act(self, obs):
+        return self.action
+
+
+def test_out_of_range_and_non_finite_actions_are_reported_and_the_evaluation_goes_on():
+    res = rollout(_Scripted([5.0, -5.0, 0.0, 1.0]), "PickCube-v1", eval_seeds(1), max_steps=5, progress=False)
+    assert res["errors"] == 0 and res["clipped_steps"] == 5  # clipped into the action space, counted
+    res = rollout(_Scripted([np.nan, 0, 0, 0]), "PickCube-v1", eval_seeds(2), max_steps=5, progress=False)
+    assert res["episodes"] == 2 and res["errors"] == 2
+    assert "non-finite action" in res["per_episode"][0]["error"] and res["success_once"] == 0
+
+
+def test_a_crashed_env_or_failed_render_fails_one_episode_only():
+    from motvla.sim.env import make_env
+
+    made = []
+
+    def flaky_make(*args, **kwargs):
+        env = make_env(*args, **kwargs)
+        made.append(env)
+        if len(made) == 1:  # the first env crashes on its 3rd step
+            orig, n = env.step, [0]
+
+            def step(a):
+                n[0] += 1
+                if n[0] == 3:
+                    raise RuntimeError("PhysX: simulated crash")
+                return orig(a)
+
+            env.step = step
+        if len(made) == 2:  # the second cannot render
+
+            def broken(*a, **k):
+                raise RuntimeError("vk::Queue::submit: ErrorDeviceLost")
+
+            env.unwrapped._get_obs_sensor_data = broken
+        return env
+
+    policy = _untrained_policy()
+    res = rollout(policy, "PickCube-v1", eval_seeds(3), max_steps=6, progress=False, make=flaky_make)
+    errs = [e["error"] for e in res["per_episode"]]
+    assert "simulated crash" in errs[0]  # reported, env rebuilt
+    assert errs[1] is not None and errs[1].startswith("render:") and "scripts/setup_sim_system.sh" in errs[1]
+    assert errs[2] is None and res["per_episode"][2]["steps"] == 6  # the rest of the evaluation went on
+    assert res["errors"] == 2
+
+
+def test_policy_without_image_window_renders_only_to_reason():
+    policy = _untrained_policy(use_images=False)
+    policy.reset()
+    assert not policy.needs_image()  # no reasoning (hde none) and no image window: never renders
+    res = rollout(policy, "PickCube-v1", eval_seeds(1), max_steps=8, progress=False)
+    assert res["errors"] == 0 and res["per_episode"][0]["steps"] == 8
