@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import io
 import json
+import struct
+import zlib
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -49,9 +51,79 @@ def _png(img: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_FAST_PNG_MAX_PIXELS = 1 << 20
+
+
+def _unpng_small_rgb(data: bytes) -> np.ndarray | None:
+    """The pixels of a small 8-bit RGB PNG (what :func:`_png` writes), or ``None`` to leave it to PIL.
+
+    ``Image.open`` + ``np.asarray`` spend ~30 us of Python per image on format probing and chunk
+    bookkeeping, most of the decode time of a 32 px scene. This reads the chunks itself and runs
+    PIL's own PNG pixel decoder (the "zip" decoder ``Image.open`` uses) and raw encoder directly, so
+    the pixels are PIL's, in ~12 us. It takes only the plain layout (signature, IHDR, IDAT..., IEND and
+    nothing after it; 8-bit RGB, not interlaced, every chunk's CRC right, at most
+    ``_FAST_PNG_MAX_PIXELS``); anything else, valid or broken, gives ``None``, and ``Image.open``
+    decodes it (or rejects it, with its message) as before.
+    """
+    if not data.startswith(_PNG_SIGNATURE):
+        return None
+    from PIL import Image
+
+    n = len(data)
+    pos = 8
+    size = None
+    idat: list[bytes] = []
+    while True:
+        if pos + 12 > n:
+            return None
+        length, ctype = struct.unpack_from(">I4s", data, pos)
+        end = pos + 8 + length
+        if end + 4 > n or zlib.crc32(data[pos + 4 : end]) != struct.unpack_from(">I", data, end)[0]:
+            return None
+        if size is None:
+            if ctype != b"IHDR" or length != 13:
+                return None
+            w, h, depth, color, compression, filtering, interlace = struct.unpack_from(
+                ">IIBBBBB", data, pos + 8
+            )
+            if (depth, color, compression, filtering, interlace) != (8, 2, 0, 0, 0):
+                return None
+            if not 0 < w * h <= _FAST_PNG_MAX_PIXELS:
+                return None
+            size = (w, h)
+        elif ctype == b"IDAT":
+            idat.append(data[pos + 8 : end])
+        elif ctype == b"IEND":
+            if length or end + 4 != n or not idat:
+                return None
+            break
+        else:
+            return None
+        pos = end + 4
+    try:
+        im = Image.core.new("RGB", size)
+        decoder = Image.core.zip_decoder("RGB", "RGB")
+        decoder.setimage(im)
+        consumed, err = decoder.decode(b"".join(idat))
+        if consumed >= 0 or err != 0:  # not enough data, or a zlib / filter error
+            return None
+        encoder = Image.core.raw_encoder("RGB", "RGB")
+        encoder.setimage(im)
+        _, status, pixels = encoder.encode(w * h * 3)
+    except Exception:
+        return None
+    if status != 1 or len(pixels) != w * h * 3:
+        return None
+    return np.frombuffer(pixels, np.uint8).reshape(h, w, 3)
+
+
 def _unpng(data: bytes, what: str) -> np.ndarray:
     from PIL import Image
 
+    img = _unpng_small_rgb(data)
+    if img is not None:
+        return img
     try:
         with Image.open(io.BytesIO(data)) as im:
             return np.asarray(im if im.mode == "RGB" else im.convert("RGB"))

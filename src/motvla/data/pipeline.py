@@ -9,7 +9,10 @@ error that says so. Nothing is dropped silently.
 
 from __future__ import annotations
 
+import gc
+import itertools
 import logging
+import os
 import random
 from collections import Counter
 from collections.abc import Callable, Iterator
@@ -76,20 +79,42 @@ class BadDataTracker:
         return {"good": self.good, "bad": self.bad, "reasons": dict(self.reasons)}
 
 
+_DECODE_ERRORS = (BadSample, ValueError, KeyError, OSError)
+
+
 def decode_stage(
-    fn: Callable[[dict[str, Any]], Any], tracker: BadDataTracker
+    fn: Callable[[dict[str, Any]], Any], tracker: BadDataTracker, chunk: int = 1
 ) -> Callable[[Iterator[dict]], Iterator[Any]]:
-    """A pipeline stage applying ``fn`` to raw samples; ``BadSample`` (or any decode error) is recorded."""
+    """A pipeline stage applying ``fn`` to raw samples; ``BadSample`` (or any decode error) is recorded.
+
+    It takes ``chunk`` raw samples at a time, decodes them one after the other, then hands them on in
+    order: the same samples and results, and each sample is counted (or recorded as bad, with its key
+    and shard) when its turn comes. Reading ``chunk`` samples, then decoding ``chunk``, keeps each
+    one's code and data in the CPU caches: 15-25 us a sample less for 32 px VQA scenes at 16-64. Events of
+    the stream itself (a corrupt member, a short shard) are then recorded up to ``chunk - 1`` samples
+    earlier relative to the decode events around them; the totals are the same.
+    """
 
     def stage(src: Iterator[dict]) -> Iterator[Any]:
-        for raw in src:
-            try:
-                out = fn(raw)
-            except (BadSample, ValueError, KeyError, OSError) as e:
-                tracker.record(raw.get("__key__", "?"), raw.get("__url__", "?"), f"{type(e).__name__}: {e}")
-                continue
-            tracker.ok()
-            yield out
+        while raws := list(itertools.islice(src, max(chunk, 1))):
+            results: list[tuple[bool | None, Any]] = []
+            for raw in raws:
+                try:
+                    results.append((True, fn(raw)))
+                except _DECODE_ERRORS as e:
+                    results.append((False, e))
+                except Exception as e:  # not a decode error: raised when this sample's turn comes
+                    results.append((None, e))
+                    break
+            for raw, (ok, out) in zip(raws, results, strict=False):
+                if ok:
+                    tracker.ok()
+                    yield out
+                elif ok is None:
+                    raise out
+                else:
+                    key, url = raw.get("__key__", "?"), raw.get("__url__", "?")
+                    tracker.record(key, url, f"{type(out).__name__}: {out}")
         tracker.check(final=True)
 
     return stage
@@ -134,11 +159,13 @@ def shard_pipeline(
     seed: int,
     post: list[Callable] | None = None,
     expected: dict[str, int] | None = None,
+    decode_chunk: int = 1,
 ):
     """``wds.DataPipeline``: shards -> split by node and worker (or resampled) -> samples -> decode.
 
     ``post`` stages run after decoding (e.g. cutting episodes into windows), before the shuffle.
     ``expected`` maps shard urls to their sample counts (from the manifests) to detect truncation.
+    ``decode_chunk`` samples are read, then decoded, at a time (see :func:`decode_stage`).
     """
     import webdataset as wds
 
@@ -150,7 +177,7 @@ def shard_pipeline(
         if shuffle_buffer:
             stages.insert(1, wds.shuffle(len(urls), rng=random.Random(seed)))
     stages.append(read_shards(tracker, expected))
-    stages.append(decode_stage(decode, tracker))
+    stages.append(decode_stage(decode, tracker, decode_chunk))
     stages.extend(post or [])
     if shuffle_buffer:
         stages.append(
@@ -169,6 +196,22 @@ class Source:
     shards: str
     weight: float = 1.0
     name: str | None = None
+
+
+_frozen_in: int | None = None
+
+
+def _freeze_inherited_objects() -> None:
+    """In a dataloader worker, moves the objects it started with out of the garbage collector's reach.
+
+    A forked worker inherits the parent's ~0.5 M Python objects (torch, the tokenizer, ...); the
+    collector's passes over them cost ~20 us a VQA sample and copy the shared pages they touch. They
+    live as long as the worker, so ``gc.freeze`` (once per worker process) loses nothing.
+    """
+    global _frozen_in
+    if _frozen_in != os.getpid():
+        _frozen_in = os.getpid()
+        gc.freeze()
 
 
 class Mixture(IterableDataset):
@@ -205,6 +248,8 @@ class Mixture(IterableDataset):
     def __iter__(self):
         info = get_worker_info()
         worker, n_workers = (info.id, info.num_workers) if info else (0, 1)
+        if info is not None:
+            _freeze_inherited_objects()
         rng = random.Random(hash((self.seed, self.epoch, self.rank, worker)))
         its = [iter(p) for p in self.pipelines]
         alive = list(range(len(its)))
@@ -248,8 +293,17 @@ class Loader(DataLoader):
 
     A torch tensor leaves a worker through a shared-memory segment of its own (~0.8 ms each here); a
     batch of ten small tensors cost 8 ms that way, against 0.4 ms for the same arrays pickled as numpy.
+
+    ``finalize``, if given, maps each numpy batch in the main process before it becomes tensors: a
+    collate function can hand back a compact form (e.g. uint8 images, a quarter of the bytes of their
+    float32 pixel values) and ``finalize`` expand it, where the copy through the worker's pipe would
+    cost more than the expansion.
     """
+
+    def __init__(self, *args: Any, finalize: Callable[[Any], Any] | None = None, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.finalize = finalize
 
     def __iter__(self):
         for batch in super().__iter__():
-            yield to_torch(batch)
+            yield to_torch(batch if self.finalize is None else self.finalize(batch))

@@ -24,14 +24,41 @@ from motvla.data.formats import BadSample, VQASample
 from motvla.data.pipeline import BadDataTracker, Loader, Mixture, Source, shard_pipeline
 from motvla.data.shards import shard_counts, shard_urls
 from motvla.model.masks import TokenLayout
-from motvla.model.prompting import IMAGE_PLACEHOLDER, EncodedPrompt, PromptEncoder, collate, load_tokenizer
+from motvla.model.prompting import IMAGE_PLACEHOLDER, EncodedPrompt, PromptEncoder, load_tokenizer
 from motvla.model.vision import normalize_uint8
 
 IGNORE = -100
 
 
+_CACHE_SIZE = 4096
+_DECODE_CHUNK = 64
+
+
+class _Prompt:
+    """A tokenised prompt as read-only numpy arrays (shared by every sample with the same prompt).
+
+    int32, as the worker's half of a batch carries them (:func:`_pack_batch`)."""
+
+    __slots__ = ("causal", "ids", "num_images", "segment")
+
+    def __init__(self, enc: EncodedPrompt) -> None:
+        self.ids = np.asarray(enc.ids, dtype=np.int32)
+        self.segment = np.asarray(enc.segment, dtype=np.int32)
+        self.causal = np.asarray(enc.causal, dtype=bool)
+        self.num_images = enc.num_images
+        for a in (self.ids, self.segment, self.causal):
+            a.flags.writeable = False
+
+
 class VQAEncoder:
-    """Raw webdataset sample -> training example (tokenised, images preprocessed, targets built)."""
+    """Raw webdataset sample -> training example (tokenised, images checked and resized, targets checked).
+
+    An example holds the prompt's and the answer's token ids, not the padded rows: :func:`collate_vqa`
+    lays a batch out in one go. Prompts and answers repeat (chat templates, robot task prompts, short
+    answers), so their encodings are cached (up to ``_CACHE_SIZE`` distinct strings each); a sample's
+    checks (placeholders against images, message roles, answer length, sequence length) run on every
+    sample, cached or not.
+    """
 
     def __init__(
         self,
@@ -48,12 +75,18 @@ class VQAEncoder:
         self.num_queries = num_queries
         self.max_tokens = max_tokens
         self.resize_images = resize_images
+        self._prompt_cache: dict[Any, _Prompt] = {}
+        self._answer_cache: dict[str, tuple[np.ndarray, np.ndarray | None]] = {}
+        self._no_targets = np.full(num_queries, IGNORE, dtype=np.int64)
+        self._no_targets.flags.writeable = False
 
     def _images(self, images: list[np.ndarray]) -> np.ndarray | None:
         """(N, S, S, 3) uint8 at the encoder's resolution (resized when allowed); normalised per batch."""
         if not images:
             return None
         s = self.image_size
+        if len(images) == 1 and images[0].shape[:2] == (s, s):
+            return images[0][None]
         out = []
         for i, img in enumerate(images):
             if img.shape[:2] != (s, s):
@@ -67,6 +100,41 @@ class VQAEncoder:
             out.append(img)
         return np.stack(out)
 
+    def _prompt(self, conv: list[dict[str, str]]) -> _Prompt:
+        try:
+            key: Any = (
+                conv[0]["content"]
+                if len(conv) == 1
+                else tuple((m.get("role"), m.get("content")) for m in conv)
+            )
+            enc = self._prompt_cache.get(key)
+        except TypeError:  # an unhashable message field: encode() says what is wrong with it
+            key, enc = None, None
+        if enc is None:
+            try:
+                enc = _Prompt(self.prompts.encode(conv))
+            except ValueError as e:
+                raise BadSample(str(e)) from e
+            if key is not None and len(self._prompt_cache) < _CACHE_SIZE:
+                self._prompt_cache[key] = enc
+        return enc
+
+    def _answer(self, answer: str) -> tuple[np.ndarray, np.ndarray | None]:
+        """Answer token ids + EOS (``<|im_end|>``), and as query targets (``None`` if they do not fit)."""
+        out = self._answer_cache.get(answer)
+        if out is None:
+            ids = np.asarray([*self.prompts.text_ids(answer), self.prompts.im_end], dtype=np.int32)
+            targets = None
+            if len(ids) <= self.num_queries:
+                targets = self._no_targets.copy()
+                targets[: len(ids)] = ids
+                targets.flags.writeable = False
+            ids.flags.writeable = False
+            out = ids, targets
+            if len(self._answer_cache) < _CACHE_SIZE:
+                self._answer_cache[answer] = out
+        return out
+
     def __call__(self, raw: dict[str, Any]) -> dict[str, Any]:
         s = VQASample.from_wds(raw)
         prompt = s.prompt
@@ -78,41 +146,26 @@ class VQAEncoder:
             n_ph = len(s.images)
         if n_ph != len(s.images):
             raise BadSample(f"{n_ph} {IMAGE_PLACEHOLDER} placeholder(s) but {len(s.images)} image(s)")
-        conv = [*(s.conversation or []), {"role": "user", "content": prompt}]
-        try:
-            enc = self.prompts.encode(conv)
-        except ValueError as e:
-            raise BadSample(str(e)) from e
-        answer = [*self.prompts.text_ids(s.answer), self.prompts.im_end]
+        enc = self._prompt([*(s.conversation or []), {"role": "user", "content": prompt}])
+        answer, targets = self._answer(s.answer)
         Q = self.num_queries
         if s.mode == "fast":
-            if len(answer) > Q:
+            if targets is None:
                 raise BadSample(
                     f"fast-mode answer is {len(answer)} tokens with EOS, more than the {Q} queries decode; "
                     "filter it when writing the shards (max_answer_tokens) or raise num_queries"
                 )
-            targets = answer + [IGNORE] * (Q - len(answer))
-            labels = None
             total = len(enc.ids) + Q
         else:
-            targets = [IGNORE] * Q
-            n_prompt = len(enc.ids)
-            last = enc.segment[-1]
-            enc = EncodedPrompt(
-                enc.ids + answer,
-                enc.segment + [last] * len(answer),
-                enc.causal + [True] * len(answer),
-                enc.num_images,
-            )
-            labels = [IGNORE] * n_prompt + answer
-            total = len(enc.ids)
+            targets = self._no_targets
+            total = len(enc.ids) + len(answer)
         if total > self.max_tokens:
             raise BadSample(
                 f"sequence is {total} tokens (prompt, images and targets), over max_tokens={self.max_tokens}"
             )
         return {
             "enc": enc,
-            "labels": labels,
+            "answer_ids": answer,
             "query_targets": targets,
             "pixel_values": self._images(s.images),
             "source": s.source,
@@ -123,31 +176,92 @@ class VQAEncoder:
         }
 
 
-def collate_vqa(samples: list[dict[str, Any]], pad_id: int) -> dict[str, Any]:
-    """Collates examples into a batch of numpy arrays (``Loader`` turns them into tensors)."""
-    input_ids, layout = collate([s["enc"] for s in samples], pad_id)
-    B, T = input_ids.shape
-    labels = np.full((B, T), IGNORE, dtype=np.int64)
-    for b, s in enumerate(samples):
-        if s["labels"] is not None:
-            n = len(s["labels"])
-            labels[b, T - n :] = s["labels"]
+def _pack_batch(samples: list[dict[str, Any]], pad_id: int) -> dict[str, Any]:
+    """The worker's half of :func:`collate_vqa`: the batch in few bytes, to cross the worker's pipe.
+
+    Token ids and segments as int32, images as (N, 3, S, S) uint8, and the row and label lengths in place of
+    ``valid``, ``position_ids`` and ``labels``: ~60 kB a batch of 16 32 px samples instead of ~230 kB,
+    and the copy through the pipe costs more than :func:`_unpack_batch` rebuilding the rest.
+    """
+    B = len(samples)
+    fast = [s["mode"] == "fast" for s in samples]
+    n_labels = [0 if f else len(s["answer_ids"]) for s, f in zip(samples, fast, strict=True)]
+    lens = [len(s["enc"].ids) + n for s, n in zip(samples, n_labels, strict=True)]
+    T = max(lens)
+    # Each row is [padding, prompt, answer (slow samples: labels, in the prompt's last segment, causal)]:
+    # the rows' pieces, joined by one concatenate per array.
+    pad = np.full(T, pad_id, dtype=np.int32)
+    zeros = np.zeros(T, dtype=np.int32)
+    ones = np.ones(T, dtype=bool)
+    id_parts: list[np.ndarray] = []
+    seg_parts: list[np.ndarray] = []
+    causal_parts: list[np.ndarray] = []
+    for s, n, m in zip(samples, lens, n_labels, strict=True):
+        enc = s["enc"]
+        id_parts += (pad[: T - n], enc.ids)
+        seg_parts += (zeros[: T - n], enc.segment)
+        causal_parts += (ones[: T - n], enc.causal)
+        if m:
+            id_parts.append(s["answer_ids"])
+            seg_parts.append(np.full(m, enc.segment[-1], dtype=np.int32))
+            causal_parts.append(ones[:m])
+    input_ids = np.concatenate(id_parts).reshape(B, T)
+    segment = np.concatenate(seg_parts).reshape(B, T)
+    causal = np.concatenate(causal_parts).reshape(B, T)
     pix = [s["pixel_values"] for s in samples if s["pixel_values"] is not None]
+    chw = None
+    if pix:  # (N, 3, S, S) in memory: normalising its (N, S, S, 3) view gives contiguous pixel values
+        chw = np.empty((sum(len(p) for p in pix), 3, *pix[0].shape[1:3]), dtype=np.uint8)
+        np.concatenate(pix, out=np.moveaxis(chw, 1, -1))
     return {
-        "input_ids": input_ids.numpy(),
-        "segment": layout.segment.numpy(),
-        "causal": layout.causal.numpy(),
-        "valid": layout.valid.numpy(),
-        "position_ids": layout.position_ids.numpy(),
-        "pixel_values": normalize_uint8(np.concatenate(pix)) if pix else None,
-        "query_targets": np.asarray([s["query_targets"] for s in samples], dtype=np.int64),
-        "labels": labels,
-        "is_fast": np.asarray([s["mode"] == "fast" for s in samples]),
+        "input_ids": input_ids,
+        "segment": segment,
+        "causal": causal,
+        "lengths": np.asarray(lens),
+        "label_lengths": np.asarray(n_labels),
+        "pixel_values": chw,
+        "query_targets": np.stack([s["query_targets"] for s in samples]),
+        "is_fast": np.asarray(fast),
         "num_images": np.asarray(
             [0 if s["pixel_values"] is None else len(s["pixel_values"]) for s in samples]
         ),
         **{k: [s[k] for s in samples] for k in ("source", "mode", "key", "prompt", "answer")},
     }
+
+
+def _unpack_batch(packed: dict[str, Any]) -> dict[str, Any]:
+    """The main process's half of :func:`collate_vqa`: a :func:`_pack_batch` batch -> the batch."""
+    input_ids = packed["input_ids"].astype(np.int64)
+    T = input_ids.shape[1]
+    col = np.arange(T)
+    valid = col >= T - packed["lengths"][:, None]
+    labels = np.full(input_ids.shape, IGNORE, dtype=np.int64)
+    np.copyto(labels, input_ids, where=col >= T - packed["label_lengths"][:, None])
+    chw = packed["pixel_values"]
+    return {
+        "input_ids": input_ids,
+        "segment": packed["segment"].astype(np.int64),
+        "causal": packed["causal"],
+        "valid": valid,
+        "position_ids": np.maximum(valid.cumsum(1) - 1, 0),
+        "pixel_values": None if chw is None else normalize_uint8(np.moveaxis(chw, 1, -1)),
+        "query_targets": packed["query_targets"],
+        "labels": labels,
+        "is_fast": packed["is_fast"],
+        "num_images": packed["num_images"],
+        **{k: packed[k] for k in ("source", "mode", "key", "prompt", "answer")},
+    }
+
+
+def collate_vqa(samples: list[dict[str, Any]], pad_id: int) -> dict[str, Any]:
+    """Collates :class:`VQAEncoder` examples into a batch of numpy arrays (``Loader`` makes them tensors).
+
+    Rows are left-padded. A fast sample's row is its prompt, its answer + EOS the query targets; a slow
+    sample's row is its prompt followed by its answer + EOS (the labels, continuing the prompt's last
+    segment, causal). The data module runs the two halves of this in the worker and in the main
+    process (:func:`_pack_batch`, :func:`_unpack_batch`); the batch is the same.
+    """
+    return _unpack_batch(_pack_batch(samples, pad_id))
 
 
 def batch_layout(batch: dict[str, Any]) -> TokenLayout:
@@ -169,11 +283,13 @@ class _Renamed:
 
 
 class _Collate:
+    """The worker's half of :func:`collate_vqa` (the loader's ``finalize`` is the other)."""
+
     def __init__(self, pad_id: int) -> None:
         self.pad_id = pad_id
 
     def __call__(self, samples):
-        return collate_vqa(samples, self.pad_id)
+        return _pack_batch(samples, self.pad_id)
 
 
 class VQADataModule(L.LightningDataModule):
@@ -268,6 +384,7 @@ class VQADataModule(L.LightningDataModule):
                     resample=hp.resample and train,
                     shuffle_buffer=hp.shuffle_buffer if train else 0,
                     seed=hp.seed + 1000 * i + (rank if hp.resample and train else 0),
+                    decode_chunk=_DECODE_CHUNK,
                 )
             )
         return Mixture(
@@ -286,6 +403,7 @@ class VQADataModule(L.LightningDataModule):
             batch_size=batch_size,
             num_workers=nw,
             collate_fn=_Collate(self.encoder.prompts.pad_id),
+            finalize=_unpack_batch,
             persistent_workers=False,
             prefetch_factor=4 if nw else None,
         )
