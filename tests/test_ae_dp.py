@@ -32,7 +32,10 @@ def demo_like_episode(i: int, T: int = 12, hw: int = 64) -> Episode:
     phase = rng.uniform(0, np.pi)
     actions = np.concatenate([np.sin(2 * np.pi * t + phase + k) for k in range(4)], 1).astype(np.float32)
     state = (np.cumsum(actions, 0) @ rng.normal(size=(4, 25))).astype(np.float32)
-    priv = np.concatenate([state, np.full((T, 17), phase, np.float32)], 1)
+    # the privileged part carries what determines the next actions (phase and progress), as object poses do
+    priv = np.concatenate([state, np.full((T, 9), phase, np.float32), np.repeat(t, 8, 1)], 1).astype(
+        np.float32
+    )
     return Episode(
         key=f"demo-{i:03d}",
         rgb=rng.integers(0, 255, (T, hw, hw, 3), dtype=np.uint8),
@@ -293,29 +296,31 @@ def test_policy_from_checkpoint_acts_and_checks_its_inputs(data, stage1, tmp_pat
     assert isinstance(policy.dialogue("What do you see?", ep.rgb[0], max_new_tokens=3), str)  # dialogue mode
 
 
+@pytest.mark.slow
 def test_overfits_a_few_episodes(data, tmp_path):
-    """On 4 short episodes with privileged state, open-loop DDIM samples from the EMA policy approach the demos.
+    """On 4 short episodes with privileged state, open-loop DDIM-10 samples of the EMA policy approach the demos.
 
-    Threshold: an action chunk sampled by the untrained policy is pure noise through the sampler (MSE ~1 in
-    the normalised [-1, 1] units); we require a 10x lower error, well below the spread of the actions
-    themselves (their variance in normalised units is ~0.3-0.5), i.e. the chunk follows the demo.
+    Threshold: the untrained policy's chunks are noise pushed through the sampler (MSE ~1.5 in the normalised
+    [-1, 1] units, more than the actions' own variance of ~0.5: worse than predicting their mean). We require
+    MSE < 0.05, a tenth of that variance (rms error ~0.2, a tenth of the action range): the chunk follows the
+    demo. Measured here: ~0.7 up to step ~600 (the conditioning is not used yet), then 0.09 at 800, 0.027 at
+    1000, 0.007 at 1500.
     """
     torch.manual_seed(0)
     dm = _dm(data / "train", data / "train", use_rgb=False, state_keys=["state", "privileged"], batch_size=16,
-             samples_per_epoch=16 * 40, action_horizon=8)  # fmt: skip
+             samples_per_epoch=16 * 50, action_horizon=8)  # fmt: skip
     module = ActionExpertDP(
         hde="none", backbone_ckpt=None, expert={"use_images": False, "width": 64, "depth": 2, "heads": 4},
-        lr=1e-3, warmup_steps=20, ema_decay=0.99, total_steps=400, num_inference_steps=10, open_loop_batches=4,
+        lr=2e-3, warmup_steps=20, ema_decay=0.99, total_steps=1200, num_inference_steps=10,
     )  # fmt: skip
     dm.setup()
     module._trainer = type("T", (), {"datamodule": dm})()
     module.configure_model()
     val = next(iter(dm.val_dataloader()))
-    g = torch.Generator().manual_seed(0)
-    before = float(module.open_loop_mse(val, module.ema_expert(), g))
+    before = float(module.open_loop_mse(val, module.ema_expert(), torch.Generator().manual_seed(0)))
     module._trainer = None
-    _trainer(tmp_path, 400, limit_val_batches=0).fit(module, datamodule=dm)
+    _trainer(tmp_path, 1200, limit_val_batches=0).fit(module, datamodule=dm)
     after = float(module.open_loop_mse(val, module.ema_expert(), torch.Generator().manual_seed(0)))
     var = float(val["actions"].var())
-    assert before > 0.5, before
-    assert after < 0.1 * before and after < 0.3 * var, (before, after, var)
+    assert before > var, (before, var)
+    assert after < 0.05 < 0.1 * var, (before, after, var)

@@ -243,7 +243,10 @@ class ActionExpertDP(L.LightningModule):
         self.log("train/loss", loss, prog_bar=True, batch_size=batch["actions"].shape[0])
         return loss
 
-    def on_train_batch_end(self, outputs, batch, batch_idx) -> None:
+    def optimizer_step(self, *args, **kwargs) -> None:
+        super().optimizer_step(*args, **kwargs)
+        # right after the update (not in on_train_batch_end, which runs after the checkpoint callbacks): a
+        # checkpoint written at step N holds the EMA of step N
         if self.ema is not None:
             self.ema.step(self.expert.parameters())
 
