@@ -1,9 +1,15 @@
 # Stage 2: the action expert's diffusion policy (paper section 3.2, Algorithm 1), the paper's visual setting:
-# the DiT sees the last 5 camera frames, the robot state of those frames and h^DE, computed online by the frozen
-# stage-1 backbone from the current frame and the task prompt. `motvla fit --config stages/ae_dp.yaml`
-# Needs stage 1 first (`motvla fit --config stages/de_sft.yaml` writes runs/de_sft/checkpoints/last.ckpt).
-# At scale, cache h^DE once (`motvla data cache-features`) and set model.hde: cache + data.use_hde: true, as
-# stages/ae_dp_privileged.yaml does; that variant also adds the object poses to the state for a quick CPU check.
+# the DiT sees the last 5 camera frames, the robot state of those frames and h^DE of the current frame.
+# `motvla fit --config stages/ae_dp.yaml`
+# Needs stage 1 (`motvla fit --config stages/de_sft.yaml` -> runs/de_sft/checkpoints/last.ckpt) and its h^DE
+# feature cache of the episodes (written once; the episodes keep their frames):
+#   motvla data cache-features --ckpt runs/de_sft/checkpoints/last.ckpt \
+#     --episodes data/default/maniskill/PickCube-v1/episodes/train --out runs/features/PickCube-v1/train
+#   (the same for episodes/val -> runs/features/PickCube-v1/val)
+# To reason online instead (the backbone in the training loop, every prompt paraphrase): model.hde: online,
+# data.use_hde: false, data.prompt_choice: random, data.train/val: the episode directories. On this CPU that is
+# ~2x slower per step at the debug preset (the backbone's 152k-token head decides h^DE's mask).
+# stages/ae_dp_privileged.yaml adds the object poses to the state and drops the frames: a quick CPU check.
 seed_everything: 0
 trainer:
   accelerator: auto
@@ -48,7 +54,7 @@ model:
   class_path: motvla.stages.ae_dp.ActionExpertDP
   init_args:
     backbone_ckpt: runs/de_sft/checkpoints/last.ckpt
-    hde: online
+    hde: cache
     expert:
       use_images: true
       image_grid: 2
@@ -65,12 +71,14 @@ model:
 data:
   class_path: motvla.data.EpisodeDataModule
   init_args:
-    train: data/default/maniskill/PickCube-v1/episodes/train
-    val: data/default/maniskill/PickCube-v1/episodes/val
+    train: runs/features/PickCube-v1/train
+    val: runs/features/PickCube-v1/val
     obs_horizon: 5
     action_horizon: 16
     use_rgb: true
+    use_hde: true
     state_keys: [state]
+    prompt_choice: first
     batch_size: 64
     num_workers: 1
     samples_per_epoch: 16384

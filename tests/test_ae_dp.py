@@ -221,9 +221,10 @@ def _stage_yaml(tmp_path, data, stage1, max_steps, name="ae_dp.yaml", **model):
     t["callbacks"] = [c for c in t["callbacks"] if "RolloutEvaluation" not in c["class_path"]]
     t["callbacks"][0]["init_args"].update(dirpath=str(tmp_path / "ckpt"), every_n_train_steps=2)
     d = cfg["data"]["init_args"]
-    d.update(
-        train=str(data / "train"), val=str(data / "val"), num_workers=0, samples_per_epoch=16, batch_size=4
-    )
+    # the online h^DE path (the shipped file reads a feature cache, covered by the cache test)
+    d.update(train=str(data / "train"), val=str(data / "val"), num_workers=0, samples_per_epoch=16, batch_size=4,
+             use_hde=False, prompt_choice="random")  # fmt: skip
+    cfg["model"]["init_args"]["hde"] = "online"
     init = cfg["model"]["init_args"]
     init.update(backbone_ckpt=str(stage1), total_steps=8, expert={**init.get("expert", {}), **SMALL}, **model)
     path = tmp_path / f"{name}-{max_steps}"
