@@ -47,7 +47,7 @@ trainer:
         logging_interval: step
     - class_path: motvla.callbacks.rollout.RolloutEvaluation
       init_args:
-        num_episodes: 20
+        num_episodes: 10
         every_n_validations: 0  # only at the end of fit; `motvla evaluate` runs the 50-seed figure
         video_episodes: 1
 model:

@@ -11,7 +11,7 @@ trainer:
   accelerator: auto
   devices: 1
   precision: 32-true  # bf16 autocast is 2-4x slower than fp32 for this small DiT on CPU (measured)
-  max_steps: 6000
+  max_steps: 4000
   val_check_interval: 1000
   check_val_every_n_epoch: null
   limit_val_batches: 8
