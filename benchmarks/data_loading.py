@@ -159,6 +159,39 @@ def main() -> None:
         step()
     step_rate = n * args.batch_size / (time.perf_counter() - t)
 
+    # Stage-2 step: the visual variant's action expert (stages/ae_dp.yaml sizes: 5 frames of 64 px, width 128,
+    # depth 4), DDPM noise + epsilon loss, AdamW, fp32 (faster than bf16 autocast for it on CPU), on a loader batch.
+    from diffusers import DDPMScheduler
+
+    from motvla.model.action_expert import ActionExpert, ActionExpertConfig
+
+    torch.set_flush_denormal(True)
+    eb = next(iter(ep.train_dataloader()))
+    expert = ActionExpert(
+        ActionExpertConfig(
+            action_dim=4, state_dim=9, use_images=True, width=128, depth=4, heads=4, image_size=64
+        )
+    )
+    opt2 = torch.optim.AdamW(expert.parameters(), lr=3e-4)
+    sched = DDPMScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2")
+
+    def step2():
+        a = eb["actions"].float()
+        noise = torch.randn_like(a)
+        k = torch.randint(0, 100, (a.shape[0],))
+        cond, mask = expert.encode_condition(eb["state"], eb["rgb"])
+        loss = torch.nn.functional.mse_loss(expert(sched.add_noise(a, noise, k), k, cond, mask), noise)
+        loss.backward()
+        opt2.step()
+        opt2.zero_grad()
+
+    for _ in range(2):
+        step2()
+    t = time.perf_counter()
+    for _ in range(5):
+        step2()
+    step2_rate = 5 * len(eb["key"]) / (time.perf_counter() - t)
+
     print(
         f"dataloader workers: {args.workers} | torch threads in the main process: {torch.get_num_threads()}"
     )
@@ -171,11 +204,15 @@ def main() -> None:
     print(f"{'stage-1 step, debug preset, batch ' + str(args.batch_size):<44}{step_rate:>10.0f} s/s")
     print(f"{'raw tar read, episode shards':<44}{raw_ep:>10.1f} ep/s  = {raw_ep * 100:.0f} frames/s")
     print(f"{'episode loader (H_I=5, H_A=16 windows)':<44}{ep_rate:>10.0f} windows/s")
-    print("stage-2 step: measured when stage 2 lands (issue 6)")
+    print(
+        f"{'stage-2 step, visual action expert, batch ' + str(len(eb['key'])):<44}{step2_rate:>10.0f} windows/s"
+    )
     ok1 = vqa_rate >= 0.5 * raw_vqa
     ok2 = vqa_rate > step_rate
+    ok3 = ep_rate > step2_rate
     print(
-        f"VQA loader >= 0.5x raw: {'PASS' if ok1 else 'FAIL'}; VQA loader outpaces stage-1 step: {'PASS' if ok2 else 'FAIL'}"
+        f"VQA loader >= 0.5x raw: {'PASS' if ok1 else 'FAIL'}; VQA loader outpaces stage-1 step: {'PASS' if ok2 else 'FAIL'}; "
+        f"episode loader outpaces stage-2 step: {'PASS' if ok3 else 'FAIL'}"
     )
 
 
