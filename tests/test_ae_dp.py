@@ -325,3 +325,19 @@ def test_overfits_a_few_episodes(data, tmp_path):
     var = float(val["actions"].var())
     assert before > var, (before, var)
     assert after < 0.05 < 0.1 * var, (before, after, var)
+
+
+@pytest.mark.sim
+def test_motvla_evaluate_runs_a_checkpoint_on_maniskill(data, stage1, tmp_path, capsys):
+    import json
+
+    main(["fit", "--config", str(_stage_yaml(tmp_path, data, stage1, 2))])
+    out = tmp_path / "eval"
+    main(["evaluate", str(tmp_path / "ckpt" / "last.ckpt"), "--episodes", "2", "--max-steps", "6",
+          "--num-inference-steps", "2", "--videos", "1", "--out", str(out)])  # fmt: skip
+    printed = capsys.readouterr().out
+    assert "PickCube-v1" in printed and "success_once" in printed
+    res = json.loads((out / "results.json").read_text())[0]
+    assert res["episodes"] == 2 and res["errors"] == 0 and res["env_steps"] == 12
+    assert [e["seed"] for e in res["per_episode"]] == [1_000_000, 1_000_001]
+    assert (out / "PickCube-v1-0.mp4").stat().st_size > 0
