@@ -432,7 +432,7 @@ def main(argv: list[str] | None = None) -> None:
     import torch
 
     # Denormal floats (they appear in optimiser / EMA state after some hundred steps) make CPU matmuls several
-    # times slower; flush them to zero before torch starts its thread pool, whose threads inherit the setting.
+    # times slower; flush them to zero first thing, before torch starts its intra-op thread pool.
     torch.set_flush_denormal(True)
     explicit = argv is not None
     argv = list(sys.argv[1:] if argv is None else argv)
