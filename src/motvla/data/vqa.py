@@ -25,7 +25,7 @@ from motvla.data.pipeline import BadDataTracker, Loader, Mixture, Source, shard_
 from motvla.data.shards import shard_counts, shard_urls
 from motvla.model.masks import TokenLayout
 from motvla.model.prompting import IMAGE_PLACEHOLDER, EncodedPrompt, PromptEncoder, load_tokenizer
-from motvla.model.vision import normalize_uint8
+from motvla.model.vision import normalize_uint8, resize_image
 
 IGNORE = -100
 
@@ -94,9 +94,7 @@ class VQAEncoder:
                     raise BadSample(
                         f"image {i} is {img.shape[1]}x{img.shape[0]}, expected {s}x{s} (resize_images=False)"
                     )
-                from PIL import Image
-
-                img = np.asarray(Image.fromarray(img).resize((s, s), Image.BICUBIC))
+                img = resize_image(img, s)
             out.append(img)
         return np.stack(out)
 

@@ -90,6 +90,16 @@ def preprocess_images(images: Sequence, size: int) -> torch.Tensor:
     return torch.stack(out)
 
 
+def resize_image(img: np.ndarray, size: int) -> np.ndarray:
+    """(H, W, 3) uint8 -> (size, size, 3) uint8 with PIL's bicubic filter: the one resize of the data loaders and
+    of the policy, so that a frame is resized the same way in training and in closed loop."""
+    if img.shape[:2] == (size, size):
+        return img
+    from PIL import Image
+
+    return np.asarray(Image.fromarray(img).resize((size, size), Image.BICUBIC))
+
+
 def normalize_uint8(images: np.ndarray) -> np.ndarray:
     """uint8 images (..., H, W, 3) -> float32 pixel values (..., 3, H, W) in SigLIP's normalisation.
 

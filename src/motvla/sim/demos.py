@@ -156,17 +156,22 @@ def _item(x):
 
 def _frame(env, obs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(rgb (H, W, 3) uint8, robot state (25,), privileged state (D,)) of one observation."""
-    u = env.unwrapped
     rgb = next(iter(obs["sensor_data"].values()))["rgb"][0].cpu().numpy().astype(np.uint8)
-    robot = np.concatenate(
+    priv = obs["state"][0].cpu().numpy().astype(np.float32)
+    return rgb, robot_state(env), priv
+
+
+def robot_state(env) -> np.ndarray:
+    """(25,) float32 robot state as the demos record it (and the policy observes it): joint positions, joint
+    velocities, end-effector pose."""
+    u = env.unwrapped
+    return np.concatenate(
         [
             u.agent.robot.get_qpos()[0].cpu().numpy(),
             u.agent.robot.get_qvel()[0].cpu().numpy(),
             u.agent.tcp.pose.raw_pose[0].cpu().numpy(),
         ]
     ).astype(np.float32)
-    priv = obs["state"][0].cpu().numpy().astype(np.float32)
-    return rgb, robot, priv
 
 
 _ENVS: dict = {}

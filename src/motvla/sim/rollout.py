@@ -3,7 +3,7 @@
 The environment runs the CPU simulation in ``state`` observation mode; the demo camera is rendered
 only when the policy needs a frame (its image window, or a fast-reasoning step), so a policy that
 reasons once per chunk does not pay for rendering every step. The observations are built exactly as
-the demonstrations recorded them (:func:`motvla.sim.demos._frame`).
+the demonstrations recorded them (:func:`motvla.sim.demos.robot_state`, the privileged state and the same camera).
 
 Per episode: ``success_once`` (success at any step), ``success_at_end`` (at the last step), the
 number of steps, actions outside the action space (clipped and counted), and an ``error`` when the
@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from motvla.sim.demos import EVAL_SEED_START
+from motvla.sim.demos import EVAL_SEED_START, robot_state
 from motvla.sim.env import RENDER_HINT, SimulatorUnavailable, make_env
 from motvla.sim.tasks import task
 
@@ -51,13 +51,7 @@ def observe(env, obs, render: bool) -> dict[str, Any]:
     """The policy's observation from a ``state``-mode ManiSkill env: robot state, privileged state, rgb."""
     u = env.unwrapped
     out: dict[str, Any] = {
-        "state": np.concatenate(
-            [
-                u.agent.robot.get_qpos()[0].cpu().numpy(),
-                u.agent.robot.get_qvel()[0].cpu().numpy(),
-                u.agent.tcp.pose.raw_pose[0].cpu().numpy(),
-            ]
-        ).astype(np.float32),
+        "state": robot_state(env),
         "privileged": np.asarray(obs[0].cpu().numpy() if hasattr(obs, "cpu") else obs, np.float32).reshape(
             -1
         ),

@@ -20,7 +20,6 @@ Logged: ``train/loss``, ``val/loss``, ``val/action_mse`` (open-loop, EMA weights
 from __future__ import annotations
 
 import copy
-import math
 from typing import Any, Literal
 
 import lightning as L
@@ -30,7 +29,9 @@ import torch.nn.functional as F
 
 from motvla.model.action_expert import ActionExpert, ActionExpertConfig
 from motvla.model.diffusion import Sampler, denoise, sample_scheduler, scheduler_config, train_scheduler
+from motvla.model.vision import resize_image
 from motvla.stages.de_sft import backbone_ref, load_stage1
+from motvla.stages.optim import adamw_warmup_cosine
 
 HdeSource = Literal["online", "cache", "none"]
 
@@ -286,26 +287,16 @@ class ActionExpertDP(L.LightningModule):
 
     def configure_optimizers(self):
         hp = self.hparams
-        params = list(self.expert.parameters())
-        decay = [p for p in params if p.ndim >= 2]
-        no_decay = [p for p in params if p.ndim < 2]
-        opt = torch.optim.AdamW(
-            [{"params": decay, "weight_decay": hp.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+        return adamw_warmup_cosine(
+            self.expert.parameters(),
             lr=hp.lr,
-            betas=tuple(hp.betas),
+            betas=hp.betas,
+            weight_decay=hp.weight_decay,
+            warmup_steps=hp.warmup_steps,
+            total_steps=hp.total_steps,
+            min_lr_ratio=hp.min_lr_ratio,
+            trainer_max_steps=self.trainer.max_steps,
         )
-        total = hp.total_steps or (self.trainer.max_steps if self.trainer.max_steps > 0 else None)
-        if total is None:
-            raise ValueError("set model.total_steps or trainer.max_steps: the cosine schedule needs a length")
-
-        def lr_lambda(step: int) -> float:
-            if step < hp.warmup_steps:
-                return (step + 1) / max(1, hp.warmup_steps)
-            progress = min(1.0, (step - hp.warmup_steps) / max(1, total - hp.warmup_steps))
-            return hp.min_lr_ratio + (1 - hp.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
-
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda)
-        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
     # ------------------------------------------------------------------ checkpoints
 
@@ -352,12 +343,8 @@ def _short(x: Any) -> str:
 
 def resize_frames(frames: np.ndarray | torch.Tensor, size: int) -> list[np.ndarray]:
     """(B, H, W, 3) uint8 -> list of (size, size, 3) uint8, resized as the VQA loader does (PIL bicubic)."""
-    from PIL import Image
-
     arr = frames.cpu().numpy() if isinstance(frames, torch.Tensor) else np.asarray(frames)
-    if arr.shape[1:3] == (size, size):
-        return list(arr)
-    return [np.asarray(Image.fromarray(f).resize((size, size), Image.BICUBIC)) for f in arr]
+    return [resize_image(f, size) for f in arr]
 
 
 @torch.no_grad()

@@ -13,7 +13,6 @@ Batch keys: see :mod:`motvla.data.vqa`. Logged: ``train/loss``, ``train/token_ac
 
 from __future__ import annotations
 
-import math
 import os
 import warnings
 from collections import defaultdict
@@ -28,6 +27,7 @@ from motvla.data.vqa import IGNORE, batch_layout
 from motvla.model import MoTVLA
 from motvla.stages.checkpointing import AtomicCheckpointIO, fingerprint
 from motvla.stages.freezing import keep_frozen_in_eval, set_trainable
+from motvla.stages.optim import adamw_warmup_cosine
 
 Variant = Literal["expert", "generalist", "scratch"]
 DEFAULT_TRAINABLE = {
@@ -234,26 +234,16 @@ class DomainExpertSFT(L.LightningModule):
 
     def configure_optimizers(self):
         hp = self.hparams
-        params = [p for p in self.model.parameters() if p.requires_grad]
-        decay = [p for p in params if p.ndim >= 2]
-        no_decay = [p for p in params if p.ndim < 2]
-        opt = torch.optim.AdamW(
-            [{"params": decay, "weight_decay": hp.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+        return adamw_warmup_cosine(
+            (p for p in self.model.parameters() if p.requires_grad),
             lr=hp.lr,
-            betas=tuple(hp.betas),
+            betas=hp.betas,
+            weight_decay=hp.weight_decay,
+            warmup_steps=hp.warmup_steps,
+            total_steps=hp.total_steps,
+            min_lr_ratio=hp.min_lr_ratio,
+            trainer_max_steps=self.trainer.max_steps,
         )
-        total = hp.total_steps or (self.trainer.max_steps if self.trainer.max_steps > 0 else None)
-        if total is None:
-            raise ValueError("set model.total_steps or trainer.max_steps: the cosine schedule needs a length")
-
-        def lr_lambda(step: int) -> float:
-            if step < hp.warmup_steps:
-                return (step + 1) / max(1, hp.warmup_steps)
-            progress = min(1.0, (step - hp.warmup_steps) / max(1, total - hp.warmup_steps))
-            return hp.min_lr_ratio + (1 - hp.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
-
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda)
-        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
     # ------------------------------------------------------------------ checkpoints
 

@@ -1,0 +1,43 @@
+"""The optimiser both stages use: AdamW (no weight decay on vectors) with linear warm-up then cosine decay."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+
+import torch
+
+
+def adamw_warmup_cosine(
+    params: Iterable[torch.nn.Parameter],
+    *,
+    lr: float,
+    betas: tuple[float, float],
+    weight_decay: float,
+    warmup_steps: int,
+    total_steps: int | None,
+    min_lr_ratio: float,
+    trainer_max_steps: int = -1,
+) -> dict:
+    """Lightning's ``configure_optimizers`` dict: the schedule decays to ``min_lr_ratio * lr`` over ``total_steps``
+    (default: the trainer's ``max_steps``), stepped per optimiser step."""
+    params = list(params)
+    decay = [p for p in params if p.ndim >= 2]
+    no_decay = [p for p in params if p.ndim < 2]
+    opt = torch.optim.AdamW(
+        [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+        lr=lr,
+        betas=tuple(betas),
+    )
+    total = total_steps or (trainer_max_steps if trainer_max_steps > 0 else None)
+    if total is None:
+        raise ValueError("set model.total_steps or trainer.max_steps: the cosine schedule needs a length")
+
+    def lr_lambda(step: int) -> float:
+        if step < warmup_steps:
+            return (step + 1) / max(1, warmup_steps)
+        progress = min(1.0, (step - warmup_steps) / max(1, total - warmup_steps))
+        return min_lr_ratio + (1 - min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda)
+    return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
