@@ -8,12 +8,15 @@ model and batch are built; ``torch.cuda.max_memory_allocated`` on a GPU):
 
 - ``prefix``: embed + generalist over the prefix under no_grad (the frozen part of a step; inference);
 - ``fast_nograd``: the whole fast-path forward under no_grad (fast reasoning);
-- ``step``: the stage-1 step: fast path, token-wise cross-entropy, backward, AdamW (expert + queries);
-- ``joint_step``: the same step through the joint single-pass reference.
+- ``step``: the stage-1 step: fast path, token-wise cross-entropy through the head chunked over the
+  vocabulary (:func:`motvla.model.losses.linear_cross_entropy`), backward, AdamW (expert + queries);
+- ``step_plain``: the same with ``lm_head`` + ``F.cross_entropy`` (``chunked_loss: false``);
+- ``joint_step``: the same step (chunked loss) through the joint single-pass reference.
 
 Goal: ``step`` <= 1.5x the no-grad forward on the CPU default. The joint-reference step uses the
 same loss (the head at the target positions only); its graph spans every token, the fast path's only
-the queries.
+the queries. Peak memory is the growth of the peak RSS past the set-up, so 0 means within what the
+set-up (model, batch, allocator pools) had already touched.
 """
 
 from __future__ import annotations
@@ -57,9 +60,9 @@ def _batch(preset: str, batch_size: int):
 
 def run_mode(mode: str, preset: str, batch_size: int, iters: int, device: str) -> dict:
     import torch
-    import torch.nn.functional as F
 
     from motvla.data.vqa import IGNORE, batch_layout
+    from motvla.model.losses import linear_cross_entropy
     from motvla.stages.de_sft import DomainExpertSFT
 
     torch.manual_seed(0)
@@ -93,17 +96,27 @@ def run_mode(mode: str, preset: str, batch_size: int, iters: int, device: str) -
         opt.step()
         opt.zero_grad(set_to_none=True)
 
+    def step_plain():
+        module.hparams.chunked_loss = False  # lm_head on the target rows, then F.cross_entropy
+        step()
+
     def joint_step():
         with autocast:
             hidden = model.joint_forward(batch["input_ids"], layout, batch["pixel_values"])[0].hidden
             t = batch["query_targets"]
             valid = t != IGNORE
-            loss = F.cross_entropy(model.lm_head(hidden[valid]).float(), t[valid])
+            loss = linear_cross_entropy(hidden[valid], model.lm_head.weight, t[valid])[0].mean()
         loss.backward()
         opt.step()
         opt.zero_grad(set_to_none=True)
 
-    fn = {"prefix": prefix, "fast_nograd": fast_nograd, "step": step, "joint_step": joint_step}[mode]
+    fn = {
+        "prefix": prefix,
+        "fast_nograd": fast_nograd,
+        "step": step,
+        "step_plain": step_plain,
+        "joint_step": joint_step,
+    }[mode]
     base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     if device == "cuda":
         torch.cuda.reset_peak_memory_stats()
@@ -140,7 +153,7 @@ def main() -> None:
         print(json.dumps(run_mode(a.mode, a.preset, a.batch_size, a.iters, a.device)))
         return
     res = {}
-    for mode in ("prefix", "fast_nograd", "step", "joint_step"):
+    for mode in ("prefix", "fast_nograd", "step", "step_plain", "joint_step"):
         out = subprocess.run(
             [sys.executable, __file__, "--mode", mode, "--preset", a.preset, "--batch-size", str(a.batch_size),
              "--iters", str(a.iters), "--device", a.device],
@@ -156,6 +169,7 @@ def main() -> None:
         "prefix": "no-grad generalist prefix (floor)",
         "fast_nograd": "no-grad fast-path forward",
         "step": "stage-1 step (fast path)",
+        "step_plain": "same, head + F.cross_entropy",
         "joint_step": "step through the joint reference",
     }
     for m, r in res.items():
@@ -165,9 +179,11 @@ def main() -> None:
         f"step / no-grad fast-path forward: {ratio:.2f}x (goal <= 1.5x: {'PASS' if ratio <= 1.5 else 'FAIL'})"
     )
     print(f"step / no-grad prefix alone: {res['step']['p50_ms'] / res['prefix']['p50_ms']:.2f}x")
+    print(f"step / same step with the plain head: {res['step']['p50_ms'] / res['step_plain']['p50_ms']:.2f}x")
     print(
-        f"step / joint-reference step: time {res['step']['p50_ms'] / res['joint_step']['p50_ms']:.2f}x, "
-        f"peak memory {res['step']['peak_mib'] / max(res['joint_step']['peak_mib'], 1e-9):.2f}x"
+        f"step / joint-reference step (same chunked loss): time "
+        f"{res['step']['p50_ms'] / res['joint_step']['p50_ms']:.2f}x, peak memory {res['step']['peak_mib']:.1f} "
+        f"vs {res['joint_step']['peak_mib']:.1f} MiB"
     )
 
 

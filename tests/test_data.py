@@ -136,6 +136,29 @@ def test_writer_is_deterministic_and_resumes(tmp_path):
             assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
 
 
+def test_resume_rewrites_shards_written_with_other_settings(tmp_path):
+    calls = []
+
+    def make(i, size):
+        calls.append(i)
+        return procedural_sample(i, image_size=size)
+
+    def write(size):
+        calls.clear()
+        return write_shards(
+            tmp_path, lambda i: make(i, size), 16, fmt=VQA_FORMAT, samples_per_shard=8,
+            extra={"image_size": size}, progress=False,
+        )  # fmt: skip
+
+    write(32)
+    before = (tmp_path / "shard-000000.tar").read_bytes()
+    write(32)
+    assert calls == []  # same settings: every shard is reused
+    m = write(16)  # e.g. another camera: the old shards are stale
+    assert calls == list(range(16)) and m["image_size"] == 16
+    assert (tmp_path / "shard-000000.tar").read_bytes() != before
+
+
 def test_procedural_splits_are_disjoint_and_varied():
     train = {procedural_sample(i, split="train").images[0].tobytes() for i in range(50)}
     val = {procedural_sample(i, split="val").images[0].tobytes() for i in range(50)}

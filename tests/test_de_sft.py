@@ -7,12 +7,14 @@ from pathlib import Path
 import lightning as L
 import pytest
 import torch
+import torch.nn.functional as F
 import yaml
 
 from motvla.cli import main
 from motvla.data import Source, VQADataModule, write_shards
 from motvla.data.formats import VQA_FORMAT
 from motvla.data.procedural import procedural_sample
+from motvla.data.vqa import IGNORE, batch_layout
 from motvla.stages.de_sft import DomainExpertSFT
 
 ROOT = Path(__file__).parents[1]
@@ -105,6 +107,47 @@ def _probe(module):
     )
     with torch.no_grad():
         return m.generalist_logits(ids, layout, pv)
+
+
+def test_chunked_loss_equals_the_plain_head(shapes):
+    dm = _dm(shapes)
+    dm.setup()
+    batch = next(iter(dm.train_dataloader()))
+    runs = []
+    for chunked in (True, False):
+        m = DomainExpertSFT(preset="debug", chunked_loss=chunked)
+        m.configure_model()
+        loss, st = m._fast_loss(batch)
+        loss.backward()
+        runs.append(
+            (loss.detach(), st["pred"], {n: p.grad for n, p in m.named_parameters() if p.requires_grad})
+        )
+    (l1, p1, g1), (l2, p2, g2) = runs
+    torch.testing.assert_close(l1, l2, atol=1e-5, rtol=1e-5)
+    assert torch.equal(p1, p2)
+    assert g1.keys() == g2.keys() and len(g1) > 10
+    for k in g1:
+        torch.testing.assert_close(g1[k], g2[k], atol=1e-6, rtol=1e-4, msg=k)
+
+
+def test_slow_loss_equals_full_logits_cross_entropy(shapes):
+    dm = _dm(shapes)
+    dm.setup()
+    batch = next(b for b in dm.train_dataloader() if (b["labels"] != IGNORE).any())
+    m = DomainExpertSFT(preset="debug", variant="generalist", slow_loss_weight=1.0)
+    m.configure_model()
+    loss = m._slow_loss(batch)
+    loss.backward()
+    g1 = {n: p.grad.clone() for n, p in m.named_parameters() if p.grad is not None}
+    m.zero_grad()
+    logits = m.model.generalist_logits(batch["input_ids"], batch_layout(batch), batch["pixel_values"])
+    ref = F.cross_entropy(logits[:, :-1].flatten(0, 1), batch["labels"][:, 1:].flatten(), ignore_index=IGNORE)
+    ref.backward()
+    torch.testing.assert_close(loss, ref, atol=1e-5, rtol=1e-5)
+    assert "model.embed_tokens.weight" in g1  # the tied head trains in this variant
+    for n, p in m.named_parameters():
+        if p.grad is not None:
+            torch.testing.assert_close(g1[n], p.grad, atol=1e-6, rtol=1e-4, msg=n)
 
 
 def test_exact_trainable_set_and_optimizer_state(shapes, tmp_path):

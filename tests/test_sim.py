@@ -49,6 +49,29 @@ def test_demo_has_contiguous_motion_segments_with_the_task_phrases(env_id):
     assert ep.success and ep.seed < 1_000_000
 
 
+def test_demo_camera_is_the_tasks_and_recorded():
+    from motvla.sim.env import camera_record, make_env
+    from motvla.sim.tasks import TASKS
+
+    spec = TASKS["PickCube-v1"]
+    assert spec.camera is not None and TASKS["PegInsertionSide-v1"].camera is None
+    env = make_env("PickCube-v1", obs_mode="rgb", image_size=32)
+    try:
+        cfg = env.unwrapped._sensor_configs["base_camera"]
+        assert cfg.width == cfg.height == 32 and cfg.fov == pytest.approx(spec.camera.fov)
+        assert np.allclose(
+            cfg.pose.raw_pose[0].numpy()[:3] if hasattr(cfg.pose, "raw_pose") else cfg.pose.p, spec.camera.eye
+        )
+    finally:
+        env.close()
+    assert camera_record("PickCube-v1") == {
+        "eye": spec.camera.eye,
+        "target": spec.camera.target,
+        "fov": spec.camera.fov,
+    }
+    assert camera_record("PegInsertionSide-v1") is None
+
+
 def test_both_shard_kinds_load_through_the_datamodules(tmp_path):
     from motvla.data import EpisodeDataModule, Source, VQADataModule
     from motvla.sim.dataset import build_task_data

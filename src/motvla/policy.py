@@ -40,6 +40,7 @@ class Policy:
         control_mode: str | None = None,
         env_id: str | None = None,
         image_size: int | None = None,
+        camera: dict | str | None = "unrecorded",
         sampler: Sampler = "ddim",
         num_inference_steps: int = 10,
         n_action_steps: int = 8,
@@ -53,6 +54,8 @@ class Policy:
             backbone: the frozen stage-1 MoTVLA (needed unless ``hde == 'none'``).
             n_action_steps: actions executed per denoised chunk (<= the action horizon).
             reason_every: environment steps between fast-reasoning calls (default: once per chunk).
+            camera: the demo camera of the training frames (the episode manifest's ``camera``; None: the
+                env's own); rollouts refuse a task whose demo camera is now another.
         """
         c = expert.config
         if not 1 <= n_action_steps <= c.action_horizon:
@@ -78,6 +81,7 @@ class Policy:
         self.control_mode = control_mode
         self.env_id = env_id
         self.image_size = image_size
+        self.camera = camera
         self.seed = seed
         self.device = next(expert.parameters()).device
         self.timings: dict[str, list[float]] = {"reason": [], "denoise": []}
@@ -129,6 +133,7 @@ class Policy:
             control_mode=meta.get("control_mode"),
             env_id=meta.get("env_id"),
             image_size=meta.get("image_size"),
+            camera=meta.get("camera", "unrecorded"),
             sampler=meta.get("sampler", "ddim"),
             num_inference_steps=meta.get("num_inference_steps", 10),
         )

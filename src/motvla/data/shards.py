@@ -64,7 +64,7 @@ def write_shards(
     if own:
         pool = worker_pool(workers)
     try:
-        _write_all(out, make, num_samples, n_shards, prefix, samples_per_shard, infos, bar, pool)
+        _write_all(out, make, num_samples, n_shards, prefix, samples_per_shard, infos, bar, pool, extra)
     finally:
         if own:
             pool.terminate()
@@ -92,8 +92,12 @@ def worker_pool(workers: int):
     return mp.get_context("spawn").Pool(workers)
 
 
-def _write_all(out, make, num_samples, n_shards, prefix, samples_per_shard, infos, bar, pool) -> None:
+def _write_all(out, make, num_samples, n_shards, prefix, samples_per_shard, infos, bar, pool, extra) -> None:
     import webdataset as wds
+
+    # A shard is reused only if it was written with the same settings (``extra``, e.g. the camera):
+    # resuming after a settings change rewrites it instead of mixing old and new samples.
+    settings = json.loads(json.dumps(extra or {}))
 
     for s in range(n_shards):
         name = f"{prefix}-{s:06d}.tar"
@@ -101,7 +105,7 @@ def _write_all(out, make, num_samples, n_shards, prefix, samples_per_shard, info
         lo, hi = s * samples_per_shard, min(num_samples, (s + 1) * samples_per_shard)
         if (out / name).is_file() and info_path.is_file():
             info = json.loads(info_path.read_text())
-            if info.get("range") == [lo, hi]:
+            if info.get("range") == [lo, hi] and info.get("settings") == settings:
                 infos.append(info)
                 bar.update(hi - lo)
                 continue
@@ -127,6 +131,7 @@ def _write_all(out, make, num_samples, n_shards, prefix, samples_per_shard, info
         info = {
             "name": name,
             "range": [lo, hi],
+            "settings": settings,
             "count": count,
             "sources": dict(sources),
             "modes": dict(modes),

@@ -374,9 +374,15 @@ class MoTVLA(nn.Module):
         self, input_ids: torch.Tensor, layout: TokenLayout, pixel_values: torch.Tensor | None = None
     ) -> torch.Tensor:
         """Generalist-only logits (B, T, V) over a prompt (no queries): the HF-parity path."""
+        return self.lm_head(self.generalist_hidden(input_ids, layout, pixel_values))
+
+    def generalist_hidden(
+        self, input_ids: torch.Tensor, layout: TokenLayout, pixel_values: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """The generalist's final-norm hidden states (B, T, D) over a prompt: ``lm_head`` of them is the logits."""
         self._check_length(input_ids.shape[1], "prompt")
         h = self.generalist(self.embed(input_ids, pixel_values), layout)
-        return self.lm_head(self.norm(h))
+        return self.norm(h)
 
     def _check_length(self, n: int, what: str) -> None:
         limit = self.config.max_position_embeddings

@@ -24,6 +24,7 @@ from motvla.data.formats import EPISODE_FORMAT, VQA_FORMAT, Episode, VQASample
 from motvla.data.shards import load_manifest, shard_urls, write_shards
 from motvla.data.stats import compute_episode_stats
 from motvla.sim.demos import EVAL_SEED_START, demo_maker, episode_vqa_samples
+from motvla.sim.env import camera_record
 from motvla.sim.tasks import task
 
 VAL_SEED_OFFSET = 500_000
@@ -74,7 +75,12 @@ def write_robot_vqa(
         fmt=VQA_FORMAT,
         prefix="robot",
         samples_per_shard=512,
-        extra={"episodes": str(ep_dir), "stride": stride, "prompt_indices": prompt_indices},
+        extra={
+            "episodes": str(ep_dir),
+            "episodes_camera": load_manifest(ep_dir).get("camera"),
+            "stride": stride,
+            "prompt_indices": prompt_indices,
+        },
         desc=f"robot VQA {out.parent.parent.name}/{out.name}",
         progress=progress,
     )
@@ -130,6 +136,7 @@ def build_task_data(
                 "eval_seed_start": EVAL_SEED_START,
                 "image_size": image_size,
                 "control_mode": control_mode,
+                "camera": camera_record(env_id),
                 "steps": list(spec.steps),
                 "prompts": list(spec.prompts),
             },
@@ -156,13 +163,17 @@ def build_task_data(
 
 
 def is_complete(out: str | os.PathLike, env_id: str) -> bool:
-    """Whether ``build_task_data`` finished for ``env_id`` under ``out`` (its summary is written last)."""
+    """Whether ``build_task_data`` finished for ``env_id`` under ``out`` (its summary is written last) with
+    the current demo camera."""
     root = Path(out) / env_id
     try:
         load_manifest(root / "vqa" / "val")
+        episodes = load_manifest(root / "episodes" / "train")
     except (FileNotFoundError, ValueError):
         return False
-    return (root / "summary.json").is_file()
+    # Demos rendered from another camera are stale: rebuilding rewrites them (write_shards compares settings).
+    same_camera = episodes.get("camera") == json.loads(json.dumps(camera_record(env_id)))
+    return same_camera and (root / "summary.json").is_file()
 
 
 def build_default_data(

@@ -27,6 +27,22 @@ def require_maniskill():
     return gymnasium
 
 
+def camera_of(env_id: str):
+    """The demo camera of ``env_id`` (:attr:`motvla.sim.tasks.TaskSpec.camera`), or None for the env's own."""
+    from motvla.sim.tasks import TASKS
+
+    spec = TASKS.get(env_id)
+    return spec.camera if spec is not None else None
+
+
+def camera_record(env_id: str) -> dict | None:
+    """The demo camera of ``env_id`` as manifests and checkpoints record it (None: the env's own)."""
+    import dataclasses
+
+    cam = camera_of(env_id)
+    return None if cam is None else dataclasses.asdict(cam)
+
+
 def make_env(
     env_id: str,
     *,
@@ -36,11 +52,17 @@ def make_env(
     max_episode_steps: int | None = None,
     **kwargs: Any,
 ):
-    """``gym.make`` on the CPU simulation and CPU renderer; rendering failures become ``SimulatorUnavailable``."""
+    """``gym.make`` on the CPU simulation and CPU renderer; rendering failures become ``SimulatorUnavailable``.
+
+    With ``image_size``, the camera renders at that size from the task's demo camera (:func:`camera_of`),
+    so demos and closed-loop rollouts see the same view."""
     gym = require_maniskill()
     extra = dict(kwargs)
     if image_size is not None:
         extra["sensor_configs"] = {"width": image_size, "height": image_size}
+        cam = camera_of(env_id)
+        if cam is not None:
+            extra["sensor_configs"]["base_camera"] = cam.sensor_config()
     if max_episode_steps is not None:
         extra["max_episode_steps"] = max_episode_steps
     try:

@@ -15,6 +15,7 @@ policy or the simulator failed; a failed episode counts as unsuccessful and the 
 from __future__ import annotations
 
 import contextlib
+import json
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
@@ -23,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from motvla.sim.demos import EVAL_SEED_START, robot_state
-from motvla.sim.env import RENDER_HINT, SimulatorUnavailable, make_env
+from motvla.sim.env import RENDER_HINT, SimulatorUnavailable, camera_record, make_env
 from motvla.sim.tasks import task
 
 
@@ -100,6 +101,15 @@ def rollout(
     image_size = image_size or getattr(policy, "image_size", None) or 64
     control_mode = control_mode or getattr(policy, "control_mode", None) or spec.control_mode
     make = make or make_env
+    trained_camera = getattr(policy, "camera", "unrecorded")
+    if trained_camera != "unrecorded" and getattr(policy, "env_id", None) == env_id:
+        now = json.loads(json.dumps(camera_record(env_id)))
+        if trained_camera != now:
+            raise ValueError(
+                f"this policy was trained on {env_id} frames from the camera {trained_camera}, but the task's "
+                f"demo camera is now {now} (motvla.sim.tasks): regenerate the demos (`motvla data default`) "
+                "and retrain stage 2, or evaluate with the code version it was trained with."
+            )
 
     def build():
         return make(

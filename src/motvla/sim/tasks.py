@@ -12,6 +12,32 @@ from dataclasses import dataclass
 
 
 @dataclass(frozen=True)
+class Camera:
+    """The demo camera (ManiSkill's ``base_camera`` moved): where it is, what it looks at, its vertical
+    field of view in radians. The demos are rendered with it and the policy sees it in closed loop."""
+
+    eye: tuple[float, float, float]
+    target: tuple[float, float, float]
+    fov: float
+
+    def sensor_config(self) -> dict:
+        """The ``sensor_configs`` entry of ``gym.make`` for this camera (pose as [x, y, z, qw, qx, qy, qz])."""
+        from mani_skill.utils import sapien_utils
+
+        pose = sapien_utils.look_at(list(self.eye), list(self.target))
+        raw = pose.raw_pose[0].tolist() if hasattr(pose, "raw_pose") else [*pose.p, *pose.q]
+        return {"pose": [float(x) for x in raw], "fov": float(self.fov)}
+
+
+TABLETOP_CAMERA = Camera(eye=(0.25, 0.0, 0.4), target=(-0.1, 0.0, 0.05), fov=1.2)
+"""In front of the robot, close to the cube region and looking down at it. ManiSkill's default
+``base_camera`` of PickCube / StackCube (eye (0.3, 0, 0.6), 90 degree field of view) shows the cube as
+about 2 px of a 64 px frame, and which motion step a frame belongs to (the gripper around the cube, the
+cube lifted) was not recoverable from it: a CNN trained on the 64 px frames alone reached 0.85 / 0.62
+held-out accuracy on the PickCube / StackCube motion steps, 0.72 / 0.55 at 32 px."""
+
+
+@dataclass(frozen=True)
 class TaskSpec:
     env_id: str
     solution: str
@@ -28,6 +54,8 @@ class TaskSpec:
     """The policy's control mode. Position-only deltas learn best where the plan keeps the gripper's
     orientation (PickCube, StackCube); the peg and the tool are re-oriented on the way, which position
     deltas cannot follow (their replays fail), so those tasks use ``pd_ee_delta_pose``."""
+    camera: Camera | None = None
+    """The demo camera; ``None`` keeps the environment's own ``base_camera``."""
 
 
 _SOL = "mani_skill.examples.motionplanning.panda.solutions."
@@ -53,6 +81,7 @@ TASKS: dict[str, TaskSpec] = {
                 "Pick up the red cube and stack it on the green one.",
             ),
             eval_steps=200,
+            camera=TABLETOP_CAMERA,
         ),
         TaskSpec(
             env_id="PickCube-v1",
@@ -70,6 +99,7 @@ TASKS: dict[str, TaskSpec] = {
                 "Grab the red block and bring it to the green marker.",
             ),
             eval_steps=150,
+            camera=TABLETOP_CAMERA,
         ),
         TaskSpec(
             env_id="PegInsertionSide-v1",

@@ -182,6 +182,7 @@ class ActionExpertDP(L.LightningModule):
             "control_mode": dm.manifest.get("control_mode"),
             "image_size": dm.manifest.get("image_size"),
             "task_prompts": dm.manifest.get("prompts"),
+            **({"camera": dm.manifest["camera"]} if "camera" in dm.manifest else {}),
         }
 
     def state_dict(self, *args, **kwargs):

@@ -25,6 +25,7 @@ import torch.nn.functional as F
 
 from motvla.data.vqa import IGNORE, batch_layout
 from motvla.model import MoTVLA
+from motvla.model.losses import linear_cross_entropy, plain_weight
 from motvla.stages.checkpointing import AtomicCheckpointIO, fingerprint
 from motvla.stages.freezing import keep_frozen_in_eval, set_trainable
 from motvla.stages.optim import adamw_warmup_cosine
@@ -62,6 +63,7 @@ class DomainExpertSFT(L.LightningModule):
         slow_loss_weight: float = 0.0,
         init_seed: int = 0,
         max_val_records: int = 2000,
+        chunked_loss: bool = True,
     ) -> None:
         """
         Args:
@@ -81,6 +83,10 @@ class DomainExpertSFT(L.LightningModule):
             slow_loss_weight: weight of the next-token loss on ``slow`` samples (generalist dialogue targets);
                 only meaningful when the generalist trains (ignored, with a warning, otherwise).
             max_val_records: validation predictions kept per run for the metrics callback.
+            chunked_loss: compute the training loss through the head chunk by chunk over the vocabulary
+                (:func:`motvla.model.losses.linear_cross_entropy`: the same loss and gradients without the
+                (N, V) logits); False applies ``lm_head`` and ``F.cross_entropy``. A head that is not a plain
+                local ``nn.Linear`` (PEFT-wrapped, ZeRO-3 / FSDP-sharded) always takes the plain path.
         """
         super().__init__()
         self.save_hyperparameters()
@@ -147,9 +153,9 @@ class DomainExpertSFT(L.LightningModule):
     # ------------------------------------------------------------------ steps
 
     def _fast_loss(self, batch, full_logits: bool = False) -> tuple[torch.Tensor, dict[str, Any]]:
-        """Token-wise NLL at the query positions that have a target. The head is applied only there
-        (the (B, Q, V) logits are the largest tensor of a small model's step), unless ``full_logits``:
-        validation decodes every query."""
+        """Token-wise NLL at the query positions that have a target. The head is applied only there,
+        chunked over the vocabulary (the (B, Q, V) logits are the largest tensor of a small model's step),
+        unless ``full_logits``: validation decodes every query."""
         out = self.model(
             batch["input_ids"], batch_layout(batch), batch["pixel_values"], with_logits=full_logits
         )
@@ -160,12 +166,18 @@ class DomainExpertSFT(L.LightningModule):
             logits = out.logits.float()
             pred = logits.argmax(-1)
             sel_logits = logits[valid]
+            tok_loss = F.cross_entropy(sel_logits, targets[valid], reduction="none")
         else:
-            sel_logits = self.model.lm_head(out.hidden[valid]).float()
             pred = torch.full_like(targets, IGNORE)
-            pred[valid] = sel_logits.argmax(-1)
-        per_tok = torch.zeros(targets.shape, device=targets.device, dtype=sel_logits.dtype)
-        per_tok = per_tok.masked_scatter(valid, F.cross_entropy(sel_logits, targets[valid], reduction="none"))
+            weight = plain_weight(self.model.lm_head) if self.hparams.chunked_loss else None
+            if weight is not None:
+                tok_loss, pred[valid] = linear_cross_entropy(out.hidden[valid], weight, targets[valid])
+            else:
+                sel_logits = self.model.lm_head(out.hidden[valid]).float()
+                pred[valid] = sel_logits.argmax(-1)
+                tok_loss = F.cross_entropy(sel_logits, targets[valid], reduction="none")
+        per_tok = torch.zeros(targets.shape, device=targets.device, dtype=tok_loss.dtype)
+        per_tok = per_tok.masked_scatter(valid, tok_loss)
         loss = per_tok.sum() / n.clamp(min=1)
         correct = (pred == targets) & valid
         return loss, {"per_tok": per_tok, "valid": valid, "correct": correct, "pred": pred, "n": n}
@@ -174,10 +186,15 @@ class DomainExpertSFT(L.LightningModule):
         labels = batch["labels"]
         if not (labels != IGNORE).any():
             return torch.zeros((), device=labels.device)
-        logits = self.model.generalist_logits(batch["input_ids"], batch_layout(batch), batch["pixel_values"])
-        return F.cross_entropy(
-            logits[:, :-1].float().flatten(0, 1), labels[:, 1:].flatten(), ignore_index=IGNORE
-        )
+        hidden = self.model.generalist_hidden(batch["input_ids"], batch_layout(batch), batch["pixel_values"])
+        valid = (
+            labels[:, 1:] != IGNORE
+        )  # position t predicts token t + 1; the head runs only where it is scored
+        h, t = hidden[:, :-1][valid], labels[:, 1:][valid]
+        weight = plain_weight(self.model.lm_head) if self.hparams.chunked_loss else None
+        if weight is not None:
+            return linear_cross_entropy(h, weight, t)[0].mean()
+        return F.cross_entropy(self.model.lm_head(h).float(), t)
 
     def training_step(self, batch, batch_idx):
         loss, st = self._fast_loss(batch)

@@ -26,6 +26,7 @@ COPY_KEYS = (
     "eval_seed_start",
     "image_size",
     "control_mode",
+    "camera",
     "steps",
     "prompts",
     "stats",
