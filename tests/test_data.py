@@ -622,3 +622,21 @@ def test_chunked_decoding_counts_and_orders_like_one_at_a_time(tmp_path, tokeniz
     assert runs[0] == runs[1] == runs[2]
     keys, summary, examples = runs[0]
     assert len(keys) == 9 and summary["bad"] == 3 and all(str(url) in e for e in examples)
+
+
+def test_rollout_refuses_a_policy_trained_on_another_camera():
+    from types import SimpleNamespace
+
+    from motvla.sim.env import camera_record
+    from motvla.sim.rollout import rollout
+
+    def never(*a, **k):
+        raise AssertionError("the environment must not be built")
+
+    old = {"eye": [0.3, 0.0, 0.6], "target": [-0.1, 0.0, 0.1], "fov": 1.5708}
+    policy = SimpleNamespace(camera=old, env_id="PickCube-v1", image_size=64, control_mode=None)
+    with pytest.raises(
+        ValueError, match=r"trained on PickCube-v1 frames from the camera .* regenerate the demos"
+    ):
+        rollout(policy, "PickCube-v1", [1_000_000], make=never)
+    assert camera_record("PickCube-v1") != old
