@@ -20,6 +20,8 @@ softmax statistics in float32. The result equals ``F.cross_entropy(h @ W.T, targ
 
 from __future__ import annotations
 
+import weakref
+
 import torch
 
 DEFAULT_CHUNK = 4096
@@ -38,16 +40,16 @@ _CAST_CACHE: dict = {}
 
 def _cast(weight: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     """``weight.to(dtype)``, cached while the weight is unchanged (a frozen head is cast once per run, not
-    twice per step: the cast of a 152k x D head costs more than a stage-1 step's expert)."""
+    twice per step: the cast of a 152k x D head costs more than a stage-1 step's expert). The cache holds a
+    weak reference to the weight itself, so a new tensor at a freed one's address never hits it."""
     if weight.dtype == dtype:
         return weight
-    key = (weight.data_ptr(), dtype)
-    hit = _CAST_CACHE.get(key)
-    if hit is not None and hit[0] == weight._version and hit[1] == tuple(weight.shape):
+    hit = _CAST_CACHE.get(dtype)
+    if hit is not None and hit[0]() is weight and hit[1] == weight._version:
         return hit[2]
     out = weight.detach().to(dtype)
     _CAST_CACHE.clear()  # one head per process is the case this serves; never hold stale copies
-    _CAST_CACHE[key] = (weight._version, tuple(weight.shape), out)
+    _CAST_CACHE[dtype] = (weakref.ref(weight), weight._version, out)
     return out
 
 
