@@ -190,6 +190,21 @@ def test_loss_falls_and_frozen_generalist_is_bit_identical(shapes, tmp_path):
     assert torch.equal(_probe(module), before)
 
 
+@pytest.mark.parametrize(("trainable", "unchanged"), [(None, 1.0), (["expert", "queries", "connector"], 0.0)])
+def test_generalist_check_sees_the_shared_vision_path(shapes, tmp_path, trainable, unchanged):
+    from motvla.callbacks.reasoning_metrics import ReasoningMetrics
+
+    cb = ReasoningMetrics(meteor=False, table_rows=0, check_tokens=4)
+    module = DomainExpertSFT(lr=1e-2, warmup_steps=1, trainable=trainable)
+    trainer = _trainer(
+        tmp_path, 3, enable_checkpointing=False, callbacks=[cb], limit_val_batches=1, val_check_interval=3
+    )
+    trainer.fit(module, datamodule=_dm(shapes))
+    assert any("<image>" in p for p in cb._probe_prompts)
+    # the connector is shared with the generalist: training it changes what the generalist sees
+    assert trainer.callback_metrics["val/generalist_unchanged"].item() == unchanged
+
+
 def test_generalist_variant_changes_the_generalist(shapes, tmp_path):
     module = DomainExpertSFT(variant="generalist", lr=1e-3, warmup_steps=1)
     module.configure_model()

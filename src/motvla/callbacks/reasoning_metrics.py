@@ -139,6 +139,7 @@ class ReasoningMetrics(L.Callback):
         self.check_prompts = check_prompts
         self.check_tokens = check_tokens
         self._reference: dict[str, Any] | None = None
+        self._probe_images: list[list[Any]] | None = None
         self._scorer: CaptionScorer | None = None
         self.last: dict[str, float] = {}
 
@@ -149,22 +150,34 @@ class ReasoningMetrics(L.Callback):
         prompts = self._probe_prompts
         was_training = model.training
         model.eval()
+        images = self._probe_images
         with torch.no_grad():
-            ids, layout, pv = model.encode(prompts)
+            ids, layout, pv = model.encode(prompts, images)
             logits = model.generalist_logits(ids, layout, pv).float().cpu()
-            slow = model.slow_reason(prompts, max_new_tokens=self.check_tokens, stop_at_eos=False)
+            slow = model.slow_reason(prompts, images, max_new_tokens=self.check_tokens, stop_at_eos=False)
         model.train(was_training)
         return {"logits": logits, "tokens": slow.token_ids}
 
     def on_fit_start(self, trainer, pl_module) -> None:
         if not self.check_generalist:
             return
-        self._probe_prompts = [
+        prompts = [
             "Describe the scene in detail.",
             "Your meta task is: stack the red cube on top of the green cube.",
             "What colour is the cube?",
             "How many objects are there?",
         ][: self.check_prompts]
+        self._probe_images = None
+        vision = pl_module.model.config.vision
+        if vision is not None:
+            # every other prompt sees a fixed image, so a change of the shared vision tower or connector
+            # (which the generalist reads too) is caught as well
+            from motvla.data.procedural import procedural_sample
+
+            img = procedural_sample(0, split="test", image_size=vision.image_size).images[0]
+            prompts = [f"<image> {p}" if i % 2 == 0 else p for i, p in enumerate(prompts)]
+            self._probe_images = [[img] if i % 2 == 0 else [] for i in range(len(prompts))]
+        self._probe_prompts = prompts
         self._reference = self._probe(pl_module)
 
     def on_fit_end(self, trainer, pl_module) -> None:
