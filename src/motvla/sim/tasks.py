@@ -32,9 +32,10 @@ class Camera:
 TABLETOP_CAMERA = Camera(eye=(0.25, 0.0, 0.4), target=(-0.1, 0.0, 0.05), fov=1.2)
 """In front of the robot, close to the cube region and looking down at it. ManiSkill's default
 ``base_camera`` of PickCube / StackCube (eye (0.3, 0, 0.6), 90 degree field of view) shows the cube as
-about 2 px of a 64 px frame, and which motion step a frame belongs to (the gripper around the cube, the
-cube lifted) was not recoverable from it: a CNN trained on the 64 px frames alone reached 0.85 / 0.62
-held-out accuracy on the PickCube / StackCube motion steps, 0.72 / 0.55 at 32 px."""
+about 2 px of a 64 px frame, from which the motion step of a frame (the gripper around the cube, the cube
+lifted) is hard to see: a CNN trained on the 32 px frames alone tells it 0.72 / 0.59 of the time on
+held-out PickCube / StackCube demos from the default camera, 0.89 / 0.62 from this one
+(``benchmarks/phase_probe.py``)."""
 
 
 @dataclass(frozen=True)
