@@ -65,8 +65,8 @@ def test_demo_camera_is_the_tasks_and_recorded():
     finally:
         env.close()
     assert camera_record("PickCube-v1") == {
-        "eye": spec.camera.eye,
-        "target": spec.camera.target,
+        "eye": list(spec.camera.eye),
+        "target": list(spec.camera.target),
         "fov": spec.camera.fov,
     }
     assert camera_record("PegInsertionSide-v1") is None

@@ -107,7 +107,7 @@ class _LinearCrossEntropy(torch.autograd.Function):
         need_h, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         N, V = h.shape[0], weight.shape[0]
         hc = h.to(dtype)
-        wc = weight.to(dtype)
+        wc = _cast(weight, dtype)  # the forward's cast (the head has not changed since)
         grad_h = torch.zeros(h.shape, dtype=torch.float32, device=h.device) if need_h else None
         grad_w = torch.zeros_like(weight) if need_w else None
         rows = torch.arange(N, device=h.device)
@@ -149,6 +149,19 @@ def linear_cross_entropy(
     if targets.numel() and (int(targets.min()) < 0 or int(targets.max()) >= weight.shape[0]):
         raise ValueError(f"targets must lie in [0, {weight.shape[0]}): select the rows with a target first")
     return _LinearCrossEntropy.apply(hidden, weight, targets, chunk, _compute_dtype(hidden))
+
+
+def head_cross_entropy(
+    head: torch.nn.Module, hidden: torch.Tensor, targets: torch.Tensor, chunked: bool = True
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-token ``cross_entropy(head(hidden), targets)`` (float32) and the argmax token: through
+    :func:`linear_cross_entropy` when ``chunked`` and the head's weight can be used outside its call
+    (:func:`plain_weight`), else ``head`` + ``F.cross_entropy``."""
+    weight = plain_weight(head) if chunked else None
+    if weight is not None:
+        return linear_cross_entropy(hidden, weight, targets)
+    logits = head(hidden).float()
+    return torch.nn.functional.cross_entropy(logits, targets, reduction="none"), logits.argmax(-1)
 
 
 def plain_weight(module: torch.nn.Module) -> torch.Tensor | None:

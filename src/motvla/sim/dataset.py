@@ -172,7 +172,7 @@ def is_complete(out: str | os.PathLike, env_id: str) -> bool:
     except (FileNotFoundError, ValueError):
         return False
     # Demos rendered from another camera are stale: rebuilding rewrites them (write_shards compares settings).
-    same_camera = episodes.get("camera") == json.loads(json.dumps(camera_record(env_id)))
+    same_camera = episodes.get("camera") == camera_record(env_id)
     return same_camera and (root / "summary.json").is_file()
 
 

@@ -36,11 +36,10 @@ def camera_of(env_id: str):
 
 
 def camera_record(env_id: str) -> dict | None:
-    """The demo camera of ``env_id`` as manifests and checkpoints record it (None: the env's own)."""
-    import dataclasses
-
+    """The demo camera of ``env_id`` as manifests and checkpoints record it, in JSON form (lists, so it
+    compares equal to a recorded one read back); None: the env's own."""
     cam = camera_of(env_id)
-    return None if cam is None else dataclasses.asdict(cam)
+    return None if cam is None else {"eye": list(cam.eye), "target": list(cam.target), "fov": cam.fov}
 
 
 def make_env(

@@ -15,7 +15,6 @@ policy or the simulator failed; a failed episode counts as unsuccessful and the 
 from __future__ import annotations
 
 import contextlib
-import json
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
@@ -103,7 +102,7 @@ def rollout(
     make = make or make_env
     trained_camera = getattr(policy, "camera", "unrecorded")
     if trained_camera != "unrecorded" and getattr(policy, "env_id", None) == env_id:
-        now = json.loads(json.dumps(camera_record(env_id)))
+        now = camera_record(env_id)
         if trained_camera != now:
             raise ValueError(
                 f"this policy was trained on {env_id} frames from the camera {trained_camera}, but the task's "

@@ -25,7 +25,7 @@ import torch.nn.functional as F
 
 from motvla.data.vqa import IGNORE, batch_layout
 from motvla.model import MoTVLA
-from motvla.model.losses import linear_cross_entropy, plain_weight
+from motvla.model.losses import head_cross_entropy
 from motvla.stages.checkpointing import AtomicCheckpointIO, fingerprint
 from motvla.stages.freezing import keep_frozen_in_eval, set_trainable
 from motvla.stages.optim import adamw_warmup_cosine
@@ -169,13 +169,9 @@ class DomainExpertSFT(L.LightningModule):
             tok_loss = F.cross_entropy(sel_logits, targets[valid], reduction="none")
         else:
             pred = torch.full_like(targets, IGNORE)
-            weight = plain_weight(self.model.lm_head) if self.hparams.chunked_loss else None
-            if weight is not None:
-                tok_loss, pred[valid] = linear_cross_entropy(out.hidden[valid], weight, targets[valid])
-            else:
-                sel_logits = self.model.lm_head(out.hidden[valid]).float()
-                pred[valid] = sel_logits.argmax(-1)
-                tok_loss = F.cross_entropy(sel_logits, targets[valid], reduction="none")
+            tok_loss, pred[valid] = head_cross_entropy(
+                self.model.lm_head, out.hidden[valid], targets[valid], self.hparams.chunked_loss
+            )
         per_tok = torch.zeros(targets.shape, device=targets.device, dtype=tok_loss.dtype)
         per_tok = per_tok.masked_scatter(valid, tok_loss)
         loss = per_tok.sum() / n.clamp(min=1)
@@ -187,14 +183,12 @@ class DomainExpertSFT(L.LightningModule):
         if not (labels != IGNORE).any():
             return torch.zeros((), device=labels.device)
         hidden = self.model.generalist_hidden(batch["input_ids"], batch_layout(batch), batch["pixel_values"])
-        valid = (
-            labels[:, 1:] != IGNORE
-        )  # position t predicts token t + 1; the head runs only where it is scored
-        h, t = hidden[:, :-1][valid], labels[:, 1:][valid]
-        weight = plain_weight(self.model.lm_head) if self.hparams.chunked_loss else None
-        if weight is not None:
-            return linear_cross_entropy(h, weight, t)[0].mean()
-        return F.cross_entropy(self.model.lm_head(h).float(), t)
+        # position t predicts token t + 1; the head runs only where it is scored
+        valid = labels[:, 1:] != IGNORE
+        tok_loss, _ = head_cross_entropy(
+            self.model.lm_head, hidden[:, :-1][valid], labels[:, 1:][valid], self.hparams.chunked_loss
+        )
+        return tok_loss.mean()
 
     def training_step(self, batch, batch_idx):
         loss, st = self._fast_loss(batch)
