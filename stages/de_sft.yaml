@@ -43,6 +43,9 @@ model:
   init_args:
     preset: debug
     variant: expert
+    # The fast-reasoning state token (motvla.model.state): the Panda's robot state (qpos 9 + qvel 9 + TCP
+    # pose 7) as one expert-side token. Set to 0 (here and data.state_dim) for the paper's image-only expert.
+    model_overrides: {state_dim: 25}
     lr: 1.0e-3
     warmup_steps: 100
     min_lr_ratio: 0.1
@@ -62,6 +65,7 @@ data:
     image_size: 32
     num_image_tokens: 16
     num_queries: 16
+    state_dim: 25
     batch_size: 16
     val_batch_size: 32
     num_workers: 2

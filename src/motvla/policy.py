@@ -198,6 +198,8 @@ class Policy:
     def act(self, obs: dict[str, Any]) -> np.ndarray:
         """One environment step: the next action (D_a,) in the environment's units."""
         state = self._state(obs)
+        raw = obs.get("state")
+        self.robot_state = None if raw is None else np.asarray(raw, np.float32).reshape(-1)
         rgb = obs.get("rgb")
         if rgb is not None:
             rgb = self._check_rgb(rgb)
@@ -225,7 +227,7 @@ class Policy:
         if self.hde != "none":
             if self._reason_due():
                 t0 = time.perf_counter()
-                hde, hde_mask, text = self._reason(rgb)
+                hde, hde_mask, text = self._reason(rgb, self.robot_state)
                 self.timings["reason"].append(time.perf_counter() - t0)
                 self.hde_cache, self.reasoning, self.last_reason_t = (hde, hde_mask), text, self.t
             hde, hde_mask = self.hde_cache
@@ -238,13 +240,20 @@ class Policy:
         actions = self.action_norm.unnormalize(chunk, "predicted actions")
         return actions[: self.n_action_steps]
 
-    def _reason(self, rgb) -> tuple[torch.Tensor, torch.Tensor, str]:
+    def _reason(self, rgb, robot_state: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, str]:
         from motvla.sim.tasks import META_TEMPLATE
         from motvla.stages.ae_dp import resize_frames
 
         size = self.backbone.config.vision.image_size
         img = resize_frames(rgb[None], size)
-        out = self.backbone.fast_reason([META_TEMPLATE.format(task=self.task_prompt)], images=img)
+        state = None
+        if self.backbone.state_encoder is not None:
+            if robot_state is None:
+                raise ValueError(
+                    "the stage-1 backbone reads the robot state (state token) but the observation has no 'state'."
+                )
+            state = robot_state[None]
+        out = self.backbone.fast_reason([META_TEMPLATE.format(task=self.task_prompt)], images=img, state=state)
         return out.hidden.to(self.device), out.mask.to(self.device), out.text[0]
 
     # ------------------------------------------------------------------ dialogue mode

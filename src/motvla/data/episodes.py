@@ -12,6 +12,7 @@ horizon, ``D_s`` / ``D_a`` state / action dims, ``Q`` queries, ``D`` model width
     actions       (H_A, D_a) float32        normalised to [-1, 1]
     action_mask   (H_A,) bool
     frame         (H, W, 3) uint8           the current frame (fast-reasoning input)
+    robot_state   (D_s,) float32            the raw robot state at frame t (fast reasoning's state token)
     task_prompt   str                       one of the episode's task prompts
     step_text     str                       the motion step at frame t
     hde, hde_mask (Q, D) float16, (Q,) bool (when ``use_hde``: the cached h^DE of frame t)
@@ -95,6 +96,7 @@ class WindowCutter:
                 if self.use_rgb:
                     w["rgb"] = ep.rgb[obs]
                     w["frame"] = ep.rgb[t]
+                    w["robot_state"] = ep.state[t]
                 if self.use_hde:
                     w["hde"] = ep.hde[t]
                     w["hde_mask"] = ep.hde_mask[t]

@@ -8,6 +8,7 @@ VQA sample (stage 1)::
     <key>.json       {"format": "motvla.vqa", "version": 1, "prompt", "answer", "source",
                       "mode": "fast"|"slow", "num_images", "conversation"?: [{"role", "content"}, ...]}
     <key>.img0.png   image 0 (RGB, uint8), <key>.img1.png, ...
+    <key>.state.npy  optional (D_s,) float32, the robot state at the frame (robot samples; the state token)
 
 Episode sample (stage 2)::
 
@@ -181,6 +182,12 @@ class VQASample:
     """(H, W, 3) uint8 each."""
     conversation: list[dict[str, str]] | None = None
     """Earlier turns (multi-turn dialogue), before ``prompt``."""
+    state: np.ndarray | None = None
+    """(D_s,) float32 robot state of the frame (robot samples), read by the fast-reasoning state token."""
+
+    def __post_init__(self) -> None:
+        if self.state is not None:
+            self.state = _check_state(np.asarray(self.state), "state")
 
     def to_wds(self) -> dict[str, Any]:
         meta = {
@@ -197,6 +204,8 @@ class VQASample:
         out: dict[str, Any] = {"__key__": self.key, "json": json.dumps(meta).encode()}
         for i, img in enumerate(self.images):
             out[f"img{i}.png"] = _png(img)
+        if self.state is not None:
+            out["state.npy"] = _npy(self.state)
         return out
 
     @classmethod
@@ -211,6 +220,7 @@ class VQASample:
             if k not in sample:
                 raise BadSample(f"json says {meta['num_images']} image(s) but member {k!r} is missing")
             images.append(_unpng(sample[k], k))
+        state = _unnpy(sample["state.npy"], "state.npy") if "state.npy" in sample else None
         return cls(
             key=sample.get("__key__", "?"),
             prompt=meta["prompt"],
@@ -219,7 +229,16 @@ class VQASample:
             mode=meta["mode"],
             images=images,
             conversation=meta.get("conversation"),
+            state=state,
         )
+
+
+def _check_state(x: np.ndarray, what: str) -> np.ndarray:
+    if x.ndim != 1 or not np.issubdtype(x.dtype, np.floating):
+        raise BadSample(f"{what} must be a 1-D float array (the robot state), got {x.shape} {x.dtype}")
+    if not np.isfinite(x).all():
+        raise BadSample(f"{what} holds NaN or inf values")
+    return x.astype(np.float32, copy=False)
 
 
 @dataclass

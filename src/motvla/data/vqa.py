@@ -9,6 +9,8 @@ Batch (``collate_vqa``), axis legend ``B`` batch, ``T`` prompt tokens (left-padd
     query_targets   (B, Q) long     fast samples: answer tokens + EOS, then -100; slow rows all -100
     labels          (B, T) long     slow samples: answer tokens + EOS at their positions, else -100
     is_fast         (B,) bool
+    state           (B, D_s) float32    raw robot state of robot samples (zeros elsewhere), or None
+    has_state       (B,) bool           rows with a robot state, or None (both None unless ``state_dim > 0``)
     num_images      (B,) long       images of each sample (they are consecutive in pixel_values)
     source, mode, key, prompt, answer   lists of str
 """
@@ -22,7 +24,7 @@ import numpy as np
 
 from motvla.data.formats import BadSample, VQASample
 from motvla.data.pipeline import BadDataTracker, Loader, Mixture, Source, shard_pipeline
-from motvla.data.shards import shard_counts, shard_urls
+from motvla.data.shards import load_manifest, shard_counts, shard_urls
 from motvla.model.masks import TokenLayout
 from motvla.model.prompting import IMAGE_PLACEHOLDER, EncodedPrompt, PromptEncoder, load_tokenizer
 from motvla.model.vision import normalize_uint8, resize_image
@@ -69,8 +71,10 @@ class VQAEncoder:
         num_queries: int,
         max_tokens: int,
         resize_images: bool = True,
+        state_dim: int = 0,
     ) -> None:
         self.prompts = PromptEncoder(tokenizer, num_image_tokens)
+        self.state_dim = state_dim
         self.image_size = image_size
         self.num_queries = num_queries
         self.max_tokens = max_tokens
@@ -161,7 +165,16 @@ class VQAEncoder:
             raise BadSample(
                 f"sequence is {total} tokens (prompt, images and targets), over max_tokens={self.max_tokens}"
             )
+        state = None
+        if self.state_dim and s.state is not None:
+            if s.state.shape != (self.state_dim,):
+                raise BadSample(
+                    f"the robot state has {s.state.shape[0]} values but state_dim={self.state_dim} (the model's "
+                    "state token); set data.state_dim and model.model_overrides.state_dim to the data's width"
+                )
+            state = s.state
         return {
+            "state": state,
             "enc": enc,
             "answer_ids": answer,
             "query_targets": targets,
@@ -206,6 +219,14 @@ def _pack_batch(samples: list[dict[str, Any]], pad_id: int) -> dict[str, Any]:
     input_ids = np.concatenate(id_parts).reshape(B, T)
     segment = np.concatenate(seg_parts).reshape(B, T)
     causal = np.concatenate(causal_parts).reshape(B, T)
+    state = has_state = None
+    if any(s["state"] is not None for s in samples):
+        dim = next(len(s["state"]) for s in samples if s["state"] is not None)
+        has_state = np.asarray([s["state"] is not None for s in samples])
+        state = np.zeros((B, dim), dtype=np.float32)
+        for i, s in enumerate(samples):
+            if s["state"] is not None:
+                state[i] = s["state"]
     pix = [s["pixel_values"] for s in samples if s["pixel_values"] is not None]
     chw = None
     if pix:  # (N, 3, S, S) in memory: normalising its (N, S, S, 3) view gives contiguous pixel values
@@ -220,6 +241,8 @@ def _pack_batch(samples: list[dict[str, Any]], pad_id: int) -> dict[str, Any]:
         "pixel_values": chw,
         "query_targets": np.stack([s["query_targets"] for s in samples]),
         "is_fast": np.asarray(fast),
+        "state": state,
+        "has_state": has_state,
         "num_images": np.asarray(
             [0 if s["pixel_values"] is None else len(s["pixel_values"]) for s in samples]
         ),
@@ -246,6 +269,8 @@ def _unpack_batch(packed: dict[str, Any]) -> dict[str, Any]:
         "query_targets": packed["query_targets"],
         "labels": labels,
         "is_fast": packed["is_fast"],
+        "state": packed["state"],
+        "has_state": packed["has_state"],
         "num_images": packed["num_images"],
         **{k: packed[k] for k in ("source", "mode", "key", "prompt", "answer")},
     }
@@ -260,6 +285,16 @@ def collate_vqa(samples: list[dict[str, Any]], pad_id: int) -> dict[str, Any]:
     process (:func:`_pack_batch`, :func:`_unpack_batch`); the batch is the same.
     """
     return _unpack_batch(_pack_batch(samples, pad_id))
+
+
+def _manifest_dirs(spec: str) -> list[str]:
+    """The shard-set directories of a source (a directory, or the directories of its shards' paths)."""
+    import os
+
+    if os.path.isdir(spec):
+        return [spec]
+    dirs = sorted({os.path.dirname(u) for u in shard_urls(spec)})
+    return [d for d in dirs if os.path.isfile(os.path.join(d, "manifest.json"))]
 
 
 def batch_layout(batch: dict[str, Any]) -> TokenLayout:
@@ -311,6 +346,7 @@ class VQADataModule(L.LightningDataModule):
         resize_images: bool = True,
         max_bad_fraction: float = 0.01,
         seed: int = 0,
+        state_dim: int = 0,
     ) -> None:
         """
         Args:
@@ -324,6 +360,8 @@ class VQADataModule(L.LightningDataModule):
                 ``None`` reads each shard once per epoch (needs ``resample: false``).
             resample: draw training shards with replacement (webdataset's recommended DDP mode).
             max_bad_fraction: stop with an error once this fraction of samples seen is bad.
+            state_dim: width of the robot state of robot samples, passed to the model's state token (the
+                model's ``state_dim``); 0 leaves the states out of the batches.
         """
         super().__init__()
         self.save_hyperparameters()
@@ -344,7 +382,30 @@ class VQADataModule(L.LightningDataModule):
             num_queries=hp.num_queries,
             max_tokens=hp.max_tokens,
             resize_images=hp.resize_images,
+            state_dim=hp.state_dim,
         )
+
+    def state_stats(self) -> dict[str, list[float]] | None:
+        """Per-dimension min / max of the robot state over the training sources that record them (robot VQA
+        manifests carry their episodes' ``state_stats``), merged; None if none does."""
+        found = []
+        for src in self.train_sources:
+            for d in _manifest_dirs(src.shards):
+                st = load_manifest(d).get("state_stats")
+                if st is not None:
+                    found.append((d, st))
+        if not found:
+            return None
+        dims = {len(st["min"]) for _, st in found}
+        if len(dims) > 1:
+            raise ValueError(
+                "the training sources' robot states have different widths "
+                f"{ {d: len(st['min']) for d, st in found} }; stage 1 reads one state layout (one robot)."
+            )
+        return {
+            "min": np.min([st["min"] for _, st in found], 0).tolist(),
+            "max": np.max([st["max"] for _, st in found], 0).tolist(),
+        }
 
     def _rank(self) -> tuple[int, int]:
         t = getattr(self, "trainer", None)

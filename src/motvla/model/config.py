@@ -77,6 +77,9 @@ class MoTVLAConfig:
     """QK-norm in the domain expert; ``None`` mirrors the generalist. The paper's expert has it."""
     num_queries: int = 16
     """Learnable query tokens decoded by the domain expert in one pass (the fast-reasoning length)."""
+    state_dim: int = 0
+    """Width of the robot state read by the fast-reasoning state token (:mod:`motvla.model.state`); 0 = no
+    state token (the paper's model: the expert decodes the queries alone)."""
     vision: VisionConfig | None = field(default_factory=VisionConfig)
     attn_backend: AttnBackend = "auto"
     """``sdpa``: dense bool mask (CPU and GPU); ``flex``: flex-attention block mask (forward-only on CPU);
@@ -99,8 +102,15 @@ class MoTVLAConfig:
             )
         if self.num_queries < 1:
             raise ValueError(f"num_queries must be >= 1, got {self.num_queries}.")
+        if self.state_dim < 0:
+            raise ValueError(f"state_dim must be >= 0 (0 = no state token), got {self.state_dim}.")
         if self.attn_backend not in ("auto", "sdpa", "flex"):
             raise ValueError(f"attn_backend must be 'auto', 'sdpa' or 'flex', got {self.attn_backend!r}.")
+
+    @property
+    def num_expert_tokens(self) -> int:
+        """Tokens the domain expert decodes: the state token (if any) and the queries."""
+        return self.num_queries + (1 if self.state_dim > 0 else 0)
 
     @property
     def expert_has_qk_norm(self) -> bool:

@@ -4,8 +4,10 @@ Axis legend: ``B`` batch, ``T`` prefix tokens (chat-templated prompt with image 
 ``Q`` learnable query tokens (``config.num_queries``), ``D`` model width, ``V`` vocabulary,
 ``N`` images, ``P`` image tokens per image.
 
-Token layout of one sample: ``text | image | text | ... | queries``. Text and image tokens are routed to
-the generalist's weights, queries to the domain expert's (routing by segment, as in BAGEL's MoT layer).
+Token layout of one sample: ``text | image | text | ... | [state] queries``. Text and image tokens are
+routed to the generalist's weights, queries to the domain expert's (routing by segment, as in BAGEL's MoT
+layer). With ``config.state_dim > 0`` a proprioceptive state token (:mod:`motvla.model.state`) opens the
+queries' segment, on the expert's side too.
 No generalist token attends to a query, so two implementations compute the same thing:
 
 - the fast path (:meth:`MoTVLA.forward`): the generalist runs over the prefix once, keeping each
@@ -29,6 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 from transformers.models.qwen2.modeling_qwen2 import Qwen2RMSNorm, Qwen2RotaryEmbedding
@@ -45,6 +48,7 @@ from motvla.model.prompting import (
     collate,
     load_tokenizer,
 )
+from motvla.model.state import StateEncoder
 from motvla.model.vision import VisionTower
 
 FORMAT_VERSION = 1
@@ -128,6 +132,7 @@ class MoTVLA(nn.Module):
         self.rotary_emb = Qwen2RotaryEmbedding(qcfg)
         self.queries = nn.Parameter(torch.empty(config.num_queries, D))
         self.vision = VisionTower(config.vision, D) if config.vision is not None else None
+        self.state_encoder = StateEncoder(config.state_dim, D) if config.state_dim > 0 else None
         self.tokenizer = tokenizer if tokenizer is not None else load_tokenizer()
         n_img = config.vision.num_image_tokens if config.vision is not None else 0
         self.prompts = PromptEncoder(self.tokenizer, n_img)
@@ -150,7 +155,7 @@ class MoTVLA(nn.Module):
         token embeddings (+ head)  normal(0, D ** -0.5)
         Linear biases              0
         RMSNorm weights (incl. QK) 1
-        queries                    normal(0, 0.02)
+        queries, state null token  normal(0, 0.02)
         ========================== ===========================
 
         Embeddings scale with the width so that a (tied) output head gives logits of a useful range at any
@@ -173,6 +178,8 @@ class MoTVLA(nn.Module):
             elif isinstance(m, Qwen2RMSNorm):
                 nn.init.ones_(m.weight)
         nn.init.normal_(self.queries, std=std)
+        if self.state_encoder is not None:
+            nn.init.normal_(self.state_encoder.null, std=std)
 
     @classmethod
     def from_preset(cls, name: str, tokenizer: Any = None, **overrides: Any) -> MoTVLA:
@@ -207,13 +214,16 @@ class MoTVLA(nn.Module):
     # ------------------------------------------------------------------ groups and freezing helpers
 
     def parameter_groups(self) -> dict[str, list[str]]:
-        """Parameter names by component: generalist, expert, queries, vision, connector."""
+        """Parameter names by component: generalist, expert, queries, vision, connector, state (the state token's
+        encoder; empty without one)."""
         groups: dict[str, list[str]] = {
-            k: [] for k in ("generalist", "expert", "queries", "vision", "connector")
+            k: [] for k in ("generalist", "expert", "queries", "vision", "connector", "state")
         }
         for name, _ in self.named_parameters():
             if name == "queries":
                 groups["queries"].append(name)
+            elif name.startswith("state_encoder."):
+                groups["state"].append(name)
             elif name.startswith("vision.encoder"):
                 groups["vision"].append(name)
             elif name.startswith("vision."):
@@ -230,7 +240,9 @@ class MoTVLA(nn.Module):
         return any(
             p.requires_grad
             for n, p in self.named_parameters()
-            if n != "queries" and ".exp." not in n and not n.startswith("expert_norm")
+            if n != "queries"
+            and ".exp." not in n
+            and not n.startswith(("expert_norm", "state_encoder."))
         )
 
     # ------------------------------------------------------------------ core computation
@@ -309,8 +321,30 @@ class MoTVLA(nn.Module):
         return hq
 
     def query_layout(self, layout: TokenLayout) -> TokenLayout:
-        """Layout of the Q queries after a prefix: one new full segment, positions continuing."""
-        return append_layout(layout, self.config.num_queries, causal=False, new_segment=True)
+        """Layout of the expert's tokens after a prefix (the state token, if any, and the Q queries): one new
+        full segment, positions continuing."""
+        return append_layout(layout, self.config.num_expert_tokens, causal=False, new_segment=True)
+
+    def expert_tokens(
+        self,
+        batch: int,
+        dtype: torch.dtype,
+        state: torch.Tensor | None = None,
+        has_state: torch.Tensor | None = None,
+        queries: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """The expert's input (B, [1 +] Q, D): the state token (when the model has one) and the queries
+        (``queries`` (B, Q, D) replaces the learnable ones)."""
+        hq = self.queries[None].expand(batch, -1, -1) if queries is None else queries
+        hq = hq.to(dtype)
+        if self.state_encoder is None:
+            if state is not None:
+                raise ValueError(
+                    "a robot state was given but this model has no state token (state_dim=0); build it with "
+                    "model_overrides.state_dim=<robot state width>, or leave the state out."
+                )
+            return hq
+        return torch.cat([self.state_encoder(state, has_state, batch, dtype), hq], 1)
 
     def forward(
         self,
@@ -318,21 +352,25 @@ class MoTVLA(nn.Module):
         layout: TokenLayout,
         pixel_values: torch.Tensor | None = None,
         with_logits: bool = True,
+        state: torch.Tensor | None = None,
+        has_state: torch.Tensor | None = None,
     ) -> FastOutput:
         """Fast path: ``input_ids`` (B, T) prefix, ``pixel_values`` (N, 3, S, S) -> expert outputs at the queries.
 
-        ``with_logits=False`` leaves ``logits`` None: a training loss that needs them only at the target
-        positions applies ``lm_head`` there (the (B, Q, V) tensor is the largest of a small model's step).
+        ``state`` (B, S) is the raw robot state of each row for the state token (``has_state`` (B,) bool marks
+        the rows that have one; the others get the null token). ``with_logits=False`` leaves ``logits`` None:
+        a training loss that needs them only at the target positions applies ``lm_head`` there (the (B, Q, V)
+        tensor is the largest of a small model's step).
         """
-        self._check_length(input_ids.shape[1] + self.config.num_queries, "prompt + queries")
+        self._check_length(input_ids.shape[1] + self.config.num_expert_tokens, "prompt + queries")
         with torch.set_grad_enabled(self._generalist_needs_grad()):
             h = self.embed(input_ids, pixel_values)
             cache = KVCache()
             self.generalist(h, layout, cache, need_output=False)
         B = input_ids.shape[0]
-        hq = self.queries[None].expand(B, -1, -1).to(h.dtype)
+        hq = self.expert_tokens(B, h.dtype, state, has_state)
         hq = self.expert(hq, self.query_layout(layout), cache)
-        hidden = self.expert_norm(hq)
+        hidden = self.expert_norm(hq[:, -self.config.num_queries :])
         return FastOutput(hidden=hidden, logits=self.lm_head(hidden) if with_logits else None)
 
     def joint_forward(
@@ -341,6 +379,8 @@ class MoTVLA(nn.Module):
         layout: TokenLayout,
         pixel_values: torch.Tensor | None = None,
         queries: torch.Tensor | None = None,
+        state: torch.Tensor | None = None,
+        has_state: torch.Tensor | None = None,
     ) -> tuple[FastOutput, torch.Tensor]:
         """Reference: one packed pass over [prefix ; queries] with per-token routing and the full mask.
 
@@ -349,8 +389,7 @@ class MoTVLA(nn.Module):
         """
         B, T = input_ids.shape
         h = self.embed(input_ids, pixel_values)
-        hq = self.queries[None].expand(B, -1, -1) if queries is None else queries
-        x = torch.cat([h, hq.to(h.dtype)], 1)
+        x = torch.cat([h, self.expert_tokens(B, h.dtype, state, has_state, queries)], 1)
         full = layout.cat(self.query_layout(layout))
         route = torch.zeros(full.shape, dtype=torch.bool, device=x.device)
         route[:, T:] = True  # expert tokens
@@ -367,7 +406,7 @@ class MoTVLA(nn.Module):
             a = attend(q, k, v, mask)
             x = torch.where(r_tok, layer.exp.finish(x, a), layer.gen.finish(x, a))
         gen_hidden = self.norm(x[:, :T])
-        hidden = self.expert_norm(x[:, T:])
+        hidden = self.expert_norm(x[:, -self.config.num_queries :])
         return FastOutput(hidden=hidden, logits=self.lm_head(hidden)), gen_hidden
 
     def generalist_logits(
@@ -428,15 +467,23 @@ class MoTVLA(nn.Module):
         return input_ids.to(dev), layout.to(dev), pv
 
     @torch.no_grad()
-    def fast_reason(self, task_prompt: str | list[str] | list[Message], images: Any = None) -> FastReasoning:
+    def fast_reason(
+        self, task_prompt: str | list[str] | list[Message], images: Any = None, state: Any = None
+    ) -> FastReasoning:
         """Fast reasoning: one forward; the domain expert's token-wise prediction at the queries.
 
         Args:
             task_prompt: a prompt, a batch of prompts, or a conversation (list of messages).
             images: one image, or a list (one entry per prompt, each an image or a list of images).
+            state: the raw robot state for the state token (models with ``state_dim > 0``): (S,) for one
+                prompt or (B, S), array or tensor. None gives the null token (no robot).
         """
         input_ids, layout, pixel_values = self.encode(task_prompt, images)
-        out = self.forward(input_ids, layout, pixel_values)
+        if state is not None:
+            state = torch.as_tensor(np.asarray(state, dtype=np.float32) if not torch.is_tensor(state) else state)
+            state = state.reshape(1, -1) if state.ndim == 1 else state
+            state = state.to(input_ids.device)
+        out = self.forward(input_ids, layout, pixel_values, state=state)
         # max().indices: the same token as argmax, 4x faster than argmax over a bf16 vocabulary on CPU
         ids = out.logits.max(-1).indices
         is_eos = torch.zeros_like(ids, dtype=torch.bool)

@@ -59,9 +59,16 @@ class _Stream:
 
 
 def write_robot_vqa(
-    ep_dir: Path, out: Path, stride: int, prompt_indices: list[int], progress: bool = True
+    ep_dir: Path,
+    out: Path,
+    stride: int,
+    prompt_indices: list[int],
+    progress: bool = True,
+    state_stats: dict | None = None,
 ) -> dict:
-    """Robot VQA shards from an episode shard set: one sample every ``stride`` frames of every episode."""
+    """Robot VQA shards from an episode shard set: one sample every ``stride`` frames of every episode, each
+    with the frame's robot state. ``state_stats`` (the training episodes' ``stats.state``) go into the
+    manifest: stage 1 scales the state token's input with them."""
 
     def stream() -> Iterator[VQASample]:
         for ep in _episodes(ep_dir):
@@ -80,6 +87,7 @@ def write_robot_vqa(
             "episodes_camera": load_manifest(ep_dir).get("camera"),
             "stride": stride,
             "prompt_indices": prompt_indices,
+            "state_stats": state_stats,
         },
         desc=f"robot VQA {out.parent.parent.name}/{out.name}",
         progress=progress,
@@ -145,13 +153,14 @@ def build_task_data(
         )
         summary[split] = {"kept": m["num_samples"], "attempted": n, "filtered": m["filtered"]}
     summary["demo_seconds"] = round(time.perf_counter() - t0, 1)
-    compute_episode_stats(root / "episodes" / "train", progress=False)
+    stats = compute_episode_stats(root / "episodes" / "train", progress=False)["state"]
     last = len(spec.prompts) - 1
     train_prompts = list(range(last)) if last > 0 else [0]
-    write_robot_vqa(root / "episodes" / "train", root / "vqa" / "train", vqa_stride, train_prompts, progress)
-    write_robot_vqa(root / "episodes" / "val", root / "vqa" / "val", vqa_stride, [0], progress)
+    ep_train, ep_val = root / "episodes" / "train", root / "episodes" / "val"
+    write_robot_vqa(ep_train, root / "vqa" / "train", vqa_stride, train_prompts, progress, stats)
+    write_robot_vqa(ep_val, root / "vqa" / "val", vqa_stride, [0], progress, stats)
     if last > 0:
-        write_robot_vqa(root / "episodes" / "val", root / "vqa" / "val_alt", vqa_stride, [last], progress)
+        write_robot_vqa(ep_val, root / "vqa" / "val_alt", vqa_stride, [last], progress, stats)
     summary["seconds"] = round(time.perf_counter() - t0, 1)
     summary["bytes"] = {
         str(p.relative_to(root)): sum(f.stat().st_size for f in p.glob("*.tar"))
@@ -167,13 +176,15 @@ def is_complete(out: str | os.PathLike, env_id: str) -> bool:
     the current demo camera."""
     root = Path(out) / env_id
     try:
-        load_manifest(root / "vqa" / "val")
+        vqa = load_manifest(root / "vqa" / "val")
         episodes = load_manifest(root / "episodes" / "train")
     except (FileNotFoundError, ValueError):
         return False
-    # Demos rendered from another camera are stale: rebuilding rewrites them (write_shards compares settings).
+    # Demos rendered from another camera are stale, and so are robot VQA shards without robot states:
+    # rebuilding rewrites them (write_shards compares settings) and keeps what is still current.
     same_camera = episodes.get("camera") == camera_record(env_id)
-    return same_camera and (root / "summary.json").is_file()
+    has_state = vqa.get("state_stats") is not None
+    return same_camera and has_state and (root / "summary.json").is_file()
 
 
 def build_default_data(

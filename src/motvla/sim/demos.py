@@ -280,6 +280,7 @@ def episode_vqa_samples(ep: Episode, stride: int, prompt_indices: list[int]) -> 
                 source=f"maniskill/{ep.env_id}",
                 mode="fast",
                 images=[ep.rgb[t]],
+                state=ep.state[t],
             )
         )
     return out

@@ -204,15 +204,18 @@ class ActionExpertDP(L.LightningModule):
     # ------------------------------------------------------------------ conditioning
 
     @torch.no_grad()
-    def online_hde(self, frames: torch.Tensor, prompts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
-        """h^DE (B, Q, D) and its mask (B, Q) of the frozen backbone for (B, H, W, 3) uint8 frames + task prompts."""
-        return hde_features(self.backbone, frames, prompts)
+    def online_hde(
+        self, frames: torch.Tensor, prompts: list[str], states: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """h^DE (B, Q, D) and its mask (B, Q) of the frozen backbone for (B, H, W, 3) uint8 frames + task prompts
+        (+ the raw robot states (B, D_s) of those frames, for a backbone with a state token)."""
+        return hde_features(self.backbone, frames, prompts, states)
 
     def condition(self, batch: dict[str, Any], expert: ActionExpert | None = None):
         expert = expert or self.expert
         hde = hde_mask = None
         if self.hparams.hde == "online":
-            hde, hde_mask = self.online_hde(batch["frame"], batch["task_prompt"])
+            hde, hde_mask = self.online_hde(batch["frame"], batch["task_prompt"], batch.get("robot_state"))
         elif self.hparams.hde == "cache":
             hde, hde_mask = batch["hde"], batch["hde_mask"]
         rgb = batch.get("rgb") if expert.config.use_images else None
@@ -349,12 +352,22 @@ def resize_frames(frames: np.ndarray | torch.Tensor, size: int) -> list[np.ndarr
 
 
 @torch.no_grad()
-def hde_features(backbone, frames, prompts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
-    """Fast reasoning of ``backbone`` on frames (B, H, W, 3) uint8 with one task prompt each -> (h^DE, mask)."""
+def hde_features(backbone, frames, prompts: list[str], states=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Fast reasoning of ``backbone`` on frames (B, H, W, 3) uint8 with one task prompt each -> (h^DE, mask).
+
+    ``states`` (B, D_s): the raw robot state of each frame, read by a backbone with a state token (ignored
+    by one without, as the paper's model takes none)."""
     from motvla.sim.tasks import META_TEMPLATE
 
     size = backbone.config.vision.image_size
+    if backbone.state_encoder is None:
+        states = None
+    elif states is None:
+        raise ValueError(
+            "this stage-1 backbone has a state token (state_dim="
+            f"{backbone.config.state_dim}) but no robot states were given for fast reasoning."
+        )
     out = backbone.fast_reason(
-        [META_TEMPLATE.format(task=p) for p in prompts], images=resize_frames(frames, size)
+        [META_TEMPLATE.format(task=p) for p in prompts], images=resize_frames(frames, size), state=states
     )
     return out.hidden, out.mask

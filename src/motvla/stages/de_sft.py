@@ -130,6 +130,9 @@ class DomainExpertSFT(L.LightningModule):
             if hp.variant == "scratch":
                 _reinit_generalist(model)
         trainable = list(hp.trainable) if hp.trainable is not None else list(DEFAULT_TRAINABLE[hp.variant])
+        if hp.trainable is None and model.state_encoder is not None:
+            trainable.append("state")  # a new part: it trains in every variant
+        self._set_state_stats(model)
         if hp.lora_rank > 0:
             trainable = _add_lora(model, hp.lora_rank, hp.lora_alpha, trainable)
         self.trainable_names = set_trainable(model, trainable)
@@ -144,6 +147,44 @@ class DomainExpertSFT(L.LightningModule):
         self.base_hash = fingerprint(frozen) if hp.variant != "generalist" else None
         self.model = model
 
+    def _set_state_stats(self, model: MoTVLA) -> None:
+        """The state token's scaling from the training data (a resumed run then loads the checkpoint's)."""
+        if model.state_encoder is None:
+            return
+        trainer = self._trainer
+        dm = getattr(trainer, "datamodule", None) if trainer is not None else None
+        if dm is None:
+            return  # built outside fit (load_stage1): the checkpoint holds the statistics
+        want = dm.hparams.get("state_dim", 0) if hasattr(dm, "hparams") else None
+        if want != model.config.state_dim:
+            raise ValueError(
+                f"the model's state token reads state_dim={model.config.state_dim} but data.state_dim={want}; set "
+                "both to the robot state's width (25 for the Panda's qpos + qvel + TCP pose), or both to 0."
+            )
+        stats = dm.state_stats() if hasattr(dm, "state_stats") else None
+        if stats is None:
+            raise ValueError(
+                f"state_dim={model.config.state_dim} but no training source records robot state statistics "
+                "(robot VQA manifests carry 'state_stats'); regenerate the robot data with `motvla data maniskill` "
+                "or `motvla data default`, or set state_dim to 0."
+            )
+        model.state_encoder.set_stats(stats)
+
+    def on_fit_start(self) -> None:
+        enc = self.model.state_encoder
+        if enc is not None and not bool(enc.has_stats):
+            raise ValueError(
+                "the state token has no scaling statistics: fit with a data module that has state_stats() (the "
+                "VQADataModule over robot VQA shards), or call model.state_encoder.set_stats(...) first."
+            )
+
+    def saved_names(self) -> list[str]:
+        """What a checkpoint holds: the trained parameters and the state token's scaling (data statistics)."""
+        extra = []
+        if self.model is not None and self.model.state_encoder is not None:
+            extra = [f"state_encoder.{n}" for n, _ in self.model.state_encoder.named_buffers()]
+        return sorted({*self.trainable_names, *extra})
+
     def train(self, mode: bool = True):
         super().train(mode)
         if mode and self.model is not None:
@@ -157,7 +198,12 @@ class DomainExpertSFT(L.LightningModule):
         chunked over the vocabulary (the (B, Q, V) logits are the largest tensor of a small model's step),
         unless ``full_logits``: validation decodes every query."""
         out = self.model(
-            batch["input_ids"], batch_layout(batch), batch["pixel_values"], with_logits=full_logits
+            batch["input_ids"],
+            batch_layout(batch),
+            batch["pixel_values"],
+            with_logits=full_logits,
+            state=batch.get("state"),
+            has_state=batch.get("has_state"),
         )
         targets = batch["query_targets"]
         valid = targets != IGNORE
@@ -261,8 +307,9 @@ class DomainExpertSFT(L.LightningModule):
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         # Only what was trained, plus the identity of the frozen base it was trained on.
         trained = set(self.trainable_names)
+        saved = set(self.saved_names())
         checkpoint["state_dict"] = {
-            k: v for k, v in checkpoint["state_dict"].items() if k.removeprefix("model.") in trained
+            k: v for k, v in checkpoint["state_dict"].items() if k.removeprefix("model.") in saved
         }
         checkpoint["motvla"] = {
             "stage": "de_sft",
@@ -285,7 +332,7 @@ class DomainExpertSFT(L.LightningModule):
                 f"{str(meta['base_hash'])[:12]}) than this run builds ({self._source()}, hash {str(self.base_hash)[:12]}); "
                 "use the same model source and init_seed as the run that wrote it."
             )
-        want = {f"model.{n}" for n in self.trainable_names}
+        want = {f"model.{n}" for n in self.saved_names()}
         have = set(checkpoint["state_dict"])
         if want != have:
             missing, extra = sorted(want - have), sorted(have - want)

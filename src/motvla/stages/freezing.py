@@ -8,13 +8,13 @@ from torch import nn
 
 from motvla.model import MoTVLA
 
-GROUPS = ("generalist", "expert", "queries", "vision", "connector")
+GROUPS = ("generalist", "expert", "queries", "vision", "connector", "state")
 
 
 def set_trainable(model: MoTVLA, trainable: list[str]) -> list[str]:
     """Makes exactly the parameters named by ``trainable`` require grad; returns their names.
 
-    Each entry is a component (``generalist``, ``expert``, ``queries``, ``vision``, ``connector``) or a
+    Each entry is a component (``generalist``, ``expert``, ``queries``, ``vision``, ``connector``, ``state``) or a
     glob over parameter names (``layers.*.exp.mlp.*``). An entry that matches nothing raises, so a typo
     never silently trains nothing (or everything). Modules with no trainable parameter are put in eval
     mode; call :func:`keep_frozen_in_eval` after every ``model.train()``.

@@ -1,0 +1,82 @@
+"""The proprioceptive state token of fast reasoning: robot state (B, S) -> one expert-side token (B, 1, D).
+
+With ``MoTVLAConfig.state_dim > 0`` the domain expert decodes ``[state token ; queries]`` instead of the
+queries alone: the state token sits in the queries' (full, bidirectional) segment, is routed to the
+expert's weights and attends to the whole prefix, so the generalist never sees it (its slow reasoning is
+unchanged) and the fast path keeps its no-grad prefix. π0.5 puts the robot state into its VLM prefix for
+the same reason: a motion step ("Grasp it" vs "Lift it") is often plain in the joint positions and the
+gripper opening, and hard to read from a small camera frame.
+
+The state is scaled to [-1, 1] per dimension with the min / max of the training data (the episodes'
+statistics, as stage 2 scales its states), with the same floor on the range; the statistics are
+buffers, so they travel in every checkpoint of the model. Rows without a state (VQA samples of general
+data, a prompt without a robot) get a learned ``null`` token instead.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from motvla.model.vision import Connector
+
+MIN_RANGE = 1e-2
+"""Floor on a dimension's (max - min) before scaling, as ``motvla.data.stats.Normalizer`` has it."""
+CLIP = 2.0
+"""Scaled states are clipped to [-CLIP, CLIP]: a state far outside the training data stays finite."""
+
+
+class StateEncoder(nn.Module):
+    """Robot state (B, S) -> the state token (B, 1, D): min-max scaled, then ``fc1``-act-``fc2`` (``mlp``)."""
+
+    def __init__(self, state_dim: int, width: int, act: str = "gelu_pytorch_tanh") -> None:
+        super().__init__()
+        self.state_dim = state_dim
+        self.mlp = Connector(state_dim, width, act)
+        self.null = nn.Parameter(torch.zeros(width))
+        self.register_buffer("lo", torch.full((state_dim,), -1.0))  # identity until set_stats
+        self.register_buffer("scale", torch.full((state_dim,), 2.0))
+        self.register_buffer("has_stats", torch.zeros((), dtype=torch.bool))
+
+    @torch.no_grad()
+    def set_stats(self, stats: dict[str, list[float]]) -> None:
+        """Scaling from per-dimension ``min`` / ``max`` of the training data (an episode manifest's ``stats.state``)."""
+        lo = torch.as_tensor(stats["min"], dtype=torch.float64)
+        hi = torch.as_tensor(stats["max"], dtype=torch.float64)
+        if lo.shape != (self.state_dim,) or hi.shape != (self.state_dim,):
+            raise ValueError(
+                f"state statistics have {lo.numel()} / {hi.numel()} dimensions (min / max) but the model's state "
+                f"token reads state_dim={self.state_dim}; set model_overrides.state_dim to the robot state's width."
+            )
+        rng = (hi - lo).clamp(min=MIN_RANGE)
+        centre = (hi + lo) / 2
+        self.lo.copy_(centre - rng / 2)
+        self.scale.copy_(rng)
+        self.has_stats.fill_(True)
+
+    def normalize(self, state: torch.Tensor) -> torch.Tensor:
+        x = (state.float() - self.lo) / self.scale * 2 - 1
+        return x.clamp(-CLIP, CLIP)
+
+    def forward(
+        self, state: torch.Tensor | None, has_state: torch.Tensor | None, batch: int, dtype: torch.dtype
+    ) -> torch.Tensor:
+        """``state`` (B, S) raw robot state (any float dtype) or None; ``has_state`` (B,) bool, None = every
+        row that ``state`` gives. Returns (B, 1, D) in ``dtype``."""
+        null = self.null.to(dtype)[None, None].expand(batch, 1, -1)
+        if state is None:
+            if has_state is not None and bool(has_state.any()):
+                raise ValueError("has_state marks rows with a robot state but no state was given.")
+            return null
+        if state.ndim != 2 or state.shape[0] != batch or state.shape[1] != self.state_dim:
+            raise ValueError(
+                f"state must be (B={batch}, state_dim={self.state_dim}) robot states, got {tuple(state.shape)}; "
+                "give the robot state vector as recorded in the demos (one row per prompt)."
+            )
+        if has_state is None:
+            has_state = torch.ones(batch, dtype=torch.bool, device=state.device)
+        ok = torch.isfinite(state).all(-1)
+        if bool((has_state & ~ok).any()):
+            raise ValueError("the robot state holds NaN or inf values.")
+        tok = self.mlp(self.normalize(torch.where(has_state[:, None], state, 0.0)).to(dtype))
+        return torch.where(has_state[:, None, None], tok[:, None], null)
