@@ -82,8 +82,22 @@ def data(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def stage1(tmp_path_factory):
-    """A stage-1 checkpoint of the debug preset after 2 steps (the shape of what stage 2 loads)."""
+    """A stage-1 checkpoint of the debug preset after 2 steps (the shape of what stage 2 loads), with the state
+    token of stages/de_sft.yaml, trained on robot VQA of demo-like episodes and procedural VQA."""
+    from motvla.data import Source, VQADataModule
+    from motvla.data.stats import RunningStats
+    from motvla.sim.demos import episode_vqa_samples
+
     d = tmp_path_factory.mktemp("stage1")
+    eps = [demo_like_episode(i) for i in range(4)]
+    robot = [s for ep in eps for s in episode_vqa_samples(ep, 2, [0])]
+    stats = RunningStats()
+    for ep in eps:
+        stats.update(ep.state)
+    write_shards(
+        d / "robot", lambda i: robot[i], len(robot), fmt=VQA_FORMAT, progress=False,
+        extra={"state_stats": stats.to_dict()},
+    )  # fmt: skip
     write_shards(
         d / "vqa",
         lambda i: procedural_sample(i, split="train", image_size=32),
@@ -92,11 +106,16 @@ def stage1(tmp_path_factory):
         samples_per_shard=32,
         progress=False,
     )
-    from motvla.data import Source, VQADataModule
-
-    dm = VQADataModule(train=[Source(str(d / "vqa"))], batch_size=8, num_workers=0, samples_per_epoch=16)
+    dm = VQADataModule(
+        train=[Source(str(d / "vqa")), Source(str(d / "robot"))],
+        batch_size=8,
+        num_workers=0,
+        samples_per_epoch=16,
+        state_dim=25,
+    )
     trainer = _trainer(d, 2, plugins=[AtomicCheckpointIO()])
-    trainer.fit(DomainExpertSFT(lr=1e-3, warmup_steps=1, total_steps=2), datamodule=dm)
+    module = DomainExpertSFT(lr=1e-3, warmup_steps=1, total_steps=2, model_overrides={"state_dim": 25})
+    trainer.fit(module, datamodule=dm)
     trainer.save_checkpoint(d / "last.ckpt")
     return d / "last.ckpt"
 
@@ -181,10 +200,15 @@ def test_feature_cache_gives_the_same_conditioning_as_online(data, stage1, tmp_p
     for a, b in zip(cached.train_dataloader(), online.train_dataloader(), strict=True):
         first = a["hde"] if first is None else first
         assert a["key"] == b["key"] and a["t"].tolist() == b["t"].tolist()
-        h, mask = module.online_hde(b["frame"], b["task_prompt"])
+        h, mask = module.online_hde(b["frame"], b["task_prompt"], b["robot_state"])
         assert torch.equal(a["hde_mask"], mask)
         # the cache stores float16: equal up to its rounding
         torch.testing.assert_close(a["hde"].float(), h.float(), atol=2e-3, rtol=2e-3)
+        if n == 0:  # the backbone's state token reads the frame's robot state: another state, another h^DE
+            moved, _ = module.online_hde(b["frame"], b["task_prompt"], b["robot_state"] + 0.5)
+            assert not torch.allclose(moved.float(), h.float(), atol=1e-2)
+            with pytest.raises(ValueError, match="no robot states were given"):
+                module.online_hde(b["frame"], b["task_prompt"])
         n += len(b["key"])
     assert n == sum(len(demo_like_episode(i).state) for i in range(4))
     # a cache from another stage-1 checkpoint is rewritten, not resumed

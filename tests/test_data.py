@@ -14,6 +14,7 @@ from PIL import Image
 
 from motvla.data import (
     BadDataError,
+    BadSample,
     Episode,
     EpisodeDataModule,
     Mixture,
@@ -640,3 +641,79 @@ def test_rollout_refuses_a_policy_trained_on_another_camera():
     ):
         rollout(policy, "PickCube-v1", [1_000_000], make=never)
     assert camera_record("PickCube-v1") != old
+
+
+# ---------------------------------------------------------------------------------------------- robot states
+
+
+def _state_set(path, n=16, dim=5, stats=None, every=2):
+    """Procedural VQA samples, every ``every``-th with a robot state; ``stats`` go into the manifest."""
+
+    def make(i):
+        s = procedural_sample(i, image_size=32)
+        if i % every == 0:
+            s.state = np.arange(dim, dtype=np.float32) + i
+        return s
+
+    return write_shards(
+        path, make, n, fmt=VQA_FORMAT, samples_per_shard=8, progress=False, extra={"state_stats": stats}
+    )
+
+
+def test_vqa_state_round_trip_and_bad_states():
+    s = procedural_sample(0, image_size=32)
+    s.state = np.linspace(-1, 1, 7, dtype=np.float64)
+    back = VQASample.from_wds({"__key__": "k", **s.to_wds()})
+    assert back.state.dtype == np.float32 and np.array_equal(back.state, s.state.astype(np.float32))
+    assert VQASample.from_wds({"__key__": "k", **procedural_sample(1).to_wds()}).state is None
+    raw = {"__key__": "k", **s.to_wds()}
+    buf = io.BytesIO()
+    np.save(buf, np.zeros((2, 7), np.float32))
+    raw["state.npy"] = buf.getvalue()
+    with pytest.raises(BadSample, match="1-D float array"):
+        VQASample.from_wds(raw)
+    np.save(buf := io.BytesIO(), np.array([0.0, np.nan], np.float32))
+    raw["state.npy"] = buf.getvalue()
+    with pytest.raises(BadSample, match="NaN or inf"):
+        VQASample.from_wds(raw)
+
+
+def test_vqa_batches_carry_robot_states_and_their_statistics(tmp_path):
+    _state_set(tmp_path / "a", stats={"min": [0, 0, 0, 0, 0], "max": [1, 2, 3, 4, 5]})
+    _state_set(tmp_path / "b", stats={"min": [-1, 1, 1, 1, 1], "max": [0, 9, 1, 1, 1]})
+    _proc_set(tmp_path / "plain", n=8)
+    kw = {
+        "batch_size": 16,
+        "num_workers": 0,
+        "resample": False,
+        "samples_per_epoch": None,
+        "shuffle_buffer": 0,
+    }
+    dm = VQADataModule(train=[Source(str(tmp_path / "a"))], state_dim=5, **kw)
+    dm.setup()
+    b = next(iter(dm.train_dataloader()))
+    idx = [int(k.rsplit("-", 1)[-1]) for k in b["key"]]
+    assert b["state"].shape == (16, 5) and b["state"].dtype == torch.float32
+    for row, i in enumerate(idx):
+        assert bool(b["has_state"][row]) == (i % 2 == 0)
+        want = torch.arange(5.0) + i if i % 2 == 0 else torch.zeros(5)
+        assert torch.equal(b["state"][row], want)
+    both = VQADataModule(
+        train=[Source(str(tmp_path / "a")), Source(f"{tmp_path / 'b'}/*.tar")], state_dim=5, **kw
+    )
+    assert both.state_stats() == {"min": [-1, 0, 0, 0, 0], "max": [1, 9, 3, 4, 5]}
+    assert VQADataModule(train=[Source(str(tmp_path / "plain"))], **kw).state_stats() is None
+    # without state_dim the states stay out of the batches
+    off = VQADataModule(train=[Source(str(tmp_path / "a"))], **kw)
+    off.setup()
+    assert next(iter(off.train_dataloader()))["state"] is None
+    # a state of another width is a bad sample that names the setting
+    enc = VQAEncoder(
+        dm.tokenizer, image_size=32, num_image_tokens=16, num_queries=16, max_tokens=512, state_dim=4
+    )
+    with pytest.raises(BadSample, match="state_dim=4"):
+        enc(_raw_samples(tmp_path / "a")[0])
+    _state_set(tmp_path / "c", dim=3, stats={"min": [0] * 3, "max": [1] * 3})
+    mixed = VQADataModule(train=[Source(str(tmp_path / "a")), Source(str(tmp_path / "c"))], state_dim=5, **kw)
+    with pytest.raises(ValueError, match="different widths"):
+        mixed.state_stats()

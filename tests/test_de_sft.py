@@ -5,6 +5,7 @@ from contextlib import redirect_stdout
 from pathlib import Path
 
 import lightning as L
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -12,10 +13,11 @@ import yaml
 
 from motvla.cli import main
 from motvla.data import Source, VQADataModule, write_shards
-from motvla.data.formats import VQA_FORMAT
+from motvla.data.formats import VQA_FORMAT, VQASample
 from motvla.data.procedural import procedural_sample
 from motvla.data.vqa import IGNORE, batch_layout
-from motvla.stages.de_sft import DomainExpertSFT
+from motvla.stages.checkpointing import AtomicCheckpointIO
+from motvla.stages.de_sft import DomainExpertSFT, load_stage1
 
 ROOT = Path(__file__).parents[1]
 
@@ -31,6 +33,43 @@ def shapes(tmp_path_factory):
             fmt=VQA_FORMAT,
             samples_per_shard=32,
             progress=False,
+        )
+    return d
+
+
+STATE_DIM = 25  # the width stages/de_sft.yaml reads (the Panda's robot state)
+STEPS = ("Grasp the cube.", "Lift the cube.")
+TASK = "Your meta task is: pick up the cube."
+
+
+def _state_sample(i, split):
+    """A robot-like sample whose motion step is in the state only: the image is blank, state[0] decides."""
+    rng = np.random.default_rng(i + (100_000 if split == "val" else 0))
+    state = rng.uniform(-1, 1, STATE_DIM).astype(np.float32)
+    return VQASample(
+        key=f"robot-{split}-{i:06d}",
+        prompt=TASK,
+        answer=STEPS[int(state[0] > 0)],
+        source="robot",
+        mode="fast",
+        images=[np.full((32, 32, 3), 128, np.uint8)],
+        state=state,
+    )
+
+
+@pytest.fixture(scope="module")
+def robot(tmp_path_factory):
+    d = tmp_path_factory.mktemp("robot")
+    stats = {"min": [-1.0] * STATE_DIM, "max": [1.0] * STATE_DIM}
+    for split, n in (("train", 256), ("val", 64)):
+        write_shards(
+            d / split,
+            lambda i, split=split: _state_sample(i, split),
+            n,
+            fmt=VQA_FORMAT,
+            samples_per_shard=64,
+            progress=False,
+            extra={"state_stats": stats},
         )
     return d
 
@@ -224,7 +263,7 @@ def test_lora_trains_adapters_only(shapes, tmp_path):
     _trainer(tmp_path, 2, enable_checkpointing=False).fit(module, datamodule=_dm(shapes))
 
 
-def _stage_yaml(tmp_path, shapes, max_steps, **model):
+def _stage_yaml(tmp_path, shapes, max_steps, robot=None, **model):
     """stages/de_sft.yaml as shipped, pointed at tiny data and a temporary run directory."""
     cfg = yaml.safe_load((ROOT / "stages" / "de_sft.yaml").read_text())
     t = cfg["trainer"]
@@ -248,24 +287,34 @@ def _stage_yaml(tmp_path, shapes, max_steps, **model):
         num_workers=0,
         samples_per_epoch=32,
     )
+    if robot is not None:  # the shipped YAML's state token needs robot samples with states
+        d["train"].append({"shards": str(robot / "train")})
+        d["val"].append({"shards": str(robot / "val"), "name": "robot"})
+    else:
+        d["state_dim"] = 0
+        cfg["model"]["init_args"]["model_overrides"] = {"state_dim": 0}
     cfg["model"]["init_args"].update(total_steps=8, **model)
     path = tmp_path / f"de_sft-{max_steps}.yaml"
     path.write_text(yaml.safe_dump(cfg))
     return path
 
 
-def _fit_cli(tmp_path, shapes, max_steps, *extra, **model):
-    main(["fit", "--config", str(_stage_yaml(tmp_path, shapes, max_steps, **model)), *extra])
+def _fit_cli(tmp_path, shapes, max_steps, *extra, robot=None, **model):
+    main(["fit", "--config", str(_stage_yaml(tmp_path, shapes, max_steps, robot, **model)), *extra])
 
 
-def test_cli_fit_then_resume_from_last(shapes, tmp_path):
-    _fit_cli(tmp_path, shapes, 2)
+def test_cli_fit_then_resume_from_last(shapes, robot, tmp_path):
+    _fit_cli(tmp_path, shapes, 2, robot=robot)  # the shipped YAML, state token included
     last = tmp_path / "ckpt" / "last.ckpt"
     ck = torch.load(last, weights_only=False)
     assert ck["global_step"] == 2
     assert ck["motvla"]["stage"] == "de_sft" and ck["motvla"]["base_hash"]
-    assert set(ck["state_dict"]) == {f"model.{n}" for n in ck["motvla"]["trainable"]}  # only what trained
-    _fit_cli(tmp_path, shapes, 4, "--ckpt_path=last")
+    assert ck["motvla"]["config"]["state_dim"] == STATE_DIM
+    # only what trained, and the state token's scaling (data statistics, not parameters)
+    scaling = {"model.state_encoder.lo", "model.state_encoder.scale", "model.state_encoder.has_stats"}
+    assert set(ck["state_dict"]) == {f"model.{n}" for n in ck["motvla"]["trainable"]} | scaling
+    assert any(n.startswith("state_encoder.") for n in ck["motvla"]["trainable"])
+    _fit_cli(tmp_path, shapes, 4, "--ckpt_path=last", robot=robot)
     ck = torch.load(last, weights_only=False)
     assert ck["global_step"] == 4
 
@@ -291,7 +340,7 @@ def test_killed_run_resumes_to_the_same_final_step(shapes, tmp_path):
     import sys
     import time
 
-    cfg = _stage_yaml(tmp_path, shapes, 40)
+    cfg = _stage_yaml(tmp_path, shapes, 40)  # (state_dim 0: the paper's image-only expert)
     # Checkpoint every 2 steps; 32 samples per epoch = 4 steps, so the kill lands mid-epoch.
     proc = subprocess.Popen(
         [sys.executable, "-m", "motvla.cli", "fit", "--config", str(cfg)],
@@ -309,3 +358,63 @@ def test_killed_run_resumes_to_the_same_final_step(shapes, tmp_path):
     assert 6 <= killed_at < 40
     main(["fit", "--config", str(cfg), "--ckpt_path=last"])
     assert torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=False)["global_step"] == 40
+
+
+def _robot_dm(robot, state_dim=STATE_DIM, **kw):
+    return VQADataModule(
+        train=[Source(str(robot / "train"))],
+        val=[Source(str(robot / "val"), name="robot")],
+        batch_size=16,
+        val_batch_size=64,
+        num_workers=0,
+        samples_per_epoch=kw.pop("samples_per_epoch", 256),
+        state_dim=state_dim,
+        **kw,
+    )
+
+
+def _exact_match(module):
+    recs = [r for r in module.val_records if r["source"] == "robot"]
+    assert len(recs) == 64
+    return sum(r["correct"] == r["total"] for r in recs) / len(recs)
+
+
+def test_state_token_reads_the_motion_step_from_the_robot_state(robot, tmp_path):
+    """The step is in the state only (blank images): the state token learns it, the image-only expert
+    cannot; the checkpoint restores the state scaling, and the restored backbone reasons from a state."""
+    scores = {}
+    for state_dim in (STATE_DIM, 0):
+        torch.manual_seed(0)
+        module = DomainExpertSFT(lr=3e-3, warmup_steps=5, model_overrides={"state_dim": state_dim})
+        trainer = _trainer(
+            tmp_path / str(state_dim), 120, limit_val_batches=1, plugins=[AtomicCheckpointIO()]
+        )
+        trainer.fit(module, datamodule=_robot_dm(robot, state_dim, samples_per_epoch=120 * 16))
+        scores[state_dim] = _exact_match(module)
+        if state_dim:
+            groups = module.model.parameter_groups()
+            assert set(module.trainable_names) == {*groups["expert"], *groups["queries"], *groups["state"]}
+            assert groups["state"]
+    assert scores[STATE_DIM] >= 0.85 and scores[0] <= 0.65, scores  # 0.94 and 0.41 here
+    ckpt = next((tmp_path / str(STATE_DIM)).rglob("*.ckpt"))
+    model, meta = load_stage1(ckpt)
+    assert meta["config"]["state_dim"] == STATE_DIM
+    assert bool(model.state_encoder.has_stats) and torch.equal(
+        model.state_encoder.lo, torch.full((STATE_DIM,), -1.0)
+    )
+    img = np.full((32, 32, 3), 128, np.uint8)
+    states = np.stack([_state_sample(i, "val").state for i in range(8)])
+    out = model.fast_reason([TASK] * 8, [img] * 8, state=states)
+    want = [_state_sample(i, "val").answer for i in range(8)]
+    assert sum(a.strip() == b for a, b in zip(out.text, want, strict=True)) >= 7, (out.text, want)
+
+
+def test_state_token_settings_must_agree_with_the_data(robot, shapes, tmp_path):
+    module = DomainExpertSFT(model_overrides={"state_dim": STATE_DIM})
+    with pytest.raises(ValueError, match=r"data\.state_dim=0"):
+        _trainer(tmp_path, 1, enable_checkpointing=False).fit(module, datamodule=_robot_dm(robot, 0))
+    module = DomainExpertSFT(model_overrides={"state_dim": STATE_DIM})
+    with pytest.raises(ValueError, match="no training source records robot state statistics"):
+        _trainer(tmp_path, 1, enable_checkpointing=False).fit(
+            module, datamodule=_dm(shapes, state_dim=STATE_DIM)
+        )

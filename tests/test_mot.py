@@ -180,3 +180,79 @@ def test_flex_backend_forward_equals_sdpa_backend():
         m.config.attn_backend = "flex"
         b = m(input_ids, layout, pv)
     assert torch.allclose(a.hidden, b.hidden, atol=1e-5)
+
+
+# ---------------------------------------------------------------------------------------------- state token
+
+
+@pytest.fixture
+def state_model():
+    m = MoTVLA.from_preset("debug", state_dim=5)
+    with torch.no_grad():
+        for n, p in m.named_parameters():
+            if ".gen." in n or n == "norm.weight":
+                p.add_(torch.randn_like(p) * 0.05)
+    m.mirror_expert()
+    return m.eval()
+
+
+def test_state_token_fast_path_equals_joint_reference_and_never_reaches_the_generalist(state_model):
+    m = state_model
+    input_ids, layout, pv = _batch(m)
+    state = torch.randn(2, 5)
+    has = torch.tensor([True, False])
+    for n, p in m.named_parameters():
+        p.requires_grad_(
+            ".exp." in n or n in ("expert_norm.weight", "queries") or n.startswith("state_encoder.")
+        )
+    trained = [p for p in m.parameters() if p.requires_grad]
+    fast = m(input_ids, layout, pv, state=state, has_state=has)
+    joint, gen = m.joint_forward(input_ids, layout, pv, state=state, has_state=has)
+    assert fast.hidden.shape == (2, m.config.num_queries, m.config.hidden_size)  # the queries only
+    torch.testing.assert_close(fast.hidden, joint.hidden, atol=1e-5, rtol=0)
+    gf = torch.autograd.grad(fast.hidden.pow(2).sum(), trained, allow_unused=True)
+    gj = torch.autograd.grad(joint.hidden.pow(2).sum(), trained, allow_unused=True)
+    names = [n for n, p in m.named_parameters() if p.requires_grad]
+    for n, a, b in zip(names, gf, gj, strict=True):
+        assert a is not None and a.abs().sum() > 0, n  # state_encoder.null too: row 1 uses the null token
+        rel = ((a - b).norm() / a.norm()).item()
+        assert rel < 1e-5, (n, rel)
+    with torch.no_grad():
+        other = m(input_ids, layout, pv, state=state * 3 + 1, has_state=has)
+        _, gen2 = m.joint_forward(input_ids, layout, pv, state=state * 3 + 1, has_state=has)
+    assert not torch.allclose(other.hidden[0], fast.hidden[0].detach())  # the state is read ...
+    assert torch.equal(other.hidden[1], fast.hidden[1].detach())  # ... only where has_state says so
+    assert torch.equal(gen, gen2)  # and the generalist never sees it
+
+
+def test_state_scaling_and_bad_states_are_named(state_model):
+    m = state_model
+    enc = m.state_encoder
+    enc.set_stats({"min": [0, -1, 2, 0, 0], "max": [1, 1, 2, 10, 4]})
+    x = enc.normalize(torch.tensor([[0.0, -1, 2, 10, 2], [1, 1, 2, 0, 100]]))
+    torch.testing.assert_close(
+        x, torch.tensor([[-1.0, -1, 0, 1, 0], [1, 1, 0, -1, 2]])
+    )  # constant -> 0, clipped
+    with pytest.raises(ValueError, match="state_dim=5"):
+        enc.set_stats({"min": [0] * 4, "max": [1] * 4})
+    input_ids, layout, pv = _batch(m)
+    with pytest.raises(ValueError, match=r"state must be \(B=2, state_dim=5\)"):
+        m(input_ids, layout, pv, state=torch.zeros(2, 4))
+    with pytest.raises(ValueError, match="NaN or inf"):
+        m(input_ids, layout, pv, state=torch.full((2, 5), float("nan")))
+    plain = MoTVLA.from_preset("debug")
+    with pytest.raises(ValueError, match="no state token"):
+        plain(input_ids, layout, pv, state=torch.zeros(2, 5))
+    # fast_reason takes one (S,) state per prompt; without one the null token stands in
+    s = m.config.vision.image_size
+    img = np.zeros((s, s, 3), np.uint8)
+    assert len(m.fast_reason("Pick up the cube.", img, state=np.ones(5)).text) == 1
+    assert len(m.fast_reason("Pick up the cube.", img).text) == 1
+
+
+def test_state_statistics_travel_with_the_model(state_model, tmp_path):
+    state_model.state_encoder.set_stats({"min": [0] * 5, "max": [1, 2, 3, 4, 5]})
+    back = MoTVLA.from_pretrained(state_model.save_pretrained(tmp_path / "m"))
+    assert bool(back.state_encoder.has_stats)
+    assert torch.equal(back.state_encoder.scale, state_model.state_encoder.scale)
+    assert "state" in back.parameter_groups() and back.parameter_groups()["state"]

@@ -101,10 +101,27 @@ def test_both_shard_kinds_load_through_the_datamodules(tmp_path):
         num_workers=0,
         resample=False,
         samples_per_epoch=None,
+        shuffle_buffer=0,
+        state_dim=25,
     )
     vqa.setup()
     b = next(iter(vqa.train_dataloader()))
     assert all(p.startswith("Your meta task is: ") for p in b["prompt"])
+    # every robot sample carries its frame's robot state; the manifests carry the training episodes' range
+    from motvla.data import load_manifest
+    from motvla.sim.dataset import _episodes
+
+    states = {
+        f"{e.key}-t{t:04d}": e.state[t]
+        for e in _episodes(root / "episodes" / "train", False)
+        for t in range(len(e.state))
+    }
+    assert b["has_state"].all() and b["state"].shape == (4, 25)
+    for k, row in zip(b["key"], b["state"], strict=True):
+        assert np.array_equal(row.numpy(), states[k])
+    ep_stats = load_manifest(root / "episodes" / "train")["stats"]["state"]
+    assert vqa.state_stats() == {"min": ep_stats["min"], "max": ep_stats["max"]}
+    assert load_manifest(root / "vqa" / "val")["state_stats"] == ep_stats
     assert b["is_fast"].all() and b["pixel_values"].shape[1:] == (3, 32, 32)
     alt = next(iter(vqa.val_dataloader()))
     # the held-out paraphrase is only in val_alt

@@ -253,7 +253,9 @@ class Policy:
                     "the stage-1 backbone reads the robot state (state token) but the observation has no 'state'."
                 )
             state = robot_state[None]
-        out = self.backbone.fast_reason([META_TEMPLATE.format(task=self.task_prompt)], images=img, state=state)
+        out = self.backbone.fast_reason(
+            [META_TEMPLATE.format(task=self.task_prompt)], images=img, state=state
+        )
         return out.hidden.to(self.device), out.mask.to(self.device), out.text[0]
 
     # ------------------------------------------------------------------ dialogue mode

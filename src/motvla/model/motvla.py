@@ -240,9 +240,7 @@ class MoTVLA(nn.Module):
         return any(
             p.requires_grad
             for n, p in self.named_parameters()
-            if n != "queries"
-            and ".exp." not in n
-            and not n.startswith(("expert_norm", "state_encoder."))
+            if n != "queries" and ".exp." not in n and not n.startswith(("expert_norm", "state_encoder."))
         )
 
     # ------------------------------------------------------------------ core computation
@@ -480,7 +478,9 @@ class MoTVLA(nn.Module):
         """
         input_ids, layout, pixel_values = self.encode(task_prompt, images)
         if state is not None:
-            state = torch.as_tensor(np.asarray(state, dtype=np.float32) if not torch.is_tensor(state) else state)
+            state = torch.as_tensor(
+                np.asarray(state, dtype=np.float32) if not torch.is_tensor(state) else state
+            )
             state = state.reshape(1, -1) if state.ndim == 1 else state
             state = state.to(input_ids.device)
         out = self.forward(input_ids, layout, pixel_values, state=state)

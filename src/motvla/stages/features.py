@@ -40,7 +40,9 @@ def episode_features(backbone, ep: Episode, batch_size: int = 64) -> tuple[np.nd
     hs, ms = [], []
     for i in range(0, len(ep.rgb), batch_size):
         frames = ep.rgb[i : i + batch_size]
-        h, m = hde_features(backbone, frames, [ep.task_prompts[0]] * len(frames), ep.state[i : i + batch_size])
+        h, m = hde_features(
+            backbone, frames, [ep.task_prompts[0]] * len(frames), ep.state[i : i + batch_size]
+        )
         hs.append(h.float().cpu().numpy().astype(np.float16))
         ms.append(m.cpu().numpy())
     return np.concatenate(hs), np.concatenate(ms)
