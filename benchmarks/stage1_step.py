@@ -1,7 +1,10 @@
 """Stage-1 training step beside its floor (a no-grad pass of the frozen generalist) and beside
 backpropagating through the joint reference, on the same batch.
 
-    python benchmarks/stage1_step.py [--preset debug] [--batch-size 16] [--iters 20]
+    python benchmarks/stage1_step.py [--preset debug] [--batch-size 16] [--iters 20] [--state-dim 25]
+
+``--state-dim`` (default 25, as stages/de_sft.yaml) gives the model its fast-reasoning state token and
+every sample a robot state; 0 benchmarks the image-only expert.
 
 Each mode runs in a fresh process so that its peak memory is its own (peak RSS minus the RSS after the
 model and batch are built; ``torch.cuda.max_memory_allocated`` on a GPU):
@@ -31,7 +34,7 @@ import tempfile
 import time
 
 
-def _batch(preset: str, batch_size: int):
+def _batch(preset: str, batch_size: int, state_dim: int):
     from motvla.data import Source, VQADataModule, write_shards
     from motvla.data.formats import VQA_FORMAT
     from motvla.data.procedural import procedural_sample
@@ -40,9 +43,15 @@ def _batch(preset: str, batch_size: int):
     c = cfg(preset)
     d = tempfile.mkdtemp(prefix="motvla-s1-")
     size = c.vision.image_size
-    write_shards(
-        d, lambda i: procedural_sample(i, image_size=size), batch_size * 2, fmt=VQA_FORMAT, progress=False
-    )
+    import numpy as np
+
+    def make(i):
+        s = procedural_sample(i, image_size=size)
+        if state_dim:
+            s.state = np.random.default_rng(i).normal(size=state_dim).astype(np.float32)
+        return s
+
+    write_shards(d, make, batch_size * 2, fmt=VQA_FORMAT, progress=False)
     dm = VQADataModule(
         train=[Source(d)],
         batch_size=batch_size,
@@ -53,12 +62,13 @@ def _batch(preset: str, batch_size: int):
         resample=False,
         samples_per_epoch=None,
         shuffle_buffer=0,
+        state_dim=state_dim,
     )
     dm.setup()
     return next(iter(dm.train_dataloader()))
 
 
-def run_mode(mode: str, preset: str, batch_size: int, iters: int, device: str) -> dict:
+def run_mode(mode: str, preset: str, batch_size: int, iters: int, device: str, state_dim: int) -> dict:
     import torch
 
     from motvla.data.vqa import IGNORE, batch_layout
@@ -66,10 +76,11 @@ def run_mode(mode: str, preset: str, batch_size: int, iters: int, device: str) -
     from motvla.stages.de_sft import DomainExpertSFT
 
     torch.manual_seed(0)
-    module = DomainExpertSFT(preset=preset)
+    module = DomainExpertSFT(preset=preset, model_overrides={"state_dim": state_dim})
     module.configure_model()
     model = module.model.to(device)
-    batch = _batch(preset, batch_size)
+    batch = _batch(preset, batch_size, state_dim)
+    st = {"state": batch["state"], "has_state": batch["has_state"]}
     batch = {k: (v.to(device) if hasattr(v, "to") else v) for k, v in batch.items()}
     layout = batch_layout(batch)
     params = [p for p in model.parameters() if p.requires_grad]
@@ -87,7 +98,7 @@ def run_mode(mode: str, preset: str, batch_size: int, iters: int, device: str) -
 
     def fast_nograd():
         with torch.no_grad(), autocast:
-            model(batch["input_ids"], layout, batch["pixel_values"])
+            model(batch["input_ids"], layout, batch["pixel_values"], **st)
 
     def step():
         with autocast:
@@ -102,7 +113,7 @@ def run_mode(mode: str, preset: str, batch_size: int, iters: int, device: str) -
 
     def joint_step():
         with autocast:
-            hidden = model.joint_forward(batch["input_ids"], layout, batch["pixel_values"])[0].hidden
+            hidden = model.joint_forward(batch["input_ids"], layout, batch["pixel_values"], **st)[0].hidden
             t = batch["query_targets"]
             valid = t != IGNORE
             loss = linear_cross_entropy(hidden[valid], model.lm_head.weight, t[valid])[0].mean()
@@ -147,22 +158,24 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--iters", type=int, default=20)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--state-dim", type=int, default=25)
     ap.add_argument("--mode", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.mode:
-        print(json.dumps(run_mode(a.mode, a.preset, a.batch_size, a.iters, a.device)))
+        print(json.dumps(run_mode(a.mode, a.preset, a.batch_size, a.iters, a.device, a.state_dim)))
         return
     res = {}
     for mode in ("prefix", "fast_nograd", "step", "step_plain", "joint_step"):
         out = subprocess.run(
             [sys.executable, __file__, "--mode", mode, "--preset", a.preset, "--batch-size", str(a.batch_size),
-             "--iters", str(a.iters), "--device", a.device],
+             "--iters", str(a.iters), "--device", a.device, "--state-dim", str(a.state_dim)],
             capture_output=True, text=True, check=True,
         )  # fmt: skip
         res[mode] = json.loads(out.stdout.strip().splitlines()[-1])
     T = res["step"]["T"]
     print(
-        f"preset {a.preset} | batch {a.batch_size} x {T} prefix tokens | bf16 autocast | {a.device} | p50 of {a.iters}"
+        f"preset {a.preset} | batch {a.batch_size} x {T} prefix tokens | state token: "
+        f"{'state_dim ' + str(a.state_dim) if a.state_dim else 'none'} | bf16 autocast | {a.device} | p50 of {a.iters}"
     )
     print(f"{'mode':<34}{'p50 ms':>10}{'peak MiB':>10}")
     labels = {

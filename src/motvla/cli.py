@@ -102,7 +102,13 @@ def cmd_reason(ns: argparse.Namespace) -> None:
 
         images = Image.open(ns.image)
     if ns.mode == "fast":
-        r = model.fast_reason(ns.prompt, images)
+        state = None
+        if ns.state:
+            try:
+                state = [float(x) for x in ns.state.split(",")]
+            except ValueError as e:
+                raise SystemExit(f"--state must be comma-separated numbers, got {ns.state!r}") from e
+        r = model.fast_reason(ns.prompt, images, state=state)
         print(r.text[0])
     else:
         r = model.slow_reason(ns.prompt, images, max_new_tokens=ns.max_new_tokens)
@@ -339,6 +345,11 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--preset", default="debug")
     r.add_argument("--checkpoint", default=None)
     r.add_argument("--max-new-tokens", type=int, default=16)
+    r.add_argument(
+        "--state",
+        default=None,
+        help="comma-separated robot state for the fast-reasoning state token (models with state_dim > 0)",
+    )
     r.set_defaults(func=cmd_reason)
     ev = sub.add_parser(
         "evaluate", help="closed-loop success of a stage-2 checkpoint on unseen ManiSkill seeds"
