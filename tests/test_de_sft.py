@@ -112,15 +112,11 @@ def test_every_callback_fragment_is_tested():
     assert frags == {"callbacks/reasoning_metrics.yaml", "callbacks/rollout.yaml"}
 
 
-def _dm(shapes, **kw):
+def _dm(data, name="shapes", **kw):
+    """A VQA data module over ``data``/train, validating on ``data``/val under ``name``."""
+    kw = {"batch_size": 8, "val_batch_size": 16, "num_workers": 0, "samples_per_epoch": 64, **kw}
     return VQADataModule(
-        train=[Source(str(shapes / "train"))],
-        val=[Source(str(shapes / "val"), name="shapes")],
-        batch_size=8,
-        val_batch_size=16,
-        num_workers=0,
-        samples_per_epoch=kw.pop("samples_per_epoch", 64),
-        **kw,
+        train=[Source(str(data / "train"))], val=[Source(str(data / "val"), name=name)], **kw
     )
 
 
@@ -361,16 +357,8 @@ def test_killed_run_resumes_to_the_same_final_step(shapes, tmp_path):
 
 
 def _robot_dm(robot, state_dim=STATE_DIM, **kw):
-    return VQADataModule(
-        train=[Source(str(robot / "train"))],
-        val=[Source(str(robot / "val"), name="robot")],
-        batch_size=16,
-        val_batch_size=64,
-        num_workers=0,
-        samples_per_epoch=kw.pop("samples_per_epoch", 256),
-        state_dim=state_dim,
-        **kw,
-    )
+    kw = {"batch_size": 16, "val_batch_size": 64, "samples_per_epoch": 256, **kw}
+    return _dm(robot, "robot", state_dim=state_dim, **kw)
 
 
 def _exact_match(module):

@@ -21,9 +21,8 @@ def _batch(model, with_images=True):
     return model.encode(prompts, images)
 
 
-@pytest.fixture(params=[False, True], ids=["no-qk-norm", "qk-norm"])
-def model(request):
-    m = MoTVLA.from_preset("debug", generalist_qk_norm=request.param)
+def _perturbed(**overrides):
+    m = MoTVLA.from_preset("debug", **overrides)
     # Perturb the generalist away from its init so that mirroring is a real copy, not ones == ones.
     with torch.no_grad():
         for n, p in m.named_parameters():
@@ -31,6 +30,11 @@ def model(request):
                 p.add_(torch.randn_like(p) * 0.05)
     m.mirror_expert()
     return m.eval()
+
+
+@pytest.fixture(params=[False, True], ids=["no-qk-norm", "qk-norm"])
+def model(request):
+    return _perturbed(generalist_qk_norm=request.param)
 
 
 def test_mirrored_expert_computes_the_generalist_function(model):
@@ -187,13 +191,7 @@ def test_flex_backend_forward_equals_sdpa_backend():
 
 @pytest.fixture
 def state_model():
-    m = MoTVLA.from_preset("debug", state_dim=5)
-    with torch.no_grad():
-        for n, p in m.named_parameters():
-            if ".gen." in n or n == "norm.weight":
-                p.add_(torch.randn_like(p) * 0.05)
-    m.mirror_expert()
-    return m.eval()
+    return _perturbed(state_dim=5)
 
 
 def test_state_token_fast_path_equals_joint_reference_and_never_reaches_the_generalist(state_model):
