@@ -395,6 +395,26 @@ def test_state_token_reads_the_motion_step_from_the_robot_state(robot, tmp_path)
     out = model.fast_reason([TASK] * 8, [img] * 8, state=states)
     want = [_state_sample(i, "val").answer for i in range(8)]
     assert sum(a.strip() == b for a, b in zip(out.text, want, strict=True)) >= 7, (out.text, want)
+    # the same from the command line: `motvla reason` takes the stage-1 checkpoint, a frame and a state
+    from PIL import Image
+
+    Image.fromarray(img).save(tmp_path / "frame.png")
+    said = []
+    for i in range(8):
+        buf = io.StringIO()
+        state = ",".join(f"{x:.6f}" for x in states[i])
+        with redirect_stdout(buf):
+            main(
+                [
+                    "reason",
+                    TASK,
+                    f"--checkpoint={ckpt}",
+                    f"--image={tmp_path / 'frame.png'}",
+                    f"--state={state}",
+                ]
+            )
+        said.append(buf.getvalue().strip())
+    assert said == [t.strip() for t in out.text]
 
 
 def test_state_token_settings_must_agree_with_the_data(robot, shapes, tmp_path):

@@ -254,3 +254,18 @@ def test_state_statistics_travel_with_the_model(state_model, tmp_path):
     assert bool(back.state_encoder.has_stats)
     assert torch.equal(back.state_encoder.scale, state_model.state_encoder.scale)
     assert "state" in back.parameter_groups() and back.parameter_groups()["state"]
+
+
+def test_a_state_token_without_statistics_warns_once():
+    import warnings
+
+    m = MoTVLA.from_preset("debug", state_dim=5).eval()
+    input_ids, layout, pv = _batch(m)
+    with pytest.warns(UserWarning, match="no scaling statistics"):
+        m(input_ids, layout, pv, state=torch.zeros(2, 5))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        m(input_ids, layout, pv, state=torch.zeros(2, 5))  # once per model
+        fresh = MoTVLA.from_preset("debug", state_dim=5).eval()
+        fresh.state_encoder.set_stats({"min": [0] * 5, "max": [1] * 5})
+        fresh(input_ids, layout, pv, state=torch.zeros(2, 5))  # scaled: nothing to warn about

@@ -42,8 +42,13 @@ def lightning_cli(args: list[str] | None) -> None:
 
 
 def _load_model(checkpoint: str | None, preset: str):
+    """A save_pretrained directory, a stage-1 checkpoint file (``.ckpt``: its backbone), or a random preset."""
     from motvla import MoTVLA
 
+    if checkpoint and checkpoint.endswith(".ckpt"):
+        from motvla.stages.de_sft import load_stage1
+
+        return load_stage1(checkpoint)[0]
     if checkpoint:
         return MoTVLA.from_pretrained(checkpoint)
     return MoTVLA.from_preset(preset)
@@ -343,12 +348,17 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--mode", choices=("fast", "slow"), default="fast")
     r.add_argument("--image", default=None, help="an image file at the vision encoder's resolution")
     r.add_argument("--preset", default="debug")
-    r.add_argument("--checkpoint", default=None)
+    r.add_argument(
+        "--checkpoint",
+        default=None,
+        help="a MoTVLA.save_pretrained directory or a stage-1 checkpoint (runs/de_sft/checkpoints/last.ckpt)",
+    )
     r.add_argument("--max-new-tokens", type=int, default=16)
     r.add_argument(
         "--state",
         default=None,
-        help="comma-separated robot state for the fast-reasoning state token (models with state_dim > 0)",
+        help="comma-separated robot state for the fast-reasoning state token (models with state_dim > 0); "
+        "write --state=-0.1,0.2 when the first value is negative",
     )
     r.set_defaults(func=cmd_reason)
     ev = sub.add_parser(

@@ -15,6 +15,8 @@ data, a prompt without a robot) get a learned ``null`` token instead.
 
 from __future__ import annotations
 
+import warnings
+
 import torch
 from torch import nn
 
@@ -37,6 +39,7 @@ class StateEncoder(nn.Module):
         self.register_buffer("lo", torch.full((state_dim,), -1.0))  # identity until set_stats
         self.register_buffer("scale", torch.full((state_dim,), 2.0))
         self.register_buffer("has_stats", torch.zeros((), dtype=torch.bool))
+        self._warned = False
 
     @torch.no_grad()
     def set_stats(self, stats: dict[str, list[float]]) -> None:
@@ -75,6 +78,13 @@ class StateEncoder(nn.Module):
             )
         if has_state is None:
             has_state = torch.ones(batch, dtype=torch.bool, device=state.device)
+        if not bool(self.has_stats) and not self._warned:
+            warnings.warn(
+                "the state token has no scaling statistics (set_stats was never called), so the raw state is "
+                "read unscaled; stage 1 sets them from the data, and its checkpoints carry them.",
+                stacklevel=3,
+            )
+            self._warned = True
         ok = torch.isfinite(state).all(-1)
         if bool((has_state & ~ok).any()):
             raise ValueError("the robot state holds NaN or inf values.")
