@@ -199,7 +199,7 @@ class Policy:
         """One environment step: the next action (D_a,) in the environment's units."""
         state = self._state(obs)
         raw = obs.get("state")
-        self.robot_state = None if raw is None else np.asarray(raw, np.float32).reshape(-1)
+        robot_state = None if raw is None else np.asarray(raw, np.float32).reshape(1, -1)
         rgb = obs.get("rgb")
         if rgb is not None:
             rgb = self._check_rgb(rgb)
@@ -215,19 +215,19 @@ class Policy:
             self.states.append(state)
             self.frames.append(rgb)
         if not self.queue:
-            for a in self._plan(rgb):
+            for a in self._plan(rgb, robot_state):
                 self.queue.append(a)
         self.t += 1
         return self.queue.popleft()
 
-    def _plan(self, rgb) -> np.ndarray:
+    def _plan(self, rgb, robot_state: np.ndarray | None) -> np.ndarray:
         c = self.expert.config
         dev = self.device
         hde = hde_mask = None
         if self.hde != "none":
             if self._reason_due():
                 t0 = time.perf_counter()
-                hde, hde_mask, text = self._reason(rgb, self.robot_state)
+                hde, hde_mask, text = self._reason(rgb, robot_state)
                 self.timings["reason"].append(time.perf_counter() - t0)
                 self.hde_cache, self.reasoning, self.last_reason_t = (hde, hde_mask), text, self.t
             hde, hde_mask = self.hde_cache
@@ -240,22 +240,10 @@ class Policy:
         actions = self.action_norm.unnormalize(chunk, "predicted actions")
         return actions[: self.n_action_steps]
 
-    def _reason(self, rgb, robot_state: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, str]:
-        from motvla.sim.tasks import META_TEMPLATE
-        from motvla.stages.ae_dp import resize_frames
+    def _reason(self, rgb, robot_state: np.ndarray | None) -> tuple[torch.Tensor, torch.Tensor, str]:
+        from motvla.stages.ae_dp import reason_on_frames
 
-        size = self.backbone.config.vision.image_size
-        img = resize_frames(rgb[None], size)
-        state = None
-        if self.backbone.state_encoder is not None:
-            if robot_state is None:
-                raise ValueError(
-                    "the stage-1 backbone reads the robot state (state token) but the observation has no 'state'."
-                )
-            state = robot_state[None]
-        out = self.backbone.fast_reason(
-            [META_TEMPLATE.format(task=self.task_prompt)], images=img, state=state
-        )
+        out = reason_on_frames(self.backbone, rgb[None], [self.task_prompt], robot_state)
         return out.hidden.to(self.device), out.mask.to(self.device), out.text[0]
 
     # ------------------------------------------------------------------ dialogue mode

@@ -352,8 +352,9 @@ def resize_frames(frames: np.ndarray | torch.Tensor, size: int) -> list[np.ndarr
 
 
 @torch.no_grad()
-def hde_features(backbone, frames, prompts: list[str], states=None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Fast reasoning of ``backbone`` on frames (B, H, W, 3) uint8 with one task prompt each -> (h^DE, mask).
+def reason_on_frames(backbone, frames, prompts: list[str], states=None):
+    """Fast reasoning of ``backbone`` (a :class:`motvla.model.FastReasoning`) on frames (B, H, W, 3) uint8 with
+    one task prompt each, in the robot VQA template, the frames resized as the VQA loader does.
 
     ``states`` (B, D_s): the raw robot state of each frame, read by a backbone with a state token (ignored
     by one without, as the paper's model takes none)."""
@@ -365,9 +366,15 @@ def hde_features(backbone, frames, prompts: list[str], states=None) -> tuple[tor
     elif states is None:
         raise ValueError(
             "this stage-1 backbone has a state token (state_dim="
-            f"{backbone.config.state_dim}) but no robot states were given for fast reasoning."
+            f"{backbone.config.state_dim}) but no robot states were given for fast reasoning (a policy "
+            "observation needs its 'state')."
         )
-    out = backbone.fast_reason(
+    return backbone.fast_reason(
         [META_TEMPLATE.format(task=p) for p in prompts], images=resize_frames(frames, size), state=states
     )
+
+
+def hde_features(backbone, frames, prompts: list[str], states=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(h^DE, mask) of :func:`reason_on_frames`: the conditioning of the action expert."""
+    out = reason_on_frames(backbone, frames, prompts, states)
     return out.hidden, out.mask
