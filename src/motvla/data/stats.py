@@ -15,6 +15,7 @@ import numpy as np
 
 from motvla.data.formats import EPISODE_FORMAT, Episode
 from motvla.data.shards import load_manifest, shard_urls, update_manifest
+from motvla.model.state import minmax_scaling
 
 
 class RunningStats:
@@ -93,13 +94,9 @@ class Normalizer:
     """Per-dimension min-max scaling to [-1, 1] with a floor on the range (near-constant dims stay finite)."""
 
     def __init__(self, stats: dict[str, list[float]], min_range: float = 1e-2) -> None:
-        self.lo = np.asarray(stats["min"], np.float32)
-        hi = np.asarray(stats["max"], np.float32)
-        rng = np.maximum(hi - self.lo, min_range)
-        # Centre the floored range on the data so a constant dim maps to 0.
-        centre = (hi + self.lo) / 2
-        self.lo = centre - rng / 2
-        self.scale = rng
+        self.lo, self.scale = minmax_scaling(
+            np.asarray(stats["min"], np.float32), np.asarray(stats["max"], np.float32), min_range
+        )
         self.stats = stats
 
     @property

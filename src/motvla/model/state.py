@@ -17,15 +17,26 @@ from __future__ import annotations
 
 import warnings
 
+import numpy as np
 import torch
 from torch import nn
 
 from motvla.model.vision import Connector
 
 MIN_RANGE = 1e-2
-"""Floor on a dimension's (max - min) before scaling, as ``motvla.data.stats.Normalizer`` has it."""
+"""Floor on a dimension's (max - min) before scaling (the state token's and ``motvla.data.stats.Normalizer``'s)."""
 CLIP = 2.0
 """Scaled states are clipped to [-CLIP, CLIP]: a state far outside the training data stays finite."""
+
+
+def minmax_scaling(
+    lo: np.ndarray, hi: np.ndarray, min_range: float = MIN_RANGE
+) -> tuple[np.ndarray, np.ndarray]:
+    """(offset, range) that map per-dimension ``[lo, hi]`` onto [-1, 1] as ``(x - offset) / range * 2 - 1``; the
+    range is floored at ``min_range`` and centred on the data, so a constant dimension maps to 0."""
+    rng = np.maximum(hi - lo, min_range)
+    centre = (hi + lo) / 2
+    return centre - rng / 2, rng
 
 
 class StateEncoder(nn.Module):
@@ -44,17 +55,16 @@ class StateEncoder(nn.Module):
     @torch.no_grad()
     def set_stats(self, stats: dict[str, list[float]]) -> None:
         """Scaling from per-dimension ``min`` / ``max`` of the training data (an episode manifest's ``stats.state``)."""
-        lo = torch.as_tensor(stats["min"], dtype=torch.float64)
-        hi = torch.as_tensor(stats["max"], dtype=torch.float64)
+        lo = np.asarray(stats["min"], dtype=np.float64)
+        hi = np.asarray(stats["max"], dtype=np.float64)
         if lo.shape != (self.state_dim,) or hi.shape != (self.state_dim,):
             raise ValueError(
-                f"state statistics have {lo.numel()} / {hi.numel()} dimensions (min / max) but the model's state "
+                f"state statistics have {lo.size} / {hi.size} dimensions (min / max) but the model's state "
                 f"token reads state_dim={self.state_dim}; set model_overrides.state_dim to the robot state's width."
             )
-        rng = (hi - lo).clamp(min=MIN_RANGE)
-        centre = (hi + lo) / 2
-        self.lo.copy_(centre - rng / 2)
-        self.scale.copy_(rng)
+        offset, rng = minmax_scaling(lo, hi)
+        self.lo.copy_(torch.from_numpy(offset))
+        self.scale.copy_(torch.from_numpy(rng))
         self.has_stats.fill_(True)
 
     def normalize(self, state: torch.Tensor) -> torch.Tensor:
