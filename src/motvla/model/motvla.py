@@ -31,7 +31,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from torch import nn
 from transformers.models.qwen2.modeling_qwen2 import Qwen2RMSNorm, Qwen2RotaryEmbedding
@@ -216,32 +215,15 @@ class MoTVLA(nn.Module):
     def parameter_groups(self) -> dict[str, list[str]]:
         """Parameter names by component: generalist, expert, queries, vision, connector, state (the state token's
         encoder; empty without one)."""
-        groups: dict[str, list[str]] = {
-            k: [] for k in ("generalist", "expert", "queries", "vision", "connector", "state")
-        }
+        groups: dict[str, list[str]] = {k: [] for k in COMPONENTS}
         for name, _ in self.named_parameters():
-            if name == "queries":
-                groups["queries"].append(name)
-            elif name.startswith("state_encoder."):
-                groups["state"].append(name)
-            elif name.startswith("vision.encoder"):
-                groups["vision"].append(name)
-            elif name.startswith("vision."):
-                groups["connector"].append(name)
-            elif ".exp." in name or name.startswith("expert_norm"):
-                groups["expert"].append(name)
-            else:
-                groups["generalist"].append(name)
+            groups[_component(name)].append(name)
         return groups
 
     def _generalist_needs_grad(self) -> bool:
         if not torch.is_grad_enabled():
             return False
-        return any(
-            p.requires_grad
-            for n, p in self.named_parameters()
-            if n != "queries" and ".exp." not in n and not n.startswith(("expert_norm", "state_encoder."))
-        )
+        return any(p.requires_grad for n, p in self.named_parameters() if _component(n) not in EXPERT_SIDE)
 
     # ------------------------------------------------------------------ core computation
 
@@ -478,11 +460,8 @@ class MoTVLA(nn.Module):
         """
         input_ids, layout, pixel_values = self.encode(task_prompt, images)
         if state is not None:
-            state = torch.as_tensor(
-                np.asarray(state, dtype=np.float32) if not torch.is_tensor(state) else state
-            )
+            state = torch.as_tensor(state, dtype=torch.float32, device=input_ids.device)
             state = state.reshape(1, -1) if state.ndim == 1 else state
-            state = state.to(input_ids.device)
         out = self.forward(input_ids, layout, pixel_values, state=state)
         # max().indices: the same token as argmax, 4x faster than argmax over a bf16 vocabulary on CPU
         ids = out.logits.max(-1).indices
@@ -674,6 +653,25 @@ class MoTVLA(nn.Module):
 
 
 # ---------------------------------------------------------------------- helpers
+
+COMPONENTS = ("generalist", "expert", "queries", "vision", "connector", "state")
+EXPERT_SIDE = frozenset({"expert", "queries", "state"})
+"""Components on the expert's side of the MoT: a trainable one alone leaves the generalist's prefix without grad."""
+
+
+def _component(name: str) -> str:
+    """The component (:data:`COMPONENTS`) a parameter name belongs to."""
+    if name == "queries":
+        return "queries"
+    if name.startswith("state_encoder."):
+        return "state"
+    if name.startswith("vision.encoder"):
+        return "vision"
+    if name.startswith("vision."):
+        return "connector"
+    if ".exp." in name or name.startswith("expert_norm"):
+        return "expert"
+    return "generalist"
 
 
 def _pick(logits: torch.Tensor, do_sample: bool, temperature: float, top_p: float, generator) -> torch.Tensor:

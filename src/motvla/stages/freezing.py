@@ -7,8 +7,7 @@ import fnmatch
 from torch import nn
 
 from motvla.model import MoTVLA
-
-GROUPS = ("generalist", "expert", "queries", "vision", "connector", "state")
+from motvla.model.motvla import COMPONENTS as GROUPS
 
 
 def set_trainable(model: MoTVLA, trainable: list[str]) -> list[str]:
