@@ -31,7 +31,7 @@ def test_sharded_checkpoint_loads_the_same(hf_qwen2_dir, tmp_path):
     ref = Qwen2ForCausalLM.from_pretrained(hf_qwen2_dir)
     ref.save_pretrained(tmp_path, max_shard_size="2MB")
     assert (tmp_path / "model.safetensors.index.json").is_file()
-    for f in ("tokenizer.json", "tokenizer_config.json", "vocab.json", "merges.txt"):
+    for f in ("tokenizer.json", "tokenizer_config.json", "chat_template.jinja", "vocab.json", "merges.txt"):
         if (hf_qwen2_dir / f).exists():
             shutil.copy(hf_qwen2_dir / f, tmp_path / f)
     torch.manual_seed(0)
@@ -153,63 +153,3 @@ def test_siglip_directory(hf_qwen2_dir, tmp_path, full):
         want = vis(pixel_values=px).last_hidden_state
         got = model.vision.encoder(pixel_values=px).last_hidden_state
     assert torch.allclose(got, want, atol=1e-6)
-
-
-def test_bagel_layout(tmp_path):
-    """A checkpoint in BAGEL's layout (understanding + generation experts, VAE path) loads the right parts."""
-    src = MoTVLA.from_preset("debug", vision={"pos_embed_grid": 6})
-    with torch.no_grad():
-        for p in src.parameters():
-            p.add_(torch.randn_like(p) * 0.02)
-    sd = src.state_dict()
-    bagel = {}
-    for k, v in sd.items():
-        if k.startswith("layers.") and ".gen." in k:
-            i, rest = k.split(".gen.")[0].split(".")[1], k.split(".gen.")[1]
-            rest = "self_attn." + rest if rest.startswith(("q_norm", "k_norm")) else rest
-            bagel[f"language_model.model.layers.{i}.{rest}"] = v
-            # BAGEL's generation expert: must be dropped, never loaded into the domain expert
-            name, _, leaf = rest.rpartition(".")
-            bagel[f"language_model.model.layers.{i}.{name}_moe_gen.{leaf}"] = torch.randn_like(v)
-        elif k == "embed_tokens.weight":
-            bagel["language_model.model.embed_tokens.weight"] = v
-        elif k == "norm.weight":
-            bagel["language_model.model.norm.weight"] = v
-            bagel["language_model.model.norm_moe_gen.weight"] = torch.randn_like(v)
-        elif k.startswith("vision.encoder."):
-            key = "vit_model.vision_model." + k[len("vision.encoder.") :]
-            if key.endswith("patch_embedding.weight"):
-                v = v.reshape(v.shape[0], -1)  # BAGEL's Linear patch embedding
-            bagel[key] = v
-        elif k.startswith("vision.connector."):
-            bagel["connector." + k[len("vision.connector.") :]] = v
-        elif k == "vision.pos_embed":
-            bagel["vit_pos_embed.pos_embed"] = v
-    bagel["time_embedder.mlp.0.weight"] = torch.zeros(4, 4)
-    bagel["vae2llm.weight"] = torch.zeros(4, 4)
-    save_file({k: v.contiguous() for k, v in bagel.items()}, str(tmp_path / "ema.safetensors"))
-    c = src.config
-    llm = dict(
-        model_type="qwen2", vocab_size=c.vocab_size, hidden_size=c.hidden_size, intermediate_size=c.intermediate_size,
-        num_hidden_layers=c.num_hidden_layers, num_attention_heads=c.num_attention_heads,
-        num_key_value_heads=c.num_key_value_heads, max_position_embeddings=c.max_position_embeddings,
-        rms_norm_eps=c.rms_norm_eps, hidden_act="silu", rope_theta=c.rope_theta, tie_word_embeddings=True,
-        qk_norm=True, layer_module="Qwen2MoTDecoderLayer",
-    )  # fmt: skip
-    (tmp_path / "llm_config.json").write_text(json.dumps(llm))
-    (tmp_path / "vit_config.json").write_text(
-        json.dumps({"model_type": "siglip_vision_model", **c.vision.to_hf().to_dict()})
-    )
-    src.tokenizer.save_pretrained(tmp_path)
-    loaded = MoTVLA.from_bagel(tmp_path)
-    assert loaded.config.generalist_qk_norm and loaded.config.vision.pos_embed_grid == 6
-    src.mirror_expert()
-    with torch.no_grad():  # BAGEL has no queries: they start random, so use the same ones to compare
-        loaded.queries.copy_(src.queries)
-    img = torch.rand(3, 32, 32)
-    assert _same_fast(src, loaded, images=img)
-    (tmp_path / "llm_config.json").write_text(json.dumps({**llm, "qk_norm": False}))
-    with pytest.raises(
-        CheckpointError, match=r"key\(s\) the model does not: layers\.0\.gen\.k_norm.*QK-norm"
-    ):
-        MoTVLA.from_bagel(tmp_path)

@@ -4,7 +4,8 @@ Batch (``collate_vqa``), axis legend ``B`` batch, ``T`` prompt tokens (left-padd
 ``N`` images in the batch::
 
     input_ids       (B, T) long     prompt (and, for slow samples, the answer) token ids
-    segment, causal, valid, position_ids  (B, T)   the TokenLayout fields
+    segment, causal, valid, position_ids  (B, T)   the TokenLayout fields (positions as the prompt format
+                                    lays them out: BAGEL's put a whole image at one position)
     pixel_values    (N, 3, S, S)    images in prompt order, or None
     query_targets   (B, Q) long     fast samples: answer tokens + EOS, then -100; slow rows all -100
     labels          (B, T) long     slow samples: answer tokens + EOS at their positions, else -100
@@ -25,6 +26,7 @@ import numpy as np
 from motvla.data.formats import BadSample, VQASample
 from motvla.data.pipeline import BadDataTracker, Loader, Mixture, Source, shard_pipeline
 from motvla.data.shards import load_manifest, shard_counts, shard_urls
+from motvla.model.config import PromptFormat
 from motvla.model.masks import TokenLayout
 from motvla.model.prompting import IMAGE_PLACEHOLDER, EncodedPrompt, PromptEncoder, load_tokenizer
 from motvla.model.vision import normalize_uint8, resize_image
@@ -41,14 +43,15 @@ class _Prompt:
 
     int32, as the worker's half of a batch carries them (:func:`_pack_batch`)."""
 
-    __slots__ = ("causal", "ids", "num_images", "segment")
+    __slots__ = ("causal", "ids", "num_images", "position", "segment")
 
     def __init__(self, enc: EncodedPrompt) -> None:
         self.ids = np.asarray(enc.ids, dtype=np.int32)
         self.segment = np.asarray(enc.segment, dtype=np.int32)
         self.causal = np.asarray(enc.causal, dtype=bool)
+        self.position = np.asarray(enc.positions(), dtype=np.int32)
         self.num_images = enc.num_images
-        for a in (self.ids, self.segment, self.causal):
+        for a in (self.ids, self.segment, self.causal, self.position):
             a.flags.writeable = False
 
 
@@ -72,8 +75,9 @@ class VQAEncoder:
         max_tokens: int,
         resize_images: bool = True,
         state_dim: int = 0,
+        prompt_format: str = "chatml",
     ) -> None:
-        self.prompts = PromptEncoder(tokenizer, num_image_tokens)
+        self.prompts = PromptEncoder(tokenizer, num_image_tokens, fmt=prompt_format)
         self.state_dim = state_dim
         self.image_size = image_size
         self.num_queries = num_queries
@@ -207,18 +211,23 @@ def _pack_batch(samples: list[dict[str, Any]], pad_id: int) -> dict[str, Any]:
     id_parts: list[np.ndarray] = []
     seg_parts: list[np.ndarray] = []
     causal_parts: list[np.ndarray] = []
+    pos_parts: list[np.ndarray] = []
     for s, n, m in zip(samples, lens, n_labels, strict=True):
         enc = s["enc"]
         id_parts += (pad[: T - n], enc.ids)
         seg_parts += (zeros[: T - n], enc.segment)
         causal_parts += (ones[: T - n], enc.causal)
+        pos_parts += (zeros[: T - n], enc.position)
         if m:
             id_parts.append(s["answer_ids"])
             seg_parts.append(np.full(m, enc.segment[-1], dtype=np.int32))
             causal_parts.append(ones[:m])
+            last = int(enc.position[-1]) if len(enc.position) else -1
+            pos_parts.append(np.arange(last + 1, last + 1 + m, dtype=np.int32))
     input_ids = np.concatenate(id_parts).reshape(B, T)
     segment = np.concatenate(seg_parts).reshape(B, T)
     causal = np.concatenate(causal_parts).reshape(B, T)
+    position = np.concatenate(pos_parts).reshape(B, T)
     state = has_state = None
     if any(s["state"] is not None for s in samples):
         dim = next(len(s["state"]) for s in samples if s["state"] is not None)
@@ -236,6 +245,7 @@ def _pack_batch(samples: list[dict[str, Any]], pad_id: int) -> dict[str, Any]:
         "input_ids": input_ids,
         "segment": segment,
         "causal": causal,
+        "position": position,
         "lengths": np.asarray(lens),
         "label_lengths": np.asarray(n_labels),
         "pixel_values": chw,
@@ -264,7 +274,7 @@ def _unpack_batch(packed: dict[str, Any]) -> dict[str, Any]:
         "segment": packed["segment"].astype(np.int64),
         "causal": packed["causal"],
         "valid": valid,
-        "position_ids": np.maximum(valid.cumsum(1) - 1, 0),
+        "position_ids": packed["position"].astype(np.int64),
         "pixel_values": None if chw is None else normalize_uint8(np.moveaxis(chw, 1, -1)),
         "query_targets": packed["query_targets"],
         "labels": labels,
@@ -347,6 +357,7 @@ class VQADataModule(L.LightningDataModule):
         max_bad_fraction: float = 0.01,
         seed: int = 0,
         state_dim: int = 0,
+        prompt_format: PromptFormat = "chatml",
     ) -> None:
         """
         Args:
@@ -362,6 +373,9 @@ class VQADataModule(L.LightningDataModule):
             max_bad_fraction: stop with an error once this fraction of samples seen is bad.
             state_dim: width of the robot state of robot samples, passed to the model's state token (the
                 model's ``state_dim``); 0 leaves the states out of the batches.
+            prompt_format: how prompts become tokens (``MoTVLAConfig.prompt_format``): the model's, which
+                belongs to its base (``bagel`` for a BAGEL base, ``chat_template`` for an HF Qwen2.5
+                directory, ``chatml`` for presets); stage 1 refuses a mismatch.
         """
         super().__init__()
         self.save_hyperparameters()
@@ -383,6 +397,7 @@ class VQADataModule(L.LightningDataModule):
             max_tokens=hp.max_tokens,
             resize_images=hp.resize_images,
             state_dim=hp.state_dim,
+            prompt_format=hp.prompt_format,
         )
 
     def state_stats(self) -> dict[str, list[float]] | None:

@@ -13,6 +13,8 @@ from typing import Any, Literal
 from transformers import Qwen2Config, SiglipVisionConfig
 
 AttnBackend = Literal["auto", "sdpa", "flex"]
+PromptFormat = Literal["chatml", "chat_template", "bagel"]
+PROMPT_FORMATS = ("chatml", "chat_template", "bagel")
 
 
 @dataclass
@@ -31,21 +33,44 @@ class VisionConfig:
     connector_act: str = "gelu_pytorch_tanh"
     """Activation of the two-layer connector MLP (vision width -> LLM width -> LLM width)."""
     pos_embed_grid: int = 0
-    """If > 0, a fixed 2D position table of ``pos_embed_grid**2`` rows is added after the connector
-    (BAGEL's ``vit_pos_embed``). 0 disables it (SigLIP's own learned position embedding is used alone)."""
+    """BAGEL's NaViT position layout when > 0 (BAGEL's ``vit_max_num_patch_per_side``, 70): patch (row r,
+    column c) of an image takes the position id ``r * pos_embed_grid + c`` both in SigLIP's learned position
+    table (``pos_embed_grid**2`` rows) and in a fixed 2-D sin-cos table added after the connector (BAGEL's
+    ``vit_pos_embed``). The image side must then be a multiple of ``patch_size``, at most
+    ``pos_embed_grid * patch_size``. 0: transformers' SigLIP (positions 0..P-1 of its own
+    ``(image_size // patch_size)**2`` table, nothing added after the connector)."""
+
+    def __post_init__(self) -> None:
+        if self.pos_embed_grid > 0:
+            if self.image_size % self.patch_size:
+                raise ValueError(
+                    f"vision.image_size={self.image_size} is not a multiple of patch_size={self.patch_size}, "
+                    "which BAGEL's NaViT patching needs (pos_embed_grid > 0); use "
+                    f"{self.image_size // self.patch_size * self.patch_size} (BAGEL resizes to a multiple of the "
+                    "patch size too)."
+                )
+            side = self.image_size // self.patch_size
+            if side > self.pos_embed_grid:
+                raise ValueError(
+                    f"vision.image_size={self.image_size} gives a {side}x{side} patch grid, larger than the "
+                    f"position table's {self.pos_embed_grid}x{self.pos_embed_grid}; use image_size <= "
+                    f"{self.pos_embed_grid * self.patch_size}."
+                )
 
     @property
     def num_image_tokens(self) -> int:
         return (self.image_size // self.patch_size) ** 2
 
     def to_hf(self) -> SiglipVisionConfig:
+        # In BAGEL's layout SigLIP's position table covers the largest grid, not the input resolution.
+        table_size = self.pos_embed_grid * self.patch_size if self.pos_embed_grid > 0 else self.image_size
         return SiglipVisionConfig(
             hidden_size=self.hidden_size,
             intermediate_size=self.intermediate_size,
             num_hidden_layers=self.num_hidden_layers,
             num_attention_heads=self.num_attention_heads,
             num_channels=3,
-            image_size=self.image_size,
+            image_size=table_size,
             patch_size=self.patch_size,
             hidden_act=self.hidden_act,
             layer_norm_eps=self.layer_norm_eps,
@@ -81,6 +106,19 @@ class MoTVLAConfig:
     """Width of the robot state read by the fast-reasoning state token (:mod:`motvla.model.state`); 0 = no
     state token (the paper's model: the expert decodes the queries alone)."""
     vision: VisionConfig | None = field(default_factory=VisionConfig)
+    prompt_format: PromptFormat = "chatml"
+    """How prompts become tokens, and where images sit in them; it belongs to the base the generalist was
+    trained with (:mod:`motvla.model.prompting`):
+
+    - ``chatml``: Qwen2.5's ChatML written out (a ``You are a helpful assistant.`` system turn, role names);
+      an image is ``<|vision_start|>`` (text) + its tokens (one full segment, one RoPE position each) +
+      ``<|vision_end|>`` (text). Random-init presets use it.
+    - ``chat_template``: the tokenizer's own chat template (an HF Qwen2.5 directory's), images laid out as in
+      ``chatml``.
+    - ``bagel``: BAGEL's format: every text element ``<|im_start|>{text}<|im_end|>`` with no system turn and
+      no role names, the answer after ``<|im_start|>``; an image is one full split of ``<|vision_start|>`` +
+      its tokens + ``<|vision_end|>`` at a single RoPE position (the next element continues one position
+      later)."""
     attn_backend: AttnBackend = "auto"
     """``sdpa``: dense bool mask (CPU and GPU); ``flex``: flex-attention block mask (forward-only on CPU);
     ``auto``: flex on CUDA, sdpa elsewhere."""
@@ -104,6 +142,8 @@ class MoTVLAConfig:
             raise ValueError(f"num_queries must be >= 1, got {self.num_queries}.")
         if self.state_dim < 0:
             raise ValueError(f"state_dim must be >= 0 (0 = no state token), got {self.state_dim}.")
+        if self.prompt_format not in PROMPT_FORMATS:
+            raise ValueError(f"prompt_format must be one of {PROMPT_FORMATS}, got {self.prompt_format!r}.")
         if self.attn_backend not in ("auto", "sdpa", "flex"):
             raise ValueError(f"attn_backend must be 'auto', 'sdpa' or 'flex', got {self.attn_backend!r}.")
 

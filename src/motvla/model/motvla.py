@@ -24,6 +24,7 @@ generation with a KV cache.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import warnings
@@ -134,7 +135,7 @@ class MoTVLA(nn.Module):
         self.state_encoder = StateEncoder(config.state_dim, D) if config.state_dim > 0 else None
         self.tokenizer = tokenizer if tokenizer is not None else load_tokenizer()
         n_img = config.vision.num_image_tokens if config.vision is not None else 0
-        self.prompts = PromptEncoder(self.tokenizer, n_img)
+        self.prompts = PromptEncoder(self.tokenizer, n_img, fmt=config.prompt_format)
         if len(self.tokenizer) > config.vocab_size:
             raise ValueError(
                 f"the tokenizer has {len(self.tokenizer)} tokens but vocab_size={config.vocab_size}; "
@@ -601,14 +602,17 @@ class MoTVLA(nn.Module):
         hf = W.read_json(hf_dir / "config.json", "a Qwen2 checkpoint directory has a config.json")
         config = _config_from_qwen2(hf, hf_dir)
         vision = _vision_from_siglip(Path(vision_dir)) if vision_dir is not None else None
-        config = config.replace(vision=vision, **overrides)
         tok_dir = Path(tokenizer_dir) if tokenizer_dir is not None else hf_dir
         if not any((tok_dir / f).is_file() for f in ("tokenizer.json", "vocab.json")):
             raise W.CheckpointError(
                 f"no tokenizer files (tokenizer.json or vocab.json + merges.txt) in {tok_dir}; pass "
                 "tokenizer_dir=<directory of the Qwen2 tokenizer>."
             )
-        model = cls(config, tokenizer=load_tokenizer(tok_dir))
+        tokenizer = load_tokenizer(tok_dir)
+        # The base's own chat template, when its tokenizer has one: the format it was tuned on.
+        fmt = "chat_template" if getattr(tokenizer, "chat_template", None) else "chatml"
+        config = config.replace(vision=vision, prompt_format=fmt).replace(**overrides)
+        model = cls(config, tokenizer=tokenizer)
         sd = W.apply_key_map(
             W.load_safetensors_dir(hf_dir), W.qwen2_rules(), what=f"Qwen2 checkpoint {hf_dir}"
         )
@@ -628,19 +632,31 @@ class MoTVLA(nn.Module):
 
     @classmethod
     def from_bagel(cls, bagel_dir: str | os.PathLike, **overrides: Any) -> MoTVLA:
-        """Builds the backbone from a BAGEL checkpoint directory (``llm_config.json``, ``vit_config.json``,
-        ``ema.safetensors`` or ``model.safetensors``, tokenizer files) and mirrors the domain expert."""
+        """Builds the backbone from a BAGEL checkpoint directory and mirrors the domain expert.
+
+        Reads what BAGEL's own loaders read (``llm_config.json``, ``vit_config.json``, ``ema.safetensors`` or
+        ``model.safetensors``, the Qwen2 tokenizer files) and builds what they build: the language model with
+        QK-norm and an untied output head whatever the config file says; the SigLIP tower with one layer fewer
+        than ``vit_config.json`` names (BAGEL drops the last one), its learned position table and the
+        connector's fixed 2-D table indexed in BAGEL's NaViT grid; the linear patch embedding turned into
+        SigLIP's convolution. The prompt format is BAGEL's (``prompt_format='bagel'``). Images must be
+        square at ``vision.image_size`` (default 378: what BAGEL's own resize makes of the paper's 384 px).
+        The VAE and image-generation weights are dropped (see :func:`motvla.model.weights.bagel_rules`).
+
+        Args:
+            bagel_dir: the checkpoint directory (e.g. BAGEL-7B-MoT).
+            **overrides: MoTVLAConfig fields (``num_queries=16``, ``vision={"image_size": 224}``, ...).
+        """
         d = Path(bagel_dir)
+        if not d.is_dir():
+            raise W.CheckpointError(f"{d} is not a directory; pass a local BAGEL checkpoint directory.")
         llm = W.read_json(d / "llm_config.json", "a BAGEL checkpoint directory has llm_config.json")
-        config = _config_from_qwen2(llm, d, allow_qk_norm=True)
+        config = _config_from_bagel(llm, d)
         vit = W.read_json(d / "vit_config.json", "a BAGEL checkpoint directory has vit_config.json")
-        vision = _vision_config_from_dict(vit)
         weights_file = "ema.safetensors" if (d / "ema.safetensors").is_file() else "model.safetensors"
         raw = W.load_safetensors_dir(d, weights_file)
-        if "vit_pos_embed.pos_embed" in raw:
-            grid = round(raw["vit_pos_embed.pos_embed"].shape[0] ** 0.5)
-            vision.pos_embed_grid = grid
-        config = config.replace(vision=vision, **overrides)
+        vision = _vision_from_bagel(vit, raw, d)
+        config = config.replace(vision=vision, prompt_format="bagel").replace(**overrides)
         model = cls(config, tokenizer=load_tokenizer(d))
         sd = W.apply_key_map(
             raw, W.bagel_rules(), W.bagel_transforms(vision.patch_size), what=f"BAGEL checkpoint {d}"
@@ -735,7 +751,8 @@ def _config_from_qwen2(hf: dict, where: Path, allow_qk_norm: bool = False) -> Mo
         raise W.CheckpointError(
             f"{where} uses RoPE scaling {rope_type!r}; only the default RoPE is supported."
         )
-    theta = rope.get("rope_theta", hf.get("rope_theta", 1000000.0))
+    # transformers' Qwen2Config default (and BAGEL's) when the file names none
+    theta = rope.get("rope_theta", hf.get("rope_theta", 10000.0))
     qk = bool(hf.get("qk_norm", False))
     if qk and not allow_qk_norm:
         raise W.CheckpointError(
@@ -765,13 +782,73 @@ def _config_from_qwen2(hf: dict, where: Path, allow_qk_norm: bool = False) -> Mo
     )
 
 
+# BAGEL's Qwen2Config defaults (modeling/bagel/qwen2_navit.py), for the fields its llm_config.json may leave out.
+_BAGEL_LLM_DEFAULTS = {
+    "vocab_size": 151936,
+    "max_position_embeddings": 32768,
+    "rms_norm_eps": 1e-6,
+    "hidden_act": "silu",
+    "rope_theta": 10000.0,
+}
+_BAGEL_IMAGE_SIZE = 378
+"""Default input resolution of a BAGEL base: the paper's 384 px as BAGEL's resize makes it (a multiple of 14)."""
+
+
+def _config_from_bagel(llm: dict, where: Path) -> MoTVLAConfig:
+    """MoTVLAConfig of BAGEL's language model, as its loaders configure it: QK-norm on and the embeddings untied
+    whatever the file says (BAGEL's app and training script force both), BAGEL's defaults for missing fields."""
+    for key, forced in (("qk_norm", True), ("tie_word_embeddings", False)):
+        if key in llm and bool(llm[key]) != forced:
+            warnings.warn(
+                f"{where}/llm_config.json sets {key}={llm[key]}, which BAGEL's loaders override with {forced}; "
+                f"loading with {key}={forced}, as BAGEL does.",
+                stacklevel=3,
+            )
+    filled = {**_BAGEL_LLM_DEFAULTS, **llm, "qk_norm": True, "tie_word_embeddings": False}
+    filled.setdefault("model_type", "qwen2")
+    return _config_from_qwen2(filled, where, allow_qk_norm=True)
+
+
+def _vision_from_bagel(vit: dict, raw: dict[str, torch.Tensor], where: Path) -> VisionConfig:
+    """The vision tower BAGEL builds from ``vit_config.json``: one layer fewer (its loaders use
+    ``num_hidden_layers - 1``, its training script ``+ 1 + vit_select_layer`` with -2), learned positions
+    (``rope=False``) in the grid of its ``vit_pos_embed`` table."""
+    base = _vision_config_from_dict(vit)
+    if vit.get("rope"):
+        raise W.CheckpointError(
+            f"{where}/vit_config.json sets rope=true (2-D RoPE in the ViT), which BAGEL's released models and "
+            "loaders do not use and motvla does not implement."
+        )
+    n_layers = base.num_hidden_layers - 1
+    prefix = "vit_model.vision_model.encoder.layers."
+    held = {int(k[len(prefix) :].split(".")[0]) for k in raw if k.startswith(prefix)}
+    if held and max(held) + 1 != n_layers:
+        raise W.CheckpointError(
+            f"{where} holds {max(held) + 1} ViT layers, but BAGEL builds {n_layers} from vit_config.json "
+            f"(num_hidden_layers={base.num_hidden_layers} minus the last, which BAGEL does not use); set "
+            f"num_hidden_layers={max(held) + 2} in vit_config.json if this checkpoint was written that way."
+        )
+    table = raw.get("vit_pos_embed.pos_embed")
+    if table is None:
+        raise W.CheckpointError(
+            f"{where} has no vit_pos_embed.pos_embed: not a BAGEL checkpoint with visual understanding."
+        )
+    grid = round(table.shape[0] ** 0.5)
+    if grid * grid != table.shape[0]:
+        raise W.CheckpointError(f"vit_pos_embed.pos_embed has {table.shape[0]} rows, not a square grid.")
+    size = min(_BAGEL_IMAGE_SIZE // base.patch_size, grid) * base.patch_size
+    return dataclasses.replace(base, num_hidden_layers=n_layers, pos_embed_grid=grid, image_size=size)
+
+
 def _vision_config_from_dict(v: dict) -> VisionConfig:
     if v.get("model_type") == "siglip" and "vision_config" in v:
         v = v["vision_config"]
     mt = v.get("model_type", "siglip_vision_model")
     if mt not in ("siglip_vision_model", "siglip"):
         raise W.CheckpointError(f"vision config has model_type={mt!r}; expected a SigLIP vision model.")
-    base = VisionConfig()
+    from transformers import SiglipVisionConfig
+
+    base = SiglipVisionConfig()  # missing fields take transformers' (and BAGEL's) SigLIP defaults
     return VisionConfig(
         image_size=v.get("image_size", base.image_size),
         patch_size=v.get("patch_size", base.patch_size),

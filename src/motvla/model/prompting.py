@@ -1,9 +1,25 @@
-"""Tokenizer, chat template and token layout of MoTVLA prompts.
+"""Tokenizer, prompt formats and token layout of MoTVLA prompts.
 
-A prompt becomes ``<|im_start|>system ... <|im_end|>`` + user/assistant turns in Qwen2.5's ChatML,
-with each ``<image>`` placeholder in a message replaced by ``<|vision_start|>``, ``P`` image-pad tokens
-(their embeddings are overwritten by the vision tower's tokens) and ``<|vision_end|>``. Text segments
-are causal, each image is one full (bidirectional) segment.
+Each ``<image>`` placeholder in a message becomes ``<|vision_start|>``, ``P`` image-pad tokens (their
+embeddings are overwritten by the vision tower's tokens) and ``<|vision_end|>``. Text is causal, the image
+tokens are one full (bidirectional) segment. The prompt format (``MoTVLAConfig.prompt_format``) belongs to
+the base the generalist was trained with:
+
+========================= ================================================ ===================================
+format                    text                                             image
+========================= ================================================ ===================================
+``chatml`` (presets)      ``<|im_start|>system\nYou are a helpful           start/end tokens causal text, the
+                          assistant.<|im_end|>\n<|im_start|>user\n...       pads one full segment; one RoPE
+                          <|im_end|>\n<|im_start|>assistant\n``            position per token
+``chat_template`` (HF     the tokenizer's own chat template (rendered,     as ``chatml``
+Qwen2.5 directories)      then tokenised)
+``bagel`` (BAGEL bases)   ``<|im_start|>{text}<|im_end|>`` per element, no   start + pads + end one full split
+                          system turn, no role names; the answer follows   at a single RoPE position; the
+                          ``<|im_start|>``                                 next element one position later
+========================= ================================================ ===================================
+
+``bagel`` follows BAGEL's SFT packing and its ``chat``: a message with placeholders is split at them, each
+non-empty piece stripped and wrapped as its own element (a message without one is wrapped as it is).
 """
 
 from __future__ import annotations
@@ -53,15 +69,35 @@ class EncodedPrompt:
     segment: list[int]
     causal: list[bool]
     num_images: int
+    position: list[int] | None = None
+    """RoPE positions (``None``: 0, 1, 2, ... one per token)."""
+
+    def positions(self) -> list[int]:
+        return list(range(len(self.ids))) if self.position is None else self.position
 
 
 class PromptEncoder:
-    """Chat-templates and tokenises prompts, splicing ``num_image_tokens`` pads per ``<image>``."""
+    """Formats and tokenises prompts (``fmt``: see the module docstring), splicing ``num_image_tokens`` pads
+    per ``<image>``."""
 
-    def __init__(self, tokenizer, num_image_tokens: int, system: str | None = DEFAULT_SYSTEM) -> None:
+    def __init__(
+        self,
+        tokenizer,
+        num_image_tokens: int,
+        system: str | None = DEFAULT_SYSTEM,
+        fmt: str = "chatml",
+    ) -> None:
+        if fmt not in ("chatml", "chat_template", "bagel"):
+            raise ValueError(f"unknown prompt format {fmt!r}; use 'chatml', 'chat_template' or 'bagel'.")
+        if fmt == "chat_template" and not getattr(tokenizer, "chat_template", None):
+            raise ValueError(
+                "prompt_format='chat_template' but the tokenizer has no chat template (tokenizer_config.json "
+                "'chat_template' or chat_template.jinja); use prompt_format='chatml'."
+            )
         self.tokenizer = tokenizer
         self.num_image_tokens = num_image_tokens
         self.system = system
+        self.fmt = fmt
         ids = {
             t: tokenizer.convert_tokens_to_ids(t)
             for t in ("<|im_start|>", "<|im_end|>", "<|endoftext|>", "<|vision_start|>", "<|vision_end|>")
@@ -103,43 +139,102 @@ class PromptEncoder:
 
     def encode(self, messages: list[Message], add_generation_prompt: bool = True) -> EncodedPrompt:
         """Tokenise a conversation (``[{"role": "user", "content": "<image> What is this?"}, ...]``)."""
-        ids: list[int] = []
-        seg: list[int] = []
-        causal: list[bool] = []
-        state = {"seg": 0}
-
-        def text(tokens: list[int]) -> None:
-            ids.extend(tokens)
-            seg.extend([state["seg"]] * len(tokens))
-            causal.extend([True] * len(tokens))
-
-        n_images = 0
-        turns = list(messages)
-        if self.system is not None and not (turns and turns[0].get("role") == "system"):
-            turns = [{"role": "system", "content": self.system}, *turns]
-        for m in turns:
+        for m in messages:
             role, content = m.get("role"), m.get("content")
             if role not in ("system", "user", "assistant") or not isinstance(content, str):
                 raise ValueError(
                     f"a message must be {{'role': 'system'|'user'|'assistant', 'content': str}}, got {m!r}"
                 )
-            text([self.im_start, *self._text(f"{role}\n")])
-            parts = content.split(IMAGE_PLACEHOLDER)
-            for j, part in enumerate(parts):
+        out = _Builder(self)
+        if self.fmt == "bagel":
+            for m in messages:
+                parts = m["content"].split(IMAGE_PLACEHOLDER)
+                if len(parts) == 1:
+                    out.element(parts[0])
+                    continue
+                for j, part in enumerate(parts):
+                    if j > 0:
+                        out.image(shared_position=True)
+                    out.element(part.strip())
+            if add_generation_prompt:
+                out.text([self.im_start])
+            return out.done()
+        if self.fmt == "chat_template":
+            rendered = self.tokenizer.apply_chat_template(
+                list(messages), tokenize=False, add_generation_prompt=add_generation_prompt
+            )
+            for j, part in enumerate(rendered.split(IMAGE_PLACEHOLDER)):
                 if j > 0:
-                    text([self.vision_start])
-                    state["seg"] += 1
-                    ids.extend([self.image_pad] * self.num_image_tokens)
-                    seg.extend([state["seg"]] * self.num_image_tokens)
-                    causal.extend([False] * self.num_image_tokens)
-                    state["seg"] += 1
-                    text([self.vision_end])
-                    n_images += 1
-                text(self._text(part))
-            text([self.im_end, *self._text("\n")])
+                    out.image(shared_position=False)
+                out.text(self._text(part))
+            return out.done()
+        turns = list(messages)
+        if self.system is not None and not (turns and turns[0].get("role") == "system"):
+            turns = [{"role": "system", "content": self.system}, *turns]
+        for m in turns:
+            out.text([self.im_start, *self._text(f"{m['role']}\n")])
+            for j, part in enumerate(m["content"].split(IMAGE_PLACEHOLDER)):
+                if j > 0:
+                    out.image(shared_position=False)
+                out.text(self._text(part))
+            out.text([self.im_end, *self._text("\n")])
         if add_generation_prompt:
-            text([self.im_start, *self._text("assistant\n")])
-        return EncodedPrompt(ids, seg, causal, n_images)
+            out.text([self.im_start, *self._text("assistant\n")])
+        return out.done()
+
+
+class _Builder:
+    """Accumulates one prompt's ids, segments, causal flags and RoPE positions."""
+
+    def __init__(self, enc: PromptEncoder) -> None:
+        self.enc = enc
+        self.ids: list[int] = []
+        self.seg: list[int] = []
+        self.causal: list[bool] = []
+        self.pos: list[int] = []
+        self.segment = 0
+        self.next_pos = 0
+        self.num_images = 0
+
+    def text(self, tokens: list[int]) -> None:
+        """Causal tokens in the current text segment, one position each."""
+        n = len(tokens)
+        self.ids.extend(tokens)
+        self.seg.extend([self.segment] * n)
+        self.causal.extend([True] * n)
+        self.pos.extend(range(self.next_pos, self.next_pos + n))
+        self.next_pos += n
+
+    def element(self, text: str) -> None:
+        """A BAGEL text element, ``<|im_start|>{text}<|im_end|>`` (BAGEL skips empty ones)."""
+        ids = self.enc._text(text)
+        if ids:
+            self.text([self.enc.im_start, *ids, self.enc.im_end])
+
+    def image(self, shared_position: bool) -> None:
+        e, P = self.enc, self.enc.num_image_tokens
+        if shared_position:  # BAGEL: start + pads + end, one full split at one position
+            self.segment += 1
+            self.ids.extend([e.vision_start, *[e.image_pad] * P, e.vision_end])
+            self.seg.extend([self.segment] * (P + 2))
+            self.causal.extend([False] * (P + 2))
+            self.pos.extend([self.next_pos] * (P + 2))
+            self.next_pos += 1
+            self.segment += 1
+        else:
+            self.text([e.vision_start])
+            self.segment += 1
+            self.ids.extend([e.image_pad] * P)
+            self.seg.extend([self.segment] * P)
+            self.causal.extend([False] * P)
+            self.pos.extend(range(self.next_pos, self.next_pos + P))
+            self.next_pos += P
+            self.segment += 1
+            self.text([e.vision_end])
+        self.num_images += 1
+
+    def done(self) -> EncodedPrompt:
+        return EncodedPrompt(self.ids, self.seg, self.causal, self.num_images, self.pos)
 
 
 def collate(prompts: list[EncodedPrompt], pad_id: int) -> tuple[torch.Tensor, TokenLayout]:
@@ -150,13 +245,14 @@ def collate(prompts: list[EncodedPrompt], pad_id: int) -> tuple[torch.Tensor, To
     segment = np.zeros((B, T), dtype=np.int64)
     causal = np.ones((B, T), dtype=bool)
     valid = np.zeros((B, T), dtype=bool)
+    position_ids = np.zeros((B, T), dtype=np.int64)  # padding at 0: it is never attended to
     for b, p in enumerate(prompts):
         n = len(p.ids)
         input_ids[b, T - n :] = p.ids
         segment[b, T - n :] = p.segment
         causal[b, T - n :] = p.causal
         valid[b, T - n :] = True
-    position_ids = np.maximum(valid.cumsum(1) - 1, 0)
+        position_ids[b, T - n :] = p.positions()
     t = torch.from_numpy
     return t(input_ids), TokenLayout(t(segment), t(causal), t(valid), t(position_ids))
 

@@ -43,31 +43,53 @@ class VisionTower(nn.Module):
         self.connector = Connector(config.hidden_size, llm_width, config.connector_act)
         if config.pos_embed_grid > 0:
             # A fixed table in BAGEL; kept as a frozen parameter so checkpoints carry it.
-            self.pos_embed = nn.Parameter(
-                torch.zeros(config.pos_embed_grid**2, llm_width), requires_grad=False
-            )
+            self.pos_embed = nn.Parameter(sincos_2d(config.pos_embed_grid, llm_width), requires_grad=False)
         else:
             self.pos_embed = None
 
+    def position_ids(self, device: torch.device | None = None) -> torch.Tensor:
+        """(P,) BAGEL's position id of every patch, row-major: ``row * pos_embed_grid + column`` (its
+        ``get_flattened_position_ids_extrapolate``). Only for ``pos_embed_grid > 0``."""
+        side = self.config.image_size // self.config.patch_size
+        r = torch.arange(side, device=device)
+        return (r[:, None] * self.config.pos_embed_grid + r[None, :]).reshape(-1)
+
     def forward(self, pixel_values: torch.Tensor) -> torch.Tensor:
-        feats = self.encoder(pixel_values=pixel_values).last_hidden_state
-        tokens = self.connector(feats)
-        if self.pos_embed is not None:
-            side = self.config.image_size // self.config.patch_size
-            grid = self.config.pos_embed_grid
-            if side > grid:
-                raise ValueError(
-                    f"image grid {side}x{side} exceeds the position table {grid}x{grid}; "
-                    f"use image_size <= {grid * self.config.patch_size}."
-                )
-            r = torch.arange(side, device=tokens.device)
-            ids = (r[:, None] * grid + r[None, :]).reshape(-1)
-            tokens = tokens + self.pos_embed[ids].to(tokens.dtype)
-        return tokens
+        if self.pos_embed is None:
+            feats = self.encoder(pixel_values=pixel_values).last_hidden_state
+            return self.connector(feats)
+        # BAGEL's layout: SigLIP's table is indexed by the patch's place in the largest grid, not by its
+        # index in this image, so the embedding step is spelled out instead of SiglipVisionEmbeddings'.
+        ids = self.position_ids(pixel_values.device)
+        emb = self.encoder.embeddings
+        x = emb.patch_embedding(pixel_values.to(emb.patch_embedding.weight.dtype)).flatten(2).transpose(1, 2)
+        x = x + emb.position_embedding(ids)
+        x = self.encoder.post_layernorm(self.encoder.encoder(inputs_embeds=x).last_hidden_state)
+        tokens = self.connector(x)
+        return tokens + self.pos_embed[ids].to(tokens.dtype)
 
     def preprocess(self, images: Sequence) -> torch.Tensor:
         """Images -> pixel values (N, 3, S, S); see :func:`preprocess_images`."""
         return preprocess_images(images, self.config.image_size)
+
+
+def sincos_2d(grid: int, dim: int) -> torch.Tensor:
+    """(grid**2, dim) fixed 2-D sin-cos position table, row ``r * grid + c`` for patch (r, c): the first half of
+    the channels encodes the column, the second the row, each as [sin | cos] over ``dim // 4`` frequencies
+    ``10000 ** (-k / (dim // 4))`` (MAE's and DiT's table, which BAGEL's ``vit_pos_embed`` holds)."""
+    if dim % 4:
+        raise ValueError(f"a 2-D sin-cos table needs a width divisible by 4, got {dim}.")
+    quarter = dim // 4
+    omega = 1.0 / 10000 ** (torch.arange(quarter, dtype=torch.float64) / quarter)
+    idx = torch.arange(grid, dtype=torch.float64)
+    row = idx.repeat_interleave(grid)  # r of row r * grid + c
+    col = idx.repeat(grid)
+
+    def one(pos: torch.Tensor) -> torch.Tensor:
+        ang = pos[:, None] * omega[None]
+        return torch.cat([ang.sin(), ang.cos()], 1)
+
+    return torch.cat([one(col), one(row)], 1).float()
 
 
 def preprocess_images(images: Sequence, size: int) -> torch.Tensor:

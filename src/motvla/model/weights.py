@@ -191,13 +191,19 @@ def bagel_rules() -> list[Rule]:
 
 
 def bagel_transforms(patch_size: int) -> dict[str, Callable[[torch.Tensor], torch.Tensor]]:
-    """BAGEL stores the patch embedding as a Linear over flattened patches; SigLIP's is a Conv2d."""
+    """BAGEL stores the patch embedding as a Linear over patches flattened (row, column, channel) (its
+    ``patchify`` and ``convert_conv2d_to_linear``); SigLIP's is a Conv2d over (channel, row, column)."""
     key = "vision.encoder.embeddings.patch_embedding.weight"
 
     def to_conv(w: torch.Tensor) -> torch.Tensor:
-        if w.ndim == 2:
-            return w.view(w.shape[0], 3, patch_size, patch_size)
-        return w
+        if w.ndim != 2:
+            return w
+        if w.shape[1] != 3 * patch_size**2:
+            raise CheckpointError(
+                f"BAGEL's linear patch embedding has {w.shape[1]} inputs, expected 3 * {patch_size}**2 = "
+                f"{3 * patch_size**2} (vit_config.json patch_size={patch_size})."
+            )
+        return w.reshape(w.shape[0], patch_size, patch_size, 3).permute(0, 3, 1, 2).contiguous()
 
     return {key: to_conv}
 

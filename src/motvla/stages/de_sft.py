@@ -133,6 +133,7 @@ class DomainExpertSFT(L.LightningModule):
         if hp.trainable is None and model.state_encoder is not None:
             trainable.append("state")  # a new part: it trains in every variant
         self._set_state_stats(model)
+        self._check_prompt_format(model)
         if hp.lora_rank > 0:
             trainable = _add_lora(model, hp.lora_rank, hp.lora_alpha, trainable)
         self.trainable_names = set_trainable(model, trainable)
@@ -169,6 +170,20 @@ class DomainExpertSFT(L.LightningModule):
                 "or `motvla data default`, or set state_dim to 0."
             )
         model.state_encoder.set_stats(stats)
+
+    def _check_prompt_format(self, model: MoTVLA) -> None:
+        """The data must be tokenised in the model's prompt format (it belongs to the base)."""
+        trainer = self._trainer
+        dm = getattr(trainer, "datamodule", None) if trainer is not None else None
+        hp = getattr(dm, "hparams", None)
+        if hp is None or "prompt_format" not in hp:
+            return
+        if hp["prompt_format"] != model.config.prompt_format:
+            raise ValueError(
+                f"the model's prompt format is {model.config.prompt_format!r} (its base: {self._source()}) but "
+                f"data.prompt_format={hp['prompt_format']!r}; set data.prompt_format: {model.config.prompt_format} "
+                "(bagel for a BAGEL base, chat_template for an HF Qwen2.5 directory, chatml for presets)."
+            )
 
     def on_fit_start(self) -> None:
         enc = self.model.state_encoder
@@ -331,6 +346,14 @@ class DomainExpertSFT(L.LightningModule):
                 f"the checkpoint was trained on another frozen base ({meta['base_source']}, hash "
                 f"{str(meta['base_hash'])[:12]}) than this run builds ({self._source()}, hash {str(self.base_hash)[:12]}); "
                 "use the same model source and init_seed as the run that wrote it."
+            )
+        # Checkpoints from before prompt formats existed were all ChatML.
+        fmt = meta.get("config", {}).get("prompt_format", "chatml")
+        if fmt != self.model.config.prompt_format:
+            raise ValueError(
+                f"the checkpoint was trained with prompt format {fmt!r} but this run builds "
+                f"{self.model.config.prompt_format!r}; a checkpoint is reasoned with its own format: drop the "
+                "prompt_format override (or set model_overrides.prompt_format to the checkpoint's)."
             )
         want = {f"model.{n}" for n in self.saved_names()}
         have = set(checkpoint["state_dict"])
