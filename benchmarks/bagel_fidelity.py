@@ -6,7 +6,7 @@ Printed, for a text prompt and an image prompt in BAGEL's chat format (images fi
 
 - the image tokens' relative error (max |ours - BAGEL| / max |BAGEL|);
 - whether motvla's prompt tokens equal BAGEL's, and the max |logit difference| of the next-token logits
-  (the last prompt position, the distribution the answer is drawn from; the logits span about +-15);
+  (the last prompt position, the distribution the answer is drawn from; the logits span about +-20);
 - how many of 8 greedy tokens agree;
 - the expert path: max |h^DE difference| against BAGEL's MoT forward with the queries as generation tokens.
 

@@ -66,6 +66,9 @@ data:
     num_image_tokens: 16
     num_queries: 16
     state_dim: 25
+    # The model's prompt format (it belongs to the base): chatml for presets, bagel with model.bagel_dir
+    # (then image_size: 378, num_image_tokens: 729), chat_template with an HF Qwen2.5 model.generalist_dir.
+    prompt_format: chatml
     batch_size: 16
     val_batch_size: 32
     num_workers: 2

@@ -15,7 +15,7 @@ import bagel_reference as ref
 
 IMAGE = 24  # a 6x6 patch grid inside BAGEL's 8x8 position grid: extrapolated ids differ from 0..35
 PROMPT = "What colour is the cube on the left?"
-# fp32 on both sides; the logits span about +-15, so 1e-4 is float rounding, while any wrong tensor, id or
+# fp32 on both sides; the logits span about +-20 (std 4), so 1e-4 is float rounding, while any wrong tensor, id or
 # mask moves them by O(1) (the "before" figures of benchmarks/bagel_fidelity.py).
 ATOL = 1e-4
 

@@ -426,3 +426,63 @@ def test_state_token_settings_must_agree_with_the_data(robot, shapes, tmp_path):
         _trainer(tmp_path, 1, enable_checkpointing=False).fit(
             module, datamodule=_dm(shapes, state_dim=STATE_DIM)
         )
+
+
+def test_stage1_on_a_bagel_base_tokenises_as_bagel(shapes, tmp_path, tokenizer):
+    """``bagel_dir``: the batches carry BAGEL's format and positions (the same tokens ``model.encode`` makes),
+    stage 1 trains the expert on it, and its checkpoint is reasoned with that format."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent / "helpers"))
+    import bagel_reference as ref
+
+    d = tmp_path / "bagel"
+    c = ref.TinyBagel()
+    ref.write_checkpoint(d, c, tokenizer)
+    kw = {"image_size": 32, "num_image_tokens": 64}  # the fixture's full 8x8 grid of 4 px patches
+    with pytest.raises(ValueError, match=r"prompt format is 'bagel'.*data\.prompt_format='chatml'"):
+        _trainer(tmp_path, 1, enable_checkpointing=False).fit(
+            DomainExpertSFT(preset=None, bagel_dir=str(d)), datamodule=_dm(shapes, **kw)
+        )
+    dm = _dm(shapes, prompt_format="bagel", **kw)
+    module = DomainExpertSFT(preset=None, bagel_dir=str(d), lr=1e-3, warmup_steps=1)
+    trainer = _trainer(tmp_path / "run", 3, enable_checkpointing=False)
+    trainer.fit(module, datamodule=dm)
+    model = module.model
+    batch = next(iter(dm.train_dataloader()))
+    for b in range(2):
+        ids, layout, _ = model.encode(batch["prompt"][b], images=torch.zeros(1, 3, 32, 32).unbind(0))
+        n = int(batch["valid"][b].sum()) - (
+            0 if batch["is_fast"][b] else int((batch["labels"][b] != IGNORE).sum())
+        )
+        row = slice(batch["input_ids"].shape[1] - int(batch["valid"][b].sum()), None)
+        assert batch["input_ids"][b, row][:n].tolist() == ids[0].tolist()
+        assert batch["position_ids"][b, row][:n].tolist() == layout.position_ids[0].tolist()
+    assert ids[0, 0] == model.prompts.vision_start  # BAGEL's chat order: the image split first
+    ckpt_path = tmp_path / "bagel_stage1.ckpt"
+    trainer.save_checkpoint(ckpt_path)
+    loaded, meta = load_stage1(ckpt_path)
+    assert loaded.config.prompt_format == "bagel" and meta["config"]["prompt_format"] == "bagel"
+    ckpt = AtomicCheckpointIO().load_checkpoint(ckpt_path)
+    ckpt["motvla"]["config"]["prompt_format"] = "chatml"
+    bad = tmp_path / "other_format.ckpt"
+    torch.save(ckpt, bad)
+    with pytest.raises(ValueError, match="trained with prompt format 'chatml' but this run builds 'bagel'"):
+        load_stage1(bad)
+
+
+def test_data_tokenised_with_another_chat_template_is_refused(shapes, hf_qwen2_dir, tmp_path):
+    import shutil
+
+    tok = tmp_path / "tok"
+    tok.mkdir()
+    for f in ("tokenizer.json", "tokenizer_config.json"):
+        shutil.copy(hf_qwen2_dir / f, tok / f)
+    (tok / "chat_template.jinja").write_text(
+        "{% for m in messages %}<|im_start|>{{ m['role'] }}: {{ m['content'] }}<|im_end|>{% endfor %}"
+        "{% if add_generation_prompt %}<|im_start|>assistant: {% endif %}"
+    )
+    dm = _dm(shapes, prompt_format="chat_template", tokenizer_dir=str(tok))
+    module = DomainExpertSFT(preset=None, generalist_dir=str(hf_qwen2_dir))
+    with pytest.raises(ValueError, match=r"data\.tokenizer_dir=.*tokenises prompts differently"):
+        _trainer(tmp_path, 1, enable_checkpointing=False).fit(module, datamodule=dm)

@@ -153,3 +153,36 @@ def test_siglip_directory(hf_qwen2_dir, tmp_path, full):
         want = vis(pixel_values=px).last_hidden_state
         got = model.vision.encoder(pixel_values=px).last_hidden_state
     assert torch.allclose(got, want, atol=1e-6)
+
+
+def test_hf_base_uses_its_tokenizers_chat_template(hf_qwen2_dir, tmp_path):
+    """An HF Qwen2.5 directory is prompted with its own chat template; a tokenizer without one gets ChatML."""
+    model = MoTVLA.from_generalist(hf_qwen2_dir)
+    assert model.config.prompt_format == "chat_template"
+    conv = [
+        {"role": "user", "content": "What colour is the cube?"},
+        {"role": "assistant", "content": "Red."},
+        {"role": "user", "content": "And the other one?"},
+    ]
+    ids, layout, _ = model.encode(conv)
+    want = model.tokenizer.apply_chat_template(conv, add_generation_prompt=True, tokenize=False)
+    assert ids[0].tolist() == model.tokenizer(want, add_special_tokens=False).input_ids
+    assert layout.position_ids[0].tolist() == list(range(ids.shape[1]))
+    with pytest.warns(UserWarning, match="connector"):
+        vis = MoTVLA.from_generalist(hf_qwen2_dir, vision_dir=_tiny_siglip_dir(tmp_path / "siglip")[0])
+    ids, layout, _ = vis.encode("<image> What is it?", images=torch.rand(3, 32, 32))
+    rendered = vis.tokenizer.apply_chat_template(
+        [{"role": "user", "content": "<image> What is it?"}], add_generation_prompt=True, tokenize=False
+    )
+    before, after = (vis.tokenizer(t, add_special_tokens=False).input_ids for t in rendered.split("<image>"))
+    p = vis.prompts
+    assert ids[0].tolist() == [*before, p.vision_start, *[p.image_pad] * 16, p.vision_end, *after]
+    for f in hf_qwen2_dir.iterdir():
+        if f.name != "chat_template.jinja":
+            shutil.copy(f, tmp_path / f.name)
+    cfg = json.loads((tmp_path / "tokenizer_config.json").read_text())
+    cfg.pop("chat_template", None)
+    (tmp_path / "tokenizer_config.json").write_text(json.dumps(cfg))
+    plain = MoTVLA.from_generalist(tmp_path)
+    assert plain.config.prompt_format == "chatml"
+    assert plain.encode("Hi")[0][0, :3].tolist() == plain.tokenizer("<|im_start|>system\n").input_ids

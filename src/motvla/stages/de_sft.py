@@ -184,6 +184,15 @@ class DomainExpertSFT(L.LightningModule):
                 f"data.prompt_format={hp['prompt_format']!r}; set data.prompt_format: {model.config.prompt_format} "
                 "(bagel for a BAGEL base, chat_template for an HF Qwen2.5 directory, chatml for presets)."
             )
+        enc = getattr(dm, "encoder", None)
+        if enc is not None:  # same format name, but the data's tokenizer (its chat template) may differ
+            probe = [{"role": "user", "content": "Your meta task is: check the prompt format."}]
+            if enc.prompts.encode(probe).ids != model.prompts.encode(probe).ids:
+                raise ValueError(
+                    f"the data's tokenizer (data.tokenizer_dir={hp.get('tokenizer_dir')!r}) tokenises prompts "
+                    f"differently from the model's (prompt format {model.config.prompt_format!r}): another chat "
+                    "template or vocabulary; set data.tokenizer_dir to the base's directory."
+                )
 
     def on_fit_start(self) -> None:
         enc = self.model.state_encoder
