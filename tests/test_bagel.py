@@ -164,3 +164,16 @@ def test_bagel_image_size_must_fit_its_patching(bagel):
         MoTVLA.from_bagel(d, vision={"image_size": 26})
     with pytest.raises(ValueError, match="larger than the position table's 8x8"):
         MoTVLA.from_bagel(d, vision={"image_size": 36})
+
+
+def test_joint_reference_equals_fast_path_in_bagels_layout(model):
+    """The oracle the fast path is held to elsewhere agrees with it under BAGEL's shared image positions."""
+    img, _ = _image(3)
+    ids, layout, pv = model.encode(["<image> Where is it?", "Pick it up."], [[img], []])
+    with torch.no_grad():
+        fast = model(ids, layout, pv)
+        joint, _ = model.joint_forward(ids, layout, pv)
+    assert (fast.hidden - joint.hidden).abs().max() < 1e-5
+    P = model.config.vision.num_image_tokens
+    pos = layout.position_ids[0][layout.valid[0]].tolist()
+    assert pos[: P + 3] == [0] * (P + 2) + [1]  # the image split at one position, the text one later

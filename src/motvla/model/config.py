@@ -261,7 +261,9 @@ def _qwen25_05b() -> MoTVLAConfig:
 
 
 def _qwen25_7b() -> MoTVLAConfig:
-    # Qwen2.5-7B dimensions: the paper's MoTVLA-14B (two 7B decoders sharing global attention).
+    # The paper's MoTVLA-14B: BAGEL-7B-MoT's understanding model (Qwen2.5-7B dimensions + QK-norm, untied head)
+    # and a mirrored expert, with the vision tower and prompt format MoTVLA.from_bagel builds for it (SigLIP
+    # so400m/14 minus its last layer, BAGEL's 70x70 position grid, 378 px).
     return MoTVLAConfig(
         vocab_size=152064,
         hidden_size=3584,
@@ -271,7 +273,8 @@ def _qwen25_7b() -> MoTVLAConfig:
         num_key_value_heads=4,
         tie_word_embeddings=False,
         generalist_qk_norm=True,
-        vision=VisionConfig(),
+        vision=VisionConfig(image_size=378, num_hidden_layers=26, pos_embed_grid=70),
+        prompt_format="bagel",
     )
 
 
