@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from motvla import MoTVLA
-from motvla.model.motvla import KVCache
+from motvla.model.backbone import KVCache
 
 
 def _prompt_with_tokens(model: MoTVLA, n_text: int) -> str:

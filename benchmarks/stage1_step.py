@@ -90,7 +90,7 @@ def run_mode(mode: str, preset: str, batch_size: int, iters: int, device: str, s
 
     def prefix():
         with torch.no_grad(), autocast:
-            from motvla.model.motvla import KVCache
+            from motvla.model.backbone import KVCache
 
             model.generalist(
                 model.embed(batch["input_ids"], batch["pixel_values"]), layout, KVCache(), need_output=False

@@ -1,8 +1,9 @@
 """MoTVLA model code: plain ``torch.nn``; imports nothing of training, data, simulator or CLI."""
 
+from motvla.model.backbone import FastOutput, KVCache, MoTBackbone
 from motvla.model.config import PRESETS, MoTVLAConfig, VisionConfig, preset
 from motvla.model.masks import TokenLayout, dense_mask, segment_mask_mod
-from motvla.model.motvla import FastOutput, FastReasoning, KVCache, MoTVLA, SlowReasoning
+from motvla.model.motvla import FastReasoning, MoTVLA, SlowReasoning
 from motvla.model.weights import CheckpointError
 
 __all__ = [
@@ -11,6 +12,7 @@ __all__ = [
     "FastOutput",
     "FastReasoning",
     "KVCache",
+    "MoTBackbone",
     "MoTVLA",
     "MoTVLAConfig",
     "SlowReasoning",

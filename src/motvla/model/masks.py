@@ -101,3 +101,19 @@ def block_mask(layout: TokenLayout, q_offset: int = 0):
     return create_block_mask(
         segment_mask_mod(layout, q_offset), B, None, T - q_offset, T, device=layout.segment.device
     )
+
+
+def append_layout(layout: TokenLayout, n: int, *, causal: bool, new_segment: bool) -> TokenLayout:
+    """Layout of ``n`` tokens appended after ``layout`` (generated text, or the learnable queries)."""
+    B = layout.shape[0]
+    dev = layout.segment.device
+    last_seg = layout.segment.max(1, keepdim=True).values
+    seg = (last_seg + int(new_segment)).expand(B, n)
+    last_pos = layout.position_ids.max(1, keepdim=True).values
+    pos = last_pos + 1 + torch.arange(n, device=dev)[None, :]
+    return TokenLayout(
+        segment=seg.contiguous(),
+        causal=torch.full((B, n), causal, dtype=torch.bool, device=dev),
+        valid=torch.ones((B, n), dtype=torch.bool, device=dev),
+        position_ids=pos,
+    )

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from motvla.model.masks import TokenLayout
+from motvla.model.masks import TokenLayout, append_layout  # noqa: F401 - re-exported
 
 IMAGE_PLACEHOLDER = "<image>"
 DEFAULT_SYSTEM = "You are a helpful assistant."
@@ -255,19 +255,3 @@ def collate(prompts: list[EncodedPrompt], pad_id: int) -> tuple[torch.Tensor, To
         position_ids[b, T - n :] = p.positions()
     t = torch.from_numpy
     return t(input_ids), TokenLayout(t(segment), t(causal), t(valid), t(position_ids))
-
-
-def append_layout(layout: TokenLayout, n: int, *, causal: bool, new_segment: bool) -> TokenLayout:
-    """Layout of ``n`` tokens appended after ``layout`` (generated text, or the learnable queries)."""
-    B = layout.shape[0]
-    dev = layout.segment.device
-    last_seg = layout.segment.max(1, keepdim=True).values
-    seg = (last_seg + int(new_segment)).expand(B, n)
-    last_pos = layout.position_ids.max(1, keepdim=True).values
-    pos = last_pos + 1 + torch.arange(n, device=dev)[None, :]
-    return TokenLayout(
-        segment=seg.contiguous(),
-        causal=torch.full((B, n), causal, dtype=torch.bool, device=dev),
-        valid=torch.ones((B, n), dtype=torch.bool, device=dev),
-        position_ids=pos,
-    )

@@ -7,7 +7,7 @@ import fnmatch
 from torch import nn
 
 from motvla.model import MoTVLA
-from motvla.model.motvla import COMPONENTS as GROUPS
+from motvla.model.backbone import COMPONENTS as GROUPS
 
 
 def set_trainable(model: MoTVLA, trainable: list[str]) -> list[str]:

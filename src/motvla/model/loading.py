@@ -1,0 +1,311 @@
+"""Building and persisting MoTVLA: random presets, HF Qwen2/Qwen2.5 (+ SigLIP) directories, BAGEL checkpoints and
+motvla's own ``save_pretrained`` directories. Key maps and safetensors IO are :mod:`motvla.model.weights`'s;
+this module reads the configs (each base's defaults), builds the model and fills it."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import warnings
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import torch
+
+from motvla.model import weights as W
+from motvla.model.config import MoTVLAConfig, VisionConfig, preset
+from motvla.model.prompting import load_tokenizer
+
+if TYPE_CHECKING:
+    from motvla.model.motvla import MoTVLA
+
+FORMAT_VERSION = 1
+
+
+def from_preset(cls: type[MoTVLA], name: str, tokenizer: Any = None, **overrides: Any) -> MoTVLA:
+    """Random init of the named preset (see ``motvla.model.config.PRESETS``), expert mirrored."""
+    model = cls(preset(name, **overrides), tokenizer=tokenizer)
+    model.mirror_expert()
+    return model
+
+
+def save_pretrained(model: MoTVLA, path: str | os.PathLike) -> Path:
+    """Writes ``config.json``, ``model.safetensors`` and the tokenizer files to ``path`` (atomically per file)."""
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    cfg = {"model_type": "motvla", "format_version": FORMAT_VERSION, **model.config.to_dict()}
+    tmp = path / "config.json.tmp"
+    tmp.write_text(json.dumps(cfg, indent=2))
+    state = {k: v.detach().contiguous().cpu() for k, v in model.state_to_save().items()}
+    tmp_w = path / "model.safetensors.tmp"
+    save_file(state, str(tmp_w), metadata={"format": "pt", "motvla_format_version": str(FORMAT_VERSION)})
+    model.tokenizer.save_pretrained(str(path))
+    os.replace(tmp_w, path / "model.safetensors")
+    os.replace(tmp, path / "config.json")
+    return path
+
+
+def from_pretrained(cls: type[MoTVLA], path: str | os.PathLike, **overrides: Any) -> MoTVLA:
+    """Loads a directory written by :func:`save_pretrained` (strict: every key must match)."""
+    path = Path(path)
+    cfg = W.read_json(path / "config.json", "not a motvla directory (save_pretrained writes config.json)")
+    if cfg.get("model_type") != "motvla":
+        hint = (
+            " It looks like a Qwen2 checkpoint: use MoTVLA.from_generalist."
+            if cfg.get("model_type") == "qwen2"
+            else ""
+        )
+        raise W.CheckpointError(
+            f"{path}/config.json has model_type={cfg.get('model_type')!r}, expected 'motvla'.{hint}"
+        )
+    version = cfg.pop("format_version", None)
+    cfg.pop("model_type")
+    if version != FORMAT_VERSION:
+        raise W.CheckpointError(f"{path} has format_version={version}; this motvla reads {FORMAT_VERSION}.")
+    config = MoTVLAConfig.from_dict(cfg).replace(**overrides)
+    model = cls(config, tokenizer=load_tokenizer(path))
+    sd = W.load_safetensors_dir(path)
+    own = model.state_to_save()
+    W.check_keys(sd, own, what=f"checkpoint {path}")
+    model.load_state_dict(sd, strict=not config.tie_word_embeddings)
+    return model
+
+
+def from_generalist(
+    cls: type[MoTVLA],
+    hf_dir: str | os.PathLike,
+    vision_dir: str | os.PathLike | None = None,
+    tokenizer_dir: str | os.PathLike | None = None,
+    **overrides: Any,
+) -> MoTVLA:
+    """Builds the backbone from a local HF Qwen2/Qwen2.5 directory and mirrors the domain expert.
+
+    Args:
+        hf_dir: directory with ``config.json`` (model_type ``qwen2``), safetensors weights (single or
+            sharded) and the tokenizer files.
+        vision_dir: optional local SigLIP directory (``SiglipVisionModel`` or ``SiglipModel``). Its
+            connector into the LLM is randomly initialised: train it in stage 1.
+        tokenizer_dir: where the tokenizer is, if not in ``hf_dir``.
+        **overrides: MoTVLAConfig fields (e.g. ``num_queries=16``, ``expert_qk_norm=True``).
+    """
+    hf_dir = Path(hf_dir)
+    if not hf_dir.is_dir():
+        raise W.CheckpointError(
+            f"{hf_dir} is not a directory; pass a local Qwen2/Qwen2.5 checkpoint directory."
+        )
+    hf = W.read_json(hf_dir / "config.json", "a Qwen2 checkpoint directory has a config.json")
+    config = _config_from_qwen2(hf, hf_dir)
+    vision = _vision_from_siglip(Path(vision_dir)) if vision_dir is not None else None
+    tok_dir = Path(tokenizer_dir) if tokenizer_dir is not None else hf_dir
+    if not any((tok_dir / f).is_file() for f in ("tokenizer.json", "vocab.json")):
+        raise W.CheckpointError(
+            f"no tokenizer files (tokenizer.json or vocab.json + merges.txt) in {tok_dir}; pass "
+            "tokenizer_dir=<directory of the Qwen2 tokenizer>."
+        )
+    tokenizer = load_tokenizer(tok_dir)
+    # The base's own chat template, when its tokenizer has one: the format it was tuned on.
+    fmt = "chat_template" if getattr(tokenizer, "chat_template", None) else "chatml"
+    config = config.replace(vision=vision, prompt_format=fmt).replace(**overrides)
+    model = cls(config, tokenizer=tokenizer)
+    sd = W.apply_key_map(W.load_safetensors_dir(hf_dir), W.qwen2_rules(), what=f"Qwen2 checkpoint {hf_dir}")
+    if config.tie_word_embeddings:
+        sd.pop("lm_head.weight", None)
+    if vision_dir is not None:
+        sd.update(_load_siglip_weights(Path(vision_dir)))
+    _load_partial(model, sd, what=f"Qwen2 checkpoint {hf_dir}", own=("generalist", "vision"))
+    model.mirror_expert()
+    if vision_dir is not None:
+        warnings.warn(
+            "the vision connector is randomly initialised (a HF Qwen2 + SigLIP pair has none): add "
+            "'connector' to the trainable parts of stage 1, or start from a BAGEL checkpoint.",
+            stacklevel=2,
+        )
+    return model
+
+
+def from_bagel(cls: type[MoTVLA], bagel_dir: str | os.PathLike, **overrides: Any) -> MoTVLA:
+    """Builds the backbone from a BAGEL checkpoint directory and mirrors the domain expert.
+
+    Reads what BAGEL's own loaders read (``llm_config.json``, ``vit_config.json``, ``ema.safetensors`` or
+    ``model.safetensors``, the Qwen2 tokenizer files) and builds what they build: the language model with
+    QK-norm and an untied output head whatever the config file says; the SigLIP tower with one layer fewer
+    than ``vit_config.json`` names (BAGEL drops the last one), its learned position table and the
+    connector's fixed 2-D table indexed in BAGEL's NaViT grid; the linear patch embedding turned into
+    SigLIP's convolution. The prompt format is BAGEL's (``prompt_format='bagel'``). Images must be
+    square at ``vision.image_size`` (default 378: what BAGEL's own resize makes of the paper's 384 px).
+    The VAE and image-generation weights are dropped (see :func:`motvla.model.weights.bagel_rules`).
+
+    Args:
+        bagel_dir: the checkpoint directory (e.g. BAGEL-7B-MoT).
+        **overrides: MoTVLAConfig fields (``num_queries=16``, ``vision={"image_size": 224}``, ...).
+    """
+    d = Path(bagel_dir)
+    if not d.is_dir():
+        raise W.CheckpointError(f"{d} is not a directory; pass a local BAGEL checkpoint directory.")
+    llm = W.read_json(d / "llm_config.json", "a BAGEL checkpoint directory has llm_config.json")
+    config = _config_from_bagel(llm, d)
+    vit = W.read_json(d / "vit_config.json", "a BAGEL checkpoint directory has vit_config.json")
+    weights_file = "ema.safetensors" if (d / "ema.safetensors").is_file() else "model.safetensors"
+    raw = W.load_safetensors_dir(d, weights_file)
+    vision = _vision_from_bagel(vit, raw, d)
+    config = config.replace(vision=vision, prompt_format="bagel").replace(**overrides)
+    model = cls(config, tokenizer=load_tokenizer(d))
+    sd = W.apply_key_map(
+        raw, W.bagel_rules(), W.bagel_transforms(vision.patch_size), what=f"BAGEL checkpoint {d}"
+    )
+    if config.tie_word_embeddings:
+        sd.pop("lm_head.weight", None)
+    _load_partial(model, sd, what=f"BAGEL checkpoint {d}", own=("generalist", "vision", "connector"))
+    model.mirror_expert()
+    return model
+
+
+def _config_from_qwen2(hf: dict, where: Path, allow_qk_norm: bool = False) -> MoTVLAConfig:
+    mt = hf.get("model_type")
+    if mt != "qwen2":
+        raise W.CheckpointError(
+            f"{where} is not a Qwen2/Qwen2.5 checkpoint: its config.json has model_type={mt!r} (expected 'qwen2')."
+        )
+    if hf.get("use_sliding_window"):
+        raise W.CheckpointError(
+            f"{where} enables sliding-window attention, which MoTVLA's global attention does not support; set "
+            "use_sliding_window=false in its config.json (Qwen2.5 checkpoints ship with it off)."
+        )
+    rope = hf.get("rope_parameters") or hf.get("rope_scaling") or {}
+    rope_type = rope.get("rope_type", rope.get("type", "default"))
+    if rope_type not in ("default", None):
+        raise W.CheckpointError(
+            f"{where} uses RoPE scaling {rope_type!r}; only the default RoPE is supported."
+        )
+    # transformers' Qwen2Config default (and BAGEL's) when the file names none
+    theta = rope.get("rope_theta", hf.get("rope_theta", 10000.0))
+    qk = bool(hf.get("qk_norm", False))
+    if qk and not allow_qk_norm:
+        raise W.CheckpointError(
+            f"{where} sets qk_norm, which HF Qwen2 has not; load BAGEL checkpoints with from_bagel."
+        )
+    keys = (
+        "vocab_size",
+        "hidden_size",
+        "intermediate_size",
+        "num_hidden_layers",
+        "num_attention_heads",
+        "num_key_value_heads",
+        "max_position_embeddings",
+        "rms_norm_eps",
+        "hidden_act",
+    )
+    missing = [k for k in keys if k not in hf]
+    if missing:
+        raise W.CheckpointError(f"{where}: config.json lacks {missing}.")
+    return MoTVLAConfig(
+        **{k: hf[k] for k in keys},
+        head_dim=hf.get("head_dim"),
+        rope_theta=float(theta),
+        tie_word_embeddings=bool(hf.get("tie_word_embeddings", False)),
+        generalist_qk_norm=qk,
+        vision=None,
+    )
+
+
+# BAGEL's Qwen2Config defaults (modeling/bagel/qwen2_navit.py), for the fields its llm_config.json may leave out.
+_BAGEL_LLM_DEFAULTS = {
+    "vocab_size": 151936,
+    "max_position_embeddings": 32768,
+    "rms_norm_eps": 1e-6,
+    "hidden_act": "silu",
+    "rope_theta": 10000.0,
+}
+_BAGEL_IMAGE_SIZE = 378
+"""Default input resolution of a BAGEL base: the paper's 384 px as BAGEL's resize makes it (a multiple of 14)."""
+
+
+def _config_from_bagel(llm: dict, where: Path) -> MoTVLAConfig:
+    """MoTVLAConfig of BAGEL's language model, as its loaders configure it: QK-norm on and the embeddings untied
+    whatever the file says (BAGEL's app and training script force both), BAGEL's defaults for missing fields."""
+    for key, forced in (("qk_norm", True), ("tie_word_embeddings", False)):
+        if key in llm and bool(llm[key]) != forced:
+            warnings.warn(
+                f"{where}/llm_config.json sets {key}={llm[key]}, which BAGEL's loaders override with {forced}; "
+                f"loading with {key}={forced}, as BAGEL does.",
+                stacklevel=3,
+            )
+    filled = {**_BAGEL_LLM_DEFAULTS, **llm, "qk_norm": True, "tie_word_embeddings": False}
+    filled.setdefault("model_type", "qwen2")
+    return _config_from_qwen2(filled, where, allow_qk_norm=True)
+
+
+def _vision_from_bagel(vit: dict, raw: dict[str, torch.Tensor], where: Path) -> VisionConfig:
+    """The vision tower BAGEL builds from ``vit_config.json``: one layer fewer (its loaders use
+    ``num_hidden_layers - 1``, its training script ``+ 1 + vit_select_layer`` with -2), learned positions
+    (``rope=False``) in the grid of its ``vit_pos_embed`` table."""
+    base = _vision_config_from_dict(vit)
+    if vit.get("rope"):
+        raise W.CheckpointError(
+            f"{where}/vit_config.json sets rope=true (2-D RoPE in the ViT), which BAGEL's released models and "
+            "loaders do not use and motvla does not implement."
+        )
+    n_layers = base.num_hidden_layers - 1
+    prefix = "vit_model.vision_model.encoder.layers."
+    held = {int(k[len(prefix) :].split(".")[0]) for k in raw if k.startswith(prefix)}
+    if held and max(held) + 1 != n_layers:
+        raise W.CheckpointError(
+            f"{where} holds {max(held) + 1} ViT layers, but BAGEL builds {n_layers} from vit_config.json "
+            f"(num_hidden_layers={base.num_hidden_layers} minus the last, which BAGEL does not use); set "
+            f"num_hidden_layers={max(held) + 2} in vit_config.json if this checkpoint was written that way."
+        )
+    table = raw.get("vit_pos_embed.pos_embed")
+    if table is None:
+        raise W.CheckpointError(
+            f"{where} has no vit_pos_embed.pos_embed: not a BAGEL checkpoint with visual understanding."
+        )
+    grid = round(table.shape[0] ** 0.5)
+    if grid * grid != table.shape[0]:
+        raise W.CheckpointError(f"vit_pos_embed.pos_embed has {table.shape[0]} rows, not a square grid.")
+    size = min(_BAGEL_IMAGE_SIZE // base.patch_size, grid) * base.patch_size
+    return dataclasses.replace(base, num_hidden_layers=n_layers, pos_embed_grid=grid, image_size=size)
+
+
+def _vision_config_from_dict(v: dict) -> VisionConfig:
+    if v.get("model_type") == "siglip" and "vision_config" in v:
+        v = v["vision_config"]
+    mt = v.get("model_type", "siglip_vision_model")
+    if mt not in ("siglip_vision_model", "siglip"):
+        raise W.CheckpointError(f"vision config has model_type={mt!r}; expected a SigLIP vision model.")
+    from transformers import SiglipVisionConfig
+
+    base = SiglipVisionConfig()  # missing fields take transformers' (and BAGEL's) SigLIP defaults
+    return VisionConfig(
+        image_size=v.get("image_size", base.image_size),
+        patch_size=v.get("patch_size", base.patch_size),
+        hidden_size=v.get("hidden_size", base.hidden_size),
+        intermediate_size=v.get("intermediate_size", base.intermediate_size),
+        num_hidden_layers=v.get("num_hidden_layers", base.num_hidden_layers),
+        num_attention_heads=v.get("num_attention_heads", base.num_attention_heads),
+        layer_norm_eps=v.get("layer_norm_eps", base.layer_norm_eps),
+        hidden_act=v.get("hidden_act", base.hidden_act),
+    )
+
+
+def _vision_from_siglip(d: Path) -> VisionConfig:
+    if not d.is_dir():
+        raise W.CheckpointError(f"{d} is not a directory; pass a local SigLIP checkpoint directory.")
+    return _vision_config_from_dict(W.read_json(d / "config.json", "a SigLIP directory has a config.json"))
+
+
+def _load_siglip_weights(d: Path) -> dict[str, torch.Tensor]:
+    return W.apply_key_map(W.load_safetensors_dir(d), W.siglip_rules(), what=f"SigLIP checkpoint {d}")
+
+
+def _load_partial(model: MoTVLA, sd: dict[str, torch.Tensor], what: str, own: tuple[str, ...]) -> None:
+    """Loads ``sd`` into the parameter groups ``own``; every parameter of those groups must be filled."""
+    groups = model.parameter_groups()
+    needed = {n for g in own for n in groups[g]}
+    state = model.state_to_save()
+    needed_state = {k: v for k, v in state.items() if k in needed}
+    W.check_keys(sd, needed_state, what=what)
+    _, unexpected = model.load_state_dict(sd, strict=False)
+    assert not unexpected, unexpected  # check_keys ran first
