@@ -41,9 +41,9 @@ def _vqa(d: Path):
 
 
 def _states(ep_dir: Path, keys: list[str]) -> np.ndarray:
-    from motvla.sim.dataset import _episodes
+    from motvla.data.shards import read_episodes
 
-    by_key = {ep.key: ep.state for ep in _episodes(ep_dir, load_rgb=False)}
+    by_key = {ep.key: ep.state for ep in read_episodes(ep_dir, load_rgb=False)}
     out = []
     for k in keys:  # "<episode key>-t0012"
         ep, t = k.rsplit("-t", 1)
@@ -86,7 +86,7 @@ def main() -> None:
 
     torch.manual_seed(0)
     if a.ckpt:
-        from motvla.stages.de_sft import load_stage1
+        from motvla.inference.checkpoints import load_stage1
 
         model, _ = load_stage1(a.ckpt)
     else:

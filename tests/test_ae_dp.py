@@ -321,6 +321,37 @@ def test_policy_from_checkpoint_acts_and_checks_its_inputs(data, stage1, tmp_pat
     assert isinstance(policy.dialogue("What do you see?", ep.rgb[0], max_new_tokens=3), str)  # dialogue mode
 
 
+def test_policy_loads_and_acts_without_lightning(data, stage1, tmp_path):
+    """Inference never imports Lightning: a stage-2 checkpoint (and its stage-1 backbone) and a
+    save_pretrained directory load in a fresh process whose sys.modules ends without it."""
+    import json
+    import subprocess
+    import sys
+
+    main(["fit", "--config", str(_stage_yaml(tmp_path, data, stage1, 2))])
+    ckpt = tmp_path / "ckpt" / "last.ckpt"
+    ep = demo_like_episode(7)
+    np.savez(tmp_path / "obs.npz", state=ep.state[0], rgb=ep.rgb[0])
+    policy = Policy.from_checkpoint(ckpt, n_action_steps=4, num_inference_steps=3)
+    want = policy.act({"state": ep.state[0], "rgb": ep.rgb[0]})
+    policy.backbone.save_pretrained(tmp_path / "export")
+    code = f"""
+import json, sys
+import numpy as np
+from motvla import MoTVLA
+from motvla.policy import Policy
+obs = dict(np.load({str(tmp_path / "obs.npz")!r}))
+p = Policy.from_checkpoint({str(ckpt)!r}, n_action_steps=4, num_inference_steps=3)
+a = p.act(obs)
+m = MoTVLA.from_pretrained({str(tmp_path / "export")!r})
+print(json.dumps({{"action": a.tolist(), "lightning": sorted(k for k in sys.modules if "lightning" in k)}}))
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["lightning"] == []
+    np.testing.assert_allclose(got["action"], want, atol=1e-5)  # the same policy as the in-process one
+
+
 @pytest.mark.slow
 def test_overfits_a_few_episodes(data, tmp_path):
     """On 4 short episodes with privileged state, open-loop DDIM-10 samples of the EMA policy approach the demos.

@@ -484,13 +484,13 @@ def test_small_png_fast_path_gives_pils_pixels_or_defers_to_pil():
     import struct
     import zlib
 
-    from motvla.data.formats import BadSample, _png, _unpng, _unpng_small_rgb
+    from motvla.data.formats import BadSample, decode_png, decode_small_rgb_png, encode_png
 
     rng = np.random.default_rng(0)
     imgs = [procedural_sample(i, image_size=s).images[0] for i in range(4) for s in (17, 32, 64)]
     imgs += [rng.integers(0, 255, (h, w, 3), dtype=np.uint8) for h, w in [(1, 1), (1, 7), (33, 31)]]
     for img in imgs:  # what the writers write takes the fast path, losslessly
-        fast = _unpng_small_rgb(_png(img))
+        fast = decode_small_rgb_png(encode_png(img))
         assert fast is not None and fast.dtype == np.uint8 and np.array_equal(fast, img)
     others = []
     for mode in ("L", "RGBA", "P"):
@@ -498,9 +498,9 @@ def test_small_png_fast_path_gives_pils_pixels_or_defers_to_pil():
         Image.fromarray(imgs[0]).convert(mode).save(buf, format="PNG")
         others.append(buf.getvalue())
     for data in others:  # other layouts go to PIL, which converts them as before
-        assert _unpng_small_rgb(data) is None and np.array_equal(_unpng(data, "x"), _pil_decode(data))
-    # Broken files: the fast path never returns pixels PIL would not; _unpng fails exactly when PIL does.
-    good = _png(imgs[1])
+        assert decode_small_rgb_png(data) is None and np.array_equal(decode_png(data, "x"), _pil_decode(data))
+    # Broken files: the fast path never returns pixels PIL would not; decode_png fails exactly when PIL does.
+    good = encode_png(imgs[1])
     idat = good.index(b"IDAT") - 4
     (n,) = struct.unpack_from(">I", good, idat)
     broken = [good[:k] for k in (10, 40, len(good) - 5)] + [good + b"junk"]
@@ -517,13 +517,13 @@ def test_small_png_fast_path_gives_pils_pixels_or_defers_to_pil():
         )
     for data in broken:
         ref = _pil_decode(data)
-        fast = _unpng_small_rgb(data)
+        fast = decode_small_rgb_png(data)
         assert fast is None or (ref is not None and np.array_equal(fast, ref))
         if ref is None:
             with pytest.raises(BadSample, match="not a decodable image"):
-                _unpng(data, "img0.png")
+                decode_png(data, "img0.png")
         else:
-            assert np.array_equal(_unpng(data, "img0.png"), ref)
+            assert np.array_equal(decode_png(data, "img0.png"), ref)
 
 
 def _reference_batch(encoder, raws, pad_id):

@@ -16,8 +16,9 @@ from motvla.data import Source, VQADataModule, write_shards
 from motvla.data.formats import VQA_FORMAT, VQASample
 from motvla.data.procedural import procedural_sample
 from motvla.data.vqa import IGNORE, batch_layout
+from motvla.inference.checkpoints import load_stage1
 from motvla.stages.checkpointing import AtomicCheckpointIO
-from motvla.stages.de_sft import DomainExpertSFT, load_stage1
+from motvla.stages.de_sft import DomainExpertSFT
 
 ROOT = Path(__file__).parents[1]
 

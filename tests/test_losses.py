@@ -72,14 +72,14 @@ def test_plain_weight_only_for_a_local_linear():
 
 
 def test_the_cast_head_is_reused_only_for_the_same_unchanged_weight():
-    from motvla.model.losses import _cast
+    from motvla.model.losses import cast_cached
 
     w = torch.randn(50, 8)
-    a = _cast(w, torch.bfloat16)
-    assert _cast(w, torch.bfloat16) is a  # cached
+    a = cast_cached(w, torch.bfloat16)
+    assert cast_cached(w, torch.bfloat16) is a  # cached
     with torch.no_grad():
         w.add_(1.0)  # an optimizer step on a trained head bumps the version
-    b = _cast(w, torch.bfloat16)
+    b = cast_cached(w, torch.bfloat16)
     assert b is not a and torch.equal(b, w.to(torch.bfloat16))
     other = w.clone()  # same values and shape, another tensor
-    assert _cast(other, torch.bfloat16) is not b
+    assert cast_cached(other, torch.bfloat16) is not b

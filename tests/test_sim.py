@@ -109,11 +109,11 @@ def test_both_shard_kinds_load_through_the_datamodules(tmp_path):
     assert all(p.startswith("Your meta task is: ") for p in b["prompt"])
     # every robot sample carries its frame's robot state; the manifests carry the training episodes' range
     from motvla.data import load_manifest
-    from motvla.sim.dataset import _episodes
+    from motvla.data.shards import read_episodes
 
     states = {
         f"{e.key}-t{t:04d}": e.state[t]
-        for e in _episodes(root / "episodes" / "train", False)
+        for e in read_episodes(root / "episodes" / "train", False)
         for t in range(len(e.state))
     }
     assert b["has_state"].all() and b["state"].shape == (4, 25)

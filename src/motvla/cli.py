@@ -46,7 +46,7 @@ def _load_model(checkpoint: str | None, preset: str):
     from motvla import MoTVLA
 
     if checkpoint and checkpoint.endswith(".ckpt"):
-        from motvla.stages.de_sft import load_stage1
+        from motvla.inference.checkpoints import load_stage1
 
         return load_stage1(checkpoint)[0]
     if checkpoint:

@@ -93,14 +93,14 @@ class Policy:
     def from_checkpoint(cls, path: str | Path, backbone_ckpt: str | None = None, **overrides: Any) -> Policy:
         """A policy from a stage-2 checkpoint (EMA weights); the backbone is loaded from the recorded stage-1
         checkpoint (or ``backbone_ckpt``)."""
-        from motvla.stages.checkpointing import AtomicCheckpointIO
+        from motvla.inference.checkpoints import read_checkpoint
 
         p = Path(path)
         if not p.is_file():
             raise FileNotFoundError(
                 f"no stage-2 checkpoint at {p}; train one with `motvla fit --config stages/ae_dp.yaml`"
             )
-        ckpt = AtomicCheckpointIO().load_checkpoint(p, map_location="cpu")
+        ckpt = read_checkpoint(p)
         meta = ckpt.get("motvla")
         if meta is None or meta.get("stage") != "ae_dp":
             raise ValueError(
@@ -241,7 +241,7 @@ class Policy:
         return actions[: self.n_action_steps]
 
     def _reason(self, rgb, robot_state: np.ndarray | None) -> tuple[torch.Tensor, torch.Tensor, str]:
-        from motvla.stages.ae_dp import reason_on_frames
+        from motvla.inference.frames import reason_on_frames
 
         out = reason_on_frames(self.backbone, rgb[None], [self.task_prompt], robot_state)
         return out.hidden.to(self.device), out.mask.to(self.device), out.text[0]
@@ -254,7 +254,7 @@ class Policy:
             raise ValueError("dialogue needs the stage-1 backbone")
         images = None
         if image is not None:
-            from motvla.stages.ae_dp import resize_frames
+            from motvla.inference.frames import resize_frames
 
             images = resize_frames(np.asarray(image)[None], self.backbone.config.vision.image_size)
         return self.backbone.slow_reason(prompt, images=images, max_new_tokens=max_new_tokens).text[0]
@@ -264,7 +264,7 @@ _BACKBONES: dict[str, Any] = {}
 
 
 def _load_backbone(path: str, trained_hash: str | None):
-    from motvla.stages.de_sft import load_stage1
+    from motvla.inference.checkpoints import load_stage1
 
     if path not in _BACKBONES:
         _BACKBONES[path] = load_stage1(path)

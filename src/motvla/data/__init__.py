@@ -1,29 +1,43 @@
-"""Shard formats, writers and DataModules. Knows no LightningModule."""
+"""Shard formats, writers and DataModules. Knows no LightningModule.
 
-from motvla.data.episodes import EpisodeDataModule, window_indices
-from motvla.data.formats import FORMAT_VERSION, BadSample, Episode, VQASample
-from motvla.data.pipeline import BadDataError, BadDataTracker, Mixture, Source
-from motvla.data.shards import Skip, load_manifest, shard_urls, write_shards
-from motvla.data.stats import Normalizer, compute_episode_stats
-from motvla.data.vqa import VQADataModule, collate_vqa
+Names load lazily, so that inference (which needs the formats and the normalisation statistics, never a
+DataModule) does not import Lightning."""
 
-__all__ = [
-    "FORMAT_VERSION",
-    "BadDataError",
-    "BadDataTracker",
-    "BadSample",
-    "Episode",
-    "EpisodeDataModule",
-    "Mixture",
-    "Normalizer",
-    "Skip",
-    "Source",
-    "VQADataModule",
-    "VQASample",
-    "collate_vqa",
-    "compute_episode_stats",
-    "load_manifest",
-    "shard_urls",
-    "window_indices",
-    "write_shards",
-]
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_WHERE = {
+    "EpisodeDataModule": "episodes",
+    "window_indices": "episodes",
+    "FORMAT_VERSION": "formats",
+    "BadSample": "formats",
+    "Episode": "formats",
+    "VQASample": "formats",
+    "BadDataError": "pipeline",
+    "BadDataTracker": "pipeline",
+    "Mixture": "pipeline",
+    "Source": "pipeline",
+    "Skip": "shards",
+    "load_manifest": "shards",
+    "read_episodes": "shards",
+    "IndexedStream": "shards",
+    "shard_urls": "shards",
+    "write_shards": "shards",
+    "Normalizer": "stats",
+    "compute_episode_stats": "stats",
+    "VQADataModule": "vqa",
+    "collate_vqa": "vqa",
+}
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _WHERE:
+        raise AttributeError(f"module 'motvla.data' has no attribute {name!r}")
+    return getattr(importlib.import_module(f"motvla.data.{_WHERE[name]}"), name)
+
+
+def __dir__() -> list[str]:
+    return __all__

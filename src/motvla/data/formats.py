@@ -44,7 +44,7 @@ class BadSample(ValueError):
     """A sample that cannot be used; the message says what is wrong with it."""
 
 
-def _png(img: np.ndarray) -> bytes:
+def encode_png(img: np.ndarray) -> bytes:
     from PIL import Image
 
     buf = io.BytesIO()
@@ -56,8 +56,8 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _FAST_PNG_MAX_PIXELS = 1 << 20
 
 
-def _unpng_small_rgb(data: bytes) -> np.ndarray | None:
-    """The pixels of a small 8-bit RGB PNG (what :func:`_png` writes), or ``None`` to leave it to PIL.
+def decode_small_rgb_png(data: bytes) -> np.ndarray | None:
+    """The pixels of a small 8-bit RGB PNG (what :func:`encode_png` writes), or ``None`` to leave it to PIL.
 
     ``Image.open`` + ``np.asarray`` spend ~30 us of Python per image on format probing and chunk
     bookkeeping, most of the decode time of a 32 px scene. This reads the chunks itself and runs
@@ -119,10 +119,10 @@ def _unpng_small_rgb(data: bytes) -> np.ndarray | None:
     return np.frombuffer(pixels, np.uint8).reshape(h, w, 3)
 
 
-def _unpng(data: bytes, what: str) -> np.ndarray:
+def decode_png(data: bytes, what: str) -> np.ndarray:
     from PIL import Image
 
-    img = _unpng_small_rgb(data)
+    img = decode_small_rgb_png(data)
     if img is not None:
         return img
     try:
@@ -203,7 +203,7 @@ class VQASample:
             meta["conversation"] = self.conversation
         out: dict[str, Any] = {"__key__": self.key, "json": json.dumps(meta).encode()}
         for i, img in enumerate(self.images):
-            out[f"img{i}.png"] = _png(img)
+            out[f"img{i}.png"] = encode_png(img)
         if self.state is not None:
             out["state.npy"] = _npy(self.state)
         return out
@@ -219,7 +219,7 @@ class VQASample:
             k = f"img{i}.png"
             if k not in sample:
                 raise BadSample(f"json says {meta['num_images']} image(s) but member {k!r} is missing")
-            images.append(_unpng(sample[k], k))
+            images.append(decode_png(sample[k], k))
         state = _unnpy(sample["state.npy"], "state.npy") if "state.npy" in sample else None
         return cls(
             key=sample.get("__key__", "?"),

@@ -12,12 +12,12 @@ from __future__ import annotations
 import json
 import os
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from motvla.data.formats import FORMAT_VERSION
+from motvla.data.formats import EPISODE_FORMAT, FORMAT_VERSION, Episode
 
 MANIFEST = "manifest.json"
 
@@ -204,3 +204,31 @@ def shard_urls(spec: str | os.PathLike | list[str], fmt: str | None = None) -> l
     if missing:
         raise FileNotFoundError(f"shards not found: {missing[:5]}{' ...' if len(missing) > 5 else ''}")
     return urls
+
+
+def read_episodes(ep_dir: str | os.PathLike, load_rgb: bool = True) -> Iterator[Episode]:
+    """The episodes of an episode shard set, in shard order (``load_rgb=False`` skips decoding the frames)."""
+    import webdataset as wds
+
+    for raw in wds.DataPipeline(
+        wds.SimpleShardList(shard_urls(ep_dir, EPISODE_FORMAT)), wds.tarfile_to_samples()
+    ):
+        yield Episode.from_wds(raw, load_rgb=load_rgb)
+
+
+class IndexedStream:
+    """``make(i)`` over a stream of samples produced in index order (restarted if asked to go back)."""
+
+    def __init__(self, factory) -> None:
+        self.factory = factory
+        self.it = None
+        self.pos = 0
+
+    def __call__(self, i: int) -> Any:
+        if self.it is None or i < self.pos:
+            self.it, self.pos = self.factory(), 0
+        while self.pos < i:
+            next(self.it)
+            self.pos += 1
+        self.pos += 1
+        return next(self.it)

@@ -38,7 +38,7 @@ def _compute_dtype(h: torch.Tensor) -> torch.dtype:
 _CAST_CACHE: dict = {}
 
 
-def _cast(weight: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+def cast_cached(weight: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     """``weight.to(dtype)``, cached while the weight is unchanged (a frozen head is cast once per run, not
     twice per step: the cast of a 152k x D head costs more than a stage-1 step's expert). The cache holds a
     weak reference to the weight itself, so a new tensor at a freed one's address never hits it."""
@@ -58,7 +58,7 @@ class _LinearCrossEntropy(torch.autograd.Function):
     def forward(ctx, h, weight, targets, chunk, dtype):
         N, V = h.shape[0], weight.shape[0]
         hc = h.to(dtype)
-        wc = _cast(weight, dtype)
+        wc = cast_cached(weight, dtype)
         # A frozen head (the expert variant): dL/dh is accumulated here in the same pass, as an online
         # softmax (flash-attention style): acc = sum_v exp(l_v - m) W_v, rescaled whenever the max m grows;
         # then dL/dh = acc / s - W_target. One pass over the vocabulary for the loss and its gradient.
@@ -107,7 +107,7 @@ class _LinearCrossEntropy(torch.autograd.Function):
         need_h, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         N, V = h.shape[0], weight.shape[0]
         hc = h.to(dtype)
-        wc = _cast(weight, dtype)  # the forward's cast (the head has not changed since)
+        wc = cast_cached(weight, dtype)  # the forward's cast (the head has not changed since)
         grad_h = torch.zeros(h.shape, dtype=torch.float32, device=h.device) if need_h else None
         grad_w = torch.zeros_like(weight) if need_w else None
         rows = torch.arange(N, device=h.device)

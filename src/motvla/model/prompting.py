@@ -34,6 +34,8 @@ import torch
 from motvla.model.masks import TokenLayout, append_layout  # noqa: F401 - re-exported
 
 IMAGE_PLACEHOLDER = "<image>"
+META_TEMPLATE = "Your meta task is: {task}"
+"""The paper's question template for robot samples (the demo recorder's and the policy's)."""
 DEFAULT_SYSTEM = "You are a helpful assistant."
 Message = dict[str, str]
 

@@ -20,8 +20,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from motvla.data.formats import EPISODE_FORMAT, VQA_FORMAT, Episode, VQASample
-from motvla.data.shards import load_manifest, shard_urls, write_shards
+from motvla.data.formats import EPISODE_FORMAT, VQA_FORMAT, VQASample
+from motvla.data.shards import IndexedStream, load_manifest, read_episodes, write_shards
 from motvla.data.stats import compute_episode_stats
 from motvla.sim.demos import EVAL_SEED_START, demo_maker, episode_vqa_samples
 from motvla.sim.env import camera_record
@@ -29,33 +29,6 @@ from motvla.sim.tasks import task
 
 VAL_SEED_OFFSET = 500_000
 """Validation demos use seeds from ``seed_start + VAL_SEED_OFFSET``: disjoint from the training demos."""
-
-
-def _episodes(ep_dir: Path, load_rgb: bool = True) -> Iterator[Episode]:
-    import webdataset as wds
-
-    for raw in wds.DataPipeline(
-        wds.SimpleShardList(shard_urls(ep_dir, EPISODE_FORMAT)), wds.tarfile_to_samples()
-    ):
-        yield Episode.from_wds(raw, load_rgb=load_rgb)
-
-
-class _Stream:
-    """``make(i)`` over a stream of samples produced in index order (restarted if asked to go back)."""
-
-    def __init__(self, factory) -> None:
-        self.factory = factory
-        self.it = None
-        self.pos = 0
-
-    def __call__(self, i: int) -> VQASample:
-        if self.it is None or i < self.pos:
-            self.it, self.pos = self.factory(), 0
-        while self.pos < i:
-            next(self.it)
-            self.pos += 1
-        self.pos += 1
-        return next(self.it)
 
 
 def write_robot_vqa(
@@ -71,13 +44,13 @@ def write_robot_vqa(
     manifest: stage 1 scales the state token's input with them."""
 
     def stream() -> Iterator[VQASample]:
-        for ep in _episodes(ep_dir):
+        for ep in read_episodes(ep_dir):
             yield from episode_vqa_samples(ep, stride, prompt_indices)
 
-    n = sum(-(-ep.state.shape[0] // stride) for ep in _episodes(ep_dir, load_rgb=False))
+    n = sum(-(-ep.state.shape[0] // stride) for ep in read_episodes(ep_dir, load_rgb=False))
     return write_shards(
         out,
-        _Stream(stream),
+        IndexedStream(stream),
         n,
         fmt=VQA_FORMAT,
         prefix="robot",

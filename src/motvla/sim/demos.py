@@ -25,8 +25,9 @@ import numpy as np
 
 from motvla.data.formats import Episode, VQASample
 from motvla.data.shards import Skip
+from motvla.model.prompting import META_TEMPLATE
 from motvla.sim.env import make_env, require_maniskill
-from motvla.sim.tasks import META_TEMPLATE, task
+from motvla.sim.tasks import task
 
 PLAN_MODE = "pd_joint_pos"
 EVAL_SEED_START = 1_000_000

@@ -148,7 +148,3 @@ def task(env_id: str) -> TaskSpec:
     if env_id not in TASKS:
         raise ValueError(f"no motion decomposition for {env_id!r}; supported tasks: {sorted(TASKS)}")
     return TASKS[env_id]
-
-
-META_TEMPLATE = "Your meta task is: {task}"
-"""The paper's question template for robot samples."""

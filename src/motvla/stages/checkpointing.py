@@ -1,14 +1,15 @@
-"""Checkpoint helpers shared by the stages: atomic writes and the frozen-base fingerprint."""
+"""Lightning's checkpoint IO for the stages: atomic writes, and reads through :func:`read_checkpoint`."""
 
 from __future__ import annotations
 
-import hashlib
 import os
 from pathlib import Path
 from typing import Any
 
 import torch
 from lightning.pytorch.plugins.io import TorchCheckpointIO
+
+from motvla.inference.checkpoints import read_checkpoint
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
@@ -25,22 +26,4 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         os.replace(tmp, path)
 
     def load_checkpoint(self, path, map_location=None, weights_only=None) -> dict[str, Any]:
-        try:
-            return super().load_checkpoint(path, map_location=map_location, weights_only=False)
-        except FileNotFoundError:
-            raise
-        except Exception as e:
-            raise RuntimeError(
-                f"cannot read the checkpoint {path} ({type(e).__name__}: {e}); it is corrupt or truncated. "
-                "Resume from an earlier one (the checkpoint directory keeps the last ones) or start afresh."
-            ) from e
-
-
-def fingerprint(named_tensors: list[tuple[str, torch.Tensor]]) -> str:
-    """sha256 over the names, shapes, dtypes and bytes of tensors (the frozen base's identity)."""
-    h = hashlib.sha256()
-    for name, t in named_tensors:
-        t = t.detach()
-        h.update(f"{name}:{tuple(t.shape)}:{t.dtype};".encode())
-        h.update(t.contiguous().cpu().view(torch.uint8).numpy().tobytes() if t.numel() else b"")
-    return h.hexdigest()
+        return read_checkpoint(path, map_location=map_location or "cpu")

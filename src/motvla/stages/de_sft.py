@@ -13,10 +13,8 @@ Batch keys: see :mod:`motvla.data.vqa`. Logged: ``train/loss``, ``train/token_ac
 
 from __future__ import annotations
 
-import os
 import warnings
 from collections import defaultdict
-from pathlib import Path
 from typing import Any, Literal
 
 import lightning as L
@@ -24,9 +22,15 @@ import torch
 import torch.nn.functional as F
 
 from motvla.data.vqa import IGNORE, batch_layout
+from motvla.inference.checkpoints import (
+    build_stage1_backbone,
+    check_stage1,
+    check_trained_keys,
+    fingerprint,
+    stage1_source,
+)
 from motvla.model import MoTVLA
 from motvla.model.losses import head_cross_entropy
-from motvla.stages.checkpointing import AtomicCheckpointIO, fingerprint
 from motvla.stages.freezing import keep_frozen_in_eval, set_trainable
 from motvla.stages.optim import adamw_warmup_cosine
 
@@ -36,7 +40,6 @@ DEFAULT_TRAINABLE = {
     "generalist": ["generalist", "expert", "queries"],
     "scratch": ["expert", "queries"],
 }
-LORA_TARGETS = r".*\.exp\.(self_attn\.[qkvo]_proj|mlp\.(gate|up|down)_proj)"
 
 
 class DomainExpertSFT(L.LightningModule):
@@ -106,36 +109,25 @@ class DomainExpertSFT(L.LightningModule):
     # ------------------------------------------------------------------ model
 
     def _source(self) -> str:
-        hp = self.hparams
-        for k in ("generalist_dir", "bagel_dir", "init_dir"):
-            if hp[k]:
-                return f"{k}={hp[k]}"
-        return f"preset={hp.preset},init_seed={hp.init_seed}"
+        return stage1_source(dict(self.hparams))
 
     def configure_model(self) -> None:
         if self.model is not None:
             return
         hp = self.hparams
-        overrides = dict(hp.model_overrides or {})
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(hp.init_seed)
-            if hp.generalist_dir:
-                model = MoTVLA.from_generalist(hp.generalist_dir, vision_dir=hp.vision_dir, **overrides)
-            elif hp.bagel_dir:
-                model = MoTVLA.from_bagel(hp.bagel_dir, **overrides)
-            elif hp.init_dir:
-                model = MoTVLA.from_pretrained(hp.init_dir, **overrides)
-            else:
-                model = MoTVLA.from_preset(hp.preset, **overrides)
-            if hp.variant == "scratch":
-                _reinit_generalist(model)
+        model = build_stage1_backbone(dict(hp))
         trainable = list(hp.trainable) if hp.trainable is not None else list(DEFAULT_TRAINABLE[hp.variant])
         if hp.trainable is None and model.state_encoder is not None:
             trainable.append("state")  # a new part: it trains in every variant
         self._set_state_stats(model)
         self._check_prompt_format(model)
-        if hp.lora_rank > 0:
-            trainable = _add_lora(model, hp.lora_rank, hp.lora_alpha, trainable)
+        if hp.lora_rank > 0:  # the adapters (injected by build_stage1_backbone) replace the expert
+            trainable = [
+                *(t for t in trainable if t != "expert"),
+                "*lora_A*",
+                "*lora_B*",
+                "expert_norm.weight",
+            ]
         self.trainable_names = set_trainable(model, trainable)
         self.trains_generalist = any(".gen." in n for n in self.trainable_names)
         if hp.slow_loss_weight > 0 and not self.trains_generalist:
@@ -344,34 +336,8 @@ class DomainExpertSFT(L.LightningModule):
         }
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        meta = checkpoint.get("motvla")
-        if meta is None or meta.get("stage") != "de_sft":
-            raise ValueError(
-                "this checkpoint was not written by the de_sft stage (no 'motvla' section with stage 'de_sft'); "
-                "pass a checkpoint from `motvla fit --config stages/de_sft.yaml`."
-            )
-        if meta["base_hash"] != self.base_hash:
-            raise ValueError(
-                f"the checkpoint was trained on another frozen base ({meta['base_source']}, hash "
-                f"{str(meta['base_hash'])[:12]}) than this run builds ({self._source()}, hash {str(self.base_hash)[:12]}); "
-                "use the same model source and init_seed as the run that wrote it."
-            )
-        # Checkpoints from before prompt formats existed were all ChatML.
-        fmt = meta.get("config", {}).get("prompt_format", "chatml")
-        if fmt != self.model.config.prompt_format:
-            raise ValueError(
-                f"the checkpoint was trained with prompt format {fmt!r} but this run builds "
-                f"{self.model.config.prompt_format!r}; a checkpoint is reasoned with its own format: drop the "
-                "prompt_format override (or set model_overrides.prompt_format to the checkpoint's)."
-            )
-        want = {f"model.{n}" for n in self.saved_names()}
-        have = set(checkpoint["state_dict"])
-        if want != have:
-            missing, extra = sorted(want - have), sorted(have - want)
-            raise ValueError(
-                f"the checkpoint's trained parameters differ from this run's: missing {missing[:5]}, unexpected "
-                f"{extra[:5]}. Was it trained with another `trainable` / `lora_rank` setting?"
-            )
+        check_stage1(checkpoint.get("motvla"), self.model, self.base_hash, self._source())
+        check_trained_keys({f"model.{n}" for n in self.saved_names()}, set(checkpoint["state_dict"]))
         # The frozen base is rebuilt by configure_model; fill it in so that loading is strict.
         full = {f"model.{k}": v for k, v in self.model.state_dict().items()}
         full.update(checkpoint["state_dict"])
@@ -384,57 +350,3 @@ def _image(batch, i: int, first_image: torch.Tensor):
         return None
     x = batch["pixel_values"][int(first_image[i])].float()
     return ((x * 0.5 + 0.5).clamp(0, 1) * 255).byte().permute(1, 2, 0).cpu().numpy()
-
-
-def _reinit_generalist(model: MoTVLA) -> None:
-    """The ``scratch`` ablation: a randomly initialised generalist (and vision), expert mirrored from it."""
-    model.init_weights()
-    if model.vision is not None:
-        model.vision.encoder.apply(model.vision.encoder._init_weights)
-    model.mirror_expert()
-
-
-def _add_lora(model: MoTVLA, rank: int, alpha: int, trainable: list[str]) -> list[str]:
-    """LoRA adapters (peft) on the expert's linear layers; they replace 'expert' in the trainable list."""
-    from peft import LoraConfig, inject_adapter_in_model
-
-    inject_adapter_in_model(
-        LoraConfig(r=rank, lora_alpha=alpha, target_modules=LORA_TARGETS, lora_dropout=0.0), model
-    )
-    out = [t for t in trainable if t != "expert"]
-    return [*out, "*lora_A*", "*lora_B*", "expert_norm.weight"]
-
-
-def load_stage1(path: str | os.PathLike) -> tuple[MoTVLA, dict[str, Any]]:
-    """The backbone of a stage-1 checkpoint: the frozen base rebuilt from its recorded source, checked against
-    the recorded fingerprint, with the trained tensors loaded. Returns (model in eval mode, the checkpoint's
-    ``motvla`` section + ``path``, ``global_step`` and ``trained_hash``, the fingerprint of the trained tensors)."""
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(
-            f"no stage-1 checkpoint at {p}; train stage 1 first (`motvla fit --config stages/de_sft.yaml`, which "
-            "writes runs/de_sft/checkpoints/last.ckpt) or point the option at an existing one."
-        )
-    ckpt = AtomicCheckpointIO().load_checkpoint(p, map_location="cpu")
-    if "hyper_parameters" not in ckpt or ckpt.get("motvla", {}).get("stage") != "de_sft":
-        raise ValueError(
-            f"{p} is not a stage-1 (de_sft) checkpoint (it has no 'motvla' section with stage 'de_sft'); pass the "
-            "checkpoint of `motvla fit --config stages/de_sft.yaml`."
-        )
-    import inspect
-
-    known = set(inspect.signature(DomainExpertSFT.__init__).parameters) - {"self"}
-    # LightningCLI adds _class_path / _instantiator to the saved hyper-parameters
-    module = DomainExpertSFT(**{k: v for k, v in ckpt["hyper_parameters"].items() if k in known})
-    module.configure_model()
-    module.on_load_checkpoint(ckpt)  # checks the base fingerprint and the trained key set
-    module.load_state_dict(ckpt["state_dict"])
-    model = module.model.eval().requires_grad_(False)
-    trained = fingerprint(sorted(ckpt["state_dict"].items()))
-    ref = {"path": str(p.resolve()), "global_step": ckpt.get("global_step"), "trained_hash": trained}
-    return model, {**ckpt["motvla"], **ref}
-
-
-def backbone_ref(meta: dict[str, Any]) -> dict[str, Any]:
-    """What a stage-2 checkpoint or feature cache records about the stage-1 backbone it used."""
-    return {k: meta[k] for k in ("path", "base_hash", "trained_hash", "global_step")}

@@ -35,7 +35,7 @@ COPY_KEYS = (
 
 def episode_features(backbone, ep: Episode, batch_size: int = 64) -> tuple[np.ndarray, np.ndarray]:
     """(T, Q, D) float16 h^DE and (T, Q) mask of every frame of ``ep`` with its first task prompt."""
-    from motvla.stages.ae_dp import hde_features
+    from motvla.inference.frames import hde_features
 
     hs, ms = [], []
     for i in range(0, len(ep.rgb), batch_size):
@@ -52,11 +52,11 @@ class _WithFeatures:
     """``make(i)``: episode i of the source set (read in order) with its h^DE added."""
 
     def __init__(self, backbone, src: Path, batch_size: int) -> None:
-        from motvla.sim.dataset import _episodes, _Stream
+        from motvla.data.shards import IndexedStream, read_episodes
 
         self.backbone = backbone
         self.batch_size = batch_size
-        self.stream = _Stream(lambda: _episodes(src))
+        self.stream = IndexedStream(lambda: read_episodes(src))
 
     def __call__(self, i: int) -> Episode:
         ep = self.stream(i)
@@ -74,7 +74,7 @@ def cache_features(
     progress: bool = True,
 ) -> dict[str, Any]:
     """Writes ``out``: the episodes of ``episodes`` with per-frame h^DE from the stage-1 checkpoint. Resumable."""
-    from motvla.stages.de_sft import backbone_ref, load_stage1
+    from motvla.inference.checkpoints import backbone_ref, load_stage1
 
     src = Path(episodes)
     manifest = load_manifest(src)

@@ -1,0 +1,181 @@
+"""Stage checkpoints read without Lightning: the file, the frozen base's fingerprint, a stage-1 backbone rebuilt
+from its recorded base.
+
+A stage-1 checkpoint holds only what was trained (the expert, queries, state token, LoRA adapters, ...) and the
+identity of its frozen base: the model source (preset + seed, HF / BAGEL / motvla directory), the
+``model_overrides``, the variant and the fingerprint of every frozen tensor. :func:`build_stage1_backbone`
+rebuilds that base the way stage 1 built it (stage 1 calls it too), :func:`load_stage1` checks it against the
+fingerprint and fills in the trained tensors.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from motvla.model import MoTVLA
+
+LORA_TARGETS = r".*\.exp\.(self_attn\.[qkvo]_proj|mlp\.(gate|up|down)_proj)"
+"""The expert's linear layers that stage 1's LoRA adapters wrap (peft ``target_modules``)."""
+SOURCES = ("generalist_dir", "bagel_dir", "init_dir")
+
+
+def read_checkpoint(path: str | os.PathLike, map_location: str = "cpu") -> dict[str, Any]:
+    """A checkpoint file's dict, or a clear error for a missing, corrupt or truncated file."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"no checkpoint at {p}")
+    try:
+        ckpt = torch.load(p, map_location=map_location, weights_only=False)
+    except Exception as e:
+        raise RuntimeError(
+            f"cannot read the checkpoint {p} ({type(e).__name__}: {e}); it is corrupt or truncated. "
+            "Resume from an earlier one (the checkpoint directory keeps the last ones) or start afresh."
+        ) from e
+    if not isinstance(ckpt, dict):
+        raise RuntimeError(
+            f"{p} holds a {type(ckpt).__name__}, not a checkpoint dict; it is not a motvla checkpoint."
+        )
+    return ckpt
+
+
+def fingerprint(named_tensors: list[tuple[str, torch.Tensor]]) -> str:
+    """sha256 over the names, shapes, dtypes and bytes of tensors (the frozen base's identity)."""
+    h = hashlib.sha256()
+    for name, t in named_tensors:
+        t = t.detach()
+        h.update(f"{name}:{tuple(t.shape)}:{t.dtype};".encode())
+        h.update(t.contiguous().cpu().view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
+def stage1_source(hp: dict[str, Any]) -> str:
+    """A stage-1 run's model source in words (``bagel_dir=/models/BAGEL``, ``preset=debug,init_seed=0``)."""
+    for k in SOURCES:
+        if hp.get(k):
+            return f"{k}={hp[k]}"
+    return f"preset={hp.get('preset')},init_seed={hp.get('init_seed', 0)}"
+
+
+def build_stage1_backbone(hp: dict[str, Any]) -> MoTVLA:
+    """The backbone a stage-1 run starts from: its model source with ``model_overrides``, built under
+    ``init_seed`` (random parts are a function of it), re-initialised for the ``scratch`` variant, with LoRA
+    adapters injected when ``lora_rank > 0``. ``hp`` holds :class:`motvla.stages.de_sft.DomainExpertSFT`'s
+    arguments."""
+    overrides = dict(hp.get("model_overrides") or {})
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(hp.get("init_seed", 0))
+        if hp.get("generalist_dir"):
+            model = MoTVLA.from_generalist(hp["generalist_dir"], vision_dir=hp.get("vision_dir"), **overrides)
+        elif hp.get("bagel_dir"):
+            model = MoTVLA.from_bagel(hp["bagel_dir"], **overrides)
+        elif hp.get("init_dir"):
+            model = MoTVLA.from_pretrained(hp["init_dir"], **overrides)
+        else:
+            model = MoTVLA.from_preset(hp.get("preset") or "debug", **overrides)
+        if hp.get("variant", "expert") == "scratch":
+            reinit_generalist(model)
+    if hp.get("lora_rank", 0) > 0:
+        add_lora(model, hp["lora_rank"], hp.get("lora_alpha", 16))
+    return model
+
+
+def reinit_generalist(model: MoTVLA) -> None:
+    """The ``scratch`` ablation: a randomly initialised generalist (and vision), expert mirrored from it."""
+    model.init_weights()
+    if model.vision is not None:
+        model.vision.encoder.apply(model.vision.encoder._init_weights)
+    model.mirror_expert()
+
+
+def add_lora(model: MoTVLA, rank: int, alpha: int) -> None:
+    """LoRA adapters (peft) on the expert's linear layers (:data:`LORA_TARGETS`)."""
+    from peft import LoraConfig, inject_adapter_in_model
+
+    inject_adapter_in_model(
+        LoraConfig(r=rank, lora_alpha=alpha, target_modules=LORA_TARGETS, lora_dropout=0.0), model
+    )
+
+
+def check_stage1(meta: dict[str, Any] | None, model: MoTVLA, base_hash: str | None, source: str) -> None:
+    """Raises unless ``meta`` (a checkpoint's ``motvla`` section) is a stage-1 checkpoint of this base (same
+    fingerprint) in this prompt format."""
+    if meta is None or meta.get("stage") != "de_sft":
+        raise ValueError(
+            "this checkpoint was not written by the de_sft stage (no 'motvla' section with stage 'de_sft'); "
+            "pass a checkpoint from `motvla fit --config stages/de_sft.yaml`."
+        )
+    if meta["base_hash"] != base_hash:
+        raise ValueError(
+            f"the checkpoint was trained on another frozen base ({meta['base_source']}, hash "
+            f"{str(meta['base_hash'])[:12]}) than this run builds ({source}, hash {str(base_hash)[:12]}); "
+            "use the same model source and init_seed as the run that wrote it."
+        )
+    # Checkpoints from before prompt formats existed were all ChatML.
+    fmt = meta.get("config", {}).get("prompt_format", "chatml")
+    if fmt != model.config.prompt_format:
+        raise ValueError(
+            f"the checkpoint was trained with prompt format {fmt!r} but this run builds "
+            f"{model.config.prompt_format!r}; a checkpoint is reasoned with its own format: drop the "
+            "prompt_format override (or set model_overrides.prompt_format to the checkpoint's)."
+        )
+
+
+def check_trained_keys(want: set[str], have: set[str]) -> None:
+    if want != have:
+        missing, extra = sorted(want - have), sorted(have - want)
+        raise ValueError(
+            f"the checkpoint's trained parameters differ from this run's: missing {missing[:5]}, unexpected "
+            f"{extra[:5]}. Was it trained with another `trainable` / `lora_rank` setting?"
+        )
+
+
+def load_stage1(path: str | os.PathLike) -> tuple[MoTVLA, dict[str, Any]]:
+    """The backbone of a stage-1 checkpoint: the frozen base rebuilt from its recorded source, checked against
+    the recorded fingerprint, with the trained tensors loaded. Returns (model in eval mode, the checkpoint's
+    ``motvla`` section + ``path``, ``global_step`` and ``trained_hash``, the fingerprint of the trained tensors)."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(
+            f"no stage-1 checkpoint at {p}; train stage 1 first (`motvla fit --config stages/de_sft.yaml`, which "
+            "writes runs/de_sft/checkpoints/last.ckpt) or point the option at an existing one."
+        )
+    ckpt = read_checkpoint(p)
+    meta = ckpt.get("motvla")
+    if "hyper_parameters" not in ckpt or (meta or {}).get("stage") != "de_sft":
+        raise ValueError(
+            f"{p} is not a stage-1 (de_sft) checkpoint (it has no 'motvla' section with stage 'de_sft'); pass the "
+            "checkpoint of `motvla fit --config stages/de_sft.yaml`."
+        )
+    hp = ckpt["hyper_parameters"]
+    model = build_stage1_backbone(hp)
+    trained = set(meta["trainable"])
+    base_hash = None
+    if hp.get("variant", "expert") != "generalist":
+        base_hash = fingerprint([(n, q) for n, q in model.named_parameters() if n not in trained])
+    check_stage1(meta, model, base_hash, stage1_source(hp))
+    sd = {k.removeprefix("model."): v for k, v in ckpt["state_dict"].items()}
+    buffers = (
+        {f"state_encoder.{n}" for n, _ in model.state_encoder.named_buffers()}
+        if model.state_encoder
+        else set()
+    )
+    check_trained_keys(trained | buffers, set(sd))
+    _, unexpected = model.load_state_dict(sd, strict=False)  # the frozen base is already in place
+    assert not unexpected, unexpected  # check_trained_keys ran first
+    model = model.eval().requires_grad_(False)
+    ref = {
+        "path": str(p.resolve()),
+        "global_step": ckpt.get("global_step"),
+        "trained_hash": fingerprint(sorted(ckpt["state_dict"].items())),
+    }
+    return model, {**meta, **ref}
+
+
+def backbone_ref(meta: dict[str, Any]) -> dict[str, Any]:
+    """What a stage-2 checkpoint or feature cache records about the stage-1 backbone it used."""
+    return {k: meta[k] for k in ("path", "base_hash", "trained_hash", "global_step")}
