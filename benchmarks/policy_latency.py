@@ -55,12 +55,13 @@ def main() -> None:
 
     # fast reasoning
     times = []
-    for i in range(args.iters + 3):
+    robot_state = np.asarray(o["state"], np.float32).reshape(1, -1)
+    for i in range(args.iters + 3 if policy.hde != "none" else 0):
         t0 = time.perf_counter()
-        policy._reason(o["rgb"])
+        policy.reason(o["rgb"], robot_state)
         if i >= 3:
             times.append(time.perf_counter() - t0)
-    reason = pct(times) if policy.hde != "none" else (0.0, 0.0)
+    reason = pct(times) if times else (0.0, 0.0)
 
     # denoising: condition once, then the sampler's loop
     policy.reset()

@@ -198,6 +198,30 @@ def test_resampled_epoch_length_is_what_lightning_sees(tmp_path):
     assert len(loader) == 10 and sum(len(b["key"]) for b in loader) == 40
 
 
+@pytest.mark.parametrize("workers", [0, 2])
+def test_seed_everything_fixes_the_resampled_order(tmp_path, workers):
+    """Resampled shards (the training default) follow seed_everything: two runs agree, another seed differs."""
+    import lightning as L
+
+    _proc_set(tmp_path, n=64, per_shard=4)
+
+    def order(seed):
+        L.seed_everything(seed, verbose=False)
+        dm = VQADataModule(
+            train=[Source(str(tmp_path))],
+            batch_size=4,
+            num_workers=workers,
+            samples_per_epoch=32,
+            shuffle_buffer=0,
+        )
+        dm.setup()
+        return [k for b in dm.train_dataloader() for k in b["key"]]
+
+    a, b, c = order(1), order(1), order(2)
+    assert len(a) == 32 and a == b
+    assert a != c  # 16 shards drawn with replacement: two seeds giving the same 8 draws has odds ~1e-9
+
+
 def test_vqa_batches_targets_and_labels(tmp_path):
     _proc_set(tmp_path, n=32)
     dm = VQADataModule(

@@ -63,3 +63,23 @@ def test_images_and_multi_turn_dialogue(model):
         la = model.generalist_logits(ids_a, lay, pv)
         lb = model.generalist_logits(ids_b, lay, pv2)
     assert not torch.allclose(la[:, -1], lb[:, -1])
+
+
+def test_embedded_tokenizer_files_are_checked(tmp_path):
+    from motvla.model.prompting import default_tokenizer_dir, verify_tokenizer_files
+
+    d = default_tokenizer_dir()
+    for f in d.iterdir():
+        (tmp_path / f.name).write_bytes(f.read_bytes())
+    verify_tokenizer_files(tmp_path)  # an intact copy passes
+    other = tmp_path / "other"
+    other.mkdir()
+    for f in d.iterdir():
+        (other / f.name).write_bytes(f.read_bytes())
+    vocab = other / "vocab.json"
+    vocab.write_bytes(vocab.read_bytes().replace(b'"hello"', b'"hellp"', 1))
+    with pytest.raises(ValueError, match=r"tokenizer file .*vocab\.json has sha256"):
+        verify_tokenizer_files(other)
+    (other / "merges.txt").unlink()
+    with pytest.raises(FileNotFoundError, match=r"lacks .*merges\.txt"):
+        verify_tokenizer_files(other)

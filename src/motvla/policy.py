@@ -227,7 +227,7 @@ class Policy:
         if self.hde != "none":
             if self._reason_due():
                 t0 = time.perf_counter()
-                hde, hde_mask, text = self._reason(rgb, robot_state)
+                hde, hde_mask, text = self.reason(rgb, robot_state)
                 self.timings["reason"].append(time.perf_counter() - t0)
                 self.hde_cache, self.reasoning, self.last_reason_t = (hde, hde_mask), text, self.t
             hde, hde_mask = self.hde_cache
@@ -240,7 +240,12 @@ class Policy:
         actions = self.action_norm.unnormalize(chunk, "predicted actions")
         return actions[: self.n_action_steps]
 
-    def _reason(self, rgb, robot_state: np.ndarray | None) -> tuple[torch.Tensor, torch.Tensor, str]:
+    def reason(self, rgb, robot_state: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor, str]:
+        """Fast reasoning on one frame (H, W, 3) uint8 with the episode's task prompt: h^DE (1, Q, D), its mask
+        (1, Q) and the decoded motion step. ``robot_state``: the raw robot state (1, D_s) for a backbone with a
+        state token."""
+        if self.backbone is None:
+            raise ValueError("this policy has no stage-1 backbone (hde='none'): it does not reason")
         from motvla.inference.frames import reason_on_frames
 
         out = reason_on_frames(self.backbone, rgb[None], [self.task_prompt], robot_state)

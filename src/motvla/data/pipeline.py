@@ -170,8 +170,12 @@ def shard_pipeline(
     import webdataset as wds
 
     if resample:
-        # Each rank and worker draws shards with replacement from its own seeded stream.
-        stages: list = [wds.ResampledShards(urls, seed=seed)]
+        # Each rank and worker draws shards with replacement from its own seeded stream: a function of
+        # ``seed`` (rank included by the caller), the epoch and torch's seed in this process (set by
+        # seed_everything in the main process, derived from it in each loader worker), never of the clock.
+        stages: list = [
+            wds.ResampledShards(urls, seed=seed, deterministic=True, worker_seed=torch.initial_seed)
+        ]
     else:
         stages = [wds.SimpleShardList(urls), wds.split_by_node, wds.split_by_worker]
         if shuffle_buffer:
