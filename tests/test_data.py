@@ -318,7 +318,7 @@ def test_mixture_proportions(tmp_path):
     got = list(mix)
     assert len(got) == 20000
     for tag, w in zip("abc", (0.6, 0.3, 0.1), strict=True):
-        assert abs(got.count(tag) / len(got) - w) < 0.015
+        assert abs(got.count(tag) / len(got) - w) < 0.015  # ~4 binomial standard deviations at n = 20000
 
 
 def test_mixture_of_shard_sets(tmp_path):
@@ -330,7 +330,7 @@ def test_mixture_of_shard_sets(tmp_path):
     )  # fmt: skip
     keys = _keys(dm)
     frac = sum("-train-" in k for k in keys) / len(keys)
-    assert len(keys) == 800 and abs(frac - 0.75) < 0.06
+    assert len(keys) == 800 and abs(frac - 0.75) < 0.06  # ~4 binomial standard deviations at n = 800
 
 
 # ---------------------------------------------------------------------------------------- bad data

@@ -257,7 +257,11 @@ def test_lora_trains_adapters_only(shapes, tmp_path):
     assert names and all("lora_" in n or n in ("queries", "expert_norm.weight") for n in names)
     assert any(".exp.self_attn.q_proj.lora_A" in n for n in names)
     assert not any(".gen." in n for n in names)
+    before = {n: p.detach().clone() for n, p in module.model.named_parameters()}
     _trainer(tmp_path, 2, enable_checkpointing=False).fit(module, datamodule=_dm(shapes))
+    changed = {n for n, p in module.model.named_parameters() if not torch.equal(p, before[n])}
+    assert changed <= names  # the base expert, the generalist and vision are untouched
+    assert any(".lora_B." in n for n in changed)  # lora_B starts at zero: the adapters learned something
 
 
 def _stage_yaml(tmp_path, shapes, max_steps, robot=None, **model):
@@ -384,7 +388,10 @@ def test_state_token_reads_the_motion_step_from_the_robot_state(robot, tmp_path)
             groups = module.model.parameter_groups()
             assert set(module.trainable_names) == {*groups["expert"], *groups["queries"], *groups["state"]}
             assert groups["state"]
-    assert scores[STATE_DIM] >= 0.85 and scores[0] <= 0.65, scores  # 0.94 and 0.41 here
+    # The step is state[0] > 0 (two equally likely answers) and the images are blank, so an expert without the
+    # state guesses: exact match ~0.5, and 0.65 is 2.4 standard deviations above that on 64 samples. 0.85 is
+    # far outside guessing: the state token read the rule. (Measured: 0.94 and 0.41.)
+    assert scores[STATE_DIM] >= 0.85 and scores[0] <= 0.65, scores
     ckpt = next((tmp_path / str(STATE_DIM)).rglob("*.ckpt"))
     model, meta = load_stage1(ckpt)
     assert meta["config"]["state_dim"] == STATE_DIM

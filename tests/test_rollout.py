@@ -38,7 +38,10 @@ def test_rollout_of_a_real_policy_reports_per_episode_metrics():
     assert res["episodes"] == 2 and res["errors"] == 0
     assert [e["seed"] for e in res["per_episode"]] == [EVAL_SEED_START, EVAL_SEED_START + 1]
     assert all(e["steps"] == 12 for e in res["per_episode"])
-    assert 0.0 <= res["success_once"] <= 1.0 and res["success_at_end"] <= res["success_once"]
+    per = res["per_episode"]
+    assert all(isinstance(e["success_once"], bool) and e["success_at_end"] <= e["success_once"] for e in per)
+    assert res["success_once"] == sum(e["success_once"] for e in per) / 2
+    assert res["success_once"] == 0.0  # 12 steps of an untrained policy do not bring the cube to the goal
     assert len(res["videos"]) == 1 and res["videos"][0].shape == (12, 64, 64, 3)
     assert res["env_steps"] == 24 and res["env_steps_per_s"] > 0
     with pytest.raises(ValueError, match="demonstration seeds"):
