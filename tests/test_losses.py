@@ -52,7 +52,8 @@ def test_bf16_autocast_matches_the_autocast_head():
     torch.testing.assert_close(h1.grad, h2.grad, atol=2e-2, rtol=5e-2)
     # and against the float32 truth, the error is bf16 rounding of the logits, not more
     exact = F.cross_entropy(h @ w.T, t, reduction="none")
-    # bf16 keeps 8 mantissa bits: logits of |x| < 16 round by < 2**-4, so each loss moves by < ~0.06
+    # bf16 keeps 8 significant bits: these logits (|x| < 15) round by up to 2**-5 each, and the bf16 inputs of
+    # the matmul add as much again; 0.1 is about three times the worst row measured (0.03)
     assert (loss.detach() - exact).abs().max() < 0.1
 
 
