@@ -186,3 +186,47 @@ def test_hf_base_uses_its_tokenizers_chat_template(hf_qwen2_dir, tmp_path):
     plain = MoTVLA.from_generalist(tmp_path)
     assert plain.config.prompt_format == "chatml"
     assert plain.encode("Hi")[0][0, :3].tolist() == plain.tokenizer("<|im_start|>system\n").input_ids
+
+
+def test_lora_adapters_round_trip_in_peft_format_and_merge(tmp_path):
+    """A LoRA model saves its base plus peft's adapter files; both loaders read them (ours and peft's own), and
+    merging gives the same function without peft."""
+    from peft import PeftModel
+
+    from motvla.model.lora import ADAPTER_CONFIG, ADAPTER_WEIGHTS, add_lora
+
+    model = MoTVLA.from_preset("debug")
+    add_lora(model, rank=4, alpha=16)
+    with torch.no_grad():
+        for n, p in model.named_parameters():
+            if ".lora_" in n:
+                p.normal_(0, 0.1)  # trained adapters (lora_B starts at zero)
+    img = torch.rand(3, 32, 32)
+    want = model.fast_reason("Your meta task is: pick up the cube.", images=img).hidden
+    model.save_pretrained(tmp_path / "lora")
+    assert (tmp_path / "lora" / ADAPTER_CONFIG).is_file() and (tmp_path / "lora" / ADAPTER_WEIGHTS).is_file()
+    base_keys = set(load_file(str(tmp_path / "lora" / "model.safetensors")))
+    assert not any("lora_" in k or "base_layer" in k for k in base_keys)
+    loaded = MoTVLA.from_pretrained(tmp_path / "lora")
+    got = loaded.fast_reason("Your meta task is: pick up the cube.", images=img).hidden
+    torch.testing.assert_close(got, want, atol=1e-6, rtol=0)
+    merged = MoTVLA.from_pretrained(tmp_path / "lora", merge_lora=True)
+    assert not any("lora_" in n for n, _ in merged.named_parameters())
+    got = merged.fast_reason("Your meta task is: pick up the cube.", images=img).hidden
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=0)
+    model.save_pretrained(tmp_path / "merged", merge_lora=True)
+    assert not (tmp_path / "merged" / ADAPTER_CONFIG).exists()
+    assert any("lora_" in n for n, _ in model.named_parameters())  # the saved copy was merged, not the model
+    got = MoTVLA.from_pretrained(tmp_path / "merged").fast_reason(
+        "Your meta task is: pick up the cube.", images=img
+    )
+    torch.testing.assert_close(got.hidden, want, atol=1e-5, rtol=0)
+    # peft's own loader reads the adapter files onto the base model
+    plain = MoTVLA.from_preset("debug")
+    missing, unexpected = plain.load_state_dict(
+        load_file(str(tmp_path / "lora" / "model.safetensors")), strict=False
+    )
+    assert missing == ["lm_head.weight"] and not unexpected  # the head is tied to the embeddings
+    peft_model = PeftModel.from_pretrained(plain, str(tmp_path / "lora"))
+    got = peft_model.base_model.model.fast_reason("Your meta task is: pick up the cube.", images=img).hidden
+    torch.testing.assert_close(got, want, atol=1e-6, rtol=0)

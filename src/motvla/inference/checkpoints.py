@@ -18,9 +18,8 @@ from typing import Any
 import torch
 
 from motvla.model import MoTVLA
+from motvla.model.lora import add_lora
 
-LORA_TARGETS = r".*\.exp\.(self_attn\.[qkvo]_proj|mlp\.(gate|up|down)_proj)"
-"""The expert's linear layers that stage 1's LoRA adapters wrap (peft ``target_modules``)."""
 SOURCES = ("generalist_dir", "bagel_dir", "init_dir")
 
 
@@ -90,15 +89,6 @@ def reinit_generalist(model: MoTVLA) -> None:
     if model.vision is not None:
         model.vision.encoder.apply(model.vision.encoder._init_weights)
     model.mirror_expert()
-
-
-def add_lora(model: MoTVLA, rank: int, alpha: int) -> None:
-    """LoRA adapters (peft) on the expert's linear layers (:data:`LORA_TARGETS`)."""
-    from peft import LoraConfig, inject_adapter_in_model
-
-    inject_adapter_in_model(
-        LoraConfig(r=rank, lora_alpha=alpha, target_modules=LORA_TARGETS, lora_dropout=0.0), model
-    )
 
 
 def check_stage1(meta: dict[str, Any] | None, model: MoTVLA, base_hash: str | None, source: str) -> None:

@@ -4,6 +4,7 @@ this module reads the configs (each base's defaults), builds the model and fills
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import os
@@ -13,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
+from motvla.model import lora
 from motvla.model import weights as W
 from motvla.model.config import MoTVLAConfig, VisionConfig, preset
 from motvla.model.prompting import load_tokenizer
@@ -30,8 +32,12 @@ def from_preset(cls: type[MoTVLA], name: str, tokenizer: Any = None, **overrides
     return model
 
 
-def save_pretrained(model: MoTVLA, path: str | os.PathLike) -> Path:
-    """Writes ``config.json``, ``model.safetensors`` and the tokenizer files to ``path`` (atomically per file)."""
+def save_pretrained(model: MoTVLA, path: str | os.PathLike, merge_lora: bool = False) -> Path:
+    """Writes ``config.json``, ``model.safetensors`` and the tokenizer files to ``path`` (atomically per file).
+
+    A model with LoRA adapters writes its base weights plus peft's adapter files (:mod:`motvla.model.lora`), or
+    with ``merge_lora`` the adapters folded into a copy of the expert's weights (the model itself is unchanged).
+    """
     from safetensors.torch import save_file
 
     path = Path(path)
@@ -39,7 +45,18 @@ def save_pretrained(model: MoTVLA, path: str | os.PathLike) -> Path:
     cfg = {"model_type": "motvla", "format_version": FORMAT_VERSION, **model.config.to_dict()}
     tmp = path / "config.json.tmp"
     tmp.write_text(json.dumps(cfg, indent=2))
-    state = {k: v.detach().contiguous().cpu() for k, v in model.state_to_save().items()}
+    for f in (lora.ADAPTER_CONFIG, lora.ADAPTER_WEIGHTS):  # a stale adapter must not attach to new weights
+        (path / f).unlink(missing_ok=True)
+    if lora.has_lora(model) and merge_lora:
+        merged = copy.deepcopy(model)
+        lora.merge_lora(merged)
+        own = merged.state_to_save()
+    elif lora.has_lora(model):
+        own = lora.base_state(model, model.state_to_save())
+        lora.save_adapter(model, path)
+    else:
+        own = model.state_to_save()
+    state = {k: v.detach().contiguous().cpu() for k, v in own.items()}
     tmp_w = path / "model.safetensors.tmp"
     save_file(state, str(tmp_w), metadata={"format": "pt", "motvla_format_version": str(FORMAT_VERSION)})
     model.tokenizer.save_pretrained(str(path))
@@ -48,8 +65,11 @@ def save_pretrained(model: MoTVLA, path: str | os.PathLike) -> Path:
     return path
 
 
-def from_pretrained(cls: type[MoTVLA], path: str | os.PathLike, **overrides: Any) -> MoTVLA:
-    """Loads a directory written by :func:`save_pretrained` (strict: every key must match)."""
+def from_pretrained(
+    cls: type[MoTVLA], path: str | os.PathLike, merge_lora: bool = False, **overrides: Any
+) -> MoTVLA:
+    """Loads a directory written by :func:`save_pretrained` (strict: every key must match), with its LoRA
+    adapters when it has peft's adapter files (folded into the weights with ``merge_lora``)."""
     path = Path(path)
     cfg = W.read_json(path / "config.json", "not a motvla directory (save_pretrained writes config.json)")
     if cfg.get("model_type") != "motvla":
@@ -71,6 +91,10 @@ def from_pretrained(cls: type[MoTVLA], path: str | os.PathLike, **overrides: Any
     own = model.state_to_save()
     W.check_keys(sd, own, what=f"checkpoint {path}")
     model.load_state_dict(sd, strict=not config.tie_word_embeddings)
+    if (path / lora.ADAPTER_CONFIG).is_file():
+        lora.load_adapter(model, path)
+        if merge_lora:
+            lora.merge_lora(model)
     return model
 
 

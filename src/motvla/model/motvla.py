@@ -94,13 +94,15 @@ class MoTVLA(MoTBackbone):
         return loading.from_bagel(cls, bagel_dir, **overrides)
 
     @classmethod
-    def from_pretrained(cls, path: str | os.PathLike, **overrides: Any) -> MoTVLA:
-        """A directory written by :meth:`save_pretrained` (strict: every key must match)."""
-        return loading.from_pretrained(cls, path, **overrides)
+    def from_pretrained(cls, path: str | os.PathLike, merge_lora: bool = False, **overrides: Any) -> MoTVLA:
+        """A directory written by :meth:`save_pretrained` (strict: every key must match), with its LoRA adapters
+        if it has them (``merge_lora``: folded into the expert's weights)."""
+        return loading.from_pretrained(cls, path, merge_lora, **overrides)
 
-    def save_pretrained(self, path: str | os.PathLike) -> Path:
-        """Writes ``config.json``, ``model.safetensors`` and the tokenizer files to ``path`` (atomically per file)."""
-        return loading.save_pretrained(self, path)
+    def save_pretrained(self, path: str | os.PathLike, merge_lora: bool = False) -> Path:
+        """Writes ``config.json``, ``model.safetensors`` and the tokenizer files to ``path`` (atomically per file);
+        LoRA adapters go in peft's adapter files beside the base weights, or merged (``merge_lora``)."""
+        return loading.save_pretrained(self, path, merge_lora)
 
     # ------------------------------------------------------------------ user-facing reasoning
 
