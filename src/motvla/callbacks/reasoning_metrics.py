@@ -17,51 +17,22 @@ from typing import Any
 import lightning as L
 import torch
 
-# pycocoevalcap's PTBTokenizer drops these punctuation tokens.
-_PUNCT = {
-    "''",
-    "'",
-    "``",
-    "`",
-    "-LRB-",
-    "-RRB-",
-    "-LCB-",
-    "-RCB-",
-    ".",
-    "?",
-    "!",
-    ",",
-    ":",
-    "-",
-    "--",
-    "...",
-    ";",
-}
-
-
-def tokenize(text: str) -> str:
-    """COCO-caption tokenisation in Python: lower case, punctuation split off and dropped.
-
-    Close to what pycocoevalcap's Java PTBTokenizer yields for short English answers (it also splits
-    clitics: "isn't" -> "is n't"), without a JVM start per call, which cost seconds per source.
-    """
-    import re
-
-    words = re.findall(r"[a-z0-9]+(?:'[a-z]+)?|[^\sa-z0-9]", text.lower())
-    return " ".join(w for w in words if w not in _PUNCT and w.strip())
-
 
 class CaptionScorer:
-    """BLEU-4, CIDEr and METEOR (pycocoevalcap; the paper's metrics), with one METEOR JVM for all calls."""
+    """BLEU-4, CIDEr and METEOR as the COCO-caption pipeline computes them (pycocoevalcap: its Java PTBTokenizer,
+    then its scorers; the paper's metrics), one tokenizer run per batch of sources and one METEOR JVM for all
+    calls."""
 
     def __init__(self, meteor: bool = True) -> None:
         try:
             from pycocoevalcap.bleu.bleu import Bleu
             from pycocoevalcap.cider.cider import Cider
+            from pycocoevalcap.tokenizer.ptbtokenizer import PTBTokenizer
         except ImportError as e:
             raise ImportError(
                 f"reasoning metrics need pycocoevalcap: pip install -e '.[metrics]' ({e})"
             ) from e
+        self.tokenizer = PTBTokenizer()
         self.bleu = Bleu(4)
         self.cider = Cider()
         self.meteor = None
@@ -70,9 +41,30 @@ class CaptionScorer:
 
             self.meteor = Meteor()
 
+    def score_sources(
+        self, sources: dict[str, tuple[dict[str, str], dict[str, str]]]
+    ) -> dict[str, dict[str, float]]:
+        """``{source: (targets, predictions)}`` (each ``{sample id: text}``) -> ``{source: {metric: value}}``.
+
+        Every text of every source goes through one PTBTokenizer run (a JVM start costs about a second)."""
+        captions = {}
+        for src, (targets, predictions) in sources.items():
+            for k, v in targets.items():
+                captions[("gt", src, k)] = [{"caption": v}]
+                captions[("res", src, k)] = [{"caption": predictions[k]}]
+        tokens = self.tokenizer.tokenize(captions) if captions else {}
+        out = {}
+        for src, (targets, _) in sources.items():
+            gts = {k: tokens[("gt", src, k)] for k in targets}
+            res = {k: tokens[("res", src, k)] for k in targets}
+            out[src] = self._score(gts, res)
+        return out
+
     def __call__(self, targets: dict[str, str], predictions: dict[str, str]) -> dict[str, float]:
-        gts = {k: [tokenize(v)] for k, v in targets.items()}
-        res = {k: [tokenize(predictions[k]) or "empty"] for k in targets}
+        """The metrics of one set of targets and predictions (``{sample id: text}`` each)."""
+        return self.score_sources({"": (targets, predictions)})[""]
+
+    def _score(self, gts: dict[str, list[str]], res: dict[str, list[str]]) -> dict[str, float]:
         bleu, _ = self.bleu.compute_score(gts, res, verbose=0)
         cider, _ = self.cider.compute_score(gts, res)
         out = {"bleu4": float(bleu[3]), "cider": float(cider)}
@@ -213,17 +205,23 @@ class ReasoningMetrics(L.Callback):
                 acc = sum(r["correct"] for r in rs) / max(1, sum(r["total"] for r in rs))
                 metrics[f"val/{src}/token_acc"] = acc
                 metrics[f"val/{src}/exact_match"] = sum(r["prediction"] == r["target"] for r in rs) / len(rs)
-                try:
-                    if self._scorer is None:
-                        self._scorer = CaptionScorer(meteor=self.meteor)
-                    scores = self._scorer(
-                        {str(i): r["target"] for i, r in enumerate(rs)},
-                        {str(i): r["prediction"] for i, r in enumerate(rs)},
-                    )
-                    for k, v in scores.items():
+            try:
+                if self._scorer is None:
+                    self._scorer = CaptionScorer(meteor=self.meteor)
+                scores = self._scorer.score_sources(
+                    {
+                        src: (
+                            {str(i): r["target"] for i, r in enumerate(rs)},
+                            {str(i): r["prediction"] for i, r in enumerate(rs)},
+                        )
+                        for src, rs in by_source.items()
+                    }
+                )
+                for src, per in scores.items():
+                    for k, v in per.items():
                         metrics[f"val/{src}/{k}"] = v
-                except Exception as e:  # a missing JRE must not kill a long run; say so instead
-                    warnings.warn(f"caption metrics for {src} failed ({type(e).__name__}: {e})", stacklevel=2)
+            except Exception as e:  # a missing JRE must not kill a long run; say so instead
+                warnings.warn(f"caption metrics failed ({type(e).__name__}: {e})", stacklevel=2)
         if self._reference is not None:
             now = self._probe(pl_module)
             same = (
