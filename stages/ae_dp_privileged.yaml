@@ -46,6 +46,9 @@ trainer:
         num_episodes: 20
         every_n_validations: 0  # only at the end of fit; `motvla evaluate` runs the 50-seed figure
         video_episodes: 1
+    - class_path: motvla.callbacks.predictions.PredictionWriter  # `motvla predict` output
+      init_args:
+        output: predictions.jsonl
 model:
   class_path: motvla.stages.ae_dp.ActionExpertDP
   init_args:

@@ -38,6 +38,9 @@ trainer:
       init_args:
         logging_interval: step
     - class_path: motvla.callbacks.reasoning_metrics.ReasoningMetrics
+    - class_path: motvla.callbacks.predictions.PredictionWriter  # `motvla predict` output
+      init_args:
+        output: predictions.jsonl
 model:
   class_path: motvla.stages.de_sft.DomainExpertSFT
   init_args:

@@ -396,3 +396,24 @@ def test_motvla_evaluate_runs_a_checkpoint_on_maniskill(data, stage1, tmp_path, 
     assert res["episodes"] == 2 and res["errors"] == 0 and res["env_steps"] == 12
     assert [e["seed"] for e in res["per_episode"]] == [1_000_000, 1_000_001]
     assert (out / "PickCube-v1-0.mp4").stat().st_size > 0
+
+
+def test_cli_test_and_predict_on_the_held_out_episodes(data, stage1, tmp_path):
+    """`motvla test` logs the open-loop action error on the held-out episodes; `motvla predict` writes one action
+    chunk per held-out window, in the environment's units, beside the demonstration's."""
+    import json
+
+    cfg = _stage_yaml(tmp_path, data, stage1, 2)
+    main(["fit", "--config", str(cfg)])
+    last = str(tmp_path / "ckpt" / "last.ckpt")
+    main(["test", "--config", str(cfg), "--ckpt_path", last])
+    header = {c for f in tmp_path.rglob("metrics.csv") for c in f.read_text().splitlines()[0].split(",")}
+    assert {"test/loss", "test/action_mse"} <= header
+    main(["predict", "--config", str(cfg), "--ckpt_path", last])
+    recs = [json.loads(x) for x in (tmp_path / "predictions.jsonl").read_text().splitlines()]
+    assert len(recs) == 2 * 12  # the 2 held-out episodes of 12 frames, every window once
+    assert {(r["key"], r["t"]) for r in recs} == {(f"demo-{i:03d}", t) for i in (100, 101) for t in range(12)}
+    r = recs[0]
+    assert np.asarray(r["actions"]).shape == (16, 4) and np.isfinite(r["actions"]).all()
+    ep = demo_like_episode(int(r["key"][-3:]))
+    np.testing.assert_allclose(r["demo_actions"], ep.actions[r["t"] : r["t"] + 16], atol=1e-4)  # env units

@@ -494,3 +494,25 @@ def test_data_tokenised_with_another_chat_template_is_refused(shapes, hf_qwen2_d
     module = DomainExpertSFT(preset=None, generalist_dir=str(hf_qwen2_dir))
     with pytest.raises(ValueError, match=r"data\.tokenizer_dir=.*tokenises prompts differently"):
         _trainer(tmp_path, 1, enable_checkpointing=False).fit(module, datamodule=dm)
+
+
+def test_cli_test_and_predict_on_the_held_out_split(shapes, robot, tmp_path, capsys):
+    """`motvla test` scores the held-out sources with the reasoning metrics; `motvla predict` writes fast and
+    slow reasoning per held-out sample as JSONL."""
+    import json
+
+    _fit_cli(tmp_path, shapes, 2, robot=robot)
+    cfg = _stage_yaml(tmp_path, shapes, 2, robot)
+    capsys.readouterr()
+    main(["test", "--config", str(cfg), "--ckpt_path", str(tmp_path / "ckpt" / "last.ckpt")])
+    out = capsys.readouterr().out
+    assert "reasoning metrics on the held-out split" in out and "robot" in out
+    header = {c for f in tmp_path.rglob("metrics.csv") for c in f.read_text().splitlines()[0].split(",")}
+    assert {"test/loss", "test/robot/token_acc", "test/robot/bleu4", "test/shapes/cider"} <= header
+    main(["predict", "--config", str(cfg), "--ckpt_path", str(tmp_path / "ckpt" / "last.ckpt")])
+    lines = (tmp_path / "predictions.jsonl").read_text().splitlines()
+    recs = [json.loads(x) for x in lines]
+    assert len(recs) == 32 + 64  # every held-out sample of both sources, once
+    assert {r["source"] for r in recs} == {"shapes", "robot"}
+    assert all(isinstance(r["fast"], str) and isinstance(r["slow"], str) and r["prompt"] for r in recs)
+    assert len({r["key"] for r in recs}) == len(recs)

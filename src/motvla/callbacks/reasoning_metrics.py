@@ -193,6 +193,14 @@ class ReasoningMetrics(L.Callback):
     # -------------------------------------------------------------- metrics
 
     def on_validation_epoch_end(self, trainer, pl_module) -> None:
+        self._score(trainer, pl_module, "val")
+
+    def on_test_epoch_end(self, trainer, pl_module) -> None:
+        self._score(trainer, pl_module, "test")
+        if trainer.is_global_zero and self.last:
+            print(format_metrics(self.last, title="reasoning metrics on the held-out split (motvla test)"))
+
+    def _score(self, trainer, pl_module, prefix: str) -> None:
         records = _gather(list(getattr(pl_module, "val_records", [])))
         if trainer.sanity_checking or not records:
             return
@@ -203,8 +211,10 @@ class ReasoningMetrics(L.Callback):
         if trainer.is_global_zero:
             for src, rs in sorted(by_source.items()):
                 acc = sum(r["correct"] for r in rs) / max(1, sum(r["total"] for r in rs))
-                metrics[f"val/{src}/token_acc"] = acc
-                metrics[f"val/{src}/exact_match"] = sum(r["prediction"] == r["target"] for r in rs) / len(rs)
+                metrics[f"{prefix}/{src}/token_acc"] = acc
+                metrics[f"{prefix}/{src}/exact_match"] = sum(
+                    r["prediction"] == r["target"] for r in rs
+                ) / len(rs)
             try:
                 if self._scorer is None:
                     self._scorer = CaptionScorer(meteor=self.meteor)
@@ -219,7 +229,7 @@ class ReasoningMetrics(L.Callback):
                 )
                 for src, per in scores.items():
                     for k, v in per.items():
-                        metrics[f"val/{src}/{k}"] = v
+                        metrics[f"{prefix}/{src}/{k}"] = v
             except Exception as e:  # a missing JRE must not kill a long run; say so instead
                 warnings.warn(f"caption metrics failed ({type(e).__name__}: {e})", stacklevel=2)
         if self._reference is not None:
@@ -228,7 +238,7 @@ class ReasoningMetrics(L.Callback):
                 torch.equal(now["logits"], self._reference["logits"])
                 and now["tokens"] == self._reference["tokens"]
             )
-            metrics["val/generalist_unchanged"] = float(same)
+            metrics[f"{prefix}/generalist_unchanged"] = float(same)
             if not getattr(pl_module, "trains_generalist", False) and not same:
                 warnings.warn("the frozen generalist's outputs changed during training", stacklevel=2)
         self.last = metrics

@@ -276,3 +276,18 @@ class EpisodeDataModule(L.LightningDataModule):
 
     def val_dataloader(self) -> Loader | list:
         return [] if self.hparams.val is None else self._loader(self._dataset(self.hparams.val, train=False))
+
+    def test_dataloader(self) -> Loader:
+        """The held-out episodes (``val``), every window once (``motvla test``)."""
+        return self._held_out("test")
+
+    def predict_dataloader(self) -> Loader:
+        """The held-out episodes (``val``), every window once (``motvla predict``)."""
+        return self._held_out("predict")
+
+    def _held_out(self, what: str) -> Loader:
+        if self.hparams.val is None:
+            raise ValueError(
+                f"`motvla {what}` reads the held-out episodes, but data.val is not set; set data.val."
+            )
+        return self.val_dataloader()

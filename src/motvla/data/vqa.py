@@ -492,3 +492,18 @@ class VQADataModule(L.LightningDataModule):
             self._dataset(self.val_sources, train=False),
             self.hparams.val_batch_size or self.hparams.batch_size,
         )
+
+    def test_dataloader(self) -> Loader:
+        """The held-out sources (``val``), read once (``motvla test``)."""
+        return self._held_out("test")
+
+    def predict_dataloader(self) -> Loader:
+        """The held-out sources (``val``), read once (``motvla predict``)."""
+        return self._held_out("predict")
+
+    def _held_out(self, what: str) -> Loader:
+        if not self.val_sources:
+            raise ValueError(
+                f"`motvla {what}` reads the held-out sources, but data.val is empty; set data.val."
+            )
+        return self.val_dataloader()

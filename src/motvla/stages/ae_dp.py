@@ -264,6 +264,47 @@ class ActionExpertDP(L.LightningModule):
     def on_validation_epoch_start(self) -> None:
         self._eval_expert = self.ema_expert()
 
+    def on_test_epoch_start(self) -> None:
+        self._eval_expert = self.ema_expert()
+
+    def test_step(self, batch, batch_idx, dataloader_idx: int = 0):
+        """``motvla test``: the held-out split's denoising loss and open-loop action error (EMA weights, the
+        configured sampler) on every batch, logged as ``test/loss`` and ``test/action_mse``."""
+        B = batch["actions"].shape[0]
+        g = torch.Generator(device=batch["actions"].device).manual_seed(batch_idx)
+        self.log("test/loss", self._loss(batch, g), batch_size=B, sync_dist=True)
+        self.log(
+            "test/action_mse", self.open_loop_mse(batch, self._eval_expert, g), batch_size=B, sync_dist=True
+        )
+
+    def on_predict_epoch_start(self) -> None:
+        self._eval_expert = self.ema_expert()
+
+    @torch.no_grad()
+    def predict_step(self, batch, batch_idx, dataloader_idx: int = 0) -> list[dict[str, Any]]:
+        """``motvla predict``: the action chunk (H_A, D_a) sampled for each held-out window, in the environment's
+        units, beside the demonstration's actions (the real ones, ``action_mask``)."""
+        from motvla.data.stats import Normalizer
+
+        g = torch.Generator(device=batch["actions"].device).manual_seed(batch_idx)
+        pred = self.sample(batch, self._eval_expert, g).float().cpu().numpy()
+        norm = Normalizer(self.meta["normalization"]["actions"])
+        demo = batch["actions"].float().cpu().numpy()
+        mask = batch["action_mask"].cpu().numpy()
+        out = []
+        for i in range(pred.shape[0]):
+            out.append(
+                {
+                    "key": batch["key"][i],
+                    "t": int(batch["t"][i]),
+                    "task_prompt": batch["task_prompt"][i],
+                    "step_text": batch["step_text"][i],
+                    "actions": norm.unnormalize(pred[i], "predicted actions").tolist(),
+                    "demo_actions": norm.unnormalize(demo[i][mask[i]], "demo actions").tolist(),
+                }
+            )
+        return out
+
     def validation_step(self, batch, batch_idx, dataloader_idx: int = 0):
         B = batch["actions"].shape[0]
         g = torch.Generator(device=batch["actions"].device).manual_seed(batch_idx)

@@ -67,6 +67,7 @@ class DomainExpertSFT(L.LightningModule):
         init_seed: int = 0,
         max_val_records: int = 2000,
         chunked_loss: bool = True,
+        predict_max_new_tokens: int = 32,
     ) -> None:
         """
         Args:
@@ -86,6 +87,7 @@ class DomainExpertSFT(L.LightningModule):
             slow_loss_weight: weight of the next-token loss on ``slow`` samples (generalist dialogue targets);
                 only meaningful when the generalist trains (ignored, with a warning, otherwise).
             max_val_records: validation predictions kept per run for the metrics callback.
+            predict_max_new_tokens: longest slow-reasoning answer ``motvla predict`` generates per sample.
             chunked_loss: compute the training loss through the head chunk by chunk over the vocabulary
                 (:func:`motvla.model.losses.linear_cross_entropy`: the same loss and gradients without the
                 (N, V) logits); False applies ``lm_head`` and ``F.cross_entropy``. A head that is not a plain
@@ -273,35 +275,80 @@ class DomainExpertSFT(L.LightningModule):
         return loss
 
     def validation_step(self, batch, batch_idx, dataloader_idx: int = 0):
+        self._eval_step(batch, "val")
+
+    def test_step(self, batch, batch_idx, dataloader_idx: int = 0):
+        """``motvla test``: the held-out split (``data.val``) scored as in validation, logged as ``test/*``
+        (the reasoning-metrics callback adds BLEU-4, CIDEr and METEOR)."""
+        self._eval_step(batch, "test")
+
+    def _eval_step(self, batch, prefix: str) -> None:
         loss, st = self._fast_loss(batch, full_logits=True)
         B = len(batch["source"])
-        self.log("val/loss", loss, batch_size=B, sync_dist=True)
-        tok = self.model.tokenizer
-        eos = set(self.model.prompts.eos_ids)
+        self.log(f"{prefix}/loss", loss, batch_size=B, sync_dist=True)
         first_image = torch.cumsum(batch["num_images"], 0) - batch["num_images"]
         for i in range(B):
             if batch["mode"][i] != "fast" or len(self.val_records) >= self.hparams.max_val_records:
                 continue
-            ids = []
-            for t in st["pred"][i].tolist():
-                if t in eos:
-                    break
-                ids.append(t)
             self.val_records.append(
                 {
                     "source": batch["source"][i],
                     "key": batch["key"][i],
                     "prompt": batch["prompt"][i],
                     "target": batch["answer"][i],
-                    "prediction": tok.decode(ids, skip_special_tokens=True).strip(),
+                    "prediction": self._decode(st["pred"][i]),
                     "correct": int(st["correct"][i].sum()),
                     "total": int(st["valid"][i].sum()),
                     "image": _image(batch, i, first_image) if len(self.val_records) < 256 else None,
                 }
             )
 
+    def _decode(self, ids: torch.Tensor) -> str:
+        """Query predictions up to the first EOS, as text."""
+        eos = set(self.model.prompts.eos_ids)
+        out = []
+        for t in ids.tolist():
+            if t in eos:
+                break
+            out.append(t)
+        return self.model.tokenizer.decode(out, skip_special_tokens=True).strip()
+
     def on_validation_epoch_start(self) -> None:
         self.val_records = []
+
+    def on_test_epoch_start(self) -> None:
+        self.val_records = []
+
+    @torch.no_grad()
+    def predict_step(self, batch, batch_idx, dataloader_idx: int = 0) -> list[dict[str, Any]]:
+        """``motvla predict``: fast and slow reasoning on each held-out sample's prompt and images (its earlier
+        conversation turns, if any, are not replayed). One record per sample (what the prediction writer puts
+        in its JSONL)."""
+        m = self.model
+        B = len(batch["source"])
+        pv = batch["pixel_values"]
+        images, start = [], 0
+        for n in batch["num_images"].tolist():
+            images.append([] if pv is None else list((pv[start : start + n].float() * 0.5 + 0.5).clamp(0, 1)))
+            start += n
+        ids, layout, pix = m.encode(list(batch["prompt"]), images)
+        out = m(ids, layout, pix, state=batch.get("state"), has_state=batch.get("has_state"))
+        fast = [self._decode(row) for row in out.logits.max(-1).indices]
+        slow = m.slow_reason(
+            list(batch["prompt"]), images, max_new_tokens=self.hparams.predict_max_new_tokens
+        )
+        return [
+            {
+                "key": batch["key"][i],
+                "source": batch["source"][i],
+                "mode": batch["mode"][i],
+                "prompt": batch["prompt"][i],
+                "target": batch["answer"][i],
+                "fast": fast[i],
+                "slow": slow.text[i],
+            }
+            for i in range(B)
+        ]
 
     # ------------------------------------------------------------------ optimisation
 
