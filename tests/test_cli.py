@@ -69,3 +69,75 @@ def test_demo_runs_from_the_console_script():
 def test_unknown_subcommand_fails():
     with pytest.raises(SystemExit):
         main(["frobnicate"])
+
+
+def test_help_answers_without_torch():
+    code = (
+        "import sys\nfrom motvla.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+        "print('torch' in sys.modules, 'lightning' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "evaluate" in out.stdout and out.stdout.strip().splitlines()[-1] == "False False"
+
+
+@pytest.mark.parametrize(
+    ("argv", "said"),
+    [
+        (["reason", "hi", "--mode", "medium"], 'motvla reason: error: Parser key "mode"'),
+        (["data", "stats", "/no/such/dir"], "motvla data stats: error: /no/such/dir/manifest.json not found"),
+        (["evaluate", "/no/such.ckpt"], "motvla evaluate: error: no stage-2 checkpoint at /no/such.ckpt"),
+        (["reason", "hi", "--checkpoint", "/no/such/dir"], "motvla reason: error: no model directory"),
+        (["frobnicate"], "motvla frobnicate: error: argument command: invalid choice"),
+    ],
+)
+def test_known_errors_are_one_line_and_exit_2(argv, said, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(said) and "\n" not in err and "Traceback" not in err
+
+
+def test_a_corrupt_checkpoint_is_named_from_the_file(tmp_path, capsys):
+    """The file is looked at (a zip archive whose members pass their CRC), not the text of a torch exception."""
+    import torch
+
+    good = tmp_path / "good.ckpt"
+    torch.save({"state_dict": {"w": torch.arange(1000.0)}}, good)
+    data = bytearray(good.read_bytes())
+    bad = tmp_path / "flipped.ckpt"
+    i = data.find(b"\x00\x00\x80\x3f")  # inside the tensor bytes (1.0 as float32)
+    data[i + 2] ^= 0xFF
+    bad.write_bytes(bytes(data))
+    truncated = tmp_path / "truncated.ckpt"
+    truncated.write_bytes(good.read_bytes()[: len(data) // 2])
+    for path, why in ((bad, "fails its CRC check"), (truncated, "not a torch checkpoint archive")):
+        with pytest.raises(SystemExit) as e:
+            main(["reason", "hi", "--checkpoint", str(path)])
+        assert e.value.code == 2
+        err = capsys.readouterr().err
+        assert f"motvla reason: error: cannot read the checkpoint {path}" in err and why in err
+        with pytest.raises(SystemExit) as e:
+            main(["validate", "--config", str(tmp_path / "unused.yaml"), "--ckpt_path", str(path)])
+        assert e.value.code == 2 and why in capsys.readouterr().err
+
+
+def test_commands_take_a_config_and_print_theirs(tmp_path, capsys):
+    import yaml
+
+    with pytest.raises(SystemExit) as e:
+        main(["evaluate", "x.ckpt", "--episodes", "7", "--seed-start", "2000000", "--env", "PickCube-v1", "StackCube-v1",
+              "--print_config"])  # fmt: skip
+    assert e.value.code in (0, None)
+    cfg = yaml.safe_load(capsys.readouterr().out)
+    assert (
+        cfg["episodes"] == 7
+        and cfg["seed_start"] == 2000000
+        and cfg["env"] == ["PickCube-v1", "StackCube-v1"]
+    )
+    assert cfg["videos"] == 0 and "max_steps" in cfg  # every argument, defaults included
+    (tmp_path / "ev.yaml").write_text(yaml.safe_dump({**cfg, "episodes": 3}))
+    with pytest.raises(SystemExit):
+        main(["evaluate", "--config", str(tmp_path / "ev.yaml"), "--print_config"])
+    assert yaml.safe_load(capsys.readouterr().out)["episodes"] == 3

@@ -1,6 +1,22 @@
-"""motvla: train, evaluate and deploy the MoTVLA vision-language-action model."""
+"""motvla: train, evaluate and deploy the MoTVLA vision-language-action model.
 
-from motvla.model import CheckpointError, MoTVLA, MoTVLAConfig, VisionConfig, preset
+The public names load lazily, so that ``motvla --help`` and other light commands start without torch."""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
 
 __version__ = "0.1.0"
 __all__ = ["CheckpointError", "MoTVLA", "MoTVLAConfig", "VisionConfig", "__version__", "preset"]
+_FROM_MODEL = {"CheckpointError", "MoTVLA", "MoTVLAConfig", "VisionConfig", "preset"}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _FROM_MODEL:
+        return getattr(importlib.import_module("motvla.model"), name)
+    raise AttributeError(f"module 'motvla' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return __all__

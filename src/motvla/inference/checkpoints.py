@@ -23,20 +23,51 @@ from motvla.model.lora import add_lora
 SOURCES = ("generalist_dir", "bagel_dir", "init_dir")
 
 
-def read_checkpoint(path: str | os.PathLike, map_location: str = "cpu") -> dict[str, Any]:
-    """A checkpoint file's dict, or a clear error for a missing, corrupt or truncated file."""
+class CorruptCheckpointError(RuntimeError):
+    """A checkpoint file that cannot be read (truncated, corrupt, or not a checkpoint)."""
+
+
+_FIX = "Resume from an earlier one (the checkpoint directory keeps the last ones) or start afresh."
+
+
+def check_checkpoint_file(path: str | os.PathLike) -> Path:
+    """Raises unless ``path`` is a whole torch checkpoint file: it exists, is a zip archive (what ``torch.save``
+    writes) and every member passes its CRC check. Looks at the file only; nothing is unpickled."""
+    import zipfile
+
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"no checkpoint at {p}")
+    if not zipfile.is_zipfile(p):
+        raise CorruptCheckpointError(
+            f"cannot read the checkpoint {p}: it is not a torch checkpoint archive (truncated, corrupt or another "
+            f"kind of file). {_FIX}"
+        )
+    try:
+        with zipfile.ZipFile(p) as z:
+            bad = z.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError) as e:
+        raise CorruptCheckpointError(
+            f"cannot read the checkpoint {p} ({e}); it is corrupt or truncated. {_FIX}"
+        ) from e
+    if bad is not None:
+        raise CorruptCheckpointError(
+            f"cannot read the checkpoint {p}: its member {bad} fails its CRC check (corrupt). {_FIX}"
+        )
+    return p
+
+
+def read_checkpoint(path: str | os.PathLike, map_location: str = "cpu") -> dict[str, Any]:
+    """A checkpoint file's dict, or a clear error for a missing, corrupt or truncated file."""
+    p = check_checkpoint_file(path)
     try:
         ckpt = torch.load(p, map_location=map_location, weights_only=False)
     except Exception as e:
-        raise RuntimeError(
-            f"cannot read the checkpoint {p} ({type(e).__name__}: {e}); it is corrupt or truncated. "
-            "Resume from an earlier one (the checkpoint directory keeps the last ones) or start afresh."
+        raise CorruptCheckpointError(
+            f"cannot read the checkpoint {p} ({type(e).__name__}: {e}); it is corrupt or truncated. {_FIX}"
         ) from e
     if not isinstance(ckpt, dict):
-        raise RuntimeError(
+        raise CorruptCheckpointError(
             f"{p} holds a {type(ckpt).__name__}, not a checkpoint dict; it is not a motvla checkpoint."
         )
     return ckpt

@@ -1,0 +1,247 @@
+"""motvla's own commands (everything but LightningCLI's ``fit|validate|test|predict``), as typed functions.
+
+Their signatures and docstrings are the command line (:mod:`motvla.cli` exposes them through jsonargparse, as
+litgpt does): every argument has a type, a default where it is optional, and its help from the ``Args:``
+section; each command takes ``--config`` (a YAML of its arguments) and ``--print_config``. Heavy imports
+(torch, the simulator) happen inside the functions, so ``motvla --help`` answers without them. A user mistake
+raises ``ValueError`` / ``FileNotFoundError`` (or a checkpoint, simulator or missing-extra error) whose message
+says what to change; the CLI prints it on one line and exits 2.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Literal
+
+Preset = Literal["debug", "small", "0.5b", "7b"]
+"""The named size presets (``motvla.model.config.PRESETS``)."""
+
+
+def _load_model(checkpoint: str | None, preset: str):
+    """A save_pretrained directory, a stage-1 checkpoint file (``.ckpt``: its backbone), or a random preset."""
+    from motvla import MoTVLA
+
+    if checkpoint and checkpoint.endswith(".ckpt"):
+        from motvla.inference.checkpoints import load_stage1
+
+        return load_stage1(checkpoint)[0]
+    if checkpoint:
+        if not Path(checkpoint).is_dir():
+            raise FileNotFoundError(
+                f"no model directory at {checkpoint}; pass a MoTVLA.save_pretrained directory or a stage-1 "
+                "checkpoint file (runs/de_sft/checkpoints/last.ckpt)."
+            )
+        return MoTVLA.from_pretrained(checkpoint)
+    return MoTVLA.from_preset(preset)
+
+
+def _demo_image(size: int):
+    """A deterministic test scene: a red and a green square on a grey table."""
+    import numpy as np
+
+    img = np.full((size, size, 3), 128, np.uint8)
+    s = max(size // 6, 1)
+    img[size // 2 : size // 2 + s, size // 5 : size // 5 + s] = (200, 30, 30)
+    img[size // 2 : size // 2 + s, 3 * size // 5 : 3 * size // 5 + s] = (30, 180, 40)
+    return img
+
+
+def demo(
+    preset: Preset = "debug", checkpoint: str | None = None, max_new_tokens: int = 16, seed: int = 0
+) -> None:
+    """Fast vs slow reasoning on the embedded default (random weights unless a checkpoint is given), on CPU.
+
+    Args:
+        preset: the random-init preset to build when no checkpoint is given.
+        checkpoint: a MoTVLA.save_pretrained directory or a stage-1 checkpoint file.
+        max_new_tokens: tokens of the slow-reasoning answer.
+        seed: torch seed of the random init.
+    """
+    import torch
+
+    torch.manual_seed(seed)
+    t0 = time.perf_counter()
+    model = _load_model(checkpoint, preset).eval()
+    n_params = sum(p.numel() for p in model.parameters())
+    print(
+        f"[motvla demo] model: {checkpoint or 'preset ' + preset} ({n_params / 1e6:.1f}M params, built in "
+        f"{time.perf_counter() - t0:.1f}s)"
+    )
+    img = _demo_image(model.config.vision.image_size) if model.config.vision is not None else None
+    task = "Your meta task is: stack the red cube on top of the green cube."
+    question = "What do you see in the image?"
+    model.fast_reason(task, img)  # warm-up
+    t = time.perf_counter()
+    fast = model.fast_reason(task, img)
+    t_fast = time.perf_counter() - t
+    t = time.perf_counter()
+    slow = model.slow_reason(question, img, max_new_tokens=max_new_tokens, stop_at_eos=False)
+    t_slow = time.perf_counter() - t
+    print(f"[fast reasoning] prompt: {task!r}")
+    print(f"  one forward, {model.config.num_queries} queries -> {fast.text[0]!r}")
+    print(f"  h^DE {tuple(fast.hidden.shape)}, valid queries {int(fast.mask.sum())}, {t_fast * 1e3:.1f} ms")
+    print(f"[slow reasoning] prompt: {question!r}")
+    print(f"  {len(slow.token_ids[0])} tokens autoregressively -> {slow.text[0]!r}, {t_slow * 1e3:.1f} ms")
+    print(f"[motvla demo] fast is {t_slow / t_fast:.1f}x the speed of {max_new_tokens}-token slow reasoning")
+    if checkpoint is None:
+        print("  (random weights: the text is noise until the stages are trained; see README.md)")
+
+
+def reason(
+    prompt: str,
+    mode: Literal["fast", "slow"] = "fast",
+    image: str | None = None,
+    preset: Preset = "debug",
+    checkpoint: str | None = None,
+    max_new_tokens: int = 16,
+    state: str | None = None,
+) -> None:
+    """Fast (domain expert, one forward) or slow (generalist, autoregressive) reasoning on one prompt.
+
+    Args:
+        prompt: the prompt, e.g. "Your meta task is: stack the red cube."
+        mode: fast (token-wise prediction of the queries) or slow (generation by the generalist).
+        image: an image file at the vision encoder's resolution.
+        preset: the random-init preset when no checkpoint is given.
+        checkpoint: a MoTVLA.save_pretrained directory or a stage-1 checkpoint (runs/de_sft/checkpoints/last.ckpt).
+        max_new_tokens: tokens of a slow answer.
+        state: comma-separated robot state for the fast-reasoning state token (models with state_dim > 0);
+            write --state=-0.1,0.2 when the first value is negative.
+    """
+    model = _load_model(checkpoint, preset).eval()
+    images = None
+    if image:
+        if not Path(image).is_file():
+            raise FileNotFoundError(f"no image file at {image}")
+        from PIL import Image
+
+        images = Image.open(image)
+    if mode == "fast":
+        values = None
+        if state:
+            try:
+                values = [float(x) for x in state.split(",")]
+            except ValueError as e:
+                raise ValueError(f"--state must be comma-separated numbers, got {state!r}") from e
+        print(model.fast_reason(prompt, images, state=values).text[0])
+    else:
+        print(model.slow_reason(prompt, images, max_new_tokens=max_new_tokens).text[0])
+
+
+def evaluate(
+    checkpoint: str,
+    env: list[str] | None = None,
+    episodes: int = 50,
+    seed_start: int | None = None,
+    max_steps: int | None = None,
+    n_action_steps: int | None = None,
+    reason_every: int | None = None,
+    sampler: Literal["ddim", "ddpm"] | None = None,
+    num_inference_steps: int | None = None,
+    backbone_ckpt: str | None = None,
+    videos: int = 0,
+    out: str | None = None,
+) -> list[dict]:
+    """Closed-loop success of a stage-2 checkpoint on unseen ManiSkill seeds (success_once / success_at_end).
+
+    Args:
+        checkpoint: a stage-2 checkpoint (runs/ae_dp*/checkpoints/last.ckpt).
+        env: tasks (default: the one it was trained on).
+        episodes: episodes (seeds) per task.
+        seed_start: first evaluation seed (default 1,000,000, above every demonstration seed).
+        max_steps: episode length (default: the task's).
+        n_action_steps: actions executed per denoised chunk (default: the checkpoint's).
+        reason_every: environment steps between fast-reasoning calls (default: once per chunk).
+        sampler: the denoising sampler (default: the checkpoint's).
+        num_inference_steps: denoising steps (default: the checkpoint's).
+        backbone_ckpt: the stage-1 checkpoint (default: the one the checkpoint records).
+        videos: save the first N episodes as mp4 into ``out``.
+        out: write results.json, the evaluation's config.yaml and the videos here.
+    """
+    import torch
+
+    from motvla.policy import Policy
+    from motvla.sim.demos import EVAL_SEED_START
+    from motvla.sim.rollout import eval_seeds, format_results, rollout
+
+    if videos and not out:
+        raise ValueError("--videos needs --out (the directory the videos go to)")
+    torch.set_grad_enabled(False)
+    policy = Policy.from_checkpoint(
+        checkpoint,
+        backbone_ckpt=backbone_ckpt,
+        n_action_steps=n_action_steps,
+        reason_every=reason_every,
+        sampler=sampler,
+        num_inference_steps=num_inference_steps,
+    )
+    seeds = eval_seeds(episodes, seed_start if seed_start is not None else EVAL_SEED_START)
+    results = []
+    for env_id in env or [policy.env_id]:
+        res = rollout(policy, env_id, seeds, max_steps=max_steps, video_episodes=videos)
+        results.append(res)
+        for e in res["per_episode"]:
+            if e["error"]:
+                print(f"[motvla evaluate] {env_id} seed {e['seed']}: {e['error']}", file=sys.stderr)
+    print(format_results(results))
+    if out:
+        d = Path(out)
+        d.mkdir(parents=True, exist_ok=True)
+        for r in results:
+            for i, v in enumerate(r.pop("videos")):
+                _write_video(d / f"{r['env_id']}-{i}.mp4", v)
+        (d / "results.json").write_text(json.dumps(results, indent=2))
+        print(f"[motvla evaluate] results -> {d / 'results.json'}")
+    return results
+
+
+def _write_video(path, frames) -> None:
+    try:
+        import imageio.v2 as imageio
+
+        imageio.mimsave(path, list(frames), fps=20)
+    except Exception as e:  # no ffmpeg backend: keep the numbers, say why the video is missing
+        print(f"[motvla evaluate] could not write {path}: {e}", file=sys.stderr)
+
+
+def doctor() -> None:
+    """Checks what the optional parts need (simulator, CPU rendering, Java for METEOR) and says the fix for each."""
+    import shutil
+    import subprocess
+
+    ok = True
+
+    def report(name: str, good: bool, detail: str) -> None:
+        nonlocal ok
+        ok &= good
+        print(f"[{'ok' if good else 'FAIL'}] {name}: {detail}")
+
+    try:
+        from motvla.sim.env import check_rendering, require_maniskill
+
+        require_maniskill()
+        import mani_skill
+
+        report("ManiSkill", True, f"mani-skill {mani_skill.__version__}")
+        try:
+            info = check_rendering()
+            report("CPU rendering", True, f"{info['env_id']} camera {info['image_shape']}")
+        except Exception as e:
+            report("CPU rendering", False, str(e))
+    except Exception as e:
+        report("ManiSkill", False, str(e))
+    java = shutil.which("java")
+    if java:
+        v = subprocess.run([java, "-version"], capture_output=True, text=True).stderr.splitlines()[:1]
+        report("Java (METEOR)", True, v[0] if v else java)
+    else:
+        report(
+            "Java (METEOR)",
+            False,
+            "java not found; METEOR needs a JRE: apt-get install -y openjdk-17-jre-headless",
+        )
+    if not ok:
+        raise SystemExit(1)

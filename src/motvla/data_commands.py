@@ -1,0 +1,209 @@
+"""``motvla data <kind>``: build or inspect webdataset shard sets (typed functions; see :mod:`motvla.commands`)."""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Literal
+
+
+def _summary(m: dict) -> None:
+    keys = ("format", "num_samples", "num_shards", "sources", "modes", "filtered")
+    print(json.dumps({k: m[k] for k in keys if k in m}, indent=2))
+    if m.get("filtered"):
+        print(f"[motvla data] filtered out {sum(m['filtered'].values())} input(s); reasons above")
+
+
+def procedural(
+    out: str,
+    num: int = 2000,
+    split: Literal["train", "val", "test"] = "train",
+    seed: int = 0,
+    image_size: int = 64,
+    samples_per_shard: int = 256,
+) -> None:
+    """The procedural shapes VQA set (the embedded general data).
+
+    Args:
+        out: the shard directory to write.
+        num: samples.
+        split: which split's generator (disjoint scenes per split).
+        seed: the generator's seed.
+        image_size: image side in pixels.
+        samples_per_shard: samples per tar shard.
+    """
+    from functools import partial
+
+    from motvla.data.formats import VQA_FORMAT
+    from motvla.data.procedural import procedural_sample
+    from motvla.data.shards import write_shards
+
+    make = partial(procedural_sample, split=split, seed=seed, image_size=image_size)
+    _summary(
+        write_shards(
+            out,
+            make,
+            num,
+            fmt=VQA_FORMAT,
+            prefix=f"procedural-{split}",
+            samples_per_shard=samples_per_shard,
+            extra={"split": split, "seed": seed, "image_size": image_size},
+            desc=f"procedural VQA ({split})",
+        )
+    )
+
+
+def llava(
+    json: str,
+    image_root: str,
+    out: str,
+    max_answer_tokens: int = 16,
+    long_answers: Literal["slow", "drop"] = "slow",
+    source: str = "llava_ov",
+    tokenizer_dir: str | None = None,
+    samples_per_shard: int = 256,
+) -> None:
+    """LLaVA-OneVision-style JSON -> VQA shards.
+
+    Args:
+        json: the conversations JSON (LLaVA's format).
+        image_root: the directory its image paths are relative to.
+        out: the shard directory to write.
+        max_answer_tokens: answers (+ EOS) up to this length are fast samples (the domain expert's targets).
+        long_answers: longer answers become slow (generalist dialogue) samples, or are dropped.
+        source: the source name recorded on each sample (metrics are reported per source).
+        tokenizer_dir: the tokenizer that counts answer tokens (default: the embedded Qwen2 one).
+        samples_per_shard: samples per tar shard.
+    """
+    from motvla.data.formats import VQA_FORMAT
+    from motvla.data.llava import llava_maker, read_items
+    from motvla.data.shards import write_shards
+    from motvla.model.prompting import load_tokenizer
+
+    items = read_items(json)
+    make = llava_maker(
+        items, image_root, load_tokenizer(tokenizer_dir), max_answer_tokens=max_answer_tokens,
+        long_answers=long_answers, source=source,
+    )  # fmt: skip
+    _summary(
+        write_shards(
+            out,
+            make,
+            len(items),
+            fmt=VQA_FORMAT,
+            prefix=source,
+            samples_per_shard=samples_per_shard,
+            extra={"input": str(json), "max_answer_tokens": max_answer_tokens},
+            desc=f"LLaVA-OV {json}",
+        )
+    )
+
+
+def maniskill(
+    env: list[str],
+    episodes: int,
+    out: str,
+    val_episodes: int | None = None,
+    image_size: int = 64,
+    seed: int = 0,
+    workers: int = 2,
+    vqa_stride: int = 2,
+) -> None:
+    """Motion-planned ManiSkill demos -> episode shards (stage 2) and robot VQA shards (stage 1).
+
+    Args:
+        env: tasks, e.g. [StackCube-v1, PickCube-v1].
+        episodes: demos attempted per task (train + val).
+        out: the output root (one directory per task).
+        val_episodes: of which validation (default 10%).
+        image_size: camera image side in pixels.
+        seed: first demonstration seed.
+        workers: parallel demo processes.
+        vqa_stride: one robot VQA sample every N frames.
+    """
+    from motvla.data.shards import worker_pool
+    from motvla.sim.dataset import build_task_data
+
+    pool = worker_pool(workers) if workers > 1 else None
+    try:
+        for env_id in env:
+            summary = build_task_data(
+                out,
+                env_id,
+                episodes,
+                val_episodes=val_episodes,
+                image_size=image_size,
+                seed=seed,
+                workers=workers,
+                vqa_stride=vqa_stride,
+                pool=pool,
+            )
+            print(json.dumps(summary, indent=2))
+    finally:
+        if pool is not None:
+            pool.terminate()
+
+
+def default(out: str = "data/default", workers: int = 2) -> None:
+    """The embedded default data (shapes VQA + StackCube/PickCube demos), built once and reused.
+
+    Args:
+        out: the data root.
+        workers: parallel demo processes.
+    """
+    from pathlib import Path
+
+    from motvla.sim.dataset import build_default_data
+
+    t = time.perf_counter()
+    root = Path(build_default_data(out, workers=workers))
+    print(f"[motvla data default] embedded default data ready in {root} ({time.perf_counter() - t:.0f}s)")
+    for f in sorted(root.glob("maniskill/*/summary.json")):
+        s = json.loads(f.read_text())
+        print(
+            f"  {s['env_id']}: kept {s['train']['kept']}/{s['train']['attempted']} train, "
+            f"{s['val']['kept']}/{s['val']['attempted']} val demos"
+        )
+
+
+def stats(dir: str) -> None:
+    """Normalisation statistics of an episode shard set (written into its manifest).
+
+    Args:
+        dir: the episode shard directory.
+    """
+    from motvla.data.stats import compute_episode_stats
+
+    s = compute_episode_stats(dir)
+    print(
+        f"[motvla data stats] {s['num_episodes']} episodes, {s['num_frames']} frames -> {dir}/manifest.json"
+    )
+
+
+def cache_features(ckpt: str, episodes: str, out: str, batch_size: int = 64) -> None:
+    """h^DE of every episode frame from a stage-1 checkpoint (stage 2's feature cache).
+
+    Args:
+        ckpt: the stage-1 checkpoint (runs/de_sft/checkpoints/last.ckpt).
+        episodes: an episode shard set, e.g. data/default/maniskill/PickCube-v1/episodes/train.
+        out: the feature-cache directory to write.
+        batch_size: frames per fast-reasoning batch.
+    """
+    from motvla.stages.features import cache_features as run
+
+    m = run(ckpt, episodes, out, batch_size=batch_size)
+    print(
+        f"[motvla data cache-features] {m['num_samples']} episodes with h^DE "
+        f"({m['features']['num_queries']} x {m['features']['hde_dim']}) -> {out}"
+    )
+
+
+def inspect(dir: str) -> None:
+    """Prints a shard set's manifest summary.
+
+    Args:
+        dir: the shard directory.
+    """
+    from motvla.data.shards import load_manifest
+
+    _summary(load_manifest(dir))
