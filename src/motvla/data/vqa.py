@@ -26,13 +26,16 @@ import numpy as np
 from motvla.data.formats import BadSample, VQASample
 from motvla.data.pipeline import BadDataTracker, Loader, Mixture, Source, shard_pipeline
 from motvla.data.shards import load_manifest, shard_counts, shard_urls
+from motvla.data.vqa_batch import (  # noqa: F401 - IGNORE, batch_layout, collate_vqa: the batch API
+    IGNORE,
+    Collate,
+    batch_layout,
+    collate_vqa,
+    unpack_batch,
+)
 from motvla.model.config import PromptFormat
-from motvla.model.masks import TokenLayout
 from motvla.model.prompting import IMAGE_PLACEHOLDER, EncodedPrompt, PromptEncoder, load_tokenizer
-from motvla.model.vision import normalize_uint8, resize_image
-
-IGNORE = -100
-
+from motvla.model.vision import resize_image
 
 _CACHE_SIZE = 4096
 _DECODE_CHUNK = 64
@@ -41,7 +44,7 @@ _DECODE_CHUNK = 64
 class _Prompt:
     """A tokenised prompt as read-only numpy arrays (shared by every sample with the same prompt).
 
-    int32, as the worker's half of a batch carries them (:func:`_pack_batch`)."""
+    int32, as the worker's half of a batch carries them (:func:`motvla.data.vqa_batch.pack_batch`)."""
 
     __slots__ = ("causal", "ids", "num_images", "position", "segment")
 
@@ -191,112 +194,6 @@ class VQAEncoder:
         }
 
 
-def _pack_batch(samples: list[dict[str, Any]], pad_id: int) -> dict[str, Any]:
-    """The worker's half of :func:`collate_vqa`: the batch in few bytes, to cross the worker's pipe.
-
-    Token ids and segments as int32, images as (N, 3, S, S) uint8, and the row and label lengths in place of
-    ``valid``, ``position_ids`` and ``labels``: ~60 kB a batch of 16 32 px samples instead of ~230 kB,
-    and the copy through the pipe costs more than :func:`_unpack_batch` rebuilding the rest.
-    """
-    B = len(samples)
-    fast = [s["mode"] == "fast" for s in samples]
-    n_labels = [0 if f else len(s["answer_ids"]) for s, f in zip(samples, fast, strict=True)]
-    lens = [len(s["enc"].ids) + n for s, n in zip(samples, n_labels, strict=True)]
-    T = max(lens)
-    # Each row is [padding, prompt, answer (slow samples: labels, in the prompt's last segment, causal)]:
-    # the rows' pieces, joined by one concatenate per array.
-    pad = np.full(T, pad_id, dtype=np.int32)
-    zeros = np.zeros(T, dtype=np.int32)
-    ones = np.ones(T, dtype=bool)
-    id_parts: list[np.ndarray] = []
-    seg_parts: list[np.ndarray] = []
-    causal_parts: list[np.ndarray] = []
-    pos_parts: list[np.ndarray] = []
-    for s, n, m in zip(samples, lens, n_labels, strict=True):
-        enc = s["enc"]
-        id_parts += (pad[: T - n], enc.ids)
-        seg_parts += (zeros[: T - n], enc.segment)
-        causal_parts += (ones[: T - n], enc.causal)
-        pos_parts += (zeros[: T - n], enc.position)
-        if m:
-            id_parts.append(s["answer_ids"])
-            seg_parts.append(np.full(m, enc.segment[-1], dtype=np.int32))
-            causal_parts.append(ones[:m])
-            last = int(enc.position[-1]) if len(enc.position) else -1
-            pos_parts.append(np.arange(last + 1, last + 1 + m, dtype=np.int32))
-    input_ids = np.concatenate(id_parts).reshape(B, T)
-    segment = np.concatenate(seg_parts).reshape(B, T)
-    causal = np.concatenate(causal_parts).reshape(B, T)
-    position = np.concatenate(pos_parts).reshape(B, T)
-    state = has_state = None
-    if any(s["state"] is not None for s in samples):
-        dim = next(len(s["state"]) for s in samples if s["state"] is not None)
-        has_state = np.asarray([s["state"] is not None for s in samples])
-        state = np.zeros((B, dim), dtype=np.float32)
-        for i, s in enumerate(samples):
-            if s["state"] is not None:
-                state[i] = s["state"]
-    pix = [s["pixel_values"] for s in samples if s["pixel_values"] is not None]
-    chw = None
-    if pix:  # (N, 3, S, S) in memory: normalising its (N, S, S, 3) view gives contiguous pixel values
-        chw = np.empty((sum(len(p) for p in pix), 3, *pix[0].shape[1:3]), dtype=np.uint8)
-        np.concatenate(pix, out=np.moveaxis(chw, 1, -1))
-    return {
-        "input_ids": input_ids,
-        "segment": segment,
-        "causal": causal,
-        "position": position,
-        "lengths": np.asarray(lens),
-        "label_lengths": np.asarray(n_labels),
-        "pixel_values": chw,
-        "query_targets": np.stack([s["query_targets"] for s in samples]),
-        "is_fast": np.asarray(fast),
-        "state": state,
-        "has_state": has_state,
-        "num_images": np.asarray(
-            [0 if s["pixel_values"] is None else len(s["pixel_values"]) for s in samples]
-        ),
-        **{k: [s[k] for s in samples] for k in ("source", "mode", "key", "prompt", "answer")},
-    }
-
-
-def _unpack_batch(packed: dict[str, Any]) -> dict[str, Any]:
-    """The main process's half of :func:`collate_vqa`: a :func:`_pack_batch` batch -> the batch."""
-    input_ids = packed["input_ids"].astype(np.int64)
-    T = input_ids.shape[1]
-    col = np.arange(T)
-    valid = col >= T - packed["lengths"][:, None]
-    labels = np.full(input_ids.shape, IGNORE, dtype=np.int64)
-    np.copyto(labels, input_ids, where=col >= T - packed["label_lengths"][:, None])
-    chw = packed["pixel_values"]
-    return {
-        "input_ids": input_ids,
-        "segment": packed["segment"].astype(np.int64),
-        "causal": packed["causal"],
-        "valid": valid,
-        "position_ids": packed["position"].astype(np.int64),
-        "pixel_values": None if chw is None else normalize_uint8(np.moveaxis(chw, 1, -1)),
-        "query_targets": packed["query_targets"],
-        "labels": labels,
-        "is_fast": packed["is_fast"],
-        "state": packed["state"],
-        "has_state": packed["has_state"],
-        "num_images": packed["num_images"],
-        **{k: packed[k] for k in ("source", "mode", "key", "prompt", "answer")},
-    }
-
-
-def collate_vqa(samples: list[dict[str, Any]], pad_id: int) -> dict[str, Any]:
-    """Collates :class:`VQAEncoder` examples into a batch of numpy arrays (``Loader`` makes them tensors).
-
-    Rows are left-padded. A fast sample's row is its prompt, its answer + EOS the query targets; a slow
-    sample's row is its prompt followed by its answer + EOS (the labels, continuing the prompt's last
-    segment, causal). The data module runs the two halves of this in the worker and in the main
-    process (:func:`_pack_batch`, :func:`_unpack_batch`); the batch is the same.
-    """
-    return _unpack_batch(_pack_batch(samples, pad_id))
-
-
 def _manifest_dirs(spec: str) -> list[str]:
     """The shard-set directories of a source (a directory, or the directories of its shards' paths)."""
     import os
@@ -305,11 +202,6 @@ def _manifest_dirs(spec: str) -> list[str]:
         return [spec]
     dirs = sorted({os.path.dirname(u) for u in shard_urls(spec)})
     return [d for d in dirs if os.path.isfile(os.path.join(d, "manifest.json"))]
-
-
-def batch_layout(batch: dict[str, Any]) -> TokenLayout:
-    """The TokenLayout of a collated batch (kept as flat tensors so Lightning moves them to the device)."""
-    return TokenLayout(batch["segment"], batch["causal"], batch["valid"], batch["position_ids"])
 
 
 class _Renamed:
@@ -323,16 +215,6 @@ class _Renamed:
         out = self.encoder(raw)
         out["source"] = self.name
         return out
-
-
-class _Collate:
-    """The worker's half of :func:`collate_vqa` (the loader's ``finalize`` is the other)."""
-
-    def __init__(self, pad_id: int) -> None:
-        self.pad_id = pad_id
-
-    def __call__(self, samples):
-        return _pack_batch(samples, self.pad_id)
 
 
 class VQADataModule(L.LightningDataModule):
@@ -476,8 +358,8 @@ class VQADataModule(L.LightningDataModule):
             dataset,
             batch_size=batch_size,
             num_workers=nw,
-            collate_fn=_Collate(self.encoder.prompts.pad_id),
-            finalize=_unpack_batch,
+            collate_fn=Collate(self.encoder.prompts.pad_id),
+            finalize=unpack_batch,
             persistent_workers=False,
             prefetch_factor=4 if nw else None,
         )
