@@ -8,6 +8,21 @@ from motvla.model.prompting import load_tokenizer
 warnings.filterwarnings("ignore", message=".*flex_attention.*")
 
 
+def make_trainer(root, max_steps, **kw):
+    """A quiet CPU Lightning Trainer for the stage tests (no logger, no progress bar, no model summary)."""
+    import lightning as L
+
+    return L.Trainer(
+        accelerator="cpu",
+        max_steps=max_steps,
+        logger=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        default_root_dir=root,
+        **kw,
+    )
+
+
 @pytest.fixture(scope="session")
 def tokenizer():
     return load_tokenizer()

@@ -2,12 +2,12 @@
 
 from pathlib import Path
 
-import lightning as L
 import numpy as np
 import pytest
 import torch
 import yaml
 
+from conftest import make_trainer
 from motvla.cli import main
 from motvla.data import EpisodeDataModule, write_shards
 from motvla.data.formats import EPISODE_FORMAT, VQA_FORMAT, Episode
@@ -122,16 +122,7 @@ def stage1(tmp_path_factory):
 
 def _trainer(root, max_steps, **kw):
     kw.setdefault("enable_checkpointing", False)
-    return L.Trainer(
-        accelerator="cpu",
-        max_steps=max_steps,
-        logger=False,
-        enable_progress_bar=False,
-        enable_model_summary=False,
-        default_root_dir=root,
-        num_sanity_val_steps=0,
-        **kw,
-    )
+    return make_trainer(root, max_steps, num_sanity_val_steps=0, **kw)
 
 
 def _dm(train, val=None, **kw):

@@ -11,6 +11,7 @@ import torch
 import torch.nn.functional as F
 import yaml
 
+from conftest import make_trainer
 from motvla.cli import main
 from motvla.data import Source, VQADataModule, write_shards
 from motvla.data.formats import VQA_FORMAT, VQASample
@@ -122,15 +123,7 @@ def _dm(data, name="shapes", **kw):
 
 
 def _trainer(tmp_path, max_steps, **kw):
-    return L.Trainer(
-        accelerator="cpu",
-        max_steps=max_steps,
-        logger=False,
-        enable_progress_bar=False,
-        enable_model_summary=False,
-        default_root_dir=tmp_path,
-        **kw,
-    )
+    return make_trainer(tmp_path, max_steps, **kw)
 
 
 PROBE_IMAGE = torch.rand(3, 32, 32, generator=torch.Generator().manual_seed(0))
