@@ -65,13 +65,8 @@ data:
       - {shards: data/default/maniskill/PickCube-v1/vqa/val_alt, name: robot_alt_prompt/PickCube-v1}
       - {shards: data/default/maniskill/StackCube-v1/vqa/val_alt, name: robot_alt_prompt/StackCube-v1}
       - {shards: data/default/shapes/val, name: shapes}
-    image_size: 32
-    num_image_tokens: 16
-    num_queries: 16
-    state_dim: 25
-    # The model's prompt format (it belongs to the base): chatml for presets, bagel with model.bagel_dir
-    # (then image_size: 378, num_image_tokens: 729), chat_template with an HF Qwen2.5 model.generalist_dir.
-    prompt_format: chatml
+    # image_size, num_image_tokens, num_queries, state_dim and prompt_format belong to the model: the data module
+    # takes them from it (a BAGEL base: 378 px, 729 image tokens, prompt format bagel), so they are not repeated.
     batch_size: 16
     val_batch_size: 32
     num_workers: 2

@@ -313,7 +313,7 @@ def test_cli_fit_then_resume_from_last(shapes, robot, tmp_path):
     assert ck["global_step"] == 4
 
 
-def test_corrupt_or_foreign_checkpoint_is_refused(shapes, tmp_path):
+def test_corrupt_or_foreign_checkpoint_is_refused(shapes, tmp_path, capsys):
     _fit_cli(tmp_path, shapes, 2)
     last = tmp_path / "ckpt" / "last.ckpt"
     # (Through the CLI, LightningCLI re-applies the checkpoint's own hyper-parameters on resume, so a
@@ -323,8 +323,13 @@ def test_corrupt_or_foreign_checkpoint_is_refused(shapes, tmp_path):
         _trainer(tmp_path, 4, enable_checkpointing=False).fit(foreign, datamodule=_dm(shapes), ckpt_path=last)
     bad = tmp_path / "bad.ckpt"
     bad.write_bytes(last.read_bytes()[:1000])
-    with pytest.raises(RuntimeError, match="corrupt or truncated"):
+    with pytest.raises(SystemExit) as e:  # named from the file, before LightningCLI reads it
         _fit_cli(tmp_path, shapes, 4, f"--ckpt_path={bad}")
+    assert e.value.code == 2
+    assert (
+        f"motvla fit: error: cannot read the checkpoint {bad}: it is not a torch checkpoint"
+        in capsys.readouterr().err
+    )
 
 
 @pytest.mark.slow
@@ -441,11 +446,12 @@ def test_stage1_on_a_bagel_base_tokenises_as_bagel(shapes, tmp_path, tokenizer):
     c = ref.TinyBagel()
     ref.write_checkpoint(d, c, tokenizer)
     kw = {"image_size": 32, "num_image_tokens": 64}  # the fixture's full 8x8 grid of 4 px patches
-    with pytest.raises(ValueError, match=r"prompt format is 'bagel'.*data\.prompt_format='chatml'"):
+    with pytest.raises(ValueError, match=r"prompt_format is 'bagel' but data\.prompt_format='chatml'"):
         _trainer(tmp_path, 1, enable_checkpointing=False).fit(
-            DomainExpertSFT(preset=None, bagel_dir=str(d)), datamodule=_dm(shapes, **kw)
+            DomainExpertSFT(preset=None, bagel_dir=str(d)),
+            datamodule=_dm(shapes, prompt_format="chatml", **kw),
         )
-    dm = _dm(shapes, prompt_format="bagel", **kw)
+    dm = _dm(shapes)  # resolution, image tokens and prompt format: taken from the BAGEL model
     module = DomainExpertSFT(preset=None, bagel_dir=str(d), lr=1e-3, warmup_steps=1)
     trainer = _trainer(tmp_path / "run", 3, enable_checkpointing=False)
     trainer.fit(module, datamodule=dm)
@@ -509,3 +515,42 @@ def test_cli_test_and_predict_on_the_held_out_split(shapes, robot, tmp_path, cap
     assert {r["source"] for r in recs} == {"shapes", "robot"}
     assert all(isinstance(r["fast"], str) and isinstance(r["slow"], str) and r["prompt"] for r in recs)
     assert len({r["key"] for r in recs}) == len(recs)
+
+
+def test_architecture_is_typed_in_the_yaml(tmp_path, monkeypatch, capsys):
+    """model_overrides is a typed dataclass: --print_config shows every field and a misspelt one is named."""
+    monkeypatch.chdir(ROOT)
+    cfg = _print_config("stages/de_sft.yaml")
+    mo = cfg["model"]["init_args"]["model_overrides"]
+    assert mo["state_dim"] == 25 and "num_queries" in mo and "prompt_format" in mo and "vision" in mo
+    bad = yaml.safe_load((ROOT / "stages" / "de_sft.yaml").read_text())
+    bad["model"]["init_args"]["model_overrides"] = {"state_dimm": 25}
+    bad["model"]["init_args"]["preset"] = "huge"
+    (tmp_path / "bad.yaml").write_text(yaml.safe_dump(bad))
+    with pytest.raises(SystemExit):
+        main(["fit", "--config", str(tmp_path / "bad.yaml"), "--print_config"])
+    err = capsys.readouterr().err
+    assert "state_dimm" in err or "huge" in err
+
+
+def test_preset_literal_names_every_preset():
+    import typing
+
+    from motvla.commands import Preset as CommandPreset
+    from motvla.model.config import PRESETS, Preset
+
+    assert set(typing.get_args(Preset)) == set(PRESETS) == set(typing.get_args(CommandPreset))
+
+
+def test_data_takes_the_models_settings(shapes, tmp_path):
+    """Resolution, image tokens, queries, state width and prompt format come from the model unless set; set to
+    another value, the data module names both."""
+    module = DomainExpertSFT(model_overrides={"state_dim": 0, "num_queries": 24})
+    dm = _dm(shapes)
+    _trainer(tmp_path, 1, enable_checkpointing=False).fit(module, datamodule=dm)
+    assert dm.model_settings["num_queries"] == 24 and dm.encoder.num_queries == 24
+    batch = next(iter(dm.train_dataloader()))
+    assert batch["query_targets"].shape[1] == 24
+    module = DomainExpertSFT(model_overrides={"state_dim": 0})
+    with pytest.raises(ValueError, match=r"model's num_queries is 16 but data\.num_queries=24"):
+        _trainer(tmp_path, 1, enable_checkpointing=False).fit(module, datamodule=_dm(shapes, num_queries=24))

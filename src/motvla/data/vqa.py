@@ -33,7 +33,7 @@ from motvla.data.vqa_batch import (  # noqa: F401 - IGNORE, batch_layout, collat
     collate_vqa,
     unpack_batch,
 )
-from motvla.model.config import PromptFormat
+from motvla.model.config import MoTVLAConfig, PromptFormat
 from motvla.model.prompting import IMAGE_PLACEHOLDER, EncodedPrompt, PromptEncoder, load_tokenizer
 from motvla.model.vision import resize_image
 
@@ -204,6 +204,16 @@ def _manifest_dirs(spec: str) -> list[str]:
     return [d for d in dirs if os.path.isfile(os.path.join(d, "manifest.json"))]
 
 
+STANDALONE = {
+    "image_size": 32,
+    "num_image_tokens": 16,
+    "num_queries": 16,
+    "state_dim": 0,
+    "prompt_format": "chatml",
+}
+"""The model settings of a data module used without a model (the debug preset's)."""
+
+
 class _Renamed:
     """An encoder whose examples carry the source's configured name (e.g. to tell val from val_alt)."""
 
@@ -224,9 +234,9 @@ class VQADataModule(L.LightningDataModule):
         self,
         train: list[Source],
         val: list[Source] | None = None,
-        image_size: int = 32,
-        num_image_tokens: int = 16,
-        num_queries: int = 16,
+        image_size: int | None = None,
+        num_image_tokens: int | None = None,
+        num_queries: int | None = None,
         max_tokens: int = 512,
         tokenizer_dir: str | None = None,
         batch_size: int = 8,
@@ -238,8 +248,8 @@ class VQADataModule(L.LightningDataModule):
         resize_images: bool = True,
         max_bad_fraction: float = 0.01,
         seed: int = 0,
-        state_dim: int = 0,
-        prompt_format: PromptFormat = "chatml",
+        state_dim: int | None = None,
+        prompt_format: PromptFormat | None = None,
     ) -> None:
         """
         Args:
@@ -248,6 +258,10 @@ class VQADataModule(L.LightningDataModule):
             image_size: vision encoder resolution; other sizes are resized when ``resize_images``.
             num_image_tokens: image tokens per image (``(image_size // patch_size) ** 2`` of the model).
             num_queries: learnable queries of the model (fast-mode answers must fit, with EOS).
+
+                These three, ``state_dim`` and ``prompt_format`` belong to the model: left unset (None), stage 1
+                takes them from it (:meth:`use_backbone`), so model and data cannot disagree; set, they must
+                equal the model's. Without a model they default to the debug preset's (32, 16, 16, 0, chatml).
             max_tokens: longest sequence (prompt + images + targets); longer samples are bad samples.
             samples_per_epoch: training samples per rank and epoch (rounded to whole batches per worker);
                 ``None`` reads each shard once per epoch (needs ``resample: false``).
@@ -266,20 +280,50 @@ class VQADataModule(L.LightningDataModule):
         self.train_sources = list(train)
         self.val_sources = list(val or [])
         self.tokenizer = None
+        self.model_settings: dict[str, Any] | None = None
 
     def setup(self, stage: str | None = None) -> None:
         if self.tokenizer is None:
             self.tokenizer = load_tokenizer(self.hparams.tokenizer_dir)
-        hp = self.hparams
+        if self.model_settings is None:
+            self.model_settings = {
+                k: d if self.hparams[k] is None else self.hparams[k] for k, d in STANDALONE.items()
+            }
+        self._build_encoder()
+
+    def use_backbone(self, config: MoTVLAConfig) -> None:
+        """Takes the settings that belong to the model (``MODEL_SETTINGS``) from ``config``; raises if one was set
+        to something else here. Stage 1 calls it once the model is built, before any batch is read."""
+        vision = config.vision
+        theirs = {
+            "image_size": vision.image_size if vision is not None else STANDALONE["image_size"],
+            "num_image_tokens": vision.num_image_tokens if vision is not None else 0,
+            "num_queries": config.num_queries,
+            "state_dim": config.state_dim,
+            "prompt_format": config.prompt_format,
+        }
+        for k, v in theirs.items():
+            mine = self.hparams[k]
+            if mine is not None and mine != v:
+                raise ValueError(
+                    f"the model's {k} is {v!r} but data.{k}={mine!r}; leave data.{k} unset (the data module takes "
+                    f"it from the model) or set it to {v!r}."
+                )
+        self.model_settings = theirs
+        if self.tokenizer is not None:
+            self._build_encoder()
+
+    def _build_encoder(self) -> None:
+        ms = self.model_settings
         self.encoder = VQAEncoder(
             self.tokenizer,
-            image_size=hp.image_size,
-            num_image_tokens=hp.num_image_tokens,
-            num_queries=hp.num_queries,
-            max_tokens=hp.max_tokens,
-            resize_images=hp.resize_images,
-            state_dim=hp.state_dim,
-            prompt_format=hp.prompt_format,
+            image_size=ms["image_size"],
+            num_image_tokens=ms["num_image_tokens"],
+            num_queries=ms["num_queries"],
+            max_tokens=self.hparams.max_tokens,
+            resize_images=self.hparams.resize_images,
+            state_dim=ms["state_dim"],
+            prompt_format=ms["prompt_format"],
         )
 
     def state_stats(self) -> dict[str, list[float]] | None:

@@ -18,6 +18,7 @@ from typing import Any
 import torch
 
 from motvla.model import MoTVLA
+from motvla.model.config import overrides_dict
 from motvla.model.lora import add_lora
 
 SOURCES = ("generalist_dir", "bagel_dir", "init_dir")
@@ -96,7 +97,7 @@ def build_stage1_backbone(hp: dict[str, Any]) -> MoTVLA:
     ``init_seed`` (random parts are a function of it), re-initialised for the ``scratch`` variant, with LoRA
     adapters injected when ``lora_rank > 0``. ``hp`` holds :class:`motvla.stages.de_sft.DomainExpertSFT`'s
     arguments."""
-    overrides = dict(hp.get("model_overrides") or {})
+    overrides = overrides_dict(hp.get("model_overrides"))
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(hp.get("init_seed", 0))
         if hp.get("generalist_dir"):

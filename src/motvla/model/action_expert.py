@@ -26,6 +26,8 @@ from diffusers.models.attention import FeedForward
 from diffusers.models.attention_processor import Attention
 from diffusers.models.embeddings import TimestepEmbedding, Timesteps
 
+from motvla.model.config import overrides_class
+
 
 @dataclass
 class ActionExpertConfig:
@@ -66,6 +68,11 @@ class ActionExpertConfig:
             raise ValueError(
                 f"image_size must be a multiple of 16 (four stride-2 convolutions), got {self.image_size}"
             )
+
+
+ActionExpertOverrides = overrides_class(ActionExpertConfig, "ActionExpertOverrides")
+"""Stage 2's ``expert`` option: the ActionExpertConfig fields to set (width, depth, heads, use_images, ...); the
+dims, horizons and h^DE width come from the data and the backbone unless set here."""
 
 
 class FrameEncoder(nn.Module):

@@ -13,6 +13,8 @@ from typing import Any, Literal
 from transformers import Qwen2Config, SiglipVisionConfig
 
 AttnBackend = Literal["auto", "sdpa", "flex"]
+Preset = Literal["debug", "small", "0.5b", "7b"]
+"""The names of :data:`PRESETS` (a test keeps the two equal)."""
 PromptFormat = Literal["chatml", "chat_template", "bagel"]
 PROMPT_FORMATS = ("chatml", "chat_template", "bagel")
 
@@ -292,3 +294,82 @@ def preset(name: str, **overrides: Any) -> MoTVLAConfig:
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
     return PRESETS[name]().replace(**overrides)
+
+
+# ---------------------------------------------------------------------- typed overrides (the stages' YAML schema)
+
+
+def _attribute_docs(cls: type) -> dict[str, str]:
+    """The attribute docstrings of a dataclass (the string literal under each field), from its source."""
+    import ast
+    import inspect
+    import itertools
+    import textwrap
+
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body
+    docs = {}
+    for a, b in itertools.pairwise(body):
+        if (
+            isinstance(a, ast.AnnAssign)
+            and isinstance(a.target, ast.Name)
+            and isinstance(b, ast.Expr)
+            and isinstance(b.value, ast.Constant)
+            and isinstance(b.value.value, str)
+        ):
+            docs[a.target.id] = " ".join(b.value.value.split())
+    return docs
+
+
+def overrides_class(base: type, name: str, nested: dict[str, type] | None = None) -> type:
+    """A dataclass with every field of ``base`` optional (``None`` = keep the base model's value): the typed
+    form of "change these fields", so that the parser names a misspelt field and ``--help`` documents each."""
+    import typing
+
+    nested = nested or {}
+    hints = typing.get_type_hints(base)
+    docs = _attribute_docs(base)
+    specs = []
+    for f in dataclasses.fields(base):
+        typ = nested.get(f.name, hints[f.name])
+        specs.append((f.name, typing.Optional[typ], dataclasses.field(default=None)))  # noqa: UP045
+    cls = dataclasses.make_dataclass(name, specs)
+    lines = [
+        f"Fields of :class:`{base.__name__}` to change; None keeps the base model's value.",
+        "",
+        "Attributes:",
+    ]
+    lines += [f"    {f.name}: {docs.get(f.name, f.name)}" for f in dataclasses.fields(base)]
+    cls.__doc__ = "\n".join(lines)
+    cls.__module__ = base.__module__  # where the class is assigned to its name, for the parser
+    return cls
+
+
+VisionOverrides = overrides_class(VisionConfig, "VisionOverrides")
+BackboneOverrides = overrides_class(MoTVLAConfig, "BackboneOverrides", {"vision": VisionOverrides})
+
+
+def overrides_dict(o: Any, base: type = MoTVLAConfig, what: str = "model_overrides") -> dict[str, Any]:
+    """Overrides as keyword arguments for ``base``: from an :func:`overrides_class` instance (what the CLI parses;
+    unset fields dropped, nested dataclasses as dicts of their set fields) or a plain dict (checked by name)."""
+    if o is None:
+        return {}
+    names = set(base.__dataclass_fields__)
+    if isinstance(o, dict):
+        unknown = sorted(set(o) - names)
+        if unknown:
+            raise ValueError(
+                f"unknown {what} field(s) {unknown}; the fields of {base.__name__} are {sorted(names)}"
+            )
+        return dict(o)
+    out = {}
+    for f in dataclasses.fields(o):
+        v = getattr(o, f.name)
+        if v is None:
+            continue
+        out[f.name] = (
+            {k: x for k, x in dataclasses.asdict(v).items() if x is not None}
+            if dataclasses.is_dataclass(v)
+            else v
+        )
+    return out

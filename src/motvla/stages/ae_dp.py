@@ -28,7 +28,8 @@ import torch.nn.functional as F
 
 from motvla.inference.checkpoints import backbone_ref, load_stage1
 from motvla.inference.frames import hde_features
-from motvla.model.action_expert import ActionExpert, ActionExpertConfig
+from motvla.model.action_expert import ActionExpert, ActionExpertConfig, ActionExpertOverrides
+from motvla.model.config import overrides_dict
 from motvla.model.diffusion import Sampler, denoise, sample_scheduler, scheduler_config, train_scheduler
 from motvla.stages.optim import adamw_warmup_cosine
 
@@ -42,7 +43,7 @@ class ActionExpertDP(L.LightningModule):
         self,
         backbone_ckpt: str | None = "runs/de_sft/checkpoints/last.ckpt",
         hde: HdeSource = "online",
-        expert: dict[str, Any] | None = None,
+        expert: ActionExpertOverrides | None = None,
         num_train_timesteps: int = 100,
         beta_schedule: str = "squaredcos_cap_v2",
         prediction_type: Literal["epsilon", "sample"] = "epsilon",
@@ -79,6 +80,8 @@ class ActionExpertDP(L.LightningModule):
         """
         super().__init__()
         self.save_hyperparameters()
+        # a plain dict in the checkpoint (named and checked here; the parser already checked a YAML's)
+        self.hparams["expert"] = overrides_dict(expert, ActionExpertConfig, "expert")
         if hde not in ("online", "cache", "none"):
             raise ValueError(f"hde must be 'online', 'cache' or 'none', got {hde!r}")
         if hde == "online" and not backbone_ckpt:

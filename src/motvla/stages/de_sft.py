@@ -30,6 +30,7 @@ from motvla.inference.checkpoints import (
     stage1_source,
 )
 from motvla.model import MoTVLA
+from motvla.model.config import BackboneOverrides, Preset, overrides_dict
 from motvla.model.losses import head_cross_entropy
 from motvla.stages.freezing import keep_frozen_in_eval, set_trainable
 from motvla.stages.optim import adamw_warmup_cosine
@@ -47,12 +48,12 @@ class DomainExpertSFT(L.LightningModule):
 
     def __init__(
         self,
-        preset: str | None = "debug",
+        preset: Preset | None = "debug",
         generalist_dir: str | None = None,
         vision_dir: str | None = None,
         bagel_dir: str | None = None,
         init_dir: str | None = None,
-        model_overrides: dict[str, Any] | None = None,
+        model_overrides: BackboneOverrides | None = None,
         variant: Variant = "expert",
         trainable: list[str] | None = None,
         lora_rank: int = 0,
@@ -95,6 +96,8 @@ class DomainExpertSFT(L.LightningModule):
         """
         super().__init__()
         self.save_hyperparameters()
+        # a plain dict in the checkpoint (named and checked here; the parser already checked a YAML's)
+        self.hparams["model_overrides"] = overrides_dict(model_overrides)
         sources = [s for s in ("generalist_dir", "bagel_dir", "init_dir") if getattr(self.hparams, s)]
         if len(sources) > 1 or (sources and preset not in (None, "debug")):
             raise ValueError(f"give exactly one model source, got preset={preset!r} and {sources}")
@@ -121,8 +124,8 @@ class DomainExpertSFT(L.LightningModule):
         trainable = list(hp.trainable) if hp.trainable is not None else list(DEFAULT_TRAINABLE[hp.variant])
         if hp.trainable is None and model.state_encoder is not None:
             trainable.append("state")  # a new part: it trains in every variant
+        self._share_settings(model)
         self._set_state_stats(model)
-        self._check_prompt_format(model)
         if hp.lora_rank > 0:  # the adapters (injected by build_stage1_backbone) replace the expert
             trainable = [
                 *(t for t in trainable if t != "expert"),
@@ -142,20 +145,15 @@ class DomainExpertSFT(L.LightningModule):
         self.base_hash = fingerprint(frozen) if hp.variant != "generalist" else None
         self.model = model
 
+    def _datamodule(self):
+        trainer = self._trainer
+        return getattr(trainer, "datamodule", None) if trainer is not None else None
+
     def _set_state_stats(self, model: MoTVLA) -> None:
         """The state token's scaling from the training data (a resumed run then loads the checkpoint's)."""
-        if model.state_encoder is None:
-            return
-        trainer = self._trainer
-        dm = getattr(trainer, "datamodule", None) if trainer is not None else None
-        if dm is None:
-            return  # built outside fit (load_stage1): the checkpoint holds the statistics
-        want = dm.hparams.get("state_dim", 0) if hasattr(dm, "hparams") else None
-        if want != model.config.state_dim:
-            raise ValueError(
-                f"the model's state token reads state_dim={model.config.state_dim} but data.state_dim={want}; set "
-                "both to the robot state's width (25 for the Panda's qpos + qvel + TCP pose), or both to 0."
-            )
+        dm = self._datamodule()
+        if model.state_encoder is None or dm is None:
+            return  # without a data module (load_stage1) the checkpoint holds the statistics
         stats = dm.state_stats() if hasattr(dm, "state_stats") else None
         if stats is None:
             raise ValueError(
@@ -165,25 +163,19 @@ class DomainExpertSFT(L.LightningModule):
             )
         model.state_encoder.set_stats(stats)
 
-    def _check_prompt_format(self, model: MoTVLA) -> None:
-        """The data must be tokenised in the model's prompt format (it belongs to the base)."""
-        trainer = self._trainer
-        dm = getattr(trainer, "datamodule", None) if trainer is not None else None
-        hp = getattr(dm, "hparams", None)
-        if hp is None or "prompt_format" not in hp:
+    def _share_settings(self, model: MoTVLA) -> None:
+        """The data module takes what belongs to the model (resolution, image tokens, queries, state width,
+        prompt format) from it, and its tokenizer must tokenise prompts as the model's does."""
+        dm = self._datamodule()
+        if dm is None or not hasattr(dm, "use_backbone"):
             return
-        if hp["prompt_format"] != model.config.prompt_format:
-            raise ValueError(
-                f"the model's prompt format is {model.config.prompt_format!r} (its base: {self._source()}) but "
-                f"data.prompt_format={hp['prompt_format']!r}; set data.prompt_format: {model.config.prompt_format} "
-                "(bagel for a BAGEL base, chat_template for an HF Qwen2.5 directory, chatml for presets)."
-            )
+        dm.use_backbone(model.config)
         enc = getattr(dm, "encoder", None)
         if enc is not None:  # same format name, but the data's tokenizer (its chat template) may differ
             probe = [{"role": "user", "content": "Your meta task is: check the prompt format."}]
             if enc.prompts.encode(probe).ids != model.prompts.encode(probe).ids:
                 raise ValueError(
-                    f"the data's tokenizer (data.tokenizer_dir={hp.get('tokenizer_dir')!r}) tokenises prompts "
+                    f"the data's tokenizer (data.tokenizer_dir={dm.hparams.get('tokenizer_dir')!r}) tokenises prompts "
                     f"differently from the model's (prompt format {model.config.prompt_format!r}): another chat "
                     "template or vocabulary; set data.tokenizer_dir to the base's directory."
                 )
