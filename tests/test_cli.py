@@ -141,3 +141,11 @@ def test_commands_take_a_config_and_print_theirs(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["evaluate", "--config", str(tmp_path / "ev.yaml"), "--print_config"])
     assert yaml.safe_load(capsys.readouterr().out)["episodes"] == 3
+
+
+def test_a_failing_command_leaves_autograd_on():
+    import torch
+
+    with pytest.raises(SystemExit):
+        main(["evaluate", "/no/such.ckpt"])
+    assert torch.is_grad_enabled()

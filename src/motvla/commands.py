@@ -163,13 +163,21 @@ def evaluate(
     """
     import torch
 
+    if videos and not out:
+        raise ValueError("--videos needs --out (the directory the videos go to)")
+    with torch.no_grad():  # not the global switch: a caller in the same process keeps its autograd
+        return _evaluate(checkpoint, env, episodes, seed_start, max_steps, n_action_steps, reason_every, sampler,
+                         num_inference_steps, backbone_ckpt, videos, out)  # fmt: skip
+
+
+def _evaluate(
+    checkpoint, env, episodes, seed_start, max_steps, n_action_steps, reason_every, sampler, num_inference_steps,
+    backbone_ckpt, videos, out,
+) -> list[dict]:  # fmt: skip
     from motvla.policy import Policy
     from motvla.sim.demos import EVAL_SEED_START
     from motvla.sim.rollout import eval_seeds, format_results, rollout
 
-    if videos and not out:
-        raise ValueError("--videos needs --out (the directory the videos go to)")
-    torch.set_grad_enabled(False)
     policy = Policy.from_checkpoint(
         checkpoint,
         backbone_ckpt=backbone_ckpt,
