@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from motvla.data.formats import EPISODE_FORMAT, Episode
 from motvla.data.shards import load_manifest, write_shards
@@ -83,7 +82,6 @@ def cache_features(
     if Path(out).resolve() == src.resolve():
         raise ValueError("--out must differ from --episodes (the source shards are read while writing)")
     backbone, meta = load_stage1(backbone_ckpt)
-    torch.set_grad_enabled(False)
     features = {
         "hde_dim": backbone.config.hidden_size,
         "num_queries": backbone.config.num_queries,
