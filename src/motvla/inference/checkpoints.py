@@ -159,7 +159,7 @@ def check_trained_keys(want: set[str], have: set[str]) -> None:
 def load_stage1(path: str | os.PathLike) -> tuple[MoTVLA, dict[str, Any]]:
     """The backbone of a stage-1 checkpoint: the frozen base rebuilt from its recorded source, checked against
     the recorded fingerprint, with the trained tensors loaded. Returns (model in eval mode, the checkpoint's
-    ``motvla`` section + ``path``, ``global_step`` and ``trained_hash``, the fingerprint of the trained tensors)."""
+    ``motvla`` section + ``path``, ``global_step`` and ``trained_hash``, the fingerprint of the loaded backbone)."""
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(
@@ -190,10 +190,13 @@ def load_stage1(path: str | os.PathLike) -> tuple[MoTVLA, dict[str, Any]]:
     _, unexpected = model.load_state_dict(sd, strict=False)  # the frozen base is already in place
     assert not unexpected, unexpected  # check_trained_keys ran first
     model = model.eval().requires_grad_(False)
+    # The backbone's identity as stage 2 and the feature cache record it: the whole loaded state (frozen base and
+    # trained tensors, under the stage module's "model." names), as stage 1 has always computed it.
+    full = {f"model.{k}": v for k, v in model.state_dict().items()}
     ref = {
         "path": str(p.resolve()),
         "global_step": ckpt.get("global_step"),
-        "trained_hash": fingerprint(sorted(ckpt["state_dict"].items())),
+        "trained_hash": fingerprint(sorted(full.items())),
     }
     return model, {**meta, **ref}
 
