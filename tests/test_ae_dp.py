@@ -408,3 +408,31 @@ def test_cli_test_and_predict_on_the_held_out_episodes(data, stage1, tmp_path):
     assert np.asarray(r["actions"]).shape == (16, 4) and np.isfinite(r["actions"]).all()
     ep = demo_like_episode(int(r["key"][-3:]))
     np.testing.assert_allclose(r["demo_actions"], ep.actions[r["t"] : r["t"] + 16], atol=1e-4)  # env units
+
+
+def test_a_non_finite_loss_stops_training_and_keeps_the_checkpoint(data, tmp_path):
+    """A NaN loss ends the run with an error before the optimiser step; the checkpoint written before it is
+    untouched and finite (it used to be overwritten with NaN weights)."""
+    module = ActionExpertDP(
+        hde="none", backbone_ckpt=None, expert={**SMALL, "use_images": False}, total_steps=8
+    )
+    dm = _dm(data / "train", use_rgb=False)
+    real = module._loss
+    calls = []
+
+    def poisoned(batch, generator=None):
+        calls.append(1)
+        loss = real(batch, generator)
+        return loss * float("nan") if len(calls) == 3 else loss
+
+    module._loss = poisoned
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
+    ckpt = ModelCheckpoint(dirpath=tmp_path / "ckpt", every_n_train_steps=1, save_last=True)
+    with pytest.raises(FloatingPointError, match=r"training loss is nan at step 2 \(batch samples \['demo-"):
+        _trainer(tmp_path, 8, enable_checkpointing=True, callbacks=[ckpt], limit_val_batches=0).fit(
+            module, datamodule=dm
+        )
+    last = torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=False)
+    assert last["global_step"] == 2
+    assert all(torch.isfinite(v).all() for v in last["state_dict"].values() if v.is_floating_point())

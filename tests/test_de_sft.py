@@ -554,3 +554,18 @@ def test_data_takes_the_models_settings(shapes, tmp_path):
     module = DomainExpertSFT(model_overrides={"state_dim": 0})
     with pytest.raises(ValueError, match=r"model's num_queries is 16 but data\.num_queries=24"):
         _trainer(tmp_path, 1, enable_checkpointing=False).fit(module, datamodule=_dm(shapes, num_queries=24))
+
+
+def test_a_non_finite_loss_stops_stage_1(shapes, tmp_path):
+    module = DomainExpertSFT(model_overrides={"state_dim": 0}, lr=1e-3, warmup_steps=1)
+    real = module._fast_loss
+
+    def poisoned(batch, full_logits=False):
+        loss, st = real(batch, full_logits)
+        return (loss * float("nan") if module.global_step == 1 else loss), st
+
+    module._fast_loss = poisoned
+    with pytest.raises(
+        FloatingPointError, match=r"training loss is nan at step 1 \(batch samples \['procedural"
+    ):
+        _trainer(tmp_path, 4, enable_checkpointing=False).fit(module, datamodule=_dm(shapes))

@@ -31,7 +31,7 @@ from motvla.inference.frames import hde_features
 from motvla.model.action_expert import ActionExpert, ActionExpertConfig, ActionExpertOverrides
 from motvla.model.config import overrides_dict
 from motvla.model.diffusion import Sampler, denoise, sample_scheduler, scheduler_config, train_scheduler
-from motvla.stages.optim import adamw_warmup_cosine
+from motvla.stages.optim import adamw_warmup_cosine, check_finite_loss
 
 HdeSource = Literal["online", "cache", "none"]
 
@@ -248,6 +248,9 @@ class ActionExpertDP(L.LightningModule):
     def training_step(self, batch, batch_idx):
         loss = self._loss(batch)
         self.log("train/loss", loss, prog_bar=True, batch_size=batch["actions"].shape[0])
+        check_finite_loss(
+            loss, self.global_step, [f"{k}@{int(t)}" for k, t in zip(batch["key"], batch["t"], strict=True)]
+        )
         return loss
 
     def optimizer_step(self, *args, **kwargs) -> None:

@@ -33,7 +33,7 @@ from motvla.model import MoTVLA
 from motvla.model.config import BackboneOverrides, Preset, overrides_dict
 from motvla.model.losses import head_cross_entropy
 from motvla.stages.freezing import keep_frozen_in_eval, set_trainable
-from motvla.stages.optim import adamw_warmup_cosine
+from motvla.stages.optim import adamw_warmup_cosine, check_finite_loss
 
 Variant = Literal["expert", "generalist", "scratch"]
 DEFAULT_TRAINABLE = {
@@ -264,6 +264,7 @@ class DomainExpertSFT(L.LightningModule):
             self.log(f"train/{s}/loss", torch.stack(v).mean().detach(), batch_size=len(v))
         if st["n"] == 0:
             return None  # a batch of slow samples only: nothing for the expert to learn
+        check_finite_loss(loss, self.global_step, list(batch["key"]))
         return loss
 
     def validation_step(self, batch, batch_idx, dataloader_idx: int = 0):

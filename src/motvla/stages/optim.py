@@ -41,3 +41,17 @@ def adamw_warmup_cosine(
 
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda)
     return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+
+def check_finite_loss(loss: torch.Tensor, step: int, batch_keys: list[str] | None = None) -> None:
+    """Stops training on a NaN or infinite loss, before the optimiser writes it into the weights: the run ends
+    with an error and the checkpoints already written stay as they were (none is saved on an exception)."""
+    if not bool(torch.isfinite(loss.detach())):
+        where = (
+            f" (batch samples {batch_keys[:4]}{' ...' if len(batch_keys) > 4 else ''})" if batch_keys else ""
+        )
+        raise FloatingPointError(
+            f"the training loss is {float(loss)} at step {step}{where}: non-finite data, or a learning rate too high "
+            "for this model. Nothing was updated and the last checkpoint is intact; check the data "
+            "(`motvla data inspect`), lower the learning rate, and resume with --ckpt_path last."
+        )
