@@ -89,6 +89,8 @@ def test_help_answers_without_torch():
         (["evaluate", "/no/such.ckpt"], "motvla evaluate: error: no stage-2 checkpoint at /no/such.ckpt"),
         (["reason", "hi", "--checkpoint", "/no/such/dir"], "motvla reason: error: no model directory"),
         (["frobnicate"], "motvla frobnicate: error: argument command: invalid choice"),
+        (["reason", "hi", "--image", "/no/such.png"], "motvla reason: error: no image file at /no/such.png"),
+        (["reason", "hi", "--image", __file__], f"motvla reason: error: {__file__} is not an image file"),
     ],
 )
 def test_known_errors_are_one_line_and_exit_2(argv, said, capsys):

@@ -118,7 +118,11 @@ def reason(
             raise FileNotFoundError(f"no image file at {image}")
         from PIL import Image
 
-        images = Image.open(image)
+        try:
+            images = Image.open(image)
+            images.load()
+        except OSError as e:  # PIL's UnidentifiedImageError among them
+            raise ValueError(f"{image} is not an image file PIL can read ({e}); pass a PNG or JPEG.") from e
     if mode == "fast":
         values = None
         if state:
