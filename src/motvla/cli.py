@@ -68,7 +68,7 @@ def _add(sub, name: str, spec) -> None:
     sub.add_subcommand(name, p, help=_first_line(fn))
 
 
-def parser():
+def parser(specs: dict | None = None):
     """The parser of motvla's own commands (LightningCLI builds its own for fit / validate / test / predict)."""
     from jsonargparse import ArgumentParser
 
@@ -81,10 +81,10 @@ def parser():
     )
     sub = p.add_subcommands(dest="command")
     for name in LIGHTNING_SUBCOMMANDS:
-        from jsonargparse import ArgumentParser as AP
-
-        sub.add_subcommand(name, AP(add_help=False), help=f"LightningCLI {name} (see `motvla {name} --help`)")
-    for name, spec in _commands().items():
+        sub.add_subcommand(
+            name, ArgumentParser(add_help=False), help=f"LightningCLI {name} (see `motvla {name} --help`)"
+        )
+    for name, spec in (specs or _commands()).items():
         _add(sub, name, spec)
     return p
 
@@ -244,7 +244,7 @@ def main(argv: list[str] | None = None) -> None:
     argv = _underscored(argv)
     if fn is not None:
         argv = _lists(argv, fn)
-    p = parser()
+    p = parser(specs)
     try:
         ns = p.parse_args(argv)
     except ArgumentError as e:
@@ -255,7 +255,6 @@ def main(argv: list[str] | None = None) -> None:
         p.print_help()
         raise SystemExit(2)
     sub = ns[ns.command]
-    label = ns.command + (f" {sub['kind']}" if isinstance(specs[ns.command], dict) else "")
     if ns.command == "evaluate" and sub.get("out"):  # an evaluation's settings are kept beside its results
         Path(sub["out"]).mkdir(parents=True, exist_ok=True)
         (Path(sub["out"]) / "config.yaml").write_text(p.dump(ns, skip_none=False))
@@ -264,7 +263,7 @@ def main(argv: list[str] | None = None) -> None:
     except _known_errors() as e:
         if os.environ.get("MOTVLA_DEBUG"):
             raise
-        _fail(label or command, f"{e}".strip().replace("\n", " "))
+        _fail(command, f"{e}".strip().replace("\n", " "))
 
 
 if __name__ == "__main__":

@@ -165,19 +165,9 @@ def evaluate(
         videos: save the first N episodes as mp4 into ``out``.
         out: write results.json, the evaluation's config.yaml and the videos here.
     """
-    import torch
-
     if videos and not out:
         raise ValueError("--videos needs --out (the directory the videos go to)")
-    with torch.no_grad():  # not the global switch: a caller in the same process keeps its autograd
-        return _evaluate(checkpoint, env, episodes, seed_start, max_steps, n_action_steps, reason_every, sampler,
-                         num_inference_steps, backbone_ckpt, videos, out)  # fmt: skip
-
-
-def _evaluate(
-    checkpoint, env, episodes, seed_start, max_steps, n_action_steps, reason_every, sampler, num_inference_steps,
-    backbone_ckpt, videos, out,
-) -> list[dict]:  # fmt: skip
+    # No process-wide autograd switch: Policy.act and its reasoning run under no_grad themselves.
     from motvla.policy import Policy
     from motvla.sim.demos import EVAL_SEED_START
     from motvla.sim.rollout import eval_seeds, format_results, rollout

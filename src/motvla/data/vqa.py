@@ -52,7 +52,7 @@ class _Prompt:
         self.ids = np.asarray(enc.ids, dtype=np.int32)
         self.segment = np.asarray(enc.segment, dtype=np.int32)
         self.causal = np.asarray(enc.causal, dtype=bool)
-        self.position = np.asarray(enc.positions(), dtype=np.int32)
+        self.position = np.asarray(enc.position, dtype=np.int32)
         self.num_images = enc.num_images
         for a in (self.ids, self.segment, self.causal, self.position):
             a.flags.writeable = False

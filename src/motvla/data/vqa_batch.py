@@ -18,9 +18,10 @@ IGNORE = -100
 def pack_batch(samples: list[dict[str, Any]], pad_id: int) -> dict[str, Any]:
     """The worker's half of :func:`collate_vqa`: the batch in few bytes, to cross the worker's pipe.
 
-    Token ids and segments as int32, images as (N, 3, S, S) uint8, and the row and label lengths in place of
-    ``valid``, ``position_ids`` and ``labels``: ~60 kB a batch of 16 32 px samples instead of ~230 kB,
-    and the copy through the pipe costs more than :func:`unpack_batch` rebuilding the rest.
+    Token ids, segments and RoPE positions as int32 (positions are carried: a prompt format may give an image
+    one position), images as (N, 3, S, S) uint8, and the row and label lengths in place of ``valid`` and
+    ``labels``: a few tens of kB a batch of 16 32 px samples instead of ~230 kB, and the copy through the pipe
+    costs more than :func:`unpack_batch` rebuilding the rest.
     """
     B = len(samples)
     fast = [s["mode"] == "fast" for s in samples]

@@ -147,6 +147,14 @@ def check_stage1(meta: dict[str, Any] | None, model: MoTVLA, base_hash: str | No
         )
 
 
+def stage1_saved_names(model: MoTVLA | None, trainable: list[str] | set[str]) -> list[str]:
+    """What a stage-1 checkpoint holds: the trained parameters and the state token's scaling (data statistics)."""
+    extra = []
+    if model is not None and model.state_encoder is not None:
+        extra = [f"state_encoder.{n}" for n, _ in model.state_encoder.named_buffers()]
+    return sorted({*trainable, *extra})
+
+
 def check_trained_keys(want: set[str], have: set[str]) -> None:
     if want != have:
         missing, extra = sorted(want - have), sorted(have - want)
@@ -181,12 +189,7 @@ def load_stage1(path: str | os.PathLike) -> tuple[MoTVLA, dict[str, Any]]:
         base_hash = fingerprint([(n, q) for n, q in model.named_parameters() if n not in trained])
     check_stage1(meta, model, base_hash, stage1_source(hp))
     sd = {k.removeprefix("model."): v for k, v in ckpt["state_dict"].items()}
-    buffers = (
-        {f"state_encoder.{n}" for n, _ in model.state_encoder.named_buffers()}
-        if model.state_encoder
-        else set()
-    )
-    check_trained_keys(trained | buffers, set(sd))
+    check_trained_keys(set(stage1_saved_names(model, trained)), set(sd))
     _, unexpected = model.load_state_dict(sd, strict=False)  # the frozen base is already in place
     assert not unexpected, unexpected  # check_trained_keys ran first
     model = model.eval().requires_grad_(False)

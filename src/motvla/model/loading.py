@@ -52,7 +52,7 @@ def save_pretrained(model: MoTVLA, path: str | os.PathLike, merge_lora: bool = F
         lora.merge_lora(merged)
         own = merged.state_to_save()
     elif lora.has_lora(model):
-        own = lora.base_state(model, model.state_to_save())
+        own = lora.base_state(model.state_to_save())
         lora.save_adapter(model, path)
     else:
         own = model.state_to_save()

@@ -44,7 +44,7 @@ def _lora_layers(model: nn.Module) -> list[tuple[str, nn.Module]]:
     return [(n, m) for n, m in model.named_modules() if isinstance(m, LoraLayer)]
 
 
-def base_state(model: nn.Module, state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+def base_state(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """``state`` with the adapters left out and the wrapped layers under their plain names."""
     out = {}
     for k, v in state.items():
@@ -88,10 +88,7 @@ def load_adapter(model: nn.Module, path: str | os.PathLike) -> None:
             f"the adapter in {path} does not fit the model: missing {missing[:4]}, unexpected {extra[:4]} (another "
             "target_modules or another architecture)."
         )
-    result = set_peft_model_state_dict(model, sd)
-    unexpected = getattr(result, "unexpected_keys", [])
-    if unexpected:
-        raise CheckpointError(f"the adapter in {path} has tensors the model does not: {unexpected[:4]}")
+    set_peft_model_state_dict(model, sd)  # the key sets were compared above
 
 
 @torch.no_grad()

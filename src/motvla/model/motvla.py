@@ -141,7 +141,11 @@ class MoTVLA(MoTBackbone):
 
     @torch.no_grad()
     def fast_reason(
-        self, task_prompt: str | list[str] | list[Message], images: Any = None, state: Any = None
+        self,
+        task_prompt: str | list[str] | list[Message],
+        images: Any = None,
+        state: Any = None,
+        has_state: torch.Tensor | None = None,
     ) -> FastReasoning:
         """Fast reasoning: one forward; the domain expert's token-wise prediction at the queries.
 
@@ -150,25 +154,31 @@ class MoTVLA(MoTBackbone):
             images: one image, or a list (one entry per prompt, each an image or a list of images).
             state: the raw robot state for the state token (models with ``state_dim > 0``): (S,) for one
                 prompt or (B, S), array or tensor. None gives the null token (no robot).
+            has_state: (B,) bool, the rows whose ``state`` is real (the others get the null token).
         """
         input_ids, layout, pixel_values = self.encode(task_prompt, images)
         if state is not None:
             state = torch.as_tensor(state, dtype=torch.float32, device=input_ids.device)
             state = state.reshape(1, -1) if state.ndim == 1 else state
-        out = self.forward(input_ids, layout, pixel_values, state=state)
+        out = self.forward(input_ids, layout, pixel_values, state=state, has_state=has_state)
         # max().indices: the same token as argmax, 4x faster than argmax over a bf16 vocabulary on CPU
         ids = out.logits.max(-1).indices
+        texts, mask = self.decode_queries(ids)
+        return FastReasoning(text=texts, token_ids=ids, hidden=out.hidden, mask=mask)
+
+    def decode_queries(self, ids: torch.Tensor) -> tuple[list[str], torch.Tensor]:
+        """Token-wise predictions ``ids`` (B, Q) -> the text of each row (its tokens before the first EOS) and
+        the validity mask (B, Q): queries up to and including the first EOS."""
         is_eos = torch.zeros_like(ids, dtype=torch.bool)
         for e in self.prompts.eos_ids:
             is_eos |= ids == e
-        # valid up to and including the first EOS
         before = is_eos.long().cumsum(1) - is_eos.long()
         mask = before == 0
         texts = []
         for b in range(ids.shape[0]):
             row = ids[b][mask[b] & ~is_eos[b]].tolist()
             texts.append(self.tokenizer.decode(row, skip_special_tokens=True))
-        return FastReasoning(text=texts, token_ids=ids, hidden=out.hidden, mask=mask)
+        return texts, mask
 
     @torch.no_grad()
     def slow_reason(

@@ -31,7 +31,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from motvla.model.masks import TokenLayout, append_layout  # noqa: F401 - re-exported
+from motvla.model.config import PROMPT_FORMATS
+from motvla.model.masks import TokenLayout
 
 IMAGE_PLACEHOLDER = "<image>"
 META_TEMPLATE = "Your meta task is: {task}"
@@ -101,11 +102,8 @@ class EncodedPrompt:
     segment: list[int]
     causal: list[bool]
     num_images: int
-    position: list[int] | None = None
-    """RoPE positions (``None``: 0, 1, 2, ... one per token)."""
-
-    def positions(self) -> list[int]:
-        return list(range(len(self.ids))) if self.position is None else self.position
+    position: list[int]
+    """RoPE positions (a BAGEL image split shares one)."""
 
 
 class PromptEncoder:
@@ -119,8 +117,8 @@ class PromptEncoder:
         system: str | None = DEFAULT_SYSTEM,
         fmt: str = "chatml",
     ) -> None:
-        if fmt not in ("chatml", "chat_template", "bagel"):
-            raise ValueError(f"unknown prompt format {fmt!r}; use 'chatml', 'chat_template' or 'bagel'.")
+        if fmt not in PROMPT_FORMATS:
+            raise ValueError(f"unknown prompt format {fmt!r}; use one of {PROMPT_FORMATS}.")
         if fmt == "chat_template" and not getattr(tokenizer, "chat_template", None):
             raise ValueError(
                 "prompt_format='chat_template' but the tokenizer has no chat template (tokenizer_config.json "
@@ -284,6 +282,6 @@ def collate(prompts: list[EncodedPrompt], pad_id: int) -> tuple[torch.Tensor, To
         segment[b, T - n :] = p.segment
         causal[b, T - n :] = p.causal
         valid[b, T - n :] = True
-        position_ids[b, T - n :] = p.positions()
+        position_ids[b, T - n :] = p.position
     t = torch.from_numpy
     return t(input_ids), TokenLayout(t(segment), t(causal), t(valid), t(position_ids))

@@ -284,17 +284,18 @@ class ActionExpertDP(L.LightningModule):
         )
 
     def on_predict_epoch_start(self) -> None:
+        from motvla.data.stats import Normalizer
+
         self._eval_expert = self.ema_expert()
+        self._action_norm = Normalizer(self.meta["normalization"]["actions"])
 
     @torch.no_grad()
     def predict_step(self, batch, batch_idx, dataloader_idx: int = 0) -> list[dict[str, Any]]:
         """``motvla predict``: the action chunk (H_A, D_a) sampled for each held-out window, in the environment's
         units, beside the demonstration's actions (the real ones, ``action_mask``)."""
-        from motvla.data.stats import Normalizer
-
         g = torch.Generator(device=batch["actions"].device).manual_seed(batch_idx)
         pred = self.sample(batch, self._eval_expert, g).float().cpu().numpy()
-        norm = Normalizer(self.meta["normalization"]["actions"])
+        norm = self._action_norm
         demo = batch["actions"].float().cpu().numpy()
         mask = batch["action_mask"].cpu().numpy()
         out = []

@@ -27,6 +27,7 @@ from motvla.inference.checkpoints import (
     check_stage1,
     check_trained_keys,
     fingerprint,
+    stage1_saved_names,
     stage1_source,
 )
 from motvla.model import MoTVLA
@@ -190,10 +191,7 @@ class DomainExpertSFT(L.LightningModule):
 
     def saved_names(self) -> list[str]:
         """What a checkpoint holds: the trained parameters and the state token's scaling (data statistics)."""
-        extra = []
-        if self.model is not None and self.model.state_encoder is not None:
-            extra = [f"state_encoder.{n}" for n, _ in self.model.state_encoder.named_buffers()]
-        return sorted({*self.trainable_names, *extra})
+        return stage1_saved_names(self.model, self.trainable_names)
 
     def train(self, mode: bool = True):
         super().train(mode)
@@ -280,6 +278,7 @@ class DomainExpertSFT(L.LightningModule):
         B = len(batch["source"])
         self.log(f"{prefix}/loss", loss, batch_size=B, sync_dist=True)
         first_image = torch.cumsum(batch["num_images"], 0) - batch["num_images"]
+        texts, _ = self.model.decode_queries(st["pred"])
         for i in range(B):
             if batch["mode"][i] != "fast" or len(self.val_records) >= self.hparams.max_val_records:
                 continue
@@ -289,22 +288,12 @@ class DomainExpertSFT(L.LightningModule):
                     "key": batch["key"][i],
                     "prompt": batch["prompt"][i],
                     "target": batch["answer"][i],
-                    "prediction": self._decode(st["pred"][i]),
+                    "prediction": texts[i].strip(),
                     "correct": int(st["correct"][i].sum()),
                     "total": int(st["valid"][i].sum()),
                     "image": _image(batch, i, first_image) if len(self.val_records) < 256 else None,
                 }
             )
-
-    def _decode(self, ids: torch.Tensor) -> str:
-        """Query predictions up to the first EOS, as text."""
-        eos = set(self.model.prompts.eos_ids)
-        out = []
-        for t in ids.tolist():
-            if t in eos:
-                break
-            out.append(t)
-        return self.model.tokenizer.decode(out, skip_special_tokens=True).strip()
 
     def on_validation_epoch_start(self) -> None:
         self.val_records = []
@@ -324,9 +313,9 @@ class DomainExpertSFT(L.LightningModule):
         for n in batch["num_images"].tolist():
             images.append([] if pv is None else list((pv[start : start + n].float() * 0.5 + 0.5).clamp(0, 1)))
             start += n
-        ids, layout, pix = m.encode(list(batch["prompt"]), images)
-        out = m(ids, layout, pix, state=batch.get("state"), has_state=batch.get("has_state"))
-        fast = [self._decode(row) for row in out.logits.max(-1).indices]
+        fast = m.fast_reason(
+            list(batch["prompt"]), images, state=batch.get("state"), has_state=batch.get("has_state")
+        )
         slow = m.slow_reason(
             list(batch["prompt"]), images, max_new_tokens=self.hparams.predict_max_new_tokens
         )
@@ -337,7 +326,7 @@ class DomainExpertSFT(L.LightningModule):
                 "mode": batch["mode"][i],
                 "prompt": batch["prompt"][i],
                 "target": batch["answer"][i],
-                "fast": fast[i],
+                "fast": fast.text[i].strip(),
                 "slow": slow.text[i],
             }
             for i in range(B)
