@@ -53,6 +53,8 @@ trainer:
     - class_path: motvla.callbacks.predictions.PredictionWriter  # `motvla predict` output
       init_args:
         output: predictions.jsonl
+    - class_path: motvla.callbacks.output_lock.OutputDirLock  # one run per checkpoint directory
+    - class_path: motvla.callbacks.preemption.CheckpointOnSigterm  # SIGTERM saves last.ckpt first
 model:
   class_path: motvla.stages.ae_dp.ActionExpertDP
   init_args:

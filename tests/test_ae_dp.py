@@ -270,11 +270,13 @@ def test_resume_refuses_another_backbone_or_state_layout(data, stage1, tmp_path)
     ck = torch.load(last, weights_only=False)
     ck["motvla"]["backbone"]["trained_hash"] = "0" * 64
     torch.save(ck, tmp_path / "other_backbone.ckpt")
-    module = ActionExpertDP(backbone_ckpt=str(stage1), expert=SMALL, total_steps=8)
+    # the run's own model arguments (others are refused before these checks: tests/test_hardening.py)
+    hp = {k: v for k, v in ck["hyper_parameters"].items() if not k.startswith("_")}
+    module = ActionExpertDP(**hp)
     dm = _dm(data / "train", data / "val", obs_horizon=5, action_horizon=16)
     with pytest.raises(ValueError, match="another stage-1 backbone"):
         _trainer(tmp_path, 4).fit(module, datamodule=dm, ckpt_path=tmp_path / "other_backbone.ckpt")
-    module = ActionExpertDP(backbone_ckpt=str(stage1), expert=SMALL, total_steps=8)
+    module = ActionExpertDP(**hp)
     dm = _dm(
         data / "train", data / "val", obs_horizon=5, action_horizon=16, state_keys=["state", "privileged"]
     )

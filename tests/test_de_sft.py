@@ -316,11 +316,16 @@ def test_cli_fit_then_resume_from_last(shapes, robot, tmp_path):
 def test_corrupt_or_foreign_checkpoint_is_refused(shapes, tmp_path, capsys):
     _fit_cli(tmp_path, shapes, 2)
     last = tmp_path / "ckpt" / "last.ckpt"
-    # (Through the CLI, LightningCLI re-applies the checkpoint's own hyper-parameters on resume, so a
-    # different base comes from changed weights on disk; a module built differently shows the same check.)
-    foreign = DomainExpertSFT(init_seed=1, total_steps=8)
+    # The same arguments over another base (changed weights on disk, here its recorded fingerprint); other
+    # arguments are refused before this check (tests/test_hardening.py).
+    ck = torch.load(last, weights_only=True)
+    ck["motvla"]["base_hash"] = "0" * 64
+    torch.save(ck, tmp_path / "foreign.ckpt")
+    module = DomainExpertSFT(**{k: v for k, v in ck["hyper_parameters"].items() if not k.startswith("_")})
     with pytest.raises(ValueError, match="trained on another frozen base"):
-        _trainer(tmp_path, 4, enable_checkpointing=False).fit(foreign, datamodule=_dm(shapes), ckpt_path=last)
+        _trainer(tmp_path, 4, enable_checkpointing=False).fit(
+            module, datamodule=_dm(shapes, state_dim=0), ckpt_path=tmp_path / "foreign.ckpt"
+        )
     bad = tmp_path / "bad.ckpt"
     bad.write_bytes(last.read_bytes()[:1000])
     with pytest.raises(SystemExit) as e:  # named from the file, before LightningCLI reads it

@@ -1,11 +1,15 @@
 """Sharded and multi-process behaviour on CPU (2 processes over gloo)."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+import torch
+import yaml
+from tests.test_ae_dp import stage1
 
 from motvla.data import write_shards
 from motvla.data.formats import VQA_FORMAT
@@ -38,3 +42,70 @@ def test_ddp_ranks_and_workers_split_the_shards(tmp_path):
     assert len(a) == len(set(a)) == 24 and len(b) == len(set(b)) == 24
     assert not set(a) & set(b)
     assert len(set(a) | set(b)) == 48
+
+
+# ------------------------------------------------------------------------ #14: validation on 2 processes
+
+
+def _ddp_fit(config: Path, root: Path, *extra: str) -> subprocess.CompletedProcess:
+    """``motvla fit`` on 2 CPU processes (gloo), as the README's multi-device recipe runs it."""
+    argv = [sys.executable, "-m", "motvla.cli", "fit", "--config", str(config)]
+    argv += ["--trainer.accelerator=cpu", "--trainer.devices=2", "--trainer.strategy=ddp"]
+    argv += ["--trainer.limit_val_batches=null", *extra]
+    env = {**os.environ, "MOTVLA_COLLECTIVE_TIMEOUT": "120"}
+    # 5 minutes: two processes each start torch, build the debug model and run a few steps (about a minute);
+    # the hang this guards against lasted until killed
+    return subprocess.run(argv, capture_output=True, text=True, timeout=300, cwd=root, env=env)
+
+
+@pytest.mark.distributed
+def test_stage1_trains_and_validates_on_2_processes_with_one_val_shard(tmp_path):
+    """One validation shard of 13 samples, 2 processes x 2 loader workers: shards split per process would leave
+    one rank without a batch (the hang of #14); the held-out share gives every rank the same batches."""
+    from tests.test_de_sft import _stage_yaml
+
+    data = tmp_path / "shapes"
+    for split, n in (("train", 64), ("val", 13)):
+        write_shards(data / split, lambda i, s=split: procedural_sample(i, split=s, image_size=32), n,
+                     fmt=VQA_FORMAT, samples_per_shard=64, progress=False)  # fmt: skip
+    cfg = _stage_yaml(tmp_path, data, 4)
+    c = yaml.safe_load(cfg.read_text())
+    c["data"]["init_args"].update(num_workers=2, val_batch_size=4, samples_per_epoch=16)
+    cfg.write_text(yaml.safe_dump(c))
+    r = _ddp_fit(cfg, tmp_path)
+    assert r.returncode == 0, r.stderr[-4000:]
+    ck = torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=True)
+    assert ck["global_step"] == 4
+    metrics = (next(tmp_path.rglob("metrics.csv"))).read_text()
+    assert "val/loss" in metrics and "val/shapes/token_acc" in metrics
+
+
+@pytest.mark.distributed
+def test_stage2_trains_and_validates_on_2_processes_with_one_val_shard(stage1, tmp_path):
+    from tests.test_ae_dp import _episodes, _stage_yaml
+
+    data = tmp_path / "episodes"
+    _episodes(data / "train", 4)
+    _episodes(data / "val", 1, start=100, T=13)  # one shard, 13 windows over 2 ranks
+    r = _ddp_fit(_stage_yaml(tmp_path, data, stage1, 4), tmp_path)
+    assert r.returncode == 0, r.stderr[-4000:]
+    ck = torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=True)
+    assert ck["global_step"] == 4
+    assert "val/action_mse" in (next(tmp_path.rglob("metrics.csv"))).read_text()
+
+
+@pytest.mark.distributed
+def test_a_wedged_collective_ends_with_a_message_instead_of_hanging():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = str(s.getsockname()[1])
+    r = subprocess.run(
+        [sys.executable, str(HELPERS / "wedged_collective.py"), port],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert "rank1 exit 3" in r.stdout, r.stdout + r.stderr[-3000:]
+    assert "rank 1/2: a test gather did not complete within 3 s" in r.stderr

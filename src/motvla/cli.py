@@ -101,7 +101,20 @@ def lightning_cli(args: list[str] | None) -> None:
             if trainer.logger is not None:
                 trainer.logger.log_hyperparams({"config": self.config.as_dict()})
 
-    LightningCLI(
+    class MotvlaCLI(LightningCLI):
+        def _parse_ckpt_path(self) -> None:
+            """Keeps the command line's model arguments on resume. LightningCLI would replace them with the
+            checkpoint's (silently, and swapping the module class for another stage's checkpoint); the stage
+            modules compare the two instead and refuse what differs (:mod:`motvla.stages.resume`)."""
+
+        def before_instantiate_classes(self) -> None:
+            """A ``${...}`` left after parsing (a command-line value: only YAML files are interpolated) is refused,
+            naming the key, before anything is built from it (it used to become a folder of that name)."""
+            from motvla.config_checks import check_unresolved
+
+            check_unresolved((self.config[self.subcommand] if self.subcommand else self.config).as_dict())
+
+    MotvlaCLI(
         LightningModule,
         LightningDataModule,
         subclass_mode_model=True,
@@ -169,10 +182,12 @@ def _lists(argv: list[str], fn) -> list[str]:
     return out
 
 
-def _known_errors() -> tuple[type[BaseException], ...]:
+def _known_errors(training: bool = False) -> tuple[type[BaseException], ...]:
     """What a user can cause: a bad path or value, a checkpoint that is not the right one, a missing renderer
-    or optional dependency. Everything else is a bug and keeps its traceback."""
+    or optional dependency; in training (``training``) also bad data and a non-finite loss. Everything else is a
+    bug and keeps its traceback (``MOTVLA_DEBUG=1`` keeps it for these too)."""
     from motvla.inference.checkpoints import CorruptCheckpointError
+    from motvla.locks import OutputLockedError
     from motvla.model.weights import CheckpointError
 
     known: list[type[BaseException]] = [
@@ -181,10 +196,15 @@ def _known_errors() -> tuple[type[BaseException], ...]:
         ValueError,
         CheckpointError,
         CorruptCheckpointError,
+        OutputLockedError,
         ImportError,
     ]
     if "motvla.sim.env" in sys.modules:
         known.append(sys.modules["motvla.sim.env"].SimulatorUnavailable)
+    if training:
+        from motvla.data.pipeline import BadDataError
+
+        known += [BadDataError, FloatingPointError]
     return tuple(known)
 
 
@@ -204,16 +224,25 @@ def _run_lightning(argv: list[str], explicit: bool) -> None:
             check_checkpoint_file(ckpt)
         except (FileNotFoundError, CorruptCheckpointError) as e:
             _fail(argv[0], str(e))
+    from lightning.pytorch.utilities.exceptions import SIGTERMException
+
     try:
         # From the console LightningCLI reads sys.argv itself (passing both makes it warn).
         lightning_cli(argv if explicit else None)
+    except SIGTERMException:
+        # Lightning's SIGTERM exception is a SystemExit with code 0: a stopped run must not read as a finished one
+        print(f"motvla {argv[0]}: stopped by SIGTERM (the line above says what was saved)", file=sys.stderr)
+        raise SystemExit(128 + 15) from None
     except Exception as e:
         from omegaconf.errors import OmegaConfBaseException
 
-        if not isinstance(e, OmegaConfBaseException):
-            raise
-        # An interpolation that cannot be resolved: say which, not a traceback from deep in omegaconf.
-        _fail(argv[0], f"in the configuration: {e}")
+        if isinstance(e, OmegaConfBaseException):
+            # An interpolation that cannot be resolved: say which, not a traceback from deep in omegaconf.
+            _fail(argv[0], f"in the configuration: {e}")
+        if isinstance(e, _known_errors(training=True)) and not os.environ.get("MOTVLA_DEBUG"):
+            # A refused checkpoint or resume, bad data, a non-finite loss: one line naming it and the fix.
+            _fail(argv[0], f"{e}".strip().replace("\n", " "))
+        raise
 
 
 def _call(ns, name: str, spec) -> None:

@@ -167,7 +167,33 @@ def evaluate(
     """
     if videos and not out:
         raise ValueError("--videos needs --out (the directory the videos go to)")
+    from contextlib import nullcontext
+
+    from motvla.locks import OutputLock
+
+    # ``out`` is locked from the start: a second evaluation into it is refused before it runs, instead of
+    # replacing this one's results and videos when it finishes.
+    with OutputLock(out, what="motvla evaluate") if out else nullcontext():
+        return _evaluate(checkpoint, env, episodes, seed_start, max_steps, n_action_steps, reason_every,
+                         sampler, num_inference_steps, backbone_ckpt, videos, out)  # fmt: skip
+
+
+def _evaluate(
+    checkpoint: str,
+    env: list[str] | None,
+    episodes: int,
+    seed_start: int | None,
+    max_steps: int | None,
+    n_action_steps: int | None,
+    reason_every: int | None,
+    sampler: str | None,
+    num_inference_steps: int | None,
+    backbone_ckpt: str | None,
+    videos: int,
+    out: str | None,
+) -> list[dict]:
     # No process-wide autograd switch: Policy.act and its reasoning run under no_grad themselves.
+    from motvla.locks import temp_path
     from motvla.policy import Policy
     from motvla.sim.demos import EVAL_SEED_START
     from motvla.sim.rollout import eval_seeds, format_results, rollout
@@ -195,7 +221,9 @@ def evaluate(
         for r in results:
             for i, v in enumerate(r.pop("videos")):
                 _write_video(d / f"{r['env_id']}-{i}.mp4", v)
-        (d / "results.json").write_text(json.dumps(results, indent=2))
+        tmp = temp_path(d / "results.json")
+        tmp.write_text(json.dumps(results, indent=2))
+        tmp.replace(d / "results.json")
         print(f"[motvla evaluate] results -> {d / 'results.json'}")
     return results
 

@@ -121,6 +121,7 @@ def maniskill(
         workers: parallel demo processes.
         vqa_stride: one robot VQA sample every N frames.
     """
+    check_maniskill_args(env, episodes, val_episodes, image_size, seed, workers, vqa_stride)
     from motvla.data.shards import worker_pool
     from motvla.sim.dataset import build_task_data
 
@@ -142,6 +143,48 @@ def maniskill(
     finally:
         if pool is not None:
             pool.terminate()
+
+
+def check_maniskill_args(
+    env: list[str],
+    episodes: int,
+    val_episodes: int | None,
+    image_size: int,
+    seed: int,
+    workers: int,
+    vqa_stride: int,
+) -> None:
+    """Every argument of ``motvla data maniskill`` checked before anything is generated, all problems in one
+    error (an unknown env id used to be found only after the demos of the tasks before it, minutes later)."""
+    from motvla.sim.dataset import VAL_SEED_OFFSET
+    from motvla.sim.demos import EVAL_SEED_START
+    from motvla.sim.tasks import TASKS
+
+    problems = []
+    if not env:
+        problems.append(f"--env names no task (known: {sorted(TASKS)})")
+    unknown = [e for e in env if e not in TASKS]
+    if unknown:
+        problems.append(
+            f"unknown env id(s) {unknown}: no motion decomposition for them (known: {sorted(TASKS)})"
+        )
+    twice = sorted({e for e in env if env.count(e) > 1})
+    if twice:
+        problems.append(f"env id(s) given more than once: {twice}")
+    if val_episodes is not None and val_episodes < 0:
+        problems.append(f"--val_episodes must be >= 0, got {val_episodes}")
+    n_val = val_episodes if val_episodes is not None else max(1, round(0.1 * episodes))
+    if episodes - n_val < 1:
+        problems.append(f"--episodes {episodes} leaves no training demos after {n_val} validation demos")
+    if seed < 0:
+        problems.append(f"--seed must be >= 0, got {seed}")
+    elif seed * 1_000 + VAL_SEED_OFFSET + n_val >= EVAL_SEED_START:
+        problems.append(f"--seed {seed} pushes demo seeds into the evaluation seeds (>= {EVAL_SEED_START})")
+    for name, value in (("image_size", image_size), ("workers", workers), ("vqa_stride", vqa_stride)):
+        if value < 1:
+            problems.append(f"--{name} must be >= 1, got {value}")
+    if problems:
+        raise ValueError("; ".join(problems) + ". Nothing was generated; fix the arguments and rerun.")
 
 
 def default(out: str = "data/default", workers: int = 2) -> None:

@@ -14,6 +14,8 @@ from typing import Any
 
 from lightning.pytorch.callbacks import BasePredictionWriter
 
+from motvla.locks import temp_path
+
 
 class PredictionWriter(BasePredictionWriter):
     """Writes the records of ``predict_step`` (a list of JSON-able dicts per batch) to ``output``."""
@@ -41,7 +43,7 @@ class PredictionWriter(BasePredictionWriter):
     def on_predict_start(self, trainer, pl_module) -> None:
         self.path = self._target(trainer)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}")
+        self._tmp = temp_path(self.path)
         self._file = self._tmp.open("w")
         self.count = 0
 

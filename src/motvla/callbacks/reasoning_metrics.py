@@ -9,13 +9,77 @@ generalist on a fixed held-out set is unchanged by training (``val/generalist_un
 
 from __future__ import annotations
 
+import contextlib
+import os
+import subprocess
+import sys
+import threading
+import types
 import warnings
+import weakref
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import lightning as L
 import torch
+
+_PR_SET_PDEATHSIG = 1
+_patch_lock = threading.Lock()
+
+
+def _die_with_parent() -> Callable[[], None] | None:
+    """A ``preexec_fn`` that has Linux SIGKILL the child when this process dies (``PR_SET_PDEATHSIG``), however
+    it dies: a SIGKILL of the trainer, which runs no Python clean-up, must not leave its JVM behind. ``None`` off
+    Linux (there :meth:`CaptionScorer.close`, the callback's teardown and exit hooks, and the JVM's end of input
+    when its stdin closes remain). The signal comes when the *thread* that started the child ends, so a scorer
+    is made in the thread that lives as long as the run (Lightning's callbacks run in the main thread)."""
+    if not sys.platform.startswith("linux"):
+        return None
+    import ctypes
+    import signal
+
+    prctl = ctypes.CDLL(None, use_errno=True).prctl  # looked up here: the forked child only calls it
+    parent = os.getpid()
+
+    def preexec() -> None:
+        prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        if os.getppid() != parent:  # the parent died before the signal was armed
+            os._exit(1)
+
+    return preexec
+
+
+def start_meteor() -> Any:
+    """pycocoevalcap's ``Meteor`` (its own command line, directory and lock), its JVM started so that it dies
+    with this process (:func:`_die_with_parent`): ``Meteor.__init__`` runs with its module's ``subprocess``
+    replaced by one whose ``Popen`` adds the ``preexec_fn``."""
+    from pycocoevalcap.meteor import meteor as module
+
+    preexec = _die_with_parent()
+    if preexec is None:
+        return module.Meteor()
+    shim = types.ModuleType("subprocess")
+    shim.__dict__.update(vars(subprocess))
+    shim.Popen = lambda *a, **kw: subprocess.Popen(*a, preexec_fn=preexec, **kw)
+    with _patch_lock:
+        real, module.subprocess = module.subprocess, shim
+        try:
+            return module.Meteor()
+        finally:
+            module.subprocess = real
+
+
+def _stop_meteor(meteor: Any) -> None:
+    """Ends a Meteor's JVM (idempotent; also run at interpreter exit and when its scorer is collected)."""
+    p = meteor.meteor_p
+    with meteor.lock:
+        if p.poll() is None:
+            with contextlib.suppress(OSError):  # a JVM that died on its own leaves a broken pipe
+                p.stdin.close()
+            p.kill()
+        p.wait()
 
 
 class CaptionScorer:
@@ -36,10 +100,11 @@ class CaptionScorer:
         self.bleu = Bleu(4)
         self.cider = Cider()
         self.meteor = None
+        self._stop: weakref.finalize | None = None
         if meteor:
-            from pycocoevalcap.meteor.meteor import Meteor
-
-            self.meteor = Meteor()
+            self.meteor = start_meteor()
+            # at exit, or when the scorer is dropped without close(): the JVM goes too
+            self._stop = weakref.finalize(self, _stop_meteor, self.meteor)
 
     def score_sources(
         self, sources: dict[str, tuple[dict[str, str], dict[str, str]]]
@@ -73,12 +138,10 @@ class CaptionScorer:
         return out
 
     def close(self) -> None:
-        if self.meteor is not None:
-            with self.meteor.lock:
-                self.meteor.meteor_p.stdin.close()
-                self.meteor.meteor_p.kill()
-                self.meteor.meteor_p.wait()
-            self.meteor = None
+        """Ends the METEOR JVM (idempotent)."""
+        if self._stop is not None:
+            self._stop()
+        self.meteor = None
 
 
 def format_metrics(metrics: dict[str, float], title: str) -> str:
@@ -100,9 +163,14 @@ def format_metrics(metrics: dict[str, float], title: str) -> str:
 
 
 def _gather(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Every rank's records, in rank order (each rank reaches this once per validation: the held-out split gives
+    every rank the same batches; a rank that does not come is reported, not waited for, see :func:`deadline`)."""
+    from motvla.distributed import deadline
+
     if torch.distributed.is_available() and torch.distributed.is_initialized():
         parts: list[Any] = [None] * torch.distributed.get_world_size()
-        torch.distributed.all_gather_object(parts, records)
+        with deadline("the reasoning metrics' gather of validation records"):
+            torch.distributed.all_gather_object(parts, records)
         return [r for p in parts for r in p]
     return records
 
@@ -189,6 +257,10 @@ class ReasoningMetrics(L.Callback):
         if self._scorer is not None:
             self._scorer.close()
             self._scorer = None
+
+    def on_exception(self, trainer, pl_module, exception: BaseException) -> None:
+        # a failed or interrupted run does not reach teardown: the JVM is ended here
+        self.teardown(trainer, pl_module, "exception")
 
     # -------------------------------------------------------------- metrics
 

@@ -27,7 +27,7 @@ import lightning as L
 import numpy as np
 
 from motvla.data.formats import EPISODE_FORMAT, BadSample, Episode
-from motvla.data.pipeline import BadDataTracker, Loader, Mixture, shard_pipeline
+from motvla.data.pipeline import PAD_KEY, BadDataTracker, HeldOutShare, Loader, Mixture, shard_pipeline
 from motvla.data.shards import load_manifest, shard_counts, shard_urls
 from motvla.data.stats import Normalizer
 
@@ -101,6 +101,12 @@ class WindowCutter:
                     w["hde"] = ep.hde[t]
                     w["hde_mask"] = ep.hde_mask[t]
                 yield w
+
+
+def pad_window(window: dict[str, Any]) -> dict[str, Any]:
+    """A held-out padding item (:class:`motvla.data.pipeline.HeldOutShare`): ``window``'s shapes, no real action
+    (``action_mask`` all false, so it adds nothing to a loss or error), key :data:`PAD_KEY`."""
+    return {**window, "key": PAD_KEY, "action_mask": np.zeros_like(window["action_mask"])}
 
 
 class _DecodeEpisode:
@@ -220,9 +226,49 @@ class EpisodeDataModule(L.LightningDataModule):
                     f"{self.hparams.train}/manifest.json has no statistics for {missing}; the episodes were "
                     f"written without them or before they were computed: run `motvla data stats {self.hparams.train}`."
                 )
-            self.state_norm = {k: Normalizer(stats[k]) for k in self.state_keys}
-            self.action_norm = Normalizer(stats["actions"])
+            where = f"{self.hparams.train}/manifest.json stats."  # non-finite statistics are refused, named
+            self.state_norm = {k: Normalizer(stats[k], where=where + k) for k in self.state_keys}
+            self.action_norm = Normalizer(stats["actions"], where=where + "actions")
         self.stats = stats
+        if self.hparams.val is not None:
+            self._check_val_agrees(manifest)
+
+    # What the model is built from in the training set's manifest and the held-out set must share.
+    _SHARED = ("format", "image_size", "control_mode", "camera")
+
+    def _check_val_agrees(self, train: dict[str, Any]) -> None:
+        """The held-out episodes are normalised with the training set's statistics and fed to a model built from
+        it: every size and setting they share must agree (both named), or validation fails deep in the model."""
+        hp = self.hparams
+        val = load_manifest(hp.val)
+        for k in self._SHARED:
+            if k == "image_size" and not hp.use_rgb:
+                continue
+            if k in train and k in val and train[k] != val[k]:
+                raise ValueError(
+                    f"data.val ({hp.val}) has {k} {val[k]!r} but data.train ({hp.train}) has {train[k]!r}; "
+                    "validate on episodes recorded like the training ones (regenerate one of them)."
+                )
+        ts, vs = train.get("stats") or {}, val.get("stats") or {}
+        for k in (*self.state_keys, "actions"):
+            if k in ts and k in vs and len(ts[k]["min"]) != len(vs[k]["min"]):
+                raise ValueError(
+                    f"data.val ({hp.val}) has {k} of width {len(vs[k]['min'])} but data.train ({hp.train}) "
+                    f"{len(ts[k]['min'])}: another robot or action space; validate on episodes of the same one."
+                )
+        if hp.use_hde:
+            tf, vf = train.get("features"), val.get("features")
+            if vf is None:
+                raise ValueError(
+                    f"data.use_hde reads the feature cache, but data.val ({hp.val}) holds none; write it with "
+                    f"`motvla data cache-features --ckpt <stage-1 ckpt> --episodes <val episodes> --out {hp.val}`."
+                )
+            for k in ("hde_dim", "num_queries", "backbone"):
+                if tf is not None and tf.get(k) != vf.get(k):
+                    raise ValueError(
+                        f"the feature caches of data.train and data.val differ in {k} ({tf.get(k)!r} vs "
+                        f"{vf.get(k)!r}): cache both with the same stage-1 checkpoint."
+                    )
 
     def _dataset(self, spec: str, train: bool) -> Mixture:
         hp = self.hparams
@@ -235,7 +281,9 @@ class EpisodeDataModule(L.LightningDataModule):
             self.action_norm,
             hp.use_rgb,
             hp.use_hde,
-            hp.seed + rank,
+            hp.seed + rank
+            if train
+            else hp.seed,  # held-out windows: the same on every process (HeldOutShare)
             self.state_keys,
             hp.prompt_choice,
         )
@@ -254,6 +302,7 @@ class EpisodeDataModule(L.LightningDataModule):
             seed=hp.seed + (rank if hp.resample and train else 0),
             post=[cutter],
             expected=shard_counts(spec),
+            held_out=None if train else HeldOutShare(rank, world, pad_window),
         )
         n = hp.samples_per_epoch if train else None
         if n is not None:

@@ -241,6 +241,20 @@ def _check_state(x: np.ndarray, what: str) -> np.ndarray:
     return x.astype(np.float32, copy=False)
 
 
+def _check_finite(a: np.ndarray | None, name: str, key: str) -> None:
+    """Refuses NaN / inf in an episode's float array: one such value makes every window over that frame (and
+    the normalisation statistics of the whole set) NaN, and training on it writes NaN into the weights."""
+    if a is None or not np.issubdtype(a.dtype, np.floating):
+        return
+    bad = ~np.isfinite(a)
+    if bad.any():
+        first = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise BadSample(
+            f"{name} of episode {key!r} holds {int(bad.sum())} non-finite value(s) (the first, {a[first]}, at "
+            f"{name}[{', '.join(map(str, first))}], frame {first[0]}); regenerate or drop this episode."
+        )
+
+
 @dataclass
 class Episode:
     """One demonstration: per-frame observations, actions and motion-step labels."""
@@ -298,8 +312,11 @@ class Episode:
             raise BadSample(
                 f"hde must be (T={T}, Q, D) with hde_mask (T, Q), got {self.hde.shape} / {self.hde_mask.shape}"
             )
+        for name in ("state", "actions", "privileged", "hde"):
+            _check_finite(getattr(self, name), name, self.key)
 
     def to_wds(self) -> dict[str, Any]:
+        self.validate()  # the arrays may have been replaced since construction (e.g. hde added)
         meta = {
             "format": EPISODE_FORMAT,
             "version": FORMAT_VERSION,

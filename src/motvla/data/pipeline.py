@@ -125,7 +125,7 @@ def read_shards(tracker: BadDataTracker, expected: dict[str, int] | None) -> Cal
 
     Python's tarfile ends a stream quietly at a corrupt header, so a damaged shard would lose its
     remaining samples without a word; comparing with the manifest's count makes that loss a recorded
-    bad-data event.
+    bad-data event. So is a shard holding more samples than its manifest counts (a stale manifest).
     """
     import webdataset as wds
 
@@ -145,8 +145,59 @@ def read_shards(tracker: BadDataTracker, expected: dict[str, int] | None) -> Cal
                     f"shard ended after {n} of the {want} samples its manifest lists (corrupt or truncated tar)",
                     count=want - n,
                 )
+            elif want is not None and n > want:  # the manifest is stale: written before the shard was changed
+                tracker.record(
+                    "<shard end>",
+                    shard["url"],
+                    f"shard holds {n} samples but its manifest lists {want} (a shard rewritten or added to after "
+                    "its manifest: rewrite the shard set with the command that made it)",
+                    count=n - want,
+                )
 
     return stage
+
+
+PAD_KEY = "__pad__"
+
+
+class HeldOutShare:
+    """A held-out set's split across processes and loader workers that gives every rank the same number of
+    batches, whatever the number of shards.
+
+    Held-out sets are small and often one shard per source, so splitting them by shard leaves ranks without a
+    batch; a rank that runs fewer validation forwards than the others waits in a collective (DDP's buffer
+    broadcast, a ``sync_dist`` log, FSDP's parameter gathers, the metrics callback's gather) that the others
+    never reach. Here every (rank, worker) slot reads the whole stream in its fixed order and keeps items
+    ``i % slots == slot``; at the end it knows the total ``n`` (the same on every slot: the data and its order
+    are) and, with several processes, tops its share up to ``ceil(n / slots)`` with padding items (``pad`` of
+    the first item, with key :data:`PAD_KEY`) that the stages leave out of losses, metrics and predictions. The
+    price is that every slot decodes the whole held-out set (small by nature); what each scores is its share.
+    """
+
+    def __init__(self, rank: int, world_size: int, pad: Callable[[Any], Any]) -> None:
+        self.rank, self.world_size, self.pad = rank, world_size, pad
+
+    def __call__(self, src: Iterator[Any]) -> Iterator[Any]:
+        info = get_worker_info()
+        worker, n_workers = (info.id, info.num_workers) if info else (0, 1)
+        slots, slot = self.world_size * n_workers, self.rank * n_workers + worker
+        n = mine = 0
+        first = None
+        for item in src:
+            if first is None:
+                first = item
+            if n % slots == slot:
+                mine += 1
+                yield item
+            n += 1
+        if self.world_size > 1 and first is not None:
+            for _ in range(-(-n // slots) - mine):
+                yield self.pad(first)
+
+
+def is_pad(key: str) -> bool:
+    """Whether a batch item is :class:`HeldOutShare` padding (left out of losses, metrics and predictions)."""
+    return key == PAD_KEY
 
 
 def shard_pipeline(
@@ -160,15 +211,28 @@ def shard_pipeline(
     post: list[Callable] | None = None,
     expected: dict[str, int] | None = None,
     decode_chunk: int = 1,
+    held_out: HeldOutShare | None = None,
 ):
     """``wds.DataPipeline``: shards -> split by node and worker (or resampled) -> samples -> decode.
 
     ``post`` stages run after decoding (e.g. cutting episodes into windows), before the shuffle.
     ``expected`` maps shard urls to their sample counts (from the manifests) to detect truncation.
     ``decode_chunk`` samples are read, then decoded, at a time (see :func:`decode_stage`).
+    ``held_out`` (a held-out set, read once in order): every process and worker reads all shards and keeps its
+    balanced, padded share of the items instead (see :class:`HeldOutShare`).
     """
     import webdataset as wds
 
+    if held_out is not None:
+        if resample or shuffle_buffer:
+            raise ValueError("a held-out set is read once, in order: no resampling or shuffling")
+        return wds.DataPipeline(
+            wds.SimpleShardList(urls),
+            read_shards(tracker, expected),
+            decode_stage(decode, tracker, decode_chunk),
+            *(post or []),
+            held_out,
+        )
     if resample:
         # Each rank and worker draws shards with replacement from its own seeded stream: a function of
         # ``seed`` (rank included by the caller), the epoch and torch's seed in this process (set by

@@ -5,6 +5,10 @@ A shard set is a directory ``<dir>/`` holding ``<prefix>-000000.tar, ...`` and `
 episodes). Sample ``i`` is made by ``make(i)`` and lands in shard ``i // samples_per_shard``, so a rerun
 writes the same bytes, and an interrupted run resumes at the first shard that is not complete: each
 shard is written to a temporary name and renamed when done, with a small ``.info.json`` beside it.
+
+One writer at a time: :func:`write_shards` and :func:`update_manifest` hold an
+:class:`~motvla.locks.OutputLock` on the directory (a second writer is refused, naming the first), and the
+temporary files of a killed run are removed when the next one starts.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from motvla.data.formats import EPISODE_FORMAT, FORMAT_VERSION, Episode
+from motvla.locks import OutputLock, temp_path
 
 MANIFEST = "manifest.json"
 
@@ -50,13 +55,43 @@ def write_shards(
     is the same as with one worker. ``pool`` (a ``multiprocessing`` pool from :func:`worker_pool`) is
     used instead of starting one, so several shard sets share the workers' start-up (and their cached
     simulators). Returns the manifest (also written to ``out_dir/manifest.json``).
-    """
-    from tqdm.auto import tqdm
 
+    ``out_dir`` is locked while it is written: a second writer (another process, or another thread) raises
+    :class:`~motvla.locks.OutputLockedError` naming this one, instead of replacing its shards.
+    """
     if samples_per_shard < 1:
         raise ValueError(f"samples_per_shard must be >= 1, got {samples_per_shard}")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    with OutputLock(out_dir, what=f"write_shards ({desc})"):
+        return _write_shards(
+            Path(out_dir),
+            make,
+            num_samples,
+            fmt,
+            prefix,
+            samples_per_shard,
+            extra,
+            desc,
+            progress,
+            workers,
+            pool,
+        )
+
+
+def _write_shards(
+    out: Path,
+    make: Callable[[int], Any],
+    num_samples: int,
+    fmt: str,
+    prefix: str,
+    samples_per_shard: int,
+    extra: dict[str, Any] | None,
+    desc: str,
+    progress: bool,
+    workers: int,
+    pool: Any,
+) -> dict[str, Any]:
+    from tqdm.auto import tqdm
+
     n_shards = max(1, -(-num_samples // samples_per_shard))
     infos = []
     bar = tqdm(total=num_samples, desc=desc, unit="sample", disable=not progress)
@@ -113,21 +148,26 @@ def _write_all(out, make, num_samples, n_shards, prefix, samples_per_shard, info
         modes: Counter = Counter()
         filtered: Counter = Counter()
         count = 0
-        tmp = out / f"{name}.tmp"
+        tmp = temp_path(out / name)
         # A fixed integer mtime: the shard bytes are a function of the samples alone (reproducible sets),
         # and no PAX header per member (a float mtime needs one, which doubles the header parsing on read).
         samples = pool.imap(make, range(lo, hi)) if pool is not None else map(make, range(lo, hi))
-        with wds.TarWriter(str(tmp), mtime=0) as w:
-            for sample in samples:
-                bar.update(1)
-                if isinstance(sample, Skip):
-                    filtered[sample.reason] += 1
-                    continue
-                w.write(sample.to_wds())
-                count += 1
-                sources[getattr(sample, "source", None) or getattr(sample, "env_id", "?")] += 1
-                if hasattr(sample, "mode"):
-                    modes[sample.mode] += 1
+        try:
+            with wds.TarWriter(str(tmp), mtime=0) as w:
+                for sample in samples:
+                    bar.update(1)
+                    if isinstance(sample, Skip):
+                        filtered[sample.reason] += 1
+                        continue
+                    w.write(sample.to_wds())
+                    count += 1
+                    sources[getattr(sample, "source", None) or getattr(sample, "env_id", "?")] += 1
+                    if hasattr(sample, "mode"):
+                        modes[sample.mode] += 1
+        except BaseException:
+            # A failed shard leaves no file behind (a killed run's is removed by the next run).
+            tmp.unlink(missing_ok=True)
+            raise
         info = {
             "name": name,
             "range": [lo, hi],
@@ -143,7 +183,7 @@ def _write_all(out, make, num_samples, n_shards, prefix, samples_per_shard, info
 
 
 def _atomic_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
+    tmp = temp_path(path)
     tmp.write_text(json.dumps(obj, indent=2))
     os.replace(tmp, path)
 
@@ -151,8 +191,10 @@ def _atomic_json(path: Path, obj: Any) -> None:
 def load_manifest(shard_dir: str | os.PathLike) -> dict[str, Any]:
     path = Path(shard_dir) / MANIFEST
     if not path.is_file():
+        from motvla.data.making import how_to_make
+
         raise FileNotFoundError(
-            f"{path} not found: {shard_dir} is not a motvla shard set (write one with `motvla data ...`)."
+            f"{path} not found: {shard_dir} is not a motvla shard set; {how_to_make(shard_dir)}."
         )
     m = json.loads(path.read_text())
     if m.get("version") != FORMAT_VERSION:
@@ -161,9 +203,12 @@ def load_manifest(shard_dir: str | os.PathLike) -> dict[str, Any]:
 
 
 def update_manifest(shard_dir: str | os.PathLike, **fields: Any) -> dict[str, Any]:
-    m = load_manifest(shard_dir)
-    m.update(fields)
-    _atomic_json(Path(shard_dir) / MANIFEST, m)
+    """Sets ``fields`` in a shard set's manifest (under the directory's lock: not while a writer runs)."""
+    load_manifest(shard_dir)  # a directory that is not a shard set is an error before it is locked
+    with OutputLock(shard_dir, what="update_manifest", create=False):
+        m = load_manifest(shard_dir)
+        m.update(fields)
+        _atomic_json(Path(shard_dir) / MANIFEST, m)
     return m
 
 
@@ -196,6 +241,10 @@ def shard_urls(spec: str | os.PathLike | list[str], fmt: str | None = None) -> l
         urls = [os.path.join(spec, s["name"]) for s in m["shards"] if s["count"] > 0]
     elif any(c in spec for c in "*?["):
         urls = sorted(glob.glob(spec))
+    elif "://" not in spec and "{" not in spec and not spec.endswith(".tar") and not os.path.exists(spec):
+        from motvla.data.making import how_to_make  # a shard-set directory that is not there
+
+        raise FileNotFoundError(f"{spec} not found: no such shard set; {how_to_make(spec)}.")
     else:
         urls = list(wds.shardlists.expand_urls(spec))
     if not urls:

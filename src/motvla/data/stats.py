@@ -2,7 +2,8 @@
 
 ``motvla data stats DIR`` computes per-dimension min / max / mean / std of the robot state, the
 privileged simulator state (when the episodes carry it) and the actions over every frame of an
-episode shard set and stores them in its manifest. The same numbers
+episode shard set and stores them in its manifest (holding the directory's lock, so not while a writer
+is still writing it). The same numbers
 travel inside stage-2 checkpoints, and the policy refuses observations whose dimensions differ.
 """
 
@@ -13,9 +14,10 @@ from typing import Any
 
 import numpy as np
 
-from motvla.data.formats import EPISODE_FORMAT, Episode
+from motvla.data.formats import EPISODE_FORMAT, BadSample, Episode
 from motvla.data.shards import load_manifest, shard_urls, update_manifest
-from motvla.model.state import minmax_scaling
+from motvla.locks import OutputLock
+from motvla.model.state import check_finite_stats, minmax_scaling
 
 
 class RunningStats:
@@ -30,6 +32,8 @@ class RunningStats:
 
     def update(self, x: np.ndarray) -> None:
         x = np.asarray(x, np.float64)
+        if not np.isfinite(x).all():  # one NaN would make every statistic of its dimension NaN
+            raise ValueError(f"RunningStats.update got {int((~np.isfinite(x)).sum())} non-finite value(s)")
         if self.sum is None:
             self.sum = x.sum(0)
             self.sq = (x**2).sum(0)
@@ -58,7 +62,17 @@ class RunningStats:
 
 
 def compute_episode_stats(shard_dir: str | os.PathLike, progress: bool = True) -> dict[str, Any]:
-    """Reads every episode of a shard set (images skipped) and stores the statistics in its manifest."""
+    """Reads every episode of a shard set (images skipped) and stores the statistics in its manifest.
+
+    The directory is locked from the first read to the manifest update: statistics of a set that another
+    process is still writing (or rewriting) would describe neither the old nor the new set.
+    """
+    load_manifest(shard_dir)  # not a shard set: that error, before the directory is locked
+    with OutputLock(shard_dir, what="motvla data stats", create=False):
+        return _episode_stats(shard_dir, progress)
+
+
+def _episode_stats(shard_dir: str | os.PathLike, progress: bool) -> dict[str, Any]:
     import webdataset as wds
     from tqdm.auto import tqdm
 
@@ -69,7 +83,13 @@ def compute_episode_stats(shard_dir: str | os.PathLike, progress: bool = True) -
     bar = tqdm(total=manifest.get("num_samples"), desc="episode stats", unit="episode", disable=not progress)
     for url in urls:
         for raw in wds.DataPipeline(wds.SimpleShardList([url]), wds.tarfile_to_samples()):
-            ep = Episode.from_wds(raw, load_rgb=False)
+            try:
+                ep = Episode.from_wds(raw, load_rgb=False)  # refuses NaN / inf in state, actions, privileged
+            except BadSample as e:
+                raise ValueError(
+                    f"{url}: sample {raw.get('__key__', '?')!r} cannot go into the statistics: {e} No statistics "
+                    "were written; regenerate the shard set without that episode, then rerun `motvla data stats`."
+                ) from e
             state.update(ep.state)
             actions.update(ep.actions)
             if ep.privileged is not None:
@@ -86,14 +106,28 @@ def compute_episode_stats(shard_dir: str | os.PathLike, progress: bool = True) -
         **({"privileged": priv.to_dict()} if priv.n == state.n else {}),
         "num_episodes": n_eps,
     }
+    for k in ("state", "actions", "privileged"):  # finite inputs can still overflow float64's squares
+        if k in stats:
+            check_finite_stats(
+                stats[k], f"the statistics of {shard_dir} ({k})", ("min", "max", "mean", "std")
+            )
     update_manifest(shard_dir, stats=stats)
     return stats
 
 
 class Normalizer:
-    """Per-dimension min-max scaling to [-1, 1] with a floor on the range (near-constant dims stay finite)."""
+    """Per-dimension min-max scaling to [-1, 1] with a floor on the range (near-constant dims stay finite).
 
-    def __init__(self, stats: dict[str, list[float]], min_range: float = 1e-2) -> None:
+    Statistics holding NaN or inf are refused; ``where`` names them in the error (e.g. ``DIR/manifest.json
+    stats.state``)."""
+
+    def __init__(
+        self,
+        stats: dict[str, list[float]],
+        min_range: float = 1e-2,
+        where: str = "the normalisation statistics",
+    ) -> None:
+        check_finite_stats(stats, where)
         self.lo, self.scale = minmax_scaling(
             np.asarray(stats["min"], np.float32), np.asarray(stats["max"], np.float32), min_range
         )

@@ -24,7 +24,15 @@ import lightning as L
 import numpy as np
 
 from motvla.data.formats import BadSample, VQASample
-from motvla.data.pipeline import BadDataTracker, Loader, Mixture, Source, shard_pipeline
+from motvla.data.pipeline import (
+    PAD_KEY,
+    BadDataTracker,
+    HeldOutShare,
+    Loader,
+    Mixture,
+    Source,
+    shard_pipeline,
+)
 from motvla.data.shards import load_manifest, shard_counts, shard_urls
 from motvla.data.vqa_batch import (  # noqa: F401 - IGNORE, batch_layout, collate_vqa: the batch API
     IGNORE,
@@ -214,6 +222,17 @@ STANDALONE = {
 """The model settings of a data module used without a model (the debug preset's)."""
 
 
+def pad_example(example: dict[str, Any]) -> dict[str, Any]:
+    """A held-out padding item (:class:`motvla.data.pipeline.HeldOutShare`): ``example``'s shapes, no targets,
+    mode ``pad`` (no record, no prediction)."""
+    return {
+        **example,
+        "key": PAD_KEY,
+        "mode": "pad",
+        "query_targets": np.full_like(example["query_targets"], IGNORE),
+    }
+
+
 class _Renamed:
     """An encoder whose examples carry the source's configured name (e.g. to tell val from val_alt)."""
 
@@ -328,12 +347,16 @@ class VQADataModule(L.LightningDataModule):
 
     def state_stats(self) -> dict[str, list[float]] | None:
         """Per-dimension min / max of the robot state over the training sources that record them (robot VQA
-        manifests carry their episodes' ``state_stats``), merged; None if none does."""
+        manifests carry their episodes' ``state_stats``), merged; None if none does. Non-finite ones are refused,
+        naming the manifest."""
+        from motvla.model.state import check_finite_stats
+
         found = []
         for src in self.train_sources:
             for d in _manifest_dirs(src.shards):
                 st = load_manifest(d).get("state_stats")
                 if st is not None:
+                    check_finite_stats(st, f"{d}/manifest.json state_stats")
                     found.append((d, st))
         if not found:
             return None
@@ -385,6 +408,7 @@ class VQADataModule(L.LightningDataModule):
                     shuffle_buffer=hp.shuffle_buffer if train else 0,
                     seed=hp.seed + 1000 * i + (rank if hp.resample and train else 0),
                     decode_chunk=_DECODE_CHUNK,
+                    held_out=None if train else HeldOutShare(rank, world, pad_example),
                 )
             )
         return Mixture(

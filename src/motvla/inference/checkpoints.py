@@ -58,11 +58,64 @@ def check_checkpoint_file(path: str | os.PathLike) -> Path:
     return p
 
 
+class UnsafeCheckpointError(CorruptCheckpointError):
+    """A checkpoint whose pickle names code outside the types a motvla checkpoint holds (it was not run)."""
+
+
+def safe_types() -> list[Any]:
+    """What a motvla checkpoint may hold besides tensors and plain containers: the project's argument types
+    (a data module built in Python records its ``Source`` objects; a module given dataclass overrides records
+    them) and paths. Nothing else is unpickled; a file naming any other global is refused before it runs."""
+    import pathlib
+
+    from motvla.data.pipeline import Source
+    from motvla.model.action_expert import ActionExpertOverrides
+    from motvla.model.config import BackboneOverrides, VisionOverrides
+
+    return [
+        Source,
+        BackboneOverrides,
+        VisionOverrides,
+        ActionExpertOverrides,
+        pathlib.Path,
+        pathlib.PosixPath,
+        pathlib.PurePosixPath,
+    ]
+
+
+def safe_load(path: str | os.PathLike, map_location: str = "cpu") -> Any:
+    """``torch.load`` with ``weights_only=True`` and :func:`safe_types` allow-listed: tensors, containers and the
+    listed types are rebuilt; any other global in the pickle (a crafted ``__reduce__``) raises
+    :class:`UnsafeCheckpointError` naming it, and nothing of the file runs."""
+    import pickle
+
+    try:
+        with torch.serialization.safe_globals(safe_types()):
+            return torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as e:
+        try:
+            names = torch.serialization.get_unsafe_globals_in_checkpoint(path)
+        except Exception:  # the names are a courtesy; the refusal stands without them
+            names = []
+        allowed = {f"{t.__module__}.{t.__qualname__}" for t in safe_types()}
+        names = [n for n in names if n not in allowed]
+        raise UnsafeCheckpointError(
+            f"refused to load {path}: its pickle names {names or 'code'} besides tensors and the types a motvla "
+            "checkpoint holds, so loading it could run arbitrary code. Nothing in it was run. Use checkpoints "
+            "written by motvla (or re-save the weights with safetensors); do not load files from untrusted "
+            f"sources. ({str(e).splitlines()[-1][:200]})"
+        ) from None
+
+
 def read_checkpoint(path: str | os.PathLike, map_location: str = "cpu") -> dict[str, Any]:
-    """A checkpoint file's dict, or a clear error for a missing, corrupt or truncated file."""
+    """A checkpoint file's dict, or a clear error for a missing, corrupt, truncated or unsafe file.
+
+    Loaded with :func:`safe_load` (``weights_only=True``): opening a crafted checkpoint runs nothing."""
     p = check_checkpoint_file(path)
     try:
-        ckpt = torch.load(p, map_location=map_location, weights_only=False)
+        ckpt = safe_load(p, map_location=map_location)
+    except UnsafeCheckpointError:
+        raise
     except Exception as e:
         raise CorruptCheckpointError(
             f"cannot read the checkpoint {p} ({type(e).__name__}: {e}); it is corrupt or truncated. {_FIX}"

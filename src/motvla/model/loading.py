@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
+from motvla.locks import OutputLock, temp_path
 from motvla.model import lora
 from motvla.model import weights as W
 from motvla.model.config import MoTVLAConfig, VisionConfig, preset
@@ -38,12 +39,17 @@ def save_pretrained(model: MoTVLA, path: str | os.PathLike, merge_lora: bool = F
     A model with LoRA adapters writes its base weights plus peft's adapter files (:mod:`motvla.model.lora`), or
     with ``merge_lora`` the adapters folded into a copy of the expert's weights (the model itself is unchanged).
     """
+    path = Path(path)
+    with OutputLock(path, what="save_pretrained"):  # two saves into one directory would mix their files
+        _save(model, path, merge_lora)
+    return path
+
+
+def _save(model: MoTVLA, path: Path, merge_lora: bool) -> None:
     from safetensors.torch import save_file
 
-    path = Path(path)
-    path.mkdir(parents=True, exist_ok=True)
     cfg = {"model_type": "motvla", "format_version": FORMAT_VERSION, **model.config.to_dict()}
-    tmp = path / "config.json.tmp"
+    tmp = temp_path(path / "config.json")
     tmp.write_text(json.dumps(cfg, indent=2))
     for f in (lora.ADAPTER_CONFIG, lora.ADAPTER_WEIGHTS):  # a stale adapter must not attach to new weights
         (path / f).unlink(missing_ok=True)
@@ -57,12 +63,11 @@ def save_pretrained(model: MoTVLA, path: str | os.PathLike, merge_lora: bool = F
     else:
         own = model.state_to_save()
     state = {k: v.detach().contiguous().cpu() for k, v in own.items()}
-    tmp_w = path / "model.safetensors.tmp"
+    tmp_w = temp_path(path / "model.safetensors")
     save_file(state, str(tmp_w), metadata={"format": "pt", "motvla_format_version": str(FORMAT_VERSION)})
     model.tokenizer.save_pretrained(str(path))
     os.replace(tmp_w, path / "model.safetensors")
     os.replace(tmp, path / "config.json")
-    return path
 
 
 def from_pretrained(

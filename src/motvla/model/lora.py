@@ -14,6 +14,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from motvla.locks import temp_path
+
 LORA_TARGETS = r".*\.exp\.(self_attn\.[qkvo]_proj|mlp\.(gate|up|down)_proj)"
 """The expert's linear layers that stage 1's LoRA adapters wrap (peft ``target_modules``)."""
 ADAPTER_CONFIG = "adapter_config.json"
@@ -63,7 +65,7 @@ def save_adapter(model: nn.Module, path: str | os.PathLike) -> None:
     sd = {
         _PEFT_PREFIX + k: v.detach().contiguous().cpu() for k, v in get_peft_model_state_dict(model).items()
     }
-    tmp = path / f"{ADAPTER_WEIGHTS}.tmp"
+    tmp = temp_path(path / ADAPTER_WEIGHTS)
     save_file(sd, str(tmp), metadata={"format": "pt"})
     model.peft_config["default"].save_pretrained(str(path))
     os.replace(tmp, path / ADAPTER_WEIGHTS)

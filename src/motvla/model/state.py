@@ -29,6 +29,26 @@ CLIP = 2.0
 """Scaled states are clipped to [-CLIP, CLIP]: a state far outside the training data stays finite."""
 
 
+def check_finite_stats(
+    stats: dict[str, list[float]], where: str, keys: tuple[str, ...] = ("min", "max")
+) -> None:
+    """Refuses statistics with NaN / inf in ``keys``: scaling by them turns every state or action into NaN
+    (NaN loss, then NaN weights). ``where`` names them in the error, e.g. ``DIR/manifest.json stats.state``."""
+    for k in keys:
+        if k not in stats:
+            raise ValueError(
+                f"{where} has no {k!r}; recompute the statistics (`motvla data stats EPISODE_DIR`)."
+            )
+        v = np.asarray(stats[k], dtype=np.float64)
+        bad = np.flatnonzero(~np.isfinite(v))
+        if bad.size:
+            raise ValueError(
+                f"{where} {k} holds {bad.size} non-finite value(s) ({k}[{int(bad[0])}] = {v[bad[0]]}): the episodes "
+                "it was computed from held NaN or inf. Regenerate those episodes, then recompute the statistics "
+                "(`motvla data stats EPISODE_DIR`, which names the bad episode)."
+            )
+
+
 def minmax_scaling(
     lo: np.ndarray, hi: np.ndarray, min_range: float = MIN_RANGE
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -53,8 +73,10 @@ class StateEncoder(nn.Module):
         self._warned = False
 
     @torch.no_grad()
-    def set_stats(self, stats: dict[str, list[float]]) -> None:
-        """Scaling from per-dimension ``min`` / ``max`` of the training data (an episode manifest's ``stats.state``)."""
+    def set_stats(self, stats: dict[str, list[float]], where: str = "the state token's statistics") -> None:
+        """Scaling from per-dimension ``min`` / ``max`` of the training data (an episode manifest's ``stats.state``);
+        NaN or inf in them is refused (``where`` names them in the error)."""
+        check_finite_stats(stats, where)
         lo = np.asarray(stats["min"], dtype=np.float64)
         hi = np.asarray(stats["max"], dtype=np.float64)
         if lo.shape != (self.state_dim,) or hi.shape != (self.state_dim,):
@@ -66,6 +88,18 @@ class StateEncoder(nn.Module):
         self.lo.copy_(torch.from_numpy(offset))
         self.scale.copy_(torch.from_numpy(rng))
         self.has_stats.fill_(True)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
+        # a checkpoint carries the scaling as buffers: NaN there would make every state token NaN
+        for name in ("lo", "scale"):
+            t = state_dict.get(prefix + name)
+            if isinstance(t, torch.Tensor) and not t.is_meta and not bool(torch.isfinite(t).all()):
+                raise ValueError(
+                    f"the state token's scaling {prefix}{name} in this checkpoint holds NaN or inf: it was trained "
+                    "on statistics of non-finite data. Recompute the statistics (`motvla data stats EPISODE_DIR`) "
+                    "and retrain stage 1, or use an earlier checkpoint."
+                )
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def normalize(self, state: torch.Tensor) -> torch.Tensor:
         x = (state.float() - self.lo) / self.scale * 2 - 1

@@ -23,6 +23,7 @@ from typing import Any
 from motvla.data.formats import EPISODE_FORMAT, VQA_FORMAT, VQASample
 from motvla.data.shards import IndexedStream, load_manifest, read_episodes, write_shards
 from motvla.data.stats import compute_episode_stats
+from motvla.locks import OutputLock, temp_path
 from motvla.sim.demos import EVAL_SEED_START, demo_maker, episode_vqa_samples
 from motvla.sim.env import camera_record
 from motvla.sim.tasks import task
@@ -83,8 +84,10 @@ def build_task_data(
 ) -> dict[str, Any]:
     """Plans, converts and renders ``episodes`` demos of ``env_id`` and writes episode + VQA shards.
 
-    Resumable: rerunning with the same arguments skips every shard already complete.
-    Returns a summary (kept / attempted per split, seconds, shard sizes).
+    Resumable: rerunning with the same arguments skips every shard already complete. ``<out>/<env_id>`` is
+    locked for the whole build (each shard set in it also by :func:`write_shards`): a second build of the
+    same task into the same directory is refused. Returns a summary (kept / attempted per split, seconds,
+    shard sizes).
     """
     import time
 
@@ -98,50 +101,53 @@ def build_task_data(
     seed_start = seed * 1_000 if seed else 0
     if seed_start + VAL_SEED_OFFSET + n_val >= EVAL_SEED_START:
         raise ValueError(f"seed={seed} pushes demo seeds into the evaluation seeds (>= {EVAL_SEED_START})")
-    summary: dict[str, Any] = {"env_id": env_id}
-    t0 = time.perf_counter()
-    for split, n, start in (("train", n_train, seed_start), ("val", n_val, seed_start + VAL_SEED_OFFSET)):
-        m = write_shards(
-            root / "episodes" / split,
-            demo_maker(env_id, start, image_size, control_mode),
-            n,
-            fmt=EPISODE_FORMAT,
-            prefix="demo",
-            samples_per_shard=8,
-            workers=workers,
-            pool=pool,
-            extra={
-                "env_id": env_id,
-                "split": split,
-                "seeds": [start, start + n],
-                "eval_seed_start": EVAL_SEED_START,
-                "image_size": image_size,
-                "control_mode": control_mode,
-                "camera": camera_record(env_id),
-                "steps": list(spec.steps),
-                "prompts": list(spec.prompts),
-            },
-            desc=f"{env_id} demos ({split})",
-            progress=progress,
-        )
-        summary[split] = {"kept": m["num_samples"], "attempted": n, "filtered": m["filtered"]}
-    summary["demo_seconds"] = round(time.perf_counter() - t0, 1)
-    stats = compute_episode_stats(root / "episodes" / "train", progress=False)["state"]
-    last = len(spec.prompts) - 1
-    train_prompts = list(range(last)) if last > 0 else [0]
-    ep_train, ep_val = root / "episodes" / "train", root / "episodes" / "val"
-    write_robot_vqa(ep_train, root / "vqa" / "train", vqa_stride, train_prompts, progress, stats)
-    write_robot_vqa(ep_val, root / "vqa" / "val", vqa_stride, [0], progress, stats)
-    if last > 0:
-        write_robot_vqa(ep_val, root / "vqa" / "val_alt", vqa_stride, [last], progress, stats)
-    summary["seconds"] = round(time.perf_counter() - t0, 1)
-    summary["bytes"] = {
-        str(p.relative_to(root)): sum(f.stat().st_size for f in p.glob("*.tar"))
-        for p in sorted(root.glob("*/*"))
-        if p.is_dir()
-    }
-    (root / "summary.json").write_text(json.dumps(summary, indent=2))
-    return summary
+    with OutputLock(root, what=f"motvla data maniskill ({env_id})"):
+        summary: dict[str, Any] = {"env_id": env_id}
+        t0 = time.perf_counter()
+        for split, n, start in (("train", n_train, seed_start), ("val", n_val, seed_start + VAL_SEED_OFFSET)):
+            m = write_shards(
+                root / "episodes" / split,
+                demo_maker(env_id, start, image_size, control_mode),
+                n,
+                fmt=EPISODE_FORMAT,
+                prefix="demo",
+                samples_per_shard=8,
+                workers=workers,
+                pool=pool,
+                extra={
+                    "env_id": env_id,
+                    "split": split,
+                    "seeds": [start, start + n],
+                    "eval_seed_start": EVAL_SEED_START,
+                    "image_size": image_size,
+                    "control_mode": control_mode,
+                    "camera": camera_record(env_id),
+                    "steps": list(spec.steps),
+                    "prompts": list(spec.prompts),
+                },
+                desc=f"{env_id} demos ({split})",
+                progress=progress,
+            )
+            summary[split] = {"kept": m["num_samples"], "attempted": n, "filtered": m["filtered"]}
+        summary["demo_seconds"] = round(time.perf_counter() - t0, 1)
+        stats = compute_episode_stats(root / "episodes" / "train", progress=False)["state"]
+        last = len(spec.prompts) - 1
+        train_prompts = list(range(last)) if last > 0 else [0]
+        ep_train, ep_val = root / "episodes" / "train", root / "episodes" / "val"
+        write_robot_vqa(ep_train, root / "vqa" / "train", vqa_stride, train_prompts, progress, stats)
+        write_robot_vqa(ep_val, root / "vqa" / "val", vqa_stride, [0], progress, stats)
+        if last > 0:
+            write_robot_vqa(ep_val, root / "vqa" / "val_alt", vqa_stride, [last], progress, stats)
+        summary["seconds"] = round(time.perf_counter() - t0, 1)
+        summary["bytes"] = {
+            str(p.relative_to(root)): sum(f.stat().st_size for f in p.glob("*.tar"))
+            for p in sorted(root.glob("*/*"))
+            if p.is_dir()
+        }
+        tmp = temp_path(root / "summary.json")  # written last: its presence says the build finished
+        tmp.write_text(json.dumps(summary, indent=2))
+        os.replace(tmp, root / "summary.json")
+        return summary
 
 
 def is_complete(out: str | os.PathLike, env_id: str) -> bool:

@@ -245,6 +245,9 @@ def demo_episode(
     actions = np.stack([f[1] for f in tgt.frames])
     planned_step = np.asarray([f[2] for f in tgt.frames])
     step = np.asarray(spec.call_steps, np.int64)[planned.calls[planned_step]]
+    if not all(np.isfinite(a).all() for a in (robot, actions, priv)):
+        # a simulator blow-up: filtered and counted (the manifest's "filtered"), never written (Episode refuses it)
+        return Skip("non-finite state, privileged state or actions in the replay")
     return Episode(
         key=f"{env_id}-seed{seed:07d}",
         rgb=rgb,

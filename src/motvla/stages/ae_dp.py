@@ -26,14 +26,23 @@ import lightning as L
 import torch
 import torch.nn.functional as F
 
+from motvla.data.pipeline import is_pad
 from motvla.inference.checkpoints import backbone_ref, load_stage1
 from motvla.inference.frames import hde_features
 from motvla.model.action_expert import ActionExpert, ActionExpertConfig, ActionExpertOverrides
 from motvla.model.config import overrides_dict
 from motvla.model.diffusion import Sampler, denoise, sample_scheduler, scheduler_config, train_scheduler
-from motvla.stages.optim import adamw_warmup_cosine, check_finite_loss
+from motvla.stages.optim import adamw_warmup_cosine, check_finite_grads, check_finite_loss
+from motvla.stages.resume import OPTIMIZER_ARGS, check_resume, check_schedule
 
 HdeSource = Literal["online", "cache", "none"]
+
+
+# Resuming with other values of these is applied (see motvla.stages.resume): validation's sampling, and the
+# stage-1 checkpoint's path (its content is checked by the trained-backbone hash).
+RESUME_FREE = ("sampler", "num_inference_steps", "open_loop_batches", "backbone_ckpt")
+# The optimiser, schedule and EMA: free when a checkpoint is tested or predicted from, fixed when training resumes.
+TRAINING_ARGS = (*OPTIMIZER_ARGS, "ema_decay", "ema_power")
 
 
 class ActionExpertDP(L.LightningModule):
@@ -134,9 +143,15 @@ class ActionExpertDP(L.LightningModule):
                 )
             cache = dm.manifest.get("features")
             if cache is None:
+                from motvla.data.making import STAGE1_CKPT, cache_features_command
+
+                env, split = dm.manifest.get("env_id", "ENV"), dm.manifest.get("split", "train")
+                command = cache_features_command(
+                    f"runs/features/{env}/{split}", str(dh.train), hp.backbone_ckpt or STAGE1_CKPT
+                )
                 raise ValueError(
                     f"{dh.train} holds no feature cache (its manifest has no 'features' entry); write one with "
-                    "`motvla data cache-features`."
+                    f"`{command}` (and the same for the val episodes), then point data.train / data.val at them."
                 )
             hde_dim, num_queries = cache["hde_dim"], cache["num_queries"]
             ref = cache["backbone"]
@@ -147,18 +162,23 @@ class ActionExpertDP(L.LightningModule):
             raise ValueError(
                 "the action expert sees images (expert.use_images: true) but data.use_rgb is false"
             )
+        derived = {
+            "action_dim": (len(dm.stats["actions"]["min"]), "the data's actions"),
+            "state_dim": (dm.state_dim, "the data's state (data.state_keys)"),
+            "action_horizon": (dh.action_horizon, "data.action_horizon"),
+            "obs_horizon": (dh.obs_horizon, "data.obs_horizon"),
+            "hde_dim": (hde_dim, "the stage-1 backbone's hidden size"),
+            "num_queries": (num_queries, "the stage-1 backbone's queries"),
+            "image_size": (dm.manifest.get("image_size", 64), "the episodes' frames (their manifest)"),
+        }
+        for k, (v, source) in derived.items():
+            if k in overrides and overrides[k] != v:
+                raise ValueError(
+                    f"model.expert.{k}={overrides[k]!r} but {source} gives {v!r}; leave model.expert.{k} unset "
+                    "(the action expert takes it from the data and the backbone) or change that side."
+                )
         cfg = ActionExpertConfig.from_dict(
-            {
-                "action_dim": len(dm.stats["actions"]["min"]),
-                "state_dim": dm.state_dim,
-                "action_horizon": dh.action_horizon,
-                "obs_horizon": dh.obs_horizon,
-                "hde_dim": hde_dim,
-                "num_queries": num_queries,
-                "use_images": use_images,
-                "image_size": dm.manifest.get("image_size", 64),
-                **overrides,
-            }
+            {**{k: v for k, (v, _) in derived.items()}, "use_images": use_images, **overrides}
         )
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(hp.init_seed)
@@ -248,10 +268,13 @@ class ActionExpertDP(L.LightningModule):
     def training_step(self, batch, batch_idx):
         loss = self._loss(batch)
         self.log("train/loss", loss, prog_bar=True, batch_size=batch["actions"].shape[0])
-        check_finite_loss(
-            loss, self.global_step, [f"{k}@{int(t)}" for k, t in zip(batch["key"], batch["t"], strict=True)]
-        )
+        self._batch_keys = [f"{k}@{int(t)}" for k, t in zip(batch["key"], batch["t"], strict=True)]
+        check_finite_loss(loss, self.global_step, self._batch_keys)
         return loss
+
+    def on_before_optimizer_step(self, optimizer) -> None:
+        # after backward, before the update: a non-finite gradient stops the run with the weights untouched
+        check_finite_grads(self.named_parameters(), self.global_step, getattr(self, "_batch_keys", None))
 
     def optimizer_step(self, *args, **kwargs) -> None:
         super().optimizer_step(*args, **kwargs)
@@ -276,7 +299,7 @@ class ActionExpertDP(L.LightningModule):
     def test_step(self, batch, batch_idx, dataloader_idx: int = 0):
         """``motvla test``: the held-out split's denoising loss and open-loop action error (EMA weights, the
         configured sampler) on every batch, logged as ``test/loss`` and ``test/action_mse``."""
-        B = batch["actions"].shape[0]
+        B = _real(batch)
         g = torch.Generator(device=batch["actions"].device).manual_seed(batch_idx)
         self.log("test/loss", self._loss(batch, g), batch_size=B, sync_dist=True)
         self.log(
@@ -300,6 +323,8 @@ class ActionExpertDP(L.LightningModule):
         mask = batch["action_mask"].cpu().numpy()
         out = []
         for i in range(pred.shape[0]):
+            if is_pad(batch["key"][i]):
+                continue
             out.append(
                 {
                     "key": batch["key"][i],
@@ -313,7 +338,7 @@ class ActionExpertDP(L.LightningModule):
         return out
 
     def validation_step(self, batch, batch_idx, dataloader_idx: int = 0):
-        B = batch["actions"].shape[0]
+        B = _real(batch)
         g = torch.Generator(device=batch["actions"].device).manual_seed(batch_idx)
         self.log("val/loss", self._loss(batch, g), batch_size=B, sync_dist=True)
         if batch_idx < self.hparams.open_loop_batches:
@@ -355,11 +380,16 @@ class ActionExpertDP(L.LightningModule):
         checkpoint["motvla"] = {
             **self.meta,
             "ema_state_dict": {k: v.detach().clone() for k, v in self.ema_expert().state_dict().items()},
+            "schedule_total": self.hparams.total_steps or (self.trainer.max_steps if self._trainer else None),
         }
         if self.ema is not None:
             checkpoint["ema"] = self.ema.state_dict()
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        fitting = self._trainer is not None and self.trainer.state.fn == "fit"
+        check_resume(checkpoint, self, "ae_dp", RESUME_FREE, fitting, TRAINING_ARGS)
+        if fitting:
+            check_schedule(checkpoint, self.hparams.total_steps or self.trainer.max_steps)
         meta = checkpoint.get("motvla")
         if meta is None or meta.get("stage") != "ae_dp":
             raise ValueError(
@@ -385,6 +415,12 @@ class ActionExpertDP(L.LightningModule):
                     "the checkpoint has no EMA state but this run uses EMA (model.use_ema: true)"
                 )
             self.ema.load_state_dict(checkpoint["ema"])
+
+
+def _real(batch) -> int:
+    """Windows of a held-out batch that are not padding (multi-process validation pads; it has no real action,
+    so it adds nothing to a loss or error, nor to their weights)."""
+    return sum(not is_pad(k) for k in batch["key"])
 
 
 def _short(x: Any) -> str:

@@ -21,6 +21,7 @@ import lightning as L
 import torch
 import torch.nn.functional as F
 
+from motvla.data.pipeline import is_pad
 from motvla.data.vqa import IGNORE, batch_layout
 from motvla.inference.checkpoints import (
     build_stage1_backbone,
@@ -34,7 +35,8 @@ from motvla.model import MoTVLA
 from motvla.model.config import BackboneOverrides, Preset, overrides_dict
 from motvla.model.losses import head_cross_entropy
 from motvla.stages.freezing import keep_frozen_in_eval, set_trainable
-from motvla.stages.optim import adamw_warmup_cosine, check_finite_loss
+from motvla.stages.optim import adamw_warmup_cosine, check_finite_grads, check_finite_loss
+from motvla.stages.resume import OPTIMIZER_ARGS, check_resume, check_schedule
 
 Variant = Literal["expert", "generalist", "scratch"]
 DEFAULT_TRAINABLE = {
@@ -42,6 +44,21 @@ DEFAULT_TRAINABLE = {
     "generalist": ["generalist", "expert", "queries"],
     "scratch": ["expert", "queries"],
 }
+
+
+# Resuming with other values of these is applied (see motvla.stages.resume): they change neither what was
+# trained nor how (validation bookkeeping; the model source's paths, whose content the fingerprint checks).
+RESUME_FREE = (
+    "max_val_records",
+    "predict_max_new_tokens",
+    "chunked_loss",
+    "generalist_dir",
+    "vision_dir",
+    "bagel_dir",
+    "init_dir",
+)
+# The optimiser and schedule: free when a checkpoint is tested or predicted from, fixed when training resumes.
+TRAINING_ARGS = (*OPTIMIZER_ARGS, "slow_loss_weight")
 
 
 class DomainExpertSFT(L.LightningModule):
@@ -262,8 +279,13 @@ class DomainExpertSFT(L.LightningModule):
             self.log(f"train/{s}/loss", torch.stack(v).mean().detach(), batch_size=len(v))
         if st["n"] == 0:
             return None  # a batch of slow samples only: nothing for the expert to learn
-        check_finite_loss(loss, self.global_step, list(batch["key"]))
+        self._batch_keys = list(batch["key"])
+        check_finite_loss(loss, self.global_step, self._batch_keys)
         return loss
+
+    def on_before_optimizer_step(self, optimizer) -> None:
+        # after backward, before the update: a non-finite gradient stops the run with the weights untouched
+        check_finite_grads(self.named_parameters(), self.global_step, getattr(self, "_batch_keys", None))
 
     def validation_step(self, batch, batch_idx, dataloader_idx: int = 0):
         self._eval_step(batch, "val")
@@ -276,7 +298,9 @@ class DomainExpertSFT(L.LightningModule):
     def _eval_step(self, batch, prefix: str) -> None:
         loss, st = self._fast_loss(batch, full_logits=True)
         B = len(batch["source"])
-        self.log(f"{prefix}/loss", loss, batch_size=B, sync_dist=True)
+        # held-out padding (multi-process) has no targets: it adds nothing to the loss, nor to the weights
+        real = sum(not is_pad(k) for k in batch["key"])
+        self.log(f"{prefix}/loss", loss, batch_size=real, sync_dist=True)
         first_image = torch.cumsum(batch["num_images"], 0) - batch["num_images"]
         texts, _ = self.model.decode_queries(st["pred"])
         for i in range(B):
@@ -330,6 +354,7 @@ class DomainExpertSFT(L.LightningModule):
                 "slow": slow.text[i],
             }
             for i in range(B)
+            if not is_pad(batch["key"][i])
         ]
 
     # ------------------------------------------------------------------ optimisation
@@ -362,9 +387,14 @@ class DomainExpertSFT(L.LightningModule):
             "base_hash": self.base_hash,
             "trainable": sorted(trained),
             "config": self.model.config.to_dict(),
+            "schedule_total": self.hparams.total_steps or (self.trainer.max_steps if self._trainer else None),
         }
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        fitting = self._trainer is not None and self.trainer.state.fn == "fit"
+        check_resume(checkpoint, self, "de_sft", RESUME_FREE, fitting, TRAINING_ARGS)
+        if fitting:
+            check_schedule(checkpoint, self.hparams.total_steps or self.trainer.max_steps)
         check_stage1(checkpoint.get("motvla"), self.model, self.base_hash, self._source())
         check_trained_keys({f"model.{n}" for n in self.saved_names()}, set(checkpoint["state_dict"]))
         # The frozen base is rebuilt by configure_model; fill it in so that loading is strict.

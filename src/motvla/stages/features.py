@@ -4,7 +4,8 @@ Stage 2 at scale never loads the (14B) reasoning backbone: the frozen stage-1 mo
 every frame with the episode's canonical task prompt, and the episodes are rewritten with ``hde``
 (float16) and ``hde_mask`` members. The manifest keeps the source's normalisation statistics and
 records the backbone (checkpoint path + base hash) so that evaluation reasons with the same model.
-Online h^DE with ``data.prompt_choice: first`` gives the same conditioning (tested).
+The output directory is locked for the whole run (invalidation included): a second cache writer into it is
+refused. Online h^DE with ``data.prompt_choice: first`` gives the same conditioning (tested).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import numpy as np
 
 from motvla.data.formats import EPISODE_FORMAT, Episode
 from motvla.data.shards import load_manifest, write_shards
+from motvla.locks import OutputLock, temp_path
 
 COPY_KEYS = (
     "env_id",
@@ -73,14 +75,28 @@ def cache_features(
     progress: bool = True,
 ) -> dict[str, Any]:
     """Writes ``out``: the episodes of ``episodes`` with per-frame h^DE from the stage-1 checkpoint. Resumable."""
-    from motvla.inference.checkpoints import backbone_ref, load_stage1
-
     src = Path(episodes)
     manifest = load_manifest(src)
     if manifest.get("format") != EPISODE_FORMAT:
         raise ValueError(f"{src} holds {manifest.get('format')!r} shards, not episodes")
     if Path(out).resolve() == src.resolve():
         raise ValueError("--out must differ from --episodes (the source shards are read while writing)")
+    # Locked before the (slow) backbone load, so a second writer is refused at once; write_shards' own lock
+    # on the same directory nests inside this one.
+    with OutputLock(out, what="motvla data cache-features"):
+        return _cache(backbone_ckpt, src, Path(out), manifest, batch_size, progress)
+
+
+def _cache(
+    backbone_ckpt: str | os.PathLike,
+    src: Path,
+    out: Path,
+    manifest: dict[str, Any],
+    batch_size: int,
+    progress: bool,
+) -> dict[str, Any]:
+    from motvla.inference.checkpoints import backbone_ref, load_stage1
+
     backbone, meta = load_stage1(backbone_ckpt)
     features = {
         "hde_dim": backbone.config.hidden_size,
@@ -89,7 +105,7 @@ def cache_features(
         "image_size": backbone.config.vision.image_size,
         "backbone": backbone_ref(meta),
     }
-    _invalidate_stale(Path(out), features["backbone"])
+    _invalidate_stale(out, features["backbone"])
     per_shard = max(s["count"] for s in manifest["shards"])
     return write_shards(
         out,
@@ -120,4 +136,6 @@ def _invalidate_stale(out: Path, ref: dict[str, Any]) -> None:
         for f in stale:
             f.unlink(missing_ok=True)
     out.mkdir(parents=True, exist_ok=True)
-    stamp.write_text(json.dumps(ref))
+    tmp = temp_path(stamp)
+    tmp.write_text(json.dumps(ref))
+    os.replace(tmp, stamp)

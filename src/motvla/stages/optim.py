@@ -55,3 +55,40 @@ def check_finite_loss(loss: torch.Tensor, step: int, batch_keys: list[str] | Non
             "for this model. Nothing was updated and the last checkpoint is intact; check the data "
             "(`motvla data inspect`), lower the learning rate, and resume with --ckpt_path last."
         )
+
+
+def _sample_list(batch_keys: list[str] | None) -> str:
+    if not batch_keys:
+        return ""
+    return f" (batch samples {batch_keys[:4]}{' ...' if len(batch_keys) > 4 else ''})"
+
+
+def check_finite_grads(
+    named_params: Iterable[tuple[str, torch.nn.Parameter]], step: int, batch_keys: list[str] | None = None
+) -> None:
+    """Stops training when a gradient holds NaN or inf (with a finite loss: an overflow in the backward pass),
+    before the optimiser step writes it into the weights. Called from the stages' ``on_before_optimizer_step``
+    (after backward and, with several devices, the gradient all-reduce; before clipping, which would turn inf
+    into NaN everywhere): the run ends with an error naming the step, the first parameters whose gradients are
+    non-finite and the batch's samples, nothing is updated, and no checkpoint is written after it.
+
+    One fused norm per parameter group is checked first (no copy of the gradients); only when that is not
+    finite are the parameters looked at one by one, so a finite gradient whose norm overflows is not refused.
+    """
+    named = [(n, p.grad) for n, p in named_params if p.grad is not None]
+    if not named:
+        return
+    grads = [g.detach() for _, g in named]
+    norms = torch._foreach_norm(grads)
+    if bool(torch.isfinite(torch.stack([n.float() for n in norms])).all()):
+        return
+    bad = [n for n, g in named if not bool(torch.isfinite(g).all())]
+    if not bad:
+        return
+    raise FloatingPointError(
+        f"the gradients of {len(bad)} parameter(s) hold NaN or inf at step {step}{_sample_list(batch_keys)}, "
+        f"first {bad[:5]}{' ...' if len(bad) > 5 else ''} (the loss was finite): an overflow in the backward "
+        "pass, non-finite data, or a learning rate too high for this model. The optimiser did not step and the "
+        "last checkpoint is intact; check the data (`motvla data inspect`), lower the learning rate or use fp32 "
+        "precision, and resume with --ckpt_path last."
+    )

@@ -1,0 +1,215 @@
+"""Issue #14: opening a checkpoint runs nothing (item 1); resuming is honest about the config (item 4); model and
+data agree on every shared size (item 5)."""
+
+import os
+import shutil
+
+import pytest
+import torch
+import yaml
+from tests.test_ae_dp import SMALL, data, stage1
+from tests.test_ae_dp import _dm as stage2_dm
+from tests.test_ae_dp import _stage_yaml as stage2_yaml
+from tests.test_ae_dp import _trainer as stage2_trainer
+from tests.test_de_sft import _fit_cli, _stage_yaml, shapes
+
+from motvla.cli import main
+from motvla.inference.checkpoints import UnsafeCheckpointError, load_stage1, read_checkpoint
+
+
+class _Payload:
+    """What a crafted checkpoint carries: unpickling it runs ``os.system`` (creating ``marker``)."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def _crafted(real: str | os.PathLike, out, marker):
+    """A real checkpoint with one more entry whose unpickling runs code: it passes every file-level check."""
+    ck = torch.load(real, weights_only=False)
+    ck["hyper_parameters"]["note"] = _Payload(marker)
+    torch.save(ck, out)
+    return out
+
+
+def test_the_crafted_file_runs_code_when_unpickled_unsafely(stage1, tmp_path):
+    """The control: without weights_only the payload does run, so the tests below could fail."""
+    marker = tmp_path / "ran"
+    torch.load(_crafted(stage1, tmp_path / "evil.ckpt", marker), weights_only=False)
+    assert marker.exists()
+
+
+def test_no_load_path_runs_a_crafted_checkpoint(stage1, data, tmp_path, capsys):
+    from motvla.policy import Policy
+    from motvla.stages.ae_dp import ActionExpertDP
+
+    marker = tmp_path / "ran"
+    evil = _crafted(stage1, tmp_path / "evil.ckpt", marker)
+    with pytest.raises(
+        UnsafeCheckpointError, match=r"refused to load .*tests\.test_hardening|refused to load"
+    ):
+        read_checkpoint(evil)
+    with pytest.raises(UnsafeCheckpointError):  # motvla reason --checkpoint, the feature cache, stage 2
+        load_stage1(evil)
+    with pytest.raises(UnsafeCheckpointError):  # motvla evaluate
+        Policy.from_checkpoint(evil)
+    module = ActionExpertDP(backbone_ckpt=str(evil), hde="online", total_steps=2)
+    with pytest.raises(UnsafeCheckpointError):  # stage 2's backbone
+        stage2_trainer(tmp_path, 1).fit(module, datamodule=stage2_dm(data / "train"))
+    for argv in (
+        ["reason", "Pick up the cube.", "--checkpoint", str(evil)],
+        [
+            "data",
+            "cache-features",
+            "--ckpt",
+            str(evil),
+            "--episodes",
+            str(data / "train"),
+            "--out",
+            str(tmp_path / "c"),
+        ],
+    ):
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        assert e.value.code == 2
+        assert "refused to load" in capsys.readouterr().err
+    assert not marker.exists()
+
+
+def test_resume_never_runs_a_crafted_checkpoint(shapes, tmp_path, capsys):
+    _fit_cli(tmp_path, shapes, 2)
+    marker = tmp_path / "ran"
+    last = tmp_path / "ckpt" / "last.ckpt"
+    evil = _crafted(last, tmp_path / "evil.ckpt", marker)
+    with pytest.raises(SystemExit) as e:  # --ckpt_path FILE
+        _fit_cli(tmp_path, shapes, 4, f"--ckpt_path={evil}")
+    assert e.value.code == 2 and "refused to load" in capsys.readouterr().err
+    shutil.copy(evil, last)
+    with pytest.raises(SystemExit) as e:  # --ckpt_path last
+        _fit_cli(tmp_path, shapes, 4, "--ckpt_path=last")
+    assert e.value.code == 2 and "refused to load" in capsys.readouterr().err
+    assert not marker.exists()
+
+
+# ------------------------------------------------------------------------------------------ item 4: resume
+
+
+def test_resume_with_a_changed_model_argument_is_refused_with_the_list(shapes, tmp_path, capsys):
+    _fit_cli(tmp_path, shapes, 2)
+    last = tmp_path / "ckpt" / "last.ckpt"
+    before = last.read_bytes()
+    for extra in (["--ckpt_path=last"], [f"--ckpt_path={last}"]):  # both ways of naming it
+        with pytest.raises(SystemExit) as e:
+            _fit_cli(tmp_path, shapes, 4, *extra, "--model.lr=0.01", "--model.lora_rank=4")
+        err = capsys.readouterr().err
+        assert e.value.code == 2
+        assert "2 differ" in err and "model.lr: 0.001 in the checkpoint, 0.01 now" in err, err
+        assert "model.lora_rank: 0 in the checkpoint, 4 now" in err
+        assert "another frozen base" not in err
+    assert last.read_bytes() == before  # nothing was trained or written
+
+
+def test_resume_keeps_the_command_lines_model_arguments(shapes, tmp_path):
+    """LightningCLI would replace them with the checkpoint's; a changed free argument is applied instead."""
+    _fit_cli(tmp_path, shapes, 2)
+    last = tmp_path / "ckpt" / "last.ckpt"
+    with pytest.warns(UserWarning, match=r"applied: model\.max_val_records: 2000 in the checkpoint, 7 now"):
+        _fit_cli(tmp_path, shapes, 4, f"--ckpt_path={last}", "--model.max_val_records=7")
+    ck = read_checkpoint(last)
+    assert ck["global_step"] == 4
+    assert ck["hyper_parameters"]["max_val_records"] == 7  # recorded as applied
+
+
+def test_a_checkpoint_of_the_other_stage_is_named(shapes, data, stage1, tmp_path, capsys):
+    _fit_cli(tmp_path / "s1", shapes, 2) if (tmp_path / "s1").mkdir() is None else None
+    s1 = tmp_path / "s1" / "ckpt" / "last.ckpt"
+    (tmp_path / "s2").mkdir()
+    with pytest.raises(SystemExit) as e:
+        main(["fit", "--config", str(stage2_yaml(tmp_path / "s2", data, stage1, 4)), f"--ckpt_path={s1}"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2
+    assert "this is a de_sft checkpoint" in err and "stages/ae_dp.yaml" in err, err
+
+
+def test_resume_names_a_changed_schedule_length(shapes, tmp_path):
+    cfg = _stage_yaml(tmp_path, shapes, 2)
+    c = yaml.safe_load(cfg.read_text())
+    c["model"]["init_args"]["total_steps"] = None  # the schedule follows trainer.max_steps
+    cfg.write_text(yaml.safe_dump(c))
+    main(["fit", "--config", str(cfg)])
+    with pytest.warns(UserWarning, match=r"schedule was 2 steps long and is now 4"):
+        main(["fit", "--config", str(cfg), "--trainer.max_steps=4", "--ckpt_path=last"])
+
+
+# ------------------------------------------------------------------------------- item 5: sizes that must agree
+
+
+def test_stage2_options_that_must_agree_with_the_data_name_both(data, stage1, tmp_path):
+    from motvla.data.shards import update_manifest
+    from motvla.stages.ae_dp import ActionExpertDP
+
+    for key, value, said in (
+        ("image_size", 96, r"model\.expert\.image_size=96 but the episodes' frames .* gives 64"),
+        ("num_queries", 8, r"model\.expert\.num_queries=8 but the stage-1 backbone's queries gives 16"),
+        ("action_horizon", 8, r"model\.expert\.action_horizon=8 but data\.action_horizon gives 4"),
+    ):
+        module = ActionExpertDP(backbone_ckpt=str(stage1), expert={**SMALL, key: value}, total_steps=2)
+        with pytest.raises(ValueError, match=said):
+            stage2_trainer(tmp_path, 1).fit(module, datamodule=stage2_dm(data / "train"))
+    val = tmp_path / "val"
+    shutil.copytree(data / "val", val)
+    update_manifest(val, image_size=96)
+    module = ActionExpertDP(backbone_ckpt=str(stage1), expert=SMALL, total_steps=2)
+    with pytest.raises(ValueError, match=r"data\.val .* has image_size 96 but data\.train .* has 64"):
+        stage2_trainer(tmp_path, 1).fit(module, datamodule=stage2_dm(data / "train", val))
+
+
+def test_stage1_options_that_must_agree_with_the_model_name_both(shapes, tmp_path):
+    from tests.test_de_sft import _dm as stage1_dm
+
+    from motvla.stages.de_sft import DomainExpertSFT
+
+    for key, value in (("image_size", 48), ("num_image_tokens", 4), ("num_queries", 24)):
+        module = DomainExpertSFT(model_overrides={"state_dim": 0}, total_steps=2)
+        with pytest.raises(ValueError, match=rf"the model's {key} is \d+ but data\.{key}={value}"):
+            stage2_trainer(tmp_path, 1).fit(module, datamodule=stage1_dm(shapes, **{key: value}))
+
+
+# ------------------------------------------------------------------------------- item 2: SIGTERM
+
+
+def test_sigterm_ends_a_run_after_saving_its_step(shapes, tmp_path):
+    """Periodic checkpoints are off (every 10000 steps): the only checkpoint is the one SIGTERM writes."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cfg = _stage_yaml(tmp_path, shapes, 100000)
+    c = yaml.safe_load(cfg.read_text())
+    c["trainer"]["callbacks"][0]["init_args"]["every_n_train_steps"] = 10000
+    c["trainer"]["val_check_interval"] = 10000
+    c["model"]["init_args"]["total_steps"] = 100000
+    cfg.write_text(yaml.safe_dump(c))
+    p = subprocess.Popen(
+        [sys.executable, "-m", "motvla.cli", "fit", "--config", str(cfg)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+    )
+    lock = tmp_path / "ckpt" / ".motvla.lock"  # taken when fitting starts
+    deadline = time.time() + 120
+    while not lock.exists() and time.time() < deadline and p.poll() is None:
+        time.sleep(0.5)
+    time.sleep(5)  # some training steps
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 143, err[-3000:]
+    ck = read_checkpoint(tmp_path / "ckpt" / "last.ckpt")
+    assert ck["global_step"] > 0
+    assert f"SIGTERM: stopped after step {ck['global_step']}" in err
+    assert not lock.exists()  # released on the way out
