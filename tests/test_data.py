@@ -321,6 +321,12 @@ def test_mixture_proportions(tmp_path):
         assert abs(got.count(tag) / len(got) - w) < 0.015  # ~4 binomial standard deviations at n = 20000
 
 
+def test_a_weight_0_source_is_not_read_in_a_one_pass_epoch():
+    """#14 item 7: once the weighted sources ran out, the weight-0 one used to be read to its end."""
+    got = list(Mixture([list("abc"), list("xyz")], [1.0, 0.0], samples_per_epoch=None))
+    assert got == list("abc")
+
+
 def test_mixture_of_shard_sets(tmp_path):
     _proc_set(tmp_path / "a", n=16, split="train")
     _proc_set(tmp_path / "b", n=16, split="val")

@@ -320,7 +320,8 @@ class Mixture(IterableDataset):
             _freeze_inherited_objects()
         rng = random.Random(hash((self.seed, self.epoch, self.rank, worker)))
         its = [iter(p) for p in self.pipelines]
-        alive = list(range(len(its)))
+        # a weight-0 source is never drawn, also once the others are exhausted (a one-pass epoch)
+        alive = [i for i in range(len(its)) if self.weights[i] > 0]
         if self.samples_per_epoch is None:
             limit = None
         else:
