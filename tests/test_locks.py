@@ -404,3 +404,19 @@ def test_stats_of_a_missing_directory_do_not_create_it(tmp_path):
     with pytest.raises(FileNotFoundError):
         OutputLock(tmp_path / "nope", what="x", create=False).acquire()
     assert not (tmp_path / "nope").exists()
+
+
+def test_a_second_evaluation_into_a_held_directory_is_refused_before_it_writes(tmp_path, capsys):
+    from motvla.cli import main
+
+    out = tmp_path / "eval"
+    out.mkdir()
+    (out / "config.yaml").write_text("the first evaluation's\n")
+    holder = _holder(out)
+    try:
+        with pytest.raises(SystemExit) as e:
+            main(["evaluate", str(tmp_path / "any.ckpt"), "--out", str(out)])
+        assert e.value.code == 2 and f"pid {holder.pid} " in capsys.readouterr().err
+        assert (out / "config.yaml").read_text() == "the first evaluation's\n"
+    finally:
+        _release(holder)

@@ -284,11 +284,17 @@ def main(argv: list[str] | None = None) -> None:
         p.print_help()
         raise SystemExit(2)
     sub = ns[ns.command]
-    if ns.command == "evaluate" and sub.get("out"):  # an evaluation's settings are kept beside its results
-        Path(sub["out"]).mkdir(parents=True, exist_ok=True)
-        (Path(sub["out"]) / "config.yaml").write_text(p.dump(ns, skip_none=False))
     try:
-        _call(ns, ns.command, specs[ns.command])
+        if ns.command == "evaluate" and sub.get("out"):
+            # an evaluation's settings are kept beside its results, written under its lock (a second
+            # evaluation into the same directory is refused before it replaces anything)
+            from motvla.locks import OutputLock
+
+            with OutputLock(sub["out"], what="motvla evaluate"):
+                (Path(sub["out"]) / "config.yaml").write_text(p.dump(ns, skip_none=False))
+                _call(ns, ns.command, specs[ns.command])
+        else:
+            _call(ns, ns.command, specs[ns.command])
     except _known_errors() as e:
         if os.environ.get("MOTVLA_DEBUG"):
             raise
