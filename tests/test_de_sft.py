@@ -95,6 +95,17 @@ def test_every_stage_yaml_parses(path, monkeypatch):
 
 
 @pytest.mark.parametrize(
+    "fragment", sorted(p.relative_to(ROOT) for p in (ROOT / "configs").rglob("*.yaml")), ids=str
+)
+@pytest.mark.parametrize("stage", ["stages/de_sft.yaml", "stages/ae_dp.yaml"])
+def test_every_config_fragment_composes_with_the_stages(stage, fragment, monkeypatch):
+    monkeypatch.chdir(ROOT)
+    cfg = _print_config(stage, fragment)
+    want = yaml.safe_load((ROOT / fragment).read_text())["trainer"]["strategy"]["class_path"]
+    assert cfg["trainer"]["strategy"]["class_path"] == want
+
+
+@pytest.mark.parametrize(
     "stage, fragment, added",
     [
         ("stages/de_sft.yaml", "callbacks/reasoning_metrics.yaml", "ReasoningMetrics"),

@@ -1,6 +1,7 @@
 """Sharded and multi-process behaviour on CPU (2 processes over gloo)."""
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -109,3 +110,70 @@ def test_a_wedged_collective_ends_with_a_message_instead_of_hanging():
     )
     assert "rank1 exit 3" in r.stdout, r.stdout + r.stderr[-3000:]
     assert "rank 1/2: a test gather did not complete within 3 s" in r.stderr
+
+
+# ------------------------------------------------------------------------ #15: strategies as configuration
+
+STRATEGIES = ("ddp", "deepspeed_zero2", "deepspeed_zero3", "fsdp2")
+
+
+def _strategy_run(tmp_path, strategy: str, steps: int = 4) -> list[dict]:
+    """Stage 1 as shipped (debug preset, state token off) for ``steps`` steps on 2 CPU processes under the
+    strategy fragment; returns each rank's :class:`shard_report.ShardReport`."""
+    from tests.test_de_sft import _stage_yaml
+
+    data = tmp_path / "shapes"
+    for split, n in (("train", 64), ("val", 13)):
+        write_shards(data / split, lambda i, s=split: procedural_sample(i, split=s, image_size=32), n,
+                     fmt=VQA_FORMAT, samples_per_shard=64, progress=False)  # fmt: skip
+    cfg = _stage_yaml(tmp_path, data, steps)
+    c = yaml.safe_load(cfg.read_text())
+    c["trainer"]["callbacks"].append(
+        {"class_path": "shard_report.ShardReport", "init_args": {"out": str(tmp_path / "report")}}
+    )
+    c["data"]["init_args"].update(batch_size=4, samples_per_epoch=16)
+    cfg.write_text(yaml.safe_dump(c))
+    extra = [f"--config={ROOT / 'configs' / 'strategy' / f'{strategy}.yaml'}"]
+    if strategy == "deepspeed_zero3":
+        # the shipped file keeps parameters under 1e5 elements whole on every process (DeepSpeed's default);
+        # all of the debug preset's are that small, so partition every one to see the split
+        ds = json.loads((ROOT / "configs" / "deepspeed" / "zero3.json").read_text())
+        ds["zero_optimization"]["stage3_param_persistence_threshold"] = 0
+        (tmp_path / "zero3.json").write_text(json.dumps(ds))
+        extra.append(f"--trainer.strategy.init_args.config={tmp_path / 'zero3.json'}")
+    env = {**os.environ, "PYTHONPATH": str(HELPERS), "TORCH_EXTENSIONS_DIR": str(EXT_DIR)}
+    argv = [sys.executable, "-m", "motvla.cli", "fit", "--config", str(cfg), *extra]
+    argv += ["--trainer.accelerator=cpu", "--trainer.devices=2"]
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)
+    assert r.returncode == 0, r.stderr[-5000:]
+    return [json.loads((tmp_path / "report" / f"rank{k}.json").read_text()) for k in range(2)]
+
+
+ROOT = Path(__file__).parents[1]
+# DeepSpeed compiles a shared-memory communication op on first use (about a minute); keep it between runs
+EXT_DIR = Path(os.environ.get("TORCH_EXTENSIONS_DIR", Path.home() / ".cache" / "motvla-torch-extensions"))
+
+
+@pytest.mark.distributed
+@pytest.mark.parametrize("strategy", STRATEGIES)
+def test_stage1_trains_under_each_strategy_fragment(strategy, tmp_path):
+    if strategy.startswith("deepspeed"):
+        pytest.importorskip(
+            "deepspeed", reason="the deepspeed extra (scripts/setup.sh installs it by default)"
+        )
+    a, b = _strategy_run(tmp_path, strategy)
+    assert a["global_step"] == b["global_step"] == 4
+    total, trainable = a["total_params"], a["trainable_params"]
+    assert 0 < trainable < total
+    # AdamW keeps two moments per trainable element, none for the frozen generalist (it holds 99% of the
+    # debug preset's parameters, the vocabulary embedding most); ZeRO and FSDP2 keep half on each process
+    # (padding to even shards: the 5% margin)
+    for r in (a, b):
+        want = 2 * trainable / (1 if strategy == "ddp" else 2)
+        assert want * 0.95 <= r["optimizer_state"] <= want * 1.05, (strategy, r["optimizer_state"], trainable)
+    if strategy in ("deepspeed_zero3", "fsdp2"):
+        for r in (a, b):  # about half of every parameter on each process (padding to even shards)
+            assert 0.45 * total <= r["local_params"] <= 0.55 * total, (strategy, r["local_params"], total)
+    else:
+        assert a["local_params"] == b["local_params"] == total
+    assert all(map(math.isfinite, a["losses"] + b["losses"]))

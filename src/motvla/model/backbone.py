@@ -23,7 +23,7 @@ No generalist token attends to a query, so two implementations compute the same 
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -59,9 +59,12 @@ def component_of(name: str) -> str:
     return "generalist"
 
 
-@dataclass
-class FastOutput:
-    """Domain-expert outputs at the query positions."""
+class FastOutput(NamedTuple):
+    """Domain-expert outputs at the query positions.
+
+    A named tuple, not a dataclass: DeepSpeed ZeRO-3 finds the tensors of a module's outputs only in tuples,
+    lists and dicts, and without them it does not re-gather the module's own partitioned parameters (the
+    queries) for the backward pass."""
 
     hidden: torch.Tensor
     """(B, Q, D) final hidden states of the expert (after its final norm): h^DE."""

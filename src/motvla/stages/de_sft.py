@@ -161,6 +161,10 @@ class DomainExpertSFT(L.LightningModule):
             )
         frozen = [(n, p) for n, p in model.named_parameters() if not p.requires_grad]
         self.base_hash = fingerprint(frozen) if hp.variant != "generalist" else None
+        if self._device_mesh is not None:  # FSDP2 (ModelParallelStrategy): sharded after the fingerprint
+            from motvla.strategies import shard_mot
+
+            shard_mot(model, self._device_mesh)
         self.model = model
 
     def _datamodule(self):

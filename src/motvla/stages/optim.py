@@ -76,13 +76,21 @@ def check_finite_grads(
     finite are the parameters looked at one by one, so a finite gradient whose norm overflows is not refused.
     """
     named = [(n, p.grad) for n, p in named_params if p.grad is not None]
-    if not named:
-        return
-    grads = [g.detach() for _, g in named]
-    norms = torch._foreach_norm(grads)
-    if bool(torch.isfinite(torch.stack([n.float() for n in norms])).all()):
-        return
-    bad = [n for n, g in named if not bool(torch.isfinite(g).all())]
+    # FSDP2 shards the gradients (DTensors): each process checks its shard, and all agree on the verdict below
+    sharded = any(hasattr(g, "to_local") for _, g in named)
+    named = [(n, g.to_local() if hasattr(g, "to_local") else g) for n, g in named]
+    named = [(n, g) for n, g in named if g.numel()]
+    bad: list[str] = []
+    if named:
+        grads = [g.detach() for _, g in named]
+        norms = torch._foreach_norm(grads)
+        if not bool(torch.isfinite(torch.stack([n.float() for n in norms])).all()):
+            bad = [n for n, g in named if not bool(torch.isfinite(g).all())]
+    if sharded and torch.distributed.is_initialized():
+        flag = torch.tensor([float(bool(bad))], device=named[0][1].device if named else "cpu")
+        torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
+        if flag.item() and not bad:
+            bad = ["(in another process's shard)"]
     if not bad:
         return
     raise FloatingPointError(

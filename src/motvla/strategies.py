@@ -1,0 +1,203 @@
+"""Distributed strategies as configuration: DeepSpeed ZeRO on GPUs and on CPU, FSDP2 over MoT layers.
+
+The strategy of a run is a YAML fragment (``configs/strategy/*.yaml``) given as a second ``--config``; the
+stage modules and the data do not change with it.
+
+- :class:`DeepSpeedStrategy` is Lightning's, made to run on CPU processes as well (gloo; DeepSpeed's ``cpu``
+  accelerator). Lightning's refuses anything but CUDA; on CPU three CUDA-only assumptions are lifted: the guard
+  in ``setup_environment``, the device-index check of ``setup_distributed`` and the ``device_rank`` (the CUDA
+  index) given to ``deepspeed.initialize``, which is the local rank on CPU. On GPUs it is Lightning's
+  strategy, unchanged.
+- :func:`shard_mot` applies FSDP2's ``fully_shard`` to a :class:`motvla.model.MoTVLA` under Lightning's
+  ``ModelParallelStrategy``: each MoT layer (the generalist's and the expert's halves, which run together in
+  every forward) is one sharding unit, then the rest (embeddings, head, vision tower, queries) one more. The
+  stage modules call it from ``configure_model`` when the strategy gives them a device mesh.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from contextlib import contextmanager
+from typing import Any
+
+import torch
+from lightning.pytorch.strategies import DeepSpeedStrategy as _LightningDeepSpeed
+from lightning.pytorch.strategies import ModelParallelStrategy
+
+
+def _on_cpu() -> bool:
+    return not torch.cuda.is_available()
+
+
+# DeepSpeed picks its accelerator when first imported, and anything may import it (Lightning, or jsonargparse
+# reading the strategy's signature): on a machine without CUDA say "cpu" first, which also keeps its
+# auto-detection warning off stdout (it broke `motvla fit --print_config`).
+if _on_cpu():
+    os.environ.setdefault("DS_ACCELERATOR", "cpu")
+
+
+class DeepSpeedStrategy(_LightningDeepSpeed):
+    """Lightning's DeepSpeed strategy, also on CPU processes (gloo). Same arguments as Lightning's
+    (``stage``, ``offload_optimizer``, ``offload_parameters``, ``config`` = a DeepSpeed JSON file, ...).
+
+    The model is built whole on each process and partitioned by ``deepspeed.initialize`` (ZeRO-3 included), so
+    that loading weights, mirroring the expert and fingerprinting the frozen base see whole tensors; building a
+    model too large for one process directly into partitions is not done here.
+    """
+
+    strategy_name = "motvla_deepspeed"
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        if _on_cpu():
+            kwargs.setdefault("process_group_backend", "gloo")
+        if isinstance(kwargs.get("config"), str | os.PathLike):
+            kwargs["config"] = _config_path(kwargs["config"])
+        super().__init__(*args, **kwargs)
+
+    def _cpu(self) -> bool:
+        return self.root_device.type == "cpu"
+
+    def setup_environment(self) -> None:
+        if not self._cpu():
+            return super().setup_environment()
+        # Lightning's refuses a non-CUDA accelerator here; the parallel strategy's set-up is what remains
+        from lightning.pytorch.strategies import DDPStrategy
+
+        DDPStrategy.setup_environment(self)
+
+    def setup_distributed(self) -> None:
+        if not self._cpu():
+            return super().setup_distributed()
+        from lightning.fabric.utilities.seed import reset_seed
+
+        reset_seed()
+        self.set_world_ranks()
+        self._init_deepspeed_distributed()
+
+    def _device_rank(self) -> int:
+        index = self.root_device.index
+        return self.local_rank if index is None else index
+
+    def _setup_model_and_optimizer(self, model, optimizer, lr_scheduler=None):
+        import deepspeed
+
+        engine, opt, _, _ = deepspeed.initialize(
+            args=argparse.Namespace(device_rank=self._device_rank()),
+            config=self.config,
+            model=model,
+            model_parameters=filter(lambda p: p.requires_grad, model.parameters()),
+            optimizer=optimizer,
+            lr_scheduler=lr_scheduler,
+            dist_init_required=False,
+        )
+        return engine, opt
+
+    def _initialize_deepspeed_inference(self, model) -> None:
+        if not self._cpu():
+            return super()._initialize_deepspeed_inference(model)
+        # Lightning's reads root_device.index (None on CPU) for device_rank; the same with the local rank
+        import deepspeed
+        from lightning.pytorch.strategies.deepspeed import remove_module_hooks
+
+        config: dict[str, Any] = {"train_micro_batch_size_per_gpu": 1}
+        for k in ("fp16", "bf16"):
+            if k in self.config:
+                config[k] = self.config[k]
+        if self.zero_stage_3:
+            config["zero_allow_untested_optimizer"] = self.config["zero_allow_untested_optimizer"]
+            config["zero_optimization"] = self.config["zero_optimization"]
+        remove_module_hooks(model)
+        self.model, _, _, _ = deepspeed.initialize(
+            args=argparse.Namespace(device_rank=self._device_rank()),
+            config=config,
+            model=model,
+            optimizer=None,
+            lr_scheduler=None,
+            model_parameters=[],
+            dist_init_required=False,
+        )
+
+    @contextmanager
+    def model_sharded_context(self):
+        # whole on each process, partitioned by deepspeed.initialize (see the class docstring)
+        yield
+
+
+class FSDP2Strategy(ModelParallelStrategy):
+    """FSDP2 over every process: Lightning's ``ModelParallelStrategy`` with the data-parallel (sharding) group
+    spanning all processes of all nodes and no tensor parallelism (Lightning's ``"auto"`` would make the
+    sharding group the nodes and the processes of a node a tensor-parallel group). The stage modules shard
+    the model in ``configure_model`` with :func:`shard_mot`."""
+
+    strategy_name = "motvla_fsdp2"
+
+    def __init__(self, save_distributed_checkpoint: bool = True, **kwargs: Any) -> None:
+        super().__init__(
+            data_parallel_size="auto",
+            tensor_parallel_size=1,
+            save_distributed_checkpoint=save_distributed_checkpoint,
+            **kwargs,
+        )
+
+    def setup_environment(self) -> None:
+        if self._data_parallel_size == "auto":
+            self._data_parallel_size = self.num_nodes * self.num_processes
+        super().setup_environment()
+
+
+def _config_path(path: str | os.PathLike) -> str:
+    """A DeepSpeed JSON path as given (relative to the working directory), else relative to the repository
+    (``configs/deepspeed/zero3.json`` works from any directory of a source checkout)."""
+    from pathlib import Path
+
+    p = Path(path)
+    if p.is_file() or p.is_absolute():
+        return str(p)
+    repo = Path(__file__).resolve().parents[2] / p
+    if repo.is_file():
+        return str(repo)
+    raise FileNotFoundError(
+        f"no DeepSpeed config at {p} (nor at {repo}); pass the path of a JSON file such as configs/deepspeed/zero3.json"
+    )
+
+
+# Entry points of the model other than ``forward`` that run its own (root-unit) parameters
+_ROOT_METHODS = ("generalist_logits", "generalist_hidden", "joint_forward", "slow_reason")
+
+
+def shard_mot(model: torch.nn.Module, mesh: Any) -> torch.nn.Module:
+    """FSDP2 over a :class:`motvla.model.MoTVLA`: one ``fully_shard`` unit per half of each MoT layer (the
+    generalist's and the expert's: the fast path runs every generalist half over the prefix first, then every
+    expert half over the queries, so each unit is gathered once per pass, and the frozen halves' units reduce no
+    gradient), then the root (embeddings, head, norms, vision tower, queries). The layers are driven through
+    their halves' ``qkv`` / ``finish`` and the root through the entry points in ``_ROOT_METHODS`` besides
+    ``forward``, so those are registered as forward methods (FSDP2 gathers a unit's parameters around them).
+    FSDP2 keeps ``requires_grad`` per parameter: the frozen generalist gets no gradient and no optimizer state."""
+    from torch.distributed.fsdp import fully_shard, register_fsdp_forward_method
+
+    dp = mesh["data_parallel"] if "data_parallel" in (mesh.mesh_dim_names or ()) else mesh
+    for layer in model.layers:
+        for half in (layer.gen, layer.exp):
+            fully_shard(half, mesh=dp)
+            for name in ("qkv", "finish"):
+                register_fsdp_forward_method(half, name)
+    fully_shard(model, mesh=dp)
+    for name in _ROOT_METHODS:
+        if hasattr(model, name):
+            register_fsdp_forward_method(model, name)
+    return model
+
+
+def local_numel(params) -> int:
+    """Elements of ``params`` this process holds: a ZeRO-3 partition (``ds_tensor``), an FSDP2 shard (the
+    DTensor's local part) or the whole tensor."""
+    n = 0
+    for p in params:
+        if hasattr(p, "ds_tensor"):
+            n += p.ds_tensor.numel()
+        elif hasattr(p, "to_local"):
+            n += p.to_local().numel()
+        else:
+            n += p.numel()
+    return n

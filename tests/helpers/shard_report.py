@@ -1,0 +1,58 @@
+"""A callback for tests/test_distributed.py: what each process holds after a few steps under a strategy.
+
+Writes ``<out>/rank<k>.json``: the parameter elements this process holds (ZeRO-3 partitions, FSDP2 shards,
+or whole tensors), the model's total, the trainable and frozen totals, the optimizer-state elements this
+process holds, and the training losses it logged.
+"""
+
+import json
+from pathlib import Path
+
+import lightning as L
+import torch
+
+from motvla.strategies import local_numel
+
+
+def _state_numel(opt) -> int:
+    inner = getattr(opt, "optimizer", opt)  # DeepSpeed wraps torch's optimizer
+    n = 0
+    for st in inner.state.values():
+        for t in st.values():
+            if torch.is_tensor(t) and t.dim() > 0:
+                n += t.to_local().numel() if hasattr(t, "to_local") else t.numel()
+    return n
+
+
+def _full_numel(p) -> int:
+    if hasattr(p, "ds_numel"):
+        return p.ds_numel
+    return p.numel()  # a DTensor's numel is the global one
+
+
+class ShardReport(L.Callback):
+    def __init__(self, out: str) -> None:
+        self.out = out
+        self.losses: list[float] = []
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        loss = outputs["loss"] if isinstance(outputs, dict) else outputs
+        self.losses.append(float(loss.detach().float()))
+
+    def on_train_end(self, trainer, pl_module) -> None:
+        model = pl_module.model if hasattr(pl_module, "model") else pl_module
+        for m in model.modules():  # FSDP2 leaves the root unit gathered after a forward: what is held at rest
+            if hasattr(m, "reshard") and hasattr(m, "unshard"):
+                m.reshard()
+        params = list(model.parameters())
+        report = {
+            "world_size": trainer.world_size,
+            "local_params": local_numel(params),
+            "total_params": sum(_full_numel(p) for p in params),
+            "trainable_params": sum(_full_numel(p) for p in params if p.requires_grad),
+            "optimizer_state": _state_numel(trainer.optimizers[0]),
+            "losses": self.losses,
+            "global_step": trainer.global_step,
+        }
+        Path(self.out).mkdir(parents=True, exist_ok=True)
+        (Path(self.out) / f"rank{trainer.global_rank}.json").write_text(json.dumps(report))
