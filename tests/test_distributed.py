@@ -177,3 +177,39 @@ def test_stage1_trains_under_each_strategy_fragment(strategy, tmp_path):
     else:
         assert a["local_params"] == b["local_params"] == total
     assert all(map(math.isfinite, a["losses"] + b["losses"]))
+
+
+def _fixed_batch_fit(strategy: str, devices: int, tmp_path) -> dict:
+    out = tmp_path / f"{strategy}.json"
+    env = {**os.environ, "TORCH_EXTENSIONS_DIR": str(EXT_DIR)}
+    r = subprocess.run(
+        [sys.executable, str(HELPERS / "fixed_batch_fit.py"), strategy, str(devices), str(out)],
+        capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-5000:]
+    return json.loads(out.read_text())
+
+
+@pytest.fixture(scope="module")
+def single_process(tmp_path_factory):
+    return _fixed_batch_fit("single", 1, tmp_path_factory.mktemp("single"))
+
+
+@pytest.mark.distributed
+@pytest.mark.parametrize("strategy", STRATEGIES)
+def test_two_processes_train_like_one_on_the_same_global_batch(strategy, single_process, tmp_path):
+    """6 steps on the same 6 global batches of 8 (2 x 4 on two processes), fp32: the held-out loss afterwards.
+
+    Measured: 9.5465 on one process, 9.5489 under every strategy (the four agree to 1e-6). They differ from
+    one process because a process's loss is the mean over its own answer tokens and the gradients of the two
+    are averaged, where one process takes the mean over all tokens of the batch: 0.03% here. 0.5% bounds that
+    weighting with room and still fails a run whose processes do not train on their own halves (a control
+    where both train on the first half: 9.7627, 2.3% off)."""
+    if strategy.startswith("deepspeed"):
+        pytest.importorskip(
+            "deepspeed", reason="the deepspeed extra (scripts/setup.sh installs it by default)"
+        )
+    got = _fixed_batch_fit(strategy, 2, tmp_path)
+    want = single_process["held_out_loss"]
+    assert abs(got["held_out_loss"] - want) / want < 0.005, (strategy, got["held_out_loss"], want)
+    assert got["train_losses"][-1] < got["train_losses"][0]

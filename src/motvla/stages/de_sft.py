@@ -281,8 +281,12 @@ class DomainExpertSFT(L.LightningModule):
                 by_source[s].append(per_sample[i])
         for s, v in by_source.items():
             self.log(f"train/{s}/loss", torch.stack(v).mean().detach(), batch_size=len(v))
-        if st["n"] == 0:
-            return None  # a batch of slow samples only: nothing for the expert to learn
+        if st["n"] == 0:  # a batch of slow samples only: nothing for the expert to learn
+            if self.trainer.world_size == 1:
+                return None
+            # with several processes every rank runs the backward pass (its gradient collectives) or the
+            # others wait for it: the loss here is zero and so are its gradients
+            return loss
         self._batch_keys = list(batch["key"])
         check_finite_loss(loss, self.global_step, self._batch_keys)
         return loss
