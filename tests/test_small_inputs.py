@@ -285,3 +285,38 @@ def test_episodes_without_a_feature_cache_name_the_cache_command(tmp_path):
         "`motvla data cache-features --ckpt runs/de_sft/checkpoints/last.ckpt --episodes "
         f"{train} --out runs/features/PickCube-v1/train`" in str(e.value)
     )
+
+
+# ---------------------------------------------------------------------------------------------- bf16 on CPU
+
+
+def test_bf16_on_a_cpu_without_native_bf16_trains_in_fp32(monkeypatch):
+    """An AVX2-only CPU runs bf16 matmuls ~50x slower than fp32 (measured on this session's AMD EPYC), which
+    made the demo's stage 1 take over an hour instead of minutes; such a run switches to 32-true, saying so."""
+    import motvla.config_checks as cc
+
+    monkeypatch.setattr(cc, "cpu_bf16_slowdown", lambda: 48.0)
+    assert cc.cpu_precision({"precision": "bf16-mixed", "accelerator": "cpu"}) == "32-true"
+    assert cc.cpu_precision({"precision": "bf16-mixed", "accelerator": "gpu"}) is None
+    assert cc.cpu_precision({"precision": "32-true", "accelerator": "cpu"}) is None
+    monkeypatch.setattr(cc, "cpu_bf16_slowdown", lambda: 0.8)  # a CPU with AVX512-BF16 / AMX
+    assert cc.cpu_precision({"precision": "bf16-mixed", "accelerator": "cpu"}) is None
+
+
+def test_the_fit_command_switches_a_slow_bf16_run_to_fp32(tmp_path, monkeypatch):
+    import motvla.config_checks as cc
+
+    monkeypatch.setattr(cc, "cpu_bf16_slowdown", lambda: 48.0)
+    monkeypatch.chdir(tmp_path)
+    cfg = tmp_path / "boring.yaml"
+    cfg.write_text(BORING.replace("accelerator: cpu", "accelerator: cpu\n  precision: bf16-mixed"))
+    with pytest.warns(UserWarning, match=r"precision=bf16-mixed .*48x slower than fp32.*training in 32-true"):
+        main(["fit", "--config", str(cfg)])
+    assert "precision: 32-true" in (tmp_path / "run" / "config.yaml").read_text()  # what the run used
+    monkeypatch.setenv("MOTVLA_KEEP_PRECISION", "1")
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        main(["fit", "--config", str(cfg)])
+    assert not [w for w in caught if "32-true" in str(w.message)]

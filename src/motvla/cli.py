@@ -112,7 +112,29 @@ def lightning_cli(args: list[str] | None) -> None:
             naming the key, before anything is built from it (it used to become a folder of that name)."""
             from motvla.config_checks import check_unresolved
 
-            check_unresolved((self.config[self.subcommand] if self.subcommand else self.config).as_dict())
+            config = self.config[self.subcommand] if self.subcommand else self.config
+            check_unresolved(config.as_dict())
+            self._cpu_precision(config)
+
+        def _cpu_precision(self, config) -> None:
+            """bf16 autocast on a CPU without native bf16 is 10-40x slower than fp32 for a stage-1 step: such a
+            run trains in 32-true instead, said in a warning (``MOTVLA_KEEP_PRECISION=1`` keeps the file's)."""
+            import warnings
+
+            from motvla.config_checks import cpu_bf16_slowdown, cpu_precision
+
+            trainer = config.get("trainer")
+            if trainer is None or os.environ.get("MOTVLA_KEEP_PRECISION"):
+                return
+            new = cpu_precision(dict(trainer))
+            if new is not None:
+                warnings.warn(
+                    f"trainer.precision={trainer['precision']} runs bf16 matmuls, which this CPU does not have "
+                    f"natively ({cpu_bf16_slowdown():.0f}x slower than fp32, measured now): training in {new} "
+                    "instead. MOTVLA_KEEP_PRECISION=1 keeps the configured precision.",
+                    stacklevel=2,
+                )
+                trainer["precision"] = new
 
     MotvlaCLI(
         LightningModule,

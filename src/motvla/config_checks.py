@@ -58,3 +58,40 @@ def check_unresolved(config: Mapping[str, Any], where: str | None = None) -> Non
         f"{where + ': ' if where else ''}{key} holds the unresolved interpolation ${{{expr}}}{others}: "
         f"{_advice(expr)}. Nothing was run."
     )
+
+
+def cpu_bf16_slowdown(size: int = 256, repeats: int = 3) -> float:
+    """How many times slower a bf16 matmul is than an fp32 one on this CPU (median of ``repeats``, a few ms).
+
+    CPUs with native bf16 (AVX512-BF16, AMX) run it about as fast as fp32 or faster; others (AVX2 only, e.g.
+    many AMD EPYC and laptop parts) fall back to a path measured 60x slower for 1024 x 1024 here, which makes a
+    bf16-mixed stage-1 step 10-40x slower than fp32."""
+    import time
+
+    import torch
+
+    a = torch.randn(size, size)
+
+    def median(x: torch.Tensor) -> float:
+        x @ x  # warm-up
+        times = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            x @ x
+            times.append(time.perf_counter() - t)
+        return sorted(times)[len(times) // 2]
+
+    return median(a.bfloat16()) / max(median(a), 1e-9)
+
+
+def cpu_precision(trainer: dict) -> str | None:
+    """The precision to use instead of a bf16 one when the run is on this machine's CPU and bf16 is slow here
+    (more than 4x fp32, :func:`cpu_bf16_slowdown`), else None. ``trainer`` is the trainer's configuration."""
+    import torch
+
+    precision = str(trainer.get("precision") or "")
+    accelerator = str(trainer.get("accelerator") or "auto")
+    on_cpu = accelerator == "cpu" or (accelerator == "auto" and not torch.cuda.is_available())
+    if not precision.startswith("bf16") or not on_cpu:
+        return None
+    return "32-true" if cpu_bf16_slowdown() > 4 else None
