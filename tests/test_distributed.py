@@ -177,6 +177,21 @@ def test_stage1_trains_under_each_strategy_fragment(strategy, tmp_path):
     else:
         assert a["local_params"] == b["local_params"] == total
     assert all(map(math.isfinite, a["losses"] + b["losses"]))
+    if strategy in ("deepspeed_zero3", "fsdp2"):
+        _planner_agrees(tmp_path, strategy, a)
+
+
+def _planner_agrees(tmp_path, strategy: str, measured: dict) -> None:
+    """`motvla plan` for the same stage file, strategy, 2 GPUs and the precision the run used: its parameter and
+    optimizer bytes per process within 10% of what a process held (the issue's bound)."""
+    from motvla.plan import count_stage1, per_gpu
+
+    cfg = yaml.safe_load(next(tmp_path.glob("de_sft-*.yaml")).read_text())
+    m = count_stage1(cfg["model"]["init_args"])
+    g = per_gpu(m, strategy, 2, measured["precision"], batch=4, seq=512)
+    moments = g.optimizer - g.master  # what torch's AdamW holds (DeepSpeed keeps its fp32 copy elsewhere)
+    assert abs(g.params - measured["local_param_bytes"]) <= 0.1 * measured["local_param_bytes"], (g, measured)
+    assert abs(moments - measured["optimizer_bytes"]) <= 0.1 * measured["optimizer_bytes"], (g, measured)
 
 
 def _fixed_batch_fit(strategy: str, devices: int, tmp_path) -> dict:

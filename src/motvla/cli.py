@@ -84,9 +84,41 @@ def parser(specs: dict | None = None):
         sub.add_subcommand(
             name, ArgumentParser(add_help=False), help=f"LightningCLI {name} (see `motvla {name} --help`)"
         )
+    sub.add_subcommand(
+        "plan",
+        ArgumentParser(add_help=False),
+        help="per-GPU memory of a stage under each strategy: motvla plan --config stages/<stage>.yaml "
+        "[--config configs/strategy/<s>.yaml] --gpus 8 [--nodes M] [--gpu-memory 80GB] [--json]",
+    )
     for name, spec in (specs or _commands()).items():
         _add(sub, name, spec)
     return p
+
+
+def _run_plan(argv: list[str]) -> None:
+    """``motvla plan``: its own parser, because it takes several ``--config`` files (a stage and fragments) where
+    the other commands' ``--config`` is a file of their own arguments."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog="motvla plan", description=_plan_doc())
+    p.add_argument("--config", action="append", default=[], help="a stage file, then fragments (repeatable)")
+    p.add_argument("--gpus", type=int, default=8, help="GPUs per node")
+    p.add_argument("--nodes", type=int, default=1)
+    p.add_argument("--gpu-memory", "--gpu_memory", default="80GB", help="memory of one GPU, e.g. 80GB")
+    p.add_argument("--json", action="store_true", help="print one JSON object of bytes per GPU per strategy")
+    a = p.parse_args(argv)
+    from motvla.plan import plan
+
+    try:
+        plan(a.config, gpus=a.gpus, nodes=a.nodes, gpu_memory=a.gpu_memory, as_json=a.json)
+    except (ValueError, FileNotFoundError) as e:
+        if os.environ.get("MOTVLA_DEBUG"):
+            raise
+        _fail("plan", str(e))
+
+
+def _plan_doc() -> str:
+    return "Per-GPU memory of a stage under each strategy (parameters, gradients, optimizer, activations)."
 
 
 def lightning_cli(args: list[str] | None) -> None:
@@ -287,6 +319,9 @@ def main(argv: list[str] | None = None) -> None:
         # several times slower; flush them to zero first thing, before torch starts its intra-op thread pool.
         torch.set_flush_denormal(True)
         _run_lightning(argv, explicit)
+        return
+    if argv and argv[0] == "plan":
+        _run_plan(argv[1:])
         return
     from jsonargparse import ArgumentError
 

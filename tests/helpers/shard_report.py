@@ -14,14 +14,20 @@ import torch
 from motvla.strategies import local_numel
 
 
-def _state_numel(opt) -> int:
+def _local(t):
+    return t.ds_tensor if hasattr(t, "ds_tensor") else (t.to_local() if hasattr(t, "to_local") else t)
+
+
+def _state(opt) -> tuple[int, int]:
+    """(elements, bytes) of the optimizer state (AdamW's moments) this process holds."""
     inner = getattr(opt, "optimizer", opt)  # DeepSpeed wraps torch's optimizer
-    n = 0
+    n = b = 0
     for st in inner.state.values():
         for t in st.values():
             if torch.is_tensor(t) and t.dim() > 0:
-                n += t.to_local().numel() if hasattr(t, "to_local") else t.numel()
-    return n
+                n += _local(t).numel()
+                b += _local(t).numel() * t.element_size()
+    return n, b
 
 
 def _full_numel(p) -> int:
@@ -48,9 +54,12 @@ class ShardReport(L.Callback):
         report = {
             "world_size": trainer.world_size,
             "local_params": local_numel(params),
+            "local_param_bytes": sum(_local(p).numel() * p.element_size() for p in params),
+            "precision": str(trainer.precision),
             "total_params": sum(_full_numel(p) for p in params),
             "trainable_params": sum(_full_numel(p) for p in params if p.requires_grad),
-            "optimizer_state": _state_numel(trainer.optimizers[0]),
+            "optimizer_state": _state(trainer.optimizers[0])[0],
+            "optimizer_bytes": _state(trainer.optimizers[0])[1],
             "losses": self.losses,
             "global_step": trainer.global_step,
         }

@@ -1,0 +1,236 @@
+"""``motvla plan``: per-GPU memory of a stage under each strategy, before anything is launched.
+
+The model is built on the meta device from the stage file (no memory, seconds even for the 14B preset), its
+parameters counted as the stage counts them (the trainable set of ``configure_model``: the frozen generalist
+is weights only, with no gradient and no optimizer state), and the bytes per GPU laid out per strategy:
+
+============================ ============== ============== ==================== =====================
+strategy                     parameters     gradients      optimizer (AdamW)    notes
+============================ ============== ============== ==================== =====================
+ddp                          P * w          T * w          T * 8                every GPU holds all
+deepspeed_zero2              P * w          T * w / N      T * (8 + m) / N      m = 4: fp32 master
+deepspeed_zero3              P * w / N      T * w / N      T * (8 + m) / N      copy when w = 2
+deepspeed_zero3_offload      (CPU)          T * w / N      (CPU)                GPU: working set only
+fsdp2                        P * w / N      T * w / N      T * 8 / N            fp32 sharded params
+============================ ============== ============== ==================== =====================
+
+``P`` all parameters, ``T`` the trainable ones, ``N`` GPUs in all (nodes x GPUs per node), ``w`` bytes per
+weight: 4 under ``32-true`` and ``bf16-mixed`` with Lightning's strategies (autocast keeps fp32 weights), 2
+under DeepSpeed's bf16 (it casts the module and keeps an fp32 master copy of the trainable weights in its
+optimizer) and under ``bf16-true``. Activations are an estimate for one micro-batch at the data's
+``batch_size`` and ``max_tokens`` (Korthikanti et al.'s per-layer ``s*b*h*(34 + 5*a*s/h)`` bytes at 16 bits
+for what trains; the frozen prefix under ``no_grad`` keeps only its K/V, which the expert's attention reads),
+with and without activation checkpointing. A verdict compares the total with ``--gpu-memory`` less 10% (CUDA
+context, fragmentation) and says what to change. Stage 1 (``de_sft``) only for now: stage 2's action expert
+takes its sizes from the data.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+STRATEGIES = ("ddp", "deepspeed_zero2", "deepspeed_zero3", "deepspeed_zero3_offload", "fsdp2")
+GiB = 1024**3
+
+
+@dataclass
+class ModelCount:
+    """What the stage trains, counted on the meta device."""
+
+    total: int
+    trainable: int
+    hidden: int
+    layers: int
+    heads: int
+    kv_dim: int
+    queries: int
+    trains_generalist: bool
+
+
+@dataclass
+class PerGPU:
+    params: int
+    grads: int
+    optimizer: int
+    activations: int
+    activations_checkpointed: int
+    master: int = 0  # of ``optimizer``: DeepSpeed's fp32 copy of the trainable weights under a 16-bit model
+
+    @property
+    def total(self) -> int:
+        return self.params + self.grads + self.optimizer + self.activations
+
+
+def parse_bytes(text: str) -> int:
+    """``80GB``, ``80GiB``, ``141g``, ``24000MB`` -> bytes (GB read as GiB: what nvidia-smi reports)."""
+    m = re.fullmatch(r"\s*([0-9.]+)\s*([kmgt]?)(i?b)?\s*", str(text).lower())
+    if not m:
+        raise ValueError(f"--gpu-memory {text!r}: give a size such as 80GB or 141GiB")
+    return int(float(m.group(1)) * 1024 ** "_kmgt".index(m.group(2) or "_"))
+
+
+def load_stage(configs: list[str]) -> dict[str, Any]:
+    """The stage files and fragments merged in order, as LightningCLI merges them (later keys win, lists of
+    callbacks do not matter here)."""
+    import yaml
+
+    if not configs:
+        raise ValueError("give the stage file: motvla plan --config stages/de_sft.yaml [--config <strategy>]")
+    merged: dict[str, Any] = {}
+
+    def merge(a: dict, b: dict) -> dict:
+        for k, v in b.items():
+            a[k] = merge(dict(a.get(k) or {}), v) if isinstance(v, dict) and isinstance(a.get(k), dict) else v
+        return a
+
+    for c in configs:
+        p = Path(c)
+        if not p.is_file():
+            raise FileNotFoundError(f"no config file at {p}")
+        merge(merged, yaml.safe_load(p.read_text()) or {})
+    return merged
+
+
+def count_stage1(model_args: dict[str, Any]) -> ModelCount:
+    """Builds the stage-1 backbone of ``model_args`` (DomainExpertSFT's arguments) on the meta device and counts
+    its parameters and the trainable set, as the stage's ``configure_model`` chooses it."""
+    import torch
+
+    from motvla.inference.checkpoints import build_stage1_backbone
+    from motvla.stages.de_sft import DEFAULT_TRAINABLE
+    from motvla.stages.freezing import set_trainable
+
+    hp = {"preset": "debug", "variant": "expert", "lora_rank": 0, "lora_alpha": 16, **model_args}
+    if any(hp.get(k) for k in ("generalist_dir", "bagel_dir", "init_dir")):
+        raise ValueError(
+            "motvla plan builds presets on the meta device; for a model directory, plan with the preset of the same "
+            "shapes (--config with model.init_args.preset: 7b for Qwen2.5-7B / BAGEL-7B-MoT, 0.5b for Qwen2.5-0.5B)"
+        )
+    with torch.device("meta"):
+        model = build_stage1_backbone(hp)
+    trainable = list(hp.get("trainable") or DEFAULT_TRAINABLE[hp["variant"]])
+    if not hp.get("trainable") and model.state_encoder is not None:
+        trainable.append("state")
+    if hp["lora_rank"] > 0:
+        trainable = [*(t for t in trainable if t != "expert"), "*lora_A*", "*lora_B*", "expert_norm.weight"]
+    names = set(set_trainable(model, trainable))
+    params = dict(model.named_parameters())
+    c = model.config
+    head_dim = c.hidden_size // c.num_attention_heads
+    return ModelCount(
+        total=sum(p.numel() for p in params.values()),
+        trainable=sum(params[n].numel() for n in names),
+        hidden=c.hidden_size,
+        layers=c.num_hidden_layers,
+        heads=c.num_attention_heads,
+        kv_dim=c.num_key_value_heads * head_dim,
+        queries=c.num_queries,
+        trains_generalist=any(".gen." in n for n in names),
+    )
+
+
+def activations(m: ModelCount, batch: int, seq: int) -> tuple[int, int]:
+    """(bytes without, with activation checkpointing) of one micro-batch's training activations (16-bit)."""
+
+    def layers_full(s: int) -> int:  # Korthikanti et al., bytes per layer at 16 bits, times the layers
+        return int(s * batch * m.hidden * (34 + 5 * m.heads * s / m.hidden)) * m.layers
+
+    kv = 2 * m.layers * batch * seq * m.kv_dim * 2  # the prefix's K/V (the expert attends to it)
+    q = m.queries + 1
+    if m.trains_generalist:
+        full = layers_full(seq) + layers_full(q) + kv
+        ckpt = 2 * m.layers * batch * (seq + q) * m.hidden * 2 + layers_full(seq) // m.layers + kv
+    else:
+        full = layers_full(q) + kv
+        ckpt = 2 * m.layers * batch * q * m.hidden * 2 + layers_full(q) // m.layers + kv
+    return full, ckpt
+
+
+def per_gpu(m: ModelCount, strategy: str, n: int, precision: str, batch: int, seq: int) -> PerGPU:
+    """Bytes on one GPU of ``n`` for ``strategy`` (see the module docstring's table)."""
+    deepspeed = strategy.startswith("deepspeed")
+    half = precision.startswith("16") or precision.startswith("bf16")
+    w = 2 if (deepspeed and half) or precision in ("bf16-true", "16-true") else 4
+    master = 4 if deepspeed and w == 2 else 0
+    P, T = m.total, m.trainable
+    act, act_ckpt = activations(m, batch, seq)
+    if strategy == "ddp":
+        return PerGPU(P * w, T * w, T * 8, act, act_ckpt)
+    if strategy == "deepspeed_zero2":
+        return PerGPU(P * w, T * w // n, T * (8 + master) // n, act, act_ckpt, T * master // n)
+    if strategy == "deepspeed_zero3":
+        return PerGPU(P * w // n, T * w // n, T * (8 + master) // n, act, act_ckpt, T * master // n)
+    if strategy == "deepspeed_zero3_offload":
+        # parameters and optimizer in CPU memory; on the GPU the gathered layer (prefetch) and the gradients
+        largest_layer = (P - T) // max(1, m.layers) if m.layers else 0
+        return PerGPU(2 * largest_layer * w, T * w // n, 0, act, act_ckpt)
+    if strategy == "fsdp2":
+        return PerGPU(P * w // n, T * w // n, T * 8 // n, act, act_ckpt)
+    raise ValueError(f"unknown strategy {strategy!r}; one of {', '.join(STRATEGIES)}")
+
+
+def plan(
+    configs: list[str], gpus: int = 8, nodes: int = 1, gpu_memory: str = "80GB", as_json: bool = False
+) -> dict[str, dict[str, int]]:
+    """The plan of the stage in ``configs`` on ``nodes`` x ``gpus``: printed as a table with a verdict per
+    strategy, or as one JSON object ``{strategy: {params, grads, optimizer, activations, total}}`` in bytes."""
+    if gpus < 1 or nodes < 1:
+        raise ValueError(f"--gpus and --nodes must be >= 1, got {gpus} and {nodes}")
+    cfg = load_stage(configs)
+    model = cfg.get("model") or {}
+    if not str(model.get("class_path", "")).endswith("DomainExpertSFT"):
+        raise ValueError(
+            f"motvla plan covers stage 1 (motvla.stages.de_sft.DomainExpertSFT) so far; {configs[0]} is "
+            f"{model.get('class_path')!r}"
+        )
+    m = count_stage1(dict(model.get("init_args") or {}))
+    data = (cfg.get("data") or {}).get("init_args") or {}
+    trainer = cfg.get("trainer") or {}
+    batch, seq = int(data.get("batch_size", 8)), int(data.get("max_tokens", 512))
+    precision = str(trainer.get("precision", "32-true"))
+    n = gpus * nodes
+    budget = int(parse_bytes(gpu_memory) * 0.9)
+    out = {}
+    rows = []
+    for s in STRATEGIES:
+        g = per_gpu(m, s, n, precision, batch, seq)
+        out[s] = {k: getattr(g, k) for k in ("params", "grads", "optimizer", "activations", "total")}
+        ckpt_total = g.total - g.activations + g.activations_checkpointed
+        if g.total <= budget:
+            verdict = "fits"
+            if s == "deepspeed_zero3_offload":  # what moved to the host
+                cpu = (m.total * (2 if precision.startswith(("bf16", "16")) else 4) + m.trainable * 12) * gpus // n
+                verdict += f" (needs {cpu / GiB:.0f} GiB of CPU memory per node for weights and optimizer)"
+        elif ckpt_total <= budget:
+            verdict = "fits with activation checkpointing"
+        else:
+            verdict = "does not fit: " + _advice(s, g, budget, n)
+        rows.append((s, g, ckpt_total, verdict))
+    if as_json:
+        print(json.dumps(out))
+        return out
+    print(
+        f"[motvla plan] {configs[0]}: {m.total / 1e9:.3f}B parameters, {m.trainable / 1e6:.1f}M trainable, "
+        f"{precision}, micro-batch {batch} x {seq} tokens, {nodes} node(s) x {gpus} GPU(s), "
+        f"{gpu_memory} each (planning to 90%)"
+    )
+    print(
+        f"  {'strategy':<26}{'params':>9}{'grads':>9}{'optim':>9}{'activ':>9}{'total':>9}{'w/ ckpt':>9}  GiB"
+    )
+    for s, g, ckpt_total, verdict in rows:
+        cells = [g.params, g.grads, g.optimizer, g.activations, g.total, ckpt_total]
+        print(f"  {s:<26}" + "".join(f"{c / GiB:>9.2f}" for c in cells) + f"  {verdict}")
+    return out
+
+
+def _advice(strategy: str, g: PerGPU, budget: int, n: int) -> str:
+    weights = g.params + g.grads + g.optimizer
+    if weights > budget:
+        if strategy in ("ddp", "deepspeed_zero2"):
+            return "the weights alone exceed the GPU; shard them (deepspeed_zero3 or fsdp2) or use more GPUs"
+        return f"the sharded weights exceed the GPU at {n} GPU(s); use more GPUs or deepspeed_zero3_offload"
+    return "the activations exceed what is left; lower data.batch_size or data.max_tokens"
