@@ -295,22 +295,24 @@ def test_bf16_on_a_cpu_without_native_bf16_trains_in_fp32(monkeypatch):
     made the demo's stage 1 take over an hour instead of minutes; such a run switches to 32-true, saying so."""
     import motvla.config_checks as cc
 
-    monkeypatch.setattr(cc, "cpu_bf16_slowdown", lambda: 48.0)
+    monkeypatch.setattr(cc, "native_bf16", lambda: False)
     assert cc.cpu_precision({"precision": "bf16-mixed", "accelerator": "cpu"}) == "32-true"
     assert cc.cpu_precision({"precision": "bf16-mixed", "accelerator": "gpu"}) is None
     assert cc.cpu_precision({"precision": "32-true", "accelerator": "cpu"}) is None
-    monkeypatch.setattr(cc, "cpu_bf16_slowdown", lambda: 0.8)  # a CPU with AVX512-BF16 / AMX
+    monkeypatch.setattr(cc, "native_bf16", lambda: True)  # a CPU with AVX512-BF16 / AMX
+    assert cc.cpu_precision({"precision": "bf16-mixed", "accelerator": "cpu"}) is None
+    monkeypatch.setattr(cc, "native_bf16", lambda: None)  # flags unreadable: nothing changes
     assert cc.cpu_precision({"precision": "bf16-mixed", "accelerator": "cpu"}) is None
 
 
 def test_the_fit_command_switches_a_slow_bf16_run_to_fp32(tmp_path, monkeypatch):
     import motvla.config_checks as cc
 
-    monkeypatch.setattr(cc, "cpu_bf16_slowdown", lambda: 48.0)
+    monkeypatch.setattr(cc, "native_bf16", lambda: False)
     monkeypatch.chdir(tmp_path)
     cfg = tmp_path / "boring.yaml"
     cfg.write_text(BORING.replace("accelerator: cpu", "accelerator: cpu\n  precision: bf16-mixed"))
-    with pytest.warns(UserWarning, match=r"precision=bf16-mixed .*48x slower than fp32.*training in 32-true"):
+    with pytest.warns(UserWarning, match=r"precision=bf16-mixed .*not have natively.*training in 32-true"):
         main(["fit", "--config", str(cfg)])
     assert "precision: 32-true" in (tmp_path / "run" / "config.yaml").read_text()  # what the run used
     monkeypatch.setenv("MOTVLA_KEEP_PRECISION", "1")

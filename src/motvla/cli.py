@@ -153,7 +153,7 @@ def lightning_cli(args: list[str] | None) -> None:
             run trains in 32-true instead, said in a warning (``MOTVLA_KEEP_PRECISION=1`` keeps the file's)."""
             import warnings
 
-            from motvla.config_checks import cpu_bf16_slowdown, cpu_precision
+            from motvla.config_checks import cpu_precision
 
             trainer = config.get("trainer")
             if trainer is None or os.environ.get("MOTVLA_KEEP_PRECISION"):
@@ -162,8 +162,8 @@ def lightning_cli(args: list[str] | None) -> None:
             if new is not None:
                 warnings.warn(
                     f"trainer.precision={trainer['precision']} runs bf16 matmuls, which this CPU does not have "
-                    f"natively ({cpu_bf16_slowdown():.0f}x slower than fp32, measured now): training in {new} "
-                    "instead. MOTVLA_KEEP_PRECISION=1 keeps the configured precision.",
+                    f"natively (no AVX512-BF16 / AMX / BF16 flag; 48x slower than fp32 where measured): training "
+                    f"in {new} instead. MOTVLA_KEEP_PRECISION=1 keeps the configured precision.",
                     stacklevel=2,
                 )
                 trainer["precision"] = new

@@ -60,33 +60,29 @@ def check_unresolved(config: Mapping[str, Any], where: str | None = None) -> Non
     )
 
 
-def cpu_bf16_slowdown(size: int = 256, repeats: int = 3) -> float:
-    """How many times slower a bf16 matmul is than an fp32 one on this CPU (median of ``repeats``, a few ms).
+def native_bf16() -> bool | None:
+    """Whether this CPU computes bf16 matmuls natively: x86 with AVX512-BF16 or AMX-BF16, Arm with the BF16
+    extension (its ``/proc/cpuinfo`` flags); None where that cannot be read (then nothing is changed).
 
-    CPUs with native bf16 (AVX512-BF16, AMX) run it about as fast as fp32 or faster; others (AVX2 only, e.g.
-    many AMD EPYC and laptop parts) fall back to a path measured 60x slower for 1024 x 1024 here, which makes a
-    bf16-mixed stage-1 step 10-40x slower than fp32."""
-    import time
-
-    import torch
-
-    a = torch.randn(size, size)
-
-    def median(x: torch.Tensor) -> float:
-        x @ x  # warm-up
-        times = []
-        for _ in range(repeats):
-            t = time.perf_counter()
-            x @ x
-            times.append(time.perf_counter() - t)
-        return sorted(times)[len(times) // 2]
-
-    return median(a.bfloat16()) / max(median(a), 1e-9)
+    A flag, not a timing: every process of a run must decide alike (a rank in fp32 beside one in bf16 is a
+    collective of the wrong size). Without it (AVX2 only, e.g. many AMD EPYC and laptop parts) a bf16 matmul
+    was measured 48x slower than fp32 on this machine, a bf16-mixed stage-1 step 10-40x slower."""
+    try:
+        text = open("/proc/cpuinfo").read()
+    except OSError:
+        return None
+    flags = set()
+    for line in text.splitlines():
+        if line.lower().startswith(("flags", "features")):
+            flags.update(line.split(":", 1)[1].split())
+    if not flags:
+        return None
+    return bool(flags & {"avx512_bf16", "amx_bf16", "bf16"})
 
 
 def cpu_precision(trainer: dict) -> str | None:
-    """The precision to use instead of a bf16 one when the run is on this machine's CPU and bf16 is slow here
-    (more than 4x fp32, :func:`cpu_bf16_slowdown`), else None. ``trainer`` is the trainer's configuration."""
+    """The precision to use instead of a bf16 one when the run is on a CPU without native bf16
+    (:func:`native_bf16`), else None. ``trainer`` is the trainer's configuration."""
     import torch
 
     precision = str(trainer.get("precision") or "")
@@ -94,4 +90,4 @@ def cpu_precision(trainer: dict) -> str | None:
     on_cpu = accelerator == "cpu" or (accelerator == "auto" and not torch.cuda.is_available())
     if not precision.startswith("bf16") or not on_cpu:
         return None
-    return "32-true" if cpu_bf16_slowdown() > 4 else None
+    return "32-true" if native_bf16() is False else None

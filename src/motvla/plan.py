@@ -203,7 +203,11 @@ def plan(
         if g.total <= budget:
             verdict = "fits"
             if s == "deepspeed_zero3_offload":  # what moved to the host
-                cpu = (m.total * (2 if precision.startswith(("bf16", "16")) else 4) + m.trainable * 12) * gpus // n
+                cpu = (
+                    (m.total * (2 if precision.startswith(("bf16", "16")) else 4) + m.trainable * 12)
+                    * gpus
+                    // n
+                )
                 verdict += f" (needs {cpu / GiB:.0f} GiB of CPU memory per node for weights and optimizer)"
         elif ckpt_total <= budget:
             verdict = "fits with activation checkpointing"
