@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 import re
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 from omegaconf.errors import OmegaConfBaseException
@@ -68,7 +69,7 @@ def native_bf16() -> bool | None:
     collective of the wrong size). Without it (AVX2 only, e.g. many AMD EPYC and laptop parts) a bf16 matmul
     was measured 48x slower than fp32 on this machine, a bf16-mixed stage-1 step 10-40x slower."""
     try:
-        text = open("/proc/cpuinfo").read()
+        text = Path("/proc/cpuinfo").read_text()
     except OSError:
         return None
     flags = set()
