@@ -360,25 +360,12 @@ def test_training_holds_its_checkpoint_directory(tmp_path):
 
 
 def _episodes(path: Path) -> None:
-    from motvla.data.formats import EPISODE_FORMAT, Episode
+    """3 episodes of 4 frames (the small episodes of tests/test_nonfinite.py)."""
+    from tests.test_nonfinite import _episode
 
-    def make(i: int) -> Episode:
-        rng = np.random.default_rng(i)
-        return Episode(
-            key=f"ep-{i:04d}",
-            rgb=rng.integers(0, 255, (4, 8, 8, 3), dtype=np.uint8),
-            state=rng.normal(size=(4, 3)).astype(np.float32),
-            actions=rng.normal(size=(4, 2)).astype(np.float32),
-            step=np.zeros(4, np.int64),
-            step_texts=["Reach."],
-            task_prompts=["Reach the cube."],
-            env_id="PickCube-v1",
-            control_mode="pd_ee_delta_pos",
-            seed=i,
-            success=True,
-        )
+    from motvla.data.formats import EPISODE_FORMAT
 
-    write_shards(path, make, 3, fmt=EPISODE_FORMAT, samples_per_shard=2, progress=False)
+    write_shards(path, lambda i: _episode(i, T=4), 3, fmt=EPISODE_FORMAT, samples_per_shard=2, progress=False)
 
 
 def test_stats_are_refused_while_a_writer_holds_the_set(tmp_path):

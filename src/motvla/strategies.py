@@ -187,17 +187,3 @@ def shard_mot(model: torch.nn.Module, mesh: Any) -> torch.nn.Module:
         if hasattr(model, name):
             register_fsdp_forward_method(model, name)
     return model
-
-
-def local_numel(params) -> int:
-    """Elements of ``params`` this process holds: a ZeRO-3 partition (``ds_tensor``), an FSDP2 shard (the
-    DTensor's local part) or the whole tensor."""
-    n = 0
-    for p in params:
-        if hasattr(p, "ds_tensor"):
-            n += p.ds_tensor.numel()
-        elif hasattr(p, "to_local"):
-            n += p.to_local().numel()
-        else:
-            n += p.numel()
-    return n

@@ -11,10 +11,10 @@ from pathlib import Path
 import lightning as L
 import torch
 
-from motvla.strategies import local_numel
-
 
 def _local(t):
+    """The part of ``t`` this process holds: a ZeRO-3 partition, an FSDP2 shard (the DTensor's local tensor) or
+    the whole tensor."""
     return t.ds_tensor if hasattr(t, "ds_tensor") else (t.to_local() if hasattr(t, "to_local") else t)
 
 
@@ -53,7 +53,7 @@ class ShardReport(L.Callback):
         params = list(model.parameters())
         report = {
             "world_size": trainer.world_size,
-            "local_params": local_numel(params),
+            "local_params": sum(_local(p).numel() for p in params),
             "local_param_bytes": sum(_local(p).numel() * p.element_size() for p in params),
             "precision": str(trainer.precision),
             "total_params": sum(_full_numel(p) for p in params),

@@ -200,6 +200,11 @@ def is_pad(key: str) -> bool:
     return key == PAD_KEY
 
 
+def real_count(keys: list[str]) -> int:
+    """Items of a batch (its ``key`` list) that are not :class:`HeldOutShare` padding: the weight of its loss."""
+    return sum(not is_pad(k) for k in keys)
+
+
 def shard_pipeline(
     urls: list[str],
     *,

@@ -26,14 +26,14 @@ import lightning as L
 import torch
 import torch.nn.functional as F
 
-from motvla.data.pipeline import is_pad
+from motvla.data.pipeline import is_pad, real_count
 from motvla.inference.checkpoints import backbone_ref, load_stage1
 from motvla.inference.frames import hde_features
 from motvla.model.action_expert import ActionExpert, ActionExpertConfig, ActionExpertOverrides
 from motvla.model.config import overrides_dict
 from motvla.model.diffusion import Sampler, denoise, sample_scheduler, scheduler_config, train_scheduler
 from motvla.stages.optim import adamw_warmup_cosine, check_finite_grads, check_finite_loss
-from motvla.stages.resume import OPTIMIZER_ARGS, check_resume, check_schedule
+from motvla.stages.resume import OPTIMIZER_ARGS, check_resume, schedule_total
 
 HdeSource = Literal["online", "cache", "none"]
 
@@ -299,7 +299,7 @@ class ActionExpertDP(L.LightningModule):
     def test_step(self, batch, batch_idx, dataloader_idx: int = 0):
         """``motvla test``: the held-out split's denoising loss and open-loop action error (EMA weights, the
         configured sampler) on every batch, logged as ``test/loss`` and ``test/action_mse``."""
-        B = _real(batch)
+        B = real_count(batch["key"])  # held-out padding has no real action and no weight
         g = torch.Generator(device=batch["actions"].device).manual_seed(batch_idx)
         self.log("test/loss", self._loss(batch, g), batch_size=B, sync_dist=True)
         self.log(
@@ -338,7 +338,7 @@ class ActionExpertDP(L.LightningModule):
         return out
 
     def validation_step(self, batch, batch_idx, dataloader_idx: int = 0):
-        B = _real(batch)
+        B = real_count(batch["key"])  # held-out padding has no real action and no weight
         g = torch.Generator(device=batch["actions"].device).manual_seed(batch_idx)
         self.log("val/loss", self._loss(batch, g), batch_size=B, sync_dist=True)
         if batch_idx < self.hparams.open_loop_batches:
@@ -380,16 +380,13 @@ class ActionExpertDP(L.LightningModule):
         checkpoint["motvla"] = {
             **self.meta,
             "ema_state_dict": {k: v.detach().clone() for k, v in self.ema_expert().state_dict().items()},
-            "schedule_total": self.hparams.total_steps or (self.trainer.max_steps if self._trainer else None),
+            "schedule_total": schedule_total(self),
         }
         if self.ema is not None:
             checkpoint["ema"] = self.ema.state_dict()
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        fitting = self._trainer is not None and self.trainer.state.fn == "fit"
-        check_resume(checkpoint, self, "ae_dp", RESUME_FREE, fitting, TRAINING_ARGS)
-        if fitting:
-            check_schedule(checkpoint, self.hparams.total_steps or self.trainer.max_steps)
+        check_resume(checkpoint, self, "ae_dp", RESUME_FREE, TRAINING_ARGS)
         meta = checkpoint.get("motvla")
         if meta is None or meta.get("stage") != "ae_dp":
             raise ValueError(
@@ -415,12 +412,6 @@ class ActionExpertDP(L.LightningModule):
                     "the checkpoint has no EMA state but this run uses EMA (model.use_ema: true)"
                 )
             self.ema.load_state_dict(checkpoint["ema"])
-
-
-def _real(batch) -> int:
-    """Windows of a held-out batch that are not padding (multi-process validation pads; it has no real action,
-    so it adds nothing to a loss or error, nor to their weights)."""
-    return sum(not is_pad(k) for k in batch["key"])
 
 
 def _short(x: Any) -> str:

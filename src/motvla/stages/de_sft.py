@@ -21,7 +21,7 @@ import lightning as L
 import torch
 import torch.nn.functional as F
 
-from motvla.data.pipeline import is_pad
+from motvla.data.pipeline import is_pad, real_count
 from motvla.data.vqa import IGNORE, batch_layout
 from motvla.inference.checkpoints import (
     build_stage1_backbone,
@@ -36,7 +36,7 @@ from motvla.model.config import BackboneOverrides, Preset, overrides_dict
 from motvla.model.losses import head_cross_entropy
 from motvla.stages.freezing import keep_frozen_in_eval, set_trainable
 from motvla.stages.optim import adamw_warmup_cosine, check_finite_grads, check_finite_loss
-from motvla.stages.resume import OPTIMIZER_ARGS, check_resume, check_schedule
+from motvla.stages.resume import OPTIMIZER_ARGS, check_resume, schedule_total
 
 Variant = Literal["expert", "generalist", "scratch"]
 DEFAULT_TRAINABLE = {
@@ -307,8 +307,7 @@ class DomainExpertSFT(L.LightningModule):
         loss, st = self._fast_loss(batch, full_logits=True)
         B = len(batch["source"])
         # held-out padding (multi-process) has no targets: it adds nothing to the loss, nor to the weights
-        real = sum(not is_pad(k) for k in batch["key"])
-        self.log(f"{prefix}/loss", loss, batch_size=real, sync_dist=True)
+        self.log(f"{prefix}/loss", loss, batch_size=real_count(batch["key"]), sync_dist=True)
         first_image = torch.cumsum(batch["num_images"], 0) - batch["num_images"]
         texts, _ = self.model.decode_queries(st["pred"])
         for i in range(B):
@@ -395,14 +394,11 @@ class DomainExpertSFT(L.LightningModule):
             "base_hash": self.base_hash,
             "trainable": sorted(trained),
             "config": self.model.config.to_dict(),
-            "schedule_total": self.hparams.total_steps or (self.trainer.max_steps if self._trainer else None),
+            "schedule_total": schedule_total(self),
         }
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        fitting = self._trainer is not None and self.trainer.state.fn == "fit"
-        check_resume(checkpoint, self, "de_sft", RESUME_FREE, fitting, TRAINING_ARGS)
-        if fitting:
-            check_schedule(checkpoint, self.hparams.total_steps or self.trainer.max_steps)
+        check_resume(checkpoint, self, "de_sft", RESUME_FREE, TRAINING_ARGS)
         check_stage1(checkpoint.get("motvla"), self.model, self.base_hash, self._source())
         check_trained_keys({f"model.{n}" for n in self.saved_names()}, set(checkpoint["state_dict"]))
         # The frozen base is rebuilt by configure_model; fill it in so that loading is strict.

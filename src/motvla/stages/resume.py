@@ -86,19 +86,28 @@ def check_stage(checkpoint: dict[str, Any], stage: str) -> None:
         )
 
 
+def schedule_total(module: Any) -> int | None:
+    """The schedule's length a stage module trains with: ``total_steps``, else the trainer's ``max_steps``
+    (recorded in its checkpoints, compared on resume)."""
+    trainer = getattr(module, "_trainer", None)
+    return module.hparams.total_steps or (trainer.max_steps if trainer is not None else None)
+
+
 def check_resume(
     checkpoint: dict[str, Any],
     module: Any,
     stage: str,
     free: Iterable[str] = (),
-    fitting: bool = True,
     training_keys: Iterable[str] = (),
 ) -> None:
     """Refuses to resume ``module`` from ``checkpoint`` when a model argument differs (all listed, with both
-    values), except the ``free`` ones, which are applied with a warning. ``fitting`` False (test / predict /
-    validate from a checkpoint) also lets the ``training_keys`` (optimiser and schedule) differ: they train
-    nothing there. Data arguments that differ are named in a warning (they apply from here on)."""
+    values), except the ``free`` ones, which are applied with a warning. Outside fitting (test / predict /
+    validate from a checkpoint) the ``training_keys`` (optimiser and schedule) may differ too: they train
+    nothing there. Data arguments that differ are named in a warning (they apply from here on); when fitting,
+    so is a changed schedule length (:func:`check_schedule`)."""
     check_stage(checkpoint, stage)
+    trainer = getattr(module, "_trainer", None)
+    fitting = trainer is not None and trainer.state.fn == "fit"
     diffs = differences(checkpoint.get("hyper_parameters") or {}, dict(module.hparams))
     allowed = set(free) | (set() if fitting else set(training_keys))
     refused = [d for d in diffs if d[0] not in allowed]
@@ -111,7 +120,8 @@ def check_resume(
         )
     if applied:
         warnings.warn(f"resuming with changed arguments, applied: {_listed(applied, 'model')}", stacklevel=2)
-    trainer = getattr(module, "_trainer", None)
+    if fitting:
+        check_schedule(checkpoint, schedule_total(module))
     dm = getattr(trainer, "datamodule", None) if trainer is not None else None
     saved_dm = checkpoint.get("datamodule_hyper_parameters")
     if dm is not None and saved_dm is not None and hasattr(dm, "hparams"):
