@@ -438,3 +438,34 @@ def test_a_non_finite_loss_stops_training_and_keeps_the_checkpoint(data, tmp_pat
     last = torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=False)
     assert last["global_step"] == 2
     assert all(torch.isfinite(v).all() for v in last["state_dict"].values() if v.is_floating_point())
+
+
+def test_sharded_ema_follows_diffusers_ema_model():
+    """ShardedEMA keeps diffusers' EMAModel schedule (use_ema_warmup): the same averages after 30 noisy updates,
+    and the whole-tensor state it checkpoints resumes to the same averages."""
+    from diffusers.training_utils import EMAModel
+
+    from motvla.model.ema import ShardedEMA
+
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(6, 5), torch.nn.Linear(5, 3))
+    ours = ShardedEMA(net, decay=0.99, power=0.75)
+    theirs = EMAModel(net.parameters(), decay=0.99, use_ema_warmup=True, power=0.75)
+    for _ in range(30):
+        with torch.no_grad():
+            for p in net.parameters():
+                p.add_(torch.randn_like(p))
+        ours.step()
+        theirs.step(net.parameters())
+    for (name, got), want in zip(ours.full_state().items(), theirs.shadow_params, strict=True):
+        torch.testing.assert_close(got, want, msg=name)
+    # the averages are not the live weights (a schedule that copied them would pass the comparison above only
+    # if EMAModel copied too)
+    assert not torch.allclose(ours.full_state()["0.weight"], net[0].weight)
+    again = ShardedEMA(net, decay=0.99, power=0.75)
+    again.load_full_state(ours.full_state(), ours.optimization_step)
+    with torch.no_grad():
+        net[0].weight.add_(1.0)
+    again.step()
+    ours.step()
+    torch.testing.assert_close(again.full_state()["0.weight"], ours.full_state()["0.weight"])

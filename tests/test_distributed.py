@@ -117,9 +117,8 @@ def test_a_wedged_collective_ends_with_a_message_instead_of_hanging():
 STRATEGIES = ("ddp", "deepspeed_zero2", "deepspeed_zero3", "fsdp2")
 
 
-def _strategy_run(tmp_path, strategy: str, steps: int = 4) -> list[dict]:
-    """Stage 1 as shipped (debug preset, state token off) for ``steps`` steps on 2 CPU processes under the
-    strategy fragment; returns each rank's :class:`shard_report.ShardReport`."""
+def _stage1_yaml(tmp_path, steps: int) -> Path:
+    """Stage 1 as shipped (debug preset, state token off) on procedural VQA, batches of 4."""
     from tests.test_de_sft import _stage_yaml
 
     data = tmp_path / "shapes"
@@ -128,10 +127,40 @@ def _strategy_run(tmp_path, strategy: str, steps: int = 4) -> list[dict]:
                      fmt=VQA_FORMAT, samples_per_shard=64, progress=False)  # fmt: skip
     cfg = _stage_yaml(tmp_path, data, steps)
     c = yaml.safe_load(cfg.read_text())
+    c["data"]["init_args"].update(batch_size=4, samples_per_epoch=16)
+    cfg.write_text(yaml.safe_dump(c))
+    return cfg
+
+
+def _stage2_yaml(tmp_path, stage1: Path, steps: int) -> Path:
+    """Stage 2 as shipped (images, h^DE from a feature cache: the scale path) on demo-like episodes, a tiny
+    expert, batches of 4."""
+    from tests.test_ae_dp import _episodes, _stage_yaml
+
+    from motvla.stages.features import cache_features
+
+    data = tmp_path / "episodes"
+    _episodes(data / "train", 4)
+    _episodes(data / "val", 1, start=100, T=13)
+    for split in ("train", "val"):
+        cache_features(stage1, data / split, tmp_path / "features" / split, progress=False)
+    cfg = _stage_yaml(tmp_path, tmp_path / "features", stage1, steps)
+    c = yaml.safe_load(cfg.read_text())
+    c["model"]["init_args"]["hde"] = "cache"
+    c["data"]["init_args"].update(use_hde=True, prompt_choice="first")
+    cfg.write_text(yaml.safe_dump(c))
+    return cfg
+
+
+def _strategy_run(tmp_path, strategy: str, steps: int = 4, cfg: Path | None = None) -> list[dict]:
+    """A stage file (stage 1's by default) for ``steps`` steps on 2 CPU processes under the strategy fragment;
+    returns each rank's :class:`shard_report.ShardReport`."""
+    cfg = cfg or _stage1_yaml(tmp_path, steps)
+    c = yaml.safe_load(cfg.read_text())
     c["trainer"]["callbacks"].append(
         {"class_path": "shard_report.ShardReport", "init_args": {"out": str(tmp_path / "report")}}
     )
-    c["data"]["init_args"].update(batch_size=4, samples_per_epoch=16)
+    c["trainer"]["max_steps"] = steps
     cfg.write_text(yaml.safe_dump(c))
     extra = [f"--config={ROOT / 'configs' / 'strategy' / f'{strategy}.yaml'}"]
     if strategy == "deepspeed_zero3":
@@ -179,6 +208,40 @@ def test_stage1_trains_under_each_strategy_fragment(strategy, tmp_path):
     assert all(map(math.isfinite, a["losses"] + b["losses"]))
     if strategy in ("deepspeed_zero3", "fsdp2"):
         _planner_agrees(tmp_path, strategy, a)
+
+
+@pytest.mark.distributed
+@pytest.mark.parametrize("strategy", STRATEGIES)
+def test_stage2_trains_under_each_strategy_fragment(strategy, stage1, tmp_path):
+    """Stage 2 (the action expert over a feature cache) under each fragment: the expert's parameters and AdamW
+    moments split in two under ZeRO-3 / FSDP2 (moments also under ZeRO-2), and the checkpoint's EMA weights
+    (gathered whole from the shards) are the same on both processes and resume under another strategy."""
+    if strategy.startswith("deepspeed"):
+        pytest.importorskip(
+            "deepspeed", reason="the deepspeed extra (scripts/setup.sh installs it by default)"
+        )
+    a, b = _strategy_run(tmp_path, strategy, cfg=_stage2_yaml(tmp_path, stage1, 4))
+    assert a["global_step"] == b["global_step"] == 4
+    total, trainable = a["total_params"], a["trainable_params"]
+    assert trainable == total  # the action expert trains whole
+    for r in (a, b):  # padding to even shards: the 5% margin
+        want = 2 * trainable / (1 if strategy == "ddp" else 2)
+        assert want * 0.95 <= r["optimizer_state"] <= want * 1.05, (strategy, r["optimizer_state"], trainable)
+    if strategy in ("deepspeed_zero3", "fsdp2"):
+        for r in (a, b):
+            assert 0.45 * total <= r["local_params"] <= 0.55 * total, (strategy, r["local_params"], total)
+    else:
+        assert a["local_params"] == b["local_params"] == total
+    assert all(map(math.isfinite, a["losses"] + b["losses"]))
+    from motvla.inference.checkpoints import read_checkpoint
+
+    meta = read_checkpoint(tmp_path / "ckpt" / "last.ckpt")["motvla"]
+    ema = meta["ema_state_dict"]
+    assert sum(v.numel() for v in ema.values()) == total  # whole tensors, not this process's part
+    from motvla.policy import Policy
+
+    policy = Policy.from_checkpoint(tmp_path / "ckpt" / "last.ckpt")
+    assert sum(p.numel() for p in policy.expert.parameters()) == total
 
 
 def _planner_agrees(tmp_path, strategy: str, measured: dict) -> None:

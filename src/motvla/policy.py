@@ -96,11 +96,12 @@ class Policy:
         from motvla.inference.checkpoints import read_checkpoint
 
         p = Path(path)
-        if not p.is_file():
+        if not p.exists():
             raise FileNotFoundError(
                 f"no stage-2 checkpoint at {p}; train one with `motvla fit --config stages/ae_dp.yaml`"
             )
-        ckpt = read_checkpoint(p)
+        # a sharded directory (DeepSpeed, FSDP2) holds the whole EMA weights in its checkpoint dict
+        ckpt = read_checkpoint(p, weights=False)
         meta = ckpt.get("motvla")
         if meta is None or meta.get("stage") != "ae_dp":
             raise ValueError(
@@ -141,10 +142,17 @@ class Policy:
         return cls(expert.eval(), **kw)
 
     @classmethod
-    def from_module(cls, module, **overrides: Any) -> Policy:
-        """A policy from a live :class:`motvla.stages.ae_dp.ActionExpertDP` (EMA weights; used by the rollout callback)."""
-        meta = {**module.meta, "ema_state_dict": module.ema_expert().state_dict()}
+    def from_module(cls, module, weights: dict[str, Any] | None = None, **overrides: Any) -> Policy:
+        """A policy from a live :class:`motvla.stages.ae_dp.ActionExpertDP` (EMA weights; used by the rollout
+        callback). ``weights``: the module's :meth:`~motvla.stages.ae_dp.ActionExpertDP.ema_weights`, gathered by
+        every process when the expert is sharded (this then runs on one process only)."""
+        from motvla.model.ema import is_sharded
+
+        weights = weights if weights is not None else module.ema_weights()
+        meta = {**module.meta, "ema_state_dict": weights}
         backbone = module.backbone
+        if backbone is not None and is_sharded(backbone):  # partitioned over the processes: a whole one, reloaded
+            backbone = None
         return cls.from_meta(meta, backbone=backbone, **overrides)
 
     # ------------------------------------------------------------------ action mode

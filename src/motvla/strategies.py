@@ -176,7 +176,7 @@ def shard_mot(model: torch.nn.Module, mesh: Any) -> torch.nn.Module:
     FSDP2 keeps ``requires_grad`` per parameter: the frozen generalist gets no gradient and no optimizer state."""
     from torch.distributed.fsdp import fully_shard, register_fsdp_forward_method
 
-    dp = mesh["data_parallel"] if "data_parallel" in (mesh.mesh_dim_names or ()) else mesh
+    dp = _data_parallel(mesh)
     for layer in model.layers:
         for half in (layer.gen, layer.exp):
             fully_shard(half, mesh=dp)
@@ -187,3 +187,22 @@ def shard_mot(model: torch.nn.Module, mesh: Any) -> torch.nn.Module:
         if hasattr(model, name):
             register_fsdp_forward_method(model, name)
     return model
+
+
+def _data_parallel(mesh: Any) -> Any:
+    return mesh["data_parallel"] if "data_parallel" in (mesh.mesh_dim_names or ()) else mesh
+
+
+def shard_action_expert(expert: torch.nn.Module, mesh: Any) -> torch.nn.Module:
+    """FSDP2 over a :class:`motvla.model.action_expert.ActionExpert`: one ``fully_shard`` unit per DiT block and
+    one for the frame encoder, then the root (projections, positions, output head). Training calls the root's
+    ``forward`` only (it encodes the conditioning itself); evaluation uses a whole copy of the EMA weights."""
+    from torch.distributed.fsdp import fully_shard
+
+    dp = _data_parallel(mesh)
+    for blk in expert.blocks:
+        fully_shard(blk, mesh=dp)
+    if expert.images is not None:
+        fully_shard(expert.images, mesh=dp)
+    fully_shard(expert, mesh=dp)
+    return expert

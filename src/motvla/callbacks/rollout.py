@@ -56,17 +56,24 @@ class RolloutEvaluation(L.Callback):
         self._disabled: str | None = None
 
     def evaluate(self, trainer: L.Trainer, pl_module) -> dict[str, Any] | None:
+        from motvla.model.ema import is_sharded
         from motvla.policy import Policy
         from motvla.sim.env import SimulatorUnavailable
         from motvla.sim.rollout import eval_seeds, format_results, rollout
 
-        if self._disabled or trainer.sanity_checking or not trainer.is_global_zero:
+        if trainer.sanity_checking:
+            return None
+        weights = None
+        if trainer.world_size > 1 and is_sharded(pl_module.expert):
+            # ZeRO-3 / FSDP2: the weights are gathered by every process, then rank 0 rolls out alone
+            weights = pl_module.ema_weights()
+        if self._disabled or not trainer.is_global_zero:
             return None
         env_id = self.env_id or pl_module.meta.get("env_id")
         was_training = pl_module.training
         pl_module.eval()
         try:
-            policy = Policy.from_module(pl_module, n_action_steps=self.n_action_steps)
+            policy = Policy.from_module(pl_module, weights, n_action_steps=self.n_action_steps)
             res = rollout(
                 policy,
                 env_id,

@@ -107,10 +107,186 @@ def safe_load(path: str | os.PathLike, map_location: str = "cpu") -> Any:
         ) from None
 
 
-def read_checkpoint(path: str | os.PathLike, map_location: str = "cpu") -> dict[str, Any]:
-    """A checkpoint file's dict, or a clear error for a missing, corrupt, truncated or unsafe file.
+# ------------------------------------------------------------------ sharded checkpoints (DeepSpeed, FSDP2)
 
-    Loaded with :func:`safe_load` (``weights_only=True``): opening a crafted checkpoint runs nothing."""
+# What DeepSpeed 0.19's ZeRO checkpoints name besides tensors and containers (their optimizer-state files)
+DEEPSPEED_GLOBALS = (
+    "deepspeed.utils.tensor_fragment.fragment_address",
+    "deepspeed.runtime.fp16.loss_scaler.LossScaler",
+    "deepspeed.runtime.zero.config.ZeroStageEnum",
+)
+# Keys of DeepSpeed's model-states file that are DeepSpeed's own; the rest is Lightning's checkpoint dict
+_DEEPSPEED_KEYS = (
+    "module", "buffer_names", "optimizer", "param_shapes", "frozen_param_shapes", "shared_params",
+    "frozen_param_fragments", "lr_scheduler", "data_sampler", "random_ltd", "sparse_tensor_module_names",
+    "skipped_steps", "global_steps", "global_samples", "dp_world_size", "mp_world_size",
+    "checkpoint_parallel_dimensions", "ds_config", "ds_version",
+)  # fmt: skip
+_DCP_META = "meta.pt"  # Lightning's ModelParallelStrategy: the checkpoint dict beside the DCP shards
+
+
+def sharded_format(path: str | os.PathLike) -> str | None:
+    """``"deepspeed"`` (a DeepSpeed ZeRO directory), ``"dcp"`` (torch distributed checkpoint, as FSDP2 writes) or
+    None (not a sharded checkpoint directory)."""
+    p = Path(path)
+    if not p.is_dir():
+        return None
+    if (p / _DCP_META).is_file() or (p / ".metadata").is_file():
+        return "dcp"
+    if (p / "latest").is_file() or any(p.glob("*/*model_states.pt")):
+        return "deepspeed"
+    return None
+
+
+def _deepspeed_tag_dir(p: Path) -> Path:
+    tag = (p / "latest").read_text().strip() if (p / "latest").is_file() else "checkpoint"
+    d = p / tag
+    if not d.is_dir() or not any(d.glob("*model_states.pt")):
+        raise CorruptCheckpointError(f"the DeepSpeed checkpoint {p} has no model states under {d}. {_FIX}")
+    return d
+
+
+class _DcpMetadataUnpickler:
+    """Reads a DCP ``.metadata`` pickle allowing only the classes torch's checkpoint metadata is made of."""
+
+    @staticmethod
+    def check(path: Path) -> None:
+        import pickle
+
+        def allowed(module: str, name: str) -> bool:
+            if module.startswith("torch.distributed.checkpoint"):
+                return True
+            if module == "torch" and (name == "Size" or isinstance(getattr(torch, name, None), torch.dtype)):
+                return True
+            return f"{module}.{name}" in (
+                "torch.serialization._get_layout", "collections.OrderedDict", "pathlib.PosixPath",
+                "pathlib.PurePosixPath", "builtins.set", "builtins.frozenset",
+            )  # fmt: skip
+
+        class U(pickle.Unpickler):
+            def find_class(self, module: str, name: str):
+                if not allowed(module, name):
+                    raise UnsafeCheckpointError(
+                        f"refused to load {path}: its pickle names {module}.{name}, which torch's distributed "
+                        "checkpoint metadata does not hold, so loading it could run arbitrary code. Nothing in it "
+                        "was run. Do not load checkpoints from untrusted sources."
+                    )
+                return super().find_class(module, name)
+
+        with open(path, "rb") as f:
+            try:
+                U(f).load()
+            except UnsafeCheckpointError:
+                raise
+            except Exception as e:
+                raise CorruptCheckpointError(f"cannot read {path} ({type(e).__name__}: {e}). {_FIX}") from e
+
+
+def check_sharded_checkpoint(path: str | os.PathLike) -> str:
+    """Looks at a sharded checkpoint directory before anything unpickles it: every file is there, and every pickle
+    in it names only what such a checkpoint holds (tensors, containers, :data:`DEEPSPEED_GLOBALS`, torch's DCP
+    metadata). Returns its :func:`sharded_format`; raises :class:`CorruptCheckpointError` /
+    :class:`UnsafeCheckpointError` naming the file."""
+    p = Path(path)
+    kind = sharded_format(p)
+    if kind is None:
+        raise CorruptCheckpointError(
+            f"{p} is a directory but not a sharded checkpoint (no DeepSpeed 'latest' / model states, no torch "
+            f"distributed-checkpoint '.metadata'). {_FIX}"
+        )
+    if kind == "dcp":
+        for f in (".metadata", _DCP_META):
+            if not (p / f).is_file():
+                raise CorruptCheckpointError(f"the sharded checkpoint {p} lacks its {f} (cut short?). {_FIX}")
+        _DcpMetadataUnpickler.check(p / ".metadata")
+        safe_load(check_checkpoint_file(p / _DCP_META))  # refuses unsafe globals, reads nothing else
+        if not any(p.glob("*.distcp")):
+            raise CorruptCheckpointError(f"the sharded checkpoint {p} has no .distcp shard files. {_FIX}")
+        return kind
+    d = _deepspeed_tag_dir(p)
+    files = sorted(d.glob("*.pt"))
+    allowed = set(DEEPSPEED_GLOBALS) | {f"{t.__module__}.{t.__qualname__}" for t in safe_types()}
+    for f in files:
+        check_checkpoint_file(f)
+        unsafe = [g for g in torch.serialization.get_unsafe_globals_in_checkpoint(f) if g not in allowed]
+        if unsafe:
+            raise UnsafeCheckpointError(
+                f"refused to load {f}: its pickle names {unsafe} besides tensors and what a DeepSpeed ZeRO "
+                "checkpoint holds, so loading it could run arbitrary code. Nothing in it was run. Do not load "
+                "checkpoints from untrusted sources."
+            )
+    optim = [f for f in files if f.name.endswith("optim_states.pt")]
+    states = _safe_load_with(d / _deepspeed_model_states(d), DEEPSPEED_GLOBALS)
+    world = states.get("dp_world_size")
+    if world is not None and optim and len(optim) != world:
+        raise CorruptCheckpointError(
+            f"the DeepSpeed checkpoint {p} was written by {world} processes but holds {len(optim)} optimizer-state "
+            f"files (cut short?). {_FIX}"
+        )
+    return kind
+
+
+def _deepspeed_model_states(d: Path) -> str:
+    for name in ("mp_rank_00_model_states.pt", "zero_pp_rank_0_mp_rank_00_model_states.pt"):
+        if (d / name).is_file():
+            return name
+    return sorted(f.name for f in d.glob("*model_states.pt"))[0]
+
+
+def _safe_load_with(path: Path, extra: tuple[str, ...]) -> Any:
+    import importlib
+
+    types = []
+    for g in extra:
+        module, name = g.rsplit(".", 1)
+        types.append(getattr(importlib.import_module(module), name))
+    with torch.serialization.safe_globals(types):
+        return safe_load(path)
+
+
+def _read_sharded(p: Path, weights: bool) -> dict[str, Any]:
+    """The checkpoint dict of a sharded directory, with ``state_dict`` consolidated into whole tensors (fp32 for
+    DeepSpeed, as saved for DCP) when ``weights``. Only what was saved as trainable: the strategies save the
+    frozen base's tensors nowhere (stage 1 rebuilds it from its recorded source)."""
+    kind = check_sharded_checkpoint(p)
+    if kind == "dcp":
+        ckpt = safe_load(p / _DCP_META)
+        if weights:
+            import warnings
+
+            from torch.distributed.checkpoint.state_dict_loader import _load_state_dict_from_keys
+
+            with warnings.catch_warnings():  # "assuming the intent is to load in a single process": it is
+                warnings.simplefilter("ignore", UserWarning)
+                ckpt["state_dict"] = _load_state_dict_from_keys({"state_dict"}, checkpoint_id=p)["state_dict"]
+        return ckpt
+    d = _deepspeed_tag_dir(p)
+    states = _safe_load_with(d / _deepspeed_model_states(d), DEEPSPEED_GLOBALS)
+    ckpt = {k: v for k, v in states.items() if k not in _DEEPSPEED_KEYS}
+    if weights:
+        import contextlib
+        import io
+
+        from deepspeed.utils.zero_to_fp32 import get_fp32_state_dict_from_zero_checkpoint
+
+        with contextlib.redirect_stdout(io.StringIO()):  # it prints per-tensor progress
+            sd = get_fp32_state_dict_from_zero_checkpoint(str(p), tag=d.name, exclude_frozen_parameters=True)
+        ckpt["state_dict"] = {k.removeprefix("_forward_module."): v for k, v in sd.items()}
+    return ckpt
+
+
+def read_checkpoint(path: str | os.PathLike, map_location: str = "cpu", weights: bool = True) -> dict[str, Any]:
+    """A checkpoint's dict, or a clear error for a missing, corrupt, truncated or unsafe one.
+
+    A file is loaded with :func:`safe_load` (``weights_only=True``): opening a crafted checkpoint runs nothing. A
+    sharded directory (DeepSpeed ZeRO, FSDP2's distributed checkpoint) is checked file by file first
+    (:func:`check_sharded_checkpoint`), then its ``state_dict`` is consolidated into whole tensors (skipped
+    without ``weights``: the other entries only)."""
+    if Path(path).is_dir():
+        ckpt = _read_sharded(Path(path), weights)
+        if map_location == "cpu" or "state_dict" not in ckpt:
+            return ckpt
+        return {**ckpt, "state_dict": {k: v.to(map_location) for k, v in ckpt["state_dict"].items()}}
     p = check_checkpoint_file(path)
     try:
         ckpt = safe_load(p, map_location=map_location)

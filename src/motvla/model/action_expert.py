@@ -205,10 +205,19 @@ class ActionExpert(nn.Module):
         self,
         noisy_actions: torch.Tensor,
         timesteps: torch.Tensor,
-        cond: torch.Tensor,
-        cond_mask: torch.Tensor,
+        cond: torch.Tensor | None = None,
+        cond_mask: torch.Tensor | None = None,
+        **observation: torch.Tensor | None,
     ) -> torch.Tensor:
-        """(B, H_A, D_a) noisy actions, (B,) or () timesteps, conditioning from :meth:`encode_condition` -> (B, H_A, D_a)."""
+        """(B, H_A, D_a) noisy actions, (B,) or () timesteps, conditioning from :meth:`encode_condition` -> (B, H_A, D_a).
+
+        Without ``cond``, the conditioning is encoded here from ``observation`` (:meth:`encode_condition`'s
+        ``state``, ``rgb``, ``hde``, ``hde_mask``): training does so, so that one call of the module uses all of its
+        parameters (ZeRO-3 gathers a module's own parameters around its ``forward`` only)."""
+        if cond is None:
+            cond, cond_mask = self.encode_condition(**observation)
+        elif observation:
+            raise TypeError("pass either cond / cond_mask or the observation, not both")
         c = self.config
         self._check("noisy_actions", noisy_actions, (c.action_horizon, c.action_dim))
         B = noisy_actions.shape[0]

@@ -10,8 +10,8 @@ frames, the robot state of those frames and h^DE. h^DE is either
   path: training never loads the backbone; evaluation does, to reason on live frames), or
 * ``none``: no fast-reasoning conditioning (the "w/o reasoning" ablation).
 
-EMA weights (diffusers ``EMAModel``) are used for validation sampling, rollouts and the exported
-policy. A checkpoint holds the action expert, its EMA, the optimiser state, the normalisation
+EMA weights (:class:`motvla.model.ema.ShardedEMA`: diffusers ``EMAModel``'s schedule, kept where the weights are
+under ZeRO-3 / FSDP2) are used for validation sampling, rollouts and the exported policy. A checkpoint holds the action expert, its EMA, the optimiser state, the normalisation
 statistics, the scheduler configuration and a reference (path + hash) to the stage-1 backbone.
 
 Logged: ``train/loss``, ``val/loss``, ``val/action_mse`` (open-loop, EMA weights, normalised units).
@@ -19,7 +19,6 @@ Logged: ``train/loss``, ``val/loss``, ``val/action_mse`` (open-loop, EMA weights
 
 from __future__ import annotations
 
-import copy
 from typing import Any, Literal
 
 import lightning as L
@@ -31,6 +30,7 @@ from motvla.inference.checkpoints import backbone_ref, load_stage1
 from motvla.inference.frames import hde_features
 from motvla.model.action_expert import ActionExpert, ActionExpertConfig, ActionExpertOverrides
 from motvla.model.config import overrides_dict
+from motvla.model.ema import ShardedEMA, full_weights
 from motvla.model.diffusion import Sampler, denoise, sample_scheduler, scheduler_config, train_scheduler
 from motvla.stages.optim import adamw_warmup_cosine, check_finite_grads, check_finite_loss
 from motvla.stages.resume import OPTIMIZER_ARGS, check_resume, schedule_total
@@ -82,7 +82,7 @@ class ActionExpertDP(L.LightningModule):
                 state dims, horizons and h^DE width come from the data and the backbone.
             num_train_timesteps, beta_schedule, prediction_type, clip_sample: the DDPMScheduler.
             sampler, num_inference_steps: sampling for validation and rollouts (DDIM 10 by default).
-            use_ema, ema_decay, ema_power: EMA of the expert's weights (diffusers EMAModel with warm-up).
+            use_ema, ema_decay, ema_power: EMA of the expert's weights (diffusers EMAModel's warm-up schedule).
             warmup_steps, total_steps, min_lr_ratio: linear warm-up then cosine decay (``total_steps`` defaults
                 to the trainer's ``max_steps``).
             open_loop_batches: validation batches sampled end to end (EMA weights) for ``val/action_mse``.
@@ -100,7 +100,9 @@ class ActionExpertDP(L.LightningModule):
         sample_scheduler(self.sched_config, sampler, num_inference_steps)  # validates the options now
         self.expert: ActionExpert | None = None
         self.backbone = None
-        self.ema = None
+        self._ema: ShardedEMA | None = None
+        self._ema_loaded: tuple[dict[str, torch.Tensor], int] | None = None  # from a checkpoint, until built
+        self._eval: list[ActionExpert] = []  # the EMA copy for evaluation (a list: not a registered submodule)
         self.meta: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ model
@@ -183,12 +185,16 @@ class ActionExpertDP(L.LightningModule):
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(hp.init_seed)
             self.expert = ActionExpert(cfg)
-        if hp.use_ema:
-            from diffusers.training_utils import EMAModel
-
-            self.ema = EMAModel(
-                self.expert.parameters(), decay=hp.ema_decay, use_ema_warmup=True, power=hp.ema_power
+        if hp.hde == "online" and getattr(getattr(self._trainer, "strategy", None), "zero_stage_3", False):
+            raise ValueError(
+                "hde: online reasons with the stage-1 backbone inside the training step, and ZeRO-3 would partition "
+                "that frozen backbone too. Under ZeRO-3 train from a feature cache (hde: cache, `motvla data "
+                "cache-features`: the scale path), or use ddp / deepspeed_zero2 / fsdp2 for online h^DE."
             )
+        if self._device_mesh is not None:  # FSDP2 (ModelParallelStrategy)
+            from motvla.strategies import shard_action_expert
+
+            shard_action_expert(self.expert, self._device_mesh)
         self.meta = {
             "stage": "ae_dp",
             "action_expert": cfg.to_dict(),
@@ -233,7 +239,8 @@ class ActionExpertDP(L.LightningModule):
         (+ the raw robot states (B, D_s) of those frames, for a backbone with a state token)."""
         return hde_features(self.backbone, frames, prompts, states)
 
-    def condition(self, batch: dict[str, Any], expert: ActionExpert | None = None):
+    def observation(self, batch: dict[str, Any], expert: ActionExpert | None = None) -> dict[str, Any]:
+        """What the action expert is conditioned on: :meth:`ActionExpert.encode_condition`'s arguments."""
         expert = expert or self.expert
         hde = hde_mask = None
         if self.hparams.hde == "online":
@@ -241,7 +248,11 @@ class ActionExpertDP(L.LightningModule):
         elif self.hparams.hde == "cache":
             hde, hde_mask = batch["hde"], batch["hde_mask"]
         rgb = batch.get("rgb") if expert.config.use_images else None
-        return expert.encode_condition(batch["state"], rgb, hde, hde_mask)
+        return {"state": batch["state"], "rgb": rgb, "hde": hde, "hde_mask": hde_mask}
+
+    def condition(self, batch: dict[str, Any], expert: ActionExpert | None = None):
+        expert = expert or self.expert
+        return expert.encode_condition(**self.observation(batch, expert))
 
     # ------------------------------------------------------------------ steps
 
@@ -257,8 +268,7 @@ class ActionExpertDP(L.LightningModule):
             device=actions.device,
         )
         noisy = self.noise_scheduler.add_noise(actions, noise, k)
-        cond, cond_mask = self.condition(batch)
-        pred = self.expert(noisy, k, cond, cond_mask).float()
+        pred = self.expert(noisy, k, **self.observation(batch)).float()
         target = noise if self.hparams.prediction_type == "epsilon" else actions
         mask = batch["action_mask"].to(pred.dtype)[..., None]
         return (F.mse_loss(pred, target, reduction="none") * mask).sum() / (
@@ -281,20 +291,44 @@ class ActionExpertDP(L.LightningModule):
         # right after the update (not in on_train_batch_end, which runs after the checkpoint callbacks): a
         # checkpoint written at step N holds the EMA of step N
         if self.ema is not None:
-            self.ema.step(self.expert.parameters())
+            self.ema.step()
 
-    def ema_expert(self) -> ActionExpert:
-        """A copy of the action expert holding the EMA weights (the weights used for evaluation)."""
-        m = copy.deepcopy(self.expert)
-        if self.ema is not None:
-            self.ema.copy_to(m.parameters())
-        return m.eval()
+    @property
+    def ema(self) -> ShardedEMA | None:
+        """The EMA, built on first use: by then the strategy has laid the weights out as they train (DeepSpeed
+        partitions them in ``deepspeed.initialize``, after ``configure_model``), and a resumed run's averages are
+        cut to this process's part."""
+        if self._ema is None and self.hparams.use_ema and self.expert is not None:
+            self._ema = ShardedEMA(self.expert, decay=self.hparams.ema_decay, power=self.hparams.ema_power)
+            if self._ema_loaded is not None:
+                self._ema.load_full_state(*self._ema_loaded)
+                self._ema_loaded = None
+        return self._ema
+
+    def ema_weights(self) -> dict[str, torch.Tensor]:
+        """The expert's evaluation weights (its EMA, else its weights) as whole tensors. Under ZeRO-3 / FSDP2 this
+        gathers them: every process must call it."""
+        return self.ema.full_state() if self.ema is not None else full_weights(self.expert)
+
+    def ema_expert(self, weights: dict[str, torch.Tensor] | None = None) -> ActionExpert:
+        """A whole, unsharded action expert holding the EMA weights (the weights used for evaluation), on this
+        module's device. Gathers them (every process must call it) unless ``weights`` (:meth:`ema_weights`) are given."""
+        m = ActionExpert(self.expert.config)
+        m.load_state_dict(weights if weights is not None else self.ema_weights())
+        return m.to(self.device).eval()
+
+    @property
+    def _eval_expert(self) -> ActionExpert:
+        return self._eval[0]
+
+    def _set_eval_expert(self) -> None:
+        self._eval[:] = [self.ema_expert()]
 
     def on_validation_epoch_start(self) -> None:
-        self._eval_expert = self.ema_expert()
+        self._set_eval_expert()
 
     def on_test_epoch_start(self) -> None:
-        self._eval_expert = self.ema_expert()
+        self._set_eval_expert()
 
     def test_step(self, batch, batch_idx, dataloader_idx: int = 0):
         """``motvla test``: the held-out split's denoising loss and open-loop action error (EMA weights, the
@@ -309,7 +343,7 @@ class ActionExpertDP(L.LightningModule):
     def on_predict_epoch_start(self) -> None:
         from motvla.data.stats import Normalizer
 
-        self._eval_expert = self.ema_expert()
+        self._set_eval_expert()
         self._action_norm = Normalizer(self.meta["normalization"]["actions"])
 
     @torch.no_grad()
@@ -377,11 +411,9 @@ class ActionExpertDP(L.LightningModule):
     # ------------------------------------------------------------------ checkpoints
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        checkpoint["motvla"] = {
-            **self.meta,
-            "ema_state_dict": {k: v.detach().clone() for k, v in self.ema_expert().state_dict().items()},
-            "schedule_total": schedule_total(self),
-        }
+        # every process writes this (the averages are gathered whole), so a checkpoint of any strategy resumes
+        # under any other and the policy reads its weights without consolidating shards
+        checkpoint["motvla"] = {**self.meta, "ema_state_dict": self.ema_weights(), "schedule_total": schedule_total(self)}
         if self.ema is not None:
             checkpoint["ema"] = self.ema.state_dict()
 
@@ -406,12 +438,14 @@ class ActionExpertDP(L.LightningModule):
                 f"{str(theirs.get('trained_hash'))[:12]}) than this run uses ({ours.get('path')}, hash "
                 f"{str(ours.get('trained_hash'))[:12]}); use the same backbone_ckpt / feature cache."
             )
-        if self.ema is not None:
+        if self.hparams.use_ema:
             if "ema" not in checkpoint:
                 raise ValueError(
                     "the checkpoint has no EMA state but this run uses EMA (model.use_ema: true)"
                 )
-            self.ema.load_state_dict(checkpoint["ema"])
+            # diffusers' EMAModel state (checkpoints before ShardedEMA) has the same step counter
+            step = checkpoint["ema"]["optimization_step"]
+            self._ema, self._ema_loaded = None, (meta["ema_state_dict"], step)
 
 
 def _short(x: Any) -> str:
