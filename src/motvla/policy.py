@@ -151,7 +151,9 @@ class Policy:
         weights = weights if weights is not None else module.ema_weights()
         meta = {**module.meta, "ema_state_dict": weights}
         backbone = module.backbone
-        if backbone is not None and is_sharded(backbone):  # partitioned over the processes: a whole one, reloaded
+        if backbone is not None and is_sharded(
+            backbone
+        ):  # partitioned over the processes: a whole one, reloaded
             backbone = None
         return cls.from_meta(meta, backbone=backbone, **overrides)
 

@@ -47,7 +47,9 @@ class ShardReport(L.Callback):
 
     def on_train_end(self, trainer, pl_module) -> None:
         # stage 1 trains its MoTVLA (`model`), stage 2 its action expert (`expert`)
-        model = next(getattr(pl_module, a) for a in ("model", "expert") if getattr(pl_module, a, None) is not None)
+        model = next(
+            getattr(pl_module, a) for a in ("model", "expert") if getattr(pl_module, a, None) is not None
+        )
         for m in model.modules():  # FSDP2 leaves the root unit gathered after a forward: what is held at rest
             if hasattr(m, "reshard") and hasattr(m, "unshard"):
                 m.reshard()

@@ -275,7 +275,9 @@ def _read_sharded(p: Path, weights: bool) -> dict[str, Any]:
     return ckpt
 
 
-def read_checkpoint(path: str | os.PathLike, map_location: str = "cpu", weights: bool = True) -> dict[str, Any]:
+def read_checkpoint(
+    path: str | os.PathLike, map_location: str = "cpu", weights: bool = True
+) -> dict[str, Any]:
     """A checkpoint's dict, or a clear error for a missing, corrupt, truncated or unsafe one.
 
     A file is loaded with :func:`safe_load` (``weights_only=True``): opening a crafted checkpoint runs nothing. A

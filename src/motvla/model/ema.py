@@ -35,7 +35,9 @@ def local_part(p: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def _gather(names: list[str], parts: list[torch.Tensor], params: list[torch.Tensor]) -> dict[str, torch.Tensor]:
+def _gather(
+    names: list[str], parts: list[torch.Tensor], params: list[torch.Tensor]
+) -> dict[str, torch.Tensor]:
     """Whole CPU tensors by name from this process's ``parts`` of ``params`` (collectives under ZeRO-3 / FSDP2)."""
     out = {}
     for name, s, p in zip(names, parts, params, strict=True):

@@ -30,8 +30,8 @@ from motvla.inference.checkpoints import backbone_ref, load_stage1
 from motvla.inference.frames import hde_features
 from motvla.model.action_expert import ActionExpert, ActionExpertConfig, ActionExpertOverrides
 from motvla.model.config import overrides_dict
-from motvla.model.ema import ShardedEMA, full_weights
 from motvla.model.diffusion import Sampler, denoise, sample_scheduler, scheduler_config, train_scheduler
+from motvla.model.ema import ShardedEMA, full_weights
 from motvla.stages.optim import adamw_warmup_cosine, check_finite_grads, check_finite_loss
 from motvla.stages.resume import OPTIMIZER_ARGS, check_resume, schedule_total
 
@@ -102,7 +102,9 @@ class ActionExpertDP(L.LightningModule):
         self.backbone = None
         self._ema: ShardedEMA | None = None
         self._ema_loaded: tuple[dict[str, torch.Tensor], int] | None = None  # from a checkpoint, until built
-        self._eval: list[ActionExpert] = []  # the EMA copy for evaluation (a list: not a registered submodule)
+        self._eval: list[
+            ActionExpert
+        ] = []  # the EMA copy for evaluation (a list: not a registered submodule)
         self.meta: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ model
@@ -413,7 +415,11 @@ class ActionExpertDP(L.LightningModule):
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         # every process writes this (the averages are gathered whole), so a checkpoint of any strategy resumes
         # under any other and the policy reads its weights without consolidating shards
-        checkpoint["motvla"] = {**self.meta, "ema_state_dict": self.ema_weights(), "schedule_total": schedule_total(self)}
+        checkpoint["motvla"] = {
+            **self.meta,
+            "ema_state_dict": self.ema_weights(),
+            "schedule_total": schedule_total(self),
+        }
         if self.ema is not None:
             checkpoint["ema"] = self.ema.state_dict()
 
