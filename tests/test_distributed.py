@@ -146,7 +146,7 @@ def _stage2_yaml(tmp_path, stage1: Path, steps: int) -> Path:
         cache_features(stage1, data / split, tmp_path / "features" / split, progress=False)
     cfg = _stage_yaml(tmp_path, tmp_path / "features", stage1, steps)
     c = yaml.safe_load(cfg.read_text())
-    c["model"]["init_args"]["hde"] = "cache"
+    c["model"]["init_args"].update(hde="cache", warmup_steps=1)  # steps that move the weights from the first
     c["data"]["init_args"].update(use_hde=True, prompt_choice="first")
     cfg.write_text(yaml.safe_dump(c))
     return cfg
@@ -291,3 +291,65 @@ def test_two_processes_train_like_one_on_the_same_global_batch(strategy, single_
     want = single_process["held_out_loss"]
     assert abs(got["held_out_loss"] - want) / want < 0.005, (strategy, got["held_out_loss"], want)
     assert got["train_losses"][-1] < got["train_losses"][0]
+
+
+def _fit_on_2(cfg: Path, strategy: str, cwd: Path, *extra: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(HELPERS), "TORCH_EXTENSIONS_DIR": str(EXT_DIR)}
+    argv = [sys.executable, "-m", "motvla.cli", "fit", "--config", str(cfg)]
+    argv += [f"--config={ROOT / 'configs' / 'strategy' / f'{strategy}.yaml'}"]
+    argv += ["--trainer.accelerator=cpu", "--trainer.devices=2", *extra]
+    return subprocess.run(argv, capture_output=True, text=True, timeout=600, cwd=cwd, env=env)
+
+
+def _cut_and_resume(tmp_path, strategy: str, stage: str, stage1: Path) -> tuple[dict, dict]:
+    """2 steps of a stage under ``strategy`` on 2 processes, saved; then ``--ckpt_path last`` to step 4. Returns
+    the consolidated checkpoints at step 2 and at step 4."""
+    from motvla.inference.checkpoints import read_checkpoint
+
+    tmp_path.mkdir(parents=True)
+    cfg = _stage1_yaml(tmp_path, 4) if stage == "de_sft" else _stage2_yaml(tmp_path, stage1, 4)
+    r = _fit_on_2(cfg, strategy, tmp_path, "--trainer.max_steps=2")
+    assert r.returncode == 0, r.stderr[-5000:]
+    at2 = read_checkpoint(tmp_path / "ckpt" / "last.ckpt")
+    r = _fit_on_2(cfg, strategy, tmp_path, "--ckpt_path=last")
+    assert r.returncode == 0, r.stderr[-5000:]
+    return at2, read_checkpoint(tmp_path / "ckpt" / "last.ckpt")
+
+
+@pytest.fixture(scope="module")
+def ddp_resumed(stage1, tmp_path_factory):
+    """The reference: the same cut and resume under DDP, whose checkpoint is one file loaded strictly."""
+    d = tmp_path_factory.mktemp("ddp_resumed")
+    return {stage: _cut_and_resume(d / stage, "ddp", stage, stage1) for stage in ("de_sft", "ae_dp")}
+
+
+@pytest.mark.distributed
+@pytest.mark.parametrize("strategy", ("deepspeed_zero3", "fsdp2"))
+def test_sharded_checkpoints_resume_at_their_step(strategy, stage1, ddp_resumed, tmp_path):
+    """Stage 1 and stage 2 under a sharding strategy: 2 steps saved as a sharded directory, then resumed with
+    ``--ckpt_path last`` to step 4, ending where the same cut and resume under DDP ends (weights, optimizer
+    moments and schedule restored from the shards as from DDP's file).
+
+    The reference is a resumed DDP run, not a straight one: resuming is not bit-exact (the data stream after a
+    resume is not the one a straight run would have read; measured 1e-4 off after 4 steps with one process).
+    Measured: the sharded runs end within 6e-6 (stage 1) and 3e-7 (stage 2) of DDP's, relative to each tensor's
+    largest value; one step moves a tensor by 4e-4 (median; stage 1). The bound, 3e-5, is 5x the measured error
+    and 15x below a step, so a resume that lost its weights (the loads are not strict: the frozen base is in no
+    checkpoint) or its optimizer's moments fails."""
+    pytest.importorskip("deepspeed", reason="the deepspeed extra (scripts/setup.sh installs it by default)")
+    from motvla.inference.checkpoints import sharded_format
+
+    for stage in ("de_sft", "ae_dp"):
+        at2, got = _cut_and_resume(tmp_path / stage, strategy, stage, stage1)
+        assert sharded_format(tmp_path / stage / "ckpt" / "last.ckpt") == (
+            "deepspeed" if strategy.startswith("deep") else "dcp"
+        )
+        ref2, want = ddp_resumed[stage]
+        assert at2["global_step"] == 2 and got["global_step"] == want["global_step"] == 4, stage
+        assert set(got["state_dict"]) == set(want["state_dict"]) == set(at2["state_dict"]), stage
+        assert got["state_dict"], stage
+        for k, v in want["state_dict"].items():
+            moved = float((v.float() - ref2["state_dict"][k].float()).abs().max())
+            err = float((got["state_dict"][k].float() - v.float()).abs().max())
+            scale = float(v.float().abs().max()) + 1e-8
+            assert err <= 3e-5 * scale, (stage, k, err, scale, moved)

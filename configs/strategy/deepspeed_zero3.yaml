@@ -6,3 +6,5 @@ trainer:
     class_path: motvla.strategies.DeepSpeedStrategy
     init_args:
       config: configs/deepspeed/zero3.json
+      # the frozen generalist is rebuilt from its recorded source: saving it in every checkpoint would add ~28 GB at 14B
+      exclude_frozen_parameters: true

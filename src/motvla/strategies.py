@@ -123,6 +123,10 @@ class DeepSpeedStrategy(_LightningDeepSpeed):
         # whole on each process, partitioned by deepspeed.initialize (see the class docstring)
         yield
 
+    def load_checkpoint(self, checkpoint_path, weights_only=None) -> dict[str, Any]:
+        # DeepSpeed unpickles its files with weights_only=False: look at every file first (#14's guarantee)
+        return _checked_load(super().load_checkpoint, self, checkpoint_path, weights_only)
+
 
 class FSDP2Strategy(ModelParallelStrategy):
     """FSDP2 over every process: Lightning's ``ModelParallelStrategy`` with the data-parallel (sharding) group
@@ -144,6 +148,23 @@ class FSDP2Strategy(ModelParallelStrategy):
         if self._data_parallel_size == "auto":
             self._data_parallel_size = self.num_nodes * self.num_processes
         super().setup_environment()
+
+    def load_checkpoint(self, checkpoint_path, weights_only=None) -> dict[str, Any]:
+        return _checked_load(super().load_checkpoint, self, checkpoint_path, weights_only)
+
+
+def _checked_load(load, strategy, checkpoint_path, weights_only) -> dict[str, Any]:
+    """A strategy's ``load_checkpoint`` after :func:`motvla.inference.checkpoints.check_sharded_checkpoint` has
+    looked at every file of a sharded directory (on every process: they read the same shared directory), or
+    through :func:`~motvla.inference.checkpoints.read_checkpoint` for a single file (what it gives Lightning)."""
+    from pathlib import Path
+
+    from motvla.inference.checkpoints import check_sharded_checkpoint
+
+    path = Path(strategy.broadcast(str(checkpoint_path)))
+    if path.is_dir():
+        check_sharded_checkpoint(path)
+    return load(path, weights_only)
 
 
 def _config_path(path: str | os.PathLike) -> str:

@@ -113,6 +113,9 @@ class DomainExpertSFT(L.LightningModule):
                 local ``nn.Linear`` (PEFT-wrapped, ZeRO-3 / FSDP-sharded) always takes the plain path.
         """
         super().__init__()
+        # A checkpoint holds the trained tensors only (the frozen base is rebuilt from its source): the exact set is
+        # checked in on_load_checkpoint, so the strategies' own loads (sharded directories) must not be strict.
+        self.strict_loading = False
         self.save_hyperparameters()
         # a plain dict in the checkpoint (named and checked here; the parser already checked a YAML's)
         self.hparams["model_overrides"] = overrides_dict(model_overrides)
@@ -213,6 +216,19 @@ class DomainExpertSFT(L.LightningModule):
     def saved_names(self) -> list[str]:
         """What a checkpoint holds: the trained parameters and the state token's scaling (data statistics)."""
         return stage1_saved_names(self.model, self.trainable_names)
+
+    def state_dict(self, *args: Any, **kwargs: Any):
+        """The trained tensors only (:meth:`saved_names`), as a checkpoint holds them. The strategies that save
+        and load sharded directories (FSDP2's distributed checkpoint) take the module's state dict as what to
+        save and what to load: the frozen base is rebuilt from its source, never saved."""
+        sd = super().state_dict(*args, **kwargs)
+        if self.model is None or args or "destination" in kwargs:  # called as a submodule: leave it whole
+            return sd
+        prefix = kwargs.get("prefix", "")
+        saved = {f"{prefix}model.{n}" for n in self.saved_names()}
+        for k in [k for k in sd if k.startswith(f"{prefix}model.") and k not in saved]:
+            del sd[k]
+        return sd
 
     def train(self, mode: bool = True):
         super().train(mode)
@@ -400,6 +416,12 @@ class DomainExpertSFT(L.LightningModule):
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         check_resume(checkpoint, self, "de_sft", RESUME_FREE, TRAINING_ARGS)
         check_stage1(checkpoint.get("motvla"), self.model, self.base_hash, self._source())
+        if "state_dict" not in checkpoint:
+            # a sharded directory (DeepSpeed, FSDP2): the strategy loads the trained tensors into their shards
+            # itself (not strictly: the frozen base is in none of them); the names it saved are the recorded ones
+            saved = set((checkpoint.get("motvla") or {}).get("trainable") or ())
+            check_trained_keys(set(self.trainable_names), saved)
+            return
         check_trained_keys({f"model.{n}" for n in self.saved_names()}, set(checkpoint["state_dict"]))
         # The frozen base is rebuilt by configure_model; fill it in so that loading is strict.
         full = {f"model.{k}": v for k, v in self.model.state_dict().items()}
