@@ -320,7 +320,8 @@ def _cut_and_resume(tmp_path, strategy: str, stage: str, stage1: Path) -> tuple[
 def ddp_resumed(stage1, tmp_path_factory):
     """The reference: the same cut and resume under DDP, whose checkpoint is one file loaded strictly."""
     d = tmp_path_factory.mktemp("ddp_resumed")
-    return {stage: _cut_and_resume(d / stage, "ddp", stage, stage1) for stage in ("de_sft", "ae_dp")}
+    out = {stage: _cut_and_resume(d / stage, "ddp", stage, stage1) for stage in ("de_sft", "ae_dp")}
+    return {**out, "de_sft_ckpt": d / "de_sft" / "ckpt" / "last.ckpt"}
 
 
 @pytest.mark.distributed
@@ -332,7 +333,7 @@ def test_sharded_checkpoints_resume_at_their_step(strategy, stage1, ddp_resumed,
 
     The reference is a resumed DDP run, not a straight one: resuming is not bit-exact (the data stream after a
     resume is not the one a straight run would have read; measured 1e-4 off after 4 steps with one process).
-    Measured: the sharded runs end within 6e-6 (stage 1) and 3e-7 (stage 2) of DDP's, relative to each tensor's
+    Measured: the sharded runs end within 6e-6 (stage 1) and 1e-6 (stage 2) of DDP's, relative to each tensor's
     largest value; one step moves a tensor by 4e-4 (median; stage 1). The bound, 3e-5, is 5x the measured error
     and 15x below a step, so a resume that lost its weights (the loads are not strict: the frozen base is in no
     checkpoint) or its optimizer's moments fails."""
@@ -353,3 +354,15 @@ def test_sharded_checkpoints_resume_at_their_step(strategy, stage1, ddp_resumed,
             err = float((got["state_dict"][k].float() - v.float()).abs().max())
             scale = float(v.float().abs().max()) + 1e-8
             assert err <= 3e-5 * scale, (stage, k, err, scale, moved)
+    # the sharded stage-1 directory exported and reloaded strictly reasons as DDP's checkpoint file does
+    from tests.test_export import fast_hidden
+
+    from motvla import MoTVLA
+    from motvla.cli import main
+
+    hidden = []
+    for ckpt, out in ((tmp_path / "de_sft" / "ckpt" / "last.ckpt", tmp_path / "export"),
+                      (ddp_resumed["de_sft_ckpt"], tmp_path / "export_ddp")):  # fmt: skip
+        main(["export", "--ckpt", str(ckpt), "--out", str(out)])
+        hidden.append(fast_hidden(MoTVLA.from_pretrained(out)))
+    torch.testing.assert_close(hidden[0], hidden[1], rtol=1e-3, atol=1e-4)

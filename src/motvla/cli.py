@@ -42,6 +42,7 @@ def _commands() -> dict:
         "demo": (c.demo, False),
         "reason": (c.reason, True),
         "doctor": (c.doctor, False),
+        "export": (c.export, False),
         "data": data,
     }
 

@@ -275,3 +275,19 @@ def doctor() -> None:
         )
     if not ok:
         raise SystemExit(1)
+
+
+def export(ckpt: str, out: str, merge_lora: bool = False) -> None:
+    """Consolidates a stage checkpoint (a .ckpt file or a DeepSpeed / FSDP2 sharded directory) into a directory
+    that loads without Lightning: MoTVLA.from_pretrained for stage 1, Policy.from_checkpoint for stage 2.
+
+    Args:
+        ckpt: the checkpoint (runs/<stage>/checkpoints/last.ckpt: a file, or a directory under ZeRO / FSDP2).
+        out: the directory to write (config.json, model.safetensors, tokenizer; stage 2: policy.json,
+            action_expert.safetensors and backbone/).
+        merge_lora: fold LoRA adapters into the expert's weights instead of writing peft's adapter files.
+    """
+    from motvla.export import export as run
+
+    path = run(ckpt, out, merge_lora=merge_lora)
+    print(f"exported {ckpt} -> {path}")

@@ -100,6 +100,18 @@ class Policy:
             raise FileNotFoundError(
                 f"no stage-2 checkpoint at {p}; train one with `motvla fit --config stages/ae_dp.yaml`"
             )
+        from motvla.export import POLICY_CONFIG, read_policy_dir
+
+        if (
+            p / POLICY_CONFIG
+        ).is_file():  # a `motvla export` directory: no Lightning checkpoint, backbone inside
+            meta = read_policy_dir(p)
+            backbone = None
+            if meta["hde"] != "none" and backbone_ckpt is None:
+                backbone = _exported_backbone(
+                    p / meta["backbone"]["path"], meta["backbone"].get("trained_hash")
+                )
+            return cls.from_meta(meta, backbone=backbone, backbone_ckpt=backbone_ckpt, **overrides)
         # a sharded directory (DeepSpeed, FSDP2) holds the whole EMA weights in its checkpoint dict
         ckpt = read_checkpoint(p, weights=False)
         meta = ckpt.get("motvla")
@@ -276,6 +288,21 @@ class Policy:
 
 
 _BACKBONES: dict[str, Any] = {}
+
+
+def _exported_backbone(path: Path, trained_hash: str | None):
+    """The stage-1 backbone an exported policy directory holds, checked against the hash the policy recorded."""
+    from motvla.inference.checkpoints import fingerprint
+    from motvla.model import MoTVLA
+
+    model = MoTVLA.from_pretrained(path).eval().requires_grad_(False)
+    got = fingerprint(sorted((f"model.{k}", v) for k, v in model.state_dict().items()))
+    if trained_hash is not None and got != trained_hash:
+        raise ValueError(
+            f"the exported backbone {path} holds other weights (hash {got[:12]}) than the policy was trained with "
+            f"({trained_hash[:12]}); export the policy again."
+        )
+    return model
 
 
 def _load_backbone(path: str, trained_hash: str | None):

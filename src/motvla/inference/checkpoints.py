@@ -400,7 +400,7 @@ def load_stage1(path: str | os.PathLike) -> tuple[MoTVLA, dict[str, Any]]:
     the recorded fingerprint, with the trained tensors loaded. Returns (model in eval mode, the checkpoint's
     ``motvla`` section + ``path``, ``global_step`` and ``trained_hash``, the fingerprint of the loaded backbone)."""
     p = Path(path)
-    if not p.is_file():
+    if not p.exists():
         raise FileNotFoundError(
             f"no stage-1 checkpoint at {p}; train stage 1 first (`motvla fit --config stages/de_sft.yaml`, which "
             "writes runs/de_sft/checkpoints/last.ckpt) or point the option at an existing one."
@@ -420,7 +420,11 @@ def load_stage1(path: str | os.PathLike) -> tuple[MoTVLA, dict[str, Any]]:
         base_hash = fingerprint([(n, q) for n, q in model.named_parameters() if n not in trained])
     check_stage1(meta, model, base_hash, stage1_source(hp))
     sd = {k.removeprefix("model."): v for k, v in ckpt["state_dict"].items()}
-    check_trained_keys(set(stage1_saved_names(model, trained)), set(sd))
+    want = set(stage1_saved_names(model, trained))
+    if p.is_dir():  # a DeepSpeed directory also holds the model's other buffers (rebuilt with the model)
+        buffers = {n for n, _ in model.named_buffers()}
+        sd = {k: v for k, v in sd.items() if k in want or k not in buffers}
+    check_trained_keys(want, set(sd))
     _, unexpected = model.load_state_dict(sd, strict=False)  # the frozen base is already in place
     assert not unexpected, unexpected  # check_trained_keys ran first
     model = model.eval().requires_grad_(False)
