@@ -227,3 +227,34 @@ def shard_action_expert(expert: torch.nn.Module, mesh: Any) -> torch.nn.Module:
         fully_shard(expert.images, mesh=dp)
     fully_shard(expert, mesh=dp)
     return expert
+
+
+def held_by_process(model: torch.nn.Module, optimizer: Any = None) -> dict[str, int]:
+    """What this process holds of ``model`` and its optimizer's state, measured on the tensors (not computed):
+    parameter elements and bytes (a ZeRO-3 partition ``ds_tensor``, an FSDP2 shard's local tensor, else the whole
+    tensor), the model's total and trainable elements, and the optimizer state's elements and bytes (AdamW's
+    moments; DeepSpeed's wrapper unwrapped). An FSDP2 unit left gathered after a forward counts whole: reshard
+    first to see what is held at rest."""
+
+    def local(t):
+        return t.ds_tensor if hasattr(t, "ds_tensor") else (t.to_local() if hasattr(t, "to_local") else t)
+
+    def full_numel(p) -> int:
+        return p.ds_numel if hasattr(p, "ds_numel") else p.numel()  # a DTensor's numel is the global one
+
+    params = list(model.parameters())
+    out = {
+        "local_params": sum(local(p).numel() for p in params),
+        "local_param_bytes": sum(local(p).numel() * p.element_size() for p in params),
+        "total_params": sum(full_numel(p) for p in params),
+        "trainable_params": sum(full_numel(p) for p in params if p.requires_grad),
+        "optimizer_state": 0,
+        "optimizer_bytes": 0,
+    }
+    inner = getattr(optimizer, "optimizer", optimizer)
+    for st in getattr(inner, "state", {}).values():
+        for t in st.values():
+            if torch.is_tensor(t) and t.dim() > 0:
+                out["optimizer_state"] += local(t).numel()
+                out["optimizer_bytes"] += local(t).numel() * t.element_size()
+    return out
