@@ -90,6 +90,7 @@ def _print_config(*configs):
 )
 def test_every_stage_yaml_parses(path, monkeypatch):
     monkeypatch.chdir(ROOT)
+    monkeypatch.setenv("MOTVLA_BAGEL_DIR", "/models/BAGEL-7B-MoT")  # the 14B stage's local weights
     cfg = _print_config(path)
     assert cfg["model"]["class_path"].startswith("motvla.stages.")
 
@@ -585,3 +586,33 @@ def test_a_non_finite_loss_stops_stage_1(shapes, tmp_path):
         FloatingPointError, match=r"training loss is nan at step 1 \(batch samples \['procedural"
     ):
         _trainer(tmp_path, 4, enable_checkpointing=False).fit(module, datamodule=_dm(shapes))
+
+
+def test_activation_checkpointing_gives_the_same_loss_and_gradients(shapes):
+    """Recomputing the expert's layers in backward changes memory, not the result: the same loss and gradients
+    as keeping the activations, and backward runs the expert's layers a second time (counted)."""
+    dm = _dm(shapes)
+    dm.setup()
+    batch = next(iter(dm.train_dataloader()))
+    runs = []
+    for ckpt in (False, True):
+        m = DomainExpertSFT(preset="debug", activation_checkpointing=ckpt)
+        m.configure_model()
+        half, calls = m.model.layers[0].exp, [0]
+        qkv = half.qkv
+
+        def counted(*a, qkv=qkv, calls=calls, **k):
+            calls[0] += 1
+            return qkv(*a, **k)
+
+        half.qkv = counted
+        loss, _ = m._fast_loss(batch)
+        loss.backward()
+        grads = {n: p.grad for n, p in m.named_parameters() if p.requires_grad}
+        runs.append((loss.detach(), grads, calls[0]))
+    (l1, g1, c1), (l2, g2, c2) = runs
+    torch.testing.assert_close(l2, l1)
+    assert g1.keys() == g2.keys() and len(g1) > 10
+    for k in g1:
+        torch.testing.assert_close(g2[k], g1[k], msg=k)
+    assert c1 == 1 and c2 == 2

@@ -48,10 +48,72 @@ def test_the_14b_stage_1_on_8_and_on_1_h100(tmp_path, capsys):
     assert "CPU memory" in rows["deepspeed_zero3_offload"]
 
 
+def test_the_14b_stage_files_plan_with_the_preset_of_their_weights(capsys):
+    """stages/de_sft_14b.yaml names a local BAGEL directory; --preset 7b plans it before the weights are there,
+    with the same figures as the 7b preset given in a config."""
+    main(
+        [
+            "plan",
+            "--config",
+            str(ROOT / "stages" / "de_sft_14b.yaml"),
+            "--preset",
+            "7b",
+            "--gpus",
+            "8",
+            "--json",
+        ]
+    )
+    fourteen = json.loads(capsys.readouterr().out)
+    assert fourteen["deepspeed_zero3"]["total"] < 0.9 * 80 * GiB < fourteen["ddp"]["total"]
+    with pytest.raises(SystemExit) as e:  # no weights and no preset: says how to plan
+        main(["plan", "--config", str(ROOT / "stages" / "de_sft_14b.yaml"), "--gpus", "8"])
+    assert e.value.code == 2 and "--preset 7b" in capsys.readouterr().err
+
+
+def test_stage_2_plan_counts_the_action_expert_the_stage_builds(capsys):
+    """Stage 2 from a feature cache: the trainable parameters are those of the action expert the stage builds
+    (sizes from the data, h^DE's width from the 7b backbone), no backbone weights, and activations measured on
+    the meta device that grow with the batch."""
+    import torch
+
+    from motvla.model.action_expert import ActionExpert, ActionExpertConfig
+    from motvla.plan import STAGE2_DATA_DEFAULTS, _stage2_backbone, count_stage2
+
+    cfg = load_stage([str(ROOT / "stages" / "ae_dp_14b.yaml")])  # batch_size 64
+    main(
+        [
+            "plan",
+            "--config",
+            str(ROOT / "stages" / "ae_dp_14b.yaml"),
+            "--preset",
+            "7b",
+            "--gpus",
+            "8",
+            "--json",
+        ]
+    )
+    out = {64: json.loads(capsys.readouterr().out)}
+    args = cfg["model"]["init_args"]
+    m32, _ = count_stage2(args, cfg["data"]["init_args"], _stage2_backbone(args, "7b"), 32)
+    expert = dict(cfg["model"]["init_args"]["expert"])
+    with torch.device("meta"):
+        built = ActionExpert(ActionExpertConfig(
+            **{k: v for k, v in STAGE2_DATA_DEFAULTS.items()}, hde_dim=3584, num_queries=16, **expert
+        ))  # fmt: skip
+    n = sum(p.numel() for p in built.parameters())
+    assert out[64]["ddp"]["params"] == 4 * n  # fp32 weights under bf16-mixed (autocast), the expert only
+    assert out[64]["ddp"]["optimizer"] == 8 * n
+    assert (
+        1.8 * m32.measured_activations[0]
+        <= out[64]["ddp"]["activations"]
+        <= 2.2 * m32.measured_activations[0]
+    )
+
+
 def test_plan_names_what_it_cannot_plan(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
-        main(["plan", "--config", str(ROOT / "stages" / "ae_dp.yaml")])
-    assert e.value.code == 2 and "covers stage 1" in capsys.readouterr().err
+        main(["plan", "--config", str(ROOT / "stages" / "ae_dp.yaml")])  # its stage-1 backbone is not there
+    assert e.value.code == 2 and "--preset" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["plan", "--config", str(tmp_path / "nope.yaml")])
     assert "no config file" in capsys.readouterr().err

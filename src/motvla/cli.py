@@ -107,11 +107,15 @@ def _run_plan(argv: list[str]) -> None:
     p.add_argument("--nodes", type=int, default=1)
     p.add_argument("--gpu-memory", "--gpu_memory", default="80GB", help="memory of one GPU, e.g. 80GB")
     p.add_argument("--json", action="store_true", help="print one JSON object of bytes per GPU per strategy")
+    p.add_argument(
+        "--preset",
+        help="count the backbone as this preset (7b, 0.5b, ...): plan a stage whose weights are not on disk yet",
+    )
     a = p.parse_args(argv)
     from motvla.plan import plan
 
     try:
-        plan(a.config, gpus=a.gpus, nodes=a.nodes, gpu_memory=a.gpu_memory, as_json=a.json)
+        plan(a.config, gpus=a.gpus, nodes=a.nodes, gpu_memory=a.gpu_memory, as_json=a.json, preset=a.preset)
     except (ValueError, FileNotFoundError) as e:
         if os.environ.get("MOTVLA_DEBUG"):
             raise

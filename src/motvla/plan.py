@@ -21,8 +21,12 @@ optimizer) and under ``bf16-true``. Activations are an estimate for one micro-ba
 ``batch_size`` and ``max_tokens`` (Korthikanti et al.'s per-layer ``s*b*h*(34 + 5*a*s/h)`` bytes at 16 bits
 for what trains; the frozen prefix under ``no_grad`` keeps only its K/V, which the expert's attention reads),
 with and without activation checkpointing. A verdict compares the total with ``--gpu-memory`` less 10% (CUDA
-context, fragmentation) and says what to change. Stage 1 (``de_sft``) only for now: stage 2's action expert
-takes its sizes from the data.
+context, fragmentation) and says what to change.
+
+Stage 2 (``ae_dp``): the action expert is built on the meta device with its sizes from the episodes' manifest
+(or PickCube's when the episodes are not written yet) and h^DE's width from the stage-1 backbone; its activations
+are measured, not estimated: one training forward on meta tensors, adding up what autograd saves. With
+``hde: cache`` (the scale path) the backbone is not in the training loop and costs nothing here.
 """
 
 from __future__ import annotations
@@ -49,6 +53,8 @@ class ModelCount:
     kv_dim: int
     queries: int
     trains_generalist: bool
+    # measured activation bytes (without, with checkpointing) where the model is not a MoT backbone (stage 2)
+    measured_activations: tuple[int, int] | None = None
 
 
 @dataclass
@@ -95,6 +101,72 @@ def load_stage(configs: list[str]) -> dict[str, Any]:
     return merged
 
 
+# What stage 2's data gives the action expert when the episodes are not there to read (PickCube-v1 as
+# `motvla data default` writes it: pd_ee_delta_pose actions, the Panda's 25-wide robot state, 64 px frames)
+STAGE2_DATA_DEFAULTS = {"action_dim": 7, "state_dim": 25, "image_size": 64}
+
+
+def count_stage2(
+    model_args: dict[str, Any], data_args: dict[str, Any], backbone: ModelCount | None, batch: int
+) -> tuple[ModelCount, dict[str, Any]]:
+    """The action expert of ``model_args`` (ActionExpertDP's arguments) built on the meta device, its sizes from the
+    data's manifest when the episodes are there (else :data:`STAGE2_DATA_DEFAULTS`) and h^DE's from ``backbone``;
+    its activations measured by running one training forward on meta tensors and adding up what autograd saves.
+    With ``hde: online`` the frozen backbone's weights count as parameters. Returns the count and the sizes used."""
+    import torch
+
+    from motvla.model.action_expert import ActionExpert, ActionExpertConfig
+
+    dims = dict(STAGE2_DATA_DEFAULTS, source="assumed (no episodes at data.train)")
+    train = data_args.get("train")
+    if train and (Path(str(train)) / "manifest.json").is_file():
+        manifest = json.loads((Path(str(train)) / "manifest.json").read_text())
+        stats = manifest.get("stats") or {}
+        keys = data_args.get("state_keys") or ["state"]
+        if "actions" in stats and all(k in stats for k in keys):
+            dims = {
+                "action_dim": len(stats["actions"]["min"]),
+                "state_dim": sum(len(stats[k]["min"]) for k in keys),
+                "image_size": manifest.get("image_size", 64),
+                "source": f"{train}/manifest.json",
+            }
+    hde = model_args.get("hde", "online")
+    overrides = dict(model_args.get("expert") or {})
+    use_images = overrides.pop("use_images", True)
+    cfg = ActionExpertConfig.from_dict({
+        "action_dim": dims["action_dim"], "state_dim": dims["state_dim"], "image_size": dims["image_size"],
+        "action_horizon": int(data_args.get("action_horizon", 16)), "obs_horizon": int(data_args.get("obs_horizon", 5)),
+        "hde_dim": None if hde == "none" or backbone is None else backbone.hidden,
+        "num_queries": backbone.queries if backbone is not None else 16, "use_images": use_images, **overrides,
+    })  # fmt: skip
+    with torch.device("meta"):
+        expert = ActionExpert(cfg)
+        B, c = batch, cfg
+        obs = {
+            "state": torch.zeros(B, c.obs_horizon, c.state_dim),
+            "rgb": torch.zeros(B, c.obs_horizon, c.image_size, c.image_size, 3, dtype=torch.uint8) if use_images else None,
+            "hde": torch.zeros(B, c.num_queries, c.hde_dim) if c.hde_dim else None,
+            "hde_mask": torch.ones(B, c.num_queries, dtype=torch.bool) if c.hde_dim else None,
+        }  # fmt: skip
+        saved = [0]
+
+        def pack(t):
+            saved[0] += t.numel() * t.element_size()
+            return t
+
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+            expert(torch.zeros(B, c.action_horizon, c.action_dim), torch.zeros(B, dtype=torch.long), **obs)
+    n = sum(p.numel() for p in expert.parameters())
+    frozen = backbone.total if (hde == "online" and backbone is not None) else 0
+    # 16-bit activations under bf16 autocast: half of the fp32 bytes measured; no checkpointing in stage 2
+    act = saved[0] // 2
+    count = ModelCount(
+        total=n + frozen, trainable=n, hidden=cfg.width, layers=cfg.depth, heads=cfg.heads, kv_dim=cfg.width,
+        queries=0, trains_generalist=False, measured_activations=(act, act),
+    )  # fmt: skip
+    return count, {**dims, "hde": hde, "hde_dim": cfg.hde_dim}
+
+
 def count_stage1(model_args: dict[str, Any]) -> ModelCount:
     """Builds the stage-1 backbone of ``model_args`` (DomainExpertSFT's arguments) on the meta device and counts
     its parameters and the trainable set, as the stage's ``configure_model`` chooses it."""
@@ -108,7 +180,7 @@ def count_stage1(model_args: dict[str, Any]) -> ModelCount:
     if any(hp.get(k) for k in ("generalist_dir", "bagel_dir", "init_dir")):
         raise ValueError(
             "motvla plan builds presets on the meta device; for a model directory, plan with the preset of the same "
-            "shapes (--config with model.init_args.preset: 7b for Qwen2.5-7B / BAGEL-7B-MoT, 0.5b for Qwen2.5-0.5B)"
+            "shapes: --preset 7b (Qwen2.5-7B / BAGEL-7B-MoT), 0.5b (Qwen2.5-0.5B)"
         )
     with torch.device("meta"):
         model = build_stage1_backbone(hp)
@@ -135,6 +207,8 @@ def count_stage1(model_args: dict[str, Any]) -> ModelCount:
 
 def activations(m: ModelCount, batch: int, seq: int) -> tuple[int, int]:
     """(bytes without, with activation checkpointing) of one micro-batch's training activations (16-bit)."""
+    if m.measured_activations is not None:
+        return m.measured_activations
 
     def layers_full(s: int) -> int:  # Korthikanti et al., bytes per layer at 16 bits, times the layers
         return int(s * batch * m.hidden * (34 + 5 * m.heads * s / m.hidden)) * m.layers
@@ -173,8 +247,49 @@ def per_gpu(m: ModelCount, strategy: str, n: int, precision: str, batch: int, se
     raise ValueError(f"unknown strategy {strategy!r}; one of {', '.join(STRATEGIES)}")
 
 
+def _with_preset(args: dict[str, Any], preset: str | None) -> dict[str, Any]:
+    """Stage-1 arguments counted as ``preset`` instead of their model directories (planning before the weights
+    are on disk: ``7b`` has the shapes of Qwen2.5-7B / BAGEL-7B-MoT, ``0.5b`` those of Qwen2.5-0.5B)."""
+    if preset is None:
+        return args
+    return {
+        **args,
+        "preset": preset,
+        "generalist_dir": None,
+        "vision_dir": None,
+        "bagel_dir": None,
+        "init_dir": None,
+    }
+
+
+def _stage2_backbone(args: dict[str, Any], preset: str | None) -> ModelCount | None:
+    """The stage-1 backbone stage 2 reasons with: ``preset``'s, else the recorded one of the stage-1 checkpoint
+    when it is there, else None (the h^DE width unknown: give --preset)."""
+    if args.get("hde") == "none":
+        return None
+    if preset is not None:
+        return count_stage1({"preset": preset})
+    ckpt = args.get("backbone_ckpt")
+    if ckpt and Path(str(ckpt)).exists():
+        from motvla.inference.checkpoints import read_checkpoint
+
+        hp = read_checkpoint(ckpt, weights=False)["hyper_parameters"]
+        return count_stage1(
+            {k: v for k, v in hp.items() if k in ("preset", "model_overrides", "variant", "trainable")}
+        )
+    raise ValueError(
+        f"stage 2's h^DE width comes from its stage-1 backbone ({ckpt}), which is not there yet; plan with the "
+        "backbone's preset: --preset 7b (MoTVLA-14B), 0.5b or debug"
+    )
+
+
 def plan(
-    configs: list[str], gpus: int = 8, nodes: int = 1, gpu_memory: str = "80GB", as_json: bool = False
+    configs: list[str],
+    gpus: int = 8,
+    nodes: int = 1,
+    gpu_memory: str = "80GB",
+    as_json: bool = False,
+    preset: str | None = None,
 ) -> dict[str, dict[str, int]]:
     """The plan of the stage in ``configs`` on ``nodes`` x ``gpus``: printed as a table with a verdict per
     strategy, or as one JSON object ``{strategy: {params, grads, optimizer, activations, total}}`` in bytes."""
@@ -182,15 +297,27 @@ def plan(
         raise ValueError(f"--gpus and --nodes must be >= 1, got {gpus} and {nodes}")
     cfg = load_stage(configs)
     model = cfg.get("model") or {}
-    if not str(model.get("class_path", "")).endswith("DomainExpertSFT"):
-        raise ValueError(
-            f"motvla plan covers stage 1 (motvla.stages.de_sft.DomainExpertSFT) so far; {configs[0]} is "
-            f"{model.get('class_path')!r}"
-        )
-    m = count_stage1(dict(model.get("init_args") or {}))
     data = (cfg.get("data") or {}).get("init_args") or {}
     trainer = cfg.get("trainer") or {}
     batch, seq = int(data.get("batch_size", 8)), int(data.get("max_tokens", 512))
+    kind = str(model.get("class_path", ""))
+    note = ""
+    if kind.endswith("DomainExpertSFT"):
+        m = count_stage1(_with_preset(dict(model.get("init_args") or {}), preset))
+    elif kind.endswith("ActionExpertDP"):
+        args = dict(model.get("init_args") or {})
+        backbone = _stage2_backbone(args, preset)
+        m, dims = count_stage2(args, data, backbone, batch)
+        seq = int(data.get("action_horizon", 16))
+        note = (
+            f"; action expert {dims['action_dim']}-d actions, {dims['state_dim']}-d state, "
+            f"{dims['image_size']} px ({dims['source']}), h^DE {dims['hde']} ({dims['hde_dim']}-wide)"
+        )
+    else:
+        raise ValueError(
+            f"motvla plan covers the stages (motvla.stages.de_sft.DomainExpertSFT, motvla.stages.ae_dp."
+            f"ActionExpertDP); {configs[0]} is {kind!r}"
+        )
     precision = str(trainer.get("precision", "32-true"))
     n = gpus * nodes
     budget = int(parse_bytes(gpu_memory) * 0.9)
@@ -220,7 +347,7 @@ def plan(
     print(
         f"[motvla plan] {configs[0]}: {m.total / 1e9:.3f}B parameters, {m.trainable / 1e6:.1f}M trainable, "
         f"{precision}, micro-batch {batch} x {seq} tokens, {nodes} node(s) x {gpus} GPU(s), "
-        f"{gpu_memory} each (planning to 90%)"
+        f"{gpu_memory} each (planning to 90%){note}"
     )
     print(
         f"  {'strategy':<26}{'params':>9}{'grads':>9}{'optim':>9}{'activ':>9}{'total':>9}{'w/ ckpt':>9}  GiB"

@@ -105,6 +105,9 @@ class MoTBackbone(nn.Module):
         super().__init__()
         self.config = config
         self.image_token_id = image_token_id
+        # recompute each trained layer's activations in backward instead of keeping them (a training setting,
+        # not part of the model: the stages set it from their ``activation_checkpointing`` option)
+        self.activation_checkpointing = False
         qcfg = config.to_qwen2()
         D = config.hidden_size
         self.embed_tokens = nn.Embedding(config.vocab_size, D)
@@ -249,7 +252,11 @@ class MoTBackbone(nn.Module):
         mask = self._mask(full, offset, h.shape[1])
         rope = self.rotary_emb(h, layout.position_ids)
         last = len(self.layers) - 1
+        recompute = self.activation_checkpointing and torch.is_grad_enabled() and cache is None
         for i, layer in enumerate(self.layers):
+            if recompute and (i < last or need_output):  # a generalist that trains (no cache: one pass)
+                h = _checkpoint(_generalist_layer, layer.gen, h, rope, mask)
+                continue
             q, k, v = layer.gen.qkv(h, rope)
             if cache is not None:
                 k, v = cache.update(i, k, v)
@@ -266,12 +273,13 @@ class MoTBackbone(nn.Module):
         full = prefix.layout.cat(q_layout)
         mask = self._mask(full, prefix.length, hq.shape[1])
         rope = self.rotary_emb(hq, q_layout.position_ids)
+        recompute = self.activation_checkpointing and torch.is_grad_enabled()
         for i, layer in enumerate(self.layers):
-            q, k, v = layer.exp.qkv(hq, rope)
             pk, pv = prefix.kv[i]
-            k = torch.cat([pk.to(k.dtype), k], 2)
-            v = torch.cat([pv.to(v.dtype), v], 2)
-            hq = layer.exp.finish(hq, attend(q, k, v, mask))
+            if recompute:
+                hq = _checkpoint(_expert_layer, layer.exp, hq, rope, pk, pv, mask)
+            else:
+                hq = _expert_layer(layer.exp, hq, rope, pk, pv, mask)
         return hq
 
     def query_layout(self, layout: TokenLayout) -> TokenLayout:
@@ -393,3 +401,24 @@ class MoTBackbone(nn.Module):
         if self.config.tie_word_embeddings:
             sd.pop("lm_head.weight", None)
         return sd
+
+
+def _expert_layer(half, hq, rope, pk, pv, mask):
+    """One expert half over the queries, attending to the prefix's K/V (``pk``, ``pv``) and its own."""
+    q, k, v = half.qkv(hq, rope)
+    k = torch.cat([pk.to(k.dtype), k], 2)
+    v = torch.cat([pv.to(v.dtype), v], 2)
+    return half.finish(hq, attend(q, k, v, mask))
+
+
+def _generalist_layer(half, h, rope, mask):
+    q, k, v = half.qkv(h, rope)
+    return half.finish(h, attend(q, k, v, mask))
+
+
+def _checkpoint(fn, *args):
+    """Activation checkpointing of one layer: its activations are recomputed in backward instead of kept
+    (torch's non-reentrant checkpoint, which FSDP2 and DeepSpeed's ZeRO-3 hooks allow)."""
+    from torch.utils.checkpoint import checkpoint
+
+    return checkpoint(fn, *args, use_reentrant=False)

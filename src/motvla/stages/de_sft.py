@@ -52,6 +52,7 @@ RESUME_FREE = (
     "max_val_records",
     "predict_max_new_tokens",
     "chunked_loss",
+    "activation_checkpointing",
     "generalist_dir",
     "vision_dir",
     "bagel_dir",
@@ -87,6 +88,7 @@ class DomainExpertSFT(L.LightningModule):
         max_val_records: int = 2000,
         chunked_loss: bool = True,
         predict_max_new_tokens: int = 32,
+        activation_checkpointing: bool = False,
     ) -> None:
         """
         Args:
@@ -107,6 +109,8 @@ class DomainExpertSFT(L.LightningModule):
                 only meaningful when the generalist trains (ignored, with a warning, otherwise).
             max_val_records: validation predictions kept per run for the metrics callback.
             predict_max_new_tokens: longest slow-reasoning answer ``motvla predict`` generates per sample.
+            activation_checkpointing: recompute each trained layer's activations in backward instead of keeping
+                them (the same loss and gradients; less memory, one more forward of the trained layers).
             chunked_loss: compute the training loss through the head chunk by chunk over the vocabulary
                 (:func:`motvla.model.losses.linear_cross_entropy`: the same loss and gradients without the
                 (N, V) logits); False applies ``lm_head`` and ``F.cross_entropy``. A head that is not a plain
@@ -146,6 +150,7 @@ class DomainExpertSFT(L.LightningModule):
         if hp.trainable is None and model.state_encoder is not None:
             trainable.append("state")  # a new part: it trains in every variant
         self._share_settings(model)
+        model.activation_checkpointing = hp.activation_checkpointing
         self._set_state_stats(model)
         if hp.lora_rank > 0:  # the adapters (injected by build_stage1_backbone) replace the expert
             trainable = [
