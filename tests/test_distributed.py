@@ -366,3 +366,50 @@ def test_sharded_checkpoints_resume_at_their_step(strategy, stage1, ddp_resumed,
         main(["export", "--ckpt", str(ckpt), "--out", str(out)])
         hidden.append(fast_hidden(MoTVLA.from_pretrained(out)))
     torch.testing.assert_close(hidden[0], hidden[1], rtol=1e-3, atol=1e-4)
+
+
+# ------------------------------------------------------------------------ #15: launchers
+
+
+@pytest.mark.distributed
+def test_torchrun_launches_a_stage_as_lightning_does(tmp_path):
+    """`torchrun --nproc-per-node 2 -m motvla.cli fit ...`: Lightning takes the ranks from torchrun's environment
+    (no second launch of its own) and the run trains both ranks to the last step."""
+    import socket
+
+    cfg = _stage1_yaml(tmp_path, 2)
+    with socket.socket() as s:  # torchrun's rendezvous port (its "0" is not a free port for both ranks)
+        s.bind(("127.0.0.1", 0))
+        port = str(s.getsockname()[1])
+    argv = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", port,
+            "-m", "motvla.cli", "fit", "--config", str(cfg), f"--config={ROOT / 'configs/strategy/ddp.yaml'}",
+            "--trainer.accelerator=cpu", "--trainer.devices=2"]  # fmt: skip
+    env = {**os.environ, "MOTVLA_COLLECTIVE_TIMEOUT": "120"}
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=300, cwd=tmp_path, env=env)
+    assert r.returncode == 0, r.stderr[-4000:]
+    assert torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=True)["global_step"] == 2
+
+
+def test_the_slurm_script_passes_its_job_to_motvla_fit(tmp_path):
+    """scripts/slurm_fit.sbatch run as SLURM would run it (its environment, `srun` on PATH): the `motvla fit`
+    it starts parses, with the job's nodes, GPUs per node and W&B group, and a requeued job resumes."""
+    bindir = tmp_path / "bin"
+    bindir.mkdir()
+    # srun: drop its own options, run the command with --print_config (the configuration the ranks would train)
+    (bindir / "srun").write_text(
+        '#!/bin/bash\nwhile [[ "$1" == --* ]]; do shift; done\nexec "$@" --print_config\n'
+    )
+    (bindir / "srun").chmod(0o755)
+    (bindir / "python").write_text(f'#!/bin/bash\nexec {sys.executable} "$@"\n')  # this venv's
+    (bindir / "python").chmod(0o755)
+    env = {**os.environ, "PATH": f"{bindir}:{os.environ['PATH']}", "SLURM_JOB_NUM_NODES": "2",
+           "SLURM_GPUS_ON_NODE": "8", "SLURM_JOB_ID": "4242", "SLURM_RESTART_COUNT": "1"}  # fmt: skip
+    r = subprocess.run(["bash", str(ROOT / "scripts" / "slurm_fit.sbatch"), "stages/de_sft.yaml",
+                        "--config", "configs/strategy/fsdp2.yaml"],
+                       capture_output=True, text=True, timeout=120, cwd=ROOT, env=env)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    cfg = yaml.safe_load(r.stdout[r.stdout.index("seed_everything") :])
+    assert cfg["trainer"]["num_nodes"] == 2 and str(cfg["trainer"]["devices"]) == "8"
+    assert cfg["trainer"]["strategy"]["class_path"] == "motvla.strategies.FSDP2Strategy"
+    assert cfg["trainer"]["logger"]["init_args"]["group"] == "slurm-4242"
+    assert cfg["ckpt_path"] == "last"

@@ -277,10 +277,17 @@ def _run_lightning(argv: list[str], explicit: bool) -> None:
     if ckpt and ckpt not in ("last", "best", "hpc", "registry") and not ckpt.startswith("registry:"):
         # LightningCLI reads the checkpoint's hyper-parameters itself, before any checkpoint IO of ours: look at
         # the file first, so that a missing or corrupt one is named instead of failing deep inside torch.
-        from motvla.inference.checkpoints import CorruptCheckpointError, check_checkpoint_file
+        from motvla.inference.checkpoints import (
+            CorruptCheckpointError,
+            check_checkpoint_file,
+            check_sharded_checkpoint,
+        )
 
         try:
-            check_checkpoint_file(ckpt)
+            if Path(ckpt).is_dir():  # DeepSpeed / FSDP2 write a directory
+                check_sharded_checkpoint(ckpt)
+            else:
+                check_checkpoint_file(ckpt)
         except (FileNotFoundError, CorruptCheckpointError) as e:
             _fail(argv[0], str(e))
     from lightning.pytorch.utilities.exceptions import SIGTERMException
