@@ -1,5 +1,6 @@
 """Stage 2 (action-expert diffusion policy): the DiT, the feature cache, fit + resume, the Policy, overfitting."""
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -469,3 +470,35 @@ def test_sharded_ema_follows_diffusers_ema_model():
     again.step()
     ours.step()
     torch.testing.assert_close(again.full_state()["0.weight"], ours.full_state()["0.weight"])
+
+
+def test_feature_cache_shared_by_processes_is_the_one_process_cache(stage1, tmp_path):
+    """`motvla data cache-features` launched as 2 processes (torchrun's RANK / WORLD_SIZE): each writes every
+    other shard, rank 0 waits and writes the manifest; every file is byte for byte the one-process cache."""
+    import os
+    import subprocess
+    import sys
+
+    _episodes(tmp_path / "episodes", 6)  # 3 shards of 2 episodes: rank 0 writes 2, rank 1 writes 1
+    one = cache_features(stage1, tmp_path / "episodes", tmp_path / "one", progress=False)
+    argv = [sys.executable, "-m", "motvla.cli", "data", "cache-features", "--ckpt", str(stage1),
+            "--episodes", str(tmp_path / "episodes"), "--out", str(tmp_path / "two")]  # fmt: skip
+    procs = [
+        subprocess.Popen(
+            argv,
+            env={**os.environ, "RANK": str(r), "WORLD_SIZE": "2"},
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )  # fmt: skip
+        for r in (1, 0)  # rank 1 first: rank 0 must wait for it, not race it
+    ]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [o[1][-2000:] for o in outs]
+    assert "this part of" in outs[0][0]
+    names = sorted(f.name for f in (tmp_path / "one").glob("*.tar"))
+    assert len(names) == 3 and names == sorted(f.name for f in (tmp_path / "two").glob("*.tar"))
+    for n in names:
+        assert (tmp_path / "one" / n).read_bytes() == (tmp_path / "two" / n).read_bytes(), n
+    two = json.loads((tmp_path / "two" / "manifest.json").read_text())
+    assert two == one

@@ -223,18 +223,25 @@ def stats(dir: str) -> None:
     )
 
 
-def cache_features(ckpt: str, episodes: str, out: str, batch_size: int = 64) -> None:
+def cache_features(ckpt: str, episodes: str, out: str, batch_size: int = 64, device: str = "auto") -> None:
     """h^DE of every episode frame from a stage-1 checkpoint (stage 2's feature cache).
 
+    Several processes share the work when launched together (``torchrun --nproc-per-node 8 -m motvla.cli data
+    cache-features ...`` or ``srun``): each computes every N-th shard, rank 0 writes the manifest.
+
     Args:
-        ckpt: the stage-1 checkpoint (runs/de_sft/checkpoints/last.ckpt).
+        ckpt: the stage-1 checkpoint (runs/de_sft/checkpoints/last.ckpt: a file or a sharded directory).
         episodes: an episode shard set, e.g. data/default/maniskill/PickCube-v1/episodes/train.
         out: the feature-cache directory to write.
         batch_size: frames per fast-reasoning batch.
+        device: where the backbone reasons: auto (this process's GPU, else the CPU), cpu, cuda:0, ...
     """
     from motvla.stages.features import cache_features as run
 
-    m = run(ckpt, episodes, out, batch_size=batch_size)
+    m = run(ckpt, episodes, out, batch_size=batch_size, device=device)
+    if m is None:  # another rank writes the manifest
+        print(f"[motvla data cache-features] this part of {out} is written")
+        return
     print(
         f"[motvla data cache-features] {m['num_samples']} episodes with h^DE "
         f"({m['features']['num_queries']} x {m['features']['hde_dim']}) -> {out}"

@@ -47,8 +47,14 @@ def write_shards(
     progress: bool = True,
     workers: int = 1,
     pool: Any = None,
-) -> dict[str, Any]:
+    part: tuple[int, int] = (0, 1),
+) -> dict[str, Any] | None:
     """Writes samples ``make(0) .. make(num_samples - 1)`` (VQASample / Episode / Skip) into shards.
+
+    ``part = (rank, world)``: this process writes the shards ``s`` with ``s % world == rank`` of the same set
+    (several processes or nodes sharing the work, e.g. one per GPU); the shards are the ones one process writes,
+    byte for byte. Rank 0 then waits for the others' shards (:data:`PART_TIMEOUT` seconds) and writes the
+    manifest, which it returns; the other ranks return None.
 
     With ``workers > 1``, samples are made in that many spawned processes (``make`` must be picklable,
     e.g. a ``functools.partial`` of a module-level function) and written in index order, so the output
@@ -61,20 +67,23 @@ def write_shards(
     """
     if samples_per_shard < 1:
         raise ValueError(f"samples_per_shard must be >= 1, got {samples_per_shard}")
-    with OutputLock(out_dir, what=f"write_shards ({desc})"):
-        return _write_shards(
-            Path(out_dir),
-            make,
-            num_samples,
-            fmt,
-            prefix,
-            samples_per_shard,
-            extra,
-            desc,
-            progress,
-            workers,
-            pool,
-        )
+    rank, world = part
+    if not 0 <= rank < world:
+        raise ValueError(f"part (rank, world) must have 0 <= rank < world, got {part}")
+    args = (make, num_samples, fmt, prefix, samples_per_shard, extra, desc, progress, workers, pool, part)
+    if world == 1:
+        with OutputLock(out_dir, what=f"write_shards ({desc})"):
+            return _write_shards(Path(out_dir), *args)
+    # One lock per part: two launches into the same directory collide on their ranks. The killed writers'
+    # temporary files are left: another host's live writer has a pid this host does not know.
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    lock_dir = Path(out_dir) / f".part-{rank}-of-{world}"
+    with OutputLock(lock_dir, what=f"write_shards ({desc}) part {rank}/{world}", clean=False):
+        return _write_shards(Path(out_dir), *args)
+
+
+# How long rank 0 of a shared write waits for the other parts' shards (seconds); MOTVLA_PART_TIMEOUT overrides
+PART_TIMEOUT = 6 * 3600
 
 
 def _write_shards(
@@ -89,21 +98,30 @@ def _write_shards(
     progress: bool,
     workers: int,
     pool: Any,
-) -> dict[str, Any]:
+    part: tuple[int, int],
+) -> dict[str, Any] | None:
     from tqdm.auto import tqdm
 
     n_shards = max(1, -(-num_samples // samples_per_shard))
     infos = []
-    bar = tqdm(total=num_samples, desc=desc, unit="sample", disable=not progress)
+    rank, world = part
+    mine = [s for s in range(n_shards) if s % world == rank]
+    total = sum(min(num_samples, (s + 1) * samples_per_shard) - s * samples_per_shard for s in mine)
+    bar = tqdm(total=total, desc=desc if world == 1 else f"{desc} [part {rank}/{world}]", unit="sample",
+               disable=not progress)  # fmt: skip
     own = pool is None and workers > 1
     if own:
         pool = worker_pool(workers)
     try:
-        _write_all(out, make, num_samples, n_shards, prefix, samples_per_shard, infos, bar, pool, extra)
+        _write_all(out, make, num_samples, mine, prefix, samples_per_shard, infos, bar, pool, extra)
     finally:
         if own:
             pool.terminate()
     bar.close()
+    if world > 1:
+        if rank != 0:
+            return None
+        infos = _wait_for_parts(out, num_samples, n_shards, prefix, samples_per_shard, extra, world, progress)
     manifest = {
         "format": fmt,
         "version": FORMAT_VERSION,
@@ -127,23 +145,65 @@ def worker_pool(workers: int):
     return mp.get_context("spawn").Pool(workers)
 
 
-def _write_all(out, make, num_samples, n_shards, prefix, samples_per_shard, infos, bar, pool, extra) -> None:
+def _done(out: Path, name: str, lo: int, hi: int, settings: Any) -> dict[str, Any] | None:
+    """The info of shard ``name`` when it is complete for samples [lo, hi) written with ``settings``, else None."""
+    info_path = out / f".{name}.info.json"
+    if (out / name).is_file() and info_path.is_file():
+        info = json.loads(info_path.read_text())
+        if info.get("range") == [lo, hi] and info.get("settings") == settings:
+            return info
+    return None
+
+
+def _wait_for_parts(out, num_samples, n_shards, prefix, samples_per_shard, extra, world, progress) -> list:
+    """Rank 0 of a shared write: every shard's info once the other parts have written theirs (polled)."""
+    import time
+
+    from tqdm.auto import tqdm
+
+    settings = json.loads(json.dumps(extra or {}))
+    deadline = time.monotonic() + float(os.environ.get("MOTVLA_PART_TIMEOUT", PART_TIMEOUT))
+    infos: dict[int, dict[str, Any]] = {}
+    bar = tqdm(
+        total=n_shards, desc=f"waiting for the {world - 1} other part(s)", unit="shard", disable=not progress
+    )
+    while True:
+        for s in range(n_shards):
+            if s not in infos:
+                lo, hi = s * samples_per_shard, min(num_samples, (s + 1) * samples_per_shard)
+                info = _done(out, f"{prefix}-{s:06d}.tar", lo, hi, settings)
+                if info is not None:
+                    infos[s] = info
+                    bar.update(1)
+        if len(infos) == n_shards:
+            bar.close()
+            return [infos[s] for s in range(n_shards)]
+        if time.monotonic() > deadline:
+            missing = [s for s in range(n_shards) if s not in infos]
+            raise TimeoutError(
+                f"{out}: the shards {missing[:8]} of the other parts (written by ranks "
+                f"{sorted({s % world for s in missing})}) did not appear within the part timeout; rerun those "
+                "ranks (complete shards are kept) or raise MOTVLA_PART_TIMEOUT."
+            )
+        time.sleep(1.0)
+
+
+def _write_all(out, make, num_samples, shards, prefix, samples_per_shard, infos, bar, pool, extra) -> None:
     import webdataset as wds
 
     # A shard is reused only if it was written with the same settings (``extra``, e.g. the camera):
     # resuming after a settings change rewrites it instead of mixing old and new samples.
     settings = json.loads(json.dumps(extra or {}))
 
-    for s in range(n_shards):
+    for s in shards:
         name = f"{prefix}-{s:06d}.tar"
         info_path = out / f".{name}.info.json"
         lo, hi = s * samples_per_shard, min(num_samples, (s + 1) * samples_per_shard)
-        if (out / name).is_file() and info_path.is_file():
-            info = json.loads(info_path.read_text())
-            if info.get("range") == [lo, hi] and info.get("settings") == settings:
-                infos.append(info)
-                bar.update(hi - lo)
-                continue
+        info = _done(out, name, lo, hi, settings)
+        if info is not None:
+            infos.append(info)
+            bar.update(hi - lo)
+            continue
         sources: Counter = Counter()
         modes: Counter = Counter()
         filtered: Counter = Counter()

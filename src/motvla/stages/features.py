@@ -73,18 +73,52 @@ def cache_features(
     *,
     batch_size: int = 64,
     progress: bool = True,
-) -> dict[str, Any]:
-    """Writes ``out``: the episodes of ``episodes`` with per-frame h^DE from the stage-1 checkpoint. Resumable."""
+    part: tuple[int, int] | None = None,
+    device: str = "auto",
+) -> dict[str, Any] | None:
+    """Writes ``out``: the episodes of ``episodes`` with per-frame h^DE from the stage-1 checkpoint. Resumable.
+
+    ``part = (rank, world)`` (default: from torchrun's ``RANK`` / ``WORLD_SIZE`` or SLURM's ``SLURM_PROCID`` /
+    ``SLURM_NTASKS``): this process computes every ``world``-th shard, the same bytes one process writes for it;
+    rank 0 writes the manifest once all are there and returns it (the others return None). ``device``: ``auto``
+    is this process's GPU (``LOCAL_RANK``) when there is one, else the CPU."""
     src = Path(episodes)
     manifest = load_manifest(src)
     if manifest.get("format") != EPISODE_FORMAT:
         raise ValueError(f"{src} holds {manifest.get('format')!r} shards, not episodes")
     if Path(out).resolve() == src.resolve():
         raise ValueError("--out must differ from --episodes (the source shards are read while writing)")
+    rank, world = part or launch_part()
     # Locked before the (slow) backbone load, so a second writer is refused at once; write_shards' own lock
-    # on the same directory nests inside this one.
-    with OutputLock(out, what="motvla data cache-features"):
-        return _cache(backbone_ckpt, src, Path(out), manifest, batch_size, progress)
+    # on the same directory (or this part's) nests inside this one.
+    if world == 1:
+        lock = OutputLock(out, what="motvla data cache-features")
+    else:
+        Path(out).mkdir(parents=True, exist_ok=True)
+        lock = OutputLock(
+            Path(out) / f".part-{rank}-of-{world}", what="motvla data cache-features", clean=False
+        )
+    with lock:
+        return _cache(backbone_ckpt, src, Path(out), manifest, batch_size, progress, (rank, world), device)
+
+
+def launch_part() -> tuple[int, int]:
+    """(rank, world size) of this process in a launch: torchrun's ``RANK`` / ``WORLD_SIZE``, SLURM's
+    ``SLURM_PROCID`` / ``SLURM_NTASKS``, else (0, 1)."""
+    for r, w in (("RANK", "WORLD_SIZE"), ("SLURM_PROCID", "SLURM_NTASKS")):
+        if r in os.environ and w in os.environ:
+            return int(os.environ[r]), int(os.environ[w])
+    return 0, 1
+
+
+def _device(device: str):
+    import torch
+
+    if device != "auto":
+        return torch.device(device)
+    if torch.cuda.is_available():
+        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)) % torch.cuda.device_count())
+    return torch.device("cpu")
 
 
 def _cache(
@@ -94,10 +128,13 @@ def _cache(
     manifest: dict[str, Any],
     batch_size: int,
     progress: bool,
-) -> dict[str, Any]:
+    part: tuple[int, int],
+    device: str,
+) -> dict[str, Any] | None:
     from motvla.inference.checkpoints import backbone_ref, load_stage1
 
     backbone, meta = load_stage1(backbone_ckpt)
+    backbone = backbone.to(_device(device))
     features = {
         "hde_dim": backbone.config.hidden_size,
         "num_queries": backbone.config.num_queries,
@@ -105,7 +142,10 @@ def _cache(
         "image_size": backbone.config.vision.image_size,
         "backbone": backbone_ref(meta),
     }
-    _invalidate_stale(out, features["backbone"])
+    if part[0] == 0:
+        _invalidate_stale(out, features["backbone"])
+    else:  # rank 0 removes another backbone's shards first
+        _wait_for_stamp(out, features["backbone"])
     per_shard = max(s["count"] for s in manifest["shards"])
     return write_shards(
         out,
@@ -121,7 +161,22 @@ def _cache(
         },
         desc=f"h^DE cache {src.parent.name}/{src.name}",
         progress=progress,
+        part=part,
     )
+
+
+def _wait_for_stamp(out: Path, ref: dict[str, Any], timeout: float = 3600.0) -> None:
+    import json
+    import time
+
+    stamp = out / ".features-backbone.json"
+    deadline = time.monotonic() + timeout
+    while not (stamp.is_file() and json.loads(stamp.read_text()).get("trained_hash") == ref["trained_hash"]):
+        if time.monotonic() > deadline:
+            raise TimeoutError(
+                f"{out}: rank 0 of this cache-features launch did not start within {timeout:.0f} s"
+            )
+        time.sleep(0.5)
 
 
 def _invalidate_stale(out: Path, ref: dict[str, Any]) -> None:
