@@ -483,16 +483,12 @@ def test_feature_cache_shared_by_processes_is_the_one_process_cache(stage1, tmp_
     one = cache_features(stage1, tmp_path / "episodes", tmp_path / "one", progress=False)
     argv = [sys.executable, "-m", "motvla.cli", "data", "cache-features", "--ckpt", str(stage1),
             "--episodes", str(tmp_path / "episodes"), "--out", str(tmp_path / "two")]  # fmt: skip
-    procs = [
-        subprocess.Popen(
-            argv,
-            env={**os.environ, "RANK": str(r), "WORLD_SIZE": "2"},
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )  # fmt: skip
-        for r in (1, 0)  # rank 1 first: rank 0 must wait for it, not race it
-    ]
+    procs = []
+    for r in (1, 0):  # rank 1 first: rank 0 must wait for it, not race it
+        env = {**os.environ, "RANK": str(r), "WORLD_SIZE": "2"}
+        procs.append(
+            subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        )
     outs = [p.communicate(timeout=300) for p in procs]
     assert all(p.returncode == 0 for p in procs), [o[1][-2000:] for o in outs]
     assert "this part of" in outs[0][0]
