@@ -616,3 +616,31 @@ def test_activation_checkpointing_gives_the_same_loss_and_gradients(shapes):
     for k in g1:
         torch.testing.assert_close(g2[k], g1[k], msg=k)
     assert c1 == 1 and c2 == 2
+
+
+@pytest.mark.parametrize("num_workers", [0, 2])
+def test_a_run_resumed_at_an_epoch_boundary_trains_on_what_a_straight_run_reads(
+    shapes, tmp_path, num_workers
+):
+    """4 steps of 2 epochs straight, and 2 steps then `--ckpt_path last` to 4: the same weights exactly. The data
+    streams are keyed by the trainer's epoch (restored on resume), not by how many epochs the process has run,
+    so the resumed run reads epoch 1's samples (measured before: it re-read epoch 0's, 1e-4 off after 4 steps)."""
+    ends = {}
+    for name in ("straight", "cut"):
+        d = tmp_path / name
+        d.mkdir()
+        cfg = _stage_yaml(d, shapes, 4)
+        c = yaml.safe_load(cfg.read_text())
+        c["data"]["init_args"].update(samples_per_epoch=16, batch_size=8, num_workers=num_workers)
+        cfg.write_text(yaml.safe_dump(c))
+        if name == "cut":
+            main(["fit", "--config", str(cfg), "--trainer.max_steps=2"])
+            main(["fit", "--config", str(cfg), "--ckpt_path=last"])
+        else:
+            main(["fit", "--config", str(cfg)])
+        ends[name] = torch.load(d / "ckpt" / "last.ckpt", weights_only=True)
+    a, b = ends["straight"], ends["cut"]
+    assert a["global_step"] == b["global_step"] == 4 and a["epoch"] == b["epoch"]
+    assert a["state_dict"].keys() == b["state_dict"].keys()
+    for k, v in a["state_dict"].items():
+        assert torch.equal(b["state_dict"][k], v), k

@@ -331,9 +331,8 @@ def test_sharded_checkpoints_resume_at_their_step(strategy, stage1, ddp_resumed,
     ``--ckpt_path last`` to step 4, ending where the same cut and resume under DDP ends (weights, optimizer
     moments and schedule restored from the shards as from DDP's file).
 
-    The reference is a resumed DDP run, not a straight one: resuming is not bit-exact (the data stream after a
-    resume is not the one a straight run would have read; measured 1e-4 off after 4 steps with one process).
-    Measured: the sharded runs end within 6e-6 (stage 1) and 1e-6 (stage 2) of DDP's, relative to each tensor's
+    The reference is the same cut and resume under DDP, whose checkpoint is one file loaded strictly, so that
+    the comparison is of the sharded save and load alone. Measured: the sharded runs end within 6e-6 (stage 1) and 1e-6 (stage 2) of DDP's, relative to each tensor's
     largest value; one step moves a tensor by 4e-4 (median; stage 1). The bound, 3e-5, is 5x the measured error
     and 15x below a step, so a resume that lost its weights (the loads are not strict: the frozen base is in no
     checkpoint) or its optimizer's moments fails."""

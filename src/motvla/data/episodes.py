@@ -310,6 +310,11 @@ class EpisodeDataModule(L.LightningDataModule):
             n = max(unit, n // unit * unit)
         return Mixture([pipe], [1.0], n, seed=hp.seed, world_size=world, rank=rank)
 
+    def _epoch(self) -> int | None:
+        """The trainer's epoch (restored on resume): it keys the training streams (``Loader(epoch=...)``)."""
+        trainer = getattr(self, "trainer", None)
+        return trainer.current_epoch if trainer is not None else None
+
     def _loader(self, ds) -> Loader:
         nw = self.hparams.num_workers
         return Loader(
@@ -318,6 +323,7 @@ class EpisodeDataModule(L.LightningDataModule):
             num_workers=nw,
             collate_fn=collate_windows,
             prefetch_factor=4 if nw else None,
+            epoch=self._epoch,
         )
 
     def train_dataloader(self) -> Loader:

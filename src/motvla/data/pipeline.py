@@ -287,6 +287,16 @@ def _freeze_inherited_objects() -> None:
         gc.freeze()
 
 
+class _Seed:
+    """A constant worker seed for ``wds.ResampledShards`` (a picklable callable)."""
+
+    def __init__(self, value: int) -> None:
+        self.value = value
+
+    def __call__(self) -> int:
+        return self.value
+
+
 class Mixture(IterableDataset):
     """Draws from several pipelines with probabilities proportional to their weights.
 
@@ -318,11 +328,30 @@ class Mixture(IterableDataset):
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
 
+    def _reseed(self, worker: int) -> None:
+        """Every random stream of the pipelines (shard draws, shuffle buffers) as a function of (seed, epoch,
+        rank, worker) alone, not of the process's RNG or of how many epochs this process has run: a run resumed
+        at epoch E reads epoch E's samples, not epoch 0's again."""
+        import webdataset as wds
+
+        key = (self.seed, self.epoch, self.rank, worker)
+        for i, p in enumerate(self.pipelines):
+            for j, stage in enumerate(getattr(p, "pipeline", ())):
+                if isinstance(stage, wds.ResampledShards):
+                    stage.epoch = (
+                        -1
+                    )  # it counts its own iterations from here; the epoch is in its worker seed
+                    stage.worker_seed = _Seed(hash((*key, i, j)) & 0x7FFFFFFF)
+                rng = getattr(stage, "kw", {}).get("rng")
+                if isinstance(rng, random.Random):  # wds.shuffle's buffer
+                    rng.seed(hash((*key, i, j, 1)))  # ints only: hash() of a str differs per process
+
     def __iter__(self):
         info = get_worker_info()
         worker, n_workers = (info.id, info.num_workers) if info else (0, 1)
         if info is not None:
             _freeze_inherited_objects()
+        self._reseed(worker)
         rng = random.Random(hash((self.seed, self.epoch, self.rank, worker)))
         its = [iter(p) for p in self.pipelines]
         # a weight-0 source is never drawn, also once the others are exhausted (a one-pass epoch)
@@ -374,10 +403,24 @@ class Loader(DataLoader):
     cost more than the expansion.
     """
 
-    def __init__(self, *args: Any, finalize: Callable[[Any], Any] | None = None, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        *args: Any,
+        finalize: Callable[[Any], Any] | None = None,
+        epoch: Callable[[], int | None] | None = None,
+        **kwargs: Any,
+    ) -> None:
         super().__init__(*args, **kwargs)
         self.finalize = finalize
+        self.epoch = epoch
 
     def __iter__(self):
+        # the trainer's epoch (restored on resume) keys the dataset's random streams (Mixture.set_epoch); set
+        # before the workers start, which take a copy of the dataset
+        epoch = self.epoch() if self.epoch is not None else None
+        if epoch is None:  # no trainer: count this loader's passes
+            epoch = self._passes = getattr(self, "_passes", -1) + 1
+        if hasattr(self.dataset, "set_epoch"):
+            self.dataset.set_epoch(epoch)
         for batch in super().__iter__():
             yield to_torch(batch if self.finalize is None else self.finalize(batch))

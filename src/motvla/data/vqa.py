@@ -420,6 +420,11 @@ class VQADataModule(L.LightningDataModule):
             rank=rank,
         )
 
+    def _epoch(self) -> int | None:
+        """The trainer's epoch (restored on resume): it keys the training streams (``Loader(epoch=...)``)."""
+        trainer = getattr(self, "trainer", None)
+        return trainer.current_epoch if trainer is not None else None
+
     def _loader(self, dataset, batch_size: int) -> Loader:
         nw = self.hparams.num_workers
         return Loader(
@@ -428,6 +433,7 @@ class VQADataModule(L.LightningDataModule):
             num_workers=nw,
             collate_fn=Collate(self.encoder.prompts.pad_id),
             finalize=unpack_batch,
+            epoch=self._epoch,
             persistent_workers=False,
             prefetch_factor=4 if nw else None,
         )
