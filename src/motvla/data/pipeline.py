@@ -324,27 +324,33 @@ class Mixture(IterableDataset):
         self.rank = rank
         self.world_size = world_size
         self.epoch = 0
+        # the run's seed (seed_everything sets torch's in the main process; a resumed run sets the same)
+        self.base_seed = torch.initial_seed() & 0x7FFFFFFF
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
 
     def _reseed(self, worker: int) -> None:
-        """Every random stream of the pipelines (shard draws, shuffle buffers) as a function of (seed, epoch,
-        rank, worker) alone, not of the process's RNG or of how many epochs this process has run: a run resumed
-        at epoch E reads epoch E's samples, not epoch 0's again."""
+        """Every random stream of the pipelines (shard draws, shuffle buffers) as a function of (seed, the run's
+        seed, epoch, rank, worker) alone, not of the process's RNG state or of how many epochs this process has
+        run: a run resumed at epoch E reads epoch E's samples, not epoch 0's again."""
         import webdataset as wds
 
-        key = (self.seed, self.epoch, self.rank, worker)
+        run = (self.seed, self.base_seed, self.epoch)
         for i, p in enumerate(self.pipelines):
+            # stages before the split over ranks and workers (the shard list's shuffle) must draw the same on
+            # every process; those after it, each its own
+            shared = True
             for j, stage in enumerate(getattr(p, "pipeline", ())):
+                if stage is wds.split_by_node or stage is wds.split_by_worker:
+                    shared = False
+                own = (*run, self.rank, worker, i, j)  # ints only: hash() of a str differs per process
                 if isinstance(stage, wds.ResampledShards):
-                    stage.epoch = (
-                        -1
-                    )  # it counts its own iterations from here; the epoch is in its worker seed
-                    stage.worker_seed = _Seed(hash((*key, i, j)) & 0x7FFFFFFF)
+                    stage.epoch = -1  # it counts its own iterations from here; the epoch is in its seed
+                    stage.worker_seed = _Seed(hash(own) & 0x7FFFFFFF)
                 rng = getattr(stage, "kw", {}).get("rng")
-                if isinstance(rng, random.Random):  # wds.shuffle's buffer
-                    rng.seed(hash((*key, i, j, 1)))  # ints only: hash() of a str differs per process
+                if isinstance(rng, random.Random):  # wds.shuffle (of the shard list, or a sample buffer)
+                    rng.seed(hash((*run, i, j) if shared else own))
 
     def __iter__(self):
         info = get_worker_info()
