@@ -644,3 +644,50 @@ def test_a_run_resumed_at_an_epoch_boundary_trains_on_what_a_straight_run_reads(
     assert a["state_dict"].keys() == b["state_dict"].keys()
     for k, v in a["state_dict"].items():
         assert torch.equal(b["state_dict"][k], v), k
+
+
+def test_a_base_read_from_files_is_fingerprinted_from_its_files(shapes, hf_qwen2_dir, tmp_path, monkeypatch):
+    """A generalist from a model directory is identified by its files (names, sizes, sha256; cached per file),
+    not by hashing its tensors; a changed weight file is another base, refused on load; a checkpoint that
+    recorded the older tensor hash still loads."""
+    import shutil
+
+    from motvla.inference.checkpoints import fingerprint, safe_load
+
+    monkeypatch.setenv("MOTVLA_CACHE_DIR", str(tmp_path / "cache"))
+    base = tmp_path / "qwen"
+    shutil.copytree(hf_qwen2_dir, base)
+    text = tmp_path / "text"  # the tiny Qwen2 has no vision tower: text-only samples
+    for split in ("train", "val"):
+        write_shards(text / split, lambda i, s=split: VQASample(key=f"t-{s}-{i}", prompt="Name a colour.",
+                     answer=["red", "blue"][i % 2], source="text", mode="fast"), 16, fmt=VQA_FORMAT,
+                     progress=False)  # fmt: skip
+    module = DomainExpertSFT(preset=None, generalist_dir=str(base), lr=1e-3, warmup_steps=1)
+    trainer = _trainer(tmp_path / "run", 1, limit_val_batches=0, plugins=[AtomicCheckpointIO()])
+    trainer.fit(module, datamodule=_dm(text, batch_size=4))
+    assert module.base_hash.startswith("files:")
+    # the same hash from tensors that hold nothing (meta: as ZeRO-3's placeholders): no tensor byte is read
+    from motvla.inference.checkpoints import base_fingerprint
+
+    frozen = [(n, p.to("meta")) for n, p in module.model.named_parameters() if not p.requires_grad]
+    assert base_fingerprint(dict(module.hparams), frozen) == module.base_hash
+    assert (tmp_path / "cache" / "file-sha256.json").is_file()  # the next start reads no weight file
+    ckpt = tmp_path / "last.ckpt"
+    trainer.save_checkpoint(ckpt)
+    model, meta = load_stage1(ckpt)
+    assert meta["base_hash"] == module.base_hash
+    # a checkpoint from before file fingerprints: its tensor hash is compared with the tensors
+    old = safe_load(ckpt)  # a module trained from Python records its data Sources
+    trained = set(old["motvla"]["trainable"])
+    old["motvla"]["base_hash"] = fingerprint(
+        [(n, p) for n, p in model.named_parameters() if n not in trained]
+    )
+    torch.save(old, tmp_path / "old.ckpt")
+    load_stage1(tmp_path / "old.ckpt")
+    # one weight changed in the file (same size): another base
+    w = next(base.glob("*.safetensors"))
+    data = bytearray(w.read_bytes())
+    data[-5] ^= 0xFF
+    w.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match="another frozen base"):
+        load_stage1(ckpt)

@@ -24,10 +24,11 @@ import torch.nn.functional as F
 from motvla.data.pipeline import is_pad, real_count
 from motvla.data.vqa import IGNORE, batch_layout
 from motvla.inference.checkpoints import (
+    base_fingerprint,
     build_stage1_backbone,
     check_stage1,
     check_trained_keys,
-    fingerprint,
+    recorded_kind,
     stage1_saved_names,
     stage1_source,
 )
@@ -168,7 +169,8 @@ class DomainExpertSFT(L.LightningModule):
                 stacklevel=2,
             )
         frozen = [(n, p) for n, p in model.named_parameters() if not p.requires_grad]
-        self.base_hash = fingerprint(frozen) if hp.variant != "generalist" else None
+        self._frozen = frozen  # for a resume from a checkpoint that recorded a tensor hash (older runs)
+        self.base_hash = base_fingerprint(dict(hp), frozen) if hp.variant != "generalist" else None
         if self._device_mesh is not None:  # FSDP2 (ModelParallelStrategy): sharded after the fingerprint
             from motvla.strategies import shard_mot
 
@@ -420,7 +422,12 @@ class DomainExpertSFT(L.LightningModule):
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         check_resume(checkpoint, self, "de_sft", RESUME_FREE, TRAINING_ARGS)
-        check_stage1(checkpoint.get("motvla"), self.model, self.base_hash, self._source())
+        meta = checkpoint.get("motvla") or {}
+        ours = self.base_hash
+        if recorded_kind(meta.get("base_hash")) == "tensors" and recorded_kind(ours) == "files":
+            # written before bases were fingerprinted from their files: compare the tensors, as it did
+            ours = base_fingerprint(dict(self.hparams), self._frozen, "tensors")
+        check_stage1(checkpoint.get("motvla"), self.model, ours, self._source())
         if "state_dict" not in checkpoint:
             # a sharded directory (DeepSpeed, FSDP2): the strategy loads the trained tensors into their shards
             # itself (not strictly: the frozen base is in none of them); the names it saved are the recorded ones
