@@ -150,10 +150,14 @@ def _probe(module):
         return m.generalist_logits(ids, layout, pv)
 
 
-def test_chunked_loss_equals_the_plain_head(shapes):
+def _train_batch(shapes):
     dm = _dm(shapes)
     dm.setup()
-    batch = next(iter(dm.train_dataloader()))
+    return next(iter(dm.train_dataloader()))
+
+
+def test_chunked_loss_equals_the_plain_head(shapes):
+    batch = _train_batch(shapes)
     runs = []
     for chunked in (True, False):
         m = DomainExpertSFT(preset="debug", chunked_loss=chunked)
@@ -591,9 +595,7 @@ def test_a_non_finite_loss_stops_stage_1(shapes, tmp_path):
 def test_activation_checkpointing_gives_the_same_loss_and_gradients(shapes):
     """Recomputing the expert's layers in backward changes memory, not the result: the same loss and gradients
     as keeping the activations, and backward runs the expert's layers a second time (counted)."""
-    dm = _dm(shapes)
-    dm.setup()
-    batch = next(iter(dm.train_dataloader()))
+    batch = _train_batch(shapes)
     runs = []
     for ckpt in (False, True):
         m = DomainExpertSFT(preset="debug", activation_checkpointing=ckpt)
