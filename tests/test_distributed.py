@@ -412,3 +412,19 @@ def test_the_slurm_script_passes_its_job_to_motvla_fit(tmp_path):
     assert cfg["trainer"]["strategy"]["class_path"] == "motvla.strategies.FSDP2Strategy"
     assert cfg["trainer"]["logger"]["init_args"]["group"] == "slurm-4242"
     assert cfg["ckpt_path"] == "last"
+
+
+@pytest.mark.distributed
+@pytest.mark.parametrize("strategy", ("ddp", "fsdp2"))
+def test_a_locked_checkpoint_directory_stops_every_rank(strategy, tmp_path):
+    """Another run holds the checkpoint directory: rank 0 is refused the lock and broadcasts it, so both ranks of
+    a 2-process `motvla fit` stop at set-up with the message (exit 2) instead of rank 1 waiting at a barrier."""
+    from motvla.locks import OutputLock
+
+    cfg = _stage1_yaml(tmp_path, 2)
+    ckpt = tmp_path / "ckpt"
+    with OutputLock(ckpt, what="another motvla fit"):
+        r = _fit_on_2(cfg, strategy, tmp_path)
+    assert r.returncode == 2, r.stderr[-4000:]
+    assert "another motvla fit" in r.stderr and "motvla fit: error:" in r.stderr
+    assert not list(ckpt.glob("*.ckpt"))  # nothing was written into the other run's directory
