@@ -13,12 +13,11 @@ writes) consolidated into a directory that loads without Lightning and without t
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import Any
 
-from motvla.locks import OutputLock, temp_path
+from motvla.locks import OutputLock, temp_path, write_json_atomic
 
 EXPORT_INFO = "motvla_export.json"
 POLICY_CONFIG = "policy.json"
@@ -54,9 +53,7 @@ def export(ckpt: str | os.PathLike, out: str | os.PathLike, merge_lora: bool = F
 
 
 def _write_json(path: Path, obj: Any) -> None:
-    tmp = temp_path(path)
-    tmp.write_text(json.dumps(obj, indent=2, default=str))
-    os.replace(tmp, path)
+    write_json_atomic(path, obj, indent=2, default=str)
 
 
 def _export_stage1(src: Path, out: Path, merge_lora: bool) -> dict[str, Any]:

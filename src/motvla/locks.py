@@ -68,6 +68,14 @@ def temp_path(path: str | os.PathLike) -> Path:
     return path.with_name(f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
 
 
+def write_json_atomic(path: str | os.PathLike, obj: Any, **dump: Any) -> None:
+    """Writes ``obj`` as JSON to ``path`` through a :func:`temp_path` and a rename: a reader sees the old file or
+    the new one, never half of one (``dump``: :func:`json.dumps` options)."""
+    tmp = temp_path(path)
+    tmp.write_text(json.dumps(obj, **dump))
+    os.replace(tmp, path)
+
+
 def pid_alive(pid: int) -> bool:
     """Whether a process with this pid exists on this host (one of another user counts as alive)."""
     try:

@@ -102,9 +102,8 @@ class Policy:
             )
         from motvla.export import POLICY_CONFIG, read_policy_dir
 
-        if (
-            p / POLICY_CONFIG
-        ).is_file():  # a `motvla export` directory: no Lightning checkpoint, backbone inside
+        # a `motvla export` directory: no Lightning checkpoint, the backbone inside
+        if (p / POLICY_CONFIG).is_file():
             meta = read_policy_dir(p)
             backbone = None
             if meta["hde"] != "none" and backbone_ckpt is None:
@@ -163,9 +162,8 @@ class Policy:
         weights = weights if weights is not None else module.ema_weights()
         meta = {**module.meta, "ema_state_dict": weights}
         backbone = module.backbone
-        if backbone is not None and is_sharded(
-            backbone
-        ):  # partitioned over the processes: a whole one, reloaded
+        # a backbone partitioned over the processes is reloaded whole from its checkpoint
+        if backbone is not None and is_sharded(backbone):
             backbone = None
         return cls.from_meta(meta, backbone=backbone, **overrides)
 
@@ -292,11 +290,11 @@ _BACKBONES: dict[str, Any] = {}
 
 def _exported_backbone(path: Path, trained_hash: str | None):
     """The stage-1 backbone an exported policy directory holds, checked against the hash the policy recorded."""
-    from motvla.inference.checkpoints import fingerprint
+    from motvla.inference.checkpoints import trained_fingerprint
     from motvla.model import MoTVLA
 
     model = MoTVLA.from_pretrained(path).eval().requires_grad_(False)
-    got = fingerprint(sorted((f"model.{k}", v) for k, v in model.state_dict().items()))
+    got = trained_fingerprint(model)
     if trained_hash is not None and got != trained_hash:
         raise ValueError(
             f"the exported backbone {path} holds other weights (hash {got[:12]}) than the policy was trained with "

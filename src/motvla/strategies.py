@@ -155,8 +155,9 @@ class FSDP2Strategy(ModelParallelStrategy):
 
 def _checked_load(load, strategy, checkpoint_path, weights_only) -> dict[str, Any]:
     """A strategy's ``load_checkpoint`` after :func:`motvla.inference.checkpoints.check_sharded_checkpoint` has
-    looked at every file of a sharded directory (on every process: they read the same shared directory), or
-    through :func:`~motvla.inference.checkpoints.read_checkpoint` for a single file (what it gives Lightning)."""
+    looked at every file of a sharded directory (on every process: they read the same shared directory). A
+    single file goes to the strategy's checkpoint IO as before (the stages' ``AtomicCheckpointIO`` reads it
+    safely)."""
     from pathlib import Path
 
     from motvla.inference.checkpoints import check_sharded_checkpoint

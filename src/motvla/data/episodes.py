@@ -27,7 +27,15 @@ import lightning as L
 import numpy as np
 
 from motvla.data.formats import EPISODE_FORMAT, BadSample, Episode
-from motvla.data.pipeline import PAD_KEY, BadDataTracker, HeldOutShare, Loader, Mixture, shard_pipeline
+from motvla.data.pipeline import (
+    PAD_KEY,
+    BadDataTracker,
+    HeldOutShare,
+    Loader,
+    Mixture,
+    shard_pipeline,
+    trainer_epoch,
+)
 from motvla.data.shards import load_manifest, shard_counts, shard_urls
 from motvla.data.stats import Normalizer
 
@@ -310,11 +318,6 @@ class EpisodeDataModule(L.LightningDataModule):
             n = max(unit, n // unit * unit)
         return Mixture([pipe], [1.0], n, seed=hp.seed, world_size=world, rank=rank)
 
-    def _epoch(self) -> int | None:
-        """The trainer's epoch (restored on resume): it keys the training streams (``Loader(epoch=...)``)."""
-        trainer = getattr(self, "trainer", None)
-        return trainer.current_epoch if trainer is not None else None
-
     def _loader(self, ds) -> Loader:
         nw = self.hparams.num_workers
         return Loader(
@@ -323,7 +326,7 @@ class EpisodeDataModule(L.LightningDataModule):
             num_workers=nw,
             collate_fn=collate_windows,
             prefetch_factor=4 if nw else None,
-            epoch=self._epoch,
+            epoch=trainer_epoch(self),
         )
 
     def train_dataloader(self) -> Loader:

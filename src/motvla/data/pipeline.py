@@ -397,6 +397,17 @@ def to_torch(batch: Any) -> Any:
     return batch
 
 
+def trainer_epoch(datamodule: Any) -> Callable[[], int | None]:
+    """``Loader(epoch=...)`` for a data module: its trainer's current epoch (restored on resume), None without
+    one."""
+
+    def epoch() -> int | None:
+        trainer = getattr(datamodule, "trainer", None)
+        return trainer.current_epoch if trainer is not None else None
+
+    return epoch
+
+
 class Loader(DataLoader):
     """A DataLoader whose workers hand numpy batches back, turned into tensors in the main process.
 

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from motvla.data.formats import EPISODE_FORMAT, FORMAT_VERSION, Episode
-from motvla.locks import OutputLock, temp_path
+from motvla.locks import OutputLock, temp_path, write_json_atomic
 
 MANIFEST = "manifest.json"
 
@@ -71,15 +71,22 @@ def write_shards(
     if not 0 <= rank < world:
         raise ValueError(f"part (rank, world) must have 0 <= rank < world, got {part}")
     args = (make, num_samples, fmt, prefix, samples_per_shard, extra, desc, progress, workers, pool, part)
-    if world == 1:
-        with OutputLock(out_dir, what=f"write_shards ({desc})"):
-            return _write_shards(Path(out_dir), *args)
-    # One lock per part: two launches into the same directory collide on their ranks. The killed writers'
-    # temporary files are left: another host's live writer has a pid this host does not know.
-    Path(out_dir).mkdir(parents=True, exist_ok=True)
-    lock_dir = Path(out_dir) / f".part-{rank}-of-{world}"
-    with OutputLock(lock_dir, what=f"write_shards ({desc}) part {rank}/{world}", clean=False):
+    with part_lock(out_dir, part, f"write_shards ({desc})"):
         return _write_shards(Path(out_dir), *args)
+
+
+def part_lock(out_dir: str | os.PathLike, part: tuple[int, int], what: str) -> OutputLock:
+    """The lock of one writer of ``out_dir``: the directory itself for a single writer; with several
+    (``part = (rank, world)``), one lock per part, so that two launches into the same directory collide on their
+    ranks. A part leaves killed writers' temporary files alone: another host's live writer has a pid this host
+    does not know."""
+    rank, world = part
+    if world == 1:
+        return OutputLock(out_dir, what=what)
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    return OutputLock(
+        Path(out_dir) / f".part-{rank}-of-{world}", what=f"{what} part {rank}/{world}", clean=False
+    )
 
 
 # How long rank 0 of a shared write waits for the other parts' shards (seconds); MOTVLA_PART_TIMEOUT overrides
@@ -243,9 +250,7 @@ def _write_all(out, make, num_samples, shards, prefix, samples_per_shard, infos,
 
 
 def _atomic_json(path: Path, obj: Any) -> None:
-    tmp = temp_path(path)
-    tmp.write_text(json.dumps(obj, indent=2))
-    os.replace(tmp, path)
+    write_json_atomic(path, obj, indent=2)
 
 
 def load_manifest(shard_dir: str | os.PathLike) -> dict[str, Any]:

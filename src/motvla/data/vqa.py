@@ -32,6 +32,7 @@ from motvla.data.pipeline import (
     Mixture,
     Source,
     shard_pipeline,
+    trainer_epoch,
 )
 from motvla.data.shards import load_manifest, shard_counts, shard_urls
 from motvla.data.vqa_batch import (  # noqa: F401 - IGNORE, batch_layout, collate_vqa: the batch API
@@ -420,11 +421,6 @@ class VQADataModule(L.LightningDataModule):
             rank=rank,
         )
 
-    def _epoch(self) -> int | None:
-        """The trainer's epoch (restored on resume): it keys the training streams (``Loader(epoch=...)``)."""
-        trainer = getattr(self, "trainer", None)
-        return trainer.current_epoch if trainer is not None else None
-
     def _loader(self, dataset, batch_size: int) -> Loader:
         nw = self.hparams.num_workers
         return Loader(
@@ -433,7 +429,7 @@ class VQADataModule(L.LightningDataModule):
             num_workers=nw,
             collate_fn=Collate(self.encoder.prompts.pad_id),
             finalize=unpack_batch,
-            epoch=self._epoch,
+            epoch=trainer_epoch(self),
             persistent_workers=False,
             prefetch_factor=4 if nw else None,
         )

@@ -187,7 +187,12 @@ def check_sharded_checkpoint(path: str | os.PathLike) -> str:
     in it names only what such a checkpoint holds (tensors, containers, :data:`DEEPSPEED_GLOBALS`, torch's DCP
     metadata). Returns its :func:`sharded_format`; raises :class:`CorruptCheckpointError` /
     :class:`UnsafeCheckpointError` naming the file."""
-    p = Path(path)
+    return _check_sharded(Path(path))[0]
+
+
+def _check_sharded(p: Path) -> tuple[str, dict[str, Any]]:
+    """:func:`check_sharded_checkpoint`, also returning the checkpoint dict file it read to check the rest (FSDP2's
+    ``meta.pt``, DeepSpeed's model states), so that a reader does not load it again."""
     kind = sharded_format(p)
     if kind is None:
         raise CorruptCheckpointError(
@@ -199,10 +204,10 @@ def check_sharded_checkpoint(path: str | os.PathLike) -> str:
             if not (p / f).is_file():
                 raise CorruptCheckpointError(f"the sharded checkpoint {p} lacks its {f} (cut short?). {_FIX}")
         _DcpMetadataUnpickler.check(p / ".metadata")
-        safe_load(check_checkpoint_file(p / _DCP_META))  # refuses unsafe globals, reads nothing else
+        meta = safe_load(check_checkpoint_file(p / _DCP_META))  # refuses unsafe globals
         if not any(p.glob("*.distcp")):
             raise CorruptCheckpointError(f"the sharded checkpoint {p} has no .distcp shard files. {_FIX}")
-        return kind
+        return kind, meta
     d = _deepspeed_tag_dir(p)
     files = sorted(d.glob("*.pt"))
     allowed = set(DEEPSPEED_GLOBALS) | {f"{t.__module__}.{t.__qualname__}" for t in safe_types()}
@@ -223,7 +228,7 @@ def check_sharded_checkpoint(path: str | os.PathLike) -> str:
             f"the DeepSpeed checkpoint {p} was written by {world} processes but holds {len(optim)} optimizer-state "
             f"files (cut short?). {_FIX}"
         )
-    return kind
+    return kind, states
 
 
 def _deepspeed_model_states(d: Path) -> str:
@@ -248,9 +253,9 @@ def _read_sharded(p: Path, weights: bool) -> dict[str, Any]:
     """The checkpoint dict of a sharded directory, with ``state_dict`` consolidated into whole tensors (fp32 for
     DeepSpeed, as saved for DCP) when ``weights``. Only what was saved as trainable: the strategies save the
     frozen base's tensors nowhere (stage 1 rebuilds it from its recorded source)."""
-    kind = check_sharded_checkpoint(p)
+    kind, loaded = _check_sharded(p)
     if kind == "dcp":
-        ckpt = safe_load(p / _DCP_META)
+        ckpt = loaded
         if weights:
             import warnings
 
@@ -261,8 +266,7 @@ def _read_sharded(p: Path, weights: bool) -> dict[str, Any]:
                 ckpt["state_dict"] = _load_state_dict_from_keys({"state_dict"}, checkpoint_id=p)["state_dict"]
         return ckpt
     d = _deepspeed_tag_dir(p)
-    states = _safe_load_with(d / _deepspeed_model_states(d), DEEPSPEED_GLOBALS)
-    ckpt = {k: v for k, v in states.items() if k not in _DEEPSPEED_KEYS}
+    ckpt = {k: v for k, v in loaded.items() if k not in _DEEPSPEED_KEYS}
     if weights:
         import contextlib
         import io
@@ -325,7 +329,7 @@ def _file_sha256(path: Path) -> str:
     (``MOTVLA_CACHE_DIR``): a 28 GB base is read once per machine, not at every start."""
     import json
 
-    from motvla.locks import temp_path
+    from motvla.locks import write_json_atomic
 
     cache_file = (
         Path(os.environ.get("MOTVLA_CACHE_DIR", Path.home() / ".cache" / "motvla")) / "file-sha256.json"
@@ -345,9 +349,7 @@ def _file_sha256(path: Path) -> str:
     cache[key] = h.hexdigest()
     try:
         cache_file.parent.mkdir(parents=True, exist_ok=True)
-        tmp = temp_path(cache_file)
-        tmp.write_text(json.dumps(cache))
-        os.replace(tmp, cache_file)
+        write_json_atomic(cache_file, cache)
     except OSError:  # a read-only home: the hash is still right, only not remembered
         pass
     return cache[key]
@@ -397,6 +399,12 @@ def recorded_kind(base_hash: str | None) -> str | None:
     if base_hash is None:
         return None
     return "files" if str(base_hash).startswith(FILES_PREFIX) else "tensors"
+
+
+def trained_fingerprint(model: MoTVLA) -> str:
+    """A loaded stage-1 backbone's identity as stage 2 and the feature cache record it (``trained_hash``): its
+    whole state (frozen base and trained tensors) under the stage module's ``model.`` names."""
+    return fingerprint(sorted((f"model.{k}", v) for k, v in model.state_dict().items()))
 
 
 def stage1_source(hp: dict[str, Any]) -> str:
@@ -513,13 +521,10 @@ def load_stage1(path: str | os.PathLike) -> tuple[MoTVLA, dict[str, Any]]:
     _, unexpected = model.load_state_dict(sd, strict=False)  # the frozen base is already in place
     assert not unexpected, unexpected  # check_trained_keys ran first
     model = model.eval().requires_grad_(False)
-    # The backbone's identity as stage 2 and the feature cache record it: the whole loaded state (frozen base and
-    # trained tensors, under the stage module's "model." names), as stage 1 has always computed it.
-    full = {f"model.{k}": v for k, v in model.state_dict().items()}
     ref = {
         "path": str(p.resolve()),
         "global_step": ckpt.get("global_step"),
-        "trained_hash": fingerprint(sorted(full.items())),
+        "trained_hash": trained_fingerprint(model),
     }
     return model, {**meta, **ref}
 

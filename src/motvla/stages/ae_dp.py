@@ -102,9 +102,8 @@ class ActionExpertDP(L.LightningModule):
         self.backbone = None
         self._ema: ShardedEMA | None = None
         self._ema_loaded: tuple[dict[str, torch.Tensor], int] | None = None  # from a checkpoint, until built
-        self._eval: list[
-            ActionExpert
-        ] = []  # the EMA copy for evaluation (a list: not a registered submodule)
+        # the EMA copy for evaluation (in a list: not a registered submodule, so not in the state dict)
+        self._eval: list[ActionExpert] = []
         self.meta: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ model

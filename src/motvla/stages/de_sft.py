@@ -431,8 +431,7 @@ class DomainExpertSFT(L.LightningModule):
         if "state_dict" not in checkpoint:
             # a sharded directory (DeepSpeed, FSDP2): the strategy loads the trained tensors into their shards
             # itself (not strictly: the frozen base is in none of them); the names it saved are the recorded ones
-            saved = set((checkpoint.get("motvla") or {}).get("trainable") or ())
-            check_trained_keys(set(self.trainable_names), saved)
+            check_trained_keys(set(self.trainable_names), set(meta.get("trainable") or ()))
             return
         check_trained_keys({f"model.{n}" for n in self.saved_names()}, set(checkpoint["state_dict"]))
         # The frozen base is rebuilt by configure_model; fill it in so that loading is strict.

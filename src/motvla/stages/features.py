@@ -17,8 +17,8 @@ from typing import Any
 import numpy as np
 
 from motvla.data.formats import EPISODE_FORMAT, Episode
-from motvla.data.shards import load_manifest, write_shards
-from motvla.locks import OutputLock, temp_path
+from motvla.data.shards import load_manifest, part_lock, write_shards
+from motvla.locks import write_json_atomic
 
 COPY_KEYS = (
     "env_id",
@@ -91,14 +91,7 @@ def cache_features(
     rank, world = part or launch_part()
     # Locked before the (slow) backbone load, so a second writer is refused at once; write_shards' own lock
     # on the same directory (or this part's) nests inside this one.
-    if world == 1:
-        lock = OutputLock(out, what="motvla data cache-features")
-    else:
-        Path(out).mkdir(parents=True, exist_ok=True)
-        lock = OutputLock(
-            Path(out) / f".part-{rank}-of-{world}", what="motvla data cache-features", clean=False
-        )
-    with lock:
+    with part_lock(out, (rank, world), "motvla data cache-features"):
         return _cache(backbone_ckpt, src, Path(out), manifest, batch_size, progress, (rank, world), device)
 
 
@@ -191,6 +184,4 @@ def _invalidate_stale(out: Path, ref: dict[str, Any]) -> None:
         for f in stale:
             f.unlink(missing_ok=True)
     out.mkdir(parents=True, exist_ok=True)
-    tmp = temp_path(stamp)
-    tmp.write_text(json.dumps(ref))
-    os.replace(tmp, stamp)
+    write_json_atomic(stamp, ref)
