@@ -24,7 +24,11 @@ $M evaluate runs/ae_dp_privileged/checkpoints/last.ckpt --episodes "${MOTVLA_EVA
   --out runs/eval | tee runs/eval.txt
 echo
 echo "================ motvla pipeline on the embedded default: done in $((SECONDS / 60)) min $((SECONDS % 60)) s"
-cat runs/de_sft/reasoning_metrics.txt
+if [[ -f runs/de_sft/reasoning_metrics.txt ]]; then
+  cat runs/de_sft/reasoning_metrics.txt
+else  # a short run (e.g. --trainer.max_steps 100) ends before stage 1's first validation
+  echo "(no stage-1 validation ran: fewer steps than trainer.val_check_interval; no reasoning metrics)"
+fi
 echo
 echo "closed-loop success (stage 2, privileged-state variant, unseen seeds):"
 grep -A5 "^task" runs/eval.txt
