@@ -1,5 +1,6 @@
 """Stage 1 (domain-expert SFT): configs, frozen sets, loss, resume, checkpoints, the generalist check."""
 
+import csv
 import io
 from contextlib import redirect_stdout
 from pathlib import Path
@@ -375,9 +376,15 @@ def test_killed_run_resumes_to_the_same_final_step(shapes, tmp_path):
     proc.wait()
     assert target.exists(), "the run never reached step 6"
     killed_at = torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=False)["global_step"]
-    assert 6 <= killed_at < 40
+    # Lightning writes the step file before it refreshes last.ckpt, so a kill between the two leaves
+    # last.ckpt one save behind (step 4), whole: each file is written atomically.
+    assert 4 <= killed_at < 40
     main(["fit", "--config", str(cfg), "--ckpt_path=last"])
     assert torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=False)["global_step"] == 40
+    # The resumed run continued rather than restarted: its first logged step is past the kill.
+    resumed = sorted((tmp_path / "lightning_logs").glob("version_*"))[-1] / "metrics.csv"
+    steps = [int(row["step"]) for row in csv.DictReader(resumed.open()) if row["step"]]
+    assert min(steps) >= killed_at, (killed_at, min(steps))
 
 
 def _robot_dm(robot, state_dim=STATE_DIM, **kw):
