@@ -428,3 +428,78 @@ def test_a_locked_checkpoint_directory_stops_every_rank(strategy, tmp_path):
     assert r.returncode == 2, r.stderr[-4000:]
     assert "another motvla fit" in r.stderr and "motvla fit: error:" in r.stderr
     assert not list(ckpt.glob("*.ckpt"))  # nothing was written into the other run's directory
+
+
+def _weight_dirs(tmp_path, kind: str, tokenizer) -> dict:
+    """A stage-1 model source of each kind a sharded build reads: a Qwen2 + SigLIP pair (the connector is not in
+    the files), a BAGEL directory (the patch embedding is transformed on read) and a save_pretrained directory
+    (every tensor from the file, the state token's scaling a buffer)."""
+    from tests.test_loading import _tiny_siglip_dir
+    from transformers import Qwen2ForCausalLM
+
+    from conftest import tiny_qwen2_config
+    from motvla.model import MoTVLA
+
+    if kind == "bagel":
+        sys.path.insert(0, str(HELPERS))
+        import bagel_reference as ref
+
+        ref.write_checkpoint(tmp_path / "bagel", ref.TinyBagel(), tokenizer)
+        return {"bagel_dir": str(tmp_path / "bagel"), "model_overrides": {"vision": {"image_size": 24}}}
+    Qwen2ForCausalLM(tiny_qwen2_config(tie_word_embeddings=False)).save_pretrained(tmp_path / "qwen2")
+    tokenizer.save_pretrained(tmp_path / "qwen2")
+    siglip, _ = _tiny_siglip_dir(tmp_path / "siglip")
+    src = {"generalist_dir": str(tmp_path / "qwen2"), "vision_dir": str(siglip)}
+    if kind == "qwen2+siglip":
+        return {**src, "model_overrides": {"state_dim": 4}}
+    with pytest.warns(UserWarning, match="connector"):
+        model = MoTVLA.from_generalist(src["generalist_dir"], vision_dir=src["vision_dir"], state_dim=4)
+    model.state_encoder.set_stats({"min": [-1.0] * 4, "max": [2.0] * 4})
+    model.save_pretrained(tmp_path / "pretrained")
+    return {"init_dir": str(tmp_path / "pretrained")}
+
+
+@pytest.mark.distributed
+@pytest.mark.parametrize("kind", ("qwen2+siglip", "bagel", "init_dir"))
+def test_weight_directories_load_into_fsdp2_shards_as_the_whole_build(kind, tokenizer, tmp_path):
+    """Built on the meta device, sharded, then filled from the files tensor by tensor (the expert mirrored shard
+    by shard, the parameters the files lack drawn per name): each process holds half of the model, and its rows
+    are exactly the whole build's (same files, same init_seed), buffers included."""
+    hp = _weight_dirs(tmp_path, kind, tokenizer)
+    out = tmp_path / "report.json"
+    r = subprocess.run(
+        [sys.executable, str(HELPERS / "sharded_build.py"), str(out), json.dumps(hp)],
+        capture_output=True, text=True, timeout=300, cwd=tmp_path,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-5000:]
+    for rep in json.loads(out.read_text()):
+        assert rep["sharded"], rep
+        held = rep["held"]
+        # padding to even shards: the 5% margin
+        assert 0.45 * held["total_params"] <= held["local_params"] <= 0.55 * held["total_params"], rep
+        assert rep["max_diff"] == 0.0, rep
+        assert rep["buffers_equal"], rep
+
+
+@pytest.mark.distributed
+def test_stage1_from_a_weight_directory_trains_under_fsdp2(tokenizer, tmp_path):
+    """`motvla fit` from a Qwen2 + SigLIP pair under the FSDP2 fragment: the model is built into the shards
+    (configure_model), the frozen generalist holds no optimizer state and the trained parts half of theirs."""
+    hp = _weight_dirs(tmp_path, "qwen2+siglip", tokenizer)
+    cfg = _stage1_yaml(tmp_path, 4)
+    c = yaml.safe_load(cfg.read_text())
+    c["model"]["init_args"].update(
+        preset=None, generalist_dir=hp["generalist_dir"], vision_dir=hp["vision_dir"]
+    )
+    c["model"]["init_args"]["trainable"] = ["expert", "queries", "connector"]
+    c["data"]["init_args"]["tokenizer_dir"] = hp["generalist_dir"]
+    cfg.write_text(yaml.safe_dump(c))
+    a, b = _strategy_run(tmp_path, "fsdp2", cfg=cfg)
+    assert a["global_step"] == b["global_step"] == 4
+    assert a["built_into_shards"] and b["built_into_shards"]
+    total, trainable = a["total_params"], a["trainable_params"]
+    for r in (a, b):
+        assert 0.45 * total <= r["local_params"] <= 0.55 * total, r
+        want = 2 * trainable / 2
+        assert want * 0.95 <= r["optimizer_state"] <= want * 1.05, (r["optimizer_state"], trainable)
+    assert all(map(math.isfinite, a["losses"] + b["losses"]))

@@ -230,3 +230,49 @@ def test_lora_adapters_round_trip_in_peft_format_and_merge(tmp_path):
     peft_model = PeftModel.from_pretrained(plain, str(tmp_path / "lora"))
     got = peft_model.base_model.model.fast_reason("Your meta task is: pick up the cube.", images=img).hidden
     torch.testing.assert_close(got, want, atol=1e-6, rtol=0)
+
+
+def test_what_the_files_lack_is_drawn_per_name_from_the_seed(hf_qwen2_dir, tmp_path):
+    """Queries, the state token and a Qwen2 + SigLIP pair's connector are not in the files: each is drawn from its
+    own generator (seed and name), so a build into shards, which makes them in another order, gets the same values.
+    Same seed, same values; another seed, others; biases zero, norms one, weights at the init's 0.02."""
+    siglip, _ = _tiny_siglip_dir(tmp_path / "siglip")
+
+    def build(seed):
+        torch.manual_seed(seed)
+        with pytest.warns(UserWarning, match="connector"):
+            return MoTVLA.from_generalist(hf_qwen2_dir, vision_dir=siglip, state_dim=4, expert_qk_norm=True)
+
+    a, b, c = build(0), build(0), build(1)
+    drawn = ["queries", "state_encoder.null", "vision.connector.fc1.weight", "state_encoder.mlp.fc2.weight"]
+    for name in drawn:
+        pa, pb, pc = (m.get_parameter(name) for m in (a, b, c))
+        assert torch.equal(pa, pb) and not torch.equal(pa, pc), name
+        # 0.02 is the init's std; over >= 64 draws the sample std is within 35% of it
+        assert 0.013 < float(pa.detach().std()) < 0.027, (name, float(pa.detach().std()))
+    assert not a.vision.connector.fc1.bias.any()
+    assert torch.equal(a.layers[0].exp.q_norm.weight, torch.ones_like(a.layers[0].exp.q_norm.weight))
+    # what the files hold is not drawn: the generalist's weights equal the file's, the expert mirrors them
+    src = load_file(str(hf_qwen2_dir / "model.safetensors"))
+    assert torch.equal(a.layers[1].gen.mlp.up_proj.weight, src["model.layers.1.mlp.up_proj.weight"])
+    assert torch.equal(a.layers[1].exp.mlp.up_proj.weight, src["model.layers.1.mlp.up_proj.weight"])
+    with pytest.raises(ValueError, match="SigLIP"):
+        a.init_tensor("vision.encoder.post_layernorm.weight", 0)
+
+
+def test_lazy_weights_read_headers_then_only_the_rows_asked_for(tmp_path):
+    from motvla.model.weights import lazy_safetensors_dir
+
+    t = torch.arange(40, dtype=torch.float32).reshape(10, 4)
+    save_file({"w": t, "b": torch.ones(3, dtype=torch.bfloat16)}, str(tmp_path / "model.safetensors"))
+    lazy = lazy_safetensors_dir(tmp_path)
+    assert lazy["w"].shape == (10, 4) and lazy["b"].dtype == torch.bfloat16
+    assert torch.equal(lazy["w"].load((3, 7)), t[3:7]) and torch.equal(lazy["w"].load(), t)
+    flipped = lazy["w"].then(lambda x: x.t())
+    assert flipped.shape == (4, 10) and torch.equal(flipped.load(), t.t())
+    with pytest.raises(ValueError, match="transformed"):
+        flipped.load((0, 2))
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "model.safetensors").write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00not json at all!")
+    with pytest.raises(CheckpointError, match="header"):
+        lazy_safetensors_dir(tmp_path / "bad")

@@ -36,6 +36,7 @@ class ShardReport(L.Callback):
             **held_by_process(model, trainer.optimizers[0]),
             "losses": self.losses,
             "global_step": trainer.global_step,
+            "built_into_shards": getattr(pl_module, "built_into_shards", None),
         }
         Path(self.out).mkdir(parents=True, exist_ok=True)
         (Path(self.out) / f"rank{trainer.global_rank}.json").write_text(json.dumps(report))

@@ -415,27 +415,47 @@ def stage1_source(hp: dict[str, Any]) -> str:
     return f"preset={hp.get('preset')},init_seed={hp.get('init_seed', 0)}"
 
 
-def build_stage1_backbone(hp: dict[str, Any]) -> MoTVLA:
+def build_stage1_backbone(hp: dict[str, Any], shard: Any = None, device: Any = None) -> MoTVLA:
     """The backbone a stage-1 run starts from: its model source with ``model_overrides``, built under
     ``init_seed`` (random parts are a function of it), re-initialised for the ``scratch`` variant, with LoRA
     adapters injected when ``lora_rank > 0``. ``hp`` holds :class:`motvla.stages.de_sft.DomainExpertSFT`'s
-    arguments."""
+    arguments.
+
+    With ``shard`` (FSDP2: ``functools.partial(motvla.strategies.shard_mot, mesh=mesh)``) a model read from
+    weight directories is built into each process's shards on ``device`` and never whole
+    (:func:`motvla.model.loading.build`); a preset, the ``scratch`` variant and LoRA (adapters attach to a whole
+    model) are built whole, and the caller shards them (check with :func:`is_sharded_build`)."""
+    from motvla.model import loading
+
     overrides = overrides_dict(hp.get("model_overrides"))
+    lora = hp.get("lora_rank", 0) > 0
+    sharded = shard is not None and not lora and hp.get("variant", "expert") != "scratch"
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(hp.get("init_seed", 0))
         if hp.get("generalist_dir"):
-            model = MoTVLA.from_generalist(hp["generalist_dir"], vision_dir=hp.get("vision_dir"), **overrides)
+            plan = loading.plan_generalist(hp["generalist_dir"], vision_dir=hp.get("vision_dir"), **overrides)
         elif hp.get("bagel_dir"):
-            model = MoTVLA.from_bagel(hp["bagel_dir"], **overrides)
+            plan = loading.plan_bagel(hp["bagel_dir"], **overrides)
         elif hp.get("init_dir"):
-            model = MoTVLA.from_pretrained(hp["init_dir"], **overrides)
+            plan = loading.plan_pretrained(hp["init_dir"], **overrides)
         else:
+            plan = None
             model = MoTVLA.from_preset(hp.get("preset") or "debug", **overrides)
+        if plan is not None:
+            sharded = sharded and plan.lora_dir is None
+            model = loading.build(MoTVLA, plan, shard if sharded else None, device if sharded else None)
         if hp.get("variant", "expert") == "scratch":
             reinit_generalist(model)
-    if hp.get("lora_rank", 0) > 0:
+    if lora:
         add_lora(model, hp["lora_rank"], hp.get("lora_alpha", 16))
     return model
+
+
+def is_sharded_build(model: torch.nn.Module) -> bool:
+    """Whether ``model`` came out of :func:`build_stage1_backbone` already sharded (FSDP2)."""
+    from torch.distributed.fsdp import FSDPModule
+
+    return isinstance(model, FSDPModule)
 
 
 def reinit_generalist(model: MoTVLA) -> None:

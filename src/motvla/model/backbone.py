@@ -164,6 +164,36 @@ class MoTBackbone(nn.Module):
         if self.state_encoder is not None:
             nn.init.normal_(self.state_encoder.null, std=std)
 
+    def init_tensor(self, name: str, seed: int) -> torch.Tensor:
+        """A fresh value for the parameter ``name`` by :meth:`init_weights`'s rule for it, drawn from a generator of
+        its own (seeded by ``seed`` and the name, on the CPU, whole): the same on every process and in any build
+        order, so a model built into shards (:func:`motvla.model.loading.build`) gets the values a whole build
+        gets. For the parameters weight files leave out (queries, the state token, a connector)."""
+        import hashlib
+
+        owner, _, attr = name.rpartition(".")
+        module = self.get_submodule(owner) if owner else self
+        param = module.get_parameter(attr)
+        shape = tuple(param.shape)  # the global shape (a DTensor's, a meta tensor's)
+        D = self.config.hidden_size
+        gen = torch.Generator().manual_seed(
+            int(hashlib.sha256(f"{seed}:{name}".encode()).hexdigest()[:15], 16)
+        )
+        if name.startswith("vision.encoder"):
+            raise ValueError(
+                f"{name} is SigLIP's (transformers' init), not initialised by name: load it from the vision weights."
+            )
+        if name in ("queries", "state_encoder.null") or (isinstance(module, nn.Linear) and attr == "weight"):
+            std = D**-0.5 if module is self.lm_head else 0.02
+            return torch.randn(shape, generator=gen) * std
+        if isinstance(module, nn.Embedding):
+            return torch.randn(shape, generator=gen) * D**-0.5
+        if isinstance(module, nn.Linear) and attr == "bias":
+            return torch.zeros(shape)
+        if isinstance(module, Qwen2RMSNorm):
+            return torch.ones(shape)
+        raise ValueError(f"no initialisation rule for {name} ({type(module).__name__}.{attr})")
+
     @torch.no_grad()
     def mirror_expert(self) -> None:
         """Copies every decoder weight of the generalist into the domain expert (and its final norm).

@@ -9,6 +9,8 @@ import dataclasses
 import json
 import os
 import warnings
+from collections.abc import Callable
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -75,6 +77,11 @@ def from_pretrained(
 ) -> MoTVLA:
     """Loads a directory written by :func:`save_pretrained` (strict: every key must match), with its LoRA
     adapters when it has peft's adapter files (folded into the weights with ``merge_lora``)."""
+    return build(cls, plan_pretrained(path, merge_lora, **overrides))
+
+
+def plan_pretrained(path: str | os.PathLike, merge_lora: bool = False, **overrides: Any) -> BuildPlan:
+    """What :func:`from_pretrained` builds, as a :class:`BuildPlan`: nothing is read but the files' headers."""
     path = Path(path)
     cfg = W.read_json(path / "config.json", "not a motvla directory (save_pretrained writes config.json)")
     if cfg.get("model_type") != "motvla":
@@ -91,16 +98,16 @@ def from_pretrained(
     if version != FORMAT_VERSION:
         raise W.CheckpointError(f"{path} has format_version={version}; this motvla reads {FORMAT_VERSION}.")
     config = MoTVLAConfig.from_dict(cfg).replace(**overrides)
-    model = cls(config, tokenizer=load_tokenizer(path))
-    sd = W.load_safetensors_dir(path)
-    own = model.state_to_save()
-    W.check_keys(sd, own, what=f"checkpoint {path}")
-    model.load_state_dict(sd, strict=not config.tie_word_embeddings)
-    if (path / lora.ADAPTER_CONFIG).is_file():
-        lora.load_adapter(model, path)
-        if merge_lora:
-            lora.merge_lora(model)
-    return model
+    return BuildPlan(
+        config,
+        load_tokenizer(path),
+        W.lazy_safetensors_dir(path),
+        what=f"checkpoint {path}",
+        own=None,
+        mirror=False,
+        lora_dir=path if (path / lora.ADAPTER_CONFIG).is_file() else None,
+        merge_lora=merge_lora,
+    )
 
 
 def from_generalist(
@@ -120,6 +127,16 @@ def from_generalist(
         tokenizer_dir: where the tokenizer is, if not in ``hf_dir``.
         **overrides: MoTVLAConfig fields (e.g. ``num_queries=16``, ``expert_qk_norm=True``).
     """
+    return build(cls, plan_generalist(hf_dir, vision_dir, tokenizer_dir, **overrides))
+
+
+def plan_generalist(
+    hf_dir: str | os.PathLike,
+    vision_dir: str | os.PathLike | None = None,
+    tokenizer_dir: str | os.PathLike | None = None,
+    **overrides: Any,
+) -> BuildPlan:
+    """What :func:`from_generalist` builds, as a :class:`BuildPlan`: nothing is read but the files' headers."""
     hf_dir = Path(hf_dir)
     if not hf_dir.is_dir():
         raise W.CheckpointError(
@@ -138,21 +155,20 @@ def from_generalist(
     # The base's own chat template, when its tokenizer has one: the format it was tuned on.
     fmt = "chat_template" if getattr(tokenizer, "chat_template", None) else "chatml"
     config = config.replace(vision=vision, prompt_format=fmt).replace(**overrides)
-    model = cls(config, tokenizer=tokenizer)
-    sd = W.apply_key_map(W.load_safetensors_dir(hf_dir), W.qwen2_rules(), what=f"Qwen2 checkpoint {hf_dir}")
+    what = f"Qwen2 checkpoint {hf_dir}"
+    sd = W.apply_key_map(W.lazy_safetensors_dir(hf_dir), W.qwen2_rules(), what=what)
     if config.tie_word_embeddings:
         sd.pop("lm_head.weight", None)
     if vision_dir is not None:
-        sd.update(_load_siglip_weights(Path(vision_dir)))
-    _load_partial(model, sd, what=f"Qwen2 checkpoint {hf_dir}", own=("generalist", "vision"))
-    model.mirror_expert()
+        d = Path(vision_dir)
+        sd.update(W.apply_key_map(W.lazy_safetensors_dir(d), W.siglip_rules(), what=f"SigLIP checkpoint {d}"))
+    connector_note = None
     if vision_dir is not None:
-        warnings.warn(
+        connector_note = (
             "the vision connector is randomly initialised (a HF Qwen2 + SigLIP pair has none): add "
-            "'connector' to the trainable parts of stage 1, or start from a BAGEL checkpoint.",
-            stacklevel=2,
+            "'connector' to the trainable parts of stage 1, or start from a BAGEL checkpoint."
         )
-    return model
+    return BuildPlan(config, tokenizer, sd, what, ("generalist", "vision"), True, note=connector_note)
 
 
 def from_bagel(cls: type[MoTVLA], bagel_dir: str | os.PathLike, **overrides: Any) -> MoTVLA:
@@ -171,6 +187,11 @@ def from_bagel(cls: type[MoTVLA], bagel_dir: str | os.PathLike, **overrides: Any
         bagel_dir: the checkpoint directory (e.g. BAGEL-7B-MoT).
         **overrides: MoTVLAConfig fields (``num_queries=16``, ``vision={"image_size": 224}``, ...).
     """
+    return build(cls, plan_bagel(bagel_dir, **overrides))
+
+
+def plan_bagel(bagel_dir: str | os.PathLike, **overrides: Any) -> BuildPlan:
+    """What :func:`from_bagel` builds, as a :class:`BuildPlan`: nothing is read but the files' headers."""
     d = Path(bagel_dir)
     if not d.is_dir():
         raise W.CheckpointError(f"{d} is not a directory; pass a local BAGEL checkpoint directory.")
@@ -178,18 +199,14 @@ def from_bagel(cls: type[MoTVLA], bagel_dir: str | os.PathLike, **overrides: Any
     config = _config_from_bagel(llm, d)
     vit = W.read_json(d / "vit_config.json", "a BAGEL checkpoint directory has vit_config.json")
     weights_file = "ema.safetensors" if (d / "ema.safetensors").is_file() else "model.safetensors"
-    raw = W.load_safetensors_dir(d, weights_file)
+    raw = W.lazy_safetensors_dir(d, weights_file)
     vision = _vision_from_bagel(vit, raw, d)
     config = config.replace(vision=vision, prompt_format="bagel").replace(**overrides)
-    model = cls(config, tokenizer=load_tokenizer(d))
-    sd = W.apply_key_map(
-        raw, W.bagel_rules(), W.bagel_transforms(vision.patch_size), what=f"BAGEL checkpoint {d}"
-    )
+    what = f"BAGEL checkpoint {d}"
+    sd = W.apply_key_map(raw, W.bagel_rules(), W.bagel_transforms(vision.patch_size), what=what)
     if config.tie_word_embeddings:
         sd.pop("lm_head.weight", None)
-    _load_partial(model, sd, what=f"BAGEL checkpoint {d}", own=("generalist", "vision", "connector"))
-    model.mirror_expert()
-    return model
+    return BuildPlan(config, load_tokenizer(d), sd, what, ("generalist", "vision", "connector"), True)
 
 
 def _config_from_qwen2(hf: dict, where: Path, allow_qk_norm: bool = False) -> MoTVLAConfig:
@@ -267,7 +284,7 @@ def _config_from_bagel(llm: dict, where: Path) -> MoTVLAConfig:
     return _config_from_qwen2(filled, where, allow_qk_norm=True)
 
 
-def _vision_from_bagel(vit: dict, raw: dict[str, torch.Tensor], where: Path) -> VisionConfig:
+def _vision_from_bagel(vit: dict, raw: dict[str, W.LazyTensor], where: Path) -> VisionConfig:
     """The vision tower BAGEL builds from ``vit_config.json``: one layer fewer (its loaders use
     ``num_hidden_layers - 1``, its training script ``+ 1 + vit_select_layer`` with -2), learned positions
     (``rope=False``) in the grid of its ``vit_pos_embed`` table."""
@@ -325,16 +342,190 @@ def _vision_from_siglip(d: Path) -> VisionConfig:
     return _vision_config_from_dict(W.read_json(d / "config.json", "a SigLIP directory has a config.json"))
 
 
-def _load_siglip_weights(d: Path) -> dict[str, torch.Tensor]:
-    return W.apply_key_map(W.load_safetensors_dir(d), W.siglip_rules(), what=f"SigLIP checkpoint {d}")
+# ---------------------------------------------------------------------------------------------- building a plan
 
 
-def _load_partial(model: MoTVLA, sd: dict[str, torch.Tensor], what: str, own: tuple[str, ...]) -> None:
-    """Loads ``sd`` into the parameter groups ``own``; every parameter of those groups must be filled."""
-    groups = model.parameter_groups()
-    needed = {n for g in own for n in groups[g]}
+@dataclasses.dataclass
+class BuildPlan:
+    """A backbone to build and the weights to fill it with, before anything is read: the config, the tokenizer,
+    ``weights`` (MoTVLA parameter name -> tensor, or :class:`motvla.model.weights.LazyTensor` read when loaded),
+    and how they fill the model. :func:`build` makes it whole on this process or (with ``shard``) directly into
+    each process's shards."""
+
+    config: MoTVLAConfig
+    tokenizer: Any
+    weights: dict[str, Any]
+    what: str
+    own: tuple[str, ...] | None
+    """Parameter groups the weights must fill completely; None: every tensor of the model (strict)."""
+    mirror: bool
+    """Mirror the domain expert from the generalist after loading."""
+    lora_dir: Path | None = None
+    merge_lora: bool = False
+    note: str | None = None
+    """A warning to give once the model is built (what the files leave randomly initialised)."""
+
+
+def build(
+    cls: type[MoTVLA],
+    plan: BuildPlan,
+    shard: Callable[[MoTVLA], Any] | None = None,
+    device: torch.device | str | None = None,
+) -> MoTVLA:
+    """Builds ``plan``: whole on this process, or, with ``shard``, never whole on any.
+
+    Without ``shard``: the model is built and initialised, then filled from the weights (read all at once), the
+    expert mirrored. With ``shard`` (e.g. ``lambda m: motvla.strategies.shard_mot(m, mesh)``): the parameters are
+    made on the meta device (the buffers for real: RoPE frequencies, position ids), ``shard`` partitions them,
+    they are allocated on ``device`` as each process's shards only, and the weight files are read one tensor at
+    a time, each process keeping its rows; the expert is mirrored shard by shard. The parameters the files do not
+    hold (queries, the state token, a connector a Qwen2 + SigLIP pair has none of, an expert QK-norm the
+    generalist lacks) are drawn per name (:meth:`motvla.model.backbone.MoTBackbone.init_named`) from the seed of
+    torch's default generator, in both ways, so the two give the same model."""
+    if shard is not None and plan.lora_dir is not None:
+        raise ValueError(
+            f"{plan.what} has LoRA adapters, which are attached to a whole model: build it without sharding (or "
+            "export it with the adapters merged: save_pretrained(merge_lora=True))."
+        )
+    seed = torch.initial_seed()
+    if shard is None:
+        model = cls(plan.config, tokenizer=plan.tokenizer)
+    else:
+        with params_on_meta():
+            model = cls(plan.config, tokenizer=plan.tokenizer)
+    loaded, _, unloaded = _fill_sets(model, plan)
+    if shard is None:
+        model.load_state_dict(W.materialize(plan.weights), strict=False)
+        if plan.mirror:
+            model.mirror_expert()
+        with torch.no_grad():
+            for name in unloaded:
+                model.get_parameter(name).copy_(model.init_tensor(name, seed))
+    else:
+        _build_sharded(model, plan, shard, device, loaded, unloaded, seed)
+    if plan.lora_dir is not None:
+        lora.load_adapter(model, plan.lora_dir)
+        if plan.merge_lora:
+            lora.merge_lora(model)
+    if plan.note:
+        warnings.warn(plan.note, stacklevel=3)
+    return model
+
+
+def _fill_sets(model: MoTVLA, plan: BuildPlan) -> tuple[list[str], list[str], list[str]]:
+    """Checks ``plan.weights`` against the model's keys and shapes (nothing read) and splits the model's
+    parameters into loaded, mirrored (the expert's copies of loaded generalist weights) and unloaded."""
     state = model.state_to_save()
-    needed_state = {k: v for k, v in state.items() if k in needed}
-    W.check_keys(sd, needed_state, what=what)
-    _, unexpected = model.load_state_dict(sd, strict=False)
-    assert not unexpected, unexpected  # check_keys ran first
+    if plan.own is None:
+        W.check_keys(plan.weights, state, what=plan.what)
+    else:
+        groups = model.parameter_groups()
+        needed = {n for g in plan.own for n in groups[g]}
+        W.check_keys(plan.weights, {k: v for k, v in state.items() if k in needed}, what=plan.what)
+    loaded = sorted(plan.weights)
+    mirrored = []
+    if plan.mirror:
+        for name, _ in model.named_parameters():
+            src = mirror_source(name)
+            if src is not None and src in plan.weights and _has(model, src):
+                mirrored.append(name)
+    done = {*loaded, *mirrored}
+    unloaded = [n for n, _ in model.named_parameters() if n not in done]
+    return loaded, mirrored, unloaded
+
+
+def mirror_source(name: str) -> str | None:
+    """The generalist parameter :meth:`motvla.model.backbone.MoTBackbone.mirror_expert` copies into ``name`` (None:
+    not an expert parameter)."""
+    if name == "expert_norm.weight":
+        return "norm.weight"
+    if name.startswith("layers.") and ".exp." in name:
+        return name.replace(".exp.", ".gen.", 1)
+    return None
+
+
+def _has(model: torch.nn.Module, name: str) -> bool:
+    try:
+        model.get_parameter(name)
+    except AttributeError:
+        return False
+    return True
+
+
+@contextmanager
+def params_on_meta():
+    """Modules built inside make their parameters on the meta device (nothing allocated) and their buffers for
+    real: RoPE's frequencies and position ids are computed, not loaded, and must survive the meta build."""
+    register = torch.nn.Module.register_parameter
+
+    def on_meta(module, name, param):
+        if param is not None and not param.is_meta:
+            param = torch.nn.Parameter(param.to("meta"), requires_grad=param.requires_grad)
+        register(module, name, param)
+
+    torch.nn.Module.register_parameter = on_meta
+    try:
+        yield
+    finally:
+        torch.nn.Module.register_parameter = register
+
+
+def _build_sharded(model, plan, shard, device, loaded, unloaded, seed) -> None:
+    shard(model)
+    device = torch.device(device) if device is not None else next(model.buffers(), torch.empty(0)).device
+    buffers = {n: b.detach().to("cpu", copy=True) for n, b in model.named_buffers()}
+    model.to_empty(device=device)
+    params = dict(model.named_parameters())
+    with torch.no_grad():
+        for n, b in model.named_buffers():  # computed at build, or the file's (the state token's scaling)
+            b.copy_(plan.weights[n].load() if n in plan.weights else buffers[n])
+        for name in loaded:
+            if name in params:
+                write_shard(params[name], plan.weights[name])
+        for name in unloaded:
+            write_shard(params[name], model.init_tensor(name, seed))
+        if plan.mirror:
+            for name, p in params.items():
+                src = mirror_source(name)
+                if src is not None and src in plan.weights and src in params:
+                    local_part(p).copy_(local_part(params[src]))
+
+
+def local_part(t: torch.Tensor) -> torch.Tensor:
+    """What this process holds of ``t``: an FSDP2 DTensor's local shard, else ``t``."""
+    return t.to_local() if hasattr(t, "to_local") else t
+
+
+def write_shard(param: torch.Tensor, value: Any) -> None:
+    """Writes this process's part of the whole tensor ``value`` (a tensor or a LazyTensor, read here) into
+    ``param``: an FSDP2 DTensor gets its own rows (cut locally, no communication; from a file, only those rows
+    are read), a plain tensor all of it."""
+    rows = _own_rows(param)
+    if rows is not None and isinstance(value, W.LazyTensor) and not value.transformed:
+        param.to_local().copy_(value.load(rows))
+        return
+    full = value.load() if isinstance(value, W.LazyTensor) else value
+    if hasattr(param, "device_mesh"):
+        from torch.distributed.tensor import distribute_tensor
+
+        part = distribute_tensor(
+            full.to(param.dtype), param.device_mesh, param.placements, src_data_rank=None
+        ).to_local()
+        param.to_local().copy_(part)
+    else:
+        param.copy_(full)
+
+
+def _own_rows(param: torch.Tensor) -> tuple[int, int] | None:
+    """The rows ``start:stop`` this process holds of an FSDP2 parameter sharded along dimension 0 on a 1-D mesh
+    (``Shard(0)`` cuts as ``torch.chunk`` does: ``ceil(n / world)`` rows per process, the last ones short or
+    empty); None for any other layout."""
+    from torch.distributed.tensor import Shard
+
+    mesh = getattr(param, "device_mesh", None)
+    if mesh is None or mesh.ndim != 1 or tuple(param.placements) != (Shard(0),):
+        return None
+    n, world, rank = param.shape[0], mesh.size(), mesh.get_local_rank()
+    per = -(-n // world)
+    start = min(n, rank * per)
+    return start, min(n, start + per)

@@ -45,20 +45,92 @@ class CheckpointError(ValueError):
     """A checkpoint that does not match what MoTVLA expects (layout, keys, shapes)."""
 
 
-def load_safetensors_dir(path: Path, filename: str = "model.safetensors") -> dict[str, torch.Tensor]:
-    """All tensors of ``filename`` in ``path``, or of the shards its ``.index.json`` lists."""
+class LazyTensor:
+    """One tensor of a safetensors file, read when :meth:`load` is called (with the transforms :meth:`then` added).
+    ``shape`` and ``dtype`` come from the file's header, so keys and shapes are checked before anything is read."""
+
+    def __init__(self, file: Path, key: str, shape: tuple[int, ...], dtype: torch.dtype) -> None:
+        self.file, self.key, self.dtype = file, key, dtype
+        self._shape = tuple(shape)
+        self._fns: list[Callable[[torch.Tensor], torch.Tensor]] = []
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        t = torch.empty(self._shape, dtype=self.dtype, device="meta")
+        for fn in self._fns:
+            t = fn(t)
+        return tuple(t.shape)
+
+    def then(self, fn: Callable[[torch.Tensor], torch.Tensor]) -> LazyTensor:
+        out = LazyTensor(self.file, self.key, self._shape, self.dtype)
+        out._fns = [*self._fns, fn]
+        return out
+
+    def load(self, rows: tuple[int, int] | None = None) -> torch.Tensor:
+        """The tensor, or only its rows ``start:stop`` along dimension 0 (read from the file alone: a process
+        that keeps a shard of the rows reads no others). Rows are read only from a tensor without transforms."""
+        from safetensors import safe_open
+
+        if rows is not None and self._fns:
+            raise ValueError(f"{self.key} is transformed on read: load it whole, then take its rows.")
+        with safe_open(str(self.file), framework="pt") as f:
+            t = f.get_tensor(self.key) if rows is None else f.get_slice(self.key)[rows[0] : rows[1]]
+        for fn in self._fns:
+            t = fn(t)
+        return t
+
+    @property
+    def transformed(self) -> bool:
+        return bool(self._fns)
+
+
+_ST_DTYPES = {
+    "F64": torch.float64,
+    "F32": torch.float32,
+    "F16": torch.float16,
+    "BF16": torch.bfloat16,
+    "I64": torch.int64,
+    "I32": torch.int32,
+    "I16": torch.int16,
+    "I8": torch.int8,
+    "U8": torch.uint8,
+    "BOOL": torch.bool,
+}
+
+
+def _header(file: Path) -> dict[str, dict]:
+    """A safetensors file's header (names, dtypes, shapes) without reading its tensors."""
+    import struct
+
+    with open(file, "rb") as f:
+        raw = f.read(8)
+        if len(raw) != 8:
+            raise CheckpointError(
+                f"{file} is not a safetensors file (shorter than its 8-byte header length)."
+            )
+        (n,) = struct.unpack("<Q", raw)
+        try:
+            header = json.loads(f.read(n))
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise CheckpointError(
+                f"{file} is not a safetensors file: its header does not parse ({e})."
+            ) from e
+    header.pop("__metadata__", None)
+    return header
+
+
+def safetensors_files(path: Path, filename: str = "model.safetensors") -> list[Path]:
+    """``filename`` in ``path``, or the shards its ``.index.json`` lists (each checked to exist)."""
     single = path / filename
     index = path / f"{filename}.index.json"
     if single.is_file():
-        return load_file(str(single))
+        return [single]
     if index.is_file():
         shards = sorted(set(json.loads(index.read_text())["weight_map"].values()))
-        out: dict[str, torch.Tensor] = {}
         for shard in shards:
             if not (path / shard).is_file():
                 raise CheckpointError(f"{index} lists the shard {shard}, which is missing from {path}.")
-            out.update(load_file(str(path / shard)))
-        return out
+        return [path / s for s in shards]
     bins = sorted(p.name for p in path.glob("*.bin"))
     hint = (
         f" It holds {bins}: convert them to safetensors first (load with torch and save with "
@@ -69,17 +141,45 @@ def load_safetensors_dir(path: Path, filename: str = "model.safetensors") -> dic
     raise CheckpointError(f"no {filename} or {filename}.index.json in {path}.{hint}")
 
 
+def lazy_safetensors_dir(path: Path, filename: str = "model.safetensors") -> dict[str, LazyTensor]:
+    """Every tensor of :func:`safetensors_files` as a :class:`LazyTensor`: nothing is read but the headers."""
+    out: dict[str, LazyTensor] = {}
+    for file in safetensors_files(path, filename):
+        for key, info in _header(file).items():
+            dtype = _ST_DTYPES.get(info.get("dtype"))
+            if dtype is None:
+                raise CheckpointError(
+                    f"{file}: tensor {key} has dtype {info.get('dtype')!r}, not one motvla reads."
+                )
+            out[key] = LazyTensor(file, key, tuple(info["shape"]), dtype)
+    return out
+
+
+def load_safetensors_dir(path: Path, filename: str = "model.safetensors") -> dict[str, torch.Tensor]:
+    """All tensors of ``filename`` in ``path``, or of the shards its ``.index.json`` lists."""
+    out: dict[str, torch.Tensor] = {}
+    for file in safetensors_files(path, filename):
+        out.update(load_file(str(file)))
+    return out
+
+
+def materialize(weights: dict[str, torch.Tensor | LazyTensor]) -> dict[str, torch.Tensor]:
+    """``weights`` with every :class:`LazyTensor` read."""
+    return {k: v.load() if isinstance(v, LazyTensor) else v for k, v in weights.items()}
+
+
 Rule = tuple[str, str | None, str]
 """(source regex, target template or None to drop, why)."""
 
 
 def apply_key_map(
-    source: dict[str, torch.Tensor],
+    source: dict[str, torch.Tensor] | dict[str, LazyTensor],
     rules: list[Rule],
     transforms: dict[str, Callable[[torch.Tensor], torch.Tensor]] | None = None,
     what: str = "checkpoint",
 ) -> dict[str, torch.Tensor]:
-    """Renames ``source`` keys by the first matching rule; raises on keys no rule covers."""
+    """Renames ``source`` keys by the first matching rule; raises on keys no rule covers. :class:`LazyTensor`
+    values stay lazy (their transforms run when they are read)."""
     compiled = [(re.compile(f"^{src}$"), tgt) for src, tgt, _ in rules]
     out: dict[str, torch.Tensor] = {}
     unknown = []
@@ -90,7 +190,8 @@ def apply_key_map(
                 if tgt is not None:
                     new = m.expand(tgt)
                     if transforms and new in transforms:
-                        value = transforms[new](value)
+                        fn = transforms[new]
+                        value = value.then(fn) if isinstance(value, LazyTensor) else fn(value)
                     out[new] = value
                 break
         else:
