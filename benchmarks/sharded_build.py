@@ -56,12 +56,10 @@ def _rank(rank: int, mode: str, d: str, port: str, out: str) -> None:
 
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=port)
     dist.init_process_group("gloo", rank=rank, world_size=2)
-    from functools import partial
-
     from torch.distributed.device_mesh import init_device_mesh
 
     from motvla.inference.checkpoints import build_stage1_backbone
-    from motvla.strategies import held_by_process, shard_mot
+    from motvla.strategies import FSDP2Build, held_by_process, shard_mot
 
     mesh = init_device_mesh("cpu", (2,))
     base = _status_mb("VmRSS")
@@ -71,7 +69,7 @@ def _rank(rank: int, mode: str, d: str, port: str, out: str) -> None:
     if mode == "whole":
         model = shard_mot(build_stage1_backbone(hp), mesh)
     else:
-        model = build_stage1_backbone(hp, shard=partial(shard_mot, mesh=mesh), device=torch.device("cpu"))
+        model = build_stage1_backbone(hp, sharding=FSDP2Build(mesh, torch.device("cpu")))
     seconds = time.perf_counter() - t0
     held = held_by_process(model)
     rep = {

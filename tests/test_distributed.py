@@ -460,16 +460,26 @@ def _weight_dirs(tmp_path, kind: str, tokenizer) -> dict:
 
 
 @pytest.mark.distributed
-@pytest.mark.parametrize("kind", ("qwen2+siglip", "bagel", "init_dir"))
-def test_weight_directories_load_into_fsdp2_shards_as_the_whole_build(kind, tokenizer, tmp_path):
-    """Built on the meta device, sharded, then filled from the files tensor by tensor (the expert mirrored shard
-    by shard, the parameters the files lack drawn per name): each process holds half of the model, and its rows
-    are exactly the whole build's (same files, same init_seed), buffers included."""
+@pytest.mark.parametrize(
+    "strategy,kind",
+    [("fsdp2", k) for k in ("qwen2+siglip", "bagel", "init_dir")]
+    + [("zero3", "qwen2+siglip"), ("zero3", "bagel")],
+)
+def test_weight_directories_load_into_the_shards_as_the_whole_build(strategy, kind, tokenizer, tmp_path):
+    """FSDP2: built on the meta device, sharded, then filled from the files tensor by tensor; ZeRO-3: built inside
+    deepspeed.zero.Init (partitioned as made), then each partition written. Either way the expert is mirrored part
+    by part and the parameters the files lack are drawn per name: each process holds half of the model, and its
+    part is exactly the whole build's (same files, same init_seed), buffers included."""
+    if strategy == "zero3":
+        pytest.importorskip(
+            "deepspeed", reason="the deepspeed extra (scripts/setup.sh installs it by default)"
+        )
     hp = _weight_dirs(tmp_path, kind, tokenizer)
     out = tmp_path / "report.json"
+    env = {**os.environ, "TORCH_EXTENSIONS_DIR": str(EXT_DIR)}
     r = subprocess.run(
-        [sys.executable, str(HELPERS / "sharded_build.py"), str(out), json.dumps(hp)],
-        capture_output=True, text=True, timeout=300, cwd=tmp_path,
+        [sys.executable, str(HELPERS / "sharded_build.py"), strategy, str(out), json.dumps(hp)],
+        capture_output=True, text=True, timeout=300, cwd=tmp_path, env=env,
     )  # fmt: skip
     assert r.returncode == 0, r.stderr[-5000:]
     for rep in json.loads(out.read_text()):
@@ -482,9 +492,14 @@ def test_weight_directories_load_into_fsdp2_shards_as_the_whole_build(kind, toke
 
 
 @pytest.mark.distributed
-def test_stage1_from_a_weight_directory_trains_under_fsdp2(tokenizer, tmp_path):
-    """`motvla fit` from a Qwen2 + SigLIP pair under the FSDP2 fragment: the model is built into the shards
-    (configure_model), the frozen generalist holds no optimizer state and the trained parts half of theirs."""
+@pytest.mark.parametrize("strategy", ("fsdp2", "deepspeed_zero3"))
+def test_stage1_from_a_weight_directory_trains_built_into_the_shards(strategy, tokenizer, tmp_path):
+    """`motvla fit` from a Qwen2 + SigLIP pair under the FSDP2 and ZeRO-3 fragments: the model is built into the
+    shards (configure_model), the frozen generalist holds no optimizer state and the trained parts half of theirs."""
+    if strategy.startswith("deepspeed"):
+        pytest.importorskip(
+            "deepspeed", reason="the deepspeed extra (scripts/setup.sh installs it by default)"
+        )
     hp = _weight_dirs(tmp_path, "qwen2+siglip", tokenizer)
     cfg = _stage1_yaml(tmp_path, 4)
     c = yaml.safe_load(cfg.read_text())
@@ -494,7 +509,7 @@ def test_stage1_from_a_weight_directory_trains_under_fsdp2(tokenizer, tmp_path):
     c["model"]["init_args"]["trainable"] = ["expert", "queries", "connector"]
     c["data"]["init_args"]["tokenizer_dir"] = hp["generalist_dir"]
     cfg.write_text(yaml.safe_dump(c))
-    a, b = _strategy_run(tmp_path, "fsdp2", cfg=cfg)
+    a, b = _strategy_run(tmp_path, strategy, cfg=cfg)
     assert a["global_step"] == b["global_step"] == 4
     assert a["built_into_shards"] and b["built_into_shards"]
     total, trainable = a["total_params"], a["trainable_params"]

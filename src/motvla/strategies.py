@@ -41,9 +41,8 @@ class DeepSpeedStrategy(_LightningDeepSpeed):
     """Lightning's DeepSpeed strategy, also on CPU processes (gloo). Same arguments as Lightning's
     (``stage``, ``offload_optimizer``, ``offload_parameters``, ``config`` = a DeepSpeed JSON file, ...).
 
-    The model is built whole on each process and partitioned by ``deepspeed.initialize`` (ZeRO-3 included), so
-    that loading weights, mirroring the expert and fingerprinting the frozen base see whole tensors; building a
-    model too large for one process directly into partitions is not done here.
+    A preset is built whole on each process and partitioned by ``deepspeed.initialize``; under ZeRO-3 a model read
+    from weight directories is built straight into the partitions (:meth:`sharded_build`), never whole.
     """
 
     strategy_name = "motvla_deepspeed"
@@ -120,8 +119,15 @@ class DeepSpeedStrategy(_LightningDeepSpeed):
 
     @contextmanager
     def model_sharded_context(self):
-        # whole on each process, partitioned by deepspeed.initialize (see the class docstring)
+        # a preset is built whole on each process and partitioned by deepspeed.initialize; a model read from weight
+        # directories is built into the partitions by the stage (see sharded_build)
         yield
+
+    def sharded_build(self) -> Zero3Build | None:
+        """Under ZeRO-3, how a stage builds a model read from weight directories straight into the partitions
+        (:class:`Zero3Build`); None under ZeRO-1/2 (every process holds the whole model)."""
+        self._init_config_if_needed()
+        return Zero3Build(self.config, self.remote_device) if self.zero_stage_3 else None
 
     def load_checkpoint(self, checkpoint_path, weights_only=None) -> dict[str, Any]:
         # DeepSpeed unpickles its files with weights_only=False: look at every file first (#14's guarantee)
@@ -151,6 +157,10 @@ class FSDP2Strategy(ModelParallelStrategy):
 
     def load_checkpoint(self, checkpoint_path, weights_only=None) -> dict[str, Any]:
         return _checked_load(super().load_checkpoint, self, checkpoint_path, weights_only)
+
+    def sharded_build(self) -> FSDP2Build:
+        """How a stage builds a model read from weight directories straight into the FSDP2 shards."""
+        return FSDP2Build(self._device_mesh, self.root_device)
 
 
 def _checked_load(load, strategy, checkpoint_path, weights_only) -> dict[str, Any]:
@@ -259,3 +269,126 @@ def held_by_process(model: torch.nn.Module, optimizer: Any = None) -> dict[str, 
                 out["optimizer_state"] += local(t).numel()
                 out["optimizer_bytes"] += local(t).numel() * t.element_size()
     return out
+
+
+# ------------------------------------------------------------------ building a model into the shards
+
+
+class FSDP2Build:
+    """How :func:`motvla.model.loading.build` builds into FSDP2 shards: parameters made on the meta device (buffers
+    for real), :func:`shard_mot` over ``mesh``, each process's shards allocated on ``device``, and each tensor of
+    the files read for this process's rows only."""
+
+    def __init__(self, mesh: Any, device: torch.device | str) -> None:
+        self.mesh, self.device = mesh, torch.device(device)
+
+    def context(self):
+        from motvla.model.loading import params_on_meta
+
+        return params_on_meta()
+
+    def place(self, model: torch.nn.Module) -> None:
+        shard_mot(model, self.mesh)
+        # to_empty replaces the buffers too; they were computed at build (RoPE frequencies, position ids)
+        buffers = {n: b.detach().to("cpu", copy=True) for n, b in model.named_buffers()}
+        model.to_empty(device=self.device)
+        with torch.no_grad():
+            for n, b in model.named_buffers():
+                b.copy_(buffers[n])
+
+    @staticmethod
+    def local(p: torch.Tensor) -> torch.Tensor:
+        return p.to_local() if hasattr(p, "to_local") else p
+
+    def write(self, param: torch.Tensor, value: Any) -> None:
+        """This process's rows of the whole tensor ``value`` (a tensor, or a LazyTensor read here: only those rows
+        when it has no transform), cut locally without communication; a plain tensor gets all of it."""
+        from motvla.model.weights import LazyTensor
+
+        rows = _own_rows(param)
+        if rows is not None and isinstance(value, LazyTensor) and not value.transformed:
+            param.to_local().copy_(value.load(rows))
+            return
+        full = value.load() if isinstance(value, LazyTensor) else value
+        if not hasattr(param, "device_mesh"):
+            param.copy_(full)
+            return
+        from torch.distributed.tensor import distribute_tensor
+
+        part = distribute_tensor(
+            full.to(param.dtype), param.device_mesh, param.placements, src_data_rank=None
+        )
+        param.to_local().copy_(part.to_local())
+
+
+def _own_rows(param: torch.Tensor) -> tuple[int, int] | None:
+    """The rows ``start:stop`` this process holds of an FSDP2 parameter sharded along dimension 0 on a 1-D mesh
+    (``Shard(0)`` cuts as ``torch.chunk`` does: ``ceil(n / world)`` rows per process, the last ones short or
+    empty); None for any other layout."""
+    from torch.distributed.tensor import Shard
+
+    mesh = getattr(param, "device_mesh", None)
+    if mesh is None or mesh.ndim != 1 or tuple(param.placements) != (Shard(0),):
+        return None
+    n, world, rank = param.shape[0], mesh.size(), mesh.get_local_rank()
+    per = -(-n // world)
+    start = min(n, rank * per)
+    return start, min(n, start + per)
+
+
+class Zero3Build:
+    """How :func:`motvla.model.loading.build` builds into DeepSpeed ZeRO-3 partitions: inside ``deepspeed.zero.Init``
+    (each module's parameters partitioned as soon as it is made, so no process ever holds the whole model), then
+    each process writes its own partition (``ds_tensor``: the parameter flattened, padded to ``world`` equal parts,
+    part ``rank``), reading from the files only the rows that cover it. ``deepspeed.initialize`` takes the
+    partitioned parameters as they are."""
+
+    def __init__(self, config: dict[str, Any], remote_device: str | None = None) -> None:
+        self.config, self.remote_device = config, remote_device
+
+    @contextmanager
+    def context(self):
+        import deepspeed
+        from transformers.initialization import no_init_weights
+
+        # no random init: zero.Init leaves each module's parameters empty once it is made, so an outer module's
+        # init (SigLIP's, transformers') would find nothing to fill; every tensor is written afterwards anyway
+        with (
+            no_init_weights(),
+            deepspeed.zero.Init(remote_device=self.remote_device, config_dict_or_path=self.config),
+        ):
+            yield
+
+    def place(self, model: torch.nn.Module) -> None:
+        pass  # partitioned by zero.Init as it was built
+
+    @staticmethod
+    def local(p: torch.Tensor) -> torch.Tensor:
+        return p.ds_tensor if hasattr(p, "ds_tensor") else p
+
+    def write(self, param: torch.Tensor, value: Any) -> None:
+        import math
+
+        import torch.distributed as dist
+
+        from motvla.model.weights import LazyTensor
+
+        if not hasattr(param, "ds_tensor"):
+            param.copy_(value.load() if isinstance(value, LazyTensor) else value)
+            return
+        part = param.ds_tensor
+        size = part.numel()
+        start = dist.get_rank(group=param.ds_process_group) * size
+        stop = min(param.ds_numel, start + size)
+        if start >= stop:
+            return  # this process's partition is padding only
+        shape = tuple(param.ds_shape)
+        row = math.prod(shape[1:]) if len(shape) > 1 else 1
+        r0, r1 = start // row, -(-stop // row)
+        if isinstance(value, LazyTensor) and not value.transformed and len(shape) >= 1:
+            rows = value.load((r0, r1))
+        else:
+            full = value.load() if isinstance(value, LazyTensor) else value
+            rows = full.reshape(shape)[r0:r1] if len(shape) >= 1 else full.reshape(1)
+        flat = rows.reshape(-1)[start - r0 * row : stop - r0 * row]
+        part.view(-1)[: stop - start].copy_(flat.to(part.dtype))

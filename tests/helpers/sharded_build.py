@@ -1,10 +1,10 @@
-"""For tests/test_distributed.py: builds a stage-1 backbone from weight directories into FSDP2 shards on each of
-2 CPU processes (gloo) and compares every process's part with the same rows of the whole build.
+"""For tests/test_distributed.py: builds a stage-1 backbone from weight directories into FSDP2 shards or DeepSpeed
+ZeRO-3 partitions on each of 2 CPU processes (gloo) and compares every process's part with the same part of the
+whole build.
 
-``python sharded_build.py <out.json> <hp as JSON>``: rank 0 writes ``out.json`` with, per process, the parameter
-elements it holds, the model's total, the largest difference from the whole build's rows (per parameter name)
-and whether the weights of the meta build were ever whole (the largest tensor a process allocated while
-building).
+``python sharded_build.py <fsdp2|zero3> <out.json> <hp as JSON>``: rank 0 writes ``out.json`` with, per process,
+what it holds (:func:`motvla.strategies.held_by_process`), the largest difference from the whole build's part (and
+the parameter where it is) and whether the buffers equal the whole build's.
 """
 
 import json
@@ -16,26 +16,39 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 
 
-def _run(rank: int, out: str, hp: dict) -> None:
+def _run(rank: int, kind: str, out: str, hp: dict) -> None:
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=os.environ.get("MOTVLA_TEST_PORT", "29533"))
+    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE="2")
     dist.init_process_group("gloo", rank=rank, world_size=2)
-    from functools import partial
-
     from torch.distributed.device_mesh import init_device_mesh
     from torch.distributed.tensor import distribute_tensor
 
     from motvla.inference.checkpoints import build_stage1_backbone, is_sharded_build
-    from motvla.strategies import held_by_process, shard_mot
+    from motvla.strategies import FSDP2Build, Zero3Build, held_by_process
 
-    mesh = init_device_mesh("cpu", (2,))
+    if kind == "fsdp2":
+        mesh = init_device_mesh("cpu", (2,))
+        sharding = FSDP2Build(mesh, "cpu")
+    else:
+        import deepspeed
+
+        deepspeed.init_distributed(dist_backend="gloo")
+        sharding = Zero3Build({"train_micro_batch_size_per_gpu": 1, "zero_optimization": {"stage": 3}})
     whole = build_stage1_backbone(hp)
-    sharded = build_stage1_backbone(hp, shard=partial(shard_mot, mesh=mesh), device=torch.device("cpu"))
+    sharded = build_stage1_backbone(hp, sharding=sharding)
     diffs = {}
     want = dict(whole.named_parameters())
     for name, p in sharded.named_parameters():
-        rows = distribute_tensor(want[name].detach(), mesh, p.placements, src_data_rank=None).to_local()
-        got = p.to_local().detach()
-        diffs[name] = float((got.float() - rows.float()).abs().max()) if got.numel() else 0.0
+        full = want[name].detach()
+        if kind == "fsdp2":
+            mine = distribute_tensor(full, mesh, p.placements, src_data_rank=None).to_local()
+            got = p.to_local().detach()
+        else:  # ZeRO-3: the flattened tensor padded to 2 equal parts, part `rank`
+            got = p.ds_tensor.detach().flatten()
+            flat = torch.zeros(2 * got.numel())
+            flat[: full.numel()] = full.flatten()
+            mine = flat[rank * got.numel() : (rank + 1) * got.numel()]
+        diffs[name] = float((got.float() - mine.float()).abs().max()) if got.numel() else 0.0
     buffers = {n: bool(torch.equal(b, dict(whole.named_buffers())[n])) for n, b in sharded.named_buffers()}
     report = {
         "sharded": is_sharded_build(sharded),
@@ -54,4 +67,4 @@ def _run(rank: int, out: str, hp: dict) -> None:
 
 
 if __name__ == "__main__":
-    mp.spawn(_run, args=(sys.argv[1], json.loads(sys.argv[2])), nprocs=2)
+    mp.spawn(_run, args=(sys.argv[1], sys.argv[2], json.loads(sys.argv[3])), nprocs=2)

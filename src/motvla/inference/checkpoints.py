@@ -387,8 +387,8 @@ def base_fingerprint(
     import json
 
     h = hashlib.sha256(files_fingerprint(dirs).encode())
-    for name, t in frozen:
-        h.update(f"{name}:{tuple(t.shape)}:{t.dtype};".encode())
+    for name, t in frozen:  # the whole shape (a ZeRO-3 partition's tensor is empty, its ds_shape whole)
+        h.update(f"{name}:{tuple(getattr(t, 'ds_shape', t.shape))}:{t.dtype};".encode())
     build = {"model_overrides": hp.get("model_overrides"), "init_seed": hp.get("init_seed", 0)}
     h.update(json.dumps(build, sort_keys=True, default=str).encode())
     return FILES_PREFIX + h.hexdigest()
@@ -415,21 +415,22 @@ def stage1_source(hp: dict[str, Any]) -> str:
     return f"preset={hp.get('preset')},init_seed={hp.get('init_seed', 0)}"
 
 
-def build_stage1_backbone(hp: dict[str, Any], shard: Any = None, device: Any = None) -> MoTVLA:
+def build_stage1_backbone(hp: dict[str, Any], sharding: Any = None) -> MoTVLA:
     """The backbone a stage-1 run starts from: its model source with ``model_overrides``, built under
     ``init_seed`` (random parts are a function of it), re-initialised for the ``scratch`` variant, with LoRA
     adapters injected when ``lora_rank > 0``. ``hp`` holds :class:`motvla.stages.de_sft.DomainExpertSFT`'s
     arguments.
 
-    With ``shard`` (FSDP2: ``functools.partial(motvla.strategies.shard_mot, mesh=mesh)``) a model read from
-    weight directories is built into each process's shards on ``device`` and never whole
-    (:func:`motvla.model.loading.build`); a preset, the ``scratch`` variant and LoRA (adapters attach to a whole
-    model) are built whole, and the caller shards them (check with :func:`is_sharded_build`)."""
+    With ``sharding`` (a strategy's ``sharded_build()``: :class:`motvla.strategies.FSDP2Build` or
+    :class:`motvla.strategies.Zero3Build`) a model read from weight directories is built into each process's part
+    and never whole (:func:`motvla.model.loading.build`); a preset, the ``scratch`` variant and LoRA (adapters
+    attach to a whole model) are built whole, and the strategy shards them (check with
+    :func:`is_sharded_build`)."""
     from motvla.model import loading
 
     overrides = overrides_dict(hp.get("model_overrides"))
     lora = hp.get("lora_rank", 0) > 0
-    sharded = shard is not None and not lora and hp.get("variant", "expert") != "scratch"
+    sharded = sharding is not None and not lora and hp.get("variant", "expert") != "scratch"
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(hp.get("init_seed", 0))
         if hp.get("generalist_dir"):
@@ -443,7 +444,7 @@ def build_stage1_backbone(hp: dict[str, Any], shard: Any = None, device: Any = N
             model = MoTVLA.from_preset(hp.get("preset") or "debug", **overrides)
         if plan is not None:
             sharded = sharded and plan.lora_dir is None
-            model = loading.build(MoTVLA, plan, shard if sharded else None, device if sharded else None)
+            model = loading.build(MoTVLA, plan, sharding if sharded else None)
         if hp.get("variant", "expert") == "scratch":
             reinit_generalist(model)
     if lora:
@@ -452,10 +453,11 @@ def build_stage1_backbone(hp: dict[str, Any], shard: Any = None, device: Any = N
 
 
 def is_sharded_build(model: torch.nn.Module) -> bool:
-    """Whether ``model`` came out of :func:`build_stage1_backbone` already sharded (FSDP2)."""
+    """Whether ``model`` came out of :func:`build_stage1_backbone` already sharded (FSDP2 units, ZeRO-3
+    partitions)."""
     from torch.distributed.fsdp import FSDPModule
 
-    return isinstance(model, FSDPModule)
+    return isinstance(model, FSDPModule) or any(hasattr(p, "ds_tensor") for p in model.parameters())
 
 
 def reinit_generalist(model: MoTVLA) -> None:

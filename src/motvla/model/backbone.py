@@ -174,7 +174,9 @@ class MoTBackbone(nn.Module):
         owner, _, attr = name.rpartition(".")
         module = self.get_submodule(owner) if owner else self
         param = module.get_parameter(attr)
-        shape = tuple(param.shape)  # the global shape (a DTensor's, a meta tensor's)
+        shape = tuple(
+            getattr(param, "ds_shape", param.shape)
+        )  # whole: a DTensor's, a ZeRO-3 parameter's ds_shape
         D = self.config.hidden_size
         gen = torch.Generator().manual_seed(
             int(hashlib.sha256(f"{seed}:{name}".encode()).hexdigest()[:15], 16)

@@ -9,7 +9,6 @@ import dataclasses
 import json
 import os
 import warnings
-from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -366,35 +365,31 @@ class BuildPlan:
     """A warning to give once the model is built (what the files leave randomly initialised)."""
 
 
-def build(
-    cls: type[MoTVLA],
-    plan: BuildPlan,
-    shard: Callable[[MoTVLA], Any] | None = None,
-    device: torch.device | str | None = None,
-) -> MoTVLA:
-    """Builds ``plan``: whole on this process, or, with ``shard``, never whole on any.
+def build(cls: type[MoTVLA], plan: BuildPlan, sharding: Any = None) -> MoTVLA:
+    """Builds ``plan``: whole on this process, or, with ``sharding``, never whole on any.
 
-    Without ``shard``: the model is built and initialised, then filled from the weights (read all at once), the
-    expert mirrored. With ``shard`` (e.g. ``lambda m: motvla.strategies.shard_mot(m, mesh)``): the parameters are
-    made on the meta device (the buffers for real: RoPE frequencies, position ids), ``shard`` partitions them,
-    they are allocated on ``device`` as each process's shards only, and the weight files are read one tensor at
-    a time, each process keeping its rows; the expert is mirrored shard by shard. The parameters the files do not
-    hold (queries, the state token, a connector a Qwen2 + SigLIP pair has none of, an expert QK-norm the
-    generalist lacks) are drawn per name (:meth:`motvla.model.backbone.MoTBackbone.init_named`) from the seed of
-    torch's default generator, in both ways, so the two give the same model."""
-    if shard is not None and plan.lora_dir is not None:
+    Without ``sharding``: the model is built and initialised, then filled from the weights (read all at once),
+    the expert mirrored. With ``sharding`` (:class:`motvla.strategies.FSDP2Build` or
+    :class:`motvla.strategies.Zero3Build`): the model is built inside ``sharding.context()`` (parameters on the
+    meta device, or partitioned as they are made by ``deepspeed.zero.Init``), ``sharding.place`` makes each
+    process's part real, and the weight files are read one tensor at a time, each process writing only its part
+    (``sharding.write``); the expert is mirrored part by part. The parameters the files do not hold (queries, the
+    state token, a connector a Qwen2 + SigLIP pair has none of, an expert QK-norm the generalist lacks) are drawn
+    per name (:meth:`motvla.model.backbone.MoTBackbone.init_tensor`) from the seed of torch's default generator,
+    in both ways, so the two give the same model."""
+    if sharding is not None and plan.lora_dir is not None:
         raise ValueError(
             f"{plan.what} has LoRA adapters, which are attached to a whole model: build it without sharding (or "
             "export it with the adapters merged: save_pretrained(merge_lora=True))."
         )
     seed = torch.initial_seed()
-    if shard is None:
+    if sharding is None:
         model = cls(plan.config, tokenizer=plan.tokenizer)
     else:
-        with params_on_meta():
+        with sharding.context():
             model = cls(plan.config, tokenizer=plan.tokenizer)
     loaded, _, unloaded = _fill_sets(model, plan)
-    if shard is None:
+    if sharding is None:
         model.load_state_dict(W.materialize(plan.weights), strict=False)
         if plan.mirror:
             model.mirror_expert()
@@ -402,7 +397,7 @@ def build(
             for name in unloaded:
                 model.get_parameter(name).copy_(model.init_tensor(name, seed))
     else:
-        _build_sharded(model, plan, shard, device, loaded, unloaded, seed)
+        _fill_parts(model, plan, sharding, loaded, unloaded, seed)
     if plan.lora_dir is not None:
         lora.load_adapter(model, plan.lora_dir)
         if plan.merge_lora:
@@ -415,7 +410,14 @@ def build(
 def _fill_sets(model: MoTVLA, plan: BuildPlan) -> tuple[list[str], list[str], list[str]]:
     """Checks ``plan.weights`` against the model's keys and shapes (nothing read) and splits the model's
     parameters into loaded, mirrored (the expert's copies of loaded generalist weights) and unloaded."""
-    state = model.state_to_save()
+    params = dict(model.named_parameters(remove_duplicate=False))
+    buffers = dict(model.named_buffers())
+
+    def stand_in(name):  # the whole shape: a ZeRO-3 partition's tensor is empty, its ds_shape the whole one
+        t = params.get(name, buffers.get(name))
+        return torch.empty(tuple(getattr(t, "ds_shape", t.shape)), device="meta")
+
+    state = {k: stand_in(k) for k in model.state_to_save()}
     if plan.own is None:
         W.check_keys(plan.weights, state, what=plan.what)
     else:
@@ -470,62 +472,20 @@ def params_on_meta():
         torch.nn.Module.register_parameter = register
 
 
-def _build_sharded(model, plan, shard, device, loaded, unloaded, seed) -> None:
-    shard(model)
-    device = torch.device(device) if device is not None else next(model.buffers(), torch.empty(0)).device
-    buffers = {n: b.detach().to("cpu", copy=True) for n, b in model.named_buffers()}
-    model.to_empty(device=device)
+def _fill_parts(model, plan, sharding, loaded, unloaded, seed) -> None:
+    sharding.place(model)
     params = dict(model.named_parameters())
     with torch.no_grad():
-        for n, b in model.named_buffers():  # computed at build, or the file's (the state token's scaling)
-            b.copy_(plan.weights[n].load() if n in plan.weights else buffers[n])
+        for n, b in model.named_buffers():  # the file's (the state token's scaling); the rest were computed
+            if n in plan.weights:
+                b.copy_(plan.weights[n].load())
         for name in loaded:
             if name in params:
-                write_shard(params[name], plan.weights[name])
+                sharding.write(params[name], plan.weights[name])
         for name in unloaded:
-            write_shard(params[name], model.init_tensor(name, seed))
+            sharding.write(params[name], model.init_tensor(name, seed))
         if plan.mirror:
             for name, p in params.items():
                 src = mirror_source(name)
                 if src is not None and src in plan.weights and src in params:
-                    local_part(p).copy_(local_part(params[src]))
-
-
-def local_part(t: torch.Tensor) -> torch.Tensor:
-    """What this process holds of ``t``: an FSDP2 DTensor's local shard, else ``t``."""
-    return t.to_local() if hasattr(t, "to_local") else t
-
-
-def write_shard(param: torch.Tensor, value: Any) -> None:
-    """Writes this process's part of the whole tensor ``value`` (a tensor or a LazyTensor, read here) into
-    ``param``: an FSDP2 DTensor gets its own rows (cut locally, no communication; from a file, only those rows
-    are read), a plain tensor all of it."""
-    rows = _own_rows(param)
-    if rows is not None and isinstance(value, W.LazyTensor) and not value.transformed:
-        param.to_local().copy_(value.load(rows))
-        return
-    full = value.load() if isinstance(value, W.LazyTensor) else value
-    if hasattr(param, "device_mesh"):
-        from torch.distributed.tensor import distribute_tensor
-
-        part = distribute_tensor(
-            full.to(param.dtype), param.device_mesh, param.placements, src_data_rank=None
-        ).to_local()
-        param.to_local().copy_(part)
-    else:
-        param.copy_(full)
-
-
-def _own_rows(param: torch.Tensor) -> tuple[int, int] | None:
-    """The rows ``start:stop`` this process holds of an FSDP2 parameter sharded along dimension 0 on a 1-D mesh
-    (``Shard(0)`` cuts as ``torch.chunk`` does: ``ceil(n / world)`` rows per process, the last ones short or
-    empty); None for any other layout."""
-    from torch.distributed.tensor import Shard
-
-    mesh = getattr(param, "device_mesh", None)
-    if mesh is None or mesh.ndim != 1 or tuple(param.placements) != (Shard(0),):
-        return None
-    n, world, rank = param.shape[0], mesh.size(), mesh.get_local_rank()
-    per = -(-n // world)
-    start = min(n, rank * per)
-    return start, min(n, start + per)
+                    sharding.local(p).copy_(sharding.local(params[src]))

@@ -13,7 +13,6 @@ Batch keys: see :mod:`motvla.data.vqa`. Logged: ``train/loss``, ``train/token_ac
 
 from __future__ import annotations
 
-import functools
 import warnings
 from collections import defaultdict
 from typing import Any, Literal
@@ -149,15 +148,10 @@ class DomainExpertSFT(L.LightningModule):
         if self.model is not None:
             return
         hp = self.hparams
-        shard = device = None
-        if (
-            self._device_mesh is not None
-        ):  # FSDP2: weight directories load straight into each process's shards
-            from motvla.strategies import shard_mot
-
-            shard = functools.partial(shard_mot, mesh=self._device_mesh)
-            device = self.trainer.strategy.root_device
-        model = build_stage1_backbone(dict(hp), shard=shard, device=device)
+        # FSDP2 / ZeRO-3: weight directories load straight into each process's shards
+        strategy = self._trainer.strategy if self._trainer is not None else None
+        sharding = strategy.sharded_build() if hasattr(strategy, "sharded_build") else None
+        model = build_stage1_backbone(dict(hp), sharding=sharding)
         trainable = list(hp.trainable) if hp.trainable is not None else list(DEFAULT_TRAINABLE[hp.variant])
         if hp.trainable is None and model.state_encoder is not None:
             trainable.append("state")  # a new part: it trains in every variant
@@ -182,12 +176,14 @@ class DomainExpertSFT(L.LightningModule):
         frozen = [(n, p) for n, p in model.named_parameters() if not p.requires_grad]
         self._frozen = frozen  # for a resume from a checkpoint that recorded a tensor hash (older runs)
         self.base_hash = base_fingerprint(dict(hp), frozen) if hp.variant != "generalist" else None
-        # whether the weights went straight into this process's shards (FSDP2 from weight directories)
-        self.built_into_shards = shard is not None and is_sharded_build(model)
+        # whether the weights went straight into this process's shards (FSDP2 / ZeRO-3 from weight directories)
+        self.built_into_shards = sharding is not None and is_sharded_build(model)
         if (
-            shard is not None and not self.built_into_shards
-        ):  # a preset (FSDP2): sharded after the fingerprint
-            shard(model)
+            self._device_mesh is not None and not self.built_into_shards
+        ):  # a preset: sharded after the fingerprint
+            from motvla.strategies import shard_mot
+
+            shard_mot(model, self._device_mesh)
         self.model = model
 
     def _datamodule(self):

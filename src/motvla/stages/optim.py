@@ -22,8 +22,9 @@ def adamw_warmup_cosine(
     """Lightning's ``configure_optimizers`` dict: the schedule decays to ``min_lr_ratio * lr`` over ``total_steps``
     (default: the trainer's ``max_steps``), stepped per optimiser step."""
     params = list(params)
-    decay = [p for p in params if p.ndim >= 2]
-    no_decay = [p for p in params if p.ndim < 2]
+    # by the whole shape: a ZeRO-3 partition's tensor is flat and empty, its ds_shape the parameter's
+    decay = [p for p in params if len(getattr(p, "ds_shape", p.shape)) >= 2]
+    no_decay = [p for p in params if len(getattr(p, "ds_shape", p.shape)) < 2]
     opt = torch.optim.AdamW(
         [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
         lr=lr,
