@@ -1,5 +1,5 @@
 """Building a stage-1 backbone from a Qwen2 weight directory on 2 processes: whole on each (then sharded) against
-straight into FSDP2 shards (meta device, files read tensor by tensor). Per rank: peak resident memory, the
+straight into FSDP2 shards or ZeRO-3 partitions (files read tensor by tensor, each process its own rows). Per rank: peak resident memory, the
 parameter bytes it holds afterwards, and the build's wall time.
 
     python benchmarks/sharded_build.py [--hidden 1024] [--layers 8] [--dir /tmp/qwen2-bench] [--json out.json]
@@ -7,8 +7,9 @@ parameter bytes it holds afterwards, and the build's wall time.
 A random Qwen2 (untied head, the Qwen2 vocabulary of 151,936) of the given width and depth is written once as
 fp32 safetensors, then each mode runs in fresh processes (``torch.multiprocessing``, gloo, CPU), so each peak is
 its own. ``whole`` is what every strategy did before: each process builds and loads the whole MoTVLA (generalist
-+ mirrored expert) and FSDP2 shards it afterwards. ``sharded`` is
-:func:`motvla.model.loading.build` with ``shard``. ``rss_MB`` (the peak) includes the Python process with torch and
++ mirrored expert) and FSDP2 shards it afterwards. ``fsdp2`` and ``zero3``
+are :func:`motvla.model.loading.build` into the shards (:class:`motvla.strategies.FSDP2Build`, meta device then
+``fully_shard``; :class:`motvla.strategies.Zero3Build`, ``deepspeed.zero.Init``). ``rss_MB`` (the peak) includes the Python process with torch and
 transformers imported (``base_MB``, its resident memory before building, is that floor).
 """
 
@@ -54,12 +55,14 @@ def _rank(rank: int, mode: str, d: str, port: str, out: str) -> None:
     import torch
     import torch.distributed as dist
 
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=port)
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1", MASTER_PORT=port, RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE="2"
+    )
     dist.init_process_group("gloo", rank=rank, world_size=2)
     from torch.distributed.device_mesh import init_device_mesh
 
     from motvla.inference.checkpoints import build_stage1_backbone
-    from motvla.strategies import FSDP2Build, held_by_process, shard_mot
+    from motvla.strategies import FSDP2Build, Zero3Build, held_by_process, shard_mot
 
     mesh = init_device_mesh("cpu", (2,))
     base = _status_mb("VmRSS")
@@ -68,8 +71,14 @@ def _rank(rank: int, mode: str, d: str, port: str, out: str) -> None:
     hp = {"generalist_dir": d}
     if mode == "whole":
         model = shard_mot(build_stage1_backbone(hp), mesh)
-    else:
+    elif mode == "fsdp2":
         model = build_stage1_backbone(hp, sharding=FSDP2Build(mesh, torch.device("cpu")))
+    else:
+        import deepspeed
+
+        deepspeed.init_distributed(dist_backend="gloo")
+        config = {"train_micro_batch_size_per_gpu": 1, "zero_optimization": {"stage": 3}}
+        model = build_stage1_backbone(hp, sharding=Zero3Build(config))
     seconds = time.perf_counter() - t0
     held = held_by_process(model)
     rep = {
@@ -100,7 +109,8 @@ def main() -> None:
     print(f"[bench] writing a random Qwen2 (hidden {a.hidden}, {a.layers} layers) to {d} (once)", flush=True)
     _write(d, a.hidden, a.layers)
     results = {}
-    for i, mode in enumerate(("whole", "sharded")):
+    os.environ.setdefault("DS_ACCELERATOR", "cpu")
+    for i, mode in enumerate(("whole", "fsdp2", "zero3")):
         out = d / f"{mode}.json"
         mp.spawn(_rank, args=(mode, str(d), str(29610 + i), str(out)), nprocs=2)
         results[mode] = json.loads(out.read_text())
@@ -112,8 +122,9 @@ def main() -> None:
                 f"{mode:<8} {r['rank']:>4} {r['build_s']:>8} {r['base_MB']:>8} {r['rss_MB']:>8} {r['held_MB']:>8}"
             )
     w = max(r["rss_MB"] - r["base_MB"] for r in results["whole"])
-    s = max(r["rss_MB"] - r["base_MB"] for r in results["sharded"])
-    print(f"peak above the floor, worst rank: whole {w} MB, sharded {s} MB ({s / w:.2f}x)")
+    for mode in ("fsdp2", "zero3"):
+        s = max(r["rss_MB"] - r["base_MB"] for r in results[mode])
+        print(f"peak above the floor, worst rank: {mode} {s} MB against whole {w} MB ({s / w:.2f}x)")
     if a.json:
         Path(a.json).write_text(json.dumps(results, indent=2))
 
