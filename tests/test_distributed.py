@@ -1,5 +1,6 @@
 """Sharded and multi-process behaviour on CPU (2 processes over gloo)."""
 
+import csv
 import json
 import math
 import os
@@ -518,3 +519,36 @@ def test_stage1_from_a_weight_directory_trains_built_into_the_shards(strategy, t
         want = 2 * trainable / 2
         assert want * 0.95 <= r["optimizer_state"] <= want * 1.05, (r["optimizer_state"], trainable)
     assert all(map(math.isfinite, a["losses"] + b["losses"]))
+
+
+@pytest.mark.sim
+@pytest.mark.distributed
+@pytest.mark.parametrize("strategy", ("fsdp2", "deepspeed_zero3"))
+def test_stage2_rolls_out_on_maniskill_at_fit_end_under_sharded_strategies(strategy, stage1, tmp_path):
+    """The rollout callback under ZeRO-3 / FSDP2: every process gathers the EMA weights whole (a gather on rank 0
+    alone would hang), rank 0 rolls the policy out on ManiSkill and logs the success rate, and both processes end."""
+    if strategy.startswith("deepspeed"):
+        pytest.importorskip(
+            "deepspeed", reason="the deepspeed extra (scripts/setup.sh installs it by default)"
+        )
+    pytest.importorskip("mani_skill", reason="the sim extra (scripts/setup.sh installs it by default)")
+    cfg = _stage2_yaml(tmp_path, stage1, 2)
+    c = yaml.safe_load(cfg.read_text())
+    rollout = {
+        "num_episodes": 1,
+        "max_steps": 4,
+        "every_n_validations": 0,
+        "video_episodes": 0,
+        "progress": False,
+    }
+    c["trainer"]["callbacks"].append(
+        {"class_path": "motvla.callbacks.rollout.RolloutEvaluation", "init_args": rollout}
+    )
+    c["model"]["init_args"]["num_inference_steps"] = 2
+    cfg.write_text(yaml.safe_dump(c))
+    a, b = _strategy_run(tmp_path, strategy, steps=2, cfg=cfg)
+    assert a["global_step"] == b["global_step"] == 2
+    rows = [r for f in tmp_path.rglob("metrics.csv") for r in csv.DictReader(f.open())]
+    logged = [r for r in rows if r.get("rollout/PickCube-v1/success_once")]
+    assert len(logged) == 1, [k for k in (rows[0] if rows else {}) if k.startswith("rollout")]
+    assert float(logged[0]["rollout/PickCube-v1/errors"]) == 0
