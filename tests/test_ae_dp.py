@@ -216,6 +216,32 @@ def test_feature_cache_gives_the_same_conditioning_as_online(data, stage1, tmp_p
     assert not torch.equal(next(iter(again.train_dataloader()))["hde"], first)
 
 
+def test_feature_cache_in_bfloat16_is_the_float32_cache_within_bf16_rounding(data, stage1, tmp_path):
+    """``dtype="bfloat16"`` halves the backbone's memory: h^DE within bf16 rounding of the float32 cache (bf16 keeps
+    8 bits of mantissa, a relative step of 2**-8 = 0.4% per operation; 3% of the largest value bounds what a few
+    layers accumulate, and fails a cache that reasoned on other frames or prompts). A rerun in the other dtype
+    rewrites the cache instead of resuming it."""
+    import json
+
+    def hde(d):
+        kw = {"prompt_choice": "first", "resample": False, "samples_per_epoch": None, "shuffle_buffer": 0}
+        dm = _dm(d, use_hde=True, **kw)
+        dm.setup()
+        return torch.cat([b["hde"].float() for b in dm.train_dataloader()])
+
+    m32 = cache_features(stage1, data / "train", tmp_path / "f32", progress=False)
+    m16 = cache_features(stage1, data / "train", tmp_path / "bf16", progress=False, dtype="bfloat16")
+    assert (m32["features"]["dtype"], m16["features"]["dtype"]) == ("float32", "bfloat16")
+    a, b = hde(tmp_path / "f32"), hde(tmp_path / "bf16")
+    err = float((a - b).abs().max()) / float(a.abs().max())
+    assert 0 < err < 0.03, err
+    cache_features(stage1, data / "train", tmp_path / "bf16", progress=False)  # float32 over the bf16 cache
+    assert json.loads((tmp_path / "bf16" / ".features-backbone.json").read_text())["dtype"] == "float32"
+    assert torch.equal(hde(tmp_path / "bf16"), a)
+    with pytest.raises(ValueError, match="dtype must be one of"):
+        cache_features(stage1, data / "train", tmp_path / "x", progress=False, dtype="float16")
+
+
 # ---------------------------------------------------------------------------------------------- fit, resume, checkpoints
 
 

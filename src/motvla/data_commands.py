@@ -223,7 +223,14 @@ def stats(dir: str) -> None:
     )
 
 
-def cache_features(ckpt: str, episodes: str, out: str, batch_size: int = 64, device: str = "auto") -> None:
+def cache_features(
+    ckpt: str,
+    episodes: str,
+    out: str,
+    batch_size: int = 64,
+    device: str = "auto",
+    dtype: Literal["float32", "bfloat16"] = "float32",
+) -> None:
     """h^DE of every episode frame from a stage-1 checkpoint (stage 2's feature cache).
 
     Several processes share the work when launched together (``torchrun --nproc-per-node 8 -m motvla.cli data
@@ -235,10 +242,11 @@ def cache_features(ckpt: str, episodes: str, out: str, batch_size: int = 64, dev
         out: the feature-cache directory to write.
         batch_size: frames per fast-reasoning batch.
         device: where the backbone reasons: auto (this process's GPU, else the CPU), cpu, cuda:0, ...
+        dtype: what the backbone reasons in: float32, or bfloat16 (half the memory; h^DE within bf16 rounding).
     """
     from motvla.stages.features import cache_features as run
 
-    m = run(ckpt, episodes, out, batch_size=batch_size, device=device)
+    m = run(ckpt, episodes, out, batch_size=batch_size, device=device, dtype=dtype)
     if m is None:  # another rank writes the manifest
         print(f"[motvla data cache-features] this part of {out} is written")
         return

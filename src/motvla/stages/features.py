@@ -75,13 +75,18 @@ def cache_features(
     progress: bool = True,
     part: tuple[int, int] | None = None,
     device: str = "auto",
+    dtype: str = "float32",
 ) -> dict[str, Any] | None:
     """Writes ``out``: the episodes of ``episodes`` with per-frame h^DE from the stage-1 checkpoint. Resumable.
 
     ``part = (rank, world)`` (default: from torchrun's ``RANK`` / ``WORLD_SIZE`` or SLURM's ``SLURM_PROCID`` /
     ``SLURM_NTASKS``): this process computes every ``world``-th shard, the same bytes one process writes for it;
     rank 0 writes the manifest once all are there and returns it (the others return None). ``device``: ``auto``
-    is this process's GPU (``LOCAL_RANK``) when there is one, else the CPU."""
+    is this process's GPU (``LOCAL_RANK``) when there is one, else the CPU. ``dtype``: what the backbone reasons
+    in, ``float32`` or ``bfloat16`` (half the memory: a 14B backbone in 29 GB instead of 58; h^DE differs by
+    bf16 rounding, about 1% of its range, and is stored as float16 either way)."""
+    if dtype not in _DTYPES:
+        raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {dtype!r}")
     src = Path(episodes)
     manifest = load_manifest(src)
     if manifest.get("format") != EPISODE_FORMAT:
@@ -92,7 +97,12 @@ def cache_features(
     # Locked before the (slow) backbone load, so a second writer is refused at once; write_shards' own lock
     # on the same directory (or this part's) nests inside this one.
     with part_lock(out, (rank, world), "motvla data cache-features"):
-        return _cache(backbone_ckpt, src, Path(out), manifest, batch_size, progress, (rank, world), device)
+        return _cache(
+            backbone_ckpt, src, Path(out), manifest, batch_size, progress, (rank, world), device, dtype
+        )
+
+
+_DTYPES = ("float32", "bfloat16")
 
 
 def launch_part() -> tuple[int, int]:
@@ -123,22 +133,27 @@ def _cache(
     progress: bool,
     part: tuple[int, int],
     device: str,
+    dtype: str,
 ) -> dict[str, Any] | None:
+    import torch
+
     from motvla.inference.checkpoints import backbone_ref, load_stage1
 
     backbone, meta = load_stage1(backbone_ckpt)
-    backbone = backbone.to(_device(device))
+    backbone = backbone.to(_device(device), getattr(torch, dtype))
     features = {
+        "dtype": dtype,
         "hde_dim": backbone.config.hidden_size,
         "num_queries": backbone.config.num_queries,
         "prompt": "first",
         "image_size": backbone.config.vision.image_size,
         "backbone": backbone_ref(meta),
     }
+    stamp = {**features["backbone"], "dtype": dtype}
     if part[0] == 0:
-        _invalidate_stale(out, features["backbone"])
-    else:  # rank 0 removes another backbone's shards first
-        _wait_for_stamp(out, features["backbone"])
+        _invalidate_stale(out, stamp)
+    else:  # rank 0 removes another backbone's (or precision's) shards first
+        _wait_for_stamp(out, stamp)
     per_shard = max(s["count"] for s in manifest["shards"])
     return write_shards(
         out,
@@ -164,7 +179,7 @@ def _wait_for_stamp(out: Path, ref: dict[str, Any], timeout: float = 3600.0) -> 
 
     stamp = out / ".features-backbone.json"
     deadline = time.monotonic() + timeout
-    while not (stamp.is_file() and json.loads(stamp.read_text()).get("trained_hash") == ref["trained_hash"]):
+    while not (stamp.is_file() and _same_cache(json.loads(stamp.read_text()), ref)):
         if time.monotonic() > deadline:
             raise TimeoutError(
                 f"{out}: rank 0 of this cache-features launch did not start within {timeout:.0f} s"
@@ -172,15 +187,24 @@ def _wait_for_stamp(out: Path, ref: dict[str, Any], timeout: float = 3600.0) -> 
         time.sleep(0.5)
 
 
+def _same_cache(stamp: dict[str, Any], ref: dict[str, Any]) -> bool:
+    """Whether shards stamped ``stamp`` were cached as ``ref`` asks: the same stage-1 weights, the same dtype (a
+    stamp from before the dtype option was float32)."""
+    return stamp.get("trained_hash") == ref["trained_hash"] and stamp.get("dtype", "float32") == ref["dtype"]
+
+
 def _invalidate_stale(out: Path, ref: dict[str, Any]) -> None:
-    """A rerun resumes complete shards, but only those written with the same backbone: shards cached from
-    another stage-1 checkpoint are removed first (they are derived data)."""
+    """A rerun resumes complete shards, but only those written with the same backbone in the same dtype: shards
+    cached from another stage-1 checkpoint or precision are removed first (they are derived data)."""
     import json
 
     stamp = out / ".features-backbone.json"
-    if stamp.is_file() and json.loads(stamp.read_text()).get("trained_hash") != ref["trained_hash"]:
+    if stamp.is_file() and not _same_cache(json.loads(stamp.read_text()), ref):
         stale = [*out.glob("*.tar"), *out.glob(".*.info.json"), out / "manifest.json"]
-        print(f"[motvla data cache-features] {out} was cached from another stage-1 checkpoint; rewriting it")
+        print(
+            f"[motvla data cache-features] {out} was cached from another stage-1 checkpoint or in another dtype; "
+            "rewriting it"
+        )
         for f in stale:
             f.unlink(missing_ok=True)
     out.mkdir(parents=True, exist_ok=True)
