@@ -18,7 +18,7 @@ Batch (``collate_vqa``), axis legend ``B`` batch, ``T`` prompt tokens (left-padd
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 import lightning as L
 import numpy as np
@@ -88,8 +88,10 @@ class VQAEncoder:
         resize_images: bool = True,
         state_dim: int = 0,
         prompt_format: str = "chatml",
+        answer_mode: str = "sample",
     ) -> None:
         self.prompts = PromptEncoder(tokenizer, num_image_tokens, fmt=prompt_format)
+        self.answer_mode = answer_mode
         self.state_dim = state_dim
         self.image_size = image_size
         self.num_queries = num_queries
@@ -167,7 +169,8 @@ class VQAEncoder:
         enc = self._prompt([*(s.conversation or []), {"role": "user", "content": prompt}])
         answer, targets = self._answer(s.answer)
         Q = self.num_queries
-        if s.mode == "fast":
+        mode = s.mode if self.answer_mode == "sample" else self.answer_mode
+        if mode == "fast":
             if targets is None:
                 raise BadSample(
                     f"fast-mode answer is {len(answer)} tokens with EOS, more than the {Q} queries decode; "
@@ -196,7 +199,7 @@ class VQAEncoder:
             "query_targets": targets,
             "pixel_values": self._images(s.images),
             "source": s.source,
-            "mode": s.mode,
+            "mode": mode,
             "key": s.key,
             "prompt": s.prompt,
             "answer": s.answer,
@@ -270,6 +273,7 @@ class VQADataModule(L.LightningDataModule):
         seed: int = 0,
         state_dim: int | None = None,
         prompt_format: PromptFormat | None = None,
+        answer_mode: Literal["sample", "slow"] = "sample",
     ) -> None:
         """
         Args:
@@ -292,6 +296,8 @@ class VQADataModule(L.LightningDataModule):
             prompt_format: how prompts become tokens (``MoTVLAConfig.prompt_format``): the model's, which
                 belongs to its base (``bagel`` for a BAGEL base, ``chat_template`` for an HF Qwen2.5
                 directory, ``chatml`` for presets); stage 1 refuses a mismatch.
+            answer_mode: ``sample``: each sample's own mode (``fast``: decoded by the queries, ``slow``: dialogue);
+                ``slow``: every answer as generalist dialogue, next-token targets (stage 0).
         """
         super().__init__()
         self.save_hyperparameters()
@@ -344,7 +350,17 @@ class VQADataModule(L.LightningDataModule):
             resize_images=self.hparams.resize_images,
             state_dim=ms["state_dim"],
             prompt_format=ms["prompt_format"],
+            answer_mode=self.hparams.answer_mode,
         )
+
+    def motion_step_sources(self) -> list[str]:
+        """The training and held-out sources that hold robot motion-step labels (robot VQA made from demonstration
+        episodes: their manifests name the ``episodes``): the domain expert's targets, which stage 0 never sees."""
+        found = []
+        for src in [*self.train_sources, *self.val_sources]:
+            if any("episodes" in load_manifest(d) for d in _manifest_dirs(src.shards)):
+                found.append(str(src.shards))
+        return found
 
     def state_stats(self) -> dict[str, list[float]] | None:
         """Per-dimension min / max of the robot state over the training sources that record them (robot VQA

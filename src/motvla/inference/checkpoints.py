@@ -18,6 +18,7 @@ from typing import Any
 import torch
 
 from motvla.model import MoTVLA
+from motvla.model.backbone import component_of
 from motvla.model.config import overrides_dict
 from motvla.model.lora import add_lora
 
@@ -409,7 +410,7 @@ def trained_fingerprint(model: MoTVLA) -> str:
 
 def stage1_source(hp: dict[str, Any]) -> str:
     """A stage-1 run's model source in words (``bagel_dir=/models/BAGEL``, ``preset=debug,init_seed=0``)."""
-    for k in SOURCES:
+    for k in (*SOURCES, "generalist_ckpt"):
         if hp.get(k):
             return f"{k}={hp[k]}"
     return f"preset={hp.get('preset')},init_seed={hp.get('init_seed', 0)}"
@@ -439,6 +440,9 @@ def build_stage1_backbone(hp: dict[str, Any], sharding: Any = None) -> MoTVLA:
             plan = loading.plan_bagel(hp["bagel_dir"], **overrides)
         elif hp.get("init_dir"):
             plan = loading.plan_pretrained(hp["init_dir"], **overrides)
+        elif hp.get("generalist_ckpt"):
+            plan = None
+            model = stage0_generalist(hp["generalist_ckpt"], overrides)
         else:
             plan = None
             model = MoTVLA.from_preset(hp.get("preset") or "debug", **overrides)
@@ -450,6 +454,36 @@ def build_stage1_backbone(hp: dict[str, Any], sharding: Any = None) -> MoTVLA:
     if lora:
         add_lora(model, hp["lora_rank"], hp.get("lora_alpha", 16))
     return model
+
+
+def stage0_generalist(path: str | os.PathLike, overrides: dict[str, Any]) -> MoTVLA:
+    """The backbone stage 1 starts from a stage-0 checkpoint (``generalist_pretrain``): stage 0's trained generalist
+    (language model, vision tower, connector), the expert mirrored from it. Overrides may change only what stage 0
+    did not train: the expert's side (queries, QK-norm, the state token)."""
+    model, _ = load_stage1(path, stage="generalist_pretrain")
+    if overrides:
+        allowed = {"num_queries", "expert_qk_norm", "state_dim"}
+        bad = sorted(set(overrides) - allowed)
+        if bad:
+            raise ValueError(
+                f"model_overrides {bad} would change the stage-0 generalist of {path}; with generalist_ckpt only "
+                f"the expert's side may be overridden ({sorted(allowed)})."
+            )
+        model = _with_expert_overrides(model, overrides)
+    model.mirror_expert()
+    return model.train().requires_grad_(True)
+
+
+def _with_expert_overrides(model: MoTVLA, overrides: dict[str, Any]) -> MoTVLA:
+    """``model`` rebuilt with expert-side config overrides, the generalist side's weights carried over."""
+    new = MoTVLA(model.config.replace(**overrides), tokenizer=model.tokenizer)
+    keep = {
+        k: v
+        for k, v in model.state_dict().items()
+        if component_of(k) in ("generalist", "vision", "connector")
+    }
+    new.load_state_dict(keep, strict=False)
+    return new
 
 
 def is_sharded_build(model: torch.nn.Module) -> bool:
@@ -468,13 +502,19 @@ def reinit_generalist(model: MoTVLA) -> None:
     model.mirror_expert()
 
 
-def check_stage1(meta: dict[str, Any] | None, model: MoTVLA, base_hash: str | None, source: str) -> None:
-    """Raises unless ``meta`` (a checkpoint's ``motvla`` section) is a stage-1 checkpoint of this base (same
-    fingerprint) in this prompt format."""
-    if meta is None or meta.get("stage") != "de_sft":
+STAGE_CONFIGS = {"de_sft": "stages/de_sft.yaml", "generalist_pretrain": "stages/generalist_pretrain.yaml"}
+"""The stages whose checkpoints hold a backbone, and the stage file that trains each."""
+
+
+def check_stage1(
+    meta: dict[str, Any] | None, model: MoTVLA, base_hash: str | None, source: str, stage: str = "de_sft"
+) -> None:
+    """Raises unless ``meta`` (a checkpoint's ``motvla`` section) is a checkpoint of ``stage`` (stage 1, or stage
+    0's ``generalist_pretrain``) of this base (same fingerprint) in this prompt format."""
+    if meta is None or meta.get("stage") != stage:
         raise ValueError(
-            "this checkpoint was not written by the de_sft stage (no 'motvla' section with stage 'de_sft'); "
-            "pass a checkpoint from `motvla fit --config stages/de_sft.yaml`."
+            f"this checkpoint was not written by the {stage} stage (no 'motvla' section with stage {stage!r}); "
+            f"pass a checkpoint from `motvla fit --config {STAGE_CONFIGS[stage]}`."
         )
     if meta["base_hash"] != base_hash:
         raise ValueError(
@@ -509,22 +549,25 @@ def check_trained_keys(want: set[str], have: set[str]) -> None:
         )
 
 
-def load_stage1(path: str | os.PathLike) -> tuple[MoTVLA, dict[str, Any]]:
-    """The backbone of a stage-1 checkpoint: the frozen base rebuilt from its recorded source, checked against
-    the recorded fingerprint, with the trained tensors loaded. Returns (model in eval mode, the checkpoint's
-    ``motvla`` section + ``path``, ``global_step`` and ``trained_hash``, the fingerprint of the loaded backbone)."""
+def load_stage1(path: str | os.PathLike, stage: str = "de_sft") -> tuple[MoTVLA, dict[str, Any]]:
+    """The backbone of a stage-1 checkpoint (or, with ``stage="generalist_pretrain"``, of stage 0's): the frozen
+    base rebuilt from its recorded source, checked against the recorded fingerprint, with the trained tensors
+    loaded. Returns (model in eval mode, the checkpoint's ``motvla`` section + ``path``, ``global_step`` and
+    ``trained_hash``, the fingerprint of the loaded backbone)."""
     p = Path(path)
+    config = STAGE_CONFIGS[stage]
     if not p.exists():
         raise FileNotFoundError(
-            f"no stage-1 checkpoint at {p}; train stage 1 first (`motvla fit --config stages/de_sft.yaml`, which "
-            "writes runs/de_sft/checkpoints/last.ckpt) or point the option at an existing one."
+            f"no {stage} checkpoint at {p}; train that stage first (`motvla fit --config {config}`, which writes "
+            f"runs/{stage}/checkpoints/last.ckpt) or point the option at an existing one."
         )
     ckpt = read_checkpoint(p)
     meta = ckpt.get("motvla")
-    if "hyper_parameters" not in ckpt or (meta or {}).get("stage") != "de_sft":
+    if "hyper_parameters" not in ckpt or (meta or {}).get("stage") != stage:
+        found = (meta or {}).get("stage")
         raise ValueError(
-            f"{p} is not a stage-1 (de_sft) checkpoint (it has no 'motvla' section with stage 'de_sft'); pass the "
-            "checkpoint of `motvla fit --config stages/de_sft.yaml`."
+            f"{p} is not a {stage} checkpoint (its 'motvla' section names stage {found!r}); pass the checkpoint "
+            f"of `motvla fit --config {config}`."
         )
     hp = ckpt["hyper_parameters"]
     model = build_stage1_backbone(hp)
@@ -533,7 +576,7 @@ def load_stage1(path: str | os.PathLike) -> tuple[MoTVLA, dict[str, Any]]:
     if hp.get("variant", "expert") != "generalist":
         frozen = [(n, q) for n, q in model.named_parameters() if n not in trained]
         base_hash = base_fingerprint(hp, frozen, recorded_kind(meta.get("base_hash")))
-    check_stage1(meta, model, base_hash, stage1_source(hp))
+    check_stage1(meta, model, base_hash, stage1_source(hp), stage)
     sd = {k.removeprefix("model."): v for k, v in ckpt["state_dict"].items()}
     want = set(stage1_saved_names(model, trained))
     if p.is_dir():  # a DeepSpeed directory also holds the model's other buffers (rebuilt with the model)

@@ -58,6 +58,7 @@ RESUME_FREE = (
     "generalist_dir",
     "vision_dir",
     "bagel_dir",
+    "generalist_ckpt",
     "init_dir",
 )
 # The optimiser and schedule: free when a checkpoint is tested or predicted from, fixed when training resumes.
@@ -67,6 +68,9 @@ TRAINING_ARGS = (*OPTIMIZER_ARGS, "slow_loss_weight")
 class DomainExpertSFT(L.LightningModule):
     """Domain-expert SFT over the shared MoTVLA backbone."""
 
+    STAGE = "de_sft"
+    """The stage name its checkpoints record (and resume and load by)."""
+
     def __init__(
         self,
         preset: Preset | None = "debug",
@@ -74,6 +78,7 @@ class DomainExpertSFT(L.LightningModule):
         vision_dir: str | None = None,
         bagel_dir: str | None = None,
         init_dir: str | None = None,
+        generalist_ckpt: str | None = None,
         model_overrides: BackboneOverrides | None = None,
         variant: Variant = "expert",
         trainable: list[str] | None = None,
@@ -99,6 +104,8 @@ class DomainExpertSFT(L.LightningModule):
             generalist_dir: local HF Qwen2/Qwen2.5 directory (``vision_dir``: optional local SigLIP).
             bagel_dir: local BAGEL checkpoint directory.
             init_dir: a directory written by ``MoTVLA.save_pretrained`` (e.g. an exported stage-1 model).
+            generalist_ckpt: a stage-0 checkpoint (``motvla fit --config stages/generalist_pretrain.yaml``): its
+                trained generalist, the expert mirrored from it.
             model_overrides: MoTVLAConfig fields applied on top (e.g. ``{num_queries: 24}``).
             variant: ``expert`` (the paper), ``generalist`` (also fine-tune the generalist: the forgetting
                 ablation) or ``scratch`` (randomly initialised generalist).
@@ -125,11 +132,17 @@ class DomainExpertSFT(L.LightningModule):
         self.save_hyperparameters()
         # a plain dict in the checkpoint (named and checked here; the parser already checked a YAML's)
         self.hparams["model_overrides"] = overrides_dict(model_overrides)
-        sources = [s for s in ("generalist_dir", "bagel_dir", "init_dir") if getattr(self.hparams, s)]
+        sources = [
+            s
+            for s in ("generalist_dir", "bagel_dir", "init_dir", "generalist_ckpt")
+            if getattr(self.hparams, s, None)
+        ]
         if len(sources) > 1 or (sources and preset not in (None, "debug")):
             raise ValueError(f"give exactly one model source, got preset={preset!r} and {sources}")
         if not sources and preset is None:
-            raise ValueError("no model source: set preset, generalist_dir, bagel_dir or init_dir")
+            raise ValueError(
+                "no model source: set preset, generalist_dir, bagel_dir, init_dir or generalist_ckpt"
+            )
         if lora_rank < 0:
             raise ValueError(f"lora_rank must be >= 0, got {lora_rank}")
         self.model: MoTVLA | None = None
@@ -421,7 +434,7 @@ class DomainExpertSFT(L.LightningModule):
             k: v for k, v in checkpoint["state_dict"].items() if k.removeprefix("model.") in saved
         }
         checkpoint["motvla"] = {
-            "stage": "de_sft",
+            "stage": self.STAGE,
             "base_source": self._source(),
             "base_hash": self.base_hash,
             "trainable": sorted(trained),
@@ -430,13 +443,13 @@ class DomainExpertSFT(L.LightningModule):
         }
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        check_resume(checkpoint, self, "de_sft", RESUME_FREE, TRAINING_ARGS)
+        check_resume(checkpoint, self, self.STAGE, RESUME_FREE, TRAINING_ARGS)
         meta = checkpoint.get("motvla") or {}
         ours = self.base_hash
         if recorded_kind(meta.get("base_hash")) == "tensors" and recorded_kind(ours) == "files":
             # written before bases were fingerprinted from their files: compare the tensors, as it did
             ours = base_fingerprint(dict(self.hparams), self._frozen, "tensors")
-        check_stage1(checkpoint.get("motvla"), self.model, ours, self._source())
+        check_stage1(checkpoint.get("motvla"), self.model, ours, self._source(), self.STAGE)
         if "state_dict" not in checkpoint:
             # a sharded directory (DeepSpeed, FSDP2): the strategy loads the trained tensors into their shards
             # itself (not strictly: the frozen base is in none of them); the names it saved are the recorded ones

@@ -58,11 +58,14 @@ def plain(x: Any) -> Any:
 
 
 def differences(saved: dict[str, Any], current: dict[str, Any]) -> list[tuple[str, Any, Any]]:
-    """``(name, saved value, current value)`` for every argument that differs (``_`` keys are Lightning's)."""
+    """``(name, saved value, current value)`` for every argument that differs (``_`` keys are Lightning's). An
+    argument a checkpoint predates is no difference while it is left unset (None) now."""
     s, c = plain(saved or {}), plain(current or {})
     keys = sorted({*s, *c})
     return [
-        (k, s.get(k, _MISSING), c.get(k, _MISSING)) for k in keys if s.get(k, _MISSING) != c.get(k, _MISSING)
+        (k, s.get(k, _MISSING), c.get(k, _MISSING))
+        for k in keys
+        if s.get(k, _MISSING) != c.get(k, _MISSING) and not (k not in s and c.get(k) is None)
     ]
 
 

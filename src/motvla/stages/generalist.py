@@ -1,0 +1,182 @@
+"""Stage 0: generalist pre-training for small backbones (``motvla fit --config stages/generalist_pretrain.yaml``).
+
+The paper starts from a pre-trained generalist (BAGEL) and names pre-training a small one as future work. This stage
+trains the generalist side of the shared MoTVLA backbone (language model, vision tower, connector) autoregressively:
+next-token loss on the answers of general data (the procedural shapes VQA, robot-scene descriptions), each answer
+as dialogue after its prompt. The domain expert and the queries are untouched (frozen, never in the loss), and
+the robot motion-step labels, which are the domain expert's targets, are refused as data.
+
+Its checkpoint holds the trained generalist side; stage 1 starts from it with ``model.generalist_ckpt`` (the expert
+mirrored from the trained generalist, the base fingerprinted from its tensors). The module is the stage-1 module
+with another objective, so it shares the backbone, the data format, the strategies and the checkpoint conventions.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from typing import Any
+
+import torch
+
+from motvla.data.pipeline import real_count
+from motvla.data.vqa import IGNORE, batch_layout
+from motvla.model.config import BackboneOverrides, Preset
+from motvla.model.losses import head_cross_entropy
+from motvla.stages.de_sft import DomainExpertSFT
+
+GENERALIST_SIDE = ["generalist", "vision", "connector"]
+"""What stage 0 trains by default: everything but the expert's side (expert, queries, state token)."""
+
+
+class GeneralistPretrain(DomainExpertSFT):
+    """Stage 0: next-token training of the generalist side on general data (see the module docstring)."""
+
+    STAGE = "generalist_pretrain"
+
+    def __init__(
+        self,
+        preset: Preset | None = "debug",
+        generalist_dir: str | None = None,
+        vision_dir: str | None = None,
+        bagel_dir: str | None = None,
+        init_dir: str | None = None,
+        model_overrides: BackboneOverrides | None = None,
+        trainable: list[str] | None = None,
+        lr: float = 1e-3,
+        weight_decay: float = 0.0,
+        betas: tuple[float, float] = (0.9, 0.95),
+        warmup_steps: int = 100,
+        total_steps: int | None = None,
+        min_lr_ratio: float = 0.1,
+        init_seed: int = 0,
+        max_val_records: int = 2000,
+        chunked_loss: bool = True,
+        predict_max_new_tokens: int = 32,
+        activation_checkpointing: bool = False,
+    ) -> None:
+        """
+        Args:
+            preset, generalist_dir, vision_dir, bagel_dir, init_dir, model_overrides, init_seed: the model source, as
+                in stage 1 (a preset from scratch, or continued pre-training of a local Qwen2.5 / BAGEL).
+            trainable: parts to train; default the generalist side (``generalist``, ``vision``, ``connector``). The
+                expert's side (``expert``, ``queries``, ``state``, ``.exp.`` parameters) is refused.
+            lr, weight_decay, betas, warmup_steps, total_steps, min_lr_ratio: AdamW with warm-up and cosine decay.
+        """
+        trainable = list(trainable) if trainable is not None else list(GENERALIST_SIDE)
+        expert_side = [t for t in trainable if t in ("expert", "queries", "state") or ".exp." in t]
+        if expert_side:
+            raise ValueError(
+                f"stage 0 trains the generalist side only; {expert_side} are the domain expert's (stage 1 trains "
+                "them): drop them from model.trainable."
+            )
+        fixed = {"variant": "generalist", "slow_loss_weight": 1.0, "generalist_ckpt": None, "lora_rank": 0}
+        super().__init__(
+            preset=preset,
+            generalist_dir=generalist_dir,
+            vision_dir=vision_dir,
+            bagel_dir=bagel_dir,
+            init_dir=init_dir,
+            model_overrides=model_overrides,
+            trainable=trainable,
+            lr=lr,
+            weight_decay=weight_decay,
+            betas=betas,
+            warmup_steps=warmup_steps,
+            total_steps=total_steps,
+            min_lr_ratio=min_lr_ratio,
+            init_seed=init_seed,
+            max_val_records=max_val_records,
+            chunked_loss=chunked_loss,
+            predict_max_new_tokens=predict_max_new_tokens,
+            activation_checkpointing=activation_checkpointing,
+            **fixed,
+        )
+        # Lightning records this class's own arguments as given (LightningCLI: as parsed, trainable unset); what
+        # was trained, and the stage-1 arguments fixed here, are recorded too (the backbone is rebuilt from them)
+        self.hparams.update(fixed, trainable=trainable)
+
+    def configure_model(self) -> None:
+        if self.model is not None:
+            return
+        self._check_data()
+        super().configure_model()
+        on_expert_side = [
+            n for n in self.trainable_names if ".exp." in n or n.startswith(("expert_norm", "queries"))
+        ]
+        assert not on_expert_side, on_expert_side  # the constructor refused them
+
+    def _check_data(self) -> None:
+        dm = self._datamodule()
+        if dm is None:
+            return
+        mode = getattr(dm, "hparams", {}).get("answer_mode")
+        if mode != "slow":
+            raise ValueError(
+                f"stage 0 trains on answers as dialogue: set data.answer_mode: slow (it is {mode!r}); "
+                "stages/generalist_pretrain.yaml sets it."
+            )
+        motion = dm.motion_step_sources() if hasattr(dm, "motion_step_sources") else []
+        if motion:
+            raise ValueError(
+                f"stage 0 never trains on robot motion steps (the domain expert's labels), but these sources hold "
+                f"them: {motion}. Use general data only (data/default/shapes, robot-scene descriptions)."
+            )
+
+    # ------------------------------------------------------------------ steps
+
+    def _next_token(self, batch) -> tuple[torch.Tensor, dict[str, Any]]:
+        """Next-token NLL over the answer tokens (``labels``) through the generalist alone; per-token argmax."""
+        labels = batch["labels"]
+        hidden = self.model.generalist_hidden(batch["input_ids"], batch_layout(batch), batch["pixel_values"])
+        targets = labels[:, 1:]  # position t predicts token t + 1
+        valid = targets != IGNORE
+        tok_loss, pred_sel = head_cross_entropy(
+            self.model.lm_head, hidden[:, :-1][valid], targets[valid], self.hparams.chunked_loss
+        )
+        n = valid.sum()
+        per_tok = torch.zeros(targets.shape, device=targets.device, dtype=tok_loss.dtype)
+        per_tok = per_tok.masked_scatter(valid, tok_loss)
+        pred = torch.full_like(targets, IGNORE)
+        pred[valid] = pred_sel
+        correct = (pred == targets) & valid
+        return per_tok.sum() / n.clamp(min=1), {"valid": valid, "correct": correct, "pred": pred, "n": n}
+
+    def training_step(self, batch, batch_idx):
+        loss, st = self._next_token(batch)
+        B = len(batch["source"])
+        self.log("train/loss", loss, prog_bar=True, batch_size=B)
+        self.log("train/token_acc", st["correct"].sum() / st["n"].clamp(min=1), prog_bar=True, batch_size=B)
+        by_source = defaultdict(list)
+        for i, s in enumerate(batch["source"]):
+            if st["valid"][i].any():
+                by_source[s].append(st["correct"][i].sum() / st["valid"][i].sum())
+        for s, v in by_source.items():
+            self.log(f"train/{s}/token_acc", torch.stack(v).float().mean().detach(), batch_size=len(v))
+        self._batch_keys = list(batch["key"])
+        from motvla.stages.optim import check_finite_loss
+
+        check_finite_loss(loss, self.global_step, self._batch_keys)
+        return loss
+
+    def _eval_step(self, batch, prefix: str) -> None:
+        """Teacher-forced slow reasoning: the answer's tokens predicted one by one after the prompt and the answer
+        so far (its token accuracy is what greedy decoding gets right token by token)."""
+        loss, st = self._next_token(batch)
+        self.log(f"{prefix}/loss", loss, batch_size=real_count(batch["key"]), sync_dist=True)
+        tok = self.model.tokenizer
+        for i in range(len(batch["source"])):
+            if batch["mode"][i] == "pad" or len(self.val_records) >= self.hparams.max_val_records:
+                continue
+            ids = st["pred"][i][st["valid"][i]].tolist()
+            self.val_records.append(
+                {
+                    "source": batch["source"][i],
+                    "key": batch["key"][i],
+                    "prompt": batch["prompt"][i],
+                    "target": batch["answer"][i],
+                    "prediction": tok.decode(ids, skip_special_tokens=True).strip(),
+                    "correct": int(st["correct"][i].sum()),
+                    "total": int(st["valid"][i].sum()),
+                    "image": None,
+                }
+            )
