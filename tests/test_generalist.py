@@ -162,3 +162,25 @@ def test_the_shipped_stage0_file_runs_through_the_cli(shapes, tmp_path):
     ck = torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=False)
     assert ck["global_step"] == 2 and ck["motvla"]["stage"] == "generalist_pretrain"
     assert not any(".exp." in k or k == "model.queries" for k in ck["state_dict"])
+
+
+def test_stage0_continues_pretraining_of_a_local_qwen2(hf_qwen2_dir, shapes, tmp_path):
+    """Real weights: a local Qwen2 directory with a SigLIP tower trains its generalist side from the files' weights
+    (the connector, which such a pair lacks, from its seeded init)."""
+    from safetensors.torch import load_file
+    from tests.test_loading import _tiny_siglip_dir
+
+    siglip, _ = _tiny_siglip_dir(tmp_path / "siglip")
+    with pytest.warns(UserWarning, match="connector"):
+        module = GeneralistPretrain(preset=None, generalist_dir=str(hf_qwen2_dir), vision_dir=str(siglip), lr=1e-3,
+                                    warmup_steps=1)  # fmt: skip
+        dm = VQADataModule(train=[Source(str(shapes / "train"))], answer_mode="slow", num_workers=0, batch_size=4,
+                           samples_per_epoch=8, tokenizer_dir=str(hf_qwen2_dir))  # fmt: skip
+        make_trainer(tmp_path, 2, limit_val_batches=0).fit(module, datamodule=dm)
+    groups = module.model.parameter_groups()
+    assert set(module.trainable_names) == {*groups["generalist"], *groups["vision"], *groups["connector"]}
+    src = load_file(str(hf_qwen2_dir / "model.safetensors"))["model.layers.0.mlp.up_proj.weight"]
+    got = module.model.layers[0].gen.mlp.up_proj.weight.detach()
+    assert (
+        not torch.equal(got, src) and float((got - src).abs().max()) < 0.05
+    )  # 2 steps of 1e-3 from the file's

@@ -165,7 +165,7 @@ class DomainExpertSFT(L.LightningModule):
         strategy = self._trainer.strategy if self._trainer is not None else None
         sharding = strategy.sharded_build() if hasattr(strategy, "sharded_build") else None
         model = build_stage1_backbone(dict(hp), sharding=sharding)
-        trainable = list(hp.trainable) if hp.trainable is not None else list(DEFAULT_TRAINABLE[hp.variant])
+        trainable = list(hp.trainable) if hp.trainable is not None else self._default_trainable(model)
         if hp.trainable is None and model.state_encoder is not None:
             trainable.append("state")  # a new part: it trains in every variant
         self._share_settings(model)
@@ -198,6 +198,10 @@ class DomainExpertSFT(L.LightningModule):
 
             shard_mot(model, self._device_mesh)
         self.model = model
+
+    def _default_trainable(self, model: MoTVLA) -> list[str]:
+        """What trains when ``trainable`` is unset: the variant's parts."""
+        return list(DEFAULT_TRAINABLE[self.hparams.variant])
 
     def _datamodule(self):
         trainer = self._trainer

@@ -58,12 +58,11 @@ class GeneralistPretrain(DomainExpertSFT):
         Args:
             preset, generalist_dir, vision_dir, bagel_dir, init_dir, model_overrides, init_seed: the model source, as
                 in stage 1 (a preset from scratch, or continued pre-training of a local Qwen2.5 / BAGEL).
-            trainable: parts to train; default the generalist side (``generalist``, ``vision``, ``connector``). The
-                expert's side (``expert``, ``queries``, ``state``, ``.exp.`` parameters) is refused.
+            trainable: parts to train; default the generalist side the model has (``generalist``, ``vision``,
+                ``connector``). The expert's side (``expert``, ``queries``, ``state``, ``.exp.`` parameters) is refused.
             lr, weight_decay, betas, warmup_steps, total_steps, min_lr_ratio: AdamW with warm-up and cosine decay.
         """
-        trainable = list(trainable) if trainable is not None else list(GENERALIST_SIDE)
-        expert_side = [t for t in trainable if t in ("expert", "queries", "state") or ".exp." in t]
+        expert_side = [t for t in trainable or () if t in ("expert", "queries", "state") or ".exp." in t]
         if expert_side:
             raise ValueError(
                 f"stage 0 trains the generalist side only; {expert_side} are the domain expert's (stage 1 trains "
@@ -91,9 +90,14 @@ class GeneralistPretrain(DomainExpertSFT):
             activation_checkpointing=activation_checkpointing,
             **fixed,
         )
-        # Lightning records this class's own arguments as given (LightningCLI: as parsed, trainable unset); what
-        # was trained, and the stage-1 arguments fixed here, are recorded too (the backbone is rebuilt from them)
-        self.hparams.update(fixed, trainable=trainable)
+        # Lightning records this class's own arguments; the stage-1 ones fixed here are recorded too (the backbone
+        # is rebuilt from them)
+        self.hparams.update(fixed)
+
+    def _default_trainable(self, model) -> list[str]:
+        """The generalist side this model has (a Qwen2 directory without SigLIP has no vision tower)."""
+        groups = model.parameter_groups()
+        return [g for g in GENERALIST_SIDE if groups[g]]
 
     def configure_model(self) -> None:
         if self.model is not None:
