@@ -552,3 +552,38 @@ def test_stage2_rolls_out_on_maniskill_at_fit_end_under_sharded_strategies(strat
     logged = [r for r in rows if r.get("rollout/PickCube-v1/success_once")]
     assert len(logged) == 1, [k for k in (rows[0] if rows else {}) if k.startswith("rollout")]
     assert float(logged[0]["rollout/PickCube-v1/errors"]) == 0
+
+
+@pytest.mark.distributed
+@pytest.mark.parametrize("strategy", STRATEGIES)
+def test_stage0_trains_the_generalist_side_under_each_strategy_fragment(strategy, tmp_path):
+    """Stage 0 (stages/generalist_pretrain.yaml) on 2 processes under each fragment: the generalist side trains
+    (next-token loss through the generalist alone), AdamW's moments for it split in two under ZeRO and FSDP2."""
+    if strategy.startswith("deepspeed"):
+        pytest.importorskip(
+            "deepspeed", reason="the deepspeed extra (scripts/setup.sh installs it by default)"
+        )
+    stage1 = yaml.safe_load(_stage1_yaml(tmp_path, 4).read_text())
+    c = yaml.safe_load((ROOT / "stages" / "generalist_pretrain.yaml").read_text())
+    c["trainer"].update(
+        {k: stage1["trainer"][k] for k in ("logger", "default_root_dir", "enable_progress_bar")}
+    )
+    c["trainer"].update(val_check_interval=2, limit_val_batches=1)
+    c["trainer"]["callbacks"][0]["init_args"].update(dirpath=str(tmp_path / "ckpt"), every_n_train_steps=2)
+    c["trainer"]["callbacks"][2]["init_args"] = {"meteor": False}
+    d = stage1["data"]["init_args"]
+    c["data"]["init_args"].update(
+        train=d["train"], val=d["val"], num_workers=0, samples_per_epoch=16, batch_size=4
+    )
+    c["model"]["init_args"].update(lr=3e-3, warmup_steps=1, total_steps=8)
+    cfg = tmp_path / "generalist_pretrain.yaml"
+    cfg.write_text(yaml.safe_dump(c))
+    a, b = _strategy_run(tmp_path, strategy, cfg=cfg)
+    assert a["global_step"] == b["global_step"] == 4
+    total, trainable = a["total_params"], a["trainable_params"]
+    assert 0 < trainable < total  # the expert's side is frozen
+    for r in (a, b):  # padding to even shards: the 5% margin
+        want = 2 * trainable / (1 if strategy == "ddp" else 2)
+        assert want * 0.95 <= r["optimizer_state"] <= want * 1.05, (strategy, r["optimizer_state"], trainable)
+    assert all(map(math.isfinite, a["losses"] + b["losses"]))
+    assert a["losses"][-1] < a["losses"][0]
