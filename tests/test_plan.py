@@ -110,7 +110,9 @@ def test_stage_2_plan_counts_the_action_expert_the_stage_builds(capsys):
     )
 
 
-def test_plan_names_what_it_cannot_plan(tmp_path, capsys):
+def test_plan_names_what_it_cannot_plan(tmp_path, capsys, monkeypatch):
+    # no runs/de_sft here, whatever the checkout holds (scripts/demo.sh writes one)
+    monkeypatch.chdir(tmp_path)
     with pytest.raises(SystemExit) as e:
         main(["plan", "--config", str(ROOT / "stages" / "ae_dp.yaml")])  # its stage-1 backbone is not there
     assert e.value.code == 2 and "--preset" in capsys.readouterr().err

@@ -504,6 +504,7 @@ def reinit_generalist(model: MoTVLA) -> None:
 
 STAGE_CONFIGS = {"de_sft": "stages/de_sft.yaml", "generalist_pretrain": "stages/generalist_pretrain.yaml"}
 """The stages whose checkpoints hold a backbone, and the stage file that trains each."""
+STAGE_NAMES = {"de_sft": "stage 1", "generalist_pretrain": "stage 0"}
 
 
 def check_stage1(
@@ -557,8 +558,9 @@ def load_stage1(path: str | os.PathLike, stage: str = "de_sft") -> tuple[MoTVLA,
     p = Path(path)
     config = STAGE_CONFIGS[stage]
     if not p.exists():
+        name = STAGE_NAMES[stage]
         raise FileNotFoundError(
-            f"no {stage} checkpoint at {p}; train that stage first (`motvla fit --config {config}`, which writes "
+            f"no {name} checkpoint at {p}; train {name} first (`motvla fit --config {config}`, which writes "
             f"runs/{stage}/checkpoints/last.ckpt) or point the option at an existing one."
         )
     ckpt = read_checkpoint(p)
