@@ -18,11 +18,14 @@ from typing import Any
 import torch
 
 from motvla.model import MoTVLA
-from motvla.model.backbone import component_of
+from motvla.model.backbone import EXPERT_SIDE, component_of
 from motvla.model.config import overrides_dict
 from motvla.model.lora import add_lora
 
 SOURCES = ("generalist_dir", "bagel_dir", "init_dir")
+"""Model sources read from weight directories (fingerprinted from their files)."""
+MODEL_SOURCES = (*SOURCES, "generalist_ckpt")
+"""Every model source besides a preset (``generalist_ckpt``: a stage-0 checkpoint, fingerprinted from its tensors)."""
 
 
 class CorruptCheckpointError(RuntimeError):
@@ -410,7 +413,7 @@ def trained_fingerprint(model: MoTVLA) -> str:
 
 def stage1_source(hp: dict[str, Any]) -> str:
     """A stage-1 run's model source in words (``bagel_dir=/models/BAGEL``, ``preset=debug,init_seed=0``)."""
-    for k in (*SOURCES, "generalist_ckpt"):
+    for k in MODEL_SOURCES:
         if hp.get(k):
             return f"{k}={hp[k]}"
     return f"preset={hp.get('preset')},init_seed={hp.get('init_seed', 0)}"
@@ -477,11 +480,7 @@ def stage0_generalist(path: str | os.PathLike, overrides: dict[str, Any]) -> MoT
 def _with_expert_overrides(model: MoTVLA, overrides: dict[str, Any]) -> MoTVLA:
     """``model`` rebuilt with expert-side config overrides, the generalist side's weights carried over."""
     new = MoTVLA(model.config.replace(**overrides), tokenizer=model.tokenizer)
-    keep = {
-        k: v
-        for k, v in model.state_dict().items()
-        if component_of(k) in ("generalist", "vision", "connector")
-    }
+    keep = {k: v for k, v in model.state_dict().items() if component_of(k) not in EXPERT_SIDE}
     new.load_state_dict(keep, strict=False)
     return new
 

@@ -158,11 +158,10 @@ def plan_generalist(
     sd = W.apply_key_map(W.lazy_safetensors_dir(hf_dir), W.qwen2_rules(), what=what)
     if config.tie_word_embeddings:
         sd.pop("lm_head.weight", None)
+    connector_note = None
     if vision_dir is not None:
         d = Path(vision_dir)
         sd.update(W.apply_key_map(W.lazy_safetensors_dir(d), W.siglip_rules(), what=f"SigLIP checkpoint {d}"))
-    connector_note = None
-    if vision_dir is not None:
         connector_note = (
             "the vision connector is randomly initialised (a HF Qwen2 + SigLIP pair has none): add "
             "'connector' to the trainable parts of stage 1, or start from a BAGEL checkpoint."
@@ -388,7 +387,7 @@ def build(cls: type[MoTVLA], plan: BuildPlan, sharding: Any = None) -> MoTVLA:
     else:
         with sharding.context():
             model = cls(plan.config, tokenizer=plan.tokenizer)
-    loaded, _, unloaded = _fill_sets(model, plan)
+    loaded, mirrored, unloaded = _fill_sets(model, plan)
     if sharding is None:
         model.load_state_dict(W.materialize(plan.weights), strict=False)
         if plan.mirror:
@@ -397,7 +396,7 @@ def build(cls: type[MoTVLA], plan: BuildPlan, sharding: Any = None) -> MoTVLA:
             for name in unloaded:
                 model.get_parameter(name).copy_(model.init_tensor(name, seed))
     else:
-        _fill_parts(model, plan, sharding, loaded, unloaded, seed)
+        _fill_parts(model, plan, sharding, loaded, mirrored, unloaded, seed)
     if plan.lora_dir is not None:
         lora.load_adapter(model, plan.lora_dir)
         if plan.merge_lora:
@@ -429,7 +428,7 @@ def _fill_sets(model: MoTVLA, plan: BuildPlan) -> tuple[list[str], list[str], li
     if plan.mirror:
         for name, _ in model.named_parameters():
             src = mirror_source(name)
-            if src is not None and src in plan.weights and _has(model, src):
+            if src is not None and src in plan.weights and src in params:
                 mirrored.append(name)
     done = {*loaded, *mirrored}
     unloaded = [n for n, _ in model.named_parameters() if n not in done]
@@ -444,14 +443,6 @@ def mirror_source(name: str) -> str | None:
     if name.startswith("layers.") and ".exp." in name:
         return name.replace(".exp.", ".gen.", 1)
     return None
-
-
-def _has(model: torch.nn.Module, name: str) -> bool:
-    try:
-        model.get_parameter(name)
-    except AttributeError:
-        return False
-    return True
 
 
 @contextmanager
@@ -472,7 +463,7 @@ def params_on_meta():
         torch.nn.Module.register_parameter = register
 
 
-def _fill_parts(model, plan, sharding, loaded, unloaded, seed) -> None:
+def _fill_parts(model, plan, sharding, loaded, mirrored, unloaded, seed) -> None:
     sharding.place(model)
     params = dict(model.named_parameters())
     with torch.no_grad():
@@ -484,8 +475,5 @@ def _fill_parts(model, plan, sharding, loaded, unloaded, seed) -> None:
                 sharding.write(params[name], plan.weights[name])
         for name in unloaded:
             sharding.write(params[name], model.init_tensor(name, seed))
-        if plan.mirror:
-            for name, p in params.items():
-                src = mirror_source(name)
-                if src is not None and src in plan.weights and src in params:
-                    sharding.local(p).copy_(sharding.local(params[src]))
+        for name in mirrored:
+            sharding.local(params[name]).copy_(sharding.local(params[mirror_source(name)]))

@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from motvla.data.pipeline import is_pad, real_count
 from motvla.data.vqa import IGNORE, batch_layout
 from motvla.inference.checkpoints import (
+    MODEL_SOURCES,
     base_fingerprint,
     build_stage1_backbone,
     check_stage1,
@@ -132,11 +133,7 @@ class DomainExpertSFT(L.LightningModule):
         self.save_hyperparameters()
         # a plain dict in the checkpoint (named and checked here; the parser already checked a YAML's)
         self.hparams["model_overrides"] = overrides_dict(model_overrides)
-        sources = [
-            s
-            for s in ("generalist_dir", "bagel_dir", "init_dir", "generalist_ckpt")
-            if getattr(self.hparams, s, None)
-        ]
+        sources = [s for s in MODEL_SOURCES if getattr(self.hparams, s, None)]
         if len(sources) > 1 or (sources and preset not in (None, "debug")):
             raise ValueError(f"give exactly one model source, got preset={preset!r} and {sources}")
         if not sources and preset is None:
@@ -302,17 +299,26 @@ class DomainExpertSFT(L.LightningModule):
         correct = (pred == targets) & valid
         return loss, {"per_tok": per_tok, "valid": valid, "correct": correct, "pred": pred, "n": n}
 
-    def _slow_loss(self, batch) -> torch.Tensor:
+    def _slow_tokens(self, batch) -> tuple[torch.Tensor, dict[str, Any]]:
+        """Next-token NLL over the dialogue answer tokens (``labels``) through the generalist alone, and per token
+        the argmax (``pred``), whether it is right (``correct``), where there is a target (``valid``), ``n``."""
         labels = batch["labels"]
-        if not (labels != IGNORE).any():
-            return torch.zeros((), device=labels.device)
         hidden = self.model.generalist_hidden(batch["input_ids"], batch_layout(batch), batch["pixel_values"])
-        # position t predicts token t + 1; the head runs only where it is scored
-        valid = labels[:, 1:] != IGNORE
-        tok_loss, _ = head_cross_entropy(
-            self.model.lm_head, hidden[:, :-1][valid], labels[:, 1:][valid], self.hparams.chunked_loss
+        targets = labels[:, 1:]  # position t predicts token t + 1; the head runs only where it is scored
+        valid = targets != IGNORE
+        tok_loss, pred_sel = head_cross_entropy(
+            self.model.lm_head, hidden[:, :-1][valid], targets[valid], self.hparams.chunked_loss
         )
-        return tok_loss.mean()
+        n = valid.sum()
+        pred = torch.full_like(targets, IGNORE)
+        pred[valid] = pred_sel
+        correct = (pred == targets) & valid
+        return tok_loss.sum() / n.clamp(min=1), {"valid": valid, "correct": correct, "pred": pred, "n": n}
+
+    def _slow_loss(self, batch) -> torch.Tensor:
+        if not (batch["labels"] != IGNORE).any():
+            return torch.zeros((), device=batch["labels"].device)
+        return self._slow_tokens(batch)[0]
 
     def training_step(self, batch, batch_idx):
         loss, st = self._fast_loss(batch)

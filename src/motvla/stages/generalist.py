@@ -14,17 +14,16 @@ with another objective, so it shares the backbone, the data format, the strategi
 from __future__ import annotations
 
 from collections import defaultdict
-from typing import Any
 
 import torch
 
 from motvla.data.pipeline import real_count
-from motvla.data.vqa import IGNORE, batch_layout
+from motvla.model.backbone import COMPONENTS, EXPERT_SIDE, component_of
 from motvla.model.config import BackboneOverrides, Preset
-from motvla.model.losses import head_cross_entropy
 from motvla.stages.de_sft import DomainExpertSFT
+from motvla.stages.optim import check_finite_loss
 
-GENERALIST_SIDE = ["generalist", "vision", "connector"]
+GENERALIST_SIDE = [c for c in COMPONENTS if c not in EXPERT_SIDE]
 """What stage 0 trains by default: everything but the expert's side (expert, queries, state token)."""
 
 
@@ -62,7 +61,7 @@ class GeneralistPretrain(DomainExpertSFT):
                 ``connector``). The expert's side (``expert``, ``queries``, ``state``, ``.exp.`` parameters) is refused.
             lr, weight_decay, betas, warmup_steps, total_steps, min_lr_ratio: AdamW with warm-up and cosine decay.
         """
-        expert_side = [t for t in trainable or () if t in ("expert", "queries", "state") or ".exp." in t]
+        expert_side = [t for t in trainable or () if t in EXPERT_SIDE or ".exp." in t]
         if expert_side:
             raise ValueError(
                 f"stage 0 trains the generalist side only; {expert_side} are the domain expert's (stage 1 trains "
@@ -104,10 +103,12 @@ class GeneralistPretrain(DomainExpertSFT):
             return
         self._check_data()
         super().configure_model()
-        on_expert_side = [
-            n for n in self.trainable_names if ".exp." in n or n.startswith(("expert_norm", "queries"))
-        ]
-        assert not on_expert_side, on_expert_side  # the constructor refused them
+        on_expert_side = [n for n in self.trainable_names if component_of(n) in EXPERT_SIDE]
+        if on_expert_side:  # a glob the constructor could not tell (e.g. "layers.*")
+            raise ValueError(
+                f"stage 0 trains the generalist side only; model.trainable selects the domain expert's "
+                f"{on_expert_side[:5]}: narrow it to the generalist's parameters."
+            )
 
     def _check_data(self) -> None:
         dm = self._datamodule()
@@ -128,25 +129,8 @@ class GeneralistPretrain(DomainExpertSFT):
 
     # ------------------------------------------------------------------ steps
 
-    def _next_token(self, batch) -> tuple[torch.Tensor, dict[str, Any]]:
-        """Next-token NLL over the answer tokens (``labels``) through the generalist alone; per-token argmax."""
-        labels = batch["labels"]
-        hidden = self.model.generalist_hidden(batch["input_ids"], batch_layout(batch), batch["pixel_values"])
-        targets = labels[:, 1:]  # position t predicts token t + 1
-        valid = targets != IGNORE
-        tok_loss, pred_sel = head_cross_entropy(
-            self.model.lm_head, hidden[:, :-1][valid], targets[valid], self.hparams.chunked_loss
-        )
-        n = valid.sum()
-        per_tok = torch.zeros(targets.shape, device=targets.device, dtype=tok_loss.dtype)
-        per_tok = per_tok.masked_scatter(valid, tok_loss)
-        pred = torch.full_like(targets, IGNORE)
-        pred[valid] = pred_sel
-        correct = (pred == targets) & valid
-        return per_tok.sum() / n.clamp(min=1), {"valid": valid, "correct": correct, "pred": pred, "n": n}
-
     def training_step(self, batch, batch_idx):
-        loss, st = self._next_token(batch)
+        loss, st = self._slow_tokens(batch)
         B = len(batch["source"])
         self.log("train/loss", loss, prog_bar=True, batch_size=B)
         self.log("train/token_acc", st["correct"].sum() / st["n"].clamp(min=1), prog_bar=True, batch_size=B)
@@ -157,15 +141,13 @@ class GeneralistPretrain(DomainExpertSFT):
         for s, v in by_source.items():
             self.log(f"train/{s}/token_acc", torch.stack(v).float().mean().detach(), batch_size=len(v))
         self._batch_keys = list(batch["key"])
-        from motvla.stages.optim import check_finite_loss
-
         check_finite_loss(loss, self.global_step, self._batch_keys)
         return loss
 
     def _eval_step(self, batch, prefix: str) -> None:
         """Teacher-forced slow reasoning: the answer's tokens predicted one by one after the prompt and the answer
         so far (its token accuracy is what greedy decoding gets right token by token)."""
-        loss, st = self._next_token(batch)
+        loss, st = self._slow_tokens(batch)
         self.log(f"{prefix}/loss", loss, batch_size=real_count(batch["key"]), sync_dist=True)
         tok = self.model.tokenizer
         for i in range(len(batch["source"])):
