@@ -56,10 +56,19 @@ model:
 data:
   class_path: motvla.data.VQADataModule
   init_args:
+    # general data only: the procedural shapes VQA and robot-scene descriptions of the demo frames (written from the
+    # simulator's privileged state); never the robot motion steps (refused as training data)
     train:
       - {shards: data/default/shapes/train, weight: 1.0}
+      - {shards: data/default/maniskill/PickCube-v1/scenes/train, weight: 1.0}
+      - {shards: data/default/maniskill/StackCube-v1/scenes/train, weight: 1.0}
+    # scored as slow reasoning (val/slow/<name>/token_acc); the motion steps are measured, never trained on
     val:
       - {shards: data/default/shapes/val, name: shapes}
+      - {shards: data/default/maniskill/PickCube-v1/scenes/val, name: scenes/PickCube-v1}
+      - {shards: data/default/maniskill/StackCube-v1/scenes/val, name: scenes/StackCube-v1}
+      - {shards: data/default/maniskill/PickCube-v1/vqa/val, name: robot/PickCube-v1}
+      - {shards: data/default/maniskill/StackCube-v1/vqa/val, name: robot/StackCube-v1}
     answer_mode: slow  # every answer as generalist dialogue (next-token targets)
     # image_size, num_image_tokens, num_queries, state_dim and prompt_format belong to the model: the data module
     # takes them from it (a BAGEL base: 378 px, 729 image tokens, prompt format bagel), so they are not repeated.

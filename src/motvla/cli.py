@@ -31,6 +31,7 @@ def _commands() -> dict:
         "procedural": (d.procedural, False),
         "llava": (d.llava, False),
         "maniskill": (d.maniskill, False),
+        "scenes": (d.scenes, False),
         "default": (d.default, False),
         "stats": (d.stats, True),
         "cache-features": (d.cache_features, False),

@@ -109,7 +109,8 @@ def maniskill(
     workers: int = 2,
     vqa_stride: int = 2,
 ) -> None:
-    """Motion-planned ManiSkill demos -> episode shards (stage 2) and robot VQA shards (stage 1).
+    """Motion-planned ManiSkill demos -> episode shards (stage 2), robot VQA shards (stage 1) and robot-scene
+    descriptions (stage 0).
 
     Args:
         env: tasks, e.g. [StackCube-v1, PickCube-v1].
@@ -143,6 +144,27 @@ def maniskill(
     finally:
         if pool is not None:
             pool.terminate()
+
+
+def scenes(episodes: str, out: str, stride: int = 2, per_frame: int = 2) -> None:
+    """Robot-scene descriptions of demo frames from their privileged state (stage 0's general data).
+
+    ``motvla data maniskill`` and ``motvla data default`` write them beside each task's demos
+    (``<Env-vN>/scenes/{train,val}``); this rewrites them for another episode set or sampling.
+
+    Args:
+        episodes: an episode shard set with privileged state, e.g. data/default/maniskill/PickCube-v1/episodes/val.
+        out: the shard directory to write.
+        stride: questions on every N-th frame.
+        per_frame: questions (of distinct kinds) per frame.
+    """
+    from pathlib import Path
+
+    from motvla.sim.dataset import write_scene_vqa
+
+    if stride < 1 or per_frame < 1:
+        raise ValueError(f"stride and per_frame must be >= 1, got {stride} and {per_frame}")
+    _summary(write_scene_vqa(Path(episodes), Path(out), stride, per_frame))
 
 
 def check_maniskill_args(

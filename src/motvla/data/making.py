@@ -3,7 +3,7 @@
 The shipped layouts (``scripts/demo.sh``, the README) tell what a path is from its parts::
 
     <root>/default/{shapes,maniskill}/...           motvla data default --out <root>/default
-    <out>/<Env-vN>/{episodes,vqa}/<split>           motvla data maniskill --env <Env-vN> --episodes 100 --out <out>
+    <out>/<Env-vN>/{episodes,vqa,scenes}/<split>           motvla data maniskill --env <Env-vN> --episodes 100 --out <out>
     .../features/<Env-vN>/<split>                   motvla data cache-features --ckpt ... --episodes ... --out <path>
 
 Anything else gets the list of ``motvla data`` commands that write shard sets.
@@ -48,7 +48,7 @@ def how_to_make(path: str | os.PathLike) -> str:
         if part == "default" and parts[i + 1] in ("shapes", "maniskill"):
             return f"make it with `motvla data default --out {PurePath(*parts[: i + 1])}`"
     for i, part in enumerate(parts[:-1]):
-        if _ENV_ID.match(part) and parts[i + 1] in ("episodes", "vqa"):
+        if _ENV_ID.match(part) and parts[i + 1] in ("episodes", "vqa", "scenes"):
             out = PurePath(*parts[:i]) if i else PurePath(".")
             return (
                 f"make it with `motvla data maniskill --env {part} --episodes 100 --out {out}` (--episodes: the "

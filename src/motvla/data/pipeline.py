@@ -17,7 +17,7 @@ import random
 from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -264,11 +264,14 @@ class Source:
     """One data source of a mixture: a shard set (directory, glob or brace pattern) and its weight.
 
     ``name``, when given, replaces the samples' own source label (metrics are reported per source).
+    ``answer_mode`` (VQA sources only): ``slow`` makes every answer of this source generalist dialogue (next-token
+    targets, scored as slow reasoning), whatever the samples' own mode; unset keeps the data module's.
     """
 
     shards: str
     weight: float = 1.0
     name: str | None = None
+    answer_mode: Literal["sample", "slow"] | None = None
 
 
 _frozen_in: int | None = None

@@ -155,7 +155,8 @@ class VQAEncoder:
                 self._answer_cache[answer] = out
         return out
 
-    def __call__(self, raw: dict[str, Any]) -> dict[str, Any]:
+    def __call__(self, raw: dict[str, Any], answer_mode: str | None = None) -> dict[str, Any]:
+        """``answer_mode``: this source's (:attr:`motvla.data.pipeline.Source.answer_mode`), else the encoder's."""
         s = VQASample.from_wds(raw)
         prompt = s.prompt
         n_ph = prompt.count(IMAGE_PLACEHOLDER) + sum(
@@ -169,7 +170,8 @@ class VQAEncoder:
         enc = self._prompt([*(s.conversation or []), {"role": "user", "content": prompt}])
         answer, targets = self._answer(s.answer)
         Q = self.num_queries
-        mode = s.mode if self.answer_mode == "sample" else self.answer_mode
+        answer_mode = answer_mode or self.answer_mode
+        mode = s.mode if answer_mode == "sample" else answer_mode
         if mode == "fast":
             if targets is None:
                 raise BadSample(
@@ -237,16 +239,19 @@ def pad_example(example: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-class _Renamed:
-    """An encoder whose examples carry the source's configured name (e.g. to tell val from val_alt)."""
+class _SourceDecode:
+    """An encoder whose examples carry the source's configured name (e.g. to tell val from val_alt) and its answer
+    mode."""
 
-    def __init__(self, encoder: VQAEncoder, name: str) -> None:
+    def __init__(self, encoder: VQAEncoder, name: str | None, answer_mode: str | None) -> None:
         self.encoder = encoder
         self.name = name
+        self.answer_mode = answer_mode
 
     def __call__(self, raw: dict[str, Any]) -> dict[str, Any]:
-        out = self.encoder(raw)
-        out["source"] = self.name
+        out = self.encoder(raw, self.answer_mode)
+        if self.name is not None:
+            out["source"] = self.name
         return out
 
 
@@ -353,11 +358,12 @@ class VQADataModule(L.LightningDataModule):
             answer_mode=self.hparams.answer_mode,
         )
 
-    def motion_step_sources(self) -> list[str]:
-        """The training and held-out sources that hold robot motion-step labels (robot VQA made from demonstration
-        episodes: their manifests name the ``episodes``): the domain expert's targets, which stage 0 never sees."""
+    def motion_step_sources(self, held_out: bool = True) -> list[str]:
+        """The training (and, with ``held_out``, held-out) sources that hold robot motion-step labels (robot VQA made
+        from demonstration episodes: their manifests name the ``episodes``): the domain expert's targets, which stage
+        0 never trains on."""
         found = []
-        for src in [*self.train_sources, *self.val_sources]:
+        for src in [*self.train_sources, *(self.val_sources if held_out else [])]:
             if any("episodes" in load_manifest(d) for d in _manifest_dirs(src.shards)):
                 found.append(str(src.shards))
         return found
@@ -414,7 +420,8 @@ class VQADataModule(L.LightningDataModule):
         pipes = []
         for i, src in enumerate(sources):
             tracker = BadDataTracker(hp.max_bad_fraction, name=src.name or str(src.shards))
-            decode = self.encoder if src.name is None else _Renamed(self.encoder, src.name)
+            plain = src.name is None and src.answer_mode is None
+            decode = self.encoder if plain else _SourceDecode(self.encoder, src.name, src.answer_mode)
             pipes.append(
                 shard_pipeline(
                     shard_urls(src.shards),

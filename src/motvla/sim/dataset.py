@@ -7,6 +7,8 @@ Layout under ``<out>/<env_id>/``::
                                       paraphrases cycled, the last one held out
     vqa/val                           the same on the held-out (val) episodes, canonical prompt
     vqa/val_alt                       the val episodes with the held-out paraphrase (steerability, Table 1 †)
+    scenes/train, scenes/val          robot-scene descriptions of the same frames from their privileged state
+                                      (general data for stage 0, :mod:`motvla.sim.scenes`; no motion steps)
 
 Train and val episodes come from disjoint seed ranges, and both lie below the evaluation seeds
 (``EVAL_SEED_START``); all of them are recorded in the manifests.
@@ -64,6 +66,30 @@ def write_robot_vqa(
             "state_stats": state_stats,
         },
         desc=f"robot VQA {out.parent.parent.name}/{out.name}",
+        progress=progress,
+    )
+
+
+def write_scene_vqa(ep_dir: Path, out: Path, stride: int, per_frame: int = 2, progress: bool = True) -> dict:
+    """Robot-scene description shards (:mod:`motvla.sim.scenes`) of an episode shard set: ``per_frame`` questions
+    on every ``stride``-th frame, answered from the frame's privileged state. The manifest names its episodes as
+    ``scenes_of`` (not ``episodes``, which marks the motion-step sets stage 0 refuses)."""
+    from motvla.sim.scenes import episode_scene_samples
+
+    def stream() -> Iterator[VQASample]:
+        for ep in read_episodes(ep_dir):
+            yield from episode_scene_samples(ep, stride, per_frame)
+
+    n = sum(-(-ep.state.shape[0] // stride) * per_frame for ep in read_episodes(ep_dir, load_rgb=False))
+    return write_shards(
+        out,
+        IndexedStream(stream),
+        n,
+        fmt=VQA_FORMAT,
+        prefix="scenes",
+        samples_per_shard=512,
+        extra={"scenes_of": str(ep_dir), "stride": stride, "per_frame": per_frame},
+        desc=f"robot scenes {out.parent.parent.name}/{out.name}",
         progress=progress,
     )
 
@@ -138,6 +164,8 @@ def build_task_data(
         write_robot_vqa(ep_val, root / "vqa" / "val", vqa_stride, [0], progress, stats)
         if last > 0:
             write_robot_vqa(ep_val, root / "vqa" / "val_alt", vqa_stride, [last], progress, stats)
+        write_scene_vqa(ep_train, root / "scenes" / "train", vqa_stride, progress=progress)
+        write_scene_vqa(ep_val, root / "scenes" / "val", vqa_stride, progress=progress)
         summary["seconds"] = round(time.perf_counter() - t0, 1)
         summary["bytes"] = {
             str(p.relative_to(root)): sum(f.stat().st_size for f in p.glob("*.tar"))
@@ -163,14 +191,16 @@ def is_complete(out: str | os.PathLike, env_id: str) -> bool:
     # rebuilding rewrites them (write_shards compares settings) and keeps what is still current.
     same_camera = episodes.get("camera") == camera_record(env_id)
     has_state = vqa.get("state_stats") is not None
-    return same_camera and has_state and (root / "summary.json").is_file()
+    has_scenes = (root / "scenes" / "val" / "manifest.json").is_file()  # added later: older builds gain them
+    return same_camera and has_state and has_scenes and (root / "summary.json").is_file()
 
 
 def build_default_data(
     out: str | os.PathLike = "data/default", workers: int = 2, progress: bool = True
 ) -> Path:
     """The embedded default data set, generated once and cached: procedural shapes VQA (general data) and
-    motion-planned StackCube-v1 / PickCube-v1 demos with their robot VQA (about 6 minutes on 2 cores)."""
+    motion-planned StackCube-v1 / PickCube-v1 demos with their robot VQA and robot-scene descriptions (about 14
+    minutes on 2 cores)."""
     from functools import partial
 
     from motvla.data.procedural import procedural_sample

@@ -359,6 +359,12 @@ class DomainExpertSFT(L.LightningModule):
         self._eval_step(batch, "test")
 
     def _eval_step(self, batch, prefix: str) -> None:
+        """Fast reasoning of the fast-mode samples (records under their source) and, where the batch has slow-mode
+        samples (dialogue answers, e.g. a val source with ``answer_mode: slow``), the generalist's teacher-forced slow
+        reasoning of them (records under ``slow/<source>``)."""
+        if any(m == "slow" for m in batch["mode"]):
+            self._slow_records(batch, self._slow_tokens(batch)[1])
+        # every batch logs the loss (its rows without query targets add nothing), so that every rank logs alike
         loss, st = self._fast_loss(batch, full_logits=True)
         B = len(batch["source"])
         # held-out padding (multi-process) has no targets: it adds nothing to the loss, nor to the weights
@@ -378,6 +384,27 @@ class DomainExpertSFT(L.LightningModule):
                     "correct": int(st["correct"][i].sum()),
                     "total": int(st["valid"][i].sum()),
                     "image": _image(batch, i, first_image) if len(self.val_records) < 256 else None,
+                }
+            )
+
+    def _slow_records(self, batch, st: dict[str, Any]) -> None:
+        """One record per slow-mode sample of teacher-forced slow reasoning: the answer's tokens predicted one by one
+        after the prompt and the answer so far (token accuracy: what greedy decoding gets right token by token)."""
+        tok = self.model.tokenizer
+        for i in range(len(batch["source"])):
+            if batch["mode"][i] != "slow" or len(self.val_records) >= self.hparams.max_val_records:
+                continue
+            ids = st["pred"][i][st["valid"][i]].tolist()
+            self.val_records.append(
+                {
+                    "source": f"slow/{batch['source'][i]}",
+                    "key": batch["key"][i],
+                    "prompt": batch["prompt"][i],
+                    "target": batch["answer"][i],
+                    "prediction": tok.decode(ids, skip_special_tokens=True).strip(),
+                    "correct": int(st["correct"][i].sum()),
+                    "total": int(st["valid"][i].sum()),
+                    "image": None,
                 }
             )
 

@@ -120,11 +120,13 @@ class GeneralistPretrain(DomainExpertSFT):
                 f"stage 0 trains on answers as dialogue: set data.answer_mode: slow (it is {mode!r}); "
                 "stages/generalist_pretrain.yaml sets it."
             )
-        motion = dm.motion_step_sources() if hasattr(dm, "motion_step_sources") else []
+        # held-out motion steps are allowed: scoring the generalist's slow reasoning of them measures what it was
+        # never taught (the paper's generalist-only row)
+        motion = dm.motion_step_sources(held_out=False) if hasattr(dm, "motion_step_sources") else []
         if motion:
             raise ValueError(
-                f"stage 0 never trains on robot motion steps (the domain expert's labels), but these sources hold "
-                f"them: {motion}. Use general data only (data/default/shapes, robot-scene descriptions)."
+                f"stage 0 never trains on robot motion steps (the domain expert's labels), but these training sources "
+                f"hold them: {motion}. Use general data only (data/default/shapes, data/default/maniskill/*/scenes)."
             )
 
     # ------------------------------------------------------------------ steps
@@ -145,24 +147,7 @@ class GeneralistPretrain(DomainExpertSFT):
         return loss
 
     def _eval_step(self, batch, prefix: str) -> None:
-        """Teacher-forced slow reasoning: the answer's tokens predicted one by one after the prompt and the answer
-        so far (its token accuracy is what greedy decoding gets right token by token)."""
+        """Teacher-forced slow reasoning of every held-out answer (records under ``slow/<source>``)."""
         loss, st = self._slow_tokens(batch)
         self.log(f"{prefix}/loss", loss, batch_size=real_count(batch["key"]), sync_dist=True)
-        tok = self.model.tokenizer
-        for i in range(len(batch["source"])):
-            if batch["mode"][i] == "pad" or len(self.val_records) >= self.hparams.max_val_records:
-                continue
-            ids = st["pred"][i][st["valid"][i]].tolist()
-            self.val_records.append(
-                {
-                    "source": batch["source"][i],
-                    "key": batch["key"][i],
-                    "prompt": batch["prompt"][i],
-                    "target": batch["answer"][i],
-                    "prediction": tok.decode(ids, skip_special_tokens=True).strip(),
-                    "correct": int(st["correct"][i].sum()),
-                    "total": int(st["valid"][i].sum()),
-                    "image": None,
-                }
-            )
+        self._slow_records(batch, st)
