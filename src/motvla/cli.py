@@ -40,6 +40,7 @@ def _commands() -> dict:
     }
     return {
         "evaluate": (c.evaluate, True),
+        "ablate": (c.ablate, False),
         "demo": (c.demo, False),
         "reason": (c.reason, True),
         "doctor": (c.doctor, False),

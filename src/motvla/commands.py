@@ -291,3 +291,52 @@ def export(ckpt: str, out: str, merge_lora: bool = False) -> None:
 
     path = run(ckpt, out, merge_lora=merge_lora)
     print(f"exported {ckpt} -> {path}")
+
+
+def ablate(
+    out: str = "runs/ablation",
+    data: str = "data/default",
+    variants: list[str] | None = None,
+    state_dim: int = 0,
+    stage0_steps: int | None = None,
+    stage1_steps: int | None = None,
+    stage2_steps: int | None = None,
+    episodes: int = 100,
+    policy: bool = True,
+    set: list[str] | None = None,
+) -> None:
+    """The paper's ablation table in miniature: the grid of variants through every stage, resumable.
+
+    Runs stage 0 once, then for each variant stage 1, its held-out reasoning tests (before and after stage 1),
+    the StackCube-v1 feature cache, stage 2 (privileged-state variant) and a closed-loop evaluation on unseen seeds;
+    writes ``<out>/ablation.md`` (the table, the paper's figures beside), ``ablation.png`` and ``ablation.json``, and
+    logs every run to W&B grouped by variant. Rerunning skips finished steps and resumes a cut-short fit.
+
+    Args:
+        out: the grid's directory.
+        data: the data root (``motvla data default --out <data>``).
+        variants: which columns (default all): generalist_only, scratch, motvla, finetuned, dp.
+        state_dim: the domain expert's state token width (0: the paper's image-only expert; 25: the Panda's state).
+        stage0_steps, stage1_steps, stage2_steps: training steps (default: the stage files').
+        episodes: evaluation episodes (seeds) per variant; 0 skips evaluation.
+        policy: run stage 2 and the evaluation (false: the reasoning rows only).
+        set: ``key=value`` overrides (dotted keys, YAML values) applied to every derived stage file, e.g.
+            ``data.init_args.num_workers=0``.
+    """
+    from motvla.ablation import VARIANTS, Grid, markdown
+
+    grid = Grid(
+        out=Path(out),
+        data=data,
+        variants=tuple(variants or VARIANTS),
+        state_dim=state_dim,
+        stage0_steps=stage0_steps,
+        stage1_steps=stage1_steps,
+        stage2_steps=stage2_steps,
+        episodes=episodes,
+        policy=policy,
+        overrides=tuple(set or ()),
+    )
+    results = grid()
+    print(markdown(results))
+    print(f"[motvla ablate] table -> {Path(out) / 'ablation.md'}, figure -> {Path(out) / 'ablation.png'}")

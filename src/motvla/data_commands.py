@@ -252,6 +252,7 @@ def cache_features(
     batch_size: int = 64,
     device: str = "auto",
     dtype: Literal["float32", "bfloat16"] = "float32",
+    conditioning: Literal["domain_expert", "generalist"] = "domain_expert",
 ) -> None:
     """h^DE of every episode frame from a stage-1 checkpoint (stage 2's feature cache).
 
@@ -265,10 +266,12 @@ def cache_features(
         batch_size: frames per fast-reasoning batch.
         device: where the backbone reasons: auto (this process's GPU, else the CPU), cpu, cuda:0, ...
         dtype: what the backbone reasons in: float32, or bfloat16 (half the memory; h^DE within bf16 rounding).
+        conditioning: domain_expert (h^DE of a stage-1 checkpoint), or generalist (the generalist-only baseline,
+            "Bagel w/ DP": the hidden states of a stage-0 checkpoint's generalist at the prompt's last positions).
     """
     from motvla.stages.features import cache_features as run
 
-    m = run(ckpt, episodes, out, batch_size=batch_size, device=device, dtype=dtype)
+    m = run(ckpt, episodes, out, batch_size=batch_size, device=device, dtype=dtype, conditioning=conditioning)
     if m is None:  # another rank writes the manifest
         print(f"[motvla data cache-features] this part of {out} is written")
         return

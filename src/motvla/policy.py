@@ -36,6 +36,7 @@ class Policy:
         state_keys: list[str],
         backbone=None,
         hde: str = "online",
+        conditioning: str = "domain_expert",
         task_prompts: list[str] | None = None,
         control_mode: str | None = None,
         env_id: str | None = None,
@@ -52,6 +53,8 @@ class Policy:
             expert: the action expert (EMA weights), in eval mode.
             normalization: per-key statistics (``state_keys`` + ``actions``) from the training data.
             backbone: the frozen stage-1 MoTVLA (needed unless ``hde == 'none'``).
+            conditioning: what the expert was conditioned on (the feature cache's): ``domain_expert`` (h^DE) or
+                ``generalist`` (the generalist-only baseline: the hidden states of a stage-0 backbone's generalist).
             n_action_steps: actions executed per denoised chunk (<= the action horizon).
             reason_every: environment steps between fast-reasoning calls (default: once per chunk).
             camera: the demo camera of the training frames (the episode manifest's ``camera``; None: the
@@ -68,6 +71,7 @@ class Policy:
         self.expert = expert.eval()
         self.backbone = backbone
         self.hde = hde
+        self.conditioning = conditioning
         self.state_keys = list(state_keys)
         self.state_norm = {k: Normalizer(normalization[k]) for k in self.state_keys}
         self.action_norm = Normalizer(normalization["actions"])
@@ -134,13 +138,15 @@ class Policy:
             ref = backbone_ckpt or (meta.get("backbone") or {}).get("path")
             if ref is None:
                 raise ValueError("the checkpoint records no stage-1 backbone; pass backbone_ckpt")
-            backbone = _load_backbone(ref, (meta.get("backbone") or {}).get("trained_hash"))
+            recorded = meta.get("backbone") or {}
+            backbone = _load_backbone(ref, recorded.get("trained_hash"), recorded.get("stage", "de_sft"))
         kw = dict(
             scheduler_config=meta["scheduler"],
             normalization=meta["normalization"],
             state_keys=meta["state_keys"],
             backbone=backbone,
             hde=meta["hde"],
+            conditioning=meta.get("conditioning", "domain_expert"),
             task_prompts=meta.get("task_prompts"),
             control_mode=meta.get("control_mode"),
             env_id=meta.get("env_id"),
@@ -266,8 +272,13 @@ class Policy:
         state token."""
         if self.backbone is None:
             raise ValueError("this policy has no stage-1 backbone (hde='none'): it does not reason")
-        from motvla.inference.frames import reason_on_frames
+        from motvla.inference.frames import generalist_features, reason_on_frames
 
+        if (
+            self.conditioning == "generalist"
+        ):  # the generalist-only baseline: no domain expert, no motion step
+            h, m = generalist_features(self.backbone, rgb[None], [self.task_prompt])
+            return h.to(self.device), m.to(self.device), ""
         out = reason_on_frames(self.backbone, rgb[None], [self.task_prompt], robot_state)
         return out.hidden.to(self.device), out.mask.to(self.device), out.text[0]
 
@@ -285,7 +296,7 @@ class Policy:
         return self.backbone.slow_reason(prompt, images=images, max_new_tokens=max_new_tokens).text[0]
 
 
-_BACKBONES: dict[str, Any] = {}
+_BACKBONES: dict[tuple[str, str], Any] = {}
 
 
 def _exported_backbone(path: Path, trained_hash: str | None):
@@ -303,12 +314,12 @@ def _exported_backbone(path: Path, trained_hash: str | None):
     return model
 
 
-def _load_backbone(path: str, trained_hash: str | None):
+def _load_backbone(path: str, trained_hash: str | None, stage: str = "de_sft"):
     from motvla.inference.checkpoints import load_stage1
 
-    if path not in _BACKBONES:
-        _BACKBONES[path] = load_stage1(path)
-    model, meta = _BACKBONES[path]
+    if (path, stage) not in _BACKBONES:
+        _BACKBONES[(path, stage)] = load_stage1(path, stage=stage)
+    model, meta = _BACKBONES[(path, stage)]
     if trained_hash is not None and meta["trained_hash"] != trained_hash:
         raise ValueError(
             f"the stage-1 checkpoint {path} holds other weights (hash {meta['trained_hash'][:12]}) than the backbone "

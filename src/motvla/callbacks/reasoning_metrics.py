@@ -268,14 +268,37 @@ class ReasoningMetrics(L.Callback):
         self._score(trainer, pl_module, "val")
 
     def on_test_epoch_end(self, trainer, pl_module) -> None:
-        self._score(trainer, pl_module, "test")
+        records = self._score(trainer, pl_module, "test")
         if trainer.is_global_zero and self.last:
             print(format_metrics(self.last, title="reasoning metrics on the held-out split (motvla test)"))
+            # beside the run, for pipelines (motvla ablate): the metrics, and a digest of every record's prediction
+            # per source (two tests with the same digest predicted the same tokens, sample by sample, and, for slow
+            # reasoning, with the same summed log-likelihood to the last bit)
+            import hashlib
+            import json
 
-    def _score(self, trainer, pl_module, prefix: str) -> None:
+            from motvla.locks import write_json_atomic
+
+            digests: dict[str, Any] = defaultdict(hashlib.sha256)
+            for r in sorted(records, key=lambda r: (r["source"], r["key"])):
+                digests[r["source"]].update(
+                    json.dumps([r["key"], r["prediction"], r["correct"], r.get("nll")]).encode()
+                )
+            out = Path(trainer.default_root_dir) / "test_metrics.json"
+            out.parent.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(
+                out,
+                {
+                    "metrics": self.last,
+                    "records": {k: sum(r["source"] == k for r in records) for k in digests},
+                    "prediction_digest": {k: d.hexdigest() for k, d in digests.items()},
+                },
+            )
+
+    def _score(self, trainer, pl_module, prefix: str) -> list[dict[str, Any]]:
         records = _gather(list(getattr(pl_module, "val_records", [])))
         if trainer.sanity_checking or not records:
-            return
+            return records
         by_source: dict[str, list[dict]] = defaultdict(list)
         for r in records:
             by_source[r["source"]].append(r)
@@ -318,6 +341,7 @@ class ReasoningMetrics(L.Callback):
             pl_module.log(k, v, rank_zero_only=True)
         if trainer.is_global_zero:
             self._table(trainer, records)
+        return records
 
     def _table(self, trainer, records: list[dict]) -> None:
         logger = trainer.logger

@@ -596,5 +596,9 @@ def load_stage1(path: str | os.PathLike, stage: str = "de_sft") -> tuple[MoTVLA,
 
 
 def backbone_ref(meta: dict[str, Any]) -> dict[str, Any]:
-    """What a stage-2 checkpoint or feature cache records about the stage-1 backbone it used."""
-    return {k: meta[k] for k in ("path", "base_hash", "trained_hash", "global_step")}
+    """What a stage-2 checkpoint or feature cache records about the stage-1 backbone it used (or, for the
+    generalist-only baseline, the stage-0 checkpoint: ``stage`` names which)."""
+    return {
+        **{k: meta[k] for k in ("path", "base_hash", "trained_hash", "global_step")},
+        "stage": meta["stage"],
+    }

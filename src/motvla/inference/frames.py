@@ -40,3 +40,36 @@ def hde_features(backbone, frames, prompts: list[str], states=None) -> tuple[tor
     """(h^DE, mask) of :func:`reason_on_frames`: the conditioning of the action expert."""
     out = reason_on_frames(backbone, frames, prompts, states)
     return out.hidden, out.mask
+
+
+CONDITIONINGS = ("domain_expert", "generalist")
+"""What the action expert is conditioned on: the domain expert's hidden states at the queries (h^DE, the paper's
+MoTVLA), or the generalist's alone (the paper's "Bagel w/ DP" baseline, which has no domain expert)."""
+
+
+@torch.no_grad()
+def generalist_features(backbone, frames, prompts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The generalist's final-norm hidden states at the last ``num_queries`` positions of the robot VQA prompt
+    (the task words and the assistant turn's opening, where a causal generalist has read the frame and the task),
+    (B, Q, D), and their mask (B, Q): the generalist-only baseline's conditioning, shaped as h^DE. No domain expert
+    and no query runs."""
+    size = backbone.config.vision.image_size
+    ids, layout, pv = backbone.encode(
+        [META_TEMPLATE.format(task=p) for p in prompts], images=resize_frames(frames, size)
+    )
+    q = backbone.config.num_queries
+    if ids.shape[1] < q:
+        raise ValueError(
+            f"the prompt is {ids.shape[1]} tokens, fewer than the {q} positions the features take"
+        )
+    hidden = backbone.generalist_hidden(ids, layout, pv)
+    return hidden[:, -q:], layout.valid[:, -q:].to(hidden.device)
+
+
+def conditioning_features(backbone, frames, prompts: list[str], states=None, source: str = "domain_expert"):
+    """(features, mask) the action expert is conditioned on, from ``source`` (:data:`CONDITIONINGS`)."""
+    if source == "generalist":
+        return generalist_features(backbone, frames, prompts)
+    if source != "domain_expert":
+        raise ValueError(f"the conditioning comes from one of {CONDITIONINGS}, got {source!r}")
+    return hde_features(backbone, frames, prompts, states)

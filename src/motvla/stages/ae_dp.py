@@ -130,6 +130,7 @@ class ActionExpertDP(L.LightningModule):
         dm = self._datamodule()
         dh = dm.hparams
         hde_dim, num_queries, ref, backbone_image = None, 16, None, None
+        conditioning = "domain_expert"
         if hp.hde == "online":
             if not dh.use_rgb:
                 raise ValueError("hde: online reasons on the current frame: set data.use_rgb: true")
@@ -158,6 +159,7 @@ class ActionExpertDP(L.LightningModule):
                 )
             hde_dim, num_queries = cache["hde_dim"], cache["num_queries"]
             ref = cache["backbone"]
+            conditioning = cache.get("conditioning", "domain_expert")
             backbone_image = cache.get("image_size")
         overrides = dict(hp.expert or {})
         use_images = overrides.pop("use_images", True)
@@ -203,6 +205,7 @@ class ActionExpertDP(L.LightningModule):
             "sampler": hp.sampler,
             "num_inference_steps": hp.num_inference_steps,
             "hde": hp.hde,
+            "conditioning": conditioning,
             "backbone": ref,
             "backbone_image_size": backbone_image,
             "normalization": {k: dm.stats[k] for k in (*dm.state_keys, "actions")},

@@ -313,7 +313,10 @@ class DomainExpertSFT(L.LightningModule):
         pred = torch.full_like(targets, IGNORE)
         pred[valid] = pred_sel
         correct = (pred == targets) & valid
-        return tok_loss.sum() / n.clamp(min=1), {"valid": valid, "correct": correct, "pred": pred, "n": n}
+        per_tok = torch.zeros(targets.shape, device=targets.device, dtype=tok_loss.dtype)
+        nll = per_tok.masked_scatter(valid, tok_loss.detach()).sum(1)  # per sample: the records' exact figure
+        out = {"valid": valid, "correct": correct, "pred": pred, "n": n, "nll": nll}
+        return tok_loss.sum() / n.clamp(min=1), out
 
     def _slow_loss(self, batch) -> torch.Tensor:
         if not (batch["labels"] != IGNORE).any():
@@ -404,6 +407,9 @@ class DomainExpertSFT(L.LightningModule):
                     "prediction": tok.decode(ids, skip_special_tokens=True).strip(),
                     "correct": int(st["correct"][i].sum()),
                     "total": int(st["valid"][i].sum()),
+                    "nll": float(
+                        st["nll"][i]
+                    ),  # summed over the answer: any change of the generalist shows here
                     "image": None,
                 }
             )

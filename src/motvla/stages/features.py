@@ -34,15 +34,18 @@ COPY_KEYS = (
 )
 
 
-def episode_features(backbone, ep: Episode, batch_size: int = 64) -> tuple[np.ndarray, np.ndarray]:
-    """(T, Q, D) float16 h^DE and (T, Q) mask of every frame of ``ep`` with its first task prompt."""
-    from motvla.inference.frames import hde_features
+def episode_features(
+    backbone, ep: Episode, batch_size: int = 64, conditioning: str = "domain_expert"
+) -> tuple[np.ndarray, np.ndarray]:
+    """(T, Q, D) float16 h^DE (or, ``conditioning="generalist"``, the generalist's hidden states) and (T, Q) mask of
+    every frame of ``ep`` with its first task prompt."""
+    from motvla.inference.frames import conditioning_features
 
     hs, ms = [], []
     for i in range(0, len(ep.rgb), batch_size):
         frames = ep.rgb[i : i + batch_size]
-        h, m = hde_features(
-            backbone, frames, [ep.task_prompts[0]] * len(frames), ep.state[i : i + batch_size]
+        h, m = conditioning_features(
+            backbone, frames, [ep.task_prompts[0]] * len(frames), ep.state[i : i + batch_size], conditioning
         )
         hs.append(h.float().cpu().numpy().astype(np.float16))
         ms.append(m.cpu().numpy())
@@ -52,16 +55,17 @@ def episode_features(backbone, ep: Episode, batch_size: int = 64) -> tuple[np.nd
 class _WithFeatures:
     """``make(i)``: episode i of the source set (read in order) with its h^DE added."""
 
-    def __init__(self, backbone, src: Path, batch_size: int) -> None:
+    def __init__(self, backbone, src: Path, batch_size: int, conditioning: str = "domain_expert") -> None:
         from motvla.data.shards import IndexedStream, read_episodes
 
         self.backbone = backbone
         self.batch_size = batch_size
+        self.conditioning = conditioning
         self.stream = IndexedStream(lambda: read_episodes(src))
 
     def __call__(self, i: int) -> Episode:
         ep = self.stream(i)
-        ep.hde, ep.hde_mask = episode_features(self.backbone, ep, self.batch_size)
+        ep.hde, ep.hde_mask = episode_features(self.backbone, ep, self.batch_size, self.conditioning)
         ep.validate()
         return ep
 
@@ -76,6 +80,7 @@ def cache_features(
     part: tuple[int, int] | None = None,
     device: str = "auto",
     dtype: str = "float32",
+    conditioning: str = "domain_expert",
 ) -> dict[str, Any] | None:
     """Writes ``out``: the episodes of ``episodes`` with per-frame h^DE from the stage-1 checkpoint. Resumable.
 
@@ -84,7 +89,13 @@ def cache_features(
     rank 0 writes the manifest once all are there and returns it (the others return None). ``device``: ``auto``
     is this process's GPU (``LOCAL_RANK``) when there is one, else the CPU. ``dtype``: what the backbone reasons
     in, ``float32`` or ``bfloat16`` (half the memory: a 14B backbone in 29 GB instead of 58; h^DE differs by
-    bf16 rounding, about 1% of its range, and is stored as float16 either way)."""
+    bf16 rounding, about 1% of its range, and is stored as float16 either way). ``conditioning``: ``domain_expert``
+    (h^DE of a stage-1 checkpoint) or ``generalist`` (the generalist-only baseline: the hidden states of a stage-0
+    checkpoint's generalist, :func:`motvla.inference.frames.generalist_features`)."""
+    from motvla.inference.frames import CONDITIONINGS
+
+    if conditioning not in CONDITIONINGS:
+        raise ValueError(f"conditioning must be one of {list(CONDITIONINGS)}, got {conditioning!r}")
     if dtype not in _DTYPES:
         raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {dtype!r}")
     src = Path(episodes)
@@ -98,7 +109,16 @@ def cache_features(
     # on the same directory (or this part's) nests inside this one.
     with part_lock(out, (rank, world), "motvla data cache-features"):
         return _cache(
-            backbone_ckpt, src, Path(out), manifest, batch_size, progress, (rank, world), device, dtype
+            backbone_ckpt,
+            src,
+            Path(out),
+            manifest,
+            batch_size,
+            progress,
+            (rank, world),
+            device,
+            dtype,
+            conditioning,
         )
 
 
@@ -134,22 +154,25 @@ def _cache(
     part: tuple[int, int],
     device: str,
     dtype: str,
+    conditioning: str,
 ) -> dict[str, Any] | None:
     import torch
 
     from motvla.inference.checkpoints import backbone_ref, load_stage1
 
-    backbone, meta = load_stage1(backbone_ckpt)
+    stage = "generalist_pretrain" if conditioning == "generalist" else "de_sft"
+    backbone, meta = load_stage1(backbone_ckpt, stage=stage)
     backbone = backbone.to(_device(device), getattr(torch, dtype))
     features = {
         "dtype": dtype,
         "hde_dim": backbone.config.hidden_size,
         "num_queries": backbone.config.num_queries,
         "prompt": "first",
+        "conditioning": conditioning,
         "image_size": backbone.config.vision.image_size,
         "backbone": backbone_ref(meta),
     }
-    stamp = {**features["backbone"], "dtype": dtype}
+    stamp = {**features["backbone"], "dtype": dtype, "conditioning": conditioning}
     if part[0] == 0:
         _invalidate_stale(out, stamp)
     else:  # rank 0 removes another backbone's (or precision's) shards first
@@ -157,7 +180,7 @@ def _cache(
     per_shard = max(s["count"] for s in manifest["shards"])
     return write_shards(
         out,
-        _WithFeatures(backbone, src, batch_size),
+        _WithFeatures(backbone, src, batch_size, conditioning),
         manifest["num_samples"],
         fmt=EPISODE_FORMAT,
         prefix="features",
@@ -167,7 +190,7 @@ def _cache(
             "source": str(src),
             "features": features,
         },
-        desc=f"h^DE cache {src.parent.name}/{src.name}",
+        desc=f"{'h^DE' if conditioning == 'domain_expert' else 'generalist'} cache {src.parent.name}/{src.name}",
         progress=progress,
         part=part,
     )
@@ -190,7 +213,11 @@ def _wait_for_stamp(out: Path, ref: dict[str, Any], timeout: float = 3600.0) -> 
 def _same_cache(stamp: dict[str, Any], ref: dict[str, Any]) -> bool:
     """Whether shards stamped ``stamp`` were cached as ``ref`` asks: the same stage-1 weights, the same dtype (a
     stamp from before the dtype option was float32)."""
-    return stamp.get("trained_hash") == ref["trained_hash"] and stamp.get("dtype", "float32") == ref["dtype"]
+    return (
+        stamp.get("trained_hash") == ref["trained_hash"]
+        and stamp.get("dtype", "float32") == ref["dtype"]
+        and stamp.get("conditioning", "domain_expert") == ref["conditioning"]
+    )
 
 
 def _invalidate_stale(out: Path, ref: dict[str, Any]) -> None:

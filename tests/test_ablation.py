@@ -1,0 +1,159 @@
+"""`motvla ablate`: the table from a grid's outputs, and a small grid through every variant's stages (resumable)."""
+
+import json
+
+import numpy as np
+import pytest
+from tests.test_scenes import _episode
+
+from motvla.ablation import VARIANTS, Grid, collect, markdown, wilson, write_table
+from motvla.data.formats import EPISODE_FORMAT, VQA_FORMAT
+from motvla.data.procedural import procedural_sample
+from motvla.data.shards import write_shards
+from motvla.data.stats import compute_episode_stats
+from motvla.sim.dataset import write_robot_vqa, write_scene_vqa
+from motvla.sim.tasks import task
+
+
+def _test_metrics(path, general, motion, digest, fast=None):
+    path.mkdir(parents=True, exist_ok=True)
+    m = {"test/slow/general/token_acc": general, "test/slow/motion/token_acc": motion}
+    if fast is not None:
+        m.update({"test/fast/general/token_acc": fast[0], "test/fast/motion/token_acc": fast[1]})
+    (path / "test_metrics.json").write_text(
+        json.dumps({"metrics": m, "prediction_digest": {"slow/general": digest}})
+    )
+
+
+def _eval(path, successes):
+    path.mkdir(parents=True, exist_ok=True)
+    eps = [{"seed": i, "success_once": s, "error": None} for i, s in enumerate(successes)]
+    res = {"env_id": "StackCube-v1", "episodes": len(eps), "success_once": float(np.mean(successes)),
+           "success_at_end": 0.0, "errors": 0, "per_episode": eps}  # fmt: skip
+    (path / "results.json").write_text(json.dumps([res]))
+
+
+def test_the_table_reads_what_each_variant_ran(tmp_path):
+    _test_metrics(tmp_path / "stage0" / "test", 0.95, 0.05, "s0")
+    _test_metrics(tmp_path / "motvla" / "before", 0.95, 0.05, "s0", fast=(0.0, 0.0))
+    _test_metrics(tmp_path / "motvla" / "after", 0.95, 0.05, "s0", fast=(0.9, 0.92))
+    _test_metrics(tmp_path / "finetuned" / "before", 0.95, 0.05, "s0", fast=(0.0, 0.0))
+    _test_metrics(tmp_path / "finetuned" / "after", 0.70, 0.90, "changed", fast=(0.9, 0.95))
+    _eval(tmp_path / "motvla" / "eval", [True] * 30 + [False] * 70)
+    (tmp_path / "motvla" / "stage1").mkdir(parents=True)
+    (tmp_path / "motvla" / "stage1" / ".done.json").write_text(json.dumps({"argv": [], "seconds": 600.0}))
+    res = collect(tmp_path, ("generalist_only", "motvla", "finetuned", "dp"))
+    rows = res["rows"]
+    assert rows["generalist_only"]["slow_general"] == 0.95 and "fast_general" not in rows["generalist_only"]
+    assert (
+        rows["motvla"]["generalist_unchanged"] is True and rows["finetuned"]["generalist_unchanged"] is False
+    )
+    assert rows["finetuned"]["slow_general_before"] == 0.95 and rows["finetuned"]["slow_general"] == 0.70
+    assert rows["motvla"]["success"] == 0.3 and rows["motvla"]["success_ci"] == wilson(30, 100)
+    assert rows["dp"] == {}
+    assert res["seconds"] == {"motvla/stage1": 600.0}
+    md = markdown(res)
+    assert "0.30 [0.22, 0.40] (n=100)" in md and "(paper 0.78)" in md
+    assert "yes (bit-identical)" in md and "| no |" in md.replace(" (paper: N/A)", "")
+    write_table(tmp_path, res)
+    assert (tmp_path / "ablation.png").stat().st_size > 10_000 and (tmp_path / "ablation.md").is_file()
+
+
+def test_wilson_interval_is_the_textbook_one():
+    lo, hi = wilson(0, 100)  # at zero the interval still has width (the normal approximation gives [0, 0])
+    assert lo == 0.0 and 0.03 < hi < 0.04
+    lo, hi = wilson(50, 100)
+    assert abs(lo - 0.4038) < 1e-3 and abs(hi - 0.5962) < 1e-3
+
+
+def test_a_variant_outside_the_grid_is_named(tmp_path):
+    with pytest.raises(ValueError, match=r"unknown variants \['bagel'\]"):
+        Grid(out=tmp_path, variants=("bagel",))()
+
+
+# ---------------------------------------------------------------------- a small grid, end to end
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory):
+    """The layout of `motvla data default` with synthetic demos (both tasks' privileged layouts)."""
+    root = tmp_path_factory.mktemp("grid_data")
+    for split, n in (("train", 48), ("val", 16)):
+        write_shards(root / "shapes" / split, lambda i, s=split: procedural_sample(i, split=s, image_size=32), n,
+                     fmt=VQA_FORMAT, samples_per_shard=64, progress=False)  # fmt: skip
+    for env_id in ("PickCube-v1", "StackCube-v1"):
+        spec, d = task(env_id), root / "maniskill" / env_id
+        for split, seeds in (("train", range(4)), ("val", range(100, 102))):
+            eps = [_episode(env_id, s, T=24) for s in seeds]
+            write_shards(d / "episodes" / split, lambda i, e=eps: e[i], len(eps), fmt=EPISODE_FORMAT,
+                         samples_per_shard=2, progress=False,
+                         extra={"env_id": env_id, "split": split, "image_size": 32, "control_mode": spec.control_mode,
+                                "steps": list(spec.steps), "prompts": list(spec.prompts)})  # fmt: skip
+        stats = compute_episode_stats(d / "episodes" / "train", progress=False)["state"]
+        write_robot_vqa(d / "episodes" / "train", d / "vqa" / "train", 2, [0, 1], False, stats)
+        write_robot_vqa(d / "episodes" / "val", d / "vqa" / "val", 2, [0], False, stats)
+        write_robot_vqa(d / "episodes" / "val", d / "vqa" / "val_alt", 2, [1], False, stats)
+        compute_episode_stats(d / "episodes" / "val", progress=False)
+        write_scene_vqa(d / "episodes" / "train", d / "scenes" / "train", 2, progress=False)
+        write_scene_vqa(d / "episodes" / "val", d / "scenes" / "val", 2, progress=False)
+    return root
+
+
+@pytest.mark.slow
+def test_a_small_grid_runs_every_variant_through_its_stages_and_resumes(data_root, tmp_path):
+    from motvla.cli import main
+
+    ran = []
+
+    def run(argv):
+        ran.append(argv)
+        main(argv)
+
+    csv = f"trainer.logger={{class_path: lightning.pytorch.loggers.CSVLogger, init_args: {{save_dir: {tmp_path}/csv}}}}"
+    small = (csv, "trainer.limit_val_batches=1", "data.init_args.num_workers=0",
+             "data.init_args.batch_size=4", "data.init_args.samples_per_epoch=16",
+             "model.init_args.warmup_steps=1")  # a full learning rate from the first step  # fmt: skip
+    grid = Grid(out=tmp_path / "grid", data=str(data_root), stage0_steps=2, stage1_steps=2, stage2_steps=2,
+                episodes=0, overrides=small, run=run, log=lambda s: None)  # fmt: skip
+    res = grid()
+    kinds = [(a[0], a[1]) if a[0] == "data" else a[0] for a in ran]
+    # stage 0 (fit + test); three stage-1 variants (fit, before, after); four feature caches of two splits; five
+    # stage-2 fits
+    assert kinds.count("fit") == 1 + 3 + 5 and kinds.count("test") == 1 + 3 * 2
+    assert kinds.count(("data", "cache-features")) == 4 * 2
+    rows = res["rows"]
+    for name in ("scratch", "motvla", "finetuned"):
+        assert 0 <= rows[name]["fast_motion"] <= 1 and 0 <= rows[name]["slow_general"] <= 1, name
+    assert rows["motvla"]["generalist_unchanged"] is True  # frozen: the same predictions, sample by sample
+    assert rows["finetuned"]["generalist_unchanged"] is False  # trained (on the motion steps as dialogue too)
+    assert (
+        rows["generalist_only"]["slow_general"] is not None and "fast_general" not in rows["generalist_only"]
+    )
+    for name in VARIANTS:
+        assert (tmp_path / "grid" / name / "stage2" / "checkpoints" / "last.ckpt").is_file(), name
+    cached = json.loads(
+        (tmp_path / "grid" / "generalist_only" / "features" / "train" / "manifest.json").read_text()
+    )
+    assert cached["features"]["conditioning"] == "generalist"
+    assert cached["features"]["backbone"]["stage"] == "generalist_pretrain"
+    assert (tmp_path / "grid" / "ablation.md").is_file() and (tmp_path / "grid" / "ablation.png").is_file()
+    # a rerun resumes: every step is done, nothing runs again
+    ran.clear()
+    grid()
+    assert ran == []
+    # the generalist-only policy reasons as its cache was written: the generalist's hidden states, no motion step
+    from motvla.data.shards import read_episodes
+    from motvla.policy import Policy
+
+    policy = Policy.from_checkpoint(
+        tmp_path / "grid" / "generalist_only" / "stage2" / "checkpoints" / "last.ckpt"
+    )
+    assert policy.conditioning == "generalist"
+    ep = next(iter(read_episodes(tmp_path / "grid" / "generalist_only" / "features" / "val")))
+    h, mask, text = policy.reason(ep.rgb[0])
+    assert text == "" and h.shape[1:] == ep.hde.shape[1:] and bool(mask.all())
+    # float16 in the cache: within its rounding of the largest value
+    assert (
+        np.abs(h[0].float().numpy() - ep.hde[0].astype(np.float32)).max()
+        <= 2e-3 * np.abs(ep.hde[0]).max() + 1e-3
+    )

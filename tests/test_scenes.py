@@ -1,0 +1,186 @@
+"""Robot-scene descriptions (stage 0's general data): facts read from the privileged state, answers that are never
+motion steps, the layouts against a live ManiSkill environment."""
+
+import numpy as np
+import pytest
+
+from motvla.data import Source, VQADataModule
+from motvla.data.formats import Episode
+from motvla.data.shards import load_manifest, write_shards
+from motvla.model.prompting import META_TEMPLATE
+from motvla.sim.dataset import write_robot_vqa, write_scene_vqa
+from motvla.sim.scenes import LAYOUTS, Scene, episode_scene_samples, relation, scene_questions
+from motvla.sim.tasks import TASKS, task
+
+
+def _priv(env_id, tcp, objects, gap=0.08, grasped=0.0):
+    """A privileged state of ``env_id`` with the TCP and object positions given (identity orientations)."""
+    lay = LAYOUTS[env_id]
+    p = np.zeros(lay.width, np.float32)
+    p[lay.qpos.start + 7 : lay.qpos.start + 9] = gap / 2
+    p[lay.tcp_pose.start : lay.tcp_pose.start + 3] = tcp
+    for name, xyz in objects.items():
+        s = lay.objects[name]
+        p[s.start : s.start + 3] = xyz
+        p[s.start + 3] = 1.0
+    if lay.is_grasped is not None:
+        p[lay.is_grasped] = grasped
+    return p
+
+
+def test_facts_come_from_the_privileged_state():
+    # PickCube: the cube on the table below an open gripper
+    sc = Scene.from_state("PickCube-v1", _priv("PickCube-v1", (0, 0, 0.2), {"red cube": (0, 0, 0.02)}))
+    assert sc.gripper == "open" and sc.support("red cube") == "table"
+    answers = {k: a for k, _, a, _ in scene_questions(sc)}
+    assert answers["to_gripper/red cube"] == "It is below the gripper."
+    assert answers["colour"] == "It is red." and answers["count"] == "One."
+    # PickCube's own is_grasped flag, the cube lifted with it
+    sc = Scene.from_state(
+        "PickCube-v1", _priv("PickCube-v1", (0, 0, 0.1), {"red cube": (0, 0, 0.1)}, gap=0.04, grasped=1.0)
+    )
+    answers = {k: a for k, _, a, _ in scene_questions(sc)}
+    assert answers["gripper"] == "The gripper is holding the red cube."
+    assert answers["support/red cube"] == "It is lifted above the table."
+    assert answers["to_gripper/red cube"] == "It is in the gripper."
+    # StackCube (no is_grasped flag): fingers closed on the red cube, which sits on the green one
+    stack = {"red cube": (0.1, 0.0, 0.06), "green cube": (0.1, 0.0, 0.02)}
+    sc = Scene.from_state("StackCube-v1", _priv("StackCube-v1", (0.1, 0.0, 0.06), stack, gap=0.04))
+    answers = {k: a for k, _, a, _ in scene_questions(sc)}
+    assert sc.gripper == "holding" and answers["support/red cube"] == "It is on the green cube."
+    assert answers["to_object/red cube"] == "It is on top of the green cube."
+    assert answers["objects"] == "A red cube and a green cube." and answers["count"] == "Two."
+    # closed on nothing
+    apart = {"red cube": (0.1, 0.1, 0.02), "green cube": (0.1, -0.1, 0.02)}
+    sc = Scene.from_state("StackCube-v1", _priv("StackCube-v1", (0.1, 0.1, 0.2), apart, gap=0.0))
+    assert sc.gripper == "closed"
+    answers = {k: a for k, _, a, _ in scene_questions(sc)}
+    assert answers["to_object/red cube"] == "It is to the left of the green cube."  # +y is the robot's left
+
+
+def test_relations_name_the_largest_difference_and_are_at_within_the_margin():
+    assert relation(np.array([0.1, 0.0, 0.0]), np.zeros(3)) == "in front of"
+    assert relation(np.array([0.0, -0.1, 0.05]), np.zeros(3)) == "to the right of"
+    assert relation(np.array([0.0, 0.0, -0.04]), np.zeros(3)) == "below"
+    assert relation(np.array([0.02, -0.02, 0.01]), np.zeros(3)) is None
+
+
+def test_a_state_of_another_width_is_refused():
+    with pytest.raises(ValueError, match="42 values"):
+        Scene.from_state("PickCube-v1", np.zeros(48, np.float32))
+    with pytest.raises(ValueError, match="no privileged-state layout"):
+        Scene.from_state("PegInsertionSide-v1", np.zeros(48, np.float32))
+
+
+def _episode(env_id, seed, T=12):
+    rng = np.random.default_rng(seed)
+    spec = task(env_id)
+    names = list(LAYOUTS[env_id].objects)
+    priv = np.stack(
+        [
+            _priv(
+                env_id,
+                rng.uniform(-0.1, 0.2, 3),
+                {n: rng.uniform(-0.1, 0.1, 3) for n in names},
+                gap=float(rng.uniform(0, 0.08)),
+                grasped=float(rng.random() < 0.5),
+            )
+            for _ in range(T)
+        ]
+    )
+    return Episode(
+        key=f"{env_id}-seed{seed:07d}",
+        rgb=rng.integers(0, 255, (T, 32, 32, 3), dtype=np.uint8),
+        state=rng.normal(size=(T, 25)).astype(np.float32),
+        actions=rng.normal(size=(T, 4)).astype(np.float32),
+        step=np.sort(rng.integers(0, len(spec.steps), T)),
+        step_texts=list(spec.steps),
+        task_prompts=list(spec.prompts),
+        env_id=env_id,
+        control_mode=spec.control_mode,
+        seed=seed,
+        success=True,
+        privileged=priv,
+    )
+
+
+def test_samples_regenerate_bit_for_bit_and_vary_their_phrasing():
+    ep = _episode("StackCube-v1", 3, T=40)
+    a, b = list(episode_scene_samples(ep, 2)), list(episode_scene_samples(ep, 2))
+    assert [(s.key, s.prompt, s.answer) for s in a] == [(s.key, s.prompt, s.answer) for s in b]
+    assert len(a) == 2 * 20 and len({s.key for s in a}) == len(a)
+    assert len({s.prompt for s in a}) > 8  # several kinds, several phrasings each
+    assert {s.mode for s in a} <= {"fast", "slow"}
+
+
+@pytest.fixture(scope="module")
+def sets(tmp_path_factory):
+    """An episode set of both tasks, its robot VQA (motion steps) and its scene descriptions, as the data commands
+    write them."""
+    root = tmp_path_factory.mktemp("scenes")
+    eps = [_episode(e, s) for e in ("PickCube-v1", "StackCube-v1") for s in range(3)]
+    write_shards(root / "episodes", lambda i: eps[i], len(eps), fmt="motvla.episode", samples_per_shard=4,
+                 progress=False)  # fmt: skip
+    write_robot_vqa(root / "episodes", root / "vqa", 2, [0], progress=False)
+    write_scene_vqa(root / "episodes", root / "scenes", 2, progress=False)
+    return root
+
+
+def test_stage0_data_never_holds_a_motion_step_label(sets):
+    """Every answer stage 0 reads from the scene set (through the data module, as it trains) is checked against every
+    motion step of every task; the robot VQA of the same frames is what stage 0 refuses."""
+    steps = {t for spec in TASKS.values() for t in spec.steps}
+    dm = VQADataModule(train=[Source(str(sets / "scenes"))], val=[Source(str(sets / "scenes"))], num_workers=0,
+                       answer_mode="slow", batch_size=8, samples_per_epoch=None, resample=False)  # fmt: skip
+    assert dm.motion_step_sources() == []
+    dm_robot = VQADataModule(train=[Source(str(sets / "vqa"))], num_workers=0)
+    assert dm_robot.motion_step_sources() == [str(sets / "vqa")]
+    dm.setup("fit")
+    seen = 0
+    for batch in dm.train_dataloader():
+        for prompt, answer in zip(batch["prompt"], batch["answer"], strict=True):
+            assert answer not in steps and not any(s in answer for s in steps), answer
+            assert "meta task" not in prompt.lower() and META_TEMPLATE.split("{")[0] not in prompt
+            seen += 1
+    assert seen == load_manifest(sets / "scenes")["num_samples"] == 6 * 6 * 2
+    assert "episodes" not in load_manifest(sets / "scenes")  # the marker of motion-step sets
+
+
+def test_fast_answers_fit_the_queries(sets, tokenizer):
+    import webdataset as wds
+
+    from motvla.data.formats import VQASample
+    from motvla.data.shards import shard_urls
+
+    samples = [VQASample.from_wds(r) for r in wds.DataPipeline(wds.SimpleShardList(shard_urls(sets / "scenes")),
+                                                                wds.tarfile_to_samples())]  # fmt: skip
+    longest = max(len(tokenizer(s.answer)["input_ids"]) + 1 for s in samples if s.mode == "fast")
+    assert longest <= 16  # the debug preset's queries decode them in one pass (with EOS)
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("env_id", sorted(LAYOUTS))
+def test_layouts_are_maniskills_state_observation(env_id):
+    """The slices of :data:`LAYOUTS` read the live environment's own poses out of its flattened state observation."""
+    pytest.importorskip("mani_skill", reason="ManiSkill is an optional extra: pip install -e '.[sim]'")
+    from motvla.sim.env import make_env
+
+    env = make_env(env_id, obs_mode="state")
+    try:
+        obs, _ = env.reset(seed=5)
+        for _ in range(3):
+            obs, *_ = env.step(env.action_space.sample())
+        p = obs[0].cpu().numpy() if obs.ndim == 2 else obs.cpu().numpy()
+        lay, u = LAYOUTS[env_id], env.unwrapped
+        assert p.shape == (lay.width,)
+        np.testing.assert_allclose(p[lay.qpos], u.agent.robot.get_qpos()[0].numpy(), atol=1e-5)
+        np.testing.assert_allclose(p[lay.tcp_pose], u.agent.tcp.pose.raw_pose[0].numpy(), atol=1e-5)
+        actors = (
+            {"red cube": u.cube} if env_id == "PickCube-v1" else {"red cube": u.cubeA, "green cube": u.cubeB}
+        )
+        for name, actor in actors.items():
+            np.testing.assert_allclose(p[lay.objects[name]], actor.pose.raw_pose[0].numpy(), atol=1e-5)
+        if lay.is_grasped is not None:
+            assert p[lay.is_grasped] == float(u.agent.is_grasping(u.cube)[0])
+    finally:
+        env.close()
