@@ -157,3 +157,34 @@ def test_a_small_grid_runs_every_variant_through_its_stages_and_resumes(data_roo
         np.abs(h[0].float().numpy() - ep.hde[0].astype(np.float32)).max()
         <= 2e-3 * np.abs(ep.hde[0]).max() + 1e-3
     )
+
+
+def test_every_variants_stage_files_parse(tmp_path, capsys):
+    """A dry run writes each step's stage file without running it; each parses as its stage's LightningCLI
+    config (classes, arguments and types checked) and reads the variant's own settings."""
+    import yaml
+
+    from motvla.cli import main
+
+    res = Grid(out=tmp_path / "grid", dry_run=True, log=lambda s: None)()
+    names = {p.rsplit("/", 1)[1] for p in res["configs"]}
+    assert {"stage0-fit.yaml", "stage0-test.yaml", "dp-stage2.yaml", "generalist_only-stage2.yaml"} <= names
+    for v in ("scratch", "motvla", "finetuned"):
+        assert {f"{v}-stage1.yaml", f"{v}-before.yaml", f"{v}-after.yaml", f"{v}-stage2.yaml"} <= names
+    assert not (tmp_path / "grid" / "stage0" / "fit" / ".done.json").exists()  # nothing ran
+    for path in res["configs"]:
+        sub = "test" if path.endswith(("-test.yaml", "-before.yaml", "-after.yaml")) else "fit"
+        with pytest.raises(SystemExit) as e:
+            main([sub, "--config", path, "--print_config"])
+        assert e.value.code in (0, None), path
+    cfg = lambda n: yaml.safe_load((tmp_path / "grid" / "configs" / n).read_text())  # noqa: E731
+    m = cfg("motvla-stage1.yaml")["model"]["init_args"]
+    assert m["preset"] is None and m["generalist_ckpt"].endswith("stage0/fit/checkpoints/last.ckpt")
+    assert m["model_overrides"]["state_dim"] == 0 and m["variant"] == "expert"
+    ft = cfg("finetuned-stage1.yaml")
+    assert ft["model"]["init_args"]["variant"] == "generalist" and ft["model"]["init_args"]["slow_loss_weight"] == 1.0
+    assert [s["answer_mode"] for s in ft["data"]["init_args"]["train"] if "answer_mode" in s] == ["slow", "slow"]
+    assert cfg("scratch-stage1.yaml")["model"]["init_args"]["variant"] == "scratch"
+    assert cfg("dp-stage2.yaml")["model"]["init_args"]["hde"] == "none"
+    assert cfg("generalist_only-stage2.yaml")["data"]["init_args"]["train"].endswith("generalist_only/features/train")
+    assert cfg("motvla-stage1.yaml")["trainer"]["logger"]["init_args"]["group"] == "motvla"

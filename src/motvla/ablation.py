@@ -106,6 +106,8 @@ class Grid:
     policy: bool = True
     overrides: tuple[str, ...] = ()
     """``key=value`` (dotted, YAML values) applied to every derived stage file, e.g. ``data.init_args.num_workers=0``."""
+    dry_run: bool = False
+    """Write every step's stage file and print its command, run nothing (the variants as configs)."""
     run: Callable[[list[str]], None] | None = None
     """How a ``motvla`` command runs (argv without the program name); default a subprocess."""
     log: Callable[[str], None] = print
@@ -212,6 +214,8 @@ class Grid:
             argv = [*argv, "--ckpt_path", str(d / "checkpoints" / "last.ckpt")]
             self.log(f"[motvla ablate] {variant}/{step}: resuming from its last.ckpt")
         self.log(f"[motvla ablate] {variant}/{step}: motvla {' '.join(argv)}")
+        if self.dry_run:
+            return {"argv": argv}
         t0 = time.perf_counter()
         self._motvla(argv)
         rec = {"argv": argv, "seconds": round(time.perf_counter() - t0, 1)}
@@ -306,6 +310,8 @@ class Grid:
                 ckpt = self.stage2(v, backbone)
                 if self.episodes > 0:
                     self.evaluate(v, ckpt)
+        if self.dry_run:
+            return {"configs": sorted(str(p) for p in (self.out / "configs").glob("*.yaml"))}
         results = collect(self.out, self.variants)
         results["wall_seconds_this_call"] = round(time.perf_counter() - t0, 1)
         write_table(self.out, results)

@@ -304,6 +304,7 @@ def ablate(
     episodes: int = 100,
     policy: bool = True,
     set: list[str] | None = None,
+    dry_run: bool = False,
 ) -> None:
     """The paper's ablation table in miniature: the grid of variants through every stage, resumable.
 
@@ -322,6 +323,8 @@ def ablate(
         policy: run stage 2 and the evaluation (false: the reasoning rows only).
         set: ``key=value`` overrides (dotted keys, YAML values) applied to every derived stage file, e.g.
             ``data.init_args.num_workers=0``.
+        dry_run: write every step's stage file (``<out>/configs/<variant>-<step>.yaml``) and print its command; run
+            nothing.
     """
     from motvla.ablation import VARIANTS, Grid, markdown
 
@@ -336,7 +339,11 @@ def ablate(
         episodes=episodes,
         policy=policy,
         overrides=tuple(set or ()),
+        dry_run=dry_run,
     )
     results = grid()
+    if dry_run:
+        print(f"[motvla ablate] {len(results['configs'])} stage files -> {Path(out) / 'configs'}")
+        return
     print(markdown(results))
     print(f"[motvla ablate] table -> {Path(out) / 'ablation.md'}, figure -> {Path(out) / 'ablation.png'}")
