@@ -182,9 +182,17 @@ def test_every_variants_stage_files_parse(tmp_path, capsys):
     assert m["preset"] is None and m["generalist_ckpt"].endswith("stage0/fit/checkpoints/last.ckpt")
     assert m["model_overrides"]["state_dim"] == 0 and m["variant"] == "expert"
     ft = cfg("finetuned-stage1.yaml")
-    assert ft["model"]["init_args"]["variant"] == "generalist" and ft["model"]["init_args"]["slow_loss_weight"] == 1.0
-    assert [s["answer_mode"] for s in ft["data"]["init_args"]["train"] if "answer_mode" in s] == ["slow", "slow"]
+    assert (
+        ft["model"]["init_args"]["variant"] == "generalist"
+        and ft["model"]["init_args"]["slow_loss_weight"] == 1.0
+    )
+    assert [s["answer_mode"] for s in ft["data"]["init_args"]["train"] if "answer_mode" in s] == [
+        "slow",
+        "slow",
+    ]
     assert cfg("scratch-stage1.yaml")["model"]["init_args"]["variant"] == "scratch"
     assert cfg("dp-stage2.yaml")["model"]["init_args"]["hde"] == "none"
-    assert cfg("generalist_only-stage2.yaml")["data"]["init_args"]["train"].endswith("generalist_only/features/train")
+    assert cfg("generalist_only-stage2.yaml")["data"]["init_args"]["train"].endswith(
+        "generalist_only/features/train"
+    )
     assert cfg("motvla-stage1.yaml")["trainer"]["logger"]["init_args"]["group"] == "motvla"
