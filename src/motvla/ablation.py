@@ -164,16 +164,17 @@ class Grid:
         return path
 
     def _eval_sources(self, slow_only: bool) -> list[dict[str, Any]]:
-        """The held-out sets of the table: general (shapes + robot scenes) and the robot motion steps, scored
-        fast (names ``fast/...``, fast-mode samples) and slow (every sample as dialogue)."""
-        general = [f"{self.data}/shapes/val", *(f"{self.data}/maniskill/{t}/scenes/val" for t in TASKS)]
-        motion = [f"{self.data}/maniskill/{t}/vqa/val" for t in TASKS]
+        """The held-out sets of the table: the general set (shapes VQA + robot-scene descriptions) and the robot
+        motion steps, scored fast (names ``fast/...``, the fast-mode samples) and slow (every sample as dialogue)."""
+        sets = {
+            "shapes": [f"{self.data}/shapes/val"],
+            "scenes": [f"{self.data}/maniskill/{t}/scenes/val" for t in TASKS],
+            "motion": [f"{self.data}/maniskill/{t}/vqa/val" for t in TASKS],
+        }
         out = []
         if not slow_only:
-            out += [{"shards": s, "name": "fast/general"} for s in general]
-            out += [{"shards": s, "name": "fast/motion"} for s in motion]
-        out += [{"shards": s, "name": "general", "answer_mode": "slow"} for s in general]
-        out += [{"shards": s, "name": "motion", "answer_mode": "slow"} for s in motion]
+            out += [{"shards": s, "name": f"fast/{k}"} for k, v in sets.items() for s in v]
+        out += [{"shards": s, "name": k, "answer_mode": "slow"} for k, v in sets.items() for s in v]
         return out
 
     def _test_file(self, cfg: dict[str, Any], variant: str, step: str, slow_only: bool) -> dict[str, Any]:
@@ -184,6 +185,7 @@ class Grid:
         if "WandbLogger" in str(log.get("class_path", "")):
             log["init_args"].update(save_dir=str(d), name=f"{variant}/{step}", job_type=step)
         cfg["trainer"]["limit_test_batches"] = None
+        cfg["model"]["init_args"]["max_val_records"] = 1_000_000  # every held-out sample scored
         cfg["trainer"]["callbacks"] = [
             cb
             for cb in cfg["trainer"]["callbacks"]
@@ -326,6 +328,24 @@ def _metrics(path: Path) -> dict[str, Any] | None:
     return json.loads(f.read_text()) if f.is_file() else None
 
 
+GENERAL = ("shapes", "scenes")
+"""The general set: the procedural shapes VQA and the robot-scene descriptions."""
+
+
+def _acc(m: dict[str, Any], sources: tuple[str, ...]) -> float | None:
+    """Token accuracy over ``sources`` together (their target tokens pooled), None if none was scored."""
+    tokens = [m.get("tokens", {}).get(s) for s in sources]
+    tokens = [t for t in tokens if t is not None]
+    if not tokens or sum(t[1] for t in tokens) == 0:
+        return None
+    return sum(t[0] for t in tokens) / sum(t[1] for t in tokens)
+
+
+def _digest(m: dict[str, Any], sources: tuple[str, ...]) -> tuple | None:
+    got = tuple(m["prediction_digest"].get(s) for s in sources)
+    return None if any(g is None for g in got) else got
+
+
 def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
     """The 95% Wilson score interval of a success rate (sound at 0 and 1, unlike the normal approximation)."""
     if n == 0:
@@ -350,19 +370,18 @@ def collect(out: Path, variants: tuple[str, ...] = tuple(VARIANTS)) -> dict[str,
         before = _metrics(out / name / "before")
         if v.stage1 is None and v.generalist == "stage0":
             after = before = stage0  # no stage 1: the generalist is stage 0's, untouched
+        slow_general = tuple(f"slow/{s}" for s in GENERAL)
         if after is not None:
-            m = after["metrics"]
-            r["slow_general"] = m.get("test/slow/general/token_acc")
-            r["slow_motion"] = m.get("test/slow/motion/token_acc")
+            r["slow_general"] = _acc(after, slow_general)
+            r["slow_motion"] = _acc(after, ("slow/motion",))
             if v.stage1 is not None:
-                r["fast_general"] = m.get("test/fast/general/token_acc")
-                r["fast_motion"] = m.get("test/fast/motion/token_acc")
+                r["fast_general"] = _acc(after, tuple(f"fast/{s}" for s in GENERAL))
+                r["fast_shapes"] = _acc(after, ("fast/shapes",))
+                r["fast_motion"] = _acc(after, ("fast/motion",))
         if before is not None and after is not None:
-            r["slow_general_before"] = before["metrics"].get("test/slow/general/token_acc")
-            key = "slow/general"
-            r["generalist_unchanged"] = before["prediction_digest"].get(key) is not None and before[
-                "prediction_digest"
-            ].get(key) == after["prediction_digest"].get(key)
+            r["slow_general_before"] = _acc(before, slow_general)
+            b, a = _digest(before, slow_general), _digest(after, slow_general)
+            r["generalist_unchanged"] = b is not None and b == a
         ev = out / name / "eval" / "results.json"
         if ev.is_file():
             res = json.loads(ev.read_text())[0]
@@ -380,6 +399,7 @@ ROWS = (
     ("Slow reasoning", "general set (TA)", "slow_general"),
     ("Slow reasoning", "robot motion steps (TA)", "slow_motion"),
     ("Fast reasoning", "general set (TA)", "fast_general"),
+    ("Fast reasoning", "of which the shapes VQA (stage 1 trains on it)", "fast_shapes"),
     ("Fast reasoning", "robot motion steps (TA)", "fast_motion"),
     ("Forgetting", "general set slow TA before stage 1", "slow_general_before"),
     ("Forgetting", "generalist predictions unchanged", "generalist_unchanged"),

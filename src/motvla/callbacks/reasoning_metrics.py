@@ -291,6 +291,14 @@ class ReasoningMetrics(L.Callback):
                 {
                     "metrics": self.last,
                     "records": {k: sum(r["source"] == k for r in records) for k in digests},
+                    # [correct, total] target tokens per source: sets can be merged exactly (token accuracy)
+                    "tokens": {
+                        k: [
+                            sum(r["correct"] for r in records if r["source"] == k),
+                            sum(r["total"] for r in records if r["source"] == k),
+                        ]
+                        for k in digests
+                    },
                     "prediction_digest": {k: d.hexdigest() for k, d in digests.items()},
                 },
             )
