@@ -16,12 +16,17 @@ from motvla.sim.tasks import task
 
 
 def _test_metrics(path, general, motion, digest, fast=None):
+    """A test's result as ReasoningMetrics writes it: [correct, total] tokens per source (the general set's are
+    split over shapes and scenes, 100 target tokens each) and a digest per source."""
     path.mkdir(parents=True, exist_ok=True)
-    m = {"test/slow/general/token_acc": general, "test/slow/motion/token_acc": motion}
+    tokens = {"slow/shapes": [round(100 * general), 100], "slow/scenes": [round(100 * general), 100],
+              "slow/motion": [round(100 * motion), 100]}  # fmt: skip
     if fast is not None:
-        m.update({"test/fast/general/token_acc": fast[0], "test/fast/motion/token_acc": fast[1]})
+        tokens.update({"fast/shapes": [round(100 * fast[0]), 100], "fast/scenes": [0, 100],
+                       "fast/motion": [round(100 * fast[1]), 100]})  # fmt: skip
+    digests = {k: f"{digest}-{k}" for k in tokens}
     (path / "test_metrics.json").write_text(
-        json.dumps({"metrics": m, "prediction_digest": {"slow/general": digest}})
+        json.dumps({"metrics": {}, "tokens": tokens, "prediction_digest": digests})
     )
 
 
@@ -49,6 +54,8 @@ def test_the_table_reads_what_each_variant_ran(tmp_path):
         rows["motvla"]["generalist_unchanged"] is True and rows["finetuned"]["generalist_unchanged"] is False
     )
     assert rows["finetuned"]["slow_general_before"] == 0.95 and rows["finetuned"]["slow_general"] == 0.70
+    # the general set pools shapes and scenes (fast: 90 of 100 shapes tokens, none of the scenes' 100)
+    assert rows["motvla"]["fast_general"] == 0.45 and rows["motvla"]["fast_shapes"] == 0.9
     assert rows["motvla"]["success"] == 0.3 and rows["motvla"]["success_ci"] == wilson(30, 100)
     assert rows["dp"] == {}
     assert res["seconds"] == {"motvla/stage1": 600.0}
