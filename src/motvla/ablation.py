@@ -241,7 +241,6 @@ class Grid:
     def stage0(self) -> Path:
         def edit(cfg):
             cfg["data"]["init_args"]["val"] = self._eval_sources(slow_only=True)
-            cfg["trainer"]["limit_val_batches"] = cfg["trainer"].get("limit_val_batches")
 
         ckpt, cfg, _ = self._fit("generalist_pretrain", "stage0", "fit", self.stage0_steps, edit)
         self._test(cfg, "stage0", "test", ckpt, slow_only=True)
