@@ -316,7 +316,7 @@ class ReasoningMetrics(L.Callback):
                 acc = sum(r["correct"] for r in rs) / max(1, sum(r["total"] for r in rs))
                 metrics[f"{prefix}/{src}/token_acc"] = acc
                 metrics[f"{prefix}/{src}/exact_match"] = sum(
-                    r["prediction"] == r["target"] for r in rs
+                    r["exact"] if "exact" in r else r["prediction"] == r["target"] for r in rs
                 ) / len(rs)
             try:
                 if self._scorer is None:

@@ -407,9 +407,11 @@ class DomainExpertSFT(L.LightningModule):
                     "prediction": tok.decode(ids, skip_special_tokens=True).strip(),
                     "correct": int(st["correct"][i].sum()),
                     "total": int(st["valid"][i].sum()),
-                    "nll": float(
-                        st["nll"][i]
-                    ),  # summed over the answer: any change of the generalist shows here
+                    # summed over the answer: any change of the generalist shows here
+                    "nll": float(st["nll"][i]),
+                    # every token right; the decoded text would not tell (a model that copies its input decodes,
+                    # one position behind, to the target's text once stripped)
+                    "exact": bool(st["correct"][i].sum() == st["valid"][i].sum()),
                     "image": None,
                 }
             )
