@@ -365,7 +365,13 @@ class DomainExpertSFT(L.LightningModule):
         """Fast reasoning of the fast-mode samples (records under their source) and, where the batch has slow-mode
         samples (dialogue answers, e.g. a val source with ``answer_mode: slow``), the generalist's teacher-forced slow
         reasoning of them (records under ``slow/<source>``)."""
-        if any(m == "slow" for m in batch["mode"]):
+        has_slow = any(m == "slow" for m in batch["mode"])
+        trainer = self._trainer
+        if trainer is not None and trainer.world_size > 1:
+            # a sharded forward (FSDP2, ZeRO-3) gathers parameters: every rank runs the slow pass or none does
+            flag = torch.tensor(float(has_slow), device=batch["input_ids"].device)
+            has_slow = bool(trainer.strategy.reduce(flag, reduce_op="max") > 0)
+        if has_slow:
             self._slow_records(batch, self._slow_tokens(batch)[1])
         # every batch logs the loss (its rows without query targets add nothing), so that every rank logs alike
         loss, st = self._fast_loss(batch, full_logits=True)
