@@ -280,10 +280,13 @@ class ReasoningMetrics(L.Callback):
             from motvla.locks import write_json_atomic
 
             digests: dict[str, Any] = defaultdict(hashlib.sha256)
+            tokens: dict[str, list[int]] = defaultdict(lambda: [0, 0])
             for r in sorted(records, key=lambda r: (r["source"], r["key"])):
                 digests[r["source"]].update(
                     json.dumps([r["key"], r["prediction"], r["correct"], r.get("nll")]).encode()
                 )
+                tokens[r["source"]][0] += r["correct"]
+                tokens[r["source"]][1] += r["total"]
             out = Path(trainer.default_root_dir) / "test_metrics.json"
             out.parent.mkdir(parents=True, exist_ok=True)
             write_json_atomic(
@@ -292,13 +295,7 @@ class ReasoningMetrics(L.Callback):
                     "metrics": self.last,
                     "records": {k: sum(r["source"] == k for r in records) for k in digests},
                     # [correct, total] target tokens per source: sets can be merged exactly (token accuracy)
-                    "tokens": {
-                        k: [
-                            sum(r["correct"] for r in records if r["source"] == k),
-                            sum(r["total"] for r in records if r["source"] == k),
-                        ]
-                        for k in digests
-                    },
+                    "tokens": dict(tokens),
                     "prediction_digest": {k: d.hexdigest() for k, d in digests.items()},
                 },
             )

@@ -3,7 +3,7 @@
 The shipped layouts (``scripts/demo.sh``, the README) tell what a path is from its parts::
 
     <root>/default/{shapes,maniskill}/...           motvla data default --out <root>/default
-    <out>/<Env-vN>/{episodes,vqa,scenes}/<split>           motvla data maniskill --env <Env-vN> --episodes 100 --out <out>
+    <out>/<Env-vN>/{episodes,vqa,scenes}/<split>    motvla data maniskill --env <Env-vN> --episodes 100 --out <out>
     .../features/<Env-vN>/<split>                   motvla data cache-features --ckpt ... --episodes ... --out <path>
 
 Anything else gets the list of ``motvla data`` commands that write shard sets.

@@ -404,6 +404,7 @@ class DomainExpertSFT(L.LightningModule):
             if batch["mode"][i] != "slow" or len(self.val_records) >= self.hparams.max_val_records:
                 continue
             ids = st["pred"][i][st["valid"][i]].tolist()
+            correct, total = int(st["correct"][i].sum()), int(st["valid"][i].sum())
             self.val_records.append(
                 {
                     "source": f"slow/{batch['source'][i]}",
@@ -411,13 +412,13 @@ class DomainExpertSFT(L.LightningModule):
                     "prompt": batch["prompt"][i],
                     "target": batch["answer"][i],
                     "prediction": tok.decode(ids, skip_special_tokens=True).strip(),
-                    "correct": int(st["correct"][i].sum()),
-                    "total": int(st["valid"][i].sum()),
+                    "correct": correct,
+                    "total": total,
                     # summed over the answer: any change of the generalist shows here
                     "nll": float(st["nll"][i]),
                     # every token right; the decoded text would not tell (a model that copies its input decodes,
                     # one position behind, to the target's text once stripped)
-                    "exact": bool(st["correct"][i].sum() == st["valid"][i].sum()),
+                    "exact": correct == total,
                     "image": None,
                 }
             )
