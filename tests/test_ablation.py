@@ -62,6 +62,8 @@ def test_the_table_reads_what_each_variant_ran(tmp_path):
     md = markdown(res)
     assert "0.30 [0.22, 0.40] (n=100)" in md and "(paper 0.78)" in md
     assert "yes (bit-identical)" in md and "| no |" in md.replace(" (paper: N/A)", "")
+    # the action expert row: trained where stage 2 ran (motvla's eval), not run elsewhere
+    assert "| Component | Action expert | not run | fine-tuned | not run | not run |" in md
     write_table(tmp_path, res)
     assert (tmp_path / "ablation.png").stat().st_size > 10_000 and (tmp_path / "ablation.md").is_file()
 

@@ -437,7 +437,10 @@ def markdown(results: dict[str, Any]) -> str:
     for i, part in enumerate(
         ("Generalist (slow reasoning)", "Domain expert (fast reasoning)", "Action expert")
     ):
-        lines.append(f"| Component | {part} | " + " | ".join(COMPONENTS[n][i] for n in names) + " |")
+        cells = [COMPONENTS[n][i] for n in names]
+        if i == 2:  # the action expert is trained only where the grid ran stage 2 (not with --policy false)
+            cells = [c if "success" in results["rows"][n] else "not run" for c, n in zip(cells, names)]
+        lines.append(f"| Component | {part} | " + " | ".join(cells) + " |")
     for group, label, key in ROWS:
         cells = [_cell(results["rows"][n], key, VARIANTS[n].paper) for n in names]
         lines.append(f"| {group} | {label} | " + " | ".join(cells) + " |")
