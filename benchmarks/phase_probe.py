@@ -79,7 +79,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default="data/default/maniskill")
     ap.add_argument("--tasks", nargs="+", default=["PickCube-v1", "StackCube-v1"])
-    ap.add_argument("--size", type=int, default=None, help="frame size (default: the backbone's)")
+    ap.add_argument("--size", type=int, default=None, help="the CNN's frame size (default: the backbone's)")
     ap.add_argument("--ckpt", default=None, help="a stage-1 checkpoint (default: the debug preset, seed 0)")
     ap.add_argument("--epochs", type=int, default=30)
     a = ap.parse_args()
@@ -95,7 +95,8 @@ def main() -> None:
         m = DomainExpertSFT(preset="debug")
         m.configure_model()
         model = m.model.eval()
-    size = a.size or model.config.vision.image_size
+    tower_size = model.config.vision.image_size  # the tower reads frames at its own resolution
+    size = a.size or tower_size
 
     class AttnPool(nn.Module):
         def __init__(self, d: int, k: int, q: int = 4) -> None:
@@ -117,6 +118,11 @@ def main() -> None:
         )  # fmt: skip
 
     rows = []
+
+    def add(row):
+        rows.append(row)
+        print("  " + "  ".join(f"{x:.3f}" if isinstance(x, float) else str(x) for x in row), flush=True)
+
     for task in a.tasks:
         root = Path(a.data) / task
         (ft, lt, kt), (fv, lv, kv) = _vqa(root / "vqa" / "train"), _vqa(root / "vqa" / "val")
@@ -126,22 +132,20 @@ def main() -> None:
         px = {s: torch.stack([torch.from_numpy(np.array(resize_image(f, size))) for f in fr]).permute(0, 3, 1, 2).float() / 255
               for s, fr in (("t", ft), ("v", fv))}  # fmt: skip
         torch.manual_seed(0)
-        rows.append(
-            (task, f"cnn on {size} px frames", *_fit(cnn(len(classes)), px["t"], yt, px["v"], yv, a.epochs))
-        )
+        add((task, f"cnn on {size} px frames", *_fit(cnn(len(classes)), px["t"], yt, px["v"], yv, a.epochs)))
         with torch.no_grad():
             tok = {
-                s: torch.cat([model.vision(preprocess_images([resize_image(f, size) for f in fr[i : i + 128]], size))
+                s: torch.cat([model.vision(preprocess_images([resize_image(f, tower_size) for f in fr[i : i + 128]], tower_size))
                               for i in range(0, len(fr), 128)]).float()
                 for s, fr in (("t", ft), ("v", fv))
             }  # fmt: skip
         mu, sd = tok["t"].mean((0, 1)), tok["t"].std((0, 1)) + 1e-6
         torch.manual_seed(0)
         net = AttnPool(tok["t"].shape[-1], len(classes))
-        rows.append(
+        add(
             (
                 task,
-                "frozen tower + attention pooling",
+                f"frozen tower ({tower_size} px) + attention pooling",
                 *_fit(net, (tok["t"] - mu) / sd, yt, (tok["v"] - mu) / sd, yv, 2 * a.epochs),
             )
         )
@@ -157,11 +161,9 @@ def main() -> None:
             nn.ReLU(),
             nn.Linear(128, len(classes)),
         )
-        rows.append(
-            (task, "mlp on robot state", *_fit(mlp, (st - mu) / sd, yt, (sv - mu) / sd, yv, 6 * a.epochs))
-        )
+        add((task, "mlp on robot state", *_fit(mlp, (st - mu) / sd, yt, (sv - mu) / sd, yv, 6 * a.epochs)))
         majority = max(lv.count(c) for c in classes) / len(lv)
-        rows.append((task, "majority class", float("nan"), majority))
+        add((task, "majority class", float("nan"), majority))
         print(f"{task}: {len(lt)} train / {len(lv)} val frames, {len(classes)} motion steps", flush=True)
     print(f"\n{'task':<16}{'classifier':<36}{'train acc':>10}{'val acc':>10}")
     for task, name, tr, va in rows:
