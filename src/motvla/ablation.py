@@ -261,7 +261,7 @@ class Grid:
                 ]
 
         ckpt, cfg, _ = self._fit("de_sft", v.name, "stage1", self.stage1_steps, edit)
-        self._test(cfg, v.name, "before", None, slow_only=True)  # only its slow rows are read
+        self._test(cfg, v.name, "before", None, slow_only=False)
         self._test(cfg, v.name, "after", ckpt, slow_only=False)
         return ckpt
 
