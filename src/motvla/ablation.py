@@ -261,6 +261,8 @@ class Grid:
                 ]
 
         ckpt, cfg, _ = self._fit("de_sft", v.name, "stage1", self.stage1_steps, edit)
+        # the same sources as "after", so the same batches: the digests are compared bit for bit, and batches of
+        # other samples pad (and so round) differently
         self._test(cfg, v.name, "before", None, slow_only=False)
         self._test(cfg, v.name, "after", ckpt, slow_only=False)
         return ckpt
