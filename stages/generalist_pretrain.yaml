@@ -9,8 +9,8 @@ trainer:
   accelerator: auto
   devices: 1
   precision: bf16-mixed
-  max_steps: 1500
-  val_check_interval: 500
+  max_steps: 500  # the validation curve is flat after step 500 (README, "Time")
+  val_check_interval: 250
   check_val_every_n_epoch: null
   limit_val_batches: 40
   num_sanity_val_steps: 0
