@@ -441,7 +441,9 @@ def markdown(results: dict[str, Any]) -> str:
     ):
         cells = [COMPONENTS[n][i] for n in names]
         if i == 2:  # the action expert is trained only where the grid ran stage 2 (not with --policy false)
-            cells = [c if "success" in results["rows"][n] else "not run" for c, n in zip(cells, names)]
+            cells = [
+                c if "success" in results["rows"][n] else "not run" for c, n in zip(cells, names, strict=True)
+            ]
         lines.append(f"| Component | {part} | " + " | ".join(cells) + " |")
     for group, label, key in ROWS:
         cells = [_cell(results["rows"][n], key, VARIANTS[n].paper) for n in names]
