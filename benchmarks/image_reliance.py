@@ -34,17 +34,9 @@ import torch
 
 
 def _samples(d: Path, fast_only: bool):
-    import webdataset as wds
+    from motvla.data.shards import read_vqa
 
-    from motvla.data.formats import VQA_FORMAT, VQASample
-    from motvla.data.shards import shard_urls
-
-    out = []
-    for raw in wds.DataPipeline(wds.SimpleShardList(shard_urls(d, VQA_FORMAT)), wds.tarfile_to_samples()):
-        s = VQASample.from_wds(raw)
-        if not fast_only or s.mode == "fast":
-            out.append(s)
-    return out
+    return [s for s in read_vqa(d) if not fast_only or s.mode == "fast"]
 
 
 def _blind(train, prompts: list[str], targets: list[str]) -> float:

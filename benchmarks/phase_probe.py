@@ -26,14 +26,10 @@ import numpy as np
 
 
 def _vqa(d: Path):
-    import webdataset as wds
-
-    from motvla.data.formats import VQA_FORMAT, VQASample
-    from motvla.data.shards import shard_urls
+    from motvla.data.shards import read_vqa
 
     frames, labels, keys = [], [], []
-    for raw in wds.DataPipeline(wds.SimpleShardList(shard_urls(d, VQA_FORMAT)), wds.tarfile_to_samples()):
-        s = VQASample.from_wds(raw)
+    for s in read_vqa(d):
         frames.append(np.asarray(s.images[0]))
         labels.append(s.answer)
         keys.append(s.key)

@@ -147,13 +147,9 @@ def test_stage0_data_never_holds_a_motion_step_label(sets):
 
 
 def test_fast_answers_fit_the_queries(sets, tokenizer):
-    import webdataset as wds
+    from motvla.data.shards import read_vqa
 
-    from motvla.data.formats import VQASample
-    from motvla.data.shards import shard_urls
-
-    samples = [VQASample.from_wds(r) for r in wds.DataPipeline(wds.SimpleShardList(shard_urls(sets / "scenes")),
-                                                                wds.tarfile_to_samples())]  # fmt: skip
+    samples = list(read_vqa(sets / "scenes"))
     longest = max(len(tokenizer(s.answer)["input_ids"]) + 1 for s in samples if s.mode == "fast")
     assert longest <= 16  # the debug preset's queries decode them in one pass (with EOS)
 

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from motvla.data.formats import EPISODE_FORMAT, FORMAT_VERSION, Episode
+from motvla.data.formats import EPISODE_FORMAT, FORMAT_VERSION, VQA_FORMAT, Episode, VQASample
 from motvla.locks import OutputLock, temp_path, write_json_atomic
 
 MANIFEST = "manifest.json"
@@ -328,6 +328,16 @@ def read_episodes(ep_dir: str | os.PathLike, load_rgb: bool = True) -> Iterator[
         wds.SimpleShardList(shard_urls(ep_dir, EPISODE_FORMAT)), wds.tarfile_to_samples()
     ):
         yield Episode.from_wds(raw, load_rgb=load_rgb)
+
+
+def read_vqa(vqa_dir: str | os.PathLike) -> Iterator[VQASample]:
+    """The samples of a VQA shard set, in shard order."""
+    import webdataset as wds
+
+    for raw in wds.DataPipeline(
+        wds.SimpleShardList(shard_urls(vqa_dir, VQA_FORMAT)), wds.tarfile_to_samples()
+    ):
+        yield VQASample.from_wds(raw)
 
 
 class IndexedStream:
