@@ -19,8 +19,8 @@ For fast reasoning (the domain expert, one pass) and slow reasoning (the general
 exact-answer accuracy with the true frames, with the frames of another sample of the same set (a fixed
 derangement), the fraction of answers that change between the two, and what an image-blind answerer gets: each
 held-out prompt's most frequent answer in the training split (what a model that reads only the prompt learns
-at best, up to prompts it has not seen). A model that reads the frame scores above that bound and loses accuracy when the frames
-are swapped.
+at best, up to prompts it has not seen). A model that reads the frame scores above that and loses accuracy when
+the frames are swapped.
 """
 
 from __future__ import annotations
@@ -114,10 +114,10 @@ def main() -> None:
                 flush=True,
             )
     print(f"\n{'task':<14}{'set':<8}{'mode':<6}{'n':>5}{'exact, own frames':>19}{'other frames':>14}"
-          f"{'answers changed':>17}{'prompt-only bound':>19}")  # fmt: skip
+          f"{'answers changed':>17}{'image-blind':>13}")  # fmt: skip
     for task, name, mode, n, acc, acc_other, changed, blind in rows:
         print(
-            f"{task:<14}{name:<8}{mode:<6}{n:>5}{acc:>19.3f}{acc_other:>14.3f}{changed:>17.3f}{blind:>19.3f}"
+            f"{task:<14}{name:<8}{mode:<6}{n:>5}{acc:>19.3f}{acc_other:>14.3f}{changed:>17.3f}{blind:>13.3f}"
         )
 
 

@@ -407,12 +407,13 @@ ROWS = (
     ("Diffusion policy", f"{POLICY_TASK} success (95% CI)", "success"),
 )
 COMPONENTS = {
-    "generalist_only": ("stage 0, frozen", "N/A", "fine-tuned"),
-    "scratch": ("random, frozen", "fine-tuned", "fine-tuned"),
-    "motvla": ("stage 0, frozen", "fine-tuned", "fine-tuned"),
-    "finetuned": ("stage 0, fine-tuned", "fine-tuned", "fine-tuned"),
-    "dp": ("N/A", "N/A", "fine-tuned"),
+    "generalist_only": ("stage 0, frozen", "N/A"),
+    "scratch": ("random, frozen", "fine-tuned"),
+    "motvla": ("stage 0, frozen", "fine-tuned"),
+    "finetuned": ("stage 0, fine-tuned", "fine-tuned"),
+    "dp": ("N/A", "N/A"),
 }
+"""The generalist and domain expert of each variant; its action expert is fine-tuned where the grid ran stage 2."""
 
 
 def _cell(r: dict[str, Any], key: str, paper: dict[str, float | None]) -> str:
@@ -439,11 +440,10 @@ def markdown(results: dict[str, Any]) -> str:
     for i, part in enumerate(
         ("Generalist (slow reasoning)", "Domain expert (fast reasoning)", "Action expert")
     ):
-        cells = [COMPONENTS[n][i] for n in names]
-        if i == 2:  # the action expert is trained only where the grid ran stage 2 (not with --policy false)
-            cells = [
-                c if "success" in results["rows"][n] else "not run" for c, n in zip(cells, names, strict=True)
-            ]
+        if i < 2:
+            cells = [COMPONENTS[n][i] for n in names]
+        else:  # trained only where the grid ran stage 2 (not with --policy false)
+            cells = ["fine-tuned" if "success" in results["rows"][n] else "not run" for n in names]
         lines.append(f"| Component | {part} | " + " | ".join(cells) + " |")
     for group, label, key in ROWS:
         cells = [_cell(results["rows"][n], key, VARIANTS[n].paper) for n in names]
