@@ -184,3 +184,89 @@ def test_stage0_continues_pretraining_of_a_local_qwen2(hf_qwen2_dir, shapes, tmp
     assert (
         not torch.equal(got, src) and float((got - src).abs().max()) < 0.05
     )  # 2 steps of 1e-3 from the file's
+
+
+@pytest.fixture(scope="module")
+def seen_scenes(tmp_path_factory):
+    return write_seen_scenes(tmp_path_factory.mktemp("seen_scenes"))
+
+
+def write_seen_scenes(root):
+    """Scene sets (train / val: other episodes) whose frames show where the red cube is relative to the gripper: a
+    red square displaced from the frame's centre by the cube - gripper offset (x down, y across)."""
+    import numpy as np
+    from tests.test_scenes import _episode
+
+    from motvla.sim.dataset import write_scene_vqa
+    from motvla.sim.scenes import LAYOUTS
+
+    for split, seeds in (("train", range(12)), ("val", range(100, 104))):
+        eps = [_episode(e, s, T=16) for e in ("PickCube-v1", "StackCube-v1") for s in seeds]
+        for ep in eps:
+            lay = LAYOUTS[ep.env_id]
+            for t, p in enumerate(ep.privileged):
+                d = p[lay.objects["red cube"]][:2] - p[lay.tcp_pose][:2]  # metres, within +-0.3
+                r, c = (np.clip(16 + d * 40, 3, 28)).astype(int)
+                ep.rgb[t] = 120
+                ep.rgb[t, r - 3 : r + 3, c - 3 : c + 3] = (220, 30, 30)
+        write_shards(root / "episodes" / split, lambda i, eps=eps: eps[i], len(eps), fmt="motvla.episode",
+                     samples_per_shard=8, progress=False)  # fmt: skip
+        write_scene_vqa(root / "episodes" / split, root / split, 2, per_frame=1, progress=False)
+    return root
+
+
+def _scene_dm(root):
+    return VQADataModule(train=[Source(str(root / "train"))], val=[Source(str(root / "val"), name="scenes")],
+                         batch_size=16, val_batch_size=64, num_workers=0, samples_per_epoch=16 * 80,
+                         answer_mode="slow")  # fmt: skip
+
+
+def _predicted(module, dm):
+    """The head's scene quantities and the targets over the validation set, as numpy (R, D) arrays."""
+    module.eval()
+    preds, targets = [], []
+    with torch.no_grad():
+        for batch in dm.val_dataloader():
+            b = {k: torch.as_tensor(v) if hasattr(v, "dtype") else v for k, v in batch.items()}
+            image = b["input_ids"] == module.model.image_token_id
+            preds.append(module.scene_head(module._hidden(b), image).float())
+            targets.append(b["scene"])
+    return torch.cat(preds).numpy(), torch.cat(targets).numpy()
+
+
+def test_the_auxiliary_scene_loss_teaches_the_vision_side_to_locate_the_cube(seen_scenes, tmp_path):
+    """With model.scene_loss_weight the head regresses the frames' scene quantities through the generalist's image
+    tokens: after training, the held-out offset error is well below what the best image-blind guess (each offset's
+    training mean) makes; the head is kept for resuming but the backbone stage 1 loads has none of it."""
+    import numpy as np
+
+    from motvla.data.shards import read_vqa
+    from motvla.sim.scenes import SCENE_FIELDS
+
+    torch.manual_seed(0)
+    module = GeneralistPretrain(lr=3e-3, warmup_steps=5, scene_loss_weight=1.0)
+    dm = _scene_dm(seen_scenes)
+    trainer = make_trainer(tmp_path, 80, limit_val_batches=1, val_check_interval=80, plugins=[AtomicCheckpointIO()],
+                           callbacks=[_last_checkpoint(tmp_path)])  # fmt: skip
+    trainer.fit(module, datamodule=dm)
+    groups = module.model.parameter_groups()
+    assert set(module.trainable_names) == {*groups["generalist"], *groups["vision"], *groups["connector"]}
+    xy = [SCENE_FIELDS.index(f"red cube - gripper {a}") for a in "xy"]
+    train = np.stack([s.scene for s in read_vqa(seen_scenes / "train")])[:, xy]
+    pred, target = _predicted(module, dm)
+    blind = float(np.abs(target[:, xy] - train.mean(0)).mean())
+    err = float(np.abs(pred[:, xy] - target[:, xy]).mean())
+    # the frames show the x, y offset (a square displaced by it): a head that reads them beats the best image-blind
+    # guess (the training mean) by a margin; 0.8 leaves room for the 80 steps' noise (measured: the message)
+    assert err < 0.8 * blind, (err, blind)
+
+    ck = torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=False)
+    assert any(k.startswith("scene_head.") for k in ck["state_dict"])
+    model, meta = load_stage1(tmp_path / "ckpt" / "last.ckpt", stage="generalist_pretrain")
+    assert not any("scene_head" in n for n, _ in model.named_parameters())
+    # resuming keeps the head; a run without it refuses the checkpoint, naming the setting
+    with pytest.raises(ValueError, match="scene_loss_weight"):
+        make_trainer(tmp_path / "r", 81).fit(
+            GeneralistPretrain(lr=3e-3, warmup_steps=5), datamodule=_scene_dm(seen_scenes),
+            ckpt_path=tmp_path / "ckpt" / "last.ckpt",
+        )  # fmt: skip

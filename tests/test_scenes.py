@@ -9,7 +9,15 @@ from motvla.data.formats import Episode
 from motvla.data.shards import load_manifest, write_shards
 from motvla.model.prompting import META_TEMPLATE
 from motvla.sim.dataset import write_robot_vqa, write_scene_vqa
-from motvla.sim.scenes import LAYOUTS, Scene, episode_scene_samples, relation, scene_questions
+from motvla.sim.scenes import (
+    LAYOUTS,
+    SCENE_FIELDS,
+    Scene,
+    episode_scene_samples,
+    relation,
+    scene_questions,
+    scene_vector,
+)
 from motvla.sim.tasks import TASKS, task
 
 
@@ -56,6 +64,24 @@ def test_facts_come_from_the_privileged_state():
     assert sc.gripper == "closed"
     answers = {k: a for k, _, a, _ in scene_questions(sc)}
     assert answers["to_object/red cube"] == "It is to the left of the green cube."  # +y is the robot's left
+
+
+def test_scene_vector_is_the_privileged_state_in_decimetres():
+    f = {name: i for i, name in enumerate(SCENE_FIELDS)}
+    sc = Scene.from_state(
+        "PickCube-v1", _priv("PickCube-v1", (0.05, 0.0, 0.1), {"red cube": (0.0, 0.02, 0.1)}, gap=0.04, grasped=1.0)
+    )
+    v = scene_vector(sc)
+    assert v.shape == (len(SCENE_FIELDS),) and v.dtype == np.float32
+    np.testing.assert_allclose(v[[f["red cube - gripper x"], f["red cube - gripper y"]]], [-0.5, 0.2], atol=1e-6)
+    assert v[f["finger gap"]] == pytest.approx(0.4) and v[f["red cube height"]] == pytest.approx(0.8)
+    assert v[f["holding"]] == 1.0
+    green = [i for n, i in f.items() if n.startswith("green cube")]
+    assert np.isnan(v[green]).all() and np.isfinite(np.delete(v, green)).all()  # PickCube has no green cube
+    apart = {"red cube": (0.1, 0.1, 0.02), "green cube": (0.1, -0.1, 0.02)}
+    v = scene_vector(Scene.from_state("StackCube-v1", _priv("StackCube-v1", (0.1, 0.1, 0.2), apart, gap=0.0)))
+    assert np.isfinite(v).all() and v[f["green cube - gripper y"]] == pytest.approx(-2.0)
+    assert v[f["holding"]] == 0.0 and v[f["green cube height"]] == pytest.approx(0.0, abs=1e-6)
 
 
 def test_relations_name_the_largest_difference_and_are_at_within_the_margin():
@@ -144,6 +170,23 @@ def test_stage0_data_never_holds_a_motion_step_label(sets):
             seen += 1
     assert seen == load_manifest(sets / "scenes")["num_samples"] == 6 * 6 * 2
     assert "episodes" not in load_manifest(sets / "scenes")  # the marker of motion-step sets
+
+
+def test_scene_shards_carry_the_scene_vector_into_the_batches(sets):
+    """Each written scene sample carries its frame's scene vector (stage 0's auxiliary target), and the batches
+    stack it: NaN where a quantity does not apply."""
+    from motvla.data.shards import read_vqa
+
+    samples = list(read_vqa(sets / "scenes"))
+    assert all(s.scene is not None and s.scene.shape == (len(SCENE_FIELDS),) for s in samples)
+    pick = next(s for s in samples if s.key.startswith("scene-PickCube"))
+    assert np.isnan(pick.scene[SCENE_FIELDS.index("green cube x")])
+    dm = VQADataModule(train=[Source(str(sets / "scenes"))], num_workers=0, answer_mode="slow", batch_size=8,
+                       samples_per_epoch=None, resample=False)  # fmt: skip
+    dm.setup("fit")
+    batch = next(iter(dm.train_dataloader()))
+    scene = np.asarray(batch["scene"])
+    assert scene.shape == (8, len(SCENE_FIELDS)) and np.isfinite(scene[:, 0]).all()
 
 
 def test_fast_answers_fit_the_queries(sets, tokenizer):

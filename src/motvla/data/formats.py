@@ -9,6 +9,8 @@ VQA sample (stage 1)::
                       "mode": "fast"|"slow", "num_images", "conversation"?: [{"role", "content"}, ...]}
     <key>.img0.png   image 0 (RGB, uint8), <key>.img1.png, ...
     <key>.state.npy  optional (D_s,) float32, the robot state at the frame (robot samples; the state token)
+    <key>.scene.npy  optional (D_c,) float32, the frame's scene quantities from privileged state (robot-scene
+                     samples; stage 0's auxiliary scene loss), NaN where one does not apply
 
 Episode sample (stage 2)::
 
@@ -184,10 +186,16 @@ class VQASample:
     """Earlier turns (multi-turn dialogue), before ``prompt``."""
     state: np.ndarray | None = None
     """(D_s,) float32 robot state of the frame (robot samples), read by the fast-reasoning state token."""
+    scene: np.ndarray | None = None
+    """(D_c,) float32 scene quantities of the frame written from the simulator's privileged state (robot-scene
+    samples: :func:`motvla.sim.scenes.scene_vector`), NaN where one does not apply (a second cube the task lacks);
+    the target of stage 0's auxiliary scene loss."""
 
     def __post_init__(self) -> None:
         if self.state is not None:
             self.state = _check_state(np.asarray(self.state), "state")
+        if self.scene is not None:
+            self.scene = _check_scene(np.asarray(self.scene))
 
     def to_wds(self) -> dict[str, Any]:
         meta = {
@@ -206,6 +214,8 @@ class VQASample:
             out[f"img{i}.png"] = encode_png(img)
         if self.state is not None:
             out["state.npy"] = _npy(self.state)
+        if self.scene is not None:
+            out["scene.npy"] = _npy(self.scene)
         return out
 
     @classmethod
@@ -221,6 +231,7 @@ class VQASample:
                 raise BadSample(f"json says {meta['num_images']} image(s) but member {k!r} is missing")
             images.append(decode_png(sample[k], k))
         state = _unnpy(sample["state.npy"], "state.npy") if "state.npy" in sample else None
+        scene = _unnpy(sample["scene.npy"], "scene.npy") if "scene.npy" in sample else None
         return cls(
             key=sample.get("__key__", "?"),
             prompt=meta["prompt"],
@@ -230,7 +241,16 @@ class VQASample:
             images=images,
             conversation=meta.get("conversation"),
             state=state,
+            scene=scene,
         )
+
+
+def _check_scene(x: np.ndarray) -> np.ndarray:
+    if x.ndim != 1 or not np.issubdtype(x.dtype, np.floating):
+        raise BadSample(f"scene must be a 1-D float array (the scene quantities), got {x.shape} {x.dtype}")
+    if np.isinf(x).any() or np.isnan(x).all():
+        raise BadSample("scene holds inf values or nothing but NaN (NaN marks only a quantity that does not apply)")
+    return x.astype(np.float32, copy=False)
 
 
 def _check_state(x: np.ndarray, what: str) -> np.ndarray:

@@ -13,6 +13,8 @@ Batch (``collate_vqa``), axis legend ``B`` batch, ``T`` prompt tokens (left-padd
     state           (B, D_s) float32    raw robot state of robot samples (zeros elsewhere), or None
     has_state       (B,) bool           rows with a robot state, or None (both None unless ``state_dim > 0``)
     num_images      (B,) long       images of each sample (they are consecutive in pixel_values)
+    scene           (B, D_c) float32    scene quantities of robot-scene samples (NaN elsewhere and where one
+                                    does not apply: stage 0's auxiliary scene loss), or None if no row has them
     source, mode, key, prompt, answer   lists of str
 """
 
@@ -196,6 +198,7 @@ class VQAEncoder:
             state = s.state
         return {
             "state": state,
+            "scene": s.scene,
             "enc": enc,
             "answer_ids": answer,
             "query_targets": targets,

@@ -61,6 +61,15 @@ def pack_batch(samples: list[dict[str, Any]], pad_id: int) -> dict[str, Any]:
         for i, s in enumerate(samples):
             if s["state"] is not None:
                 state[i] = s["state"]
+    scene = None
+    if any(s.get("scene") is not None for s in samples):
+        widths = {len(s["scene"]) for s in samples if s.get("scene") is not None}
+        if len(widths) > 1:
+            raise ValueError(f"scene vectors of different widths {sorted(widths)} in one batch: one layout per set")
+        scene = np.full((B, widths.pop()), np.nan, dtype=np.float32)
+        for i, s in enumerate(samples):
+            if s.get("scene") is not None:
+                scene[i] = s["scene"]
     pix = [s["pixel_values"] for s in samples if s["pixel_values"] is not None]
     chw = None
     if pix:  # (N, 3, S, S) in memory: normalising its (N, S, S, 3) view gives contiguous pixel values
@@ -78,6 +87,7 @@ def pack_batch(samples: list[dict[str, Any]], pad_id: int) -> dict[str, Any]:
         "is_fast": np.asarray(fast),
         "state": state,
         "has_state": has_state,
+        "scene": scene,
         "num_images": np.asarray(
             [0 if s["pixel_values"] is None else len(s["pixel_values"]) for s in samples]
         ),
@@ -106,6 +116,7 @@ def unpack_batch(packed: dict[str, Any]) -> dict[str, Any]:
         "is_fast": packed["is_fast"],
         "state": packed["state"],
         "has_state": packed["has_state"],
+        "scene": packed.get("scene"),
         "num_images": packed["num_images"],
         **{k: packed[k] for k in ("source", "mode", "key", "prompt", "answer")},
     }

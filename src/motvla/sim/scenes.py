@@ -89,6 +89,8 @@ class Scene:
     """``open``, ``closed`` or ``holding``."""
     target: str
     rest: float
+    gap: float = 0.0
+    """Finger gap in metres (the sum of the two finger joints, 0.08 fully open)."""
 
     @classmethod
     def from_state(cls, env_id: str, priv: np.ndarray) -> Scene:
@@ -108,7 +110,7 @@ class Scene:
         else:  # between the fingers, fingers closed on it (not fully shut), and off its resting height
             held = np.abs(target - tcp).max() < 0.02 and 0.02 < gap < OPEN_GAP
         gripper = "holding" if held else ("open" if gap > OPEN_GAP else "closed")
-        return cls(tcp=tcp, objects=objects, gripper=gripper, target=lay.target, rest=rest)
+        return cls(tcp=tcp, objects=objects, gripper=gripper, target=lay.target, rest=rest, gap=gap)
 
     def support(self, name: str) -> str:
         """What object ``name`` rests on: ``table``, another object's name, or ``air`` (lifted)."""
@@ -249,6 +251,48 @@ def scene_questions(sc: Scene) -> list[tuple[str, tuple[str, ...], str, str]]:
     return out
 
 
+SCENE_OBJECTS = ("red cube", "green cube")
+"""The objects :func:`scene_vector` has slots for, in its order (a task's other objects are not in it)."""
+SCENE_FIELDS = (
+    "gripper x",
+    "gripper y",
+    "gripper z",
+    *(f"{o} {a}" for o in SCENE_OBJECTS for a in "xyz"),
+    *(f"{o} - gripper {a}" for o in SCENE_OBJECTS for a in "xyz"),
+    "finger gap",
+    *(f"{o} height" for o in SCENE_OBJECTS),
+    "holding",
+)
+"""The names of :func:`scene_vector`'s entries."""
+DECIMETRE = 10.0
+"""Positions and lengths are given in decimetres, so that every entry is of order one (the table region is
+about 3 dm across)."""
+
+
+def scene_vector(sc: Scene) -> np.ndarray:
+    """The frame's scene quantities (:data:`SCENE_FIELDS`), float32, NaN for an object the task lacks: the
+    gripper's position, each cube's position and its offset from the gripper (decimetres, world frame), the
+    finger gap (decimetres), each cube's height above its resting height, and whether the gripper holds the
+    target. What the descriptions' answers are made of, as numbers: the target of stage 0's auxiliary scene loss,
+    which teaches the vision tower to locate what the questions ask about."""
+    v = [*sc.tcp]
+    rel, heights = [], []
+    for o in SCENE_OBJECTS:
+        p = sc.objects.get(o)
+        if p is None:
+            v += [np.nan] * 3
+            rel += [np.nan] * 3
+            heights.append(np.nan)
+        else:
+            v += [*p]
+            rel += [*(p - sc.tcp)]
+            heights.append(p[2] - sc.rest)
+    v += rel
+    out = np.asarray(v, dtype=np.float64) * DECIMETRE
+    tail = np.asarray([sc.gap, *heights], dtype=np.float64) * DECIMETRE
+    return np.concatenate([out, tail, [float(sc.gripper == "holding")]]).astype(np.float32)
+
+
 def episode_scene_samples(ep: Episode, stride: int, per_frame: int = 2, seed: int = 0) -> Iterator[VQASample]:
     """``per_frame`` scene questions (distinct kinds, random phrasings) on every ``stride``-th frame of ``ep``,
     drawn from ``(seed, episode seed, frame)`` alone (a set regenerates bit for bit)."""
@@ -257,6 +301,7 @@ def episode_scene_samples(ep: Episode, stride: int, per_frame: int = 2, seed: in
     for t in range(0, len(ep.step), stride):
         sc = Scene.from_state(ep.env_id, ep.privileged[t])
         qs = scene_questions(sc)
+        vec = scene_vector(sc)
         rng = np.random.default_rng([seed, ep.seed, t])
         for j in rng.choice(len(qs), size=min(per_frame, len(qs)), replace=False):
             kind, phrasings, answer, mode = qs[int(j)]
@@ -267,4 +312,5 @@ def episode_scene_samples(ep: Episode, stride: int, per_frame: int = 2, seed: in
                 source=SOURCE,
                 mode=mode,
                 images=[ep.rgb[t]],
+                scene=vec,
             )

@@ -299,11 +299,13 @@ class DomainExpertSFT(L.LightningModule):
         correct = (pred == targets) & valid
         return loss, {"per_tok": per_tok, "valid": valid, "correct": correct, "pred": pred, "n": n}
 
-    def _slow_tokens(self, batch) -> tuple[torch.Tensor, dict[str, Any]]:
+    def _slow_tokens(self, batch, hidden: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, Any]]:
         """Next-token NLL over the dialogue answer tokens (``labels``) through the generalist alone, and per token
-        the argmax (``pred``), whether it is right (``correct``), where there is a target (``valid``), ``n``."""
+        the argmax (``pred``), whether it is right (``correct``), where there is a target (``valid``), ``n``.
+        ``hidden``: the generalist's hidden states of the batch when the caller has them already."""
         labels = batch["labels"]
-        hidden = self.model.generalist_hidden(batch["input_ids"], batch_layout(batch), batch["pixel_values"])
+        if hidden is None:
+            hidden = self.model.generalist_hidden(batch["input_ids"], batch_layout(batch), batch["pixel_values"])
         targets = labels[:, 1:]  # position t predicts token t + 1; the head runs only where it is scored
         valid = targets != IGNORE
         tok_loss, pred_sel = head_cross_entropy(
@@ -463,10 +465,14 @@ class DomainExpertSFT(L.LightningModule):
 
     # ------------------------------------------------------------------ optimisation
 
+    def _optimized(self) -> list[torch.nn.Parameter]:
+        """The parameters the optimiser updates."""
+        return [p for p in self.model.parameters() if p.requires_grad]
+
     def configure_optimizers(self):
         hp = self.hparams
         return adamw_warmup_cosine(
-            (p for p in self.model.parameters() if p.requires_grad),
+            self._optimized(),
             lr=hp.lr,
             betas=hp.betas,
             weight_decay=hp.weight_decay,
