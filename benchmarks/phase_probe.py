@@ -2,6 +2,7 @@
 
     python benchmarks/phase_probe.py [--data data/default/maniskill] [--tasks PickCube-v1 StackCube-v1]
                                      [--size 32] [--ckpt runs/de_sft/checkpoints/last.ckpt]
+                                     [--stage generalist_pretrain] [--skip_cnn]
 
 For each task, on the robot VQA shards (train -> val, disjoint demo seeds), the motion-step label of a
 frame is predicted by classifiers trained here:
@@ -77,6 +78,9 @@ def main() -> None:
     ap.add_argument("--tasks", nargs="+", default=["PickCube-v1", "StackCube-v1"])
     ap.add_argument("--size", type=int, default=None, help="the CNN's frame size (default: the backbone's)")
     ap.add_argument("--ckpt", default=None, help="a stage-1 checkpoint (default: the debug preset, seed 0)")
+    ap.add_argument("--stage", default="de_sft", choices=["de_sft", "generalist_pretrain"],
+                    help="the checkpoint's stage (generalist_pretrain: a stage-0 checkpoint's tower)")  # fmt: skip
+    ap.add_argument("--skip_cnn", action="store_true", help="only the tower's and the state's classifiers")
     ap.add_argument("--epochs", type=int, default=30)
     a = ap.parse_args()
 
@@ -84,7 +88,7 @@ def main() -> None:
     if a.ckpt:
         from motvla.inference.checkpoints import load_stage1
 
-        model, _ = load_stage1(a.ckpt)
+        model, _ = load_stage1(a.ckpt, stage=a.stage)
     else:
         from motvla.stages.de_sft import DomainExpertSFT
 
@@ -128,7 +132,14 @@ def main() -> None:
         px = {s: torch.stack([torch.from_numpy(np.array(resize_image(f, size))) for f in fr]).permute(0, 3, 1, 2).float() / 255
               for s, fr in (("t", ft), ("v", fv))}  # fmt: skip
         torch.manual_seed(0)
-        add((task, f"cnn on {size} px frames", *_fit(cnn(len(classes)), px["t"], yt, px["v"], yv, a.epochs)))
+        if not a.skip_cnn:
+            add(
+                (
+                    task,
+                    f"cnn on {size} px frames",
+                    *_fit(cnn(len(classes)), px["t"], yt, px["v"], yv, a.epochs),
+                )
+            )
         with torch.no_grad():
             tok = {
                 s: torch.cat([model.vision(preprocess_images([resize_image(f, tower_size) for f in fr[i : i + 128]], tower_size))

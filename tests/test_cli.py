@@ -151,3 +151,14 @@ def test_a_failing_command_leaves_autograd_on():
     with pytest.raises(SystemExit):
         main(["evaluate", "/no/such.ckpt"])
     assert torch.is_grad_enabled()
+
+
+def test_evaluation_chunks_cover_the_seeds_in_order():
+    from motvla.sim.parallel import chunks
+
+    seeds = list(range(1_000_000, 1_000_103))
+    for workers in (1, 2, 3, 8):
+        parts = chunks(seeds, workers)
+        assert [s for p in parts for s in p] == seeds
+        assert len(parts) <= 4 * workers and len({len(p) for p in parts[:-1]}) <= 1  # equal but the last
+    assert chunks(seeds[:3], 8) == [[1_000_000], [1_000_001], [1_000_002]]

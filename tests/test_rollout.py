@@ -116,3 +116,34 @@ def test_policy_without_image_window_renders_only_to_reason():
     assert not policy.needs_image()  # no reasoning (hde none) and no image window: never renders
     res = rollout(policy, "PickCube-v1", eval_seeds(1), max_steps=8, progress=False)
     assert res["errors"] == 0 and res["per_episode"][0]["steps"] == 8
+
+
+def _failing_policy():
+    raise FileNotFoundError("no stage-2 checkpoint at /nowhere")
+
+
+def test_parallel_rollout_gives_the_episodes_of_one_process():
+    """Two spawned workers, each with its own copy of the policy and its own simulator: the per-episode results and
+    the recorded video are those of one process over the same seeds (every episode is seeded by its seed); a worker
+    that cannot load the policy stops the evaluation with its error."""
+    from motvla.sim.parallel import chunks, parallel_rollout
+
+    seeds = eval_seeds(4)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the workers' setting below: the same float reductions
+    try:
+        one = rollout(
+            _untrained_policy(), "PickCube-v1", seeds, max_steps=16, video_episodes=1, progress=False
+        )
+    finally:
+        torch.set_num_threads(threads)
+    two = parallel_rollout(_untrained_policy, "PickCube-v1", seeds, workers=2, threads=1, max_steps=16,
+                           video_episodes=1, progress=False)  # fmt: skip
+    assert len(chunks(seeds, 2)) == 4  # one episode per chunk here: both workers take several
+    assert two["per_episode"] == one["per_episode"]
+    assert {k: two[k] for k in ("episodes", "success_once", "success_at_end", "errors", "env_steps")} == {
+        k: one[k] for k in ("episodes", "success_once", "success_at_end", "errors", "env_steps")
+    }
+    assert len(two["videos"]) == 1 and np.array_equal(two["videos"][0], one["videos"][0])
+    with pytest.raises(FileNotFoundError, match="no stage-2 checkpoint"):
+        parallel_rollout(_failing_policy, "PickCube-v1", seeds[:2], workers=2, threads=1, progress=False)

@@ -69,11 +69,14 @@ def test_facts_come_from_the_privileged_state():
 def test_scene_vector_is_the_privileged_state_in_decimetres():
     f = {name: i for i, name in enumerate(SCENE_FIELDS)}
     sc = Scene.from_state(
-        "PickCube-v1", _priv("PickCube-v1", (0.05, 0.0, 0.1), {"red cube": (0.0, 0.02, 0.1)}, gap=0.04, grasped=1.0)
+        "PickCube-v1",
+        _priv("PickCube-v1", (0.05, 0.0, 0.1), {"red cube": (0.0, 0.02, 0.1)}, gap=0.04, grasped=1.0),
     )
     v = scene_vector(sc)
     assert v.shape == (len(SCENE_FIELDS),) and v.dtype == np.float32
-    np.testing.assert_allclose(v[[f["red cube - gripper x"], f["red cube - gripper y"]]], [-0.5, 0.2], atol=1e-6)
+    np.testing.assert_allclose(
+        v[[f["red cube - gripper x"], f["red cube - gripper y"]]], [-0.5, 0.2], atol=1e-6
+    )
     assert v[f["finger gap"]] == pytest.approx(0.4) and v[f["red cube height"]] == pytest.approx(0.8)
     assert v[f["holding"]] == 1.0
     green = [i for n, i in f.items() if n.startswith("green cube")]
@@ -223,3 +226,19 @@ def test_layouts_are_maniskills_state_observation(env_id):
             assert p[lay.is_grasped] == float(u.agent.is_grasping(u.cube)[0])
     finally:
         env.close()
+
+
+def test_a_bad_scene_vector_is_refused_naming_it():
+    from motvla.data.formats import BadSample, VQASample
+
+    img = [np.zeros((8, 8, 3), np.uint8)]
+    for bad, why in ((np.full(3, np.nan, np.float32), "nothing but NaN"), (np.array([1.0, np.inf]), "inf"),
+                     (np.zeros((2, 2), np.float32), "1-D float")):  # fmt: skip
+        with pytest.raises(BadSample, match=why):
+            VQASample(key="k", prompt="p", answer="a", source="s", mode="fast", images=img, scene=bad)
+    s = VQASample(key="k", prompt="p", answer="a", source="s", mode="fast", images=img,
+                  scene=np.array([0.5, np.nan], np.float32))  # fmt: skip
+    back = VQASample.from_wds(s.to_wds())
+    np.testing.assert_array_equal(
+        back.scene, s.scene
+    )  # NaN marks a quantity that does not apply, kept as NaN

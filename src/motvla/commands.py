@@ -148,6 +148,7 @@ def evaluate(
     backbone_ckpt: str | None = None,
     videos: int = 0,
     out: str | None = None,
+    workers: int = 1,
 ) -> list[dict]:
     """Closed-loop success of a stage-2 checkpoint on unseen ManiSkill seeds (success_once / success_at_end).
 
@@ -164,7 +165,12 @@ def evaluate(
         backbone_ckpt: the stage-1 checkpoint (default: the one the checkpoint records).
         videos: save the first N episodes as mp4 into ``out``.
         out: write results.json, the evaluation's config.yaml and the videos here.
+        workers: processes that roll out episodes in parallel (each loads the policy and gets the machine's cores
+            divided among them); the per-episode results are those of one process (each episode is seeded by its
+            seed).
     """
+    if workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {workers}")
     if videos and not out:
         raise ValueError("--videos needs --out (the directory the videos go to)")
     from contextlib import nullcontext
@@ -175,7 +181,7 @@ def evaluate(
     # replacing this one's results and videos when it finishes.
     with OutputLock(out, what="motvla evaluate") if out else nullcontext():
         return _evaluate(checkpoint, env, episodes, seed_start, max_steps, n_action_steps, reason_every,
-                         sampler, num_inference_steps, backbone_ckpt, videos, out)  # fmt: skip
+                         sampler, num_inference_steps, backbone_ckpt, videos, out, workers)  # fmt: skip
 
 
 def _evaluate(
@@ -191,14 +197,19 @@ def _evaluate(
     backbone_ckpt: str | None,
     videos: int,
     out: str | None,
+    workers: int = 1,
 ) -> list[dict]:
     # No process-wide autograd switch: Policy.act and its reasoning run under no_grad themselves.
+    from functools import partial
+
     from motvla.locks import temp_path
     from motvla.policy import Policy
     from motvla.sim.demos import EVAL_SEED_START
+    from motvla.sim.parallel import make_pool, parallel_rollout
     from motvla.sim.rollout import eval_seeds, format_results, rollout
 
-    policy = Policy.from_checkpoint(
+    load = partial(
+        Policy.from_checkpoint,
         checkpoint,
         backbone_ckpt=backbone_ckpt,
         n_action_steps=n_action_steps,
@@ -206,14 +217,22 @@ def _evaluate(
         sampler=sampler,
         num_inference_steps=num_inference_steps,
     )
+    policy = load()  # here too: a bad checkpoint fails before any worker starts
     seeds = eval_seeds(episodes, seed_start if seed_start is not None else EVAL_SEED_START)
     results = []
-    for env_id in env or [policy.env_id]:
-        res = rollout(policy, env_id, seeds, max_steps=max_steps, video_episodes=videos)
-        results.append(res)
-        for e in res["per_episode"]:
-            if e["error"]:
-                print(f"[motvla evaluate] {env_id} seed {e['seed']}: {e['error']}", file=sys.stderr)
+    pool = make_pool(workers) if workers > 1 else None
+    try:
+        for env_id in env or [policy.env_id]:
+            if pool is None:
+                res = rollout(policy, env_id, seeds, max_steps=max_steps, video_episodes=videos)
+            else:
+                res = parallel_rollout(load, env_id, seeds, workers=workers, max_steps=max_steps,
+                                       video_episodes=videos, pool=pool)  # fmt: skip
+            results.append(res)
+            _report_errors(res)
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     print(format_results(results))
     if out:
         d = Path(out)
@@ -226,6 +245,12 @@ def _evaluate(
         tmp.replace(d / "results.json")
         print(f"[motvla evaluate] results -> {d / 'results.json'}")
     return results
+
+
+def _report_errors(res: dict) -> None:
+    for e in res["per_episode"]:
+        if e["error"]:
+            print(f"[motvla evaluate] {res['env_id']} seed {e['seed']}: {e['error']}", file=sys.stderr)
 
 
 def _write_video(path, frames) -> None:

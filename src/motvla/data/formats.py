@@ -249,7 +249,9 @@ def _check_scene(x: np.ndarray) -> np.ndarray:
     if x.ndim != 1 or not np.issubdtype(x.dtype, np.floating):
         raise BadSample(f"scene must be a 1-D float array (the scene quantities), got {x.shape} {x.dtype}")
     if np.isinf(x).any() or np.isnan(x).all():
-        raise BadSample("scene holds inf values or nothing but NaN (NaN marks only a quantity that does not apply)")
+        raise BadSample(
+            "scene holds inf values or nothing but NaN (NaN marks only a quantity that does not apply)"
+        )
     return x.astype(np.float32, copy=False)
 
 

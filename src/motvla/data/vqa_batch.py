@@ -65,7 +65,9 @@ def pack_batch(samples: list[dict[str, Any]], pad_id: int) -> dict[str, Any]:
     if any(s.get("scene") is not None for s in samples):
         widths = {len(s["scene"]) for s in samples if s.get("scene") is not None}
         if len(widths) > 1:
-            raise ValueError(f"scene vectors of different widths {sorted(widths)} in one batch: one layout per set")
+            raise ValueError(
+                f"scene vectors of different widths {sorted(widths)} in one batch: one layout per set"
+            )
         scene = np.full((B, widths.pop()), np.nan, dtype=np.float32)
         for i, s in enumerate(samples):
             if s.get("scene") is not None:

@@ -579,7 +579,9 @@ def load_stage1(path: str | os.PathLike, stage: str = "de_sft") -> tuple[MoTVLA,
         base_hash = base_fingerprint(hp, frozen, recorded_kind(meta.get("base_hash")))
     check_stage1(meta, model, base_hash, stage1_source(hp), stage)
     # the backbone's tensors are the `model.` ones (stage 0 also keeps its auxiliary scene head, for resuming)
-    sd = {k.removeprefix("model."): v for k, v in ckpt["state_dict"].items() if not k.startswith("scene_head.")}
+    sd = {
+        k.removeprefix("model."): v for k, v in ckpt["state_dict"].items() if not k.startswith("scene_head.")
+    }
     want = set(stage1_saved_names(model, trained))
     if p.is_dir():  # a DeepSpeed directory also holds the model's other buffers (rebuilt with the model)
         buffers = {n for n, _ in model.named_buffers()}

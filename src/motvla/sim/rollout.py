@@ -122,7 +122,7 @@ def rollout(
     env = build()  # an unusable simulator fails here, with the doctor's message
     results: list[EpisodeResult] = []
     videos: list[np.ndarray] = []
-    env_steps, t_start = 0, time.perf_counter()
+    t_start = time.perf_counter()
     bar = tqdm(seeds, desc=f"rollout {env_id}", unit="episode", disable=not progress)
     for i, seed in enumerate(bar):
         res = EpisodeResult(seed=seed)
@@ -147,7 +147,6 @@ def rollout(
                 res.clipped_steps += int(not np.array_equal(clipped, action))
                 obs, _, terminated, truncated, info = env.step(clipped)
                 res.steps += 1
-                env_steps += 1
                 text = getattr(policy, "reasoning", None)
                 if text is not None and (not res.reasoning or res.reasoning[-1] != text):
                     res.reasoning.append(text)
@@ -178,19 +177,24 @@ def rollout(
     bar.close()
     if env is not None:
         env.close()
-    seconds = time.perf_counter() - t_start
-    n = max(1, len(results))
+    return summarize(env_id, [asdict(r) for r in results], time.perf_counter() - t_start, videos)
+
+
+def summarize(env_id: str, per_episode: list[dict[str, Any]], seconds: float, videos: list) -> dict[str, Any]:
+    """The aggregate metrics of one task's episodes (``EpisodeResult`` dicts, in seed order)."""
+    n = max(1, len(per_episode))
+    env_steps = sum(e["steps"] for e in per_episode)
     return {
         "env_id": env_id,
-        "episodes": len(results),
-        "success_once": sum(r.success_once for r in results) / n,
-        "success_at_end": sum(r.success_at_end for r in results) / n,
-        "errors": sum(bool(r.error) for r in results),
-        "clipped_steps": sum(r.clipped_steps for r in results),
+        "episodes": len(per_episode),
+        "success_once": sum(e["success_once"] for e in per_episode) / n,
+        "success_at_end": sum(e["success_at_end"] for e in per_episode) / n,
+        "errors": sum(bool(e["error"]) for e in per_episode),
+        "clipped_steps": sum(e["clipped_steps"] for e in per_episode),
         "env_steps": env_steps,
         "seconds": seconds,
         "env_steps_per_s": env_steps / seconds if seconds > 0 else 0.0,
-        "per_episode": [asdict(r) for r in results],
+        "per_episode": per_episode,
         "videos": videos,
     }
 

@@ -305,7 +305,9 @@ class DomainExpertSFT(L.LightningModule):
         ``hidden``: the generalist's hidden states of the batch when the caller has them already."""
         labels = batch["labels"]
         if hidden is None:
-            hidden = self.model.generalist_hidden(batch["input_ids"], batch_layout(batch), batch["pixel_values"])
+            hidden = self.model.generalist_hidden(
+                batch["input_ids"], batch_layout(batch), batch["pixel_values"]
+            )
         targets = labels[:, 1:]  # position t predicts token t + 1; the head runs only where it is scored
         valid = targets != IGNORE
         tok_loss, pred_sel = head_cross_entropy(

@@ -52,7 +52,9 @@ class SceneHead(nn.Module):
         super().__init__()
         self.query = nn.Parameter(torch.randn(1, 1, width) * width**-0.5)
         self.attn = nn.MultiheadAttention(width, heads, batch_first=True)
-        self.out = nn.Sequential(nn.LayerNorm(width), nn.Linear(width, width), nn.GELU(), nn.Linear(width, out_dim))
+        self.out = nn.Sequential(
+            nn.LayerNorm(width), nn.Linear(width, width), nn.GELU(), nn.Linear(width, out_dim)
+        )
 
     def forward(self, hidden: torch.Tensor, image_mask: torch.Tensor) -> torch.Tensor:
         """``hidden`` (R, T, D) and ``image_mask`` (R, T) bool -> (R, out_dim)."""
