@@ -162,3 +162,16 @@ def test_evaluation_chunks_cover_the_seeds_in_order():
         assert [s for p in parts for s in p] == seeds
         assert len(parts) <= 4 * workers and len({len(p) for p in parts[:-1]}) <= 1  # equal but the last
     assert chunks(seeds[:3], 8) == [[1_000_000], [1_000_001], [1_000_002]]
+
+
+def test_evaluation_results_carry_wilson_intervals():
+    from motvla.sim.intervals import wilson
+    from motvla.sim.rollout import format_results, summarize
+
+    eps = [{"seed": i, "success_once": i < 3, "success_at_end": i < 1, "steps": 10, "clipped_steps": 0,
+            "error": None} for i in range(10)]  # fmt: skip
+    r = summarize("PickCube-v1", eps, 1.0, [])
+    assert r["success_once"] == 0.3 and r["success_once_ci95"] == wilson(3, 10)
+    assert r["success_at_end_ci95"] == wilson(1, 10) and r["env_steps"] == 100
+    lo, hi = wilson(3, 10)
+    assert f"0.30 [{lo:.2f}, {hi:.2f}]" in format_results([r])

@@ -31,7 +31,6 @@ What the table reports, per variant (the paper's rows, its numbers beside ours):
 from __future__ import annotations
 
 import json
-import math
 import os
 import subprocess
 import sys
@@ -44,6 +43,7 @@ from typing import Any
 import yaml
 
 from motvla.locks import write_json_atomic
+from motvla.sim.intervals import wilson
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -345,16 +345,6 @@ def _acc(m: dict[str, Any], sources: tuple[str, ...]) -> float | None:
 def _digest(m: dict[str, Any], sources: tuple[str, ...]) -> tuple | None:
     got = tuple(m["prediction_digest"].get(s) for s in sources)
     return None if any(g is None for g in got) else got
-
-
-def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """The 95% Wilson score interval of a success rate (sound at 0 and 1, unlike the normal approximation)."""
-    if n == 0:
-        return (float("nan"), float("nan"))
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return (max(0.0, centre - half), min(1.0, centre + half))
 
 
 def collect(out: Path, variants: tuple[str, ...] = tuple(VARIANTS)) -> dict[str, Any]:

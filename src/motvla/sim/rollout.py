@@ -24,6 +24,7 @@ import numpy as np
 
 from motvla.sim.demos import EVAL_SEED_START, robot_state
 from motvla.sim.env import RENDER_HINT, SimulatorUnavailable, camera_record, make_env
+from motvla.sim.intervals import wilson
 from motvla.sim.tasks import task
 
 
@@ -184,11 +185,14 @@ def summarize(env_id: str, per_episode: list[dict[str, Any]], seconds: float, vi
     """The aggregate metrics of one task's episodes (``EpisodeResult`` dicts, in seed order)."""
     n = max(1, len(per_episode))
     env_steps = sum(e["steps"] for e in per_episode)
+    once, end = (sum(e[k] for e in per_episode) for k in ("success_once", "success_at_end"))
     return {
         "env_id": env_id,
         "episodes": len(per_episode),
-        "success_once": sum(e["success_once"] for e in per_episode) / n,
-        "success_at_end": sum(e["success_at_end"] for e in per_episode) / n,
+        "success_once": once / n,
+        "success_once_ci95": wilson(once, len(per_episode)),
+        "success_at_end": end / n,
+        "success_at_end_ci95": wilson(end, len(per_episode)),
         "errors": sum(bool(e["error"]) for e in per_episode),
         "clipped_steps": sum(e["clipped_steps"] for e in per_episode),
         "env_steps": env_steps,
@@ -200,10 +204,18 @@ def summarize(env_id: str, per_episode: list[dict[str, Any]], seconds: float, vi
 
 
 def format_results(results: list[dict[str, Any]]) -> str:
-    """A small table: task, episodes, success_once, success_at_end, errors."""
-    lines = [f"{'task':24s} {'episodes':>8s} {'success_once':>13s} {'success_at_end':>15s} {'errors':>7s}"]
+    """A small table: task, episodes, success_once and success_at_end with their 95% Wilson intervals, errors."""
+
+    def cell(r: dict[str, Any], k: str) -> str:
+        lo, hi = r.get(f"{k}_ci95") or wilson(round(r[k] * r["episodes"]), r["episodes"])
+        return f"{r[k]:.2f} [{lo:.2f}, {hi:.2f}]"
+
+    lines = [
+        f"{'task':24s} {'episodes':>8s} {'success_once (95% CI)':>22s} {'success_at_end (95% CI)':>24s} {'errors':>7s}"
+    ]
     for r in results:
         lines.append(
-            f"{r['env_id']:24s} {r['episodes']:8d} {r['success_once']:13.2f} {r['success_at_end']:15.2f} {r['errors']:7d}"
+            f"{r['env_id']:24s} {r['episodes']:8d} {cell(r, 'success_once'):>22s} {cell(r, 'success_at_end'):>24s} "
+            f"{r['errors']:7d}"
         )
     return "\n".join(lines)
