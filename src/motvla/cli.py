@@ -41,6 +41,7 @@ def _commands() -> dict:
     return {
         "evaluate": (c.evaluate, True),
         "ablate": (c.ablate, False),
+        "table": (c.table, False),
         "demo": (c.demo, False),
         "reason": (c.reason, True),
         "doctor": (c.doctor, False),

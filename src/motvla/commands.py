@@ -247,6 +247,23 @@ def _evaluate(
     return results
 
 
+def table(results: dict[str, str], out: str = "runs/table") -> None:
+    """The paper's manipulation table (Table 2) in miniature from `motvla evaluate --out` results.
+
+    Args:
+        results: method name -> the ``--out`` directory of its evaluation (or its results.json), e.g.
+            ``'{MoTVLA: runs/eval/motvla, DP: runs/eval/dp}'``. The columns named MoTVLA and DP get the paper's
+            figures beside ours and their difference with its 95% interval.
+        out: where table.md, table.png and table.json go.
+    """
+    from motvla.manipulation import collect, markdown, write
+
+    t = collect(results)
+    d = write(out, t)
+    print(markdown(t))
+    print(f"[motvla table] -> {d / 'table.md'}, {d / 'table.png'}")
+
+
 def _report_errors(res: dict) -> None:
     for e in res["per_episode"]:
         if e["error"]:

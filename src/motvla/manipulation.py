@@ -1,0 +1,168 @@
+"""The paper's manipulation table (its Table 2) in miniature: success per task and method, from the results of
+``motvla evaluate --out``, with the paper's figures beside ours.
+
+``motvla table --results '{MoTVLA: runs/eval/motvla, DP: runs/eval/dp}' --out runs/table`` writes ``table.md`` (tasks x
+methods: success_once with its 95% Wilson interval and the paper's figure, and where both a MoTVLA and a DP column are
+given, their difference with its 95% Newcombe interval), ``table.png`` (grouped bars with the intervals, the paper's
+figures as markers), ``table.json``, and a W&B table and image (offline unless ``WANDB_MODE`` says otherwise).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from motvla.locks import write_json_atomic
+from motvla.sim.intervals import newcombe, wilson
+
+PAPER_TABLE2: dict[str, tuple[str, dict[str, float]]] = {
+    "StackCube-v1": (
+        "Cube Stacking",
+        {"MoTVLA": 0.79, "pi0.5 KI": 0.30, "pi0": 0.02, "GR-MG": 0.14, "DP": 0.58},
+    ),
+    "PegInsertionSide-v1": (
+        "Peg-in-Hole",
+        {"MoTVLA": 0.40, "pi0.5 KI": 0.22, "pi0": 0.0, "GR-MG": 0.06, "DP": 0.24},
+    ),
+    "PullCubeTool-v1": (
+        "L-Tool Pull",
+        {"MoTVLA": 0.62, "pi0.5 KI": 0.36, "pi0": 0.28, "GR-MG": 0.10, "DP": 0.48},
+    ),
+}
+"""The paper's Table 2 (simulation rows; success rates), by the ManiSkill task we run for each."""
+
+
+def read_results(path: str | Path) -> dict[str, dict[str, Any]]:
+    """``motvla evaluate --out DIR``'s results (the directory or its ``results.json``), by task."""
+    p = Path(path)
+    f = p / "results.json" if p.is_dir() else p
+    if not f.exists():
+        raise FileNotFoundError(f"no evaluation results at {f}: run `motvla evaluate CKPT --out {p}` first")
+    try:
+        runs = json.loads(f.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{f} is not the JSON `motvla evaluate` writes ({e}); rerun the evaluation") from e
+    if not isinstance(runs, list) or not all(isinstance(r, dict) and "env_id" in r for r in runs):
+        raise ValueError(f"{f} is not a list of per-task results as `motvla evaluate --out` writes them")
+    return {r["env_id"]: r for r in runs}
+
+
+def _cell(r: dict[str, Any]) -> dict[str, Any]:
+    n = int(r["episodes"])
+    once = sum(bool(e["success_once"]) for e in r["per_episode"])
+    end = sum(bool(e["success_at_end"]) for e in r["per_episode"])
+    return {"episodes": n, "successes": once, "success_once": once / max(n, 1), "ci": wilson(once, n),
+            "success_at_end": end / max(n, 1), "errors": r.get("errors", 0)}  # fmt: skip
+
+
+def collect(methods: dict[str, str | Path]) -> dict[str, Any]:
+    """``{method: results dir}`` -> ``{"methods": [...], "tasks": {task: {method: cell}}}`` (every task any method
+    was evaluated on; a method without a task leaves that cell empty)."""
+    if not methods:
+        raise ValueError("no results given: pass --results '{MoTVLA: DIR, DP: DIR}'")
+    tasks: dict[str, dict[str, Any]] = {}
+    for name, path in methods.items():
+        for task, r in read_results(path).items():
+            tasks.setdefault(task, {})[name] = _cell(r)
+    return {"methods": list(methods), "tasks": tasks}
+
+
+def _paper(task: str, method: str) -> float | None:
+    figures = PAPER_TABLE2.get(task, ("", {}))[1]
+    return next((v for k, v in figures.items() if k.lower() == method.lower()), None)
+
+
+def _pair(methods: list[str]) -> tuple[str, str] | None:
+    low = {m.lower(): m for m in methods}
+    return (low["motvla"], low["dp"]) if "motvla" in low and "dp" in low else None
+
+
+def markdown(table: dict[str, Any]) -> str:
+    methods = table["methods"]
+    pair = _pair(methods)
+    head = ["Task", *methods] + ([f"{pair[0]} - {pair[1]} (95% CI)"] if pair else [])
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for task, cells in table["tasks"].items():
+        row = [f"{PAPER_TABLE2[task][0]} ({task})" if task in PAPER_TABLE2 else task]
+        for m in methods:
+            c = cells.get(m)
+            paper = _paper(task, m)
+            ours = (
+                "not run"
+                if c is None
+                else f"{c['success_once']:.2f} [{c['ci'][0]:.2f}, {c['ci'][1]:.2f}] (n={c['episodes']})"
+            )
+            row.append(ours + ("" if paper is None else f" (paper {paper:.2f})"))
+        if pair:
+            a, b = cells.get(pair[0]), cells.get(pair[1])
+            if a and b:
+                d, lo, hi = newcombe(a["successes"], a["episodes"], b["successes"], b["episodes"])
+                pa, pb = _paper(task, pair[0]), _paper(task, pair[1])
+                row.append(
+                    f"{d:+.2f} [{lo:+.2f}, {hi:+.2f}]" + ("" if pa is None else f" (paper {pa - pb:+.2f})")
+                )
+            else:
+                row.append("–")
+        lines.append("| " + " | ".join(row) + " |")
+    lines.append("")
+    lines.append("Success: success_once on unseen seeds (from 1,000,000), 95% Wilson interval; the difference's interval "
+                 "is Newcombe's (from the two Wilson intervals). Paper: its Table 2 (300 demos per task, distractors, "
+                 "visual policy).")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def figure(table: dict[str, Any], path: Path) -> None:
+    """Grouped bars per task (one per method) with their Wilson intervals; the paper's figures as black ticks."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    methods, tasks = table["methods"], list(table["tasks"])
+    fig, ax = plt.subplots(figsize=(2.2 + 1.6 * len(tasks), 3.6))
+    width = 0.8 / max(1, len(methods))
+    for i, m in enumerate(methods):
+        for j, t in enumerate(tasks):
+            x = j + i * width
+            c = table["tasks"][t].get(m)
+            if c is not None:
+                ax.bar(x, c["success_once"], width, color=f"C{i}", label=m if j == 0 else None)
+                lo, hi = c["ci"]
+                ax.errorbar(x, c["success_once"], yerr=[[c["success_once"] - lo], [hi - c["success_once"]]],
+                            color="k", capsize=3)  # fmt: skip
+            paper = _paper(t, m)
+            if paper is not None:
+                ax.plot([x - width / 2, x + width / 2], [paper, paper], color="k", lw=2,
+                        label="paper" if (i, j) == (0, 0) else None)  # fmt: skip
+    ax.set_xticks([j + width * (len(methods) - 1) / 2 for j in range(len(tasks))],
+                  [PAPER_TABLE2[t][0] if t in PAPER_TABLE2 else t for t in tasks])  # fmt: skip
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success_once (95% CI)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write(out: str | Path, table: dict[str, Any]) -> Path:
+    """``table.md``, ``table.png`` and ``table.json`` in ``out``, and the table and figure to W&B (offline)."""
+    d = Path(out)
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "table.md").write_text(markdown(table))
+    figure(table, d / "table.png")
+    write_json_atomic(d / "table.json", table, indent=2)
+    try:
+        import wandb
+
+        run = wandb.init(project="motvla", group="manipulation", name="manipulation/table", job_type="table",
+                         dir=str(d), mode=os.environ.get("WANDB_MODE", "offline"), reinit="finish_previous")  # fmt: skip
+        rows = wandb.Table(columns=["task", *table["methods"]])
+        for t, cells in table["tasks"].items():
+            rows.add_data(t, *[cells[m]["success_once"] if m in cells else None for m in table["methods"]])
+        run.log({"manipulation/table": rows, "manipulation/figure": wandb.Image(str(d / "table.png"))})
+        run.finish()
+    except Exception as e:  # W&B is a view of the files above, which are written already
+        print(f"[motvla table] W&B logging skipped: {e}")
+    return d
