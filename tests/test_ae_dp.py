@@ -524,3 +524,28 @@ def test_feature_cache_shared_by_processes_is_the_one_process_cache(stage1, tmp_
         assert (tmp_path / "one" / n).read_bytes() == (tmp_path / "two" / n).read_bytes(), n
     two = json.loads((tmp_path / "two" / "manifest.json").read_text())
     assert two == one
+
+
+def test_the_dp_baseline_file_differs_from_motvlas_only_in_the_reasoning_conditioning():
+    """stages/ae_dp_privileged_dp.yaml is the paper's DP column of stages/ae_dp_privileged.yaml: the same budget,
+    expert, schedule and data, without h^DE (no backbone, the demos read directly)."""
+    import yaml
+    from tests.test_de_sft import ROOT
+
+    def flat(d, prefix=""):
+        out = {}
+        for k, v in d.items():
+            key = f"{prefix}{k}"
+            out.update(flat(v, key + ".") if isinstance(v, dict) else {key: v})
+        return out
+
+    a = yaml.safe_load((ROOT / "stages" / "ae_dp_privileged.yaml").read_text())
+    b = yaml.safe_load((ROOT / "stages" / "ae_dp_privileged_dp.yaml").read_text())
+    text = yaml.safe_dump(b)
+    assert "runs/ae_dp_privileged/" not in text and "runs/features" not in text  # its own run dir, no cache
+    a = flat(yaml.safe_load(yaml.safe_dump(a).replace("runs/ae_dp_privileged", "runs/ae_dp_privileged_dp")))
+    b = flat(b)
+    differ = {k for k in a.keys() | b.keys() if a.get(k) != b.get(k)}
+    assert differ == {"model.init_args.backbone_ckpt", "model.init_args.hde", "data.init_args.train",
+                      "data.init_args.val", "data.init_args.use_hde", "trainer.logger.init_args.job_type"}, differ  # fmt: skip
+    assert b["model.init_args.hde"] == "none" and b["data.init_args.use_hde"] is False
