@@ -182,7 +182,9 @@ def _stage0_head(ckpt: str, data: Path):
         with torch.no_grad():
             for b in dm.val_dataloader():
                 b = {k: torch.as_tensor(v) if hasattr(v, "dtype") else v for k, v in b.items()}
-                preds.append(m.scene_head(m._hidden(b), b["input_ids"] == m.model.image_token_id).float())
+                preds.append(
+                    m.scene_head(m._generalist_hidden(b), b["input_ids"] == m.model.image_token_id).float()
+                )
                 ys.append(b["scene"])
     _, yt = _frames(data, "train", 32)
     return (f"stage-0 head ({Path(ckpt).name}, step {ck.get('global_step')})", len(yt), time.time() - t0,

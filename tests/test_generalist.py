@@ -225,7 +225,7 @@ def _scene_loss_of(module, dm) -> float:
     module.eval()
     with torch.no_grad():
         b = _tensors(next(iter(dm.val_dataloader())))
-        return float(module._scene_loss(b, module._hidden(b))[0])
+        return float(module._scene_loss(b, module._generalist_hidden(b))[0])
 
 
 def _tensors(batch):
@@ -243,7 +243,7 @@ def test_the_auxiliary_scene_loss_trains_the_vision_side_and_stays_out_of_the_ba
     dm = _scene_dm(seen_scenes)
     dm.setup("fit")
     b = _tensors(next(iter(dm.train_dataloader())))
-    module._scene_loss(b, module._hidden(b))[0].backward()
+    module._scene_loss(b, module._generalist_hidden(b))[0].backward()
     groups = module.model.parameter_groups()
     params = dict(module.model.named_parameters())
     for g in ("vision", "connector", "generalist"):

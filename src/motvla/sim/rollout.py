@@ -207,7 +207,7 @@ def format_results(results: list[dict[str, Any]]) -> str:
     """A small table: task, episodes, success_once and success_at_end with their 95% Wilson intervals, errors."""
 
     def cell(r: dict[str, Any], k: str) -> str:
-        lo, hi = r.get(f"{k}_ci95") or wilson(round(r[k] * r["episodes"]), r["episodes"])
+        lo, hi = r[f"{k}_ci95"]
         return f"{r[k]:.2f} [{lo:.2f}, {hi:.2f}]"
 
     lines = [

@@ -299,15 +299,17 @@ class DomainExpertSFT(L.LightningModule):
         correct = (pred == targets) & valid
         return loss, {"per_tok": per_tok, "valid": valid, "correct": correct, "pred": pred, "n": n}
 
+    def _generalist_hidden(self, batch) -> torch.Tensor:
+        """The generalist's final-norm hidden states over the batch's rows (prompt and, for slow rows, answer)."""
+        return self.model.generalist_hidden(batch["input_ids"], batch_layout(batch), batch["pixel_values"])
+
     def _slow_tokens(self, batch, hidden: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, Any]]:
         """Next-token NLL over the dialogue answer tokens (``labels``) through the generalist alone, and per token
         the argmax (``pred``), whether it is right (``correct``), where there is a target (``valid``), ``n``.
         ``hidden``: the generalist's hidden states of the batch when the caller has them already."""
         labels = batch["labels"]
         if hidden is None:
-            hidden = self.model.generalist_hidden(
-                batch["input_ids"], batch_layout(batch), batch["pixel_values"]
-            )
+            hidden = self._generalist_hidden(batch)
         targets = labels[:, 1:]  # position t predicts token t + 1; the head runs only where it is scored
         valid = targets != IGNORE
         tok_loss, pred_sel = head_cross_entropy(

@@ -6,13 +6,14 @@ next-token loss on the answers of general data (the procedural shapes VQA, robot
 as dialogue after its prompt. The domain expert and the queries are untouched (frozen, never in the loss), and
 the robot motion-step labels, which are the domain expert's targets, are refused as data.
 
-With ``scene_loss_weight > 0`` (the shipped stage file; 0 is the paper's setting, next-token loss only) an auxiliary
-loss teaches the vision side to see: a small head pools the generalist's hidden states at a robot-scene frame's
+With ``scene_loss_weight > 0`` (an option: 0, the paper's setting of next-token loss only, is the shipped one) an
+auxiliary loss meant to teach the vision side to see is added: a small head pools the generalist's hidden states at a robot-scene frame's
 image tokens and regresses the frame's scene quantities written from the simulator's privileged state (positions of
 the gripper and the cubes, their offsets, the finger gap, heights, holding: :func:`motvla.sim.scenes.scene_vector`).
 The paper's generalist comes with a vision tower pre-trained on web-scale images; a tower trained from scratch on
 a few thousand question-answer pairs learns the questions' language and not to look, and this loss is the small
-backbone's stand-in for that pre-training. The head is stage 0's own (kept in its checkpoints for resuming, never
+backbone's attempt at a stand-in for that pre-training (on the embedded default it does not make the model read the
+frames: README, "Teaching it to see"). The head is stage 0's own (kept in its checkpoints for resuming, never
 in the backbone stage 1 loads).
 
 Its checkpoint holds the trained generalist side; stage 1 starts from it with ``model.generalist_ckpt`` (the expert
@@ -29,9 +30,9 @@ import torch
 from torch import nn
 
 from motvla.data.pipeline import real_count
-from motvla.data.vqa_batch import batch_layout
 from motvla.model.backbone import COMPONENTS, EXPERT_SIDE, component_of
 from motvla.model.config import BackboneOverrides, Preset
+from motvla.sim.scenes import DECIMETRE, SCENE_FIELDS
 from motvla.stages.de_sft import DomainExpertSFT
 from motvla.stages.optim import check_finite_loss
 
@@ -41,8 +42,12 @@ GENERALIST_SIDE = [c for c in COMPONENTS if c not in EXPERT_SIDE]
 
 SCENE_HEAD = "scene_head."
 """The state-dict prefix of the auxiliary scene head (stage 0's own, not the backbone's)."""
-OFFSETS = slice(9, 15)
-"""The cube - gripper offsets in :func:`motvla.sim.scenes.scene_vector` (decimetres): the error reported in cm."""
+
+
+OFFSETS = [i for i, f in enumerate(SCENE_FIELDS) if " - gripper " in f]
+"""The cube - gripper offsets among :data:`motvla.sim.scenes.SCENE_FIELDS`: their error is reported in cm."""
+CM_PER_UNIT = 100.0 / DECIMETRE
+"""Scene quantities are in decimetres (:data:`motvla.sim.scenes.DECIMETRE` per metre)."""
 
 
 class SceneHead(nn.Module):
@@ -148,8 +153,6 @@ class GeneralistPretrain(DomainExpertSFT):
         self._check_data()
         super().configure_model()
         if self.hparams.scene_loss_weight > 0:
-            from motvla.sim.scenes import SCENE_FIELDS
-
             c = self.model.config
             self.scene_head = SceneHead(c.hidden_size, c.num_attention_heads, len(SCENE_FIELDS))
         on_expert_side = [n for n in self.trainable_names if component_of(n) in EXPERT_SIDE]
@@ -180,9 +183,6 @@ class GeneralistPretrain(DomainExpertSFT):
 
     # ------------------------------------------------------------------ steps
 
-    def _hidden(self, batch) -> torch.Tensor:
-        return self.model.generalist_hidden(batch["input_ids"], batch_layout(batch), batch["pixel_values"])
-
     def _scene_loss(self, batch, hidden: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, int] | None:
         """The auxiliary scene loss (mean squared error over the quantities that apply), the mean absolute error of
         the cube - gripper offsets in cm, and the number of rows with scene quantities; None without any."""
@@ -207,11 +207,11 @@ class GeneralistPretrain(DomainExpertSFT):
         err = torch.where(have, pred - torch.nan_to_num(t), torch.zeros_like(pred))
         loss = err.square().sum() / have.sum().clamp(min=1)
         off = have[:, OFFSETS]
-        cm = err[:, OFFSETS].abs().sum() / off.sum().clamp(min=1) * 10.0
+        cm = err[:, OFFSETS].abs().sum() / off.sum().clamp(min=1) * CM_PER_UNIT
         return loss, cm.detach(), int(rows.sum())
 
     def training_step(self, batch, batch_idx):
-        hidden = self._hidden(batch)
+        hidden = self._generalist_hidden(batch)
         loss, st = self._slow_tokens(batch, hidden)
         B = len(batch["source"])
         scene = self._scene_loss(batch, hidden)
@@ -237,7 +237,7 @@ class GeneralistPretrain(DomainExpertSFT):
 
     def _eval_step(self, batch, prefix: str) -> None:
         """Teacher-forced slow reasoning of every held-out answer (records under ``slow/<source>``)."""
-        hidden = self._hidden(batch)
+        hidden = self._generalist_hidden(batch)
         loss, st = self._slow_tokens(batch, hidden)
         self.log(f"{prefix}/loss", loss, batch_size=real_count(batch["key"]), sync_dist=True)
         scene = self._scene_loss(batch, hidden)
