@@ -149,6 +149,7 @@ def evaluate(
     videos: int = 0,
     out: str | None = None,
     workers: int = 1,
+    steer: bool = False,
 ) -> list[dict]:
     """Closed-loop success of a stage-2 checkpoint on unseen ManiSkill seeds (success_once / success_at_end).
 
@@ -168,6 +169,9 @@ def evaluate(
         workers: processes that roll out episodes in parallel (each loads the policy and gets the machine's cores
             divided among them); the per-episode results are those of one process (each episode is seeded by its
             seed).
+        steer: on a language-steered task (PickCubeChoice-v1), play every seed once with each target named in the
+            prompt (the paper's steerability test); the results add, per target, how often the object that reached
+            the goal was the named one (``steering``).
     """
     if workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
@@ -181,7 +185,7 @@ def evaluate(
     # replacing this one's results and videos when it finishes.
     with OutputLock(out, what="motvla evaluate") if out else nullcontext():
         return _evaluate(checkpoint, env, episodes, seed_start, max_steps, n_action_steps, reason_every,
-                         sampler, num_inference_steps, backbone_ckpt, videos, out, workers)  # fmt: skip
+                         sampler, num_inference_steps, backbone_ckpt, videos, out, workers, steer)  # fmt: skip
 
 
 def _evaluate(
@@ -198,6 +202,7 @@ def _evaluate(
     videos: int,
     out: str | None,
     workers: int = 1,
+    steer: bool = False,
 ) -> list[dict]:
     # No process-wide autograd switch: Policy.act and its reasoning run under no_grad themselves.
     from functools import partial
@@ -206,7 +211,8 @@ def _evaluate(
     from motvla.policy import Policy
     from motvla.sim.demos import EVAL_SEED_START
     from motvla.sim.parallel import make_pool, parallel_rollout
-    from motvla.sim.rollout import eval_seeds, format_results, rollout
+    from motvla.sim.rollout import eval_seeds, format_results, rollout, summarize
+    from motvla.sim.tasks import task
 
     load = partial(
         Policy.from_checkpoint,
@@ -222,12 +228,33 @@ def _evaluate(
     results = []
     pool = make_pool(workers) if workers > 1 else None
     try:
-        for env_id in env or [policy.env_id]:
-            if pool is None:
-                res = rollout(policy, env_id, seeds, max_steps=max_steps, video_episodes=videos)
-            else:
-                res = parallel_rollout(load, env_id, seeds, workers=workers, max_steps=max_steps,
-                                       video_episodes=videos, pool=pool)  # fmt: skip
+        envs = env or [policy.env_id]
+        if steer and not all(task(e).targets for e in envs):
+            raise ValueError(
+                f"--steer needs language-steered tasks (with targets, e.g. PickCubeChoice-v1); {envs} has "
+                f"{[e for e in envs if not task(e).targets]} without"
+            )
+        for env_id in envs:
+            parts = []
+            for target in task(env_id).targets if steer else (None,):
+                if pool is None:
+                    r = rollout(
+                        policy, env_id, seeds, max_steps=max_steps, video_episodes=videos, target=target
+                    )
+                else:
+                    r = parallel_rollout(load, env_id, seeds, workers=workers, max_steps=max_steps,
+                                         video_episodes=videos, pool=pool, target=target)  # fmt: skip
+                parts.append(r)
+            res = (
+                parts[0]
+                if len(parts) == 1
+                else summarize(
+                    env_id,
+                    [e for r in parts for e in r["per_episode"]],
+                    sum(r["seconds"] for r in parts),
+                    [v for r in parts for v in r["videos"]],
+                )
+            )
             results.append(res)
             _report_errors(res)
     finally:

@@ -108,6 +108,7 @@ def maniskill(
     seed: int = 0,
     workers: int = 2,
     vqa_stride: int = 2,
+    distractors: int = 0,
 ) -> None:
     """Motion-planned ManiSkill demos -> episode shards (stage 2), robot VQA shards (stage 1) and robot-scene
     descriptions (stage 0).
@@ -121,8 +122,10 @@ def maniskill(
         seed: first demonstration seed.
         workers: parallel demo processes.
         vqa_stride: one robot VQA sample every N frames.
+        distractors: small cubes of other colours added to every scene (0-5, :mod:`motvla.sim.envs`); the
+            task's directory is then ``<out>/<Env>-<N>Distractors-vK``.
     """
-    check_maniskill_args(env, episodes, val_episodes, image_size, seed, workers, vqa_stride)
+    check_maniskill_args(env, episodes, val_episodes, image_size, seed, workers, vqa_stride, distractors)
     from motvla.data.shards import worker_pool
     from motvla.sim.dataset import build_task_data
 
@@ -138,6 +141,7 @@ def maniskill(
                 seed=seed,
                 workers=workers,
                 vqa_stride=vqa_stride,
+                distractors=distractors,
                 pool=pool,
             )
             print(json.dumps(summary, indent=2))
@@ -175,6 +179,7 @@ def check_maniskill_args(
     seed: int,
     workers: int,
     vqa_stride: int,
+    distractors: int = 0,
 ) -> None:
     """Every argument of ``motvla data maniskill`` checked before anything is generated, all problems in one
     error (an unknown env id used to be found only after the demos of the tasks before it, minutes later)."""
@@ -205,6 +210,12 @@ def check_maniskill_args(
     for name, value in (("image_size", image_size), ("workers", workers), ("vqa_stride", vqa_stride)):
         if value < 1:
             problems.append(f"--{name} must be >= 1, got {value}")
+    from motvla.sim.envs import MAX_DISTRACTORS
+
+    if not 0 <= distractors <= MAX_DISTRACTORS:
+        problems.append(
+            f"--distractors must be between 0 and {MAX_DISTRACTORS} (one per colour), got {distractors}"
+        )
     if problems:
         raise ValueError("; ".join(problems) + ". Nothing was generated; fix the arguments and rerun.")
 

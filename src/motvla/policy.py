@@ -42,6 +42,7 @@ class Policy:
         env_id: str | None = None,
         image_size: int | None = None,
         camera: dict | str | None = "unrecorded",
+        scene: dict | None = None,
         sampler: Sampler = "ddim",
         num_inference_steps: int = 10,
         n_action_steps: int = 8,
@@ -59,6 +60,8 @@ class Policy:
             reason_every: environment steps between fast-reasoning calls (default: once per chunk).
             camera: the demo camera of the training frames (the episode manifest's ``camera``; None: the
                 env's own); rollouts refuse a task whose demo camera is now another.
+            scene: the training demos' added objects (the manifest's ``scene``, :func:`motvla.sim.envs.scene_record`;
+                None: the task's own scene); rollouts build the same scene.
         """
         c = expert.config
         if not 1 <= n_action_steps <= c.action_horizon:
@@ -86,6 +89,7 @@ class Policy:
         self.env_id = env_id
         self.image_size = image_size
         self.camera = camera
+        self.scene = scene
         self.seed = seed
         self.device = next(expert.parameters()).device
         self.timings: dict[str, list[float]] = {"reason": [], "denoise": []}
@@ -152,6 +156,7 @@ class Policy:
             env_id=meta.get("env_id"),
             image_size=meta.get("image_size"),
             camera=meta.get("camera", "unrecorded"),
+            scene=meta.get("scene"),
             sampler=meta.get("sampler", "ddim"),
             num_inference_steps=meta.get("num_inference_steps", 10),
         )

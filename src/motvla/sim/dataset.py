@@ -105,10 +105,16 @@ def build_task_data(
     workers: int = 2,
     vqa_stride: int = 2,
     control_mode: str | None = None,
+    distractors: int = 0,
     progress: bool = True,
     pool: Any = None,
 ) -> dict[str, Any]:
     """Plans, converts and renders ``episodes`` demos of ``env_id`` and writes episode + VQA shards.
+
+    With ``distractors``, that many distractor cubes are in every scene (:mod:`motvla.sim.envs`) and the
+    task's directory is ``<out>/<Env>-<N>Distractors-vK`` (:func:`motvla.sim.envs.distractor_env_id`); the
+    manifests record the setting as ``scene``. Robot-scene descriptions are written for the tasks
+    :mod:`motvla.sim.scenes` has a layout for, with no distractors (they are not in the privileged state).
 
     Resumable: rerunning with the same arguments skips every shard already complete. ``<out>/<env_id>`` is
     locked for the whole build (each shard set in it also by :func:`write_shards`): a second build of the
@@ -117,9 +123,13 @@ def build_task_data(
     """
     import time
 
+    from motvla.sim.envs import check_distractors, distractor_env_id, scene_record
+    from motvla.sim.scenes import LAYOUTS
+
     spec = task(env_id)
+    check_distractors(distractors)
     control_mode = control_mode or spec.control_mode
-    root = Path(out) / env_id
+    root = Path(out) / distractor_env_id(env_id, distractors)
     n_val = val_episodes if val_episodes is not None else max(1, round(0.1 * episodes))
     n_train = episodes - n_val
     if n_train < 1:
@@ -133,7 +143,7 @@ def build_task_data(
         for split, n, start in (("train", n_train, seed_start), ("val", n_val, seed_start + VAL_SEED_OFFSET)):
             m = write_shards(
                 root / "episodes" / split,
-                demo_maker(env_id, start, image_size, control_mode),
+                demo_maker(env_id, start, image_size, control_mode, distractors),
                 n,
                 fmt=EPISODE_FORMAT,
                 prefix="demo",
@@ -150,6 +160,9 @@ def build_task_data(
                     "camera": camera_record(env_id),
                     "steps": list(spec.steps),
                     "prompts": list(spec.prompts),
+                    # only where set: a key added to every manifest would make the shards already written stale
+                    **({"targets": list(spec.targets)} if spec.targets else {}),
+                    **({"scene": scene_record(distractors)} if distractors else {}),
                 },
                 desc=f"{env_id} demos ({split})",
                 progress=progress,
@@ -164,8 +177,9 @@ def build_task_data(
         write_robot_vqa(ep_val, root / "vqa" / "val", vqa_stride, [0], progress, stats)
         if last > 0:
             write_robot_vqa(ep_val, root / "vqa" / "val_alt", vqa_stride, [last], progress, stats)
-        write_scene_vqa(ep_train, root / "scenes" / "train", vqa_stride, progress=progress)
-        write_scene_vqa(ep_val, root / "scenes" / "val", vqa_stride, progress=progress)
+        if env_id in LAYOUTS and not distractors:
+            write_scene_vqa(ep_train, root / "scenes" / "train", vqa_stride, progress=progress)
+            write_scene_vqa(ep_val, root / "scenes" / "val", vqa_stride, progress=progress)
         summary["seconds"] = round(time.perf_counter() - t0, 1)
         summary["bytes"] = {
             str(p.relative_to(root)): sum(f.stat().st_size for f in p.glob("*.tar"))

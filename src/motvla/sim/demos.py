@@ -185,12 +185,15 @@ def _env(key, factory):
     return _ENVS[key]
 
 
-def plan_demo(env_id: str, seed: int) -> PlannedDemo:
+def plan_demo(env_id: str, seed: int, distractors: int = 0) -> PlannedDemo:
     """Runs ManiSkill's motion-planning solution for ``env_id`` at ``seed``, following its calls."""
     spec = task(env_id)
     solve = importlib.import_module(spec.solution).solve
     calls = _Calls()
-    env = _env(("plan", env_id), lambda: make_env(env_id, obs_mode="none", control_mode=PLAN_MODE))
+    env = _env(
+        ("plan", env_id, distractors),
+        lambda: make_env(env_id, obs_mode="none", control_mode=PLAN_MODE, distractors=distractors),
+    )
     log = _make_action_log(env, calls)
     with calls.follow(), contextlib.redirect_stdout(None):
         try:
@@ -207,11 +210,19 @@ def plan_demo(env_id: str, seed: int) -> PlannedDemo:
 
 
 def demo_episode(
-    index: int, *, env_id: str, seed_start: int, image_size: int, control_mode: str | None = None
+    index: int,
+    *,
+    env_id: str,
+    seed_start: int,
+    image_size: int,
+    control_mode: str | None = None,
+    distractors: int = 0,
 ) -> Episode | Skip:
     """Demonstration ``index`` (seed ``seed_start + index``): planned, converted, rendered, labelled.
 
-    ``control_mode`` defaults to the task's (:attr:`motvla.sim.tasks.TaskSpec.control_mode`).
+    ``control_mode`` defaults to the task's (:attr:`motvla.sim.tasks.TaskSpec.control_mode`); ``distractors``
+    cubes are added to the scene (:mod:`motvla.sim.envs`). A language-steered task's episode names the target
+    its seed drew in its motion steps and prompts.
     """
     from mani_skill.trajectory.utils.actions.conversion import from_pd_joint_pos
 
@@ -220,18 +231,27 @@ def demo_episode(
     seed = seed_start + index
     if seed >= EVAL_SEED_START:
         raise ValueError(f"demo seed {seed} reaches into the evaluation seeds (>= {EVAL_SEED_START}).")
-    planned = plan_demo(env_id, seed)
+    planned = plan_demo(env_id, seed, distractors)
     if not planned.success:
         return Skip("motion planner failed")
     if planned.n_calls != len(spec.call_steps):
         return Skip(f"planner made {planned.n_calls} calls, the decomposition expects {len(spec.call_steps)}")
     ori = _make_counter(
-        _env(("ori", env_id), lambda: make_env(env_id, obs_mode="none", control_mode=PLAN_MODE))
+        _env(
+            ("ori", env_id, distractors),
+            lambda: make_env(env_id, obs_mode="none", control_mode=PLAN_MODE, distractors=distractors),
+        )
     )
     tgt = _make_frame_log(
         _env(
-            ("tgt", env_id, control_mode, image_size),
-            lambda: make_env(env_id, obs_mode="rgb+state", control_mode=control_mode, image_size=image_size),
+            ("tgt", env_id, control_mode, image_size, distractors),
+            lambda: make_env(
+                env_id,
+                obs_mode="rgb+state",
+                control_mode=control_mode,
+                image_size=image_size,
+                distractors=distractors,
+            ),
         ),
         ori,
     )
@@ -248,14 +268,15 @@ def demo_episode(
     if not all(np.isfinite(a).all() for a in (robot, actions, priv)):
         # a simulator blow-up: filtered and counted (the manifest's "filtered"), never written (Episode refuses it)
         return Skip("non-finite state, privileged state or actions in the replay")
+    step_texts, prompts = spec.texts(getattr(tgt.unwrapped, "target", None))
     return Episode(
         key=f"{env_id}-seed{seed:07d}",
         rgb=rgb,
         state=robot,
         actions=actions,
         step=step,
-        step_texts=list(spec.steps),
-        task_prompts=list(spec.prompts),
+        step_texts=step_texts,
+        task_prompts=prompts,
         env_id=env_id,
         control_mode=control_mode,
         seed=seed,
@@ -264,10 +285,17 @@ def demo_episode(
     )
 
 
-def demo_maker(env_id: str, seed_start: int, image_size: int, control_mode: str | None = None):
+def demo_maker(
+    env_id: str, seed_start: int, image_size: int, control_mode: str | None = None, distractors: int = 0
+):
     """A picklable ``make(i)`` for :func:`motvla.data.shards.write_shards` (worker processes)."""
     return partial(
-        demo_episode, env_id=env_id, seed_start=seed_start, image_size=image_size, control_mode=control_mode
+        demo_episode,
+        env_id=env_id,
+        seed_start=seed_start,
+        image_size=image_size,
+        control_mode=control_mode,
+        distractors=distractors,
     )
 
 

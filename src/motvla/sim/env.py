@@ -24,6 +24,9 @@ def require_maniskill():
         import mani_skill.envs  # noqa: F401  (registers the environments)
     except ImportError as e:
         raise SimulatorUnavailable(f"ManiSkill is not installed ({e}); {INSTALL_HINT}") from e
+    from motvla.sim.envs import register_choice_env
+
+    register_choice_env()  # motvla's own tasks (motvla.sim.envs)
     return gymnasium
 
 
@@ -49,13 +52,18 @@ def make_env(
     control_mode: str = "pd_ee_delta_pos",
     image_size: int | None = None,
     max_episode_steps: int | None = None,
+    distractors: int = 0,
     **kwargs: Any,
 ):
     """``gym.make`` on the CPU simulation and CPU renderer; rendering failures become ``SimulatorUnavailable``.
 
     With ``image_size``, the camera renders at that size from the task's demo camera (:func:`camera_of`),
-    so demos and closed-loop rollouts see the same view."""
+    so demos and closed-loop rollouts see the same view. ``distractors``: that many distractor cubes added to
+    the scene (:mod:`motvla.sim.envs`)."""
     gym = require_maniskill()
+    from motvla.sim.envs import register_distractor_env
+
+    registered_id = register_distractor_env(env_id, distractors)
     extra = dict(kwargs)
     if image_size is not None:
         extra["sensor_configs"] = {"width": image_size, "height": image_size}
@@ -66,7 +74,7 @@ def make_env(
         extra["max_episode_steps"] = max_episode_steps
     try:
         return gym.make(
-            env_id,
+            registered_id,
             obs_mode=obs_mode,
             control_mode=control_mode,
             sim_backend="cpu",

@@ -54,6 +54,7 @@ def parallel_rollout(
     progress: bool = True,
     threads: int | None = None,
     pool: ProcessPoolExecutor | None = None,
+    target: str | None = None,
 ) -> dict[str, Any]:
     """:func:`motvla.sim.rollout.rollout` over ``workers`` processes (module docstring).
 
@@ -63,6 +64,7 @@ def parallel_rollout(
         video_episodes: the first N episodes (by seed order) are recorded, as in :func:`rollout`.
         threads: torch threads per worker (default: the machine's cores divided among the workers).
         pool: an executor made by :func:`make_pool` to reuse across tasks (its workers keep their policy).
+        target: a language-steered task's target for every seed, as in :func:`rollout`.
     """
     from tqdm.auto import tqdm
 
@@ -81,7 +83,8 @@ def parallel_rollout(
         futures = {}
         start = 0
         for i, part in enumerate(parts):
-            kw = {"max_steps": max_steps, "video_episodes": max(0, min(len(part), video_episodes - start))}
+            kw = {"max_steps": max_steps, "video_episodes": max(0, min(len(part), video_episodes - start)),
+                  "target": target}  # fmt: skip
             futures[pool.submit(_chunk, load_policy, env_id, part, kw)] = i
             start += len(part)
         for f in as_completed(futures):

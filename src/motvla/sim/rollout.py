@@ -38,6 +38,10 @@ class EpisodeResult:
     error: str | None = None
     reasoning: list[str] = field(default_factory=list)
     """The fast-reasoning text each time it changed (the motion steps the policy went through)."""
+    target: str | None = None
+    """A language-steered task's target, named in the episode's prompt."""
+    placed: list[str] = field(default_factory=list)
+    """A steered task's objects (targets) that reached the goal at some step, whichever the prompt named."""
 
 
 def eval_seeds(n: int, start: int = EVAL_SEED_START) -> list[int]:
@@ -82,6 +86,8 @@ def rollout(
     video_episodes: int = 0,
     progress: bool = True,
     make: Callable[..., Any] | None = None,
+    target: str | None = None,
+    distractors: int | None = None,
 ) -> dict[str, Any]:
     """Runs one episode per seed; returns aggregate metrics, the per-episode results and videos.
 
@@ -92,6 +98,9 @@ def rollout(
         image_size: camera resolution (default: the policy's, i.e. the demos').
         video_episodes: the first N episodes are rendered every step and returned as (T, H, W, 3) videos.
         make: environment factory (default :func:`motvla.sim.env.make_env`); tests inject failures here.
+        target: a language-steered task's target for every seed (default: the one each seed draws); the
+            policy is given the task's canonical prompt naming it.
+        distractors: distractor cubes in the scene (default: the policy's training scene, ``policy.scene``).
     """
     from tqdm.auto import tqdm
 
@@ -101,6 +110,11 @@ def rollout(
     image_size = image_size or getattr(policy, "image_size", None) or 64
     control_mode = control_mode or getattr(policy, "control_mode", None) or spec.control_mode
     make = make or make_env
+    if target is not None and target not in spec.targets:
+        raise ValueError(f"{env_id} has no target {target!r} (its targets: {list(spec.targets) or 'none'})")
+    if distractors is None:
+        distractors = (getattr(policy, "scene", None) or {}).get("distractors", 0)
+    scene_kw = {"distractors": distractors} if distractors else {}
     trained_camera = getattr(policy, "camera", "unrecorded")
     if trained_camera != "unrecorded" and getattr(policy, "env_id", None) == env_id:
         now = camera_record(env_id)
@@ -118,6 +132,7 @@ def rollout(
             control_mode=control_mode,
             image_size=image_size,
             max_episode_steps=max_steps,
+            **scene_kw,
         )
 
     env = build()  # an unusable simulator fails here, with the doctor's message
@@ -132,8 +147,12 @@ def rollout(
         try:
             if env is None:
                 env = build()
-            obs, info = env.reset(seed=seed)
-            policy.reset(seed=seed)
+            obs, info = env.reset(seed=seed, **({"options": {"target": target}} if target else {}))
+            if spec.targets:  # the prompt names the episode's target
+                res.target = env.unwrapped.target
+                policy.reset(task_prompt=spec.texts(res.target)[1][0], seed=seed)
+            else:
+                policy.reset(seed=seed)
             low, high = env.action_space.low, env.action_space.high
             for _ in range(max_steps):
                 o = observe(env, obs, render=record or policy.needs_image())
@@ -152,6 +171,9 @@ def rollout(
                 if text is not None and (not res.reasoning or res.reasoning[-1] != text):
                     res.reasoning.append(text)
                 res.success_once |= bool(_item(info.get("success", False)))
+                for name in spec.targets:
+                    if name not in res.placed and bool(_item(info.get(f"{name}_placed", False))):
+                        res.placed.append(name)
                 if bool(_item(terminated)) and not bool(_item(info.get("success", False))):
                     break  # a failure state ends the episode
                 if bool(_item(truncated)):
@@ -186,6 +208,7 @@ def summarize(env_id: str, per_episode: list[dict[str, Any]], seconds: float, vi
     n = max(1, len(per_episode))
     env_steps = sum(e["steps"] for e in per_episode)
     once, end = (sum(e[k] for e in per_episode) for k in ("success_once", "success_at_end"))
+    steering = _steering(per_episode)
     return {
         "env_id": env_id,
         "episodes": len(per_episode),
@@ -198,9 +221,32 @@ def summarize(env_id: str, per_episode: list[dict[str, Any]], seconds: float, vi
         "env_steps": env_steps,
         "seconds": seconds,
         "env_steps_per_s": env_steps / seconds if seconds > 0 else 0.0,
+        **({"steering": steering} if steering else {}),
         "per_episode": per_episode,
         "videos": videos,
     }
+
+
+def _steering(per_episode: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """A language-steered task's figures per named target: episodes, success (the named object at the goal),
+    episodes in which some object reached the goal, and ``follows``: the share of those in which it was the named
+    one (with its Wilson interval). A policy that ignores the words sits near 1 / (number of objects)."""
+    named = [e for e in per_episode if e.get("target")]
+    if not named:
+        return None
+    out: dict[str, Any] = {}
+    for t in sorted({e["target"] for e in named}):
+        eps = [e for e in named if e["target"] == t]
+        moved = [e for e in eps if e.get("placed")]
+        right = sum(e["placed"][0] == t for e in moved)  # the first object to reach the goal
+        out[t] = {
+            "episodes": len(eps),
+            "success_once": sum(e["success_once"] for e in eps) / len(eps),
+            "some_object_placed": len(moved),
+            "follows": right / len(moved) if moved else None,
+            "follows_ci95": wilson(right, len(moved)) if moved else None,
+        }
+    return out
 
 
 def format_results(results: list[dict[str, Any]]) -> str:
@@ -218,4 +264,15 @@ def format_results(results: list[dict[str, Any]]) -> str:
             f"{r['env_id']:24s} {r['episodes']:8d} {cell(r, 'success_once'):>22s} {cell(r, 'success_at_end'):>24s} "
             f"{r['errors']:7d}"
         )
+    for r in results:
+        for t, s in (r.get("steering") or {}).items():
+            f = (
+                "n/a"
+                if s["follows"] is None
+                else "{:.2f} [{:.2f}, {:.2f}]".format(s["follows"], *s["follows_ci95"])
+            )
+            lines.append(
+                f"  {r['env_id']} prompt names {t}: success {s['success_once']:.2f} of {s['episodes']}; an object "
+                f"reached the goal in {s['some_object_placed']}, the named one first in {f}"
+            )
     return "\n".join(lines)

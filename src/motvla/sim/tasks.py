@@ -57,6 +57,17 @@ class TaskSpec:
     deltas cannot follow (their replays fail), so those tasks use ``pd_ee_delta_pose``."""
     camera: Camera | None = None
     """The demo camera; ``None`` keeps the environment's own ``base_camera``."""
+    targets: tuple[str, ...] = ()
+    """A language-steered task's targets (``PickCubeChoice-v1``: the cube's colour); its ``steps`` and
+    ``prompts`` are templates with ``{target}``, filled by :meth:`texts` with the episode's target."""
+
+    def texts(self, target: str | None = None) -> tuple[list[str], list[str]]:
+        """(motion steps, prompt paraphrases) of an episode; a steered task's name its ``target``."""
+        if not self.targets:
+            return list(self.steps), list(self.prompts)
+        if target not in self.targets:
+            raise ValueError(f"{self.env_id} needs a target, one of {self.targets}; got {target!r}")
+        return [s.format(target=target) for s in self.steps], [p.format(target=target) for p in self.prompts]
 
 
 _SOL = "mani_skill.examples.motionplanning.panda.solutions."
@@ -101,6 +112,24 @@ TASKS: dict[str, TaskSpec] = {
             ),
             eval_steps=150,
             camera=TABLETOP_CAMERA,
+        ),
+        TaskSpec(
+            env_id="PickCubeChoice-v1",  # motvla.sim.envs: a red and a blue cube, the prompt names the target
+            solution=_SOL + "pick_cube",  # acts on env.cube, which the environment points at the target
+            steps=(
+                "Move toward the {target} cube.",
+                "Grasp the {target} cube.",
+                "Pick it up and move it to the green goal.",
+            ),
+            call_steps=(0, 0, 1, 2),
+            prompts=(
+                "Pick up the {target} cube and move it to the green goal.",
+                "Lift the {target} cube to the green target.",
+                "Grab the {target} block and bring it to the green marker.",
+            ),
+            eval_steps=150,
+            camera=TABLETOP_CAMERA,
+            targets=("red", "blue"),
         ),
         TaskSpec(
             env_id="PegInsertionSide-v1",

@@ -215,6 +215,7 @@ class ActionExpertDP(L.LightningModule):
             "image_size": dm.manifest.get("image_size"),
             "task_prompts": dm.manifest.get("prompts"),
             **({"camera": dm.manifest["camera"]} if "camera" in dm.manifest else {}),
+            **({"scene": dm.manifest["scene"]} if dm.manifest.get("scene") else {}),
         }
 
     def state_dict(self, *args, **kwargs):

@@ -30,6 +30,8 @@ COPY_KEYS = (
     "camera",
     "steps",
     "prompts",
+    "targets",
+    "scene",
     "stats",
 )
 

@@ -1,0 +1,173 @@
+"""motvla's own ManiSkill scenes: distractors and the language-steered PickCubeChoice-v1 (marker ``sim``)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.sim
+
+pytest.importorskip("mani_skill")
+
+
+def _xy(actor):
+    return actor.pose.p[0, :2].cpu().numpy()
+
+
+def test_distractors_keep_the_task_layout_and_clear_every_task_object():
+    from motvla.sim.env import make_env
+    from motvla.sim.envs import CLEARANCE, DISTRACTOR_HALF_SIZE
+
+    plain = make_env("PickCube-v1", obs_mode="state")
+    busy = make_env("PickCube-v1", obs_mode="state", distractors=3)
+    try:
+        for seed in (0, 7, 1_000_003):
+            o1, _ = plain.reset(seed=seed)
+            o2, _ = busy.reset(seed=seed)
+            # same task layout for a seed, and the distractors are not in the privileged state
+            np.testing.assert_array_equal(o1.cpu().numpy(), o2.cpu().numpy())
+            u = busy.unwrapped
+            assert [a.name for a in u.distractors] == ["distractor-blue", "distractor-yellow", "distractor-purple"]
+            others = [_xy(u.cube), _xy(u.goal_site)]
+            for a in u.distractors:
+                p = a.pose.p[0].cpu().numpy()
+                assert p[2] == pytest.approx(DISTRACTOR_HALF_SIZE)  # on the table
+                for q in others:
+                    assert np.linalg.norm(p[:2] - q) >= CLEARANCE - 1e-6
+                others.append(p[:2])
+    finally:
+        plain.close()
+        busy.close()
+
+
+def test_distractor_count_is_checked():
+    from motvla.sim.env import make_env
+
+    with pytest.raises(ValueError, match="between 0 and 5"):
+        make_env("PickCube-v1", obs_mode="state", distractors=6)
+
+
+def test_distractor_demos_record_the_scene_and_the_rollout_builds_it(tmp_path):
+    from motvla.sim.dataset import build_task_data
+    from motvla.sim.rollout import rollout
+
+    summary = build_task_data(tmp_path, "PickCube-v1", 2, val_episodes=1, image_size=32, workers=1, distractors=2,
+                              progress=False)  # fmt: skip
+    root = tmp_path / "PickCube-2Distractors-v1"
+    manifest = json.loads((root / "episodes" / "train" / "manifest.json").read_text())
+    assert manifest["env_id"] == "PickCube-v1"
+    assert manifest["scene"]["distractors"] == 2
+    assert manifest["scene"]["colours"] == ["blue", "yellow"]
+    assert summary["train"]["attempted"] == 1
+    assert not (root / "scenes").exists()  # the scene descriptions know no distractors
+
+    made = []
+
+    def make(env_id, **kw):
+        from motvla.sim.env import make_env
+
+        made.append(kw.get("distractors", 0))
+        return make_env(env_id, **kw)
+
+    class Still:
+        scene = manifest["scene"]
+
+        def reset(self, seed=None):
+            pass
+
+        def needs_image(self):
+            return False
+
+        def act(self, obs):
+            return np.zeros(4, np.float32)
+
+    res = rollout(Still(), "PickCube-v1", [1_000_000], max_steps=2, make=make, progress=False)
+    assert made == [2] and res["episodes"] == 1 and res["errors"] == 0
+
+
+def test_choice_success_is_the_named_cube_and_the_state_hides_the_target():
+    import torch
+    from mani_skill.utils.structs.pose import Pose
+
+    from motvla.sim.env import make_env
+    from motvla.sim.envs import CHOICE_CLEARANCE
+
+    env = make_env("PickCubeChoice-v1", obs_mode="state")
+    try:
+        drawn = set()
+        for seed in range(12):
+            env.reset(seed=seed)
+            u = env.unwrapped
+            drawn.add(u.target)
+            assert np.linalg.norm(_xy(u.cubes["red"]) - _xy(u.cubes["blue"])) >= CHOICE_CLEARANCE - 1e-6
+        assert drawn == {"red", "blue"}  # the seed draws either
+
+        o_red, _ = env.reset(seed=3, options={"target": "red"})
+        o_blue, _ = env.reset(seed=3, options={"target": "blue"})
+        np.testing.assert_array_equal(o_red.cpu().numpy(), o_blue.cpu().numpy())  # nothing of the target
+
+        u = env.unwrapped
+        assert u.target == "blue" and u.cube is u.cubes["blue"]
+        goal = u.goal_site.pose.p
+        u.cubes["red"].set_pose(Pose.create_from_pq(goal, torch.tensor([[1.0, 0, 0, 0]])))
+        info = u.evaluate()
+        assert bool(info["red_placed"]) and not bool(info["blue_placed"])
+        assert not bool(info["success"])  # the red cube at the goal, but the prompt named blue
+        u.cubes["blue"].set_pose(Pose.create_from_pq(goal, torch.tensor([[1.0, 0, 0, 0]])))
+        info = u.evaluate()
+        assert bool(info["blue_placed"]) and bool(info["is_obj_placed"])
+
+        with pytest.raises(ValueError, match="target must be one of"):
+            env.reset(seed=0, options={"target": "green"})
+    finally:
+        env.close()
+
+
+def test_choice_demo_names_its_target_and_takes_that_cube_to_the_goal():
+    from motvla.sim.demos import demo_episode
+    from motvla.sim.env import make_env
+
+    env = make_env("PickCubeChoice-v1", obs_mode="state")
+    env.reset(seed=0)
+    target = env.unwrapped.target
+    env.close()
+    ep = demo_episode(0, env_id="PickCubeChoice-v1", seed_start=0, image_size=32)
+    assert ep.task_prompts[0] == f"Pick up the {target} cube and move it to the green goal."
+    assert ep.step_texts[0] == f"Move toward the {target} cube."
+    assert all(target in p for p in ep.task_prompts)
+    # the privileged state (PickCubeChoiceEnv._get_obs_extra after the robot's 18): is_grasped, tcp pose (7),
+    # goal (3), then per cube (red, blue) its pose (7), tcp -> cube (3), cube -> goal (3)
+    last = ep.privileged[-1]
+    goal = last[26:29]
+    pos = {"red": last[29:32], "blue": last[42:45]}
+    np.testing.assert_allclose(goal - pos["red"], last[39:42], atol=1e-5)  # the layout is as read
+    assert np.linalg.norm(pos[target] - goal) < 0.04  # the last recorded frame is one step before the end
+    other = "blue" if target == "red" else "red"
+    assert np.linalg.norm(pos[other] - goal) > 0.025
+
+
+def test_steered_rollout_names_the_target_and_scores_the_named_cube():
+    from motvla.sim.rollout import format_results, rollout
+
+    prompts = []
+
+    class Still:
+        def reset(self, task_prompt=None, seed=None):
+            prompts.append(task_prompt)
+
+        def needs_image(self):
+            return False
+
+        def act(self, obs):
+            return np.zeros(4, np.float32)
+
+    seeds = [1_000_000, 1_000_001]
+    res = rollout(Still(), "PickCubeChoice-v1", seeds, max_steps=2, target="blue", progress=False)
+    assert prompts == ["Pick up the blue cube and move it to the green goal."] * 2
+    assert [e["target"] for e in res["per_episode"]] == ["blue", "blue"]
+    assert res["steering"]["blue"]["episodes"] == 2 and res["steering"]["blue"]["follows"] is None
+    assert "prompt names blue" in format_results([res])
+    with pytest.raises(ValueError, match="no target 'green'"):
+        rollout(Still(), "PickCubeChoice-v1", seeds, target="green", progress=False)
