@@ -86,7 +86,10 @@ def test_a_variant_outside_the_grid_is_named(tmp_path):
 @pytest.fixture(scope="module")
 def data_root(tmp_path_factory):
     """The layout of `motvla data default` with synthetic demos (both tasks' privileged layouts)."""
-    root = tmp_path_factory.mktemp("grid_data")
+    return _grid_data(tmp_path_factory.mktemp("grid_data"))
+
+
+def _grid_data(root):
     for split, n in (("train", 48), ("val", 16)):
         write_shards(root / "shapes" / split, lambda i, s=split: procedural_sample(i, split=s, image_size=32), n,
                      fmt=VQA_FORMAT, samples_per_shard=64, progress=False)  # fmt: skip

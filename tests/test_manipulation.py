@@ -68,3 +68,144 @@ def test_the_table_command_and_bad_results_named(tmp_path, capsys):
     (tmp_path / "bad" / "results.json").write_text("{not json")
     with pytest.raises(ValueError, match="not the JSON"):
         read_results(tmp_path / "bad")
+
+
+# ---------------------------------------------------------------------- the whole table, one command
+
+
+def _leaves(d, prefix=""):
+    if isinstance(d, dict):
+        out = {}
+        for k, v in d.items():
+            out.update(_leaves(v, f"{prefix}{k}."))
+        return out
+    if isinstance(d, list):
+        out = {}
+        for i, v in enumerate(d):
+            out.update(_leaves(v, f"{prefix}{i}."))
+        return out
+    return {prefix[:-1]: d}
+
+
+def test_table_run_writes_per_task_stage_files_that_differ_only_in_the_conditioning(tmp_path, capsys):
+    import yaml
+
+    main(["table", "--run", "true", "--dry_run", "true", "--out", str(tmp_path / "own"), "--tasks",
+          "[PickCube-v1, PickCubeChoice-v1]"])  # fmt: skip
+    capsys.readouterr()
+    # the stage 1 it trains learns every row's motion steps (the steering task's too), each source once
+    stage1 = yaml.safe_load((tmp_path / "own" / "configs" / "stage1-fit.yaml").read_text())["data"][
+        "init_args"
+    ]
+    train = [s["shards"] for s in stage1["train"]]
+    assert "data/default/maniskill/PickCubeChoice-v1/vqa/train" in train and len(train) == len(set(train))
+    assert {
+        "shards": "data/default/maniskill/PickCubeChoice-v1/vqa/val",
+        "name": "robot/PickCubeChoice-v1",
+    } in stage1["val"]
+    main(["table", "--run", "true", "--dry_run", "true", "--out", str(tmp_path), "--backbone", "stage1.ckpt",
+          "--tasks", "[PickCube-v1, StackCube-v1, PickCubeChoice-v1]"])  # fmt: skip
+    printed = capsys.readouterr().out
+    for task in ("PickCube-v1", "StackCube-v1", "PickCubeChoice-v1"):
+        a = _leaves(yaml.safe_load((tmp_path / "configs" / f"{task}-motvla.yaml").read_text()))
+        b = _leaves(yaml.safe_load((tmp_path / "configs" / f"{task}-dp.yaml").read_text()))
+        assert a.keys() == b.keys()
+        differ = {k for k in a if a[k] != b[k]}
+        # the run's directories and names say which method it is, and nothing else of the trainer differs
+        names = {
+            k for k in differ if k.startswith("trainer.") and str(a[k]).replace("motvla", "dp") == str(b[k])
+        }
+        assert differ - names == {"model.init_args.hde", "data.init_args.use_hde", "data.init_args.train",
+                                  "data.init_args.val"}, task  # fmt: skip
+        assert b["model.init_args.hde"] == "none" and a["data.init_args.train"] == str(
+            tmp_path / task / "features" / "train"
+        )
+        assert b["data.init_args.train"] == f"data/default/maniskill/{task}/episodes/train"
+    # the steering task is evaluated with each target named; the others are not
+    evals = {ln.split()[3][:-1]: ln for ln in printed.splitlines() if " motvla evaluate " in ln}
+    assert set(evals) == {f"{t}/eval-{m}" for t in ("PickCube-v1", "StackCube-v1", "PickCubeChoice-v1")
+                          for m in ("motvla", "dp")}  # fmt: skip
+    assert all(ln.endswith("--steer true") == ("Choice" in k) for k, ln in evals.items())
+
+
+def test_table_run_refuses_what_it_cannot_run(tmp_path):
+    from motvla.commands import table
+
+    with pytest.raises(ValueError, match="drop --results"):
+        table(results={"MoTVLA": "x"}, run=True, out=str(tmp_path))
+    with pytest.raises(ValueError, match="or --run"):
+        table(out=str(tmp_path))
+    with pytest.raises(ValueError, match="no motion decomposition for 'Nope-v1'"):
+        table(run=True, dry_run=True, tasks=["Nope-v1"], out=str(tmp_path))
+    (tmp_path / "maniskill" / "PickCube-v1").mkdir(parents=True)
+    (tmp_path / "maniskill" / "PickCube-v1" / "summary.json").write_text("{}")
+    with pytest.raises(FileNotFoundError, match="drop --backbone to train one"):
+        table(run=True, backbone=str(tmp_path / "none.ckpt"), tasks=["PickCube-v1"], data=str(tmp_path),
+              out=str(tmp_path / "t"))  # fmt: skip
+
+
+def test_steering_section_of_the_table(tmp_path):
+    from motvla.sim.rollout import summarize
+
+    eps = []
+    for target, placed in (("red", ["red"] * 8 + ["blue"] * 2), ("blue", ["blue"] * 9 + [None])):
+        for i, p in enumerate(placed):
+            eps.append({"seed": 1_000_000 + i, "success_once": p == target, "success_at_end": False, "steps": 5,
+                        "clipped_steps": 0, "error": None, "target": target, "placed": [p] if p else []})  # fmt: skip
+    r = summarize("PickCubeChoice-v1", eps, 1.0, [])
+    r.pop("videos")
+    assert r["steering"]["red"]["follows"] == 0.8 and r["steering"]["blue"]["follows"] == 1.0
+    assert r["steering"]["blue"]["some_object_placed"] == 9
+    (tmp_path / "m").mkdir()
+    (tmp_path / "m" / "results.json").write_text(json.dumps([r]))
+    md = markdown(collect({"MoTVLA": [tmp_path / "m"]}))
+    lo, hi = wilson(8, 10)
+    assert f"| PickCubeChoice-v1 | MoTVLA | red | 0.80 (n=10) | 10 | 0.80 [{lo:.2f}, {hi:.2f}] |" in md
+    with pytest.raises(ValueError, match="two results for PickCubeChoice-v1"):
+        collect({"MoTVLA": [tmp_path / "m", tmp_path / "m"]})
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_table_run_end_to_end_from_real_rollouts_of_tiny_policies_and_resumes(tmp_path):
+    """Two tasks x two methods, each trained 2 steps on synthetic demos and rolled out in ManiSkill on 2 seeds: the
+    table and the figure are written from those rollouts, and a rerun runs nothing."""
+    pytest.importorskip("mani_skill")
+    from tests.test_ablation import _grid_data
+
+    from motvla.manipulation import TableRun
+
+    data = _grid_data(tmp_path / "data")
+    for env_id in ("PickCube-v1", "StackCube-v1"):
+        (data / "maniskill" / env_id / "summary.json").write_text(
+            "{}"
+        )  # the demos are complete: none generated
+    ran = []
+
+    def run(argv):
+        ran.append(argv)
+        main(argv)
+
+    csv = f"trainer.logger={{class_path: lightning.pytorch.loggers.CSVLogger, init_args: {{save_dir: {tmp_path}/csv}}}}"
+    small = (csv, "trainer.limit_val_batches=1", "data.init_args.num_workers=0", "data.init_args.batch_size=4",
+             "data.init_args.samples_per_epoch=16", "model.init_args.warmup_steps=1")  # fmt: skip
+    tr = TableRun(out=tmp_path / "table", data=str(data), tasks=("PickCube-v1", "StackCube-v1"), stage1_steps=2,
+                  stage2_steps=2, episodes=2, workers=1, overrides=small, run=run, log=lambda s: None)  # fmt: skip
+    t = tr()
+    kinds = [a[0] if a[0] != "data" else a[1] for a in ran]
+    assert kinds.count("fit") == 1 + 2 * 2 and kinds.count("cache-features") == 2 * 2
+    assert kinds.count("evaluate") == 4 and "maniskill" not in kinds
+    for task in ("PickCube-v1", "StackCube-v1"):
+        for m in ("MoTVLA", "DP"):
+            c = t["tasks"][task][m]
+            assert c["episodes"] == 2 and c["errors"] == 0 and 0 <= c["success_once"] <= 1
+            res = json.loads((tmp_path / "table" / task / f"eval-{m.lower()}" / "results.json").read_text())
+            assert [e["seed"] for e in res[0]["per_episode"]] == [1_000_000, 1_000_001]
+            assert all(e["steps"] > 0 for e in res[0]["per_episode"])  # rolled out in the simulator
+    md = (tmp_path / "table" / "table.md").read_text()
+    assert "Cube Stacking (StackCube-v1)" in md and "(paper 0.79)" in md and "MoTVLA - DP" in md
+    assert (tmp_path / "table" / "table.png").stat().st_size > 5_000
+    assert set(t["seconds"]) >= {"stage1/fit", "StackCube-v1/motvla", "PickCube-v1/eval-dp"}
+    ran.clear()
+    tr()
+    assert ran == []

@@ -29,7 +29,11 @@ def test_distractors_keep_the_task_layout_and_clear_every_task_object():
             # same task layout for a seed, and the distractors are not in the privileged state
             np.testing.assert_array_equal(o1.cpu().numpy(), o2.cpu().numpy())
             u = busy.unwrapped
-            assert [a.name for a in u.distractors] == ["distractor-blue", "distractor-yellow", "distractor-purple"]
+            assert [a.name for a in u.distractors] == [
+                "distractor-blue",
+                "distractor-yellow",
+                "distractor-purple",
+            ]
             others = [_xy(u.cube), _xy(u.goal_site)]
             for a in u.distractors:
                 p = a.pose.p[0].cpu().numpy()

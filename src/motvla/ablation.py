@@ -94,16 +94,13 @@ POLICY_TASK = "StackCube-v1"
 
 
 @dataclass
-class Grid:
+class StepRunner:
+    """A resumable pipeline of ``motvla`` commands (the ablation grid's, the manipulation table's): each step's
+    stage file derived from a shipped one and written under ``<out>/configs``, its outputs in
+    ``<out>/<group>/<step>``, a ``.done.json`` when it finished, a cut-short ``fit`` resumed from its ``last.ckpt``."""
+
     out: Path
     data: str = "data/default"
-    variants: tuple[str, ...] = tuple(VARIANTS)
-    state_dim: int = 0
-    stage0_steps: int | None = None
-    stage1_steps: int | None = None
-    stage2_steps: int | None = None
-    episodes: int = 100
-    policy: bool = True
     overrides: tuple[str, ...] = ()
     """``key=value`` (dotted, YAML values) applied to every derived stage file, e.g. ``data.init_args.num_workers=0``."""
     dry_run: bool = False
@@ -111,6 +108,8 @@ class Grid:
     run: Callable[[list[str]], None] | None = None
     """How a ``motvla`` command runs (argv without the program name); default a subprocess."""
     log: Callable[[str], None] = print
+    command: str = "motvla ablate"
+    """The command this pipeline is (its log lines and its resume hint)."""
 
     # ------------------------------------------------------------------ configs
 
@@ -163,6 +162,55 @@ class Grid:
         path.write_text(yaml.safe_dump(self._apply_overrides(cfg), sort_keys=False))
         return path
 
+    # ------------------------------------------------------------------ running
+
+    def _motvla(self, argv: list[str]) -> None:
+        if self.run is not None:
+            self.run(argv)
+            return
+        cmd = [sys.executable, "-m", "motvla.cli", *argv]
+        r = subprocess.run(cmd, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        if r.returncode != 0:
+            raise RuntimeError(
+                f"`motvla {' '.join(argv)}` failed (exit {r.returncode}); rerun `{self.command}` to resume"
+            )
+
+    def _step(self, variant: str, step: str, argv: list[str], resumable: bool = False) -> dict[str, Any]:
+        d = self.out / variant / step
+        done = d / ".done.json"
+        if done.is_file():
+            return json.loads(done.read_text())
+        if resumable and (d / "checkpoints" / "last.ckpt").exists():
+            argv = [*argv, "--ckpt_path", str(d / "checkpoints" / "last.ckpt")]
+            self.log(f"[{self.command}] {variant}/{step}: resuming from its last.ckpt")
+        self.log(f"[{self.command}] {variant}/{step}: motvla {' '.join(argv)}")
+        if self.dry_run:
+            return {"argv": argv}
+        t0 = time.perf_counter()
+        self._motvla(argv)
+        rec = {"argv": argv, "seconds": round(time.perf_counter() - t0, 1)}
+        d.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(done, rec)
+        return rec
+
+    def _fit(self, stage: str, variant: str, step: str, steps: int | None, edit) -> tuple[Path, dict, Path]:
+        cfg = self._stage_file(stage, variant, step, steps)
+        edit(cfg)
+        path = self._write(cfg, variant, step)
+        self._step(variant, step, ["fit", "--config", str(path)], resumable=True)
+        return self.out / variant / step / "checkpoints" / "last.ckpt", cfg, path
+
+
+@dataclass
+class Grid(StepRunner):
+    variants: tuple[str, ...] = tuple(VARIANTS)
+    state_dim: int = 0
+    stage0_steps: int | None = None
+    stage1_steps: int | None = None
+    stage2_steps: int | None = None
+    episodes: int = 100
+    policy: bool = True
+
     def _eval_sources(self, slow_only: bool) -> list[dict[str, Any]]:
         """The held-out sets of the table: the general set (shapes VQA + robot-scene descriptions) and the robot
         motion steps, scored fast (names ``fast/...``, the fast-mode samples) and slow (every sample as dialogue)."""
@@ -193,44 +241,6 @@ class Grid:
         ]
         cfg["data"]["init_args"]["val"] = self._eval_sources(slow_only)
         return cfg
-
-    # ------------------------------------------------------------------ running
-
-    def _motvla(self, argv: list[str]) -> None:
-        if self.run is not None:
-            self.run(argv)
-            return
-        cmd = [sys.executable, "-m", "motvla.cli", *argv]
-        r = subprocess.run(cmd, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        if r.returncode != 0:
-            raise RuntimeError(
-                f"`motvla {' '.join(argv)}` failed (exit {r.returncode}); rerun `motvla ablate` to resume"
-            )
-
-    def _step(self, variant: str, step: str, argv: list[str], resumable: bool = False) -> dict[str, Any]:
-        d = self.out / variant / step
-        done = d / ".done.json"
-        if done.is_file():
-            return json.loads(done.read_text())
-        if resumable and (d / "checkpoints" / "last.ckpt").exists():
-            argv = [*argv, "--ckpt_path", str(d / "checkpoints" / "last.ckpt")]
-            self.log(f"[motvla ablate] {variant}/{step}: resuming from its last.ckpt")
-        self.log(f"[motvla ablate] {variant}/{step}: motvla {' '.join(argv)}")
-        if self.dry_run:
-            return {"argv": argv}
-        t0 = time.perf_counter()
-        self._motvla(argv)
-        rec = {"argv": argv, "seconds": round(time.perf_counter() - t0, 1)}
-        d.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(done, rec)
-        return rec
-
-    def _fit(self, stage: str, variant: str, step: str, steps: int | None, edit) -> tuple[Path, dict, Path]:
-        cfg = self._stage_file(stage, variant, step, steps)
-        edit(cfg)
-        path = self._write(cfg, variant, step)
-        self._step(variant, step, ["fit", "--config", str(path)], resumable=True)
-        return self.out / variant / step / "checkpoints" / "last.ckpt", cfg, path
 
     def _test(self, cfg: dict[str, Any], variant: str, step: str, ckpt: Path | None, slow_only: bool) -> None:
         path = self._write(self._test_file(cfg, variant, step, slow_only), variant, step)

@@ -274,17 +274,63 @@ def _evaluate(
     return results
 
 
-def table(results: dict[str, str], out: str = "runs/table") -> None:
-    """The paper's manipulation table (Table 2) in miniature from `motvla evaluate --out` results.
+def table(
+    results: dict[str, str | list[str]] | None = None,
+    out: str = "runs/table",
+    run: bool = False,
+    tasks: list[str] | None = None,
+    data: str = "data/default",
+    backbone: str | None = None,
+    demos: int | None = None,
+    distractors: int = 0,
+    stage1_steps: int | None = None,
+    stage2_steps: int | None = None,
+    episodes: int = 100,
+    workers: int = 2,
+    set: list[str] | None = None,
+    dry_run: bool = False,
+) -> None:
+    """The paper's manipulation table (Table 2) in miniature: from `motvla evaluate --out` results, or (``--run``)
+    made end to end, resumably.
 
     Args:
-        results: method name -> the ``--out`` directory of its evaluation (or its results.json), e.g.
-            ``'{MoTVLA: runs/eval/motvla, DP: runs/eval/dp}'``. The columns named MoTVLA and DP get the paper's
-            figures beside ours and their difference with its 95% interval.
-        out: where table.md, table.png and table.json go.
+        results: method name -> the ``--out`` directory of its evaluation (or its results.json), or a list of them
+            (one per task), e.g. ``'{MoTVLA: runs/eval/motvla, DP: runs/eval/dp}'``. The columns named MoTVLA and DP
+            get the paper's figures beside ours and their difference with its 95% interval.
+        out: where table.md, table.png and table.json go (with ``--run``: every step's outputs too).
+        run: make the table (:class:`motvla.manipulation.TableRun`): each task's demos where missing, stage 1 unless
+            ``--backbone``, each task's h^DE cache, MoTVLA and plain DP trained on the same demos with the same
+            budget, each evaluated on ``--episodes`` unseen seeds; a rerun skips finished steps.
+        tasks: the rows (default PickCube-v1, StackCube-v1 and the language-steered PickCubeChoice-v1).
+        data: the data root; a task's demos are ``<data>/maniskill/<task>``.
+        backbone: a stage-1 checkpoint to use (default: train stages/de_sft.yaml on ``data``).
+        demos: demos attempted for a task whose demos are missing (default 80; 300 for the peg and the tool).
+        distractors: distractor cubes in every scene (0-5).
+        stage1_steps, stage2_steps: training steps (default: the stage files').
+        episodes: evaluation seeds per task (the steering task: per target).
+        workers: demo and evaluation processes.
+        set: ``key=value`` overrides (dotted keys, YAML values) for every derived stage file.
+        dry_run: write every step's stage file (``<out>/configs``) and print its command; run nothing.
     """
-    from motvla.manipulation import collect, markdown, write
+    from motvla.manipulation import TABLE_TASKS, TableRun, collect, markdown, write
 
+    if run:
+        if results:
+            raise ValueError("--run makes the results; drop --results (or drop --run to tabulate them)")
+        t = TableRun(out=Path(out), data=data, tasks=tuple(tasks or TABLE_TASKS), demos=demos,
+                     distractors=distractors, backbone=backbone, stage1_steps=stage1_steps,
+                     stage2_steps=stage2_steps, episodes=episodes, workers=workers, overrides=tuple(set or ()),
+                     dry_run=dry_run)()  # fmt: skip
+        if dry_run:
+            print("\n".join(t["configs"]))
+            return
+        print(markdown(t))
+        print(f"[motvla table] -> {Path(out) / 'table.md'}, {Path(out) / 'table.png'}")
+        return
+    if not results:
+        raise ValueError(
+            "pass --results '{MoTVLA: DIR, DP: DIR}' (evaluations to tabulate) or --run (make them)"
+        )
     t = collect(results)
     d = write(out, t)
     print(markdown(t))

@@ -11,9 +11,11 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from motvla.ablation import StepRunner
 from motvla.locks import write_json_atomic
 from motvla.sim.intervals import newcombe, wilson
 
@@ -54,18 +56,24 @@ def _cell(r: dict[str, Any]) -> dict[str, Any]:
     once = sum(bool(e["success_once"]) for e in r["per_episode"])
     end = sum(bool(e["success_at_end"]) for e in r["per_episode"])
     return {"episodes": n, "successes": once, "success_once": once / max(n, 1), "ci": wilson(once, n),
-            "success_at_end": end / max(n, 1), "errors": r.get("errors", 0)}  # fmt: skip
+            "success_at_end": end / max(n, 1), "errors": r.get("errors", 0),
+            **({"steering": r["steering"]} if r.get("steering") else {})}  # fmt: skip
 
 
-def collect(methods: dict[str, str | Path]) -> dict[str, Any]:
-    """``{method: results dir}`` -> ``{"methods": [...], "tasks": {task: {method: cell}}}`` (every task any method
-    was evaluated on; a method without a task leaves that cell empty)."""
+def collect(methods: dict[str, str | Path | list[str | Path]]) -> dict[str, Any]:
+    """``{method: results dir, or a list of them (one per task)}`` -> ``{"methods": [...], "tasks": {task: {method:
+    cell}}}`` (every task any method was evaluated on; a method without a task leaves that cell empty)."""
     if not methods:
         raise ValueError("no results given: pass --results '{MoTVLA: DIR, DP: DIR}'")
     tasks: dict[str, dict[str, Any]] = {}
-    for name, path in methods.items():
-        for task, r in read_results(path).items():
-            tasks.setdefault(task, {})[name] = _cell(r)
+    for name, paths in methods.items():
+        for path in paths if isinstance(paths, list | tuple) else [paths]:
+            for task, r in read_results(path).items():
+                if name in tasks.get(task, {}):
+                    raise ValueError(
+                        f"{name} has two results for {task} (the second in {path}); give one per task"
+                    )
+                tasks.setdefault(task, {})[name] = _cell(r)
     return {"methods": list(methods), "tasks": tasks}
 
 
@@ -110,6 +118,22 @@ def markdown(table: dict[str, Any]) -> str:
     lines.append("Success: success_once on unseen seeds (from 1,000,000), 95% Wilson interval; the difference's interval "
                  "is Newcombe's (from the two Wilson intervals). Paper: its Table 2 (300 demos per task, distractors, "
                  "visual policy).")  # fmt: skip
+    steered = [(t, m, c["steering"]) for t, cells in table["tasks"].items() for m, c in cells.items()
+               if c.get("steering")]  # fmt: skip
+    if steered:
+        lines += ["", "Language steering: every seed played once with each target named in the prompt. Follows: of the "
+                  "episodes in which a cube reached the goal, the share in which the first one there was the named one "
+                  "(95% Wilson interval); a policy that ignores the words is near 0.5.", "",
+                  "| Task | Method | Prompt names | Success | A cube placed | Follows (95% CI) |", "|---|---|---|---|---|---|"]  # fmt: skip
+        for t, m, s in steered:
+            for target, f in s.items():
+                follows = (
+                    "–"
+                    if f["follows"] is None
+                    else "{:.2f} [{:.2f}, {:.2f}]".format(f["follows"], *f["follows_ci95"])
+                )
+                lines.append(f"| {t} | {m} | {target} | {f['success_once']:.2f} (n={f['episodes']}) | "
+                             f"{f['some_object_placed']} | {follows} |")  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
@@ -166,3 +190,127 @@ def write(out: str | Path, table: dict[str, Any]) -> Path:
     except Exception as e:  # W&B is a view of the files above, which are written already
         print(f"[motvla table] W&B logging skipped: {e}")
     return d
+
+
+# ---------------------------------------------------------------------- the whole table, one command
+
+TABLE_TASKS = ("PickCube-v1", "StackCube-v1", "PickCubeChoice-v1")
+"""The rows `motvla table --run` makes by default: the two tasks of the embedded default and the steering task."""
+TABLE_DEMOS = {"PegInsertionSide-v1": 300, "PullCubeTool-v1": 300}
+"""Demos attempted for a task whose demos are missing (default 80; the paper's scale for the other two tasks)."""
+METHODS = {"MoTVLA": "ae_dp_privileged", "DP": "ae_dp_privileged_dp"}
+"""The table's columns and the stage file each is derived from (they differ only in the conditioning)."""
+
+
+@dataclass
+class TableRun(StepRunner):
+    """``motvla table --run``: demos -> stage 1 -> h^DE caches -> each method x task -> evaluation -> the table.
+
+    Every step is a ``motvla`` command with its outputs in ``<out>/<task>/<step>`` (``StepRunner``): a rerun skips
+    what finished and resumes a cut-short fit. Stage 1 is ``backbone`` if given, else ``stages/de_sft.yaml`` trained
+    once on the data root (``motvla data default``). A task's demos are taken from ``<data>/maniskill/<task dir>``
+    when complete, else generated there (``demos`` attempted; the steering task's evaluation plays every seed with
+    each target named)."""
+
+    tasks: tuple[str, ...] = TABLE_TASKS
+    demos: int | None = None
+    """Demos attempted for a task whose demos are missing (default :data:`TABLE_DEMOS`, else 80)."""
+    distractors: int = 0
+    backbone: str | None = None
+    stage1_steps: int | None = None
+    stage2_steps: int | None = None
+    episodes: int = 100
+    workers: int = 2
+    command: str = "motvla table --run"
+
+    def _task_dir(self, env_id: str) -> str:
+        from motvla.sim.envs import distractor_env_id
+
+        return f"{self.data}/maniskill/{distractor_env_id(env_id, self.distractors)}"
+
+    def demos_of(self, env_id: str) -> str:
+        from motvla.sim.tasks import task
+
+        task(env_id)  # an unknown task is named before anything runs
+        d = self._task_dir(env_id)
+        if not (Path(d) / "summary.json").is_file():
+            n = self.demos or TABLE_DEMOS.get(env_id, 80)
+            argv = ["data", "maniskill", "--env", f"[{env_id}]", "--episodes", str(n), "--out",
+                    f"{self.data}/maniskill", "--workers", str(self.workers), "--distractors", str(self.distractors)]  # fmt: skip
+            self._step(env_id, "demos", argv)
+        return d
+
+    def stage1(self) -> str:
+        if self.backbone:
+            if not self.dry_run and not Path(self.backbone).exists():
+                raise FileNotFoundError(
+                    f"no stage-1 checkpoint at {self.backbone}; drop --backbone to train one"
+                )
+            return self.backbone
+
+        def edit(cfg):
+            # the domain expert learns every row's motion steps: a task it never saw (the steering task's blue cube)
+            # gives h^DE that hardly tells its prompts apart (measured: 1.5% relative difference, and the policy on it
+            # failed both prompts)
+            data = cfg["data"]["init_args"]
+            have = {s["shards"] for s in data["train"]}
+            for env_id in self.tasks:
+                d = self._task_dir(env_id)
+                if f"{d}/vqa/train" not in have:
+                    data["train"].append({"shards": f"{d}/vqa/train", "weight": 1.0})
+                    data["val"].append({"shards": f"{d}/vqa/val", "name": f"robot/{env_id}"})
+
+        ckpt, _, _ = self._fit("de_sft", "stage1", "fit", self.stage1_steps, edit)
+        return str(ckpt)
+
+    def stage_file(self, method: str, env_id: str, feats: dict[str, str] | None) -> dict[str, Any]:
+        """The stage-2 file of ``method`` on ``env_id`` (its data paths set; nothing else differs between methods)."""
+        cfg = self._stage_file(METHODS[method], env_id, method.lower(), self.stage2_steps)
+        m, data = cfg["model"]["init_args"], cfg["data"]["init_args"]
+        m["backbone_ckpt"] = None  # MoTVLA's cache records its backbone; DP has none
+        for split in ("train", "val"):
+            data[split] = feats[split] if feats else f"{self._task_dir(env_id)}/episodes/{split}"
+        return cfg
+
+    def method(self, method: str, env_id: str, backbone: str | None) -> Path:
+        from motvla.sim.tasks import task
+
+        feats = None
+        if METHODS[method] == "ae_dp_privileged":
+            feats = {}
+            for split in ("train", "val"):
+                out = self.out / env_id / "features" / split
+                argv = ["data", "cache-features", "--ckpt", str(backbone), "--episodes",
+                        f"{self._task_dir(env_id)}/episodes/{split}", "--out", str(out)]  # fmt: skip
+                self._step(env_id, f"features/{split}-cached", argv)
+                feats[split] = str(out)
+        cfg = self.stage_file(method, env_id, feats)
+        path = self._write(cfg, env_id, method.lower())
+        self._step(env_id, method.lower(), ["fit", "--config", str(path)], resumable=True)
+        ckpt = self.out / env_id / method.lower() / "checkpoints" / "last.ckpt"
+        ev = self.out / env_id / f"eval-{method.lower()}"
+        argv = ["evaluate", str(ckpt), "--episodes", str(self.episodes), "--workers", str(self.workers),
+                "--out", str(ev), *(["--steer", "true"] if task(env_id).targets else [])]  # fmt: skip
+        self._step(env_id, f"eval-{method.lower()}", argv)
+        return ev
+
+    def __call__(self) -> dict[str, Any]:
+        import time
+
+        t0 = time.perf_counter()
+        dirs = {task: self.demos_of(task) for task in self.tasks}
+        backbone = self.stage1()
+        evals: dict[str, list[Path]] = {m: [] for m in METHODS}
+        for task in dirs:
+            for m in METHODS:
+                evals[m].append(self.method(m, task, backbone))
+        if self.dry_run:
+            return {"configs": sorted(str(p) for p in (self.out / "configs").glob("*.yaml"))}
+        table = collect(evals)
+        table["seconds"] = {
+            str(p.parent.relative_to(self.out)): json.loads(p.read_text()).get("seconds")
+            for p in sorted(self.out.glob("**/.done.json"))
+        }
+        table["wall_seconds_this_call"] = round(time.perf_counter() - t0, 1)
+        write(self.out, table)
+        return table
