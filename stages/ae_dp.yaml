@@ -82,7 +82,7 @@ data:
     action_horizon: 16
     use_rgb: true
     use_hde: true
-    state_keys: [state]
+    state_keys: [state, extra]  # the robot + what ManiSkill's image modes give beside the frames (PickCube: its goal, hidden from cameras)
     prompt_choice: first
     batch_size: 64
     num_workers: 1

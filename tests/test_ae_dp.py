@@ -50,7 +50,14 @@ def demo_like_episode(i: int, T: int = 12, hw: int = 64) -> Episode:
         seed=i,
         success=True,
         privileged=priv,
+        # PickCube's image-mode extra: is_grasped, the tcp pose (the state's last 7), the goal (fixed per episode)
+        extra=np.concatenate([np.zeros((T, 1)), state[:, 18:25], np.full((T, 3), phase)], 1).astype(
+            np.float32
+        ),
     )
+
+
+EXTRA_LAYOUT = {"keys": ["is_grasped", "tcp_pose", "goal_pos"], "dims": [1, 7, 3]}
 
 
 def _episodes(path, n, start=0, **kw):
@@ -67,6 +74,7 @@ def _episodes(path, n, start=0, **kw):
             "control_mode": "pd_ee_delta_pos",
             "image_size": 64,
             "prompts": PROMPTS,
+            "extra_layout": EXTRA_LAYOUT,
         },
     )
     compute_episode_stats(path, progress=False)
@@ -165,6 +173,9 @@ def test_action_expert_starts_at_zero_and_respects_the_hde_mask():
     hde2[:, 0] = torch.randn(B, 12)  # an unmasked query changes
     assert not torch.allclose(m(x, k, *m.encode_condition(state, rgb, hde2, mask)), y, atol=1e-4)
     assert not torch.allclose(m(x, (k + 50) % 100, *m.encode_condition(state, rgb, hde, mask)), y, atol=1e-4)
+    # the precomputed conditioning (one encode per chunk) is the same computation as the observation path
+    assert torch.allclose(m(x, k, state=state, rgb=rgb, hde=hde, hde_mask=mask), y, atol=1e-6)
+
     with pytest.raises(ValueError, match="state has shape"):
         m.encode_condition(torch.randn(B, 3, 7), rgb, hde, mask)
     with pytest.raises(ValueError, match="rgb has shape"):
@@ -283,7 +294,8 @@ def test_cli_fit_then_resume_continues_with_ema_and_stats(data, stage1, tmp_path
     assert not any(k.startswith("backbone.") for k in ck["state_dict"])  # the frozen backbone is referenced
     assert meta["backbone"]["path"] == str(stage1.resolve()) and meta["backbone"]["trained_hash"]
     assert (
-        set(meta["normalization"]) == {"state", "actions"} and meta["scheduler"]["num_train_timesteps"] == 100
+        set(meta["normalization"]) == {"state", "extra", "actions"}
+        and meta["scheduler"]["num_train_timesteps"] == 100
     )
     assert ck["ema"]["optimization_step"] == 2
     main(["fit", "--config", str(_stage_yaml(tmp_path, data, stage1, 4)), "--ckpt_path=last"])
@@ -300,7 +312,7 @@ def test_resume_refuses_another_backbone_or_state_layout(data, stage1, tmp_path)
     # the run's own model arguments (others are refused before these checks: tests/test_hardening.py)
     hp = {k: v for k, v in ck["hyper_parameters"].items() if not k.startswith("_")}
     module = ActionExpertDP(**hp)
-    dm = _dm(data / "train", data / "val", obs_horizon=5, action_horizon=16)
+    dm = _dm(data / "train", data / "val", obs_horizon=5, action_horizon=16, state_keys=["state", "extra"])
     with pytest.raises(ValueError, match="another stage-1 backbone"):
         _trainer(tmp_path, 4).fit(module, datamodule=dm, ckpt_path=tmp_path / "other_backbone.ckpt")
     module = ActionExpertDP(**hp)
@@ -328,14 +340,19 @@ def test_policy_from_checkpoint_acts_and_checks_its_inputs(data, stage1, tmp_pat
     ep = demo_like_episode(7)
     policy.reset()
     assert policy.needs_image()  # the visual variant sees an image window every step
-    acts = [policy.act({"state": ep.state[t], "rgb": ep.rgb[t]}) for t in range(9)]
+    # it reads the robot state and the image-mode extra (the goal), as the shipped file says, and knows its layout
+    assert policy.state_keys == ["state", "extra"] and policy.extra_layout == EXTRA_LAYOUT
+    with pytest.raises(ValueError, match="the observation has no 'extra'"):
+        policy.act({"state": ep.state[0], "rgb": ep.rgb[0]})
+    policy.reset()
+    acts = [policy.act({"state": ep.state[t], "extra": ep.extra[t], "rgb": ep.rgb[t]}) for t in range(9)]
     assert all(a.shape == (4,) and np.isfinite(a).all() for a in acts)
     assert len(policy.timings["reason"]) == 3 and len(policy.timings["denoise"]) == 3  # chunks at t = 0, 4, 8
     assert isinstance(policy.reasoning, str)
     with pytest.raises(ValueError, match="observation state has 24 dimensions"):
-        policy.act({"state": ep.state[0, :24], "rgb": ep.rgb[0]})
+        policy.act({"state": ep.state[0, :24], "extra": ep.extra[0], "rgb": ep.rgb[0]})
     with pytest.raises(ValueError, match=r"obs\['rgb'\] must be a \(64, 64, 3\) uint8"):
-        policy.act({"state": ep.state[0], "rgb": ep.rgb[0, :32]})
+        policy.act({"state": ep.state[0], "extra": ep.extra[0], "rgb": ep.rgb[0, :32]})
     with pytest.raises(ValueError, match="n_action_steps must be"):
         Policy.from_checkpoint(tmp_path / "ckpt" / "last.ckpt", n_action_steps=99)
     assert isinstance(policy.dialogue("What do you see?", ep.rgb[0], max_new_tokens=3), str)  # dialogue mode
@@ -351,9 +368,9 @@ def test_policy_loads_and_acts_without_lightning(data, stage1, tmp_path):
     main(["fit", "--config", str(_stage_yaml(tmp_path, data, stage1, 2))])
     ckpt = tmp_path / "ckpt" / "last.ckpt"
     ep = demo_like_episode(7)
-    np.savez(tmp_path / "obs.npz", state=ep.state[0], rgb=ep.rgb[0])
+    np.savez(tmp_path / "obs.npz", state=ep.state[0], extra=ep.extra[0], rgb=ep.rgb[0])
     policy = Policy.from_checkpoint(ckpt, n_action_steps=4, num_inference_steps=3)
-    want = policy.act({"state": ep.state[0], "rgb": ep.rgb[0]})
+    want = policy.act({"state": ep.state[0], "extra": ep.extra[0], "rgb": ep.rgb[0]})
     policy.backbone.save_pretrained(tmp_path / "export")
     code = f"""
 import json, sys

@@ -99,10 +99,17 @@ def test_vqa_round_trip(tmp_path):
 
 def test_episode_round_trip(tmp_path):
     ep = _episode(3, hde=True)
+    ep.extra = np.random.default_rng(0).normal(size=(len(ep.state), 11)).astype(np.float32)
     write_shards(tmp_path, lambda i: ep, 1, fmt=EPISODE_FORMAT, progress=False)
     back = Episode.from_wds(_raw_samples(tmp_path)[0])
-    for k in ("rgb", "state", "actions", "step", "hde", "hde_mask"):
+    for k in ("rgb", "state", "actions", "step", "hde", "hde_mask", "extra"):
         assert np.array_equal(getattr(back, k), getattr(ep, k)), k
+    ep.extra = ep.extra[:-1]
+    with pytest.raises(BadSample, match="extra must be"):
+        ep.validate()
+    ep.extra = np.full((len(ep.state), 2), np.inf, np.float32)
+    with pytest.raises(BadSample, match="extra"):
+        ep.validate()
     assert back.step_texts == ep.step_texts and back.seed == ep.seed and back.env_id == "StackCube-v1"
 
 

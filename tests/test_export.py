@@ -54,7 +54,7 @@ def test_export_of_stage2_is_a_policy_directory(data, stage1, tmp_path):  # noqa
         assert k == k2 and torch.equal(v, v2), k
     size = a.backbone.config.vision.image_size
     frame = torch.randint(0, 255, (size, size, 3), dtype=torch.uint8).numpy()
-    state = torch.zeros(a.expert.config.state_dim).numpy()
+    state = torch.zeros(a.backbone.config.state_dim).numpy()  # the robot state (the expert also reads extra)
     ha = a.backbone.fast_reason(a.task_prompts[0], [frame], state=state).hidden
     hb = b.backbone.fast_reason(b.task_prompts[0], [frame], state=state).hidden
     torch.testing.assert_close(hb, ha)

@@ -66,6 +66,14 @@ def test_distractor_demos_record_the_scene_and_the_rollout_builds_it(tmp_path):
     assert manifest["scene"]["colours"] == ["blue", "yellow"]
     assert summary["train"]["attempted"] == 1
     assert not (root / "scenes").exists()  # the scene descriptions know no distractors
+    # the image-mode extra (PickCube's goal, hidden from the camera) is recorded, and equals the privileged goal
+    assert manifest["extra_layout"] == {"keys": ["is_grasped", "tcp_pose", "goal_pos"], "dims": [1, 7, 3]}
+    assert "extra" in manifest["stats"]
+    from motvla.data.shards import read_episodes
+
+    for ep in read_episodes(root / "episodes" / "train"):
+        assert ep.extra.shape == (len(ep.state), 11)
+        np.testing.assert_allclose(ep.extra[:, 8:11], ep.privileged[:, 26:29])  # PickCube's goal_pos in both
 
     made = []
 
@@ -90,6 +98,14 @@ def test_distractor_demos_record_the_scene_and_the_rollout_builds_it(tmp_path):
     res = rollout(Still(), "PickCube-v1", [1_000_000], max_steps=2, make=make, progress=False)
     assert made == [2] and res["episodes"] == 1 and res["errors"] == 0
 
+    class ReadsStackCubesExtra(Still):
+        def __init__(self):
+            self.state_keys = ("state", "extra")
+            self.extra_layout = {"keys": ["tcp_pose"], "dims": [7]}
+
+    with pytest.raises(ValueError, match="image-mode extra laid out as"):
+        rollout(ReadsStackCubesExtra(), "PickCube-v1", [1_000_000], max_steps=2, progress=False)
+
 
 def test_choice_success_is_the_named_cube_and_the_state_hides_the_target():
     import torch
@@ -111,6 +127,15 @@ def test_choice_success_is_the_named_cube_and_the_state_hides_the_target():
         o_red, _ = env.reset(seed=3, options={"target": "red"})
         o_blue, _ = env.reset(seed=3, options={"target": "blue"})
         np.testing.assert_array_equal(o_red.cpu().numpy(), o_blue.cpu().numpy())  # nothing of the target
+        # ... also once a cube is held: the same actions give the same states whichever cube the prompt names
+        grasp = np.array(
+            [[0, 0, -0.5, 1.0]] * 10 + [[0, 0, 0, -1.0]] * 10 + [[0, 0, 0.3, -1.0]] * 5, np.float32
+        )
+        states = {}
+        for t in ("red", "blue"):
+            env.reset(seed=3, options={"target": t})
+            states[t] = [env.step(a)[0].cpu().numpy() for a in grasp]
+        np.testing.assert_array_equal(np.stack(states["red"]), np.stack(states["blue"]))
 
         u = env.unwrapped
         assert u.target == "blue" and u.cube is u.cubes["blue"]

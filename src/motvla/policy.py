@@ -43,6 +43,7 @@ class Policy:
         image_size: int | None = None,
         camera: dict | str | None = "unrecorded",
         scene: dict | None = None,
+        extra_layout: dict | None = None,
         sampler: Sampler = "ddim",
         num_inference_steps: int = 10,
         n_action_steps: int = 8,
@@ -62,6 +63,8 @@ class Policy:
                 env's own); rollouts refuse a task whose demo camera is now another.
             scene: the training demos' added objects (the manifest's ``scene``, :func:`motvla.sim.envs.scene_record`;
                 None: the task's own scene); rollouts build the same scene.
+            extra_layout: the layout of the image-mode extra the policy reads (``state_keys`` with ``extra``);
+                rollouts refuse an environment whose extra is laid out otherwise.
         """
         c = expert.config
         if not 1 <= n_action_steps <= c.action_horizon:
@@ -90,6 +93,7 @@ class Policy:
         self.image_size = image_size
         self.camera = camera
         self.scene = scene
+        self.extra_layout = extra_layout
         self.seed = seed
         self.device = next(expert.parameters()).device
         self.timings: dict[str, list[float]] = {"reason": [], "denoise": []}
@@ -157,6 +161,7 @@ class Policy:
             image_size=meta.get("image_size"),
             camera=meta.get("camera", "unrecorded"),
             scene=meta.get("scene"),
+            extra_layout=meta.get("extra_layout"),
             sampler=meta.get("sampler", "ddim"),
             num_inference_steps=meta.get("num_inference_steps", 10),
         )

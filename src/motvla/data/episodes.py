@@ -184,8 +184,10 @@ class EpisodeDataModule(L.LightningDataModule):
             obs_horizon: H_I, observation frames per window (the paper: 5).
             action_horizon: H_A, actions per window.
             state_keys: episode arrays concatenated into the state vector: ``state`` (the robot's joint
-                positions / velocities and end-effector pose) and/or ``privileged`` (the simulator's full
-                state with object poses: the quick-validation variant). Default ``[state]``.
+                positions / velocities and end-effector pose), ``privileged`` (the simulator's full
+                state with object poses: the quick-validation variant) and/or ``extra`` (what ManiSkill's image
+                observation modes give beside the frames, e.g. PickCube's goal: the visual variant). Default
+                ``[state]``.
             prompt_choice: which task prompt paraphrase a window carries: ``random`` or ``first`` (the
                 canonical one, as the feature cache uses).
             normalize: scale state and actions to [-1, 1] with the manifest's statistics
@@ -203,10 +205,10 @@ class EpisodeDataModule(L.LightningDataModule):
         if prompt_choice not in ("random", "first"):
             raise ValueError(f"prompt_choice must be 'random' or 'first', got {prompt_choice!r}")
         self.state_keys = tuple(state_keys or ["state"])
-        bad = [k for k in self.state_keys if k not in ("state", "privileged")]
+        bad = [k for k in self.state_keys if k not in ("state", "privileged", "extra")]
         if bad or not self.state_keys:
             raise ValueError(
-                f"state_keys must be a non-empty list of 'state' / 'privileged', got {state_keys}"
+                f"state_keys must be a non-empty list of 'state' / 'privileged' / 'extra', got {state_keys}"
             )
         self.state_norm: dict[str, Normalizer] | None = None
         self.action_norm: Normalizer | None = None

@@ -21,6 +21,8 @@ Episode sample (stage 2)::
     <key>.actions.npy  (T, D_a) float32, the action taken at each frame
     <key>.step.npy     (T,) int64, index into step_texts of the motion step at each frame
     <key>.privileged.npy optional (T, D_p) float32, full simulator state (object poses: the quick-validation variant)
+    <key>.extra.npy    optional (T, D_e) float32, what ManiSkill's image observation modes give beside the frames
+                       (``extra``: e.g. PickCube's goal position, hidden from the cameras)
     <key>.hde.npy      optional (T, Q, D) float16, cached domain-expert hidden states per frame
     <key>.hde_mask.npy optional (T, Q) bool
 """
@@ -298,6 +300,9 @@ class Episode:
     success: bool
     privileged: np.ndarray | None = None
     """(T, D_p) float32 full simulator state (robot + object poses), optional."""
+    extra: np.ndarray | None = None
+    """(T, D_e) float32 ManiSkill's image-mode ``extra`` observation (:func:`motvla.sim.demos.image_obs_extra`),
+    optional: what a visual policy is given beside the frames and the robot state (PickCube's goal position)."""
     hde: np.ndarray | None = None
     """(T, Q, D) float16 cached h^DE, optional."""
     hde_mask: np.ndarray | None = None
@@ -324,8 +329,10 @@ class Episode:
             )
         if not self.task_prompts:
             raise BadSample("episode has no task prompt")
-        if self.privileged is not None and (self.privileged.ndim != 2 or len(self.privileged) != T):
-            raise BadSample(f"privileged must be (T={T}, D), got {self.privileged.shape}")
+        for name in ("privileged", "extra"):
+            a = getattr(self, name)
+            if a is not None and (a.ndim != 2 or len(a) != T):
+                raise BadSample(f"{name} must be (T={T}, D), got {a.shape}")
         if (self.hde is None) != (self.hde_mask is None):
             raise BadSample("hde and hde_mask come together")
         if self.hde is not None and (
@@ -334,7 +341,7 @@ class Episode:
             raise BadSample(
                 f"hde must be (T={T}, Q, D) with hde_mask (T, Q), got {self.hde.shape} / {self.hde_mask.shape}"
             )
-        for name in ("state", "actions", "privileged", "hde"):
+        for name in ("state", "actions", "privileged", "extra", "hde"):
             _check_finite(getattr(self, name), name, self.key)
 
     def to_wds(self) -> dict[str, Any]:
@@ -360,6 +367,8 @@ class Episode:
         }
         if self.privileged is not None:
             out["privileged.npy"] = _npy(self.privileged.astype(np.float32))
+        if self.extra is not None:
+            out["extra.npy"] = _npy(self.extra.astype(np.float32))
         if self.hde is not None:
             out["hde.npy"] = _npy(self.hde.astype(np.float16))
             out["hde_mask.npy"] = _npy(self.hde_mask.astype(bool))
@@ -391,6 +400,7 @@ class Episode:
         if not load_rgb:
             arrays["rgb"] = np.zeros((meta["num_frames"], 1, 1, 3), np.uint8)
         priv = _unnpy(sample["privileged.npy"], "privileged.npy") if "privileged.npy" in sample else None
+        extra = _unnpy(sample["extra.npy"], "extra.npy") if "extra.npy" in sample else None
         hde = _unnpy(sample["hde.npy"], "hde.npy") if "hde.npy" in sample else None
         hde_mask = _unnpy(sample["hde_mask.npy"], "hde_mask.npy") if "hde_mask.npy" in sample else None
         if len(arrays["rgb"]) != meta["num_frames"]:
@@ -408,6 +418,7 @@ class Episode:
             seed=meta["seed"],
             success=meta["success"],
             privileged=None if priv is None else priv.astype(np.float32),
+            extra=None if extra is None else extra.astype(np.float32),
             hde=hde,
             hde_mask=hde_mask,
         )

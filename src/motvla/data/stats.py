@@ -78,7 +78,7 @@ def _episode_stats(shard_dir: str | os.PathLike, progress: bool) -> dict[str, An
 
     manifest = load_manifest(shard_dir)
     urls = shard_urls(shard_dir, EPISODE_FORMAT)
-    state, actions, priv = RunningStats(), RunningStats(), RunningStats()
+    state, actions, priv, extra = RunningStats(), RunningStats(), RunningStats(), RunningStats()
     n_eps = 0
     bar = tqdm(total=manifest.get("num_samples"), desc="episode stats", unit="episode", disable=not progress)
     for url in urls:
@@ -94,6 +94,8 @@ def _episode_stats(shard_dir: str | os.PathLike, progress: bool) -> dict[str, An
             actions.update(ep.actions)
             if ep.privileged is not None:
                 priv.update(ep.privileged)
+            if ep.extra is not None:
+                extra.update(ep.extra)
             n_eps += 1
             bar.update(1)
     bar.close()
@@ -104,9 +106,15 @@ def _episode_stats(shard_dir: str | os.PathLike, progress: bool) -> dict[str, An
         "actions": actions.to_dict(),
         "num_frames": state.n,
         **({"privileged": priv.to_dict()} if priv.n == state.n else {}),
+        **({"extra": extra.to_dict()} if extra.n == state.n else {}),
         "num_episodes": n_eps,
     }
-    for k in ("state", "actions", "privileged"):  # finite inputs can still overflow float64's squares
+    for k in (
+        "state",
+        "actions",
+        "privileged",
+        "extra",
+    ):  # finite inputs can still overflow float64's squares
         if k in stats:
             check_finite_stats(
                 stats[k], f"the statistics of {shard_dir} ({k})", ("min", "max", "mean", "std")

@@ -26,7 +26,7 @@ from motvla.data.formats import EPISODE_FORMAT, VQA_FORMAT, VQASample
 from motvla.data.shards import IndexedStream, load_manifest, read_episodes, write_shards
 from motvla.data.stats import compute_episode_stats
 from motvla.locks import OutputLock, temp_path
-from motvla.sim.demos import EVAL_SEED_START, demo_maker, episode_vqa_samples
+from motvla.sim.demos import EVAL_SEED_START, demo_maker, episode_vqa_samples, extra_layout
 from motvla.sim.env import camera_record
 from motvla.sim.tasks import task
 
@@ -139,6 +139,7 @@ def build_task_data(
         raise ValueError(f"seed={seed} pushes demo seeds into the evaluation seeds (>= {EVAL_SEED_START})")
     with OutputLock(root, what=f"motvla data maniskill ({env_id})"):
         summary: dict[str, Any] = {"env_id": env_id}
+        layout = extra_layout(env_id, distractors)
         t0 = time.perf_counter()
         for split, n, start in (("train", n_train, seed_start), ("val", n_val, seed_start + VAL_SEED_OFFSET)):
             m = write_shards(
@@ -158,6 +159,7 @@ def build_task_data(
                     "image_size": image_size,
                     "control_mode": control_mode,
                     "camera": camera_record(env_id),
+                    "extra_layout": layout,  # the image-mode observation beside the frames (episodes' extra)
                     "steps": list(spec.steps),
                     "prompts": list(spec.prompts),
                     # only where set: a key added to every manifest would make the shards already written stale
@@ -204,8 +206,14 @@ def is_complete(out: str | os.PathLike, env_id: str) -> bool:
     # Demos rendered from another camera are stale, and so are robot VQA shards without robot states:
     # rebuilding rewrites them (write_shards compares settings) and keeps what is still current.
     same_camera = episodes.get("camera") == camera_record(env_id)
-    has_state = vqa.get("state_stats") is not None
-    has_scenes = (root / "scenes" / "val" / "manifest.json").is_file()  # added later: older builds gain them
+    has_extra = (
+        episodes.get("extra_layout") is not None
+    )  # the image-mode extra (episodes' extra.npy), added later
+    has_state = vqa.get("state_stats") is not None and has_extra
+    from motvla.sim.scenes import LAYOUTS
+
+    # added later: older builds gain them (tasks with a scene layout only)
+    has_scenes = env_id not in LAYOUTS or (root / "scenes" / "val" / "manifest.json").is_file()
     return same_camera and has_state and has_scenes and (root / "summary.json").is_file()
 
 

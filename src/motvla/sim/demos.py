@@ -155,11 +155,33 @@ def _item(x):
     return x.item() if hasattr(x, "item") else x
 
 
-def _frame(env, obs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(rgb (H, W, 3) uint8, robot state (25,), privileged state (D,)) of one observation."""
+def _frame(env, obs) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(rgb (H, W, 3) uint8, robot state (25,), privileged state (D,), image-mode extra (D_e,)) of one observation."""
     rgb = next(iter(obs["sensor_data"].values()))["rgb"][0].cpu().numpy().astype(np.uint8)
     priv = obs["state"][0].cpu().numpy().astype(np.float32)
-    return rgb, robot_state(env), priv
+    return rgb, robot_state(env), priv, image_obs_extra(env)[0]
+
+
+def image_obs_extra(env) -> tuple[np.ndarray, dict[str, list]]:
+    """What ManiSkill's image observation modes (``rgb``, ``rgbd``) give beside the camera frames and the robot's
+    joints: the task's ``extra`` observation without its state-only entries (object poses), flattened, and its
+    layout ``{"keys": [...], "dims": [...]}``. PickCube-v1's is ``is_grasped``, ``tcp_pose`` and ``goal_pos``: the
+    goal marker is hidden from the cameras, so a visual policy knows the goal from here only."""
+    u = env.unwrapped
+    mode = u._obs_mode
+    u._obs_mode = (
+        "rgb"  # the env's own switch between its image-mode and state-mode extras ("state" in obs_mode)
+    )
+    try:
+        extra = u._get_obs_extra(u.get_info())
+    finally:
+        u._obs_mode = mode
+    parts = [
+        np.asarray(v[0].cpu().numpy() if hasattr(v, "cpu") else v, np.float32).reshape(-1)
+        for v in extra.values()
+    ]
+    layout = {"keys": list(extra), "dims": [len(p) for p in parts]}
+    return (np.concatenate(parts) if parts else np.zeros(0, np.float32)), layout
 
 
 def robot_state(env) -> np.ndarray:
@@ -173,6 +195,16 @@ def robot_state(env) -> np.ndarray:
             u.agent.tcp.pose.raw_pose[0].cpu().numpy(),
         ]
     ).astype(np.float32)
+
+
+def extra_layout(env_id: str, distractors: int = 0) -> dict[str, list]:
+    """The layout of ``env_id``'s image-mode extra (:func:`image_obs_extra`), as the manifests record it."""
+    env = make_env(env_id, obs_mode="state", distractors=distractors)
+    try:
+        env.reset(seed=0)
+        return image_obs_extra(env)[1]
+    finally:
+        env.close()
 
 
 _ENVS: dict = {}
@@ -261,11 +293,11 @@ def demo_episode(
         from_pd_joint_pos(control_mode, planned.actions, ori, tgt)
     if not tgt.success_once:
         return Skip(f"replay in {control_mode} did not succeed")
-    rgb, robot, priv = (np.stack(x) for x in zip(*(f[0] for f in tgt.frames), strict=True))
+    rgb, robot, priv, extra = (np.stack(x) for x in zip(*(f[0] for f in tgt.frames), strict=True))
     actions = np.stack([f[1] for f in tgt.frames])
     planned_step = np.asarray([f[2] for f in tgt.frames])
     step = np.asarray(spec.call_steps, np.int64)[planned.calls[planned_step]]
-    if not all(np.isfinite(a).all() for a in (robot, actions, priv)):
+    if not all(np.isfinite(a).all() for a in (robot, actions, priv, extra)):
         # a simulator blow-up: filtered and counted (the manifest's "filtered"), never written (Episode refuses it)
         return Skip("non-finite state, privileged state or actions in the replay")
     step_texts, prompts = spec.texts(getattr(tgt.unwrapped, "target", None))
@@ -282,6 +314,7 @@ def demo_episode(
         seed=seed,
         success=True,
         privileged=priv,
+        extra=extra,
     )
 
 

@@ -188,9 +188,10 @@ def register_choice_env() -> str:
             self.cube = self.cubes[target]  # what PickCube's evaluate(), reward and the planner act on
 
         def _get_obs_extra(self, info: dict):
-            # Both cubes in a fixed order and nothing of the target (PickCube's obj_pose would be the target's).
+            # Both cubes in a fixed order and nothing of the target (PickCube's obj_pose would be the target's, and
+            # its is_grasped says whether the *target* is held: here, whether either cube is).
             obs = dict(
-                is_grasped=info["is_grasped"],
+                is_grasped=info["red_grasped"] | info["blue_grasped"],
                 tcp_pose=self.agent.tcp_pose.raw_pose,
                 goal_pos=self.goal_site.pose.p,
             )
@@ -209,6 +210,7 @@ def register_choice_env() -> str:
             for name in CHOICE_TARGETS:
                 d = torch.linalg.norm(self.goal_site.pose.p - self.cubes[name].pose.p, axis=1)
                 out[f"{name}_placed"] = d <= self.goal_thresh
+                out[f"{name}_grasped"] = self.agent.is_grasping(self.cubes[name])
             return out
 
     register_env(CHOICE_ENV, max_episode_steps=50, override=True)(PickCubeChoiceEnv)

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from motvla.sim.demos import EVAL_SEED_START, robot_state
+from motvla.sim.demos import EVAL_SEED_START, image_obs_extra, robot_state
 from motvla.sim.env import RENDER_HINT, SimulatorUnavailable, camera_record, make_env
 from motvla.sim.intervals import wilson
 from motvla.sim.tasks import task
@@ -53,10 +53,12 @@ def eval_seeds(n: int, start: int = EVAL_SEED_START) -> list[int]:
 
 
 def observe(env, obs, render: bool) -> dict[str, Any]:
-    """The policy's observation from a ``state``-mode ManiSkill env: robot state, privileged state, rgb."""
+    """The policy's observation from a ``state``-mode ManiSkill env: robot state, privileged state, the image-mode
+    extra (:func:`motvla.sim.demos.image_obs_extra`), rgb."""
     u = env.unwrapped
     out: dict[str, Any] = {
         "state": robot_state(env),
+        "extra": image_obs_extra(env)[0],
         "privileged": np.asarray(obs[0].cpu().numpy() if hasattr(obs, "cpu") else obs, np.float32).reshape(
             -1
         ),
@@ -69,6 +71,20 @@ def observe(env, obs, render: bool) -> dict[str, Any]:
             raise SimulatorUnavailable(f"rendering failed: {e}. {RENDER_HINT}") from e
         out["rgb"] = next(iter(data.values()))["rgb"][0].cpu().numpy().astype(np.uint8)
     return out
+
+
+def _check_extra(policy, env, env_id: str) -> None:
+    """A policy that reads the image-mode extra gets the layout it was trained on, or the rollout stops, named."""
+    want = getattr(policy, "extra_layout", None)
+    if want is None or "extra" not in getattr(policy, "state_keys", ()):
+        return
+    env.reset(seed=EVAL_SEED_START)
+    have = image_obs_extra(env)[1]
+    if have != want:
+        raise ValueError(
+            f"this policy reads {env_id}'s image-mode extra laid out as {want}, but the environment gives {have}: "
+            "evaluate it on the task it was trained on, or regenerate the demos and retrain stage 2"
+        )
 
 
 def _item(x) -> Any:
@@ -136,6 +152,7 @@ def rollout(
         )
 
     env = build()  # an unusable simulator fails here, with the doctor's message
+    _check_extra(policy, env, env_id)  # and a policy trained on another observation here, before any episode
     results: list[EpisodeResult] = []
     videos: list[np.ndarray] = []
     t_start = time.perf_counter()

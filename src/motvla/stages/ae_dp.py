@@ -216,6 +216,7 @@ class ActionExpertDP(L.LightningModule):
             "task_prompts": dm.manifest.get("prompts"),
             **({"camera": dm.manifest["camera"]} if "camera" in dm.manifest else {}),
             **({"scene": dm.manifest["scene"]} if dm.manifest.get("scene") else {}),
+            **({"extra_layout": dm.manifest["extra_layout"]} if "extra" in dm.state_keys else {}),
         }
 
     def state_dict(self, *args, **kwargs):

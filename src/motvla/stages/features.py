@@ -28,6 +28,7 @@ COPY_KEYS = (
     "image_size",
     "control_mode",
     "camera",
+    "extra_layout",
     "steps",
     "prompts",
     "targets",
