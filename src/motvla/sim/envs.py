@@ -156,7 +156,7 @@ def register_choice_env() -> str:
             self.cubes["blue"] = actors.build_cube(
                 self.scene,
                 half_size=self.cube_half_size,
-                color=[0.1, 0.3, 1.0, 1],
+                color=list(DISTRACTOR_COLOURS["blue"]),
                 name="cube-blue",
                 initial_pose=sapien.Pose(p=[0.3, 0.5, self.cube_half_size]),
             )

@@ -52,13 +52,13 @@ def eval_seeds(n: int, start: int = EVAL_SEED_START) -> list[int]:
     return list(range(start, start + n))
 
 
-def observe(env, obs, render: bool) -> dict[str, Any]:
+def observe(env, obs, render: bool, extra: bool = True) -> dict[str, Any]:
     """The policy's observation from a ``state``-mode ManiSkill env: robot state, privileged state, the image-mode
-    extra (:func:`motvla.sim.demos.image_obs_extra`), rgb."""
+    extra (:func:`motvla.sim.demos.image_obs_extra`; None unless ``extra``: it evaluates the task once more), rgb."""
     u = env.unwrapped
     out: dict[str, Any] = {
         "state": robot_state(env),
-        "extra": image_obs_extra(env)[0],
+        "extra": image_obs_extra(env)[0] if extra else None,
         "privileged": np.asarray(obs[0].cpu().numpy() if hasattr(obs, "cpu") else obs, np.float32).reshape(
             -1
         ),
@@ -152,6 +152,9 @@ def rollout(
         )
 
     env = build()  # an unusable simulator fails here, with the doctor's message
+    reads_extra = "extra" in getattr(
+        policy, "state_keys", ("extra",)
+    )  # unknown: give it (a duck-typed policy)
     _check_extra(policy, env, env_id)  # and a policy trained on another observation here, before any episode
     results: list[EpisodeResult] = []
     videos: list[np.ndarray] = []
@@ -172,7 +175,7 @@ def rollout(
                 policy.reset(seed=seed)
             low, high = env.action_space.low, env.action_space.high
             for _ in range(max_steps):
-                o = observe(env, obs, render=record or policy.needs_image())
+                o = observe(env, obs, render=record or policy.needs_image(), extra=reads_extra)
                 if record:
                     frames.append(o["rgb"])
                 action = np.asarray(policy.act(o), np.float32).reshape(low.shape)

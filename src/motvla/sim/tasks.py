@@ -8,7 +8,7 @@ them in one motion, as the paper does.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 
 @dataclass(frozen=True)
@@ -72,6 +72,28 @@ class TaskSpec:
 
 _SOL = "mani_skill.examples.motionplanning.panda.solutions."
 
+_PICK_STEPS = (
+    "Move toward the {target} cube.",
+    "Grasp the {target} cube.",
+    "Pick it up and move it to the green goal.",
+)
+_PICK_PROMPTS = (
+    "Pick up the {target} cube and move it to the green goal.",
+    "Lift the {target} cube to the green target.",
+    "Grab the {target} block and bring it to the green marker.",
+)
+_PICK_CUBE = TaskSpec(
+    env_id="PickCube-v1",
+    solution=_SOL + "pick_cube",
+    steps=tuple(s.format(target="red") for s in _PICK_STEPS),
+    # reach, grasp | close | lift-and-move to the goal (one motion)
+    call_steps=(0, 0, 1, 2),
+    prompts=tuple(p.format(target="red") for p in _PICK_PROMPTS),
+    eval_steps=150,
+    camera=TABLETOP_CAMERA,
+)
+"""PickCube-v1 (its one red cube); PickCubeChoice-v1 is the same task with the cube named by the prompt."""
+
 TASKS: dict[str, TaskSpec] = {
     t.env_id: t
     for t in (
@@ -95,40 +117,14 @@ TASKS: dict[str, TaskSpec] = {
             eval_steps=200,
             camera=TABLETOP_CAMERA,
         ),
-        TaskSpec(
-            env_id="PickCube-v1",
-            solution=_SOL + "pick_cube",
-            steps=(
-                "Move toward the red cube.",
-                "Grasp the red cube.",
-                "Pick it up and move it to the green goal.",
-            ),
-            # reach, grasp | close | lift-and-move to the goal (one motion)
-            call_steps=(0, 0, 1, 2),
-            prompts=(
-                "Pick up the red cube and move it to the green goal.",
-                "Lift the red cube to the green target.",
-                "Grab the red block and bring it to the green marker.",
-            ),
-            eval_steps=150,
-            camera=TABLETOP_CAMERA,
-        ),
-        TaskSpec(
-            env_id="PickCubeChoice-v1",  # motvla.sim.envs: a red and a blue cube, the prompt names the target
-            solution=_SOL + "pick_cube",  # acts on env.cube, which the environment points at the target
-            steps=(
-                "Move toward the {target} cube.",
-                "Grasp the {target} cube.",
-                "Pick it up and move it to the green goal.",
-            ),
-            call_steps=(0, 0, 1, 2),
-            prompts=(
-                "Pick up the {target} cube and move it to the green goal.",
-                "Lift the {target} cube to the green target.",
-                "Grab the {target} block and bring it to the green marker.",
-            ),
-            eval_steps=150,
-            camera=TABLETOP_CAMERA,
+        _PICK_CUBE,
+        # motvla.sim.envs: a red and a blue cube, the prompt names the target; ManiSkill's pick_cube solution acts
+        # on env.cube, which the environment points at the target
+        replace(
+            _PICK_CUBE,
+            env_id="PickCubeChoice-v1",
+            steps=_PICK_STEPS,
+            prompts=_PICK_PROMPTS,
             targets=("red", "blue"),
         ),
         TaskSpec(
