@@ -435,6 +435,26 @@ def test_motvla_evaluate_runs_a_checkpoint_on_maniskill(data, stage1, tmp_path, 
     assert (out / "PickCube-v1-0.mp4").stat().st_size > 0
 
 
+@pytest.mark.sim
+def test_motvla_evaluate_takes_several_checkpoints_on_the_same_seeds(data, stage1, tmp_path, capsys):
+    main(["fit", "--config", str(_stage_yaml(tmp_path, data, stage1, 4))])
+    ckpts = [str(tmp_path / "ckpt" / n) for n in ("step000002.ckpt", "last.ckpt", "step000004.ckpt")]
+    out = tmp_path / "eval"
+    main(["evaluate", f"[{', '.join(ckpts)}]", "--episodes", "2", "--max-steps", "4", "--num-inference-steps", "2",
+          "--videos", "1", "--out", str(out)])  # fmt: skip
+    res = json.loads((out / "results.json").read_text())
+    assert [r["checkpoint"] for r in res] == ckpts
+    assert all([e["seed"] for e in r["per_episode"]] == [1_000_000, 1_000_001] for r in res)
+    # last.ckpt is step 4's: the same policy on the same seeds plays the same episodes
+    strip = [[{k: v for k, v in e.items() if k != "seconds"} for e in r["per_episode"]] for r in res]
+    assert strip[1] == strip[2]
+    assert (out / "0-PickCube-v1-0.mp4").stat().st_size > 0 and (out / "2-PickCube-v1-0.mp4").exists()
+    from motvla.commands import evaluate
+
+    with pytest.raises(FileNotFoundError, match=r"no stage-2 checkpoint at .*nope\.ckpt"):  # before any runs
+        evaluate([ckpts[0], str(tmp_path / "nope.ckpt")], episodes=1)
+
+
 def test_cli_test_and_predict_on_the_held_out_episodes(data, stage1, tmp_path):
     """`motvla test` logs the open-loop action error on the held-out episodes; `motvla predict` writes one action
     chunk per held-out window, in the environment's units, beside the demonstration's."""

@@ -136,7 +136,7 @@ def reason(
 
 
 def evaluate(
-    checkpoint: str,
+    checkpoint: str | list[str],
     env: list[str] | None = None,
     episodes: int = 50,
     seed_start: int | None = None,
@@ -150,12 +150,15 @@ def evaluate(
     out: str | None = None,
     workers: int = 1,
     steer: bool = False,
+    training_seeds: bool = False,
 ) -> list[dict]:
     """Closed-loop success of a stage-2 checkpoint on unseen ManiSkill seeds (success_once / success_at_end).
 
     Args:
-        checkpoint: a stage-2 checkpoint (runs/ae_dp*/checkpoints/last.ckpt).
-        env: tasks (default: the one it was trained on).
+        checkpoint: a stage-2 checkpoint (runs/ae_dp*/checkpoints/last.ckpt), or several as a list
+            (``'[runs/a/checkpoints/step002000.ckpt, runs/a/checkpoints/step004000.ckpt]'``: a learning curve, or
+            methods side by side), each on the same seeds; every result records its ``checkpoint``.
+        env: tasks (default: the one each checkpoint was trained on).
         episodes: episodes (seeds) per task.
         seed_start: first evaluation seed (default 1,000,000, above every demonstration seed).
         max_steps: episode length (default: the task's).
@@ -172,6 +175,8 @@ def evaluate(
         steer: on a language-steered task (PickCubeChoice-v1), play every seed once with each target named in the
             prompt (the paper's steerability test); the results add, per target, how often the object that reached
             the goal was the named one (``steering``).
+        training_seeds: play the demos' own seeds (``seed_start`` from 0) instead of unseen ones: whether a
+            policy solves the scenes it was trained on (a correctness check; the figure to report is unseen seeds).
     """
     if workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
@@ -183,13 +188,22 @@ def evaluate(
 
     # ``out`` is locked from the start: a second evaluation into it is refused before it runs, instead of
     # replacing this one's results and videos when it finishes.
+    checkpoints = [checkpoint] if isinstance(checkpoint, str) else list(checkpoint)
+    if not checkpoints:
+        raise ValueError("no checkpoint given: pass a stage-2 checkpoint or a list of them")
+    missing = [c for c in checkpoints if not Path(c).exists()]
+    if missing:  # all of them named before any is evaluated
+        raise FileNotFoundError(
+            f"no stage-2 checkpoint at {', '.join(missing)}; train one with `motvla fit --config stages/ae_dp.yaml`"
+        )
     with OutputLock(out, what="motvla evaluate") if out else nullcontext():
-        return _evaluate(checkpoint, env, episodes, seed_start, max_steps, n_action_steps, reason_every,
-                         sampler, num_inference_steps, backbone_ckpt, videos, out, workers, steer)  # fmt: skip
+        return _evaluate(checkpoints, env, episodes, seed_start, max_steps, n_action_steps, reason_every,
+                         sampler, num_inference_steps, backbone_ckpt, videos, out, workers, steer,
+                         training_seeds)  # fmt: skip
 
 
 def _evaluate(
-    checkpoint: str,
+    checkpoints: list[str],
     env: list[str] | None,
     episodes: int,
     seed_start: int | None,
@@ -203,6 +217,7 @@ def _evaluate(
     out: str | None,
     workers: int = 1,
     steer: bool = False,
+    training_seeds: bool = False,
 ) -> list[dict]:
     # No process-wide autograd switch: Policy.act and its reasoning run under no_grad themselves.
     from functools import partial
@@ -214,49 +229,57 @@ def _evaluate(
     from motvla.sim.rollout import eval_seeds, format_results, rollout, summarize
     from motvla.sim.tasks import task
 
-    load = partial(
-        Policy.from_checkpoint,
-        checkpoint,
-        backbone_ckpt=backbone_ckpt,
-        n_action_steps=n_action_steps,
-        reason_every=reason_every,
-        sampler=sampler,
-        num_inference_steps=num_inference_steps,
-    )
-    policy = load()  # here too: a bad checkpoint fails before any worker starts
-    seeds = eval_seeds(episodes, seed_start if seed_start is not None else EVAL_SEED_START)
+    if seed_start is None:
+        seed_start = 0 if training_seeds else EVAL_SEED_START
+    seeds = eval_seeds(episodes, seed_start, training_seeds)
     results = []
-    pool = make_pool(workers) if workers > 1 else None
+    pool = None
     try:
-        envs = env or [policy.env_id]
-        if steer and not all(task(e).targets for e in envs):
-            raise ValueError(
-                f"--steer needs language-steered tasks (with targets, e.g. PickCubeChoice-v1); {envs} has "
-                f"{[e for e in envs if not task(e).targets]} without"
+        for checkpoint in checkpoints:
+            load = partial(
+                Policy.from_checkpoint,
+                checkpoint,
+                backbone_ckpt=backbone_ckpt,
+                n_action_steps=n_action_steps,
+                reason_every=reason_every,
+                sampler=sampler,
+                num_inference_steps=num_inference_steps,
             )
-        for env_id in envs:
-            parts = []
-            for target in task(env_id).targets if steer else (None,):
-                if pool is None:
-                    r = rollout(
-                        policy, env_id, seeds, max_steps=max_steps, video_episodes=videos, target=target
-                    )
-                else:
-                    r = parallel_rollout(load, env_id, seeds, workers=workers, max_steps=max_steps,
-                                         video_episodes=videos, pool=pool, target=target)  # fmt: skip
-                parts.append(r)
-            res = (
-                parts[0]
-                if len(parts) == 1
-                else summarize(
-                    env_id,
-                    [e for r in parts for e in r["per_episode"]],
-                    sum(r["seconds"] for r in parts),
-                    [v for r in parts for v in r["videos"]],
+            policy = load()  # here too: a bad checkpoint fails before any worker starts
+            if pool is None and workers > 1:
+                pool = make_pool(workers)
+            envs = env or [policy.env_id]
+            if steer and not all(task(e).targets for e in envs):
+                raise ValueError(
+                    f"--steer needs language-steered tasks (with targets, e.g. PickCubeChoice-v1); {envs} has "
+                    f"{[e for e in envs if not task(e).targets]} without"
                 )
-            )
-            results.append(res)
-            _report_errors(res)
+            for env_id in envs:
+                parts = []
+                for target in task(env_id).targets if steer else (None,):
+                    if pool is None:
+                        r = rollout(
+                            policy, env_id, seeds, max_steps=max_steps, video_episodes=videos, target=target
+                        )
+                    else:
+                        r = parallel_rollout(load, env_id, seeds, workers=workers, max_steps=max_steps,
+                                             video_episodes=videos, pool=pool, target=target)  # fmt: skip
+                    parts.append(r)
+                res = (
+                    parts[0]
+                    if len(parts) == 1
+                    else summarize(
+                        env_id,
+                        [e for r in parts for e in r["per_episode"]],
+                        sum(r["seconds"] for r in parts),
+                        [v for r in parts for v in r["videos"]],
+                    )
+                )
+                res["checkpoint"] = str(checkpoint)
+                results.append(res)
+                _report_errors(res)
+                if len(checkpoints) > 1:
+                    print(f"[motvla evaluate] {checkpoint}\n{format_results([res])}", flush=True)
     finally:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
@@ -265,8 +288,14 @@ def _evaluate(
         d = Path(out)
         d.mkdir(parents=True, exist_ok=True)
         for r in results:
+            # one checkpoint: <env>-<i>.mp4 as before; several: the checkpoint's index first
+            stem = (
+                r["env_id"]
+                if len(checkpoints) == 1
+                else f"{checkpoints.index(r['checkpoint'])}-{r['env_id']}"
+            )
             for i, v in enumerate(r.pop("videos")):
-                _write_video(d / f"{r['env_id']}-{i}.mp4", v)
+                _write_video(d / f"{stem}-{i}.mp4", v)
         tmp = temp_path(d / "results.json")
         tmp.write_text(json.dumps(results, indent=2))
         tmp.replace(d / "results.json")

@@ -64,8 +64,10 @@ class WindowCutter:
         seed: int = 0,
         state_keys: tuple[str, ...] = ("state",),
         prompt_choice: str = "random",
+        aux_keys: tuple[str, ...] = (),
     ) -> None:
         self.state_keys = tuple(state_keys)
+        self.aux_keys = tuple(aux_keys)
         self.prompt_choice = prompt_choice
         self.obs_horizon = obs_horizon
         self.action_horizon = action_horizon
@@ -75,15 +77,19 @@ class WindowCutter:
         self.use_hde = use_hde
         self.rng = np.random.default_rng(seed)
 
+    def _concat(self, ep: Episode, keys: tuple[str, ...], option: str) -> np.ndarray:
+        parts = []
+        for k in keys:
+            x = getattr(ep, k)
+            if x is None:
+                raise BadSample(f"{option} asks for {k!r} but episode {ep.key} has none")
+            parts.append(self.state_norm[k].normalize(x, f"episode {k}") if self.state_norm else x)
+        return np.concatenate(parts, axis=1) if len(parts) > 1 else parts[0]
+
     def __call__(self, episodes: Iterator[Episode]) -> Iterator[dict[str, Any]]:
         for ep in episodes:
-            parts = []
-            for k in self.state_keys:
-                x = getattr(ep, k)
-                if x is None:
-                    raise BadSample(f"state_keys asks for {k!r} but episode {ep.key} has none")
-                parts.append(self.state_norm[k].normalize(x, f"episode {k}") if self.state_norm else x)
-            state = np.concatenate(parts, axis=1) if len(parts) > 1 else parts[0]
+            state = self._concat(ep, self.state_keys, "state_keys")
+            aux = self._concat(ep, self.aux_keys, "aux_keys") if self.aux_keys else None
             actions = (
                 self.action_norm.normalize(ep.actions, "episode actions") if self.action_norm else ep.actions
             )
@@ -105,6 +111,8 @@ class WindowCutter:
                     w["rgb"] = ep.rgb[obs]
                     w["frame"] = ep.rgb[t]
                     w["robot_state"] = ep.state[t]
+                if aux is not None:
+                    w["aux"] = aux[obs]
                 if self.use_hde:
                     w["hde"] = ep.hde[t]
                     w["hde_mask"] = ep.hde_mask[t]
@@ -169,6 +177,7 @@ class EpisodeDataModule(L.LightningDataModule):
         use_hde: bool = False,
         state_keys: list[str] | None = None,
         prompt_choice: Literal["random", "first"] = "random",
+        aux_keys: list[str] | None = None,
         normalize: bool = True,
         batch_size: int = 32,
         num_workers: int = 2,
@@ -190,6 +199,9 @@ class EpisodeDataModule(L.LightningDataModule):
                 ``[state]``.
             prompt_choice: which task prompt paraphrase a window carries: ``random`` or ``first`` (the
                 canonical one, as the feature cache uses).
+            aux_keys: episode arrays a window also carries as ``aux`` (normalised, over its observation frames)
+                for a training-time auxiliary loss (stage 2's ``aux_weight``: e.g. ``[privileged]``, the object
+                poses the visual policy's image features learn to locate); never an input of the policy.
             normalize: scale state and actions to [-1, 1] with the manifest's statistics
                 (``motvla data stats DIR`` computes them).
             samples_per_epoch: windows per rank and epoch; ``None`` reads every window once (``resample: false``).
@@ -210,6 +222,14 @@ class EpisodeDataModule(L.LightningDataModule):
             raise ValueError(
                 f"state_keys must be a non-empty list of 'state' / 'privileged' / 'extra', got {state_keys}"
             )
+        self.aux_keys = tuple(aux_keys or [])
+        bad = [k for k in self.aux_keys if k not in ("state", "privileged", "extra")]
+        if bad:
+            raise ValueError(f"aux_keys must name 'state' / 'privileged' / 'extra' arrays, got {aux_keys}")
+        if self.aux_keys and not normalize:
+            raise ValueError(
+                "aux_keys targets are normalised with the manifest's statistics: set normalize: true"
+            )
         self.state_norm: dict[str, Normalizer] | None = None
         self.action_norm: Normalizer | None = None
 
@@ -217,6 +237,11 @@ class EpisodeDataModule(L.LightningDataModule):
     def state_dim(self) -> int:
         """Width of the concatenated state vector (after :meth:`setup`)."""
         return sum(len(self.stats[k]["min"]) for k in self.state_keys)
+
+    @property
+    def aux_dim(self) -> int:
+        """Width of the ``aux`` target (after :meth:`setup`); 0 without ``aux_keys``."""
+        return sum(len(self.stats[k]["min"]) for k in self.aux_keys)
 
     def setup(self, stage: str | None = None) -> None:
         manifest = load_manifest(self.hparams.train)
@@ -230,14 +255,15 @@ class EpisodeDataModule(L.LightningDataModule):
                     f"{self.hparams.train}/manifest.json has no normalisation statistics; run "
                     f"`motvla data stats {self.hparams.train}` first (or set normalize: false)."
                 )
-            missing = [k for k in self.state_keys if k not in stats]
+            keys = tuple(dict.fromkeys((*self.state_keys, *self.aux_keys)))
+            missing = [k for k in keys if k not in stats]
             if missing:
                 raise ValueError(
                     f"{self.hparams.train}/manifest.json has no statistics for {missing}; the episodes were "
                     f"written without them or before they were computed: run `motvla data stats {self.hparams.train}`."
                 )
             where = f"{self.hparams.train}/manifest.json stats."  # non-finite statistics are refused, named
-            self.state_norm = {k: Normalizer(stats[k], where=where + k) for k in self.state_keys}
+            self.state_norm = {k: Normalizer(stats[k], where=where + k) for k in keys}
             self.action_norm = Normalizer(stats["actions"], where=where + "actions")
         self.stats = stats
         if self.hparams.val is not None:
@@ -296,6 +322,7 @@ class EpisodeDataModule(L.LightningDataModule):
             else hp.seed,  # held-out windows: the same on every process (HeldOutShare)
             self.state_keys,
             hp.prompt_choice,
+            self.aux_keys,
         )
         decode = _DecodeEpisode(
             hp.use_rgb,

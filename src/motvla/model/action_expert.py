@@ -40,10 +40,23 @@ class ActionExpertConfig:
     hde_dim: int | None = None
     """D: width of h^DE (the backbone's hidden size); None = no fast-reasoning conditioning."""
     num_queries: int = 16
+    hde_global: bool = False
+    """Also feed h^DE (the mean of its tokens) into every block's adaLN modulation, beside the timestep, as
+    diffusion policy feeds its global condition (FiLM); False = h^DE reaches the chunk through cross-attention
+    only. The modulation is multiplicative, which is what choosing between objects by the words needs
+    (benchmarks/hde_selection.py measures both)."""
     use_images: bool = True
     image_size: int = 64
     image_grid: int = 2
-    """Each frame becomes image_grid x image_grid visual tokens."""
+    """Each frame becomes image_grid x image_grid visual tokens (``image_encoder: grid``)."""
+    image_encoder: str = "grid"
+    """``grid``: four stride-2 convolutions average-pooled to an image_grid x image_grid token grid. ``keypoints``:
+    diffusion policy's spatial softmax: three stride-2 convolutions, num_keypoints heat maps on the 1/8 grid, each
+    map's expected (x, y); one token per frame, keeping where things are rather than averaging it away."""
+    num_keypoints: int = 32
+    aux_dim: int = 0
+    """> 0: a head that predicts an aux_dim target (e.g. the privileged object poses, a training-time-only
+    signal; stage 2's ``aux_weight``) from each frame's visual tokens: ``forward(..., return_aux=True)``."""
     width: int = 256
     depth: int = 6
     heads: int = 4
@@ -62,6 +75,14 @@ class ActionExpertConfig:
         return asdict(self)
 
     def __post_init__(self) -> None:
+        if self.hde_global and self.hde_dim is None:
+            raise ValueError(
+                "hde_global needs h^DE (hde_dim); a policy without reasoning has no h^DE to pool"
+            )
+        if self.image_encoder not in ("grid", "keypoints"):
+            raise ValueError(f"image_encoder must be 'grid' or 'keypoints', got {self.image_encoder!r}")
+        if self.aux_dim and not self.use_images:
+            raise ValueError("aux_dim predicts from the visual tokens: it needs use_images: true")
         if self.width % self.heads:
             raise ValueError(f"width {self.width} is not divisible by heads {self.heads}")
         if self.use_images and self.image_size % 16:
@@ -92,6 +113,41 @@ class FrameEncoder(nn.Module):
         x = frames.permute(0, 3, 1, 2).to(self.proj.weight.dtype) / 127.5 - 1.0
         x = self.pool(self.net(x)).flatten(2).transpose(1, 2)
         return self.proj(x)
+
+
+class KeypointEncoder(nn.Module):
+    """(N, H, W, 3) uint8 frames -> (N, 1, W) tokens: three stride-2 convolutions and a stride-1 one, K heat maps
+    on the 1/8 grid, a spatial softmax (learned temperature) to each map's expected (x, y) in [-1, 1], then a
+    linear layer of the 2K coordinates (diffusion policy's ResNet + SpatialSoftmax, at this machine's size)."""
+
+    def __init__(self, width: int, num_keypoints: int) -> None:
+        super().__init__()
+        chans = [3, 32, 64, 128]
+        layers: list[nn.Module] = []
+        for cin, cout in itertools.pairwise(chans):
+            layers += [nn.Conv2d(cin, cout, 3, stride=2, padding=1), nn.GroupNorm(8, cout), nn.SiLU()]
+        layers += [
+            nn.Conv2d(128, 128, 3, padding=1),
+            nn.GroupNorm(8, 128),
+            nn.SiLU(),
+            nn.Conv2d(128, num_keypoints, 1),
+        ]
+        self.net = nn.Sequential(*layers)
+        self.log_temp = nn.Parameter(torch.zeros(()))
+        self.proj = nn.Linear(2 * num_keypoints, width)
+
+    def keypoints(self, frames: torch.Tensor) -> torch.Tensor:
+        """(N, K, 2) expected (x, y) of each heat map, in [-1, 1]."""
+        x = frames.permute(0, 3, 1, 2).to(self.proj.weight.dtype) / 127.5 - 1.0
+        maps = self.net(x)
+        N, K, h, w = maps.shape
+        p = torch.softmax(maps.flatten(2) / self.log_temp.exp(), dim=-1).view(N, K, h, w)
+        ys = torch.linspace(-1, 1, h, device=x.device, dtype=x.dtype)
+        xs = torch.linspace(-1, 1, w, device=x.device, dtype=x.dtype)
+        return torch.stack([(p.sum(2) * xs).sum(-1), (p.sum(3) * ys).sum(-1)], dim=-1)
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        return self.proj(self.keypoints(frames).flatten(1))[:, None]
 
 
 def _modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
@@ -140,12 +196,24 @@ class ActionExpert(nn.Module):
         self.time_embed = TimestepEmbedding(W, W)
         self.frame_pos = nn.Parameter(torch.randn(c.obs_horizon, W) * 0.02)
         self.state_in = nn.Sequential(nn.Linear(c.state_dim, W), nn.SiLU(), nn.Linear(W, W))
-        self.images = FrameEncoder(W, c.image_grid) if c.use_images else None
+        self.images: nn.Module | None = None
         if c.use_images:
-            self.image_pos = nn.Parameter(torch.randn(c.image_grid**2, W) * 0.02)
+            self.images = (
+                FrameEncoder(W, c.image_grid)
+                if c.image_encoder == "grid"
+                else KeypointEncoder(W, c.num_keypoints)
+            )
+            self.image_pos = nn.Parameter(torch.randn(self.tokens_per_frame, W) * 0.02)
+        if c.aux_dim:
+            self.aux_head = nn.Sequential(nn.Linear(W, W), nn.SiLU(), nn.Linear(W, c.aux_dim))
         if c.hde_dim is not None:
             self.hde_in = nn.Sequential(nn.LayerNorm(c.hde_dim), nn.Linear(c.hde_dim, W))
             self.hde_pos = nn.Parameter(torch.randn(c.num_queries, W) * 0.02)
+            if c.hde_global:
+                # zero-initialised: at step 0 the expert is the cross-attention-only one
+                self.hde_global = nn.Sequential(nn.Linear(W, W), nn.SiLU(), nn.Linear(W, W))
+                nn.init.zeros_(self.hde_global[2].weight)
+                nn.init.zeros_(self.hde_global[2].bias)
         self.type_embed = nn.Parameter(torch.randn(3, W) * 0.02)  # state, image, h^DE tokens
         self.cond_norm = nn.LayerNorm(W)
         self.blocks = nn.ModuleList([DiTBlock(W, c.heads, c.mlp_ratio, c.dropout) for _ in range(c.depth)])
@@ -155,6 +223,11 @@ class ActionExpert(nn.Module):
         for m in (self.ada_out[1], self.out):
             nn.init.zeros_(m.weight)
             nn.init.zeros_(m.bias)
+
+    @property
+    def tokens_per_frame(self) -> int:
+        c = self.config
+        return c.image_grid**2 if c.image_encoder == "grid" else 1
 
     def _check(self, name: str, x: torch.Tensor | None, shape: tuple) -> None:
         if x is None:
@@ -171,8 +244,10 @@ class ActionExpert(nn.Module):
         rgb: torch.Tensor | None = None,
         hde: torch.Tensor | None = None,
         hde_mask: torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Conditioning tokens (B, L, W) and their mask (B, L), computed once per action chunk.
+        return_frames: bool = False,
+    ) -> tuple[torch.Tensor, ...]:
+        """Conditioning tokens (B, L, W) and their mask (B, L), computed once per action chunk (and, with
+        ``return_frames``, each frame's visual tokens (B, H_I, tokens per frame, W) before their embeddings).
 
         Args:
             state: (B, H_I, D_s) normalised state window.
@@ -183,11 +258,14 @@ class ActionExpert(nn.Module):
         self._check("state", state, (c.obs_horizon, c.state_dim))
         B = state.shape[0]
         dt = self.action_in.weight.dtype
+        frames_out = None
         toks = [self.state_in(state.to(dt)) + self.frame_pos + self.type_embed[0]]
         masks = [torch.ones(B, c.obs_horizon, dtype=torch.bool, device=state.device)]
         if self.images is not None:
             self._check("rgb", rgb, (c.obs_horizon, c.image_size, c.image_size, 3))
-            f = self.images(rgb.flatten(0, 1)).view(B, c.obs_horizon, c.image_grid**2, -1)
+            f = self.images(rgb.flatten(0, 1)).view(B, c.obs_horizon, self.tokens_per_frame, -1)
+            if return_frames:
+                frames_out = f
             f = f + self.frame_pos[:, None] + self.image_pos[None] + self.type_embed[1]
             toks.append(f.flatten(1, 2))
             masks.append(torch.ones(B, f.shape[1] * f.shape[2], dtype=torch.bool, device=state.device))
@@ -199,7 +277,8 @@ class ActionExpert(nn.Module):
                 if hde_mask is not None
                 else torch.ones(B, c.num_queries, dtype=torch.bool, device=state.device)
             )
-        return self.cond_norm(torch.cat(toks, 1)), torch.cat(masks, 1)
+        out = self.cond_norm(torch.cat(toks, 1)), torch.cat(masks, 1)
+        return (*out, frames_out) if return_frames else out
 
     def forward(
         self,
@@ -207,25 +286,41 @@ class ActionExpert(nn.Module):
         timesteps: torch.Tensor,
         cond: torch.Tensor | None = None,
         cond_mask: torch.Tensor | None = None,
+        return_aux: bool = False,
         **observation: torch.Tensor | None,
-    ) -> torch.Tensor:
+    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         """(B, H_A, D_a) noisy actions, (B,) or () timesteps, conditioning from :meth:`encode_condition` -> (B, H_A, D_a).
 
         Without ``cond``, the conditioning is encoded here from ``observation`` (:meth:`encode_condition`'s
         ``state``, ``rgb``, ``hde``, ``hde_mask``): training does so, so that one call of the module uses all of its
-        parameters (ZeRO-3 gathers a module's own parameters around its ``forward`` only)."""
+        parameters (ZeRO-3 gathers a module's own parameters around its ``forward`` only). ``return_aux`` (with the
+        observation, and ``aux_dim`` set) also returns the aux head's (B, H_I, aux_dim) prediction per frame."""
+        aux = None
         if cond is None:
-            cond, cond_mask = self.encode_condition(**observation)
-        elif observation:
-            raise TypeError("pass either cond / cond_mask or the observation, not both")
+            if return_aux:
+                if not self.config.aux_dim:
+                    raise ValueError("return_aux needs an aux head (ActionExpertConfig.aux_dim > 0)")
+                cond, cond_mask, frames = self.encode_condition(**observation, return_frames=True)
+                aux = self.aux_head(frames.mean(2))
+            else:
+                cond, cond_mask = self.encode_condition(**observation)
+        elif observation or return_aux:
+            raise TypeError(
+                "pass either cond / cond_mask or the observation, not both (return_aux needs the latter)"
+            )
         c = self.config
         self._check("noisy_actions", noisy_actions, (c.action_horizon, c.action_dim))
         B = noisy_actions.shape[0]
         dt = self.action_in.weight.dtype
         t = timesteps.to(noisy_actions.device).reshape(-1).expand(B) if timesteps.numel() == 1 else timesteps
         emb = self.time_embed(self.time_proj(t).to(dt))
+        if c.hde_global:
+            # the h^DE tokens are the last num_queries of the conditioning (encode_condition appends them last)
+            h, m = cond[:, -c.num_queries :], cond_mask[:, -c.num_queries :, None].to(cond.dtype)
+            emb = emb + self.hde_global((h * m).sum(1) / m.sum(1).clamp(min=1))
         x = self.action_in(noisy_actions.to(dt)) + self.action_pos
         for blk in self.blocks:
             x = blk(x, emb, cond, cond_mask)
         shift, scale = self.ada_out(emb).chunk(2, dim=-1)
-        return self.out(_modulate(self.norm_out(x), shift, scale))
+        eps = self.out(_modulate(self.norm_out(x), shift, scale))
+        return (eps, aux) if return_aux else eps

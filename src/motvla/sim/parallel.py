@@ -10,6 +10,7 @@ were split. A worker that fails to load the policy or dies stops the evaluation 
 
 from __future__ import annotations
 
+import functools
 import os
 import time
 from collections.abc import Callable, Iterable
@@ -18,8 +19,9 @@ from typing import Any
 
 from motvla.sim.rollout import rollout, summarize
 
-_POLICY: Any = None
-"""The worker's policy (loaded by its first chunk)."""
+_POLICY: tuple[Any, Any] | None = None
+"""The worker's (loader, policy): loaded by its first chunk, reloaded when a chunk brings another loader (a pool
+shared by several checkpoints, ``motvla evaluate '[a.ckpt, b.ckpt]'``)."""
 
 
 def _worker_init(threads: int) -> None:
@@ -28,13 +30,23 @@ def _worker_init(threads: int) -> None:
     torch.set_num_threads(threads)
 
 
+def _loader_key(load_policy: Callable[[], Any]) -> Any:
+    """What identifies a loader across pickling: a partial's function and arguments (partials compare by
+    identity, and every chunk unpickles a new one), else the loader itself."""
+    if isinstance(load_policy, functools.partial):
+        return (load_policy.func, load_policy.args, tuple(sorted(load_policy.keywords.items())))
+    return load_policy
+
+
 def _chunk(
     load_policy: Callable[[], Any], env_id: str, seeds: list[int], kw: dict[str, Any]
 ) -> dict[str, Any]:
     global _POLICY
-    if _POLICY is None:
-        _POLICY = load_policy()
-    return rollout(_POLICY, env_id, seeds, progress=False, **kw)
+    key = _loader_key(load_policy)
+    if _POLICY is None or _POLICY[0] != key:
+        _POLICY = None  # the old policy's memory goes before the new one loads
+        _POLICY = (key, load_policy())
+    return rollout(_POLICY[1], env_id, seeds, progress=False, **kw)
 
 
 def chunks(seeds: list[int], workers: int) -> list[list[int]]:

@@ -44,10 +44,17 @@ class EpisodeResult:
     """A steered task's objects (targets) that reached the goal at some step, whichever the prompt named."""
 
 
-def eval_seeds(n: int, start: int = EVAL_SEED_START) -> list[int]:
+def eval_seeds(n: int, start: int = EVAL_SEED_START, training: bool = False) -> list[int]:
+    """Seeds ``start .. start + n``: unseen ones (>= EVAL_SEED_START), or with ``training`` the demos' own seeds
+    (below it), for the check that a policy solves the scenes it was trained on."""
+    if training:
+        if start < 0 or start + n > EVAL_SEED_START:
+            raise ValueError(f"training seeds are in [0, {EVAL_SEED_START}), got {start} .. {start + n}")
+        return list(range(start, start + n))
     if start < EVAL_SEED_START:
         raise ValueError(
-            f"evaluation seeds must be >= {EVAL_SEED_START} (below are demonstration seeds), got {start}"
+            f"evaluation seeds must be >= {EVAL_SEED_START} (below are demonstration seeds), got {start}; "
+            "to play the demos' own seeds (a correctness check), ask for training seeds (training_seeds: true)"
         )
     return list(range(start, start + n))
 

@@ -45,6 +45,17 @@ RESUME_FREE = ("sampler", "num_inference_steps", "open_loop_batches", "backbone_
 TRAINING_ARGS = (*OPTIMIZER_ARGS, "ema_decay", "ema_power")
 
 
+def random_shift(rgb: torch.Tensor, pad: int) -> torch.Tensor:
+    """(B, H_I, H, W, 3) frames, each window shifted by up to ``pad`` pixels each way (one shift for all of a
+    window's frames, so motion between them is kept), the border edge-padded: diffusion policy's random crop."""
+    B, T, H, W, C = rgb.shape
+    x = rgb.permute(0, 1, 4, 2, 3).reshape(B, T * C, H, W).float()
+    x = F.pad(x, (pad, pad, pad, pad), mode="replicate")
+    off = torch.randint(0, 2 * pad + 1, (B, 2), device=rgb.device)
+    out = torch.stack([x[b, :, oy : oy + H, ox : ox + W] for b, (oy, ox) in enumerate(off.tolist())])
+    return out.view(B, T, C, H, W).permute(0, 1, 3, 4, 2).to(rgb.dtype)
+
+
 class ActionExpertDP(L.LightningModule):
     """Diffusion-policy training of the action expert over a frozen MoTVLA reasoning backbone."""
 
@@ -70,6 +81,8 @@ class ActionExpertDP(L.LightningModule):
         min_lr_ratio: float = 0.0,
         open_loop_batches: int = 2,
         init_seed: int = 0,
+        aux_weight: float = 0.0,
+        random_shift: int = 0,
     ) -> None:
         """
         Args:
@@ -86,6 +99,11 @@ class ActionExpertDP(L.LightningModule):
             warmup_steps, total_steps, min_lr_ratio: linear warm-up then cosine decay (``total_steps`` defaults
                 to the trainer's ``max_steps``).
             open_loop_batches: validation batches sampled end to end (EMA weights) for ``val/action_mse``.
+            aux_weight: > 0 adds an auxiliary loss (times this weight) that predicts ``data.aux_keys`` (e.g. the
+                privileged object poses) from each frame's visual tokens: a training-time signal that teaches the
+                image encoder where the objects are; the policy never reads it. Logged as ``train/aux_loss``.
+            random_shift: > 0 shifts each training window's frames by up to this many pixels (edge-padded, one
+                shift per window), diffusion policy's random-crop augmentation; 0 = none. Never at evaluation.
         """
         super().__init__()
         self.save_hyperparameters()
@@ -93,6 +111,8 @@ class ActionExpertDP(L.LightningModule):
         self.hparams["expert"] = overrides_dict(expert, ActionExpertConfig, "expert")
         if hde not in ("online", "cache", "none"):
             raise ValueError(f"hde must be 'online', 'cache' or 'none', got {hde!r}")
+        if aux_weight < 0 or random_shift < 0:
+            raise ValueError(f"aux_weight and random_shift must be >= 0, got {aux_weight}, {random_shift}")
         if hde == "online" and not backbone_ckpt:
             raise ValueError("hde: online needs backbone_ckpt (a stage-1 checkpoint)")
         self.sched_config = scheduler_config(num_train_timesteps, beta_schedule, prediction_type, clip_sample)
@@ -167,6 +187,15 @@ class ActionExpertDP(L.LightningModule):
             raise ValueError(
                 "the action expert sees images (expert.use_images: true) but data.use_rgb is false"
             )
+        aux_dim = getattr(dm, "aux_dim", 0)
+        if hp.aux_weight > 0 and not aux_dim:
+            raise ValueError(
+                "aux_weight > 0 needs a target: set data.aux_keys (e.g. [privileged], the object poses)"
+            )
+        if hp.aux_weight > 0 and not use_images:
+            raise ValueError("aux_weight trains the image encoder: it needs expert.use_images: true")
+        if hp.random_shift and not use_images:
+            raise ValueError("random_shift augments the frames: it needs expert.use_images: true")
         derived = {
             "action_dim": (len(dm.stats["actions"]["min"]), "the data's actions"),
             "state_dim": (dm.state_dim, "the data's state (data.state_keys)"),
@@ -175,6 +204,7 @@ class ActionExpertDP(L.LightningModule):
             "hde_dim": (hde_dim, "the stage-1 backbone's hidden size"),
             "num_queries": (num_queries, "the stage-1 backbone's queries"),
             "image_size": (dm.manifest.get("image_size", 64), "the episodes' frames (their manifest)"),
+            "aux_dim": (aux_dim if hp.aux_weight > 0 else 0, "data.aux_keys (with aux_weight > 0)"),
         }
         for k, (v, source) in derived.items():
             if k in overrides and overrides[k] != v:
@@ -254,6 +284,8 @@ class ActionExpertDP(L.LightningModule):
         elif self.hparams.hde == "cache":
             hde, hde_mask = batch["hde"], batch["hde_mask"]
         rgb = batch.get("rgb") if expert.config.use_images else None
+        if rgb is not None and self.training and self.hparams.random_shift:
+            rgb = random_shift(rgb, self.hparams.random_shift)
         return {"state": batch["state"], "rgb": rgb, "hde": hde, "hde_mask": hde_mask}
 
     def condition(self, batch: dict[str, Any], expert: ActionExpert | None = None):
@@ -274,12 +306,20 @@ class ActionExpertDP(L.LightningModule):
             device=actions.device,
         )
         noisy = self.noise_scheduler.add_noise(actions, noise, k)
-        pred = self.expert(noisy, k, **self.observation(batch)).float()
+        aux = self.expert.config.aux_dim > 0 and "aux" in batch
+        out = self.expert(noisy, k, return_aux=aux, **self.observation(batch))
+        pred = (out[0] if aux else out).float()
         target = noise if self.hparams.prediction_type == "epsilon" else actions
         mask = batch["action_mask"].to(pred.dtype)[..., None]
-        return (F.mse_loss(pred, target, reduction="none") * mask).sum() / (
+        loss = (F.mse_loss(pred, target, reduction="none") * mask).sum() / (
             mask.sum() * pred.shape[-1]
         ).clamp(min=1)
+        if aux:
+            aux_loss = F.mse_loss(out[1].float(), batch["aux"].float())
+            if self.training:
+                self.log("train/aux_loss", aux_loss, batch_size=B)
+            loss = loss + self.hparams.aux_weight * aux_loss
+        return loss
 
     def training_step(self, batch, batch_idx):
         loss = self._loss(batch)
