@@ -227,6 +227,42 @@ def test_feature_cache_gives_the_same_conditioning_as_online(data, stage1, tmp_p
     assert not torch.equal(next(iter(again.train_dataloader()))["hde"], first)
 
 
+def test_feature_cache_of_every_paraphrase_gives_each_window_its_own_wordings_hde(data, stage1, tmp_path):
+    """``--prompts all``: one h^DE per task prompt paraphrase; a window drawn with a random wording carries that
+    wording's h^DE, the online path's for the same prompt (stage 2 varies the language as stage 1 does)."""
+    m = cache_features(stage1, data / "train", tmp_path / "all", progress=False, prompts="all")
+    assert m["features"]["prompt"] == "all"
+    kw = {"resample": False, "samples_per_epoch": None, "shuffle_buffer": 0, "batch_size": 64}
+    dm = _dm(tmp_path / "all", use_hde=True, prompt_choice="random", **kw)
+    online = _dm(data / "train", **kw)
+    dm.setup(), online.setup()
+    module = ActionExpertDP(backbone_ckpt=str(stage1), hde="online", expert=SMALL)
+    module._trainer = type("T", (), {"datamodule": online})()
+    module.configure_model()
+    frames = {(b_key, int(t)): (f, s) for b in online.train_dataloader()
+              for b_key, t, f, s in zip(b["key"], b["t"], b["frame"], b["robot_state"], strict=True)}  # fmt: skip
+    seen = set()
+    for a in dm.train_dataloader():
+        frame = torch.stack([frames[(k, int(t))][0] for k, t in zip(a["key"], a["t"], strict=True)])
+        state = torch.stack([frames[(k, int(t))][1] for k, t in zip(a["key"], a["t"], strict=True)])
+        h, _ = module.online_hde(frame, a["task_prompt"], state)
+        torch.testing.assert_close(a["hde"].float(), h.float(), atol=2e-3, rtol=2e-3)
+        seen |= set(a["task_prompt"])
+    assert seen == set(PROMPTS)  # both wordings drawn
+    first = _dm(tmp_path / "all", use_hde=True, prompt_choice="first", **kw)
+    first.setup()
+    b = next(iter(first.train_dataloader()))
+    h, _ = module.online_hde(
+        torch.stack([frames[(k, int(t))][0] for k, t in zip(b["key"], b["t"], strict=True)]),
+        [PROMPTS[1]] * len(b["key"]),
+        torch.stack([frames[(k, int(t))][1] for k, t in zip(b["key"], b["t"], strict=True)]),
+    )
+    assert set(b["task_prompt"]) == {PROMPTS[0]}
+    assert not torch.allclose(b["hde"].float(), h.float(), atol=1e-2)  # the other wording's h^DE differs
+    with pytest.raises(ValueError, match="prompts must be one of"):
+        cache_features(stage1, data / "train", tmp_path / "x", progress=False, prompts="some")
+
+
 def test_feature_cache_in_bfloat16_is_the_float32_cache_within_bf16_rounding(data, stage1, tmp_path):
     """``dtype="bfloat16"`` halves the backbone's memory: h^DE within bf16 rounding of the float32 cache (bf16 keeps
     8 bits of mantissa, a relative step of 2**-8 = 0.4% per operation; 3% of the largest value bounds what a few

@@ -111,6 +111,15 @@ def test_episode_round_trip(tmp_path):
     with pytest.raises(BadSample, match="extra"):
         ep.validate()
     assert back.step_texts == ep.step_texts and back.seed == ep.seed and back.env_id == "StackCube-v1"
+    # a cache of every paraphrase: (P, T, Q, D), P = the episode's task prompts
+    P = len(ep.task_prompts)
+    ep.extra = None
+    ep.hde, ep.hde_mask = np.stack([back.hde] * P), np.stack([back.hde_mask] * P)
+    write_shards(tmp_path / "per_prompt", lambda i: ep, 1, fmt=EPISODE_FORMAT, progress=False)
+    assert Episode.from_wds(_raw_samples(tmp_path / "per_prompt")[0]).hde.shape == (P, *back.hde.shape)
+    ep.hde, ep.hde_mask = ep.hde[:1], ep.hde_mask[:1]  # one of the two wordings' h^DE only
+    with pytest.raises(BadSample, match=r"or \(P=2, T, Q, D\)"):
+        ep.validate()
 
 
 class Crash(Exception):

@@ -264,6 +264,7 @@ def cache_features(
     device: str = "auto",
     dtype: Literal["float32", "bfloat16"] = "float32",
     conditioning: Literal["domain_expert", "generalist"] = "domain_expert",
+    prompts: Literal["first", "all"] = "first",
 ) -> None:
     """h^DE of every episode frame from a stage-1 checkpoint (stage 2's feature cache).
 
@@ -279,16 +280,19 @@ def cache_features(
         dtype: what the backbone reasons in: float32, or bfloat16 (half the memory; h^DE within bf16 rounding).
         conditioning: domain_expert (h^DE of a stage-1 checkpoint), or generalist (the generalist-only baseline,
             "Bagel w/ DP": the hidden states of a stage-0 checkpoint's generalist at the prompt's last positions).
+        prompts: first (h^DE with each episode's canonical task prompt) or all (one per paraphrase: P times the
+            work and space; stage 2 with data.prompt_choice: random then varies the wording as stage 1 does).
     """
     from motvla.stages.features import cache_features as run
 
-    m = run(ckpt, episodes, out, batch_size=batch_size, device=device, dtype=dtype, conditioning=conditioning)
+    m = run(ckpt, episodes, out, batch_size=batch_size, device=device, dtype=dtype, conditioning=conditioning,
+            prompts=prompts)  # fmt: skip
     if m is None:  # another rank writes the manifest
         print(f"[motvla data cache-features] this part of {out} is written")
         return
     print(
         f"[motvla data cache-features] {m['num_samples']} episodes with h^DE "
-        f"({m['features']['num_queries']} x {m['features']['hde_dim']}) -> {out}"
+        f"({m['features']['num_queries']} x {m['features']['hde_dim']}, prompts: {prompts}) -> {out}"
     )
 
 

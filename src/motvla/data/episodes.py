@@ -94,15 +94,15 @@ class WindowCutter:
                 self.action_norm.normalize(ep.actions, "episode actions") if self.action_norm else ep.actions
             )
             T = len(ep.state)
+            per_prompt = ep.hde is not None and ep.hde.ndim == 4  # a cache with every paraphrase's h^DE
             for t in range(T):
                 obs, act, mask = window_indices(T, t, self.obs_horizon, self.action_horizon)
+                p = 0 if self.prompt_choice == "first" else int(self.rng.integers(len(ep.task_prompts)))
                 w: dict[str, Any] = {
                     "state": state[obs],
                     "actions": actions[act],
                     "action_mask": mask,
-                    "task_prompt": ep.task_prompts[
-                        0 if self.prompt_choice == "first" else int(self.rng.integers(len(ep.task_prompts)))
-                    ],
+                    "task_prompt": ep.task_prompts[p],
                     "step_text": ep.step_texts[int(ep.step[t])],
                     "key": ep.key,
                     "t": t,
@@ -113,9 +113,9 @@ class WindowCutter:
                     w["robot_state"] = ep.state[t]
                 if aux is not None:
                     w["aux"] = aux[obs]
-                if self.use_hde:
-                    w["hde"] = ep.hde[t]
-                    w["hde_mask"] = ep.hde_mask[t]
+                if self.use_hde:  # the h^DE of the window's own wording where the cache has every one
+                    w["hde"] = ep.hde[p, t] if per_prompt else ep.hde[t]
+                    w["hde_mask"] = ep.hde_mask[p, t] if per_prompt else ep.hde_mask[t]
                 yield w
 
 
@@ -198,7 +198,8 @@ class EpisodeDataModule(L.LightningDataModule):
                 observation modes give beside the frames, e.g. PickCube's goal: the visual variant). Default
                 ``[state]``.
             prompt_choice: which task prompt paraphrase a window carries: ``random`` or ``first`` (the
-                canonical one, as the feature cache uses).
+                canonical one, as the feature cache uses by default). With a cache of every paraphrase's h^DE
+                (``motvla data cache-features --prompts all``) the window's h^DE is its own wording's.
             aux_keys: episode arrays a window also carries as ``aux`` (normalised, over its observation frames)
                 for a training-time auxiliary loss (stage 2's ``aux_weight``: e.g. ``[privileged]``, the object
                 poses the visual policy's image features learn to locate); never an input of the policy.

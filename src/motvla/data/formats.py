@@ -23,8 +23,9 @@ Episode sample (stage 2)::
     <key>.privileged.npy optional (T, D_p) float32, full simulator state (object poses: the quick-validation variant)
     <key>.extra.npy    optional (T, D_e) float32, what ManiSkill's image observation modes give beside the frames
                        (``extra``: e.g. PickCube's goal position, hidden from the cameras)
-    <key>.hde.npy      optional (T, Q, D) float16, cached domain-expert hidden states per frame
-    <key>.hde_mask.npy optional (T, Q) bool
+    <key>.hde.npy      optional (T, Q, D) float16, cached domain-expert hidden states per frame (the first task
+                       prompt), or (P, T, Q, D): one per task prompt paraphrase, in task_prompts order
+    <key>.hde_mask.npy optional (T, Q) bool, or (P, T, Q) with a (P, T, Q, D) hde
 """
 
 from __future__ import annotations
@@ -304,9 +305,10 @@ class Episode:
     """(T, D_e) float32 ManiSkill's image-mode ``extra`` observation (:func:`motvla.sim.demos.image_obs_extra`),
     optional: what a visual policy is given beside the frames and the robot state (PickCube's goal position)."""
     hde: np.ndarray | None = None
-    """(T, Q, D) float16 cached h^DE, optional."""
+    """(T, Q, D) float16 cached h^DE with the first task prompt, or (P, T, Q, D) with each of the P task prompts
+    (``motvla data cache-features --prompts all``), optional."""
     hde_mask: np.ndarray | None = None
-    """(T, Q) bool, with ``hde``."""
+    """(T, Q) bool, or (P, T, Q), with ``hde``."""
 
     def __post_init__(self) -> None:
         self.validate()
@@ -335,12 +337,18 @@ class Episode:
                 raise BadSample(f"{name} must be (T={T}, D), got {a.shape}")
         if (self.hde is None) != (self.hde_mask is None):
             raise BadSample("hde and hde_mask come together")
-        if self.hde is not None and (
-            self.hde.ndim != 3 or len(self.hde) != T or self.hde_mask.shape != self.hde.shape[:2]
-        ):
-            raise BadSample(
-                f"hde must be (T={T}, Q, D) with hde_mask (T, Q), got {self.hde.shape} / {self.hde_mask.shape}"
-            )
+        if self.hde is not None:
+            per_prompt = self.hde.ndim == 4
+            lead = (len(self.task_prompts), T) if per_prompt else (T,)
+            if (
+                self.hde.ndim not in (3, 4)
+                or self.hde.shape[: len(lead)] != lead
+                or self.hde_mask.shape != self.hde.shape[:-1]
+            ):
+                raise BadSample(
+                    f"hde must be (T={T}, Q, D) with hde_mask (T, Q), or (P={len(self.task_prompts)}, T, Q, D) "
+                    f"with hde_mask (P, T, Q) (one per task prompt), got {self.hde.shape} / {self.hde_mask.shape}"
+                )
         for name in ("state", "actions", "privileged", "extra", "hde"):
             _check_finite(getattr(self, name), name, self.key)
 

@@ -37,30 +37,48 @@ COPY_KEYS = (
 )
 
 
+PROMPTS = ("first", "all")
+
+
 def episode_features(
-    backbone, ep: Episode, batch_size: int = 64, conditioning: str = "domain_expert"
+    backbone, ep: Episode, batch_size: int = 64, conditioning: str = "domain_expert", prompts: str = "first"
 ) -> tuple[np.ndarray, np.ndarray]:
     """(T, Q, D) float16 h^DE (or, ``conditioning="generalist"``, the generalist's hidden states) and (T, Q) mask of
-    every frame of ``ep`` with its first task prompt."""
+    every frame of ``ep`` with its first task prompt; ``prompts="all"``: (P, T, Q, D) and (P, T, Q), one per task
+    prompt paraphrase, so that stage 2 varies the wording as stage 1 does."""
     from motvla.inference.frames import conditioning_features
 
-    hs, ms = [], []
-    for i in range(0, len(ep.rgb), batch_size):
-        frames = ep.rgb[i : i + batch_size]
-        h, m = conditioning_features(
-            backbone, frames, [ep.task_prompts[0]] * len(frames), ep.state[i : i + batch_size], conditioning
-        )
-        hs.append(h.float().cpu().numpy().astype(np.float16))
-        ms.append(m.cpu().numpy())
-    return np.concatenate(hs), np.concatenate(ms)
+    out_h, out_m = [], []
+    for prompt in ep.task_prompts if prompts == "all" else ep.task_prompts[:1]:
+        hs, ms = [], []
+        for i in range(0, len(ep.rgb), batch_size):
+            frames = ep.rgb[i : i + batch_size]
+            h, m = conditioning_features(
+                backbone, frames, [prompt] * len(frames), ep.state[i : i + batch_size], conditioning
+            )
+            hs.append(h.float().cpu().numpy().astype(np.float16))
+            ms.append(m.cpu().numpy())
+        out_h.append(np.concatenate(hs))
+        out_m.append(np.concatenate(ms))
+    if prompts == "all":
+        return np.stack(out_h), np.stack(out_m)
+    return out_h[0], out_m[0]
 
 
 class _WithFeatures:
     """``make(i)``: episode i of the source set (read in order) with its h^DE added."""
 
-    def __init__(self, backbone, src: Path, batch_size: int, conditioning: str = "domain_expert") -> None:
+    def __init__(
+        self,
+        backbone,
+        src: Path,
+        batch_size: int,
+        conditioning: str = "domain_expert",
+        prompts: str = "first",
+    ) -> None:
         from motvla.data.shards import IndexedStream, read_episodes
 
+        self.prompts = prompts
         self.backbone = backbone
         self.batch_size = batch_size
         self.conditioning = conditioning
@@ -68,7 +86,9 @@ class _WithFeatures:
 
     def __call__(self, i: int) -> Episode:
         ep = self.stream(i)
-        ep.hde, ep.hde_mask = episode_features(self.backbone, ep, self.batch_size, self.conditioning)
+        ep.hde, ep.hde_mask = episode_features(
+            self.backbone, ep, self.batch_size, self.conditioning, self.prompts
+        )
         ep.validate()
         return ep
 
@@ -84,6 +104,7 @@ def cache_features(
     device: str = "auto",
     dtype: str = "float32",
     conditioning: str = "domain_expert",
+    prompts: str = "first",
 ) -> dict[str, Any] | None:
     """Writes ``out``: the episodes of ``episodes`` with per-frame h^DE from the stage-1 checkpoint. Resumable.
 
@@ -94,9 +115,13 @@ def cache_features(
     in, ``float32`` or ``bfloat16`` (half the memory: a 14B backbone in 29 GB instead of 58; h^DE differs by
     bf16 rounding, about 1% of its range, and is stored as float16 either way). ``conditioning``: ``domain_expert``
     (h^DE of a stage-1 checkpoint) or ``generalist`` (the generalist-only baseline: the hidden states of a stage-0
-    checkpoint's generalist, :func:`motvla.inference.frames.generalist_features`)."""
+    checkpoint's generalist, :func:`motvla.inference.frames.generalist_features`). ``prompts``: ``first`` (h^DE
+    with each episode's canonical prompt) or ``all`` (one h^DE per task prompt paraphrase, P times the work and the
+    space; stage 2 with ``data.prompt_choice: random`` then trains on every wording)."""
     from motvla.inference.frames import CONDITIONINGS
 
+    if prompts not in PROMPTS:
+        raise ValueError(f"prompts must be one of {list(PROMPTS)}, got {prompts!r}")
     if conditioning not in CONDITIONINGS:
         raise ValueError(f"conditioning must be one of {list(CONDITIONINGS)}, got {conditioning!r}")
     if dtype not in _DTYPES:
@@ -122,6 +147,7 @@ def cache_features(
             device,
             dtype,
             conditioning,
+            prompts,
         )
 
 
@@ -158,6 +184,7 @@ def _cache(
     device: str,
     dtype: str,
     conditioning: str,
+    prompts: str = "first",
 ) -> dict[str, Any] | None:
     import torch
 
@@ -170,12 +197,12 @@ def _cache(
         "dtype": dtype,
         "hde_dim": backbone.config.hidden_size,
         "num_queries": backbone.config.num_queries,
-        "prompt": "first",
+        "prompt": prompts,
         "conditioning": conditioning,
         "image_size": backbone.config.vision.image_size,
         "backbone": backbone_ref(meta),
     }
-    stamp = {**features["backbone"], "dtype": dtype, "conditioning": conditioning}
+    stamp = {**features["backbone"], "dtype": dtype, "conditioning": conditioning, "prompt": prompts}
     if part[0] == 0:
         _invalidate_stale(out, stamp)
     else:  # rank 0 removes another backbone's (or precision's) shards first
@@ -183,7 +210,7 @@ def _cache(
     per_shard = max(s["count"] for s in manifest["shards"])
     return write_shards(
         out,
-        _WithFeatures(backbone, src, batch_size, conditioning),
+        _WithFeatures(backbone, src, batch_size, conditioning, prompts),
         manifest["num_samples"],
         fmt=EPISODE_FORMAT,
         prefix="features",
@@ -215,11 +242,12 @@ def _wait_for_stamp(out: Path, ref: dict[str, Any], timeout: float = 3600.0) -> 
 
 def _same_cache(stamp: dict[str, Any], ref: dict[str, Any]) -> bool:
     """Whether shards stamped ``stamp`` were cached as ``ref`` asks: the same stage-1 weights, the same dtype (a
-    stamp from before the dtype option was float32)."""
+    stamp from before the dtype option was float32), conditioning and prompts (before that option: the first)."""
     return (
         stamp.get("trained_hash") == ref["trained_hash"]
         and stamp.get("dtype", "float32") == ref["dtype"]
         and stamp.get("conditioning", "domain_expert") == ref["conditioning"]
+        and stamp.get("prompt", "first") == ref.get("prompt", "first")
     )
 
 
@@ -232,8 +260,8 @@ def _invalidate_stale(out: Path, ref: dict[str, Any]) -> None:
     if stamp.is_file() and not _same_cache(json.loads(stamp.read_text()), ref):
         stale = [*out.glob("*.tar"), *out.glob(".*.info.json"), out / "manifest.json"]
         print(
-            f"[motvla data cache-features] {out} was cached from another stage-1 checkpoint or in another dtype; "
-            "rewriting it"
+            f"[motvla data cache-features] {out} was cached from another stage-1 checkpoint, in another dtype or "
+            "with other prompts; rewriting it"
         )
         for f in stale:
             f.unlink(missing_ok=True)
