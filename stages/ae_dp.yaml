@@ -10,6 +10,8 @@
 # data.use_hde: false, data.prompt_choice: random, data.train/val: the episode directories. On this CPU that is
 # ~2x slower per step at the debug preset (the backbone's 152k-token head decides h^DE's mask).
 # stages/ae_dp_privileged.yaml adds the object poses to the state and drops the frames: a quick CPU check.
+# This recipe (keypoint encoder, +-3 px shifts, the aux object-pose loss) reached 0.69 [0.59, 0.77] on 100 unseen
+# PickCube seeds after 60 min on 2 CPU cores (3,354 steps; README "Stage 2").
 seed_everything: 0
 trainer:
   accelerator: auto
@@ -45,11 +47,19 @@ trainer:
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args:
         logging_interval: step
-    - class_path: motvla.callbacks.rollout.RolloutEvaluation
+    - class_path: motvla.callbacks.rollout.RolloutEvaluation  # the learning curve: <run>/rollout_curve.{jsonl,png}
       init_args:
         num_episodes: 10
-        every_n_validations: 0  # only at the end of fit; `motvla evaluate` runs the 50-seed figure
+        every_n_validations: 2  # unseen seeds every 2,000 steps (about 1.7 min each here)
         video_episodes: 1
+    - class_path: motvla.callbacks.rollout.RolloutEvaluation  # ... and on the demos' own seeds: rollout_curve_train
+      init_args:
+        num_episodes: 10
+        seed_start: 0
+        training_seeds: true
+        tag: train
+        every_n_validations: 2
+        video_episodes: 0
     - class_path: motvla.callbacks.predictions.PredictionWriter  # `motvla predict` output
       init_args:
         output: predictions.jsonl
@@ -62,7 +72,7 @@ model:
     hde: cache
     expert:
       use_images: true
-      image_grid: 2
+      image_encoder: keypoints  # spatial softmax: where things are (the grid encoder averages it away)
       width: 128
       depth: 4
       heads: 4
@@ -73,6 +83,8 @@ model:
     num_inference_steps: 10
     lr: 3.0e-4
     warmup_steps: 200
+    aux_weight: 1.0  # training only: the visual tokens also predict the object poses (data.aux_keys)
+    random_shift: 3  # +-3 px per training window (diffusion policy's random crop)
 data:
   class_path: motvla.data.EpisodeDataModule
   init_args:
@@ -84,6 +96,7 @@ data:
     use_hde: true
     state_keys: [state, extra]  # the robot + what ManiSkill's image modes give beside the frames (PickCube: its goal, hidden from cameras)
     prompt_choice: first
+    aux_keys: [privileged]  # the aux loss's target; never an input of the policy
     batch_size: 64
     num_workers: 1
     samples_per_epoch: 16384

@@ -64,7 +64,7 @@ model:
     hde: cache
     expert:
       use_images: true
-      image_grid: 2
+      image_encoder: keypoints  # spatial softmax: where things are (the grid encoder averages it away)
       width: 128
       depth: 4
       heads: 4
@@ -75,6 +75,8 @@ model:
     num_inference_steps: 10
     lr: 3.0e-4
     warmup_steps: 200
+    aux_weight: 1.0  # training only: the visual tokens also predict the object poses (data.aux_keys)
+    random_shift: 3  # +-3 px per training window (diffusion policy's random crop)
 data:
   class_path: motvla.data.EpisodeDataModule
   init_args:
@@ -86,6 +88,7 @@ data:
     use_hde: true
     state_keys: [state, extra]  # the robot + what ManiSkill's image modes give beside the frames (PickCube: its goal, hidden from cameras)
     prompt_choice: first
+    aux_keys: [privileged]  # the aux loss's target; never an input of the policy
     batch_size: 64  # per GPU
     num_workers: 1
     samples_per_epoch: 16384
