@@ -348,13 +348,14 @@ def test_resume_refuses_another_backbone_or_state_layout(data, stage1, tmp_path)
     # the run's own model arguments (others are refused before these checks: tests/test_hardening.py)
     hp = {k: v for k, v in ck["hyper_parameters"].items() if not k.startswith("_")}
     module = ActionExpertDP(**hp)
-    dm = _dm(data / "train", data / "val", obs_horizon=5, action_horizon=16, state_keys=["state", "extra"])
+    # the shipped visual file's data (its aux loss reads the privileged poses)
+    dm = _dm(data / "train", data / "val", obs_horizon=5, action_horizon=16, state_keys=["state", "extra"],
+             aux_keys=["privileged"])  # fmt: skip
     with pytest.raises(ValueError, match="another stage-1 backbone"):
         _trainer(tmp_path, 4).fit(module, datamodule=dm, ckpt_path=tmp_path / "other_backbone.ckpt")
     module = ActionExpertDP(**hp)
-    dm = _dm(
-        data / "train", data / "val", obs_horizon=5, action_horizon=16, state_keys=["state", "privileged"]
-    )
+    dm = _dm(data / "train", data / "val", obs_horizon=5, action_horizon=16, state_keys=["state", "privileged"],
+             aux_keys=["privileged"])  # fmt: skip
     with pytest.raises(ValueError, match="action_expert differs"):
         _trainer(tmp_path, 4).fit(module, datamodule=dm, ckpt_path=last)
 
