@@ -100,6 +100,11 @@ def test_keypoint_encoder_gives_each_heat_maps_expected_x_and_y():
     m = ActionExpert(_cfg(image_encoder="keypoints", num_keypoints=4, image_size=64))
     cond, mask = m.encode_condition(**_inputs(m.config))
     assert cond.shape == (B, 3 + 3 * 1 + 5, 32) and mask.shape == (B, 11)  # state, one token per frame, h^DE
+    # (1,), as FSDP2 needs; a state dict from the first keypoint checkpoints (0-d log_temp) still loads
+    sd = {k: v.clone() for k, v in m.images.state_dict().items()}
+    sd["log_temp"] = torch.tensor(-0.3)
+    m.images.load_state_dict(sd)
+    assert m.images.log_temp.shape == (1,) and float(m.images.log_temp) == pytest.approx(-0.3)
     with pytest.raises(ValueError, match="image_encoder must be"):
         _cfg(image_encoder="resnet")
 

@@ -133,8 +133,16 @@ class KeypointEncoder(nn.Module):
             nn.Conv2d(128, num_keypoints, 1),
         ]
         self.net = nn.Sequential(*layers)
-        self.log_temp = nn.Parameter(torch.zeros(()))
+        # (1,), not a scalar: FSDP2's fully_shard refuses 0-d parameters
+        self.log_temp = nn.Parameter(torch.zeros(1))
         self.proj = nn.Linear(2 * num_keypoints, width)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # the first keypoint checkpoints stored log_temp as a 0-d tensor
+        key = prefix + "log_temp"
+        if key in state_dict and state_dict[key].ndim == 0:
+            state_dict[key] = state_dict[key].reshape(1)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def keypoints(self, frames: torch.Tensor) -> torch.Tensor:
         """(N, K, 2) expected (x, y) of each heat map, in [-1, 1]."""
