@@ -96,22 +96,30 @@ ActionExpertOverrides = overrides_class(ActionExpertConfig, "ActionExpertOverrid
 dims, horizons and h^DE width come from the data and the backbone unless set here."""
 
 
+def _stride2_trunk(chans: list[int]) -> list[nn.Module]:
+    """Stride-2 3x3 convolutions through ``chans``, each with GroupNorm(8) and SiLU: the image encoders' trunk."""
+    layers: list[nn.Module] = []
+    for cin, cout in itertools.pairwise(chans):
+        layers += [nn.Conv2d(cin, cout, 3, stride=2, padding=1), nn.GroupNorm(8, cout), nn.SiLU()]
+    return layers
+
+
+def _unit_range(frames: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """(N, H, W, 3) uint8 -> (N, 3, H, W) in [-1, 1]."""
+    return frames.permute(0, 3, 1, 2).to(dtype) / 127.5 - 1.0
+
+
 class FrameEncoder(nn.Module):
     """(N, H, W, 3) uint8 frames -> (N, image_grid**2, W) tokens: four stride-2 convolutions, then a grid pool."""
 
     def __init__(self, width: int, grid: int) -> None:
         super().__init__()
-        chans = [3, 32, 64, 128, width]
-        layers: list[nn.Module] = []
-        for cin, cout in itertools.pairwise(chans):
-            layers += [nn.Conv2d(cin, cout, 3, stride=2, padding=1), nn.GroupNorm(8, cout), nn.SiLU()]
-        self.net = nn.Sequential(*layers)
+        self.net = nn.Sequential(*_stride2_trunk([3, 32, 64, 128, width]))
         self.pool = nn.AdaptiveAvgPool2d(grid)
         self.proj = nn.Linear(width, width)
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        x = frames.permute(0, 3, 1, 2).to(self.proj.weight.dtype) / 127.5 - 1.0
-        x = self.pool(self.net(x)).flatten(2).transpose(1, 2)
+        x = self.pool(self.net(_unit_range(frames, self.proj.weight.dtype))).flatten(2).transpose(1, 2)
         return self.proj(x)
 
 
@@ -122,10 +130,7 @@ class KeypointEncoder(nn.Module):
 
     def __init__(self, width: int, num_keypoints: int) -> None:
         super().__init__()
-        chans = [3, 32, 64, 128]
-        layers: list[nn.Module] = []
-        for cin, cout in itertools.pairwise(chans):
-            layers += [nn.Conv2d(cin, cout, 3, stride=2, padding=1), nn.GroupNorm(8, cout), nn.SiLU()]
+        layers = _stride2_trunk([3, 32, 64, 128])
         layers += [
             nn.Conv2d(128, 128, 3, padding=1),
             nn.GroupNorm(8, 128),
@@ -146,7 +151,7 @@ class KeypointEncoder(nn.Module):
 
     def keypoints(self, frames: torch.Tensor) -> torch.Tensor:
         """(N, K, 2) expected (x, y) of each heat map, in [-1, 1]."""
-        x = frames.permute(0, 3, 1, 2).to(self.proj.weight.dtype) / 127.5 - 1.0
+        x = _unit_range(frames, self.proj.weight.dtype)
         maps = self.net(x)
         N, K, h, w = maps.shape
         p = torch.softmax(maps.flatten(2) / self.log_temp.exp(), dim=-1).view(N, K, h, w)
