@@ -763,3 +763,46 @@ def test_vqa_batches_carry_robot_states_and_their_statistics(tmp_path):
     mixed = VQADataModule(train=[Source(str(tmp_path / "a")), Source(str(tmp_path / "c"))], state_dim=5, **kw)
     with pytest.raises(ValueError, match="different widths"):
         mixed.state_stats()
+
+
+def test_demos_until_kept_extend_the_set_and_keep_its_shards(tmp_path):
+    """``motvla data maniskill --until_kept``: seeds are tried in whole shards until N demos are kept; the yield so
+    far sizes the next round, every shard already written is reused, and a cap that is reached names the yield."""
+    from motvla.sim.dataset import DEMOS_PER_SHARD, _write_demos
+
+    calls = []
+
+    def make(i):  # one seed in three succeeds, like PegInsertionSide's planner
+        calls.append(i)
+        return _episode(i) if i % 3 == 0 else Skip("motion planner failed")
+
+    settings = {"env_id": "StackCube-v1", "split": "train", "seed_start": 0}
+    out = tmp_path / "train"
+    m, attempted = _write_demos(out, make, 10, settings, True, None, 1, None, "demos", False)
+    kept = m["num_samples"]
+    assert kept >= 10 and attempted % DEMOS_PER_SHARD == 0 and kept == len(range(0, attempted, 3))
+    assert attempted < 40  # not the 10x cap: sized from the yield
+    assert calls == list(range(attempted))  # every seed tried once: the first round's shards were kept
+    assert (
+        m["requested"] == 10 and m["seeds"] == [0, attempted] and m["filtered"]["motion planner failed"] > 0
+    )
+    first = {p.name: p.stat().st_mtime_ns for p in out.glob("*.tar")}
+
+    calls.clear()  # asking for more extends the set: only new seeds are tried
+    m2, attempted2 = _write_demos(out, make, 16, settings, True, None, 1, None, "demos", False)
+    assert m2["num_samples"] >= 16 and calls == list(range(attempted, attempted2))
+    assert all((out / n).stat().st_mtime_ns == t for n, t in first.items())
+
+    with pytest.raises(
+        RuntimeError, match=r"kept \d+ of the 40 demos asked for after 64 attempts \(yield 0.3"
+    ):
+        _write_demos(tmp_path / "capped", make, 40, settings, True, 64, 1, None, "demos", False)
+    assert load_manifest(tmp_path / "capped")["num_samples"] == 22  # what was made is there to go on from
+
+    # shards written when their settings held the attempted seed range stay valid
+    legacy = tmp_path / "legacy"
+    write_shards(legacy, make, 16, fmt=EPISODE_FORMAT, prefix="demo", samples_per_shard=8, progress=False,
+                 extra={"env_id": "StackCube-v1", "split": "train", "seeds": [0, 16]})  # fmt: skip
+    calls.clear()
+    _write_demos(legacy, make, 16, settings, False, None, 1, None, "demos", False)
+    assert calls == []

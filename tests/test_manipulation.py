@@ -209,3 +209,34 @@ def test_table_run_end_to_end_from_real_rollouts_of_tiny_policies_and_resumes(tm
     ran.clear()
     tr()
     assert ran == []
+
+
+def test_several_checkpoints_of_a_task_are_columns_named_by_checkpoint(tmp_path):
+    """``motvla evaluate '[a.ckpt, b.ckpt]'`` writes one result per checkpoint and task: the table shows each (it used
+    to keep the last one only, silently)."""
+    d = _results(tmp_path / "m", {"StackCube-v1": (20, 100), "PickCube-v1": (50, 100)})
+    runs = json.loads((d / "results.json").read_text())
+    later = json.loads(json.dumps(runs[0]))
+    later["per_episode"] = [dict(e, success_once=e["seed"] < 1_000_060) for e in later["per_episode"]]
+    runs[0]["checkpoint"], later["checkpoint"] = (
+        "runs/x/checkpoints/step001000.ckpt",
+        "runs/x/checkpoints/last.ckpt",
+    )
+    (d / "results.json").write_text(json.dumps([runs[0], later, runs[1]]))
+    dp = _results(tmp_path / "d", {"StackCube-v1": (40, 100)})
+    t = collect({"MoTVLA": d, "DP": dp})
+    assert t["methods"] == ["MoTVLA @ step001000", "MoTVLA @ last", "MoTVLA", "DP"]
+    stack = t["tasks"]["StackCube-v1"]
+    assert (
+        stack["MoTVLA @ step001000"]["success_once"] == 0.2 and stack["MoTVLA @ last"]["success_once"] == 0.6
+    )
+    assert (
+        t["tasks"]["PickCube-v1"]["MoTVLA"]["success_once"] == 0.5
+    )  # one checkpoint of it: the method's name
+    row = next(line for line in markdown(t).splitlines() if "Cube Stacking" in line)
+    # each checkpoint beside the paper's MoTVLA figure, and the plain column (PickCube's) not run on this task
+    assert row.count("(paper 0.79)") == 3 and "not run (paper 0.79)" in row
+    runs[0].pop("checkpoint")
+    (d / "results.json").write_text(json.dumps([runs[0], later]))
+    with pytest.raises(ValueError, match="name no distinct checkpoint"):
+        collect({"MoTVLA": d})

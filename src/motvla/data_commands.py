@@ -109,6 +109,8 @@ def maniskill(
     workers: int = 2,
     vqa_stride: int = 2,
     distractors: int = 0,
+    until_kept: bool = False,
+    max_attempts: int | None = None,
 ) -> None:
     """Motion-planned ManiSkill demos -> episode shards (stage 2), robot VQA shards (stage 1) and robot-scene
     descriptions (stage 0).
@@ -124,8 +126,16 @@ def maniskill(
         vqa_stride: one robot VQA sample every N frames.
         distractors: small cubes of other colours added to every scene (0-5, :mod:`motvla.sim.envs`); the
             task's directory is then ``<out>/<Env>-<N>Distractors-vK``.
+        until_kept: --episodes (and --val_episodes) count the demos kept, not the seeds attempted: seeds are tried
+            until that many succeeded (PegInsertionSide's planner succeeds on about a third); the summary reports
+            the yield either way.
+        max_attempts: with --until_kept, the most seeds tried per split (default 10 per demo asked for).
     """
     check_maniskill_args(env, episodes, val_episodes, image_size, seed, workers, vqa_stride, distractors)
+    if max_attempts is not None and (not until_kept or max_attempts < 1):
+        raise ValueError(
+            f"--max_attempts {max_attempts} needs --until_kept true and must be >= 1. Nothing was generated."
+        )
     from motvla.data.shards import worker_pool
     from motvla.sim.dataset import build_task_data
 
@@ -142,6 +152,8 @@ def maniskill(
                 workers=workers,
                 vqa_stride=vqa_stride,
                 distractors=distractors,
+                until_kept=until_kept,
+                max_attempts=max_attempts,
                 pool=pool,
             )
             print(json.dumps(summary, indent=2))

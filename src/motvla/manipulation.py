@@ -36,8 +36,8 @@ PAPER_TABLE2: dict[str, tuple[str, dict[str, float]]] = {
 """The paper's Table 2 (simulation rows; success rates), by the ManiSkill task we run for each."""
 
 
-def read_results(path: str | Path) -> dict[str, dict[str, Any]]:
-    """``motvla evaluate --out DIR``'s results (the directory or its ``results.json``), by task."""
+def read_results(path: str | Path) -> list[dict[str, Any]]:
+    """``motvla evaluate --out DIR``'s results (the directory or its ``results.json``): one per task and checkpoint."""
     p = Path(path)
     f = p / "results.json" if p.is_dir() else p
     if not f.exists():
@@ -48,7 +48,7 @@ def read_results(path: str | Path) -> dict[str, dict[str, Any]]:
         raise ValueError(f"{f} is not the JSON `motvla evaluate` writes ({e}); rerun the evaluation") from e
     if not isinstance(runs, list) or not all(isinstance(r, dict) and "env_id" in r for r in runs):
         raise ValueError(f"{f} is not a list of per-task results as `motvla evaluate --out` writes them")
-    return {r["env_id"]: r for r in runs}
+    return runs
 
 
 def _cell(r: dict[str, Any]) -> dict[str, Any]:
@@ -62,23 +62,41 @@ def _cell(r: dict[str, Any]) -> dict[str, Any]:
 
 def collect(methods: dict[str, str | Path | list[str | Path]]) -> dict[str, Any]:
     """``{method: results dir, or a list of them (one per task)}`` -> ``{"methods": [...], "tasks": {task: {method:
-    cell}}}`` (every task any method was evaluated on; a method without a task leaves that cell empty)."""
+    cell}}}`` (every task any method was evaluated on; a method without a task leaves that cell empty). A results
+    file with several checkpoints of one task (``motvla evaluate '[a.ckpt, b.ckpt]'``) gives one column per
+    checkpoint, ``<method> @ <checkpoint stem>`` (``MoTVLA @ step003000``), in the order evaluated."""
     if not methods:
         raise ValueError("no results given: pass --results '{MoTVLA: DIR, DP: DIR}'")
     tasks: dict[str, dict[str, Any]] = {}
+    columns: list[str] = []
     for name, paths in methods.items():
         for path in paths if isinstance(paths, list | tuple) else [paths]:
-            for task, r in read_results(path).items():
-                if name in tasks.get(task, {}):
-                    raise ValueError(
-                        f"{name} has two results for {task} (the second in {path}); give one per task"
-                    )
-                tasks.setdefault(task, {})[name] = _cell(r)
-    return {"methods": list(methods), "tasks": tasks}
+            runs = read_results(path)
+            per_task: dict[str, list[dict[str, Any]]] = {}
+            for r in runs:
+                per_task.setdefault(r["env_id"], []).append(r)
+            for task, rs in per_task.items():
+                stems = [Path(r["checkpoint"]).stem if r.get("checkpoint") else None for r in rs]
+                if len(rs) > 1 and (None in stems or len(set(stems)) < len(stems)):
+                    raise ValueError(f"{path} has {len(rs)} results for {task} that name no distinct checkpoint; "
+                                     "give one result per task and checkpoint")  # fmt: skip
+                for r, stem in zip(rs, stems, strict=True):
+                    col = f"{name} @ {stem}" if len(rs) > 1 else name
+                    if col in tasks.get(task, {}):
+                        raise ValueError(
+                            f"{col} has two results for {task} (the second in {path}); give one per task"
+                        )
+                    tasks.setdefault(task, {})[col] = _cell(r)
+                    if col not in columns:
+                        columns.append(col)
+        if not any(c == name or c.startswith(f"{name} @ ") for c in columns):
+            columns.append(name)
+    return {"methods": columns, "tasks": tasks}
 
 
 def _paper(task: str, method: str) -> float | None:
     figures = PAPER_TABLE2.get(task, ("", {}))[1]
+    method = method.split(" @ ")[0]  # one of several checkpoints of a method
     return next((v for k, v in figures.items() if k.lower() == method.lower()), None)
 
 
@@ -197,7 +215,7 @@ def write(out: str | Path, table: dict[str, Any]) -> Path:
 TABLE_TASKS = ("PickCube-v1", "StackCube-v1", "PickCubeChoice-v1")
 """The rows `motvla table --run` makes by default: the two tasks of the embedded default and the steering task."""
 TABLE_DEMOS = {"PegInsertionSide-v1": 300, "PullCubeTool-v1": 300}
-"""Demos attempted for a task whose demos are missing (default 80; the paper's scale for the other two tasks)."""
+"""Demos kept for a task whose demos are missing (default 80; the paper's scale for the other two tasks)."""
 METHODS = {"MoTVLA": "ae_dp_privileged", "DP": "ae_dp_privileged_dp"}
 """The table's columns and the stage file each is derived from (they differ only in the conditioning)."""
 
@@ -209,12 +227,12 @@ class TableRun(StepRunner):
     Every step is a ``motvla`` command with its outputs in ``<out>/<task>/<step>`` (``StepRunner``): a rerun skips
     what finished and resumes a cut-short fit. Stage 1 is ``backbone`` if given, else ``stages/de_sft.yaml`` trained
     once on the data root (``motvla data default``). A task's demos are taken from ``<data>/maniskill/<task dir>``
-    when complete, else generated there (``demos`` attempted; the steering task's evaluation plays every seed with
+    when complete, else generated there (``demos`` kept, seeds tried until then: ``--until_kept``; the steering task's evaluation plays every seed with
     each target named)."""
 
     tasks: tuple[str, ...] = TABLE_TASKS
     demos: int | None = None
-    """Demos attempted for a task whose demos are missing (default :data:`TABLE_DEMOS`, else 80)."""
+    """Demos kept for a task whose demos are missing (default :data:`TABLE_DEMOS`, else 80)."""
     distractors: int = 0
     backbone: str | None = None
     stage1_steps: int | None = None
@@ -236,7 +254,8 @@ class TableRun(StepRunner):
         if not (Path(d) / "summary.json").is_file():
             n = self.demos or TABLE_DEMOS.get(env_id, 80)
             argv = ["data", "maniskill", "--env", f"[{env_id}]", "--episodes", str(n), "--out",
-                    f"{self.data}/maniskill", "--workers", str(self.workers), "--distractors", str(self.distractors)]  # fmt: skip
+                    f"{self.data}/maniskill", "--workers", str(self.workers), "--distractors", str(self.distractors),
+                    "--until_kept", "true"]  # fmt: skip
             self._step(env_id, "demos", argv)
         return d
 

@@ -48,6 +48,7 @@ def write_shards(
     workers: int = 1,
     pool: Any = None,
     part: tuple[int, int] = (0, 1),
+    record: dict[str, Any] | None = None,
 ) -> dict[str, Any] | None:
     """Writes samples ``make(0) .. make(num_samples - 1)`` (VQASample / Episode / Skip) into shards.
 
@@ -62,6 +63,10 @@ def write_shards(
     used instead of starting one, so several shard sets share the workers' start-up (and their cached
     simulators). Returns the manifest (also written to ``out_dir/manifest.json``).
 
+    ``extra`` is recorded in the manifest and is also each shard's settings: a shard written with other settings is
+    rewritten. ``record`` is written to the manifest only (e.g. how many samples were attempted, which grows when a
+    set is extended: the shards already written stay valid).
+
     ``out_dir`` is locked while it is written: a second writer (another process, or another thread) raises
     :class:`~motvla.locks.OutputLockedError` naming this one, instead of replacing its shards.
     """
@@ -70,7 +75,20 @@ def write_shards(
     rank, world = part
     if not 0 <= rank < world:
         raise ValueError(f"part (rank, world) must have 0 <= rank < world, got {part}")
-    args = (make, num_samples, fmt, prefix, samples_per_shard, extra, desc, progress, workers, pool, part)
+    args = (
+        make,
+        num_samples,
+        fmt,
+        prefix,
+        samples_per_shard,
+        extra,
+        desc,
+        progress,
+        workers,
+        pool,
+        part,
+        record,
+    )
     with part_lock(out_dir, part, f"write_shards ({desc})"):
         return _write_shards(Path(out_dir), *args)
 
@@ -106,6 +124,7 @@ def _write_shards(
     workers: int,
     pool: Any,
     part: tuple[int, int],
+    record: dict[str, Any] | None,
 ) -> dict[str, Any] | None:
     from tqdm.auto import tqdm
 
@@ -139,6 +158,7 @@ def _write_shards(
         "modes": dict(sum((Counter(i["modes"]) for i in infos), Counter())),
         "filtered": dict(sum((Counter(i["filtered"]) for i in infos), Counter())),
         **(extra or {}),
+        **(record or {}),
     }
     _atomic_json(out / MANIFEST, manifest)
     return manifest

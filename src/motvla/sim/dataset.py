@@ -32,6 +32,55 @@ from motvla.sim.tasks import task
 
 VAL_SEED_OFFSET = 500_000
 """Validation demos use seeds from ``seed_start + VAL_SEED_OFFSET``: disjoint from the training demos."""
+DEMOS_PER_SHARD = 8
+
+
+def _write_demos(out: Path, maker, n: int, settings: dict, until_kept: bool, max_attempts: int | None, workers: int,
+                 pool: Any, desc: str, progress: bool) -> tuple[dict[str, Any], int]:  # fmt: skip
+    """One split's demo shards: ``n`` seeds attempted, or with ``until_kept`` as many as it takes to keep ``n`` (the
+    set is extended shard by shard, so a resumed or extended run keeps what it made). Returns (manifest, attempted)."""
+    import math
+
+    _migrate_seed_settings(out)
+    whole = lambda k: DEMOS_PER_SHARD * math.ceil(k / DEMOS_PER_SHARD)  # noqa: E731
+    cap = min(max_attempts or 10 * n, VAL_SEED_OFFSET)  # the training seeds never reach the validation ones
+    attempts = min(whole(n), cap) if until_kept else n
+    while True:
+        record = {"seeds": [settings["seed_start"], settings["seed_start"] + attempts],
+                  **({"requested": n} if until_kept else {})}  # fmt: skip
+        m = write_shards(out, maker, attempts, fmt=EPISODE_FORMAT, prefix="demo", samples_per_shard=DEMOS_PER_SHARD,
+                         workers=workers, pool=pool, extra=settings, record=record, desc=desc, progress=progress)  # fmt: skip
+        kept = m["num_samples"]
+        if not until_kept or kept >= n:
+            return m, attempts
+        if attempts >= cap:
+            raise RuntimeError(
+                f"{desc}: kept {kept} of the {n} demos asked for after {attempts} attempts (yield "
+                f"{kept / attempts:.3f}; filtered: {m['filtered']}). The demos made are kept: rerun with a larger "
+                "--max_attempts to go on from them, or ask for fewer --episodes."
+            )
+        # the next estimate from the yield so far (10% spare), at least one more shard, at most the cap
+        more = (n - kept) * attempts / kept * 1.1 if kept else attempts
+        grown = min(cap, whole(attempts + max(math.ceil(more), 1)))
+        if progress:
+            print(
+                f"[motvla data] {desc}: kept {kept} of {n} in {attempts} seeds; going on to {grown}",
+                flush=True,
+            )
+        attempts = grown
+
+
+def _migrate_seed_settings(out: Path) -> None:
+    """Demo shards written when their settings held ``seeds: [start, start + attempted]`` (before a set could be
+    extended) hold ``seed_start`` instead, so that they stay valid: the attempted count is the manifest's alone."""
+    from motvla.locks import write_json_atomic
+
+    for info_path in out.glob(".demo-*.info.json"):
+        info = json.loads(info_path.read_text())
+        st = info.get("settings", {})
+        if "seeds" in st and "seed_start" not in st:
+            st["seed_start"] = st.pop("seeds")[0]
+            write_json_atomic(info_path, info, indent=2)
 
 
 def write_robot_vqa(
@@ -106,6 +155,8 @@ def build_task_data(
     vqa_stride: int = 2,
     control_mode: str | None = None,
     distractors: int = 0,
+    until_kept: bool = False,
+    max_attempts: int | None = None,
     progress: bool = True,
     pool: Any = None,
 ) -> dict[str, Any]:
@@ -116,7 +167,14 @@ def build_task_data(
     manifests record the setting as ``scene``. Robot-scene descriptions are written for the tasks
     :mod:`motvla.sim.scenes` has a layout for, with no distractors (they are not in the privileged state).
 
-    Resumable: rerunning with the same arguments skips every shard already complete. ``<out>/<env_id>`` is
+    ``until_kept``: ``episodes`` (and ``val_episodes``) count the demos *kept*: seeds are attempted, in order and in
+    whole shards of :data:`DEMOS_PER_SHARD`, until that many succeeded (a few more may be kept from the last shard)
+    or ``max_attempts`` per split (default 10 per demo asked for) were made, which is an error naming the yield.
+    Without it they count the seeds attempted, and the failed ones are filtered. The summary reports the yield
+    (kept / attempted) per split either way.
+
+    Resumable: rerunning with the same arguments skips every shard already complete; asking for more demos (or
+    ``until_kept``) extends a set and keeps its shards. ``<out>/<env_id>`` is
     locked for the whole build (each shard set in it also by :func:`write_shards`): a second build of the
     same task into the same directory is refused. Returns a summary (kept / attempted per split, seconds,
     shard sizes).
@@ -142,34 +200,29 @@ def build_task_data(
         layout = extra_layout(env_id, distractors)
         t0 = time.perf_counter()
         for split, n, start in (("train", n_train, seed_start), ("val", n_val, seed_start + VAL_SEED_OFFSET)):
-            m = write_shards(
-                root / "episodes" / split,
-                demo_maker(env_id, start, image_size, control_mode, distractors),
-                n,
-                fmt=EPISODE_FORMAT,
-                prefix="demo",
-                samples_per_shard=8,
-                workers=workers,
-                pool=pool,
-                extra={
-                    "env_id": env_id,
-                    "split": split,
-                    "seeds": [start, start + n],
-                    "eval_seed_start": EVAL_SEED_START,
-                    "image_size": image_size,
-                    "control_mode": control_mode,
-                    "camera": camera_record(env_id),
-                    "extra_layout": layout,  # the image-mode observation beside the frames (episodes' extra)
-                    "steps": list(spec.steps),
-                    "prompts": list(spec.prompts),
-                    # only where set: a key added to every manifest would make the shards already written stale
-                    **({"targets": list(spec.targets)} if spec.targets else {}),
-                    **({"scene": scene_record(distractors)} if distractors else {}),
-                },
-                desc=f"{env_id} demos ({split})",
-                progress=progress,
-            )
-            summary[split] = {"kept": m["num_samples"], "attempted": n, "filtered": m["filtered"]}
+            settings = {
+                "env_id": env_id,
+                "split": split,
+                "seed_start": start,
+                "eval_seed_start": EVAL_SEED_START,
+                "image_size": image_size,
+                "control_mode": control_mode,
+                "camera": camera_record(env_id),
+                "extra_layout": layout,  # the image-mode observation beside the frames (episodes' extra)
+                "steps": list(spec.steps),
+                "prompts": list(spec.prompts),
+                # only where set: a key added to every manifest would make the shards already written stale
+                **({"targets": list(spec.targets)} if spec.targets else {}),
+                **({"scene": scene_record(distractors)} if distractors else {}),
+            }
+            maker = demo_maker(env_id, start, image_size, control_mode, distractors)
+            m, attempted = _write_demos(
+                root / "episodes" / split, maker, n, settings, until_kept, max_attempts, workers, pool,
+                f"{env_id} demos ({split})", progress,
+            )  # fmt: skip
+            kept = m["num_samples"]
+            summary[split] = {"kept": kept, "attempted": attempted, "yield": round(kept / max(attempted, 1), 3),
+                              "filtered": m["filtered"]}  # fmt: skip
         summary["demo_seconds"] = round(time.perf_counter() - t0, 1)
         stats = compute_episode_stats(root / "episodes" / "train", progress=False)["state"]
         last = len(spec.prompts) - 1

@@ -24,6 +24,8 @@ COPY_KEYS = (
     "env_id",
     "split",
     "seeds",
+    "seed_start",
+    "requested",
     "eval_seed_start",
     "image_size",
     "control_mode",
