@@ -525,8 +525,8 @@ def test_a_non_finite_loss_stops_training_and_keeps_the_checkpoint(data, tmp_pat
 
     def poisoned(batch, generator=None):
         calls.append(1)
-        loss = real(batch, generator)
-        return loss * float("nan") if len(calls) == 3 else loss
+        loss, aux = real(batch, generator)
+        return (loss * float("nan") if len(calls) == 3 else loss), aux
 
     module._loss = poisoned
     from lightning.pytorch.callbacks import ModelCheckpoint

@@ -188,7 +188,8 @@ def test_aux_target_is_the_normalised_privileged_window_and_its_loss_trains_the_
     module.train()
     batch = {k: v for k, v in batch.items()}
     module.expert.zero_grad()
-    module._loss(batch).backward()
+    denoise, aux = module._loss(batch)
+    (denoise + aux).backward()
     enc_grad = sum(float(p.grad.abs().sum()) for p in module.expert.images.parameters() if p.grad is not None)
     head_grad = sum(float(p.grad.abs().sum()) for p in module.expert.aux_head.parameters())
     # the encoder's gradient comes from the aux head: the diffusion loss's is zero at init (adaLN-Zero output)
@@ -202,11 +203,16 @@ def test_aux_target_is_the_normalised_privileged_window_and_its_loss_trains_the_
 
     module.eval()  # no shift when measuring
     before, var = progress_error(), float(batch["aux"][..., -8:].var())
-    make_trainer(tmp_path, 40, num_sanity_val_steps=0, limit_val_batches=0, enable_checkpointing=False).fit(
-        module, datamodule=dm
+    trainer = make_trainer(
+        tmp_path, 40, num_sanity_val_steps=0, limit_val_batches=0, enable_checkpointing=False
     )
+    trainer.fit(module, datamodule=dm)
     module.eval()
     after = progress_error()
+    m = trainer.callback_metrics  # the optimised sum and its two parts, logged apart (aux_weight 1)
+    assert float(m["train/loss"]) == pytest.approx(
+        float(m["train/denoise_loss"]) + float(m["train/aux_loss"])
+    )
     # Threshold: predicting the dims' mean leaves their variance; a quarter of it means the encoder has learnt
     # where the bar is (the head sees only the visual tokens; measured: 0.006 of a 0.41 variance at 80 steps).
     # A loss that never reached the encoder, or one

@@ -333,7 +333,8 @@ def table(
         tasks: the rows (default PickCube-v1, StackCube-v1 and the language-steered PickCubeChoice-v1).
         data: the data root; a task's demos are ``<data>/maniskill/<task>``.
         backbone: a stage-1 checkpoint to use (default: train stages/de_sft.yaml on ``data``).
-        demos: demos attempted for a task whose demos are missing (default 80; 300 for the peg and the tool).
+        demos: demos kept for a task whose demos are missing, seeds tried until then (default 80; 300 for the peg and
+            the tool).
         distractors: distractor cubes in every scene (0-5).
         stage1_steps, stage2_steps: training steps (default: the stage files').
         episodes: evaluation seeds per task (the steering task: per target).

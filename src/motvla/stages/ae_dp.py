@@ -14,7 +14,8 @@ EMA weights (:class:`motvla.model.ema.ShardedEMA`: diffusers ``EMAModel``'s sche
 under ZeRO-3 / FSDP2) are used for validation sampling, rollouts and the exported policy. A checkpoint holds the action expert, its EMA, the optimiser state, the normalisation
 statistics, the scheduler configuration and a reference (path + hash) to the stage-1 backbone.
 
-Logged: ``train/loss``, ``val/loss``, ``val/action_mse`` (open-loop, EMA weights, normalised units).
+Logged: ``train/loss``, ``val/loss``, ``val/action_mse`` (open-loop, EMA weights, normalised units); with the aux
+loss, ``{train,val,test}/loss`` is the optimised sum and ``/denoise_loss`` and ``/aux_loss`` its parts.
 """
 
 from __future__ import annotations
@@ -52,6 +53,7 @@ def random_shift(rgb: torch.Tensor, pad: int) -> torch.Tensor:
     x = rgb.permute(0, 1, 4, 2, 3).reshape(B, T * C, H, W).float()
     x = F.pad(x, (pad, pad, pad, pad), mode="replicate")
     off = torch.randint(0, 2 * pad + 1, (B, 2), device=rgb.device)
+    # a slice per window: measured faster on CPU than one gather of all of them (29 vs 50 ms for 64 x 5 x 64 px)
     out = torch.stack([x[b, :, oy : oy + H, ox : ox + W] for b, (oy, ox) in enumerate(off.tolist())])
     return out.view(B, T, C, H, W).permute(0, 1, 3, 4, 2).to(rgb.dtype)
 
@@ -294,7 +296,10 @@ class ActionExpertDP(L.LightningModule):
 
     # ------------------------------------------------------------------ steps
 
-    def _loss(self, batch, generator: torch.Generator | None = None) -> torch.Tensor:
+    def _loss(
+        self, batch, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(the denoising loss, the auxiliary loss or None): masked actions and padded rows weigh nothing in either."""
         actions = batch["actions"].float()
         B = actions.shape[0]
         noise = torch.randn(actions.shape, generator=generator, device=actions.device)
@@ -314,16 +319,32 @@ class ActionExpertDP(L.LightningModule):
         loss = (F.mse_loss(pred, target, reduction="none") * mask).sum() / (
             mask.sum() * pred.shape[-1]
         ).clamp(min=1)
-        if aux:
-            aux_loss = F.mse_loss(out[1].float(), batch["aux"].float())
-            if self.training:
-                self.log("train/aux_loss", aux_loss, batch_size=B)
+        if not aux:
+            return loss, None
+        err = F.mse_loss(out[1].float(), batch["aux"].float(), reduction="none")
+        rows = (
+            batch["action_mask"].any(-1).to(err.dtype)
+        )  # a padded row (held-out padding) has no real action
+        per_row = err.reshape(B, -1).mean(-1)
+        return loss, (per_row * rows).sum() / rows.sum().clamp(min=1)
+
+    def _objective(
+        self, batch, generator: torch.Generator | None, stage: str, batch_size: int
+    ) -> torch.Tensor:
+        """The optimised loss (denoising + aux_weight x aux), logged as ``<stage>/loss`` with its parts: the denoising
+        loss alone as ``<stage>/denoise_loss`` and the auxiliary one as ``<stage>/aux_loss`` where there is one (so
+        that runs with and without the aux loss compare on ``denoise_loss``)."""
+        loss, aux_loss = self._loss(batch, generator)
+        sync = stage != "train"
+        if aux_loss is not None:
+            self.log(f"{stage}/denoise_loss", loss, batch_size=batch_size, sync_dist=sync)
+            self.log(f"{stage}/aux_loss", aux_loss, batch_size=batch_size, sync_dist=sync)
             loss = loss + self.hparams.aux_weight * aux_loss
+        self.log(f"{stage}/loss", loss, prog_bar=stage == "train", batch_size=batch_size, sync_dist=sync)
         return loss
 
     def training_step(self, batch, batch_idx):
-        loss = self._loss(batch)
-        self.log("train/loss", loss, prog_bar=True, batch_size=batch["actions"].shape[0])
+        loss = self._objective(batch, None, "train", batch["actions"].shape[0])
         self._batch_keys = [f"{k}@{int(t)}" for k, t in zip(batch["key"], batch["t"], strict=True)]
         check_finite_loss(loss, self.global_step, self._batch_keys)
         return loss
@@ -381,7 +402,7 @@ class ActionExpertDP(L.LightningModule):
         configured sampler) on every batch, logged as ``test/loss`` and ``test/action_mse``."""
         B = real_count(batch["key"])  # held-out padding has no real action and no weight
         g = torch.Generator(device=batch["actions"].device).manual_seed(batch_idx)
-        self.log("test/loss", self._loss(batch, g), batch_size=B, sync_dist=True)
+        self._objective(batch, g, "test", B)
         self.log(
             "test/action_mse", self.open_loop_mse(batch, self._eval_expert, g), batch_size=B, sync_dist=True
         )
@@ -420,7 +441,7 @@ class ActionExpertDP(L.LightningModule):
     def validation_step(self, batch, batch_idx, dataloader_idx: int = 0):
         B = real_count(batch["key"])  # held-out padding has no real action and no weight
         g = torch.Generator(device=batch["actions"].device).manual_seed(batch_idx)
-        self.log("val/loss", self._loss(batch, g), batch_size=B, sync_dist=True)
+        self._objective(batch, g, "val", B)
         if batch_idx < self.hparams.open_loop_batches:
             mse = self.open_loop_mse(batch, self._eval_expert, g)
             self.log("val/action_mse", mse, batch_size=B, sync_dist=True)
