@@ -26,6 +26,7 @@ def _commands() -> dict:
     """name -> (function, required arguments positional?) or a nested group ``{name: ..., "_help": str}``."""
     from motvla import commands as c
     from motvla import data_commands as d
+    from motvla import deploy_commands as dep
 
     data = {
         "procedural": (d.procedural, False),
@@ -46,6 +47,7 @@ def _commands() -> dict:
         "reason": (c.reason, True),
         "doctor": (c.doctor, False),
         "export": (c.export, False),
+        "serve": (dep.serve, False),
         "data": data,
     }
 

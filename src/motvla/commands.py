@@ -151,13 +151,16 @@ def evaluate(
     workers: int = 1,
     steer: bool = False,
     training_seeds: bool = False,
+    token: str | None = None,
 ) -> list[dict]:
     """Closed-loop success of a stage-2 checkpoint on unseen ManiSkill seeds (success_once / success_at_end).
 
     Args:
         checkpoint: a stage-2 checkpoint (runs/ae_dp*/checkpoints/last.ckpt), or several as a list
             (``'[runs/a/checkpoints/step002000.ckpt, runs/a/checkpoints/step004000.ckpt]'``: a learning curve, or
-            methods side by side), each on the same seeds; every result records its ``checkpoint``.
+            methods side by side), each on the same seeds; every result records its ``checkpoint``. A
+            ``ws://HOST:PORT`` address evaluates the policy ``motvla serve`` serves there, exactly as a local one
+            (each worker its own connection and episode state).
         env: tasks (default: the one each checkpoint was trained on).
         episodes: episodes (seeds) per task.
         seed_start: first evaluation seed (default 1,000,000, above every demonstration seed).
@@ -177,6 +180,7 @@ def evaluate(
             the goal was the named one (``steering``).
         training_seeds: play the demos' own seeds (``seed_start`` from 0) instead of unseen ones: whether a
             policy solves the scenes it was trained on (a correctness check; the figure to report is unseen seeds).
+        token: a served policy's shared token (default ``$MOTVLA_SERVE_TOKEN``).
     """
     if workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
@@ -191,7 +195,15 @@ def evaluate(
     checkpoints = [checkpoint] if isinstance(checkpoint, str) else list(checkpoint)
     if not checkpoints:
         raise ValueError("no checkpoint given: pass a stage-2 checkpoint or a list of them")
-    missing = [c for c in checkpoints if not Path(c).exists()]
+    served = [c for c in checkpoints if _is_url(c)]
+    if served and any(
+        v is not None for v in (n_action_steps, reason_every, sampler, num_inference_steps, backbone_ckpt)
+    ):
+        raise ValueError(
+            "a served policy's n_action_steps, reason_every, sampler, num_inference_steps and backbone are the "
+            "server's: pass them to `motvla serve`, not to evaluate"
+        )
+    missing = [c for c in checkpoints if not _is_url(c) and not Path(c).exists()]
     if missing:  # all of them named before any is evaluated
         raise FileNotFoundError(
             f"no stage-2 checkpoint at {', '.join(missing)}; train one with `motvla fit --config stages/ae_dp.yaml`"
@@ -199,7 +211,11 @@ def evaluate(
     with OutputLock(out, what="motvla evaluate") if out else nullcontext():
         return _evaluate(checkpoints, env, episodes, seed_start, max_steps, n_action_steps, reason_every,
                          sampler, num_inference_steps, backbone_ckpt, videos, out, workers, steer,
-                         training_seeds)  # fmt: skip
+                         training_seeds, token)  # fmt: skip
+
+
+def _is_url(checkpoint: str) -> bool:
+    return str(checkpoint).startswith(("ws://", "wss://"))
 
 
 def _evaluate(
@@ -218,6 +234,7 @@ def _evaluate(
     workers: int = 1,
     steer: bool = False,
     training_seeds: bool = False,
+    token: str | None = None,
 ) -> list[dict]:
     # No process-wide autograd switch: Policy.act and its reasoning run under no_grad themselves.
     from functools import partial
@@ -236,15 +253,20 @@ def _evaluate(
     pool = None
     try:
         for checkpoint in checkpoints:
-            load = partial(
-                Policy.from_checkpoint,
-                checkpoint,
-                backbone_ckpt=backbone_ckpt,
-                n_action_steps=n_action_steps,
-                reason_every=reason_every,
-                sampler=sampler,
-                num_inference_steps=num_inference_steps,
-            )
+            if _is_url(checkpoint):
+                from motvla.serving.client import RemotePolicy
+
+                load = partial(RemotePolicy, checkpoint, token)
+            else:
+                load = partial(
+                    Policy.from_checkpoint,
+                    checkpoint,
+                    backbone_ckpt=backbone_ckpt,
+                    n_action_steps=n_action_steps,
+                    reason_every=reason_every,
+                    sampler=sampler,
+                    num_inference_steps=num_inference_steps,
+                )
             policy = load()  # here too: a bad checkpoint fails before any worker starts
             if pool is None and workers > 1:
                 pool = make_pool(workers)

@@ -105,6 +105,49 @@ def _export_policy(src: Path, out: Path, meta: dict[str, Any], merge_lora: bool)
     _write_json(out / POLICY_CONFIG, {"exported_from": str(src.resolve()), **config})
 
 
+def save_policy(policy, out: str | os.PathLike) -> Path:
+    """Writes a live :class:`~motvla.policy.Policy` as the directory ``motvla export`` writes from a checkpoint
+    (``policy.json``, ``action_expert.safetensors``, the backbone under ``backbone/`` if it reasons), which
+    ``Policy.from_checkpoint`` and ``motvla serve --checkpoint`` load without Lightning."""
+    from safetensors.torch import save_file
+
+    from motvla.inference.checkpoints import trained_fingerprint
+
+    out = Path(out)
+    p = policy
+    config: dict[str, Any] = {
+        "stage": "ae_dp",
+        "action_expert": p.expert.config.to_dict(),
+        "scheduler": dict(p.scheduler_config),
+        "normalization": {**{k: p.state_norm[k].stats for k in p.state_keys}, "actions": p.action_norm.stats},
+        "state_keys": list(p.state_keys),
+        "hde": p.hde,
+        "conditioning": p.conditioning,
+        "task_prompts": list(p.task_prompts),
+        "control_mode": p.control_mode,
+        "env_id": p.env_id,
+        "image_size": p.image_size,
+        "camera": p.camera,
+        "scene": p.scene,
+        "extra_layout": p.extra_layout,
+        "sampler": p.sampler,
+        "num_inference_steps": p.num_inference_steps,
+    }
+    with OutputLock(out, what="motvla save_policy"):
+        if p.hde != "none":
+            from motvla.model.loading import _save
+
+            _save(p.backbone, out / "backbone", False)
+            config["backbone"] = {"path": "backbone", "trained_hash": trained_fingerprint(p.backbone)}
+        out.mkdir(parents=True, exist_ok=True)
+        weights = {k: v.detach().contiguous().cpu() for k, v in p.expert.state_dict().items()}
+        tmp = temp_path(out / POLICY_WEIGHTS)
+        save_file(weights, str(tmp), metadata={"format": "pt"})
+        os.replace(tmp, out / POLICY_WEIGHTS)
+        _write_json(out / POLICY_CONFIG, config)
+    return out
+
+
 def read_policy_dir(path: Path) -> dict[str, Any]:
     """The stage-2 ``motvla`` section of an exported policy directory (``ema_state_dict`` from its safetensors)."""
     from safetensors.torch import load_file

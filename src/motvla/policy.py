@@ -13,6 +13,7 @@ Observations are dicts with ``state`` (the robot state vector as recorded in the
 
 from __future__ import annotations
 
+import copy
 import time
 from collections import deque
 from pathlib import Path
@@ -183,6 +184,14 @@ class Policy:
             backbone = None
         return cls.from_meta(meta, backbone=backbone, **overrides)
 
+    def fork(self) -> Policy:
+        """A policy sharing this one's model (expert, backbone, statistics, settings) with its own episode state
+        (windows, action queue, generator, timings), started with the canonical prompt: one per client of a server."""
+        p = copy.copy(self)
+        p.timings = {"reason": [], "denoise": []}
+        p.reset()
+        return p
+
     # ------------------------------------------------------------------ action mode
 
     def reset(self, task_prompt: str | None = None, seed: int | None = None) -> None:
@@ -197,6 +206,7 @@ class Policy:
         self.last_reason_t: int | None = None
         self.hde_cache: tuple[torch.Tensor, torch.Tensor] | None = None
         self.reasoning: str | None = None
+        self.last_chunk: np.ndarray | None = None
         self.generator = torch.Generator(device=self.device).manual_seed(self.seed if seed is None else seed)
 
     def needs_image(self) -> bool:
@@ -274,6 +284,7 @@ class Policy:
         chunk = denoise(self.expert, self.scheduler, cond, cond_mask, self.generator)[0].float().cpu().numpy()
         self.timings["denoise"].append(time.perf_counter() - t0)
         actions = self.action_norm.unnormalize(chunk, "predicted actions")
+        self.last_chunk = actions  # the whole (H_A, D_a) chunk; the first n_action_steps are executed
         return actions[: self.n_action_steps]
 
     def reason(self, rgb, robot_state: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor, str]:

@@ -1,0 +1,14 @@
+"""Serving a trained policy: ``motvla serve`` (openpi's websocket policy protocol) and the client that plays it.
+
+Needs the ``serve`` extra (websockets, msgpack): ``pip install -e '.[serve]'`` (scripts/setup.sh installs it)."""
+
+try:
+    import msgpack  # noqa: F401
+    import websockets  # noqa: F401
+except ImportError as e:  # named with the fix where a command first needs it
+    raise ImportError(f"motvla.serving needs the serve extra: pip install -e '.[serve]' ({e})") from e
+
+from motvla.serving.client import RemotePolicy, ServerError
+from motvla.serving.server import PolicyServer, ServerThread
+
+__all__ = ["PolicyServer", "RemotePolicy", "ServerError", "ServerThread"]

@@ -1,0 +1,372 @@
+"""``motvla serve``: a stage-2 policy behind openpi's websocket policy protocol (:mod:`motvla.serving.protocol`).
+
+One connection is one robot (or simulator): it gets its own episode state (the observation windows, the action
+queue, the sampling generator), and the model itself is shared. Requests are msgpack dicts:
+
+- an **observation** (openpi's ``infer``): ``state`` (and the policy's other state keys, e.g. ``privileged`` or
+  ``extra``: the metadata's ``state_keys``), ``rgb`` ((H, W, 3) or (3, H, W) uint8, the demo camera's view; needed on
+  the steps the metadata's reply field ``needs_image`` says), optionally ``prompt`` (a prompt other than the
+  episode's starts a new episode with it). Other names are mapped with ``keys`` (LeRobot's ``observation.state`` ->
+  ``state``, ``observation.images.<camera>`` -> ``rgb``). The reply: ``actions`` (n, D_a) in the environment's units,
+  the actions of the current chunk from this step on (``actions[0]`` is this step's; the local
+  :class:`~motvla.policy.Policy` returns the same action for the same observations and seed), ``chunk`` (H_A, D_a),
+  the whole denoised chunk when one was planned at this step, ``planned``, ``needs_image`` (for the next step),
+  ``reasoning`` (the fast-reasoning text), ``t`` and ``server_timing`` (``infer_ms``, ``queue_ms``).
+
+  MoTVLA's action expert reads the last H_I observations: send every step's observation (our
+  :class:`~motvla.serving.client.RemotePolicy` does). A client that executes a whole chunk between requests (openpi's
+  ``ActionChunkBroker``) gets windows of frames that far apart.
+- ``{"type": "reset", "prompt": ..., "seed": ...}``: a new episode (both optional: the canonical prompt, seed 0).
+- ``{"type": "dialogue", "prompt": ..., "image": ..., "max_new_tokens": ...}``: slow reasoning (the generalist's
+  dialogue mode) on the same connection; ``prompt`` may be a conversation (a list of ``{"role", "content"}``).
+- ``{"type": "metadata"}``: the metadata again.
+
+A malformed request, a wrong shape or dtype, or an unknown key gets a text-frame error naming it, and the connection
+goes on. The server binds 127.0.0.1 unless told otherwise; with a token, a connection without it (openpi's
+``Authorization: Api-Key <token>`` header, or ``Bearer <token>``) is refused with HTTP 401 before any model work;
+a message over ``max_message_bytes`` closes that connection (websocket code 1009); ``GET /healthz`` answers 200.
+SIGTERM (and Ctrl-C) closes the connections and stops.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from motvla.serving.protocol import ProtocolError, packb, unpackb
+
+DEFAULT_PORT = 8000
+MAX_MESSAGE_BYTES = 16 << 20
+"""16 MiB: a few hundred 224 px frames; a larger message closes the connection (1009)."""
+MAX_DIALOGUE_TOKENS = 512
+
+
+class RequestError(ValueError):
+    """A request the server refuses (its message goes back to the client)."""
+
+
+@dataclass
+class _Session:
+    policy: Any  # this connection's Policy (its own episode state, the shared model)
+    started: bool = False
+    requests: int = 0
+
+
+@dataclass
+class PolicyServer:
+    """Serves a :class:`~motvla.policy.Policy`. ``serve_forever`` runs it (asyncio); :class:`ServerThread` runs it in
+    a thread (tests, notebooks)."""
+
+    policy: Any
+    host: str = "127.0.0.1"
+    port: int = DEFAULT_PORT
+    token: str | None = None
+    max_message_bytes: int = MAX_MESSAGE_BYTES
+    keys: dict[str, str] = field(default_factory=dict)
+    """Observation key mapping, ``{client's name: ours}`` (e.g. ``{"observation.state": "state"}``)."""
+    name: str = "motvla"
+
+    def __post_init__(self) -> None:
+        bad = {k: v for k, v in self.keys.items() if v not in self._known()}
+        if bad:
+            raise ValueError(f"keys maps to unknown observation keys {bad}; ours are {sorted(self._known())}")
+        self._lock = threading.Lock()  # one model call at a time; each connection's state is its own
+        self.connections = 0
+
+    # ------------------------------------------------------------------ what the server says about itself
+
+    def _known(self) -> set[str]:
+        return {*self.policy.state_keys, "rgb", "prompt"}
+
+    def metadata(self) -> dict[str, Any]:
+        p = self.policy
+        c = p.expert.config
+        return {
+            "server": self.name,
+            "protocol": "openpi-websocket-msgpack",
+            "env_id": p.env_id,
+            "control_mode": p.control_mode,
+            "action_dim": c.action_dim,
+            "action_horizon": c.action_horizon,
+            "n_action_steps": p.n_action_steps,
+            "obs_horizon": c.obs_horizon,
+            "state_keys": list(p.state_keys),
+            "state_dims": {k: p.state_norm[k].dim for k in p.state_keys},
+            "uses_images": bool(c.use_images),
+            "reasons": p.hde != "none",
+            "image_size": p.image_size,
+            "task_prompts": list(p.task_prompts),
+            "camera": p.camera,
+            "scene": p.scene,
+            "extra_layout": p.extra_layout,
+            "keys": dict(self.keys),
+            "dialogue": p.backbone is not None,
+        }
+
+    # ------------------------------------------------------------------ requests (run in a worker thread)
+
+    def _observation(self, req: dict[str, Any]) -> dict[str, Any]:
+        obs: dict[str, Any] = {}
+        known = self._known()
+        for k, v in req.items():
+            ours = self.keys.get(k, k)
+            if ours not in known:
+                raise RequestError(
+                    f"unknown observation key {k!r}; this policy reads {sorted(known)}"
+                    + (f" (mapped: {self.keys})" if self.keys else " (map other names with --keys)")
+                )
+            if ours in obs:
+                raise RequestError(f"the observation gives {ours!r} twice (under two names)")
+            obs[ours] = v
+        for k in self.policy.state_keys:
+            if k not in obs:
+                continue
+            v = obs[k]
+            if not isinstance(v, np.ndarray | list | tuple | float | int) or isinstance(v, bool):
+                raise RequestError(f"{k!r} must be a numeric array, got {type(v).__name__}")
+            a = np.asarray(v)
+            if a.dtype.kind not in "fiu":
+                raise RequestError(f"{k!r} must be a numeric array, got dtype {a.dtype}")
+            want = self.policy.state_norm[k].dim
+            if a.size != want:
+                raise RequestError(f"{k!r} has {a.size} values ({list(a.shape)}), the policy's has {want}")
+            if not np.all(np.isfinite(a)):
+                raise RequestError(f"{k!r} holds NaN or inf")
+            obs[k] = a.astype(np.float32).reshape(-1)
+        if "rgb" in obs:
+            obs["rgb"] = self._image(obs["rgb"], "rgb")
+        if "prompt" in obs and not isinstance(obs["prompt"], str):
+            raise RequestError(f"'prompt' must be a string, got {type(obs['prompt']).__name__}")
+        return obs
+
+    def _image(self, v: Any, name: str) -> np.ndarray:
+        if not isinstance(v, np.ndarray):
+            raise RequestError(f"{name!r} must be a uint8 image array, got {type(v).__name__}")
+        if v.dtype != np.uint8:
+            raise RequestError(f"{name!r} must be uint8 (0-255), got {v.dtype}")
+        if v.ndim == 3 and v.shape[0] == 3 and v.shape[-1] != 3:
+            v = v.transpose(1, 2, 0)  # (3, H, W) as LeRobot and torch keep images
+        s = self.policy.image_size
+        if v.ndim != 3 or v.shape[-1] != 3 or (s and v.shape[:2] != (s, s)):
+            raise RequestError(
+                f"{name!r} must be a ({s}, {s}, 3) or (3, {s}, {s}) uint8 image (the demos' camera), got {list(v.shape)}"
+            )
+        return np.ascontiguousarray(v)
+
+    def handle(self, session: _Session, req: Any) -> dict[str, Any]:
+        """One request -> its reply (raises :class:`RequestError` for a bad one)."""
+        if not isinstance(req, dict) or not all(isinstance(k, str) for k in req):
+            raise RequestError(f"a request is a msgpack map with string keys, got {type(req).__name__}")
+        req = dict(req)
+        kind = req.pop("type", "infer")
+        if kind == "metadata":
+            return self.metadata()
+        if kind == "reset":
+            return self._reset(session, req)
+        if kind == "dialogue":
+            return self._dialogue(session, req)
+        if kind != "infer":
+            raise RequestError(
+                f"unknown request type {kind!r}: infer (the default), reset, dialogue or metadata"
+            )
+        obs = self._observation(req)
+        p = session.policy
+        prompt = obs.pop("prompt", None)
+        if prompt is not None and prompt != p.task_prompt:
+            p.reset(task_prompt=prompt, seed=getattr(p, "episode_seed", None))
+        missing = [k for k in p.state_keys if k not in obs]
+        if missing:
+            raise RequestError(f"the observation has no {missing} (this policy reads {list(p.state_keys)})")
+        if "rgb" not in obs and p.needs_image():
+            raise RequestError(
+                "this step needs 'rgb' (an image window or fast reasoning is due): see needs_image"
+            )
+        planned = not p.queue
+        try:
+            action = p.act(obs)
+        except ValueError as e:
+            raise RequestError(str(e)) from e
+        session.started = True
+        out = {
+            "actions": np.stack([action, *p.queue]).astype(np.float32),
+            "planned": planned,
+            "needs_image": bool(p.needs_image()),
+            "reasoning": p.reasoning,
+            "t": p.t,
+        }
+        if planned:
+            out["chunk"] = p.last_chunk.astype(np.float32)
+        return out
+
+    def _reset(self, session: _Session, req: dict[str, Any]) -> dict[str, Any]:
+        unknown = set(req) - {"prompt", "seed"}
+        if unknown:
+            raise RequestError(f"a reset takes 'prompt' and 'seed', not {sorted(unknown)}")
+        prompt, seed = req.get("prompt"), req.get("seed")
+        if prompt is not None and not isinstance(prompt, str):
+            raise RequestError("'prompt' must be a string")
+        if seed is not None and (
+            not isinstance(seed, int | np.integer) or isinstance(seed, bool) or seed < 0
+        ):
+            raise RequestError(f"'seed' must be an integer >= 0, got {seed!r}")
+        try:
+            session.policy.reset(task_prompt=prompt, seed=None if seed is None else int(seed))
+        except ValueError as e:
+            raise RequestError(str(e)) from e
+        session.policy.episode_seed = None if seed is None else int(seed)
+        session.started = False
+        return {
+            "ok": True,
+            "prompt": session.policy.task_prompt,
+            "needs_image": bool(session.policy.needs_image()),
+        }
+
+    def _dialogue(self, session: _Session, req: dict[str, Any]) -> dict[str, Any]:
+        unknown = set(req) - {"prompt", "image", "max_new_tokens"}
+        if unknown:
+            raise RequestError(
+                f"a dialogue request takes 'prompt', 'image' and 'max_new_tokens', not {sorted(unknown)}"
+            )
+        p = session.policy
+        if p.backbone is None:
+            raise RequestError("this policy has no stage-1 backbone (hde: none): it has no dialogue mode")
+        prompt = req.get("prompt")
+        if isinstance(prompt, list):
+            if not all(isinstance(m, dict) and {"role", "content"} <= set(m) for m in prompt):
+                raise RequestError("a conversation is a list of {'role': ..., 'content': ...} messages")
+        elif not isinstance(prompt, str):
+            raise RequestError("'prompt' must be a string or a conversation (a list of messages)")
+        n = req.get("max_new_tokens", 64)
+        if not isinstance(n, int) or not 1 <= n <= MAX_DIALOGUE_TOKENS:
+            raise RequestError(
+                f"'max_new_tokens' must be an integer in [1, {MAX_DIALOGUE_TOKENS}], got {n!r}"
+            )
+        image = req.get("image")
+        if image is not None and (
+            not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3
+        ):
+            raise RequestError("'image' must be an (H, W, 3) uint8 array")
+        try:
+            text = p.dialogue(prompt, image=image, max_new_tokens=n)
+        except ValueError as e:  # an over-long conversation, a bad message
+            raise RequestError(str(e)) from e
+        return {"text": text}
+
+    # ------------------------------------------------------------------ the websocket side
+
+    def _authorised(self, headers) -> bool:
+        if self.token is None:
+            return True
+        got = headers.get("Authorization", "")
+        return any(hmac.compare_digest(got, f"{scheme} {self.token}") for scheme in ("Api-Key", "Bearer"))
+
+    def _process_request(self, connection, request):
+        from http import HTTPStatus
+
+        if request.path == "/healthz":
+            return connection.respond(HTTPStatus.OK, "OK\n")
+        if not self._authorised(request.headers):
+            return connection.respond(
+                HTTPStatus.UNAUTHORIZED, "a valid token is needed (Authorization: Api-Key <token>)\n"
+            )
+        return None
+
+    async def _connection(self, ws) -> None:
+        import websockets
+
+        session = _Session(self.policy.fork())
+        self.connections += 1
+        try:
+            await ws.send(packb(self.metadata()))
+            async for message in ws:
+                t0 = time.perf_counter()
+                try:
+                    if isinstance(message, str):
+                        raise RequestError("a request is a binary msgpack frame, not text")
+                    req = unpackb(message)
+                    reply = await asyncio.to_thread(self._locked, session, req, t0)
+                except (RequestError, ProtocolError) as e:
+                    await ws.send(f"motvla serve: bad request: {e}")
+                    continue
+                except Exception as e:  # a model failure: named to the client, the server goes on
+                    await ws.send(f"motvla serve: the policy failed on this request: {type(e).__name__}: {e}")
+                    continue
+                session.requests += 1
+                await ws.send(packb(reply))
+        except websockets.exceptions.ConnectionClosed:
+            pass  # the client went away (mid-request too): its session ends, the others go on
+        finally:
+            self.connections -= 1
+
+    def _locked(self, session: _Session, req: Any, t0: float) -> dict[str, Any]:
+        with self._lock:
+            t1 = time.perf_counter()
+            reply = self.handle(session, req)
+            t2 = time.perf_counter()
+        reply["server_timing"] = {"infer_ms": (t2 - t1) * 1e3, "queue_ms": (t1 - t0) * 1e3}
+        return reply
+
+    async def serve_forever(
+        self, ready: threading.Event | None = None, stop: asyncio.Future | None = None
+    ) -> None:
+        """Serves until ``stop`` resolves (default: SIGTERM or SIGINT)."""
+        import signal
+
+        from websockets.asyncio.server import serve
+
+        loop = asyncio.get_running_loop()
+        if stop is None:
+            stop = loop.create_future()
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                loop.add_signal_handler(sig, lambda: stop.done() or stop.set_result(None))
+        async with serve(self._connection, self.host, self.port, max_size=self.max_message_bytes,
+                         compression=None, process_request=self._process_request) as server:  # fmt: skip
+            self.port = server.sockets[0].getsockname()[1]  # port 0: the one the OS gave
+            self._loop, self._stop = loop, stop
+            if ready is not None:
+                ready.set()
+            await stop
+            server.close()
+            await server.wait_closed()
+
+    @property
+    def url(self) -> str:
+        return f"ws://{self.host}:{self.port}"
+
+
+class ServerThread:
+    """``with ServerThread(server) as url:`` serves in a background thread and stops on exit."""
+
+    def __init__(self, server: PolicyServer) -> None:
+        self.server = server
+        self._ready = threading.Event()
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        async def main():
+            await self.server.serve_forever(self._ready, asyncio.get_running_loop().create_future())
+
+        try:
+            asyncio.run(main())
+        except BaseException as e:
+            self._error = e
+            self._ready.set()
+
+    def __enter__(self) -> str:
+        self._thread.start()
+        self._ready.wait(30)
+        if self._error is not None:
+            raise self._error
+        return self.server.url
+
+    def __exit__(self, *exc) -> None:
+        s = self.server
+        s._loop.call_soon_threadsafe(lambda: s._stop.done() or s._stop.set_result(None))
+        self._thread.join(30)
