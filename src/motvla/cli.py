@@ -48,6 +48,8 @@ def _commands() -> dict:
         "doctor": (c.doctor, False),
         "export": (c.export, False),
         "serve": (dep.serve, False),
+        "chat": (dep.chat, False),
+        "act": (dep.act, False),
         "data": data,
     }
 

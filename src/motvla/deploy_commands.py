@@ -1,4 +1,5 @@
-"""The deployment commands: ``motvla serve`` (a trained policy over openpi's websocket protocol).
+"""The deployment commands: ``motvla serve`` (a trained policy over openpi's websocket protocol), ``motvla chat``
+(dialogue mode, streamed) and ``motvla act`` (one action chunk from a frame and a state, no simulator).
 
 Each raises ``ValueError`` / ``FileNotFoundError`` with the fix for a mistake a user can make; the CLI prints it on
 one line (:mod:`motvla.cli`).
@@ -7,6 +8,11 @@ one line (:mod:`motvla.cli`).
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 
 def serve(
@@ -87,3 +93,283 @@ def serve(
             f"cannot listen on {host}:{port} ({e}); pick another --port (0: any free one)"
         ) from e
     print("[motvla serve] stopped", flush=True)
+
+
+# ---------------------------------------------------------------------- chat: dialogue mode (slow reasoning)
+
+
+def _read_image(path: str, size: int | None = None) -> np.ndarray:
+    """An image file as (H, W, 3) uint8; resized to ``size`` (PIL bicubic, as the VQA loader does) if given."""
+    from PIL import Image, UnidentifiedImageError
+
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"no image file at {path}")
+    try:
+        with Image.open(path) as im:
+            img = np.asarray(im.convert("RGB"))
+    except (UnidentifiedImageError, OSError) as e:
+        raise ValueError(f"{path} is not an image file PIL can read ({e})") from e
+    if size is not None and img.shape[:2] != (size, size):
+        from motvla.model.vision import resize_image
+
+        img = resize_image(img, size)
+    return img
+
+
+class Chat:
+    """A multi-turn conversation with the generalist (the paper's dialogue mode): the messages and images so far,
+    each answer streamed token by token, the conversation's length checked against the context before each turn."""
+
+    def __init__(self, model, max_new_tokens: int = 128, do_sample: bool = False, temperature: float = 1.0,
+                 top_p: float = 1.0, seed: int = 0) -> None:  # fmt: skip
+        import torch
+
+        self.model = model
+        self.max_new_tokens = max_new_tokens
+        self.sampling = {"do_sample": do_sample, "temperature": temperature, "top_p": top_p}
+        self.generator = torch.Generator().manual_seed(seed)
+        self.reset()
+
+    def reset(self) -> None:
+        self.messages: list[dict[str, str]] = []
+        self.images: list[np.ndarray] = []
+
+    def tokens(self) -> int:
+        """The conversation's length in tokens (images included), as the model would see it now."""
+        ids, _, _ = self.model.encode(self.messages, self.images or None)
+        return int(ids.shape[1])
+
+    def say(
+        self, text: str, image: np.ndarray | None = None, stream: Callable[[str], None] | None = None
+    ) -> str:
+        """One user turn (``image``: an (S, S, 3) frame shown with it) -> the answer; ``stream`` gets the answer's
+        text piece by piece as it is generated. A turn that would not fit the context is refused, and the
+        conversation stays as it was."""
+        from motvla.model.prompting import IMAGE_PLACEHOLDER
+
+        self.messages.append(
+            {"role": "user", "content": (IMAGE_PLACEHOLDER if image is not None else "") + text}
+        )
+        if image is not None:
+            self.images.append(image)
+        ids: list[int] = []
+        shown = [""]
+
+        def on_token(t: int) -> None:
+            ids.append(t)
+            now = self.model.tokenizer.decode(ids, skip_special_tokens=True)
+            if stream is not None and len(now) > len(shown[0]) and not now.endswith("\ufffd"):
+                stream(now[len(shown[0]) :])
+                shown[0] = now
+
+        try:
+            out = self.model.slow_reason(self.messages, self.images or None, max_new_tokens=self.max_new_tokens,
+                                         generator=self.generator, on_token=on_token, **self.sampling)  # fmt: skip
+        except ValueError as e:
+            self.messages.pop()
+            if image is not None:
+                self.images.pop()
+            raise ValueError(f"{e} The conversation so far is kept: /reset starts a new one.") from e
+        answer = out.text[0]
+        if stream is not None and len(answer) > len(shown[0]):
+            stream(answer[len(shown[0]) :])
+        self.messages.append({"role": "assistant", "content": answer})
+        return answer
+
+
+CHAT_HELP = (
+    "/image PATH shows an image with the next message; /reset starts over; /tokens; /exit (or Ctrl-D) quits"
+)
+
+
+def chat(
+    model: str | None = None,
+    preset: str = "debug",
+    image: str | None = None,
+    max_new_tokens: int = 128,
+    do_sample: bool = False,
+    temperature: float = 1.0,
+    top_p: float = 1.0,
+    resize: bool = False,
+    seed: int = 0,
+) -> None:
+    """Dialogue with the generalist (slow reasoning), multi-turn, with images, the answer streamed as it is generated.
+
+    Commands inside the chat: /image PATH (shown with the next message), /reset, /tokens, /exit.
+
+    Args:
+        model: a MoTVLA.save_pretrained directory (an exported or converted model), a stage-1 checkpoint
+            (runs/de_sft/checkpoints/last.ckpt), or a stage-2 checkpoint / exported policy (its backbone); default:
+            a random ``preset`` (a smoke test).
+        preset: the random-init preset when no model is given.
+        image: an image shown with the first message.
+        max_new_tokens: the longest answer.
+        do_sample, temperature, top_p: sampling instead of greedy decoding.
+        resize: resize images to the vision encoder's resolution (otherwise one of another size is refused).
+        seed: the sampling seed.
+    """
+    m = _chat_model(model, preset)
+    size = m.config.vision.image_size if m.vision is not None else None
+    session = Chat(m, max_new_tokens, do_sample, temperature, top_p, seed)
+    pending = _load_chat_image(image, size, resize) if image else None
+    print(
+        f"[motvla chat] {model or 'preset ' + preset}: context {m.config.max_position_embeddings} tokens. {CHAT_HELP}"
+    )
+    while True:
+        try:
+            line = input("you> ")
+        except EOFError:
+            print()
+            return
+        line = line.strip()
+        if not line:
+            continue
+        if line in ("/exit", "/quit"):
+            return
+        if line == "/reset":
+            session.reset()
+            pending = None
+            print("[new conversation]")
+            continue
+        if line == "/tokens":
+            print(
+                f"[{session.tokens() if session.messages else 0} tokens of {m.config.max_position_embeddings}]"
+            )
+            continue
+        if line.startswith("/image"):
+            try:
+                pending = _load_chat_image(line[len("/image") :].strip(), size, resize)
+                print("[image attached to the next message]")
+            except (FileNotFoundError, ValueError) as e:
+                print(f"[{e}]")
+            continue
+        print("motvla> ", end="", flush=True)
+        try:
+            session.say(line, pending, stream=lambda piece: print(piece, end="", flush=True))
+            print()
+        except ValueError as e:
+            print(f"\n[{e}]")
+        pending = None
+
+
+def _load_chat_image(path: str, size: int | None, resize: bool) -> np.ndarray:
+    if size is None:
+        raise ValueError("this model has no vision tower: it takes no images")
+    img = _read_image(path, size if resize else None)
+    if img.shape[:2] != (size, size):
+        raise ValueError(f"{path} is {img.shape[1]}x{img.shape[0]}; the vision encoder takes {size}x{size}: pass "
+                         "--resize true (or resize it yourself)")  # fmt: skip
+    return img
+
+
+def _chat_model(model: str | None, preset: str):
+    """A model for dialogue: a model directory or stage-1 checkpoint, or a stage-2 policy's backbone."""
+    from motvla.commands import _load_model
+
+    if model and (Path(model) / "policy.json").is_file():
+        from motvla.policy import Policy
+
+        backbone = Policy.from_checkpoint(model).backbone
+        if backbone is None:
+            raise ValueError(
+                f"{model} is a policy without a reasoning backbone (hde: none): it has no dialogue mode"
+            )
+        return backbone.eval()
+    if model and model.endswith(".ckpt"):
+        from motvla.inference.checkpoints import read_checkpoint
+
+        stage = (read_checkpoint(model, weights=False).get("motvla") or {}).get("stage")
+        if stage == "ae_dp":
+            from motvla.policy import Policy
+
+            backbone = Policy.from_checkpoint(model).backbone
+            if backbone is None:
+                raise ValueError(
+                    f"{model} is a policy without a reasoning backbone (hde: none): no dialogue mode"
+                )
+            return backbone.eval()
+    return _load_model(model, preset).eval()
+
+
+# ---------------------------------------------------------------------- act: one action chunk, no simulator
+
+
+def act(
+    checkpoint: str,
+    image: str | None = None,
+    state: str | None = None,
+    prompt: str | None = None,
+    obs: dict[str, str] | None = None,
+    steps: int = 1,
+    resize: bool = False,
+    seed: int = 0,
+    json_out: bool = False,
+) -> dict:
+    """The fast-reasoning text and the action chunk of a stage-2 checkpoint for one observation: a check of a
+    checkpoint without a simulator.
+
+    Args:
+        checkpoint: a stage-2 checkpoint or a ``motvla export`` policy directory.
+        image: the camera frame (a PNG of the demo camera's view, at the policy's image size).
+        state: the robot state, comma-separated (``--state=-0.1,0.2,...`` when the first value is negative) or a
+            .npy file.
+        prompt: the task prompt (default: the policy's canonical one).
+        obs: the policy's other state keys, each a .npy file or comma-separated, e.g. ``'{privileged: p.npy}'``.
+        steps: feed the same observation this many times (fills the H_I window as a still scene would).
+        resize: resize the image to the policy's size (otherwise another size is refused).
+        seed: the sampling seed.
+        json_out: print one JSON object instead of the table.
+    """
+    import json
+
+    from motvla.policy import Policy
+
+    if steps < 1:
+        raise ValueError(f"--steps must be >= 1, got {steps}")
+    policy = Policy.from_checkpoint(checkpoint, seed=seed)
+    observation: dict[str, Any] = {}
+    given = {"state": state, **(obs or {})}
+    unknown = sorted(set(given) - set(policy.state_keys))
+    if unknown:
+        raise ValueError(f"this policy reads {policy.state_keys}; it has no {unknown}")
+    for k in policy.state_keys:
+        if given.get(k) is None:
+            flag = "--state" if k == "state" else f"--obs '{{{k}: FILE.npy}}'"
+            raise ValueError(f"this policy reads {k!r} ({policy.state_norm[k].dim} values): pass {flag}")
+        observation[k] = _vector(given[k], k)
+    if image:
+        observation["rgb"] = _read_image(image, policy.image_size if resize else None)
+    elif policy.needs_image():
+        raise ValueError(f"this policy needs a camera frame ({policy.image_size} px): pass --image FRAME.png")
+    policy.reset(task_prompt=prompt, seed=seed)
+    try:
+        for _ in range(steps):
+            action = policy.act(observation)
+    except ValueError as e:
+        raise ValueError(f"{e} (from --image / --state / --obs)") from e
+    out = {"checkpoint": checkpoint, "prompt": policy.task_prompt, "reasoning": policy.reasoning,
+           "action": action.tolist(), "chunk": policy.last_chunk.tolist(),
+           "n_action_steps": policy.n_action_steps, "control_mode": policy.control_mode}  # fmt: skip
+    if json_out:
+        print(json.dumps(out))
+        return out
+    print(f"prompt:    {out['prompt']}")
+    print(
+        f"reasoning: {out['reasoning'] if out['reasoning'] is not None else '(none: this policy does not reason)'}"
+    )
+    print(f"chunk ({len(out['chunk'])} x {len(out['action'])}, {policy.control_mode}; the first "
+          f"{policy.n_action_steps} are executed):")  # fmt: skip
+    for i, a in enumerate(out["chunk"]):
+        print(f"  {i:2d} " + " ".join(f"{v:+.4f}" for v in a))
+    return out
+
+
+def _vector(value: str, name: str) -> np.ndarray:
+    if value.endswith(".npy"):
+        if not Path(value).is_file():
+            raise FileNotFoundError(f"no file at {value} (--{name})")
+        return np.load(value, allow_pickle=False).astype(np.float32).reshape(-1)
+    try:
+        return np.asarray([float(x) for x in value.split(",")], np.float32)
+    except ValueError as e:
+        raise ValueError(f"{name} must be comma-separated numbers or a .npy file, got {value[:60]!r}") from e

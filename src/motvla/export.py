@@ -132,11 +132,14 @@ def save_policy(policy, out: str | os.PathLike) -> Path:
         "extra_layout": p.extra_layout,
         "sampler": p.sampler,
         "num_inference_steps": p.num_inference_steps,
+        "n_action_steps": p.n_action_steps,
+        "reason_every": p.reason_every,
     }
     with OutputLock(out, what="motvla save_policy"):
         if p.hde != "none":
             from motvla.model.loading import _save
 
+            (out / "backbone").mkdir(parents=True, exist_ok=True)
             _save(p.backbone, out / "backbone", False)
             config["backbone"] = {"path": "backbone", "trained_hash": trained_fingerprint(p.backbone)}
         out.mkdir(parents=True, exist_ok=True)

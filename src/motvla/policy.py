@@ -165,6 +165,8 @@ class Policy:
             extra_layout=meta.get("extra_layout"),
             sampler=meta.get("sampler", "ddim"),
             num_inference_steps=meta.get("num_inference_steps", 10),
+            n_action_steps=meta.get("n_action_steps", 8),  # recorded by export.save_policy
+            reason_every=meta.get("reason_every"),
         )
         kw.update({k: v for k, v in overrides.items() if v is not None})
         return cls(expert.eval(), **kw)

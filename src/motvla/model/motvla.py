@@ -10,6 +10,7 @@ cache. Building and persistence (HF Qwen2, SigLIP, BAGEL, motvla's own directory
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -191,14 +192,18 @@ class MoTVLA(MoTBackbone):
         top_p: float = 1.0,
         generator: torch.Generator | None = None,
         stop_at_eos: bool = True,
+        on_token: Callable[[int], None] | None = None,
     ) -> SlowReasoning:
         """Slow reasoning: generalist-only autoregressive generation with a KV cache (dialogue mode).
 
-        A conversation (list of messages with earlier assistant turns) gives multi-turn dialogue.
+        A conversation (list of messages with earlier assistant turns) gives multi-turn dialogue. ``on_token`` is
+        called with each generated token id as it is picked (one prompt only): streaming, e.g. ``motvla chat``.
         """
         if max_new_tokens < 1:
             raise ValueError(f"max_new_tokens must be >= 1, got {max_new_tokens}.")
         input_ids, layout, pixel_values = self.encode(prompt, images)
+        if on_token is not None and input_ids.shape[0] != 1:
+            raise ValueError(f"on_token streams one prompt's tokens; got a batch of {input_ids.shape[0]}")
         self.check_length(input_ids.shape[1] + max_new_tokens, "prompt + max_new_tokens")
         B = input_ids.shape[0]
         cache = KVCache()
@@ -213,6 +218,8 @@ class MoTVLA(MoTBackbone):
             for b in range(B):
                 if not done[b] and not (stop_at_eos and hit[b]):
                     out[b].append(int(nxt[b]))
+                    if on_token is not None:
+                        on_token(out[b][-1])
             if stop_at_eos:
                 done |= hit
                 if bool(done.all()):
