@@ -20,11 +20,6 @@ import numpy as np
 import torch
 
 
-def pct(xs: list[float]) -> tuple[float, float]:
-    a = np.asarray(xs) * 1000
-    return float(np.percentile(a, 50)), float(np.percentile(a, 90))
-
-
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--ckpt", default="runs/ae_dp_privileged/checkpoints/last.ckpt")
@@ -35,7 +30,6 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     torch.set_grad_enabled(False)
 
-    from motvla.model.diffusion import denoise, sample_scheduler
     from motvla.policy import Policy
     from motvla.sim.env import make_env
     from motvla.sim.rollout import eval_seeds, observe, rollout
@@ -53,45 +47,28 @@ def main() -> None:
         f"n_action_steps={policy.n_action_steps}, h^DE={policy.hde}, images={c.use_images}, {args.threads} threads"
     )
 
-    # fast reasoning
-    times = []
-    robot_state = np.asarray(o["state"], np.float32).reshape(1, -1)
-    for i in range(args.iters + 3 if policy.hde != "none" else 0):
-        t0 = time.perf_counter()
-        policy.reason(o["rgb"], robot_state)
-        if i >= 3:
-            times.append(time.perf_counter() - t0)
-    reason = pct(times) if times else (0.0, 0.0)
+    # fast reasoning, denoising per scheduler, one plan and the policy step: motvla bench's timers
+    from motvla.inference.bench import bench_policy, summary, time_fn
 
-    # denoising: condition once, then the sampler's loop
-    policy.reset()
-    policy.act(o)  # fills the windows and the h^DE cache
-    state = torch.from_numpy(np.stack(policy.states))[None]
-    frames = torch.from_numpy(np.stack(policy.frames))[None] if c.use_images else None
-    hde, mask = policy.hde_cache if policy.hde_cache else (None, None)
     rows = {}
-    for name, sampler, steps in (("DDPM 100", "ddpm", 100), ("DDIM 10", "ddim", 10)):
-        sched = sample_scheduler(policy.scheduler_config, sampler, steps)
-        ts = []
-        n = max(5, args.iters // (5 if steps == 100 else 1))
-        for i in range(n + 2):
-            t0 = time.perf_counter()
-            cond, cm = policy.expert.encode_condition(state, frames, hde, mask)
-            denoise(policy.expert, sched, cond, cm)
-            if i >= 2:
-                ts.append(time.perf_counter() - t0)
-        rows[name] = pct(ts)
+    if policy.hde != "none":
+        robot_state = np.asarray(o["state"], np.float32).reshape(1, -1)
+        rows["fast reasoning"] = summary(time_fn(lambda: policy.reason(o["rgb"], robot_state), 3, args.iters))
+    rows.update(bench_policy(policy, observation=o, schedulers=[("ddpm", 100), ("ddim", 10)], warmup=2,
+                             iters=args.iters, device=torch.device("cpu")))  # fmt: skip
     print(f"{'':28s} {'p50 ms':>9s} {'p90 ms':>9s}")
-    print(f"{'fast reasoning':28s} {reason[0]:9.1f} {reason[1]:9.1f}")
-    for k, (a, b) in rows.items():
-        print(f"{'denoise ' + k:28s} {a:9.1f} {b:9.1f}")
-    for k in rows:
-        per_chunk = reason[0] + rows[k][0]
+    for k, r in rows.items():
+        print(f"{k:28s} {r['p50_ms']:9.1f} {r['p90_ms']:9.1f}")
+    reason = rows["fast reasoning"]["p50_ms"] if "fast reasoning" in rows else 0.0
+    for k in ("denoise ddpm 100", "denoise ddim 10"):
+        per_chunk = reason + rows[k]["p50_ms"]
         print(
             f"end-to-end ({k}): {per_chunk:.1f} ms per chunk of {policy.n_action_steps} -> "
             f"{1000 * policy.n_action_steps / per_chunk:.1f} actions/s (policy only); "
             f"{1000 / per_chunk:.1f} chunks/s"
         )
+    print(f"policy step (Policy.act, mean over chunks, DDIM {policy.num_inference_steps}): "
+          f"{1e3 / rows['act']['mean_ms']:.1f} actions/s")  # fmt: skip
 
     # rollout loop vs raw env stepping
     t0, n = time.perf_counter(), 0

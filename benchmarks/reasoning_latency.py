@@ -19,67 +19,12 @@ preprocessing included, so they are compared like for like.
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import numpy as np
 import torch
 
 from motvla import MoTVLA
-from motvla.model.backbone import KVCache
-
-
-def _prompt_with_tokens(model: MoTVLA, n_text: int) -> str:
-    """A task prompt whose chat-templated text (image tokens excluded) is about ``n_text`` tokens."""
-    words = [
-        "Your",
-        "meta",
-        "task",
-        "is:",
-        "stack",
-        "the",
-        "red",
-        "cube",
-        "on",
-        "top",
-        "of",
-        "the",
-        "green",
-        "cube",
-        "and",
-        "then",
-        "move",
-        "the",
-        "arm",
-        "back",
-    ]
-    base = len(model.prompts.encode([{"role": "user", "content": ""}]).ids)
-    text = ""
-    i = 0
-    while True:
-        cand = (text + " " + words[i % len(words)]).strip()
-        n = len(model.prompts.encode([{"role": "user", "content": cand}]).ids)
-        if n > n_text:
-            break
-        text = cand
-        i += 1
-        if base + i > 10 * n_text:
-            break
-    return text
-
-
-def _timeit(fn, warmup: int, iters: int, sync) -> list[float]:
-    for _ in range(warmup):
-        fn()
-    sync()
-    out = []
-    for _ in range(iters):
-        sync()
-        t = time.perf_counter()
-        fn()
-        sync()
-        out.append(time.perf_counter() - t)
-    return out
+from motvla.inference.bench import bench_backbone, prompt_with_tokens
 
 
 def main() -> None:
@@ -98,7 +43,6 @@ def main() -> None:
     dev = torch.device(args.device)
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device cuda but no CUDA device is visible")
-    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     torch.manual_seed(0)
     model = MoTVLA.from_preset(args.preset).eval()
     dtype = torch.bfloat16 if args.dtype == "bf16" else torch.float32
@@ -106,30 +50,15 @@ def main() -> None:
     model.to(device=dev, dtype=dtype)
     size = model.config.vision.image_size
     image = np.random.default_rng(0).integers(0, 255, (size, size, 3), dtype=np.uint8)
-    prompt = _prompt_with_tokens(model, args.prompt_tokens)
+    prompt = prompt_with_tokens(model, args.prompt_tokens)
     ids, _, _ = model.encode(prompt, image)
     n_img = model.config.vision.num_image_tokens
     n_gen = sum(
         p.numel() for n, p in model.named_parameters() if n in set(model.parameter_groups()["generalist"])
     )
-
-    @torch.no_grad()
-    def prefill():
-        i, lay, pv = model.encode(prompt, image)
-        h = model.generalist(model.embed(i, pv), lay, KVCache())
-        return model.lm_head(model.norm(h[:, -1])).argmax(-1)
-
-    def fast():
-        return model.fast_reason(prompt, image)
-
-    def slow():
-        return model.slow_reason(prompt, image, max_new_tokens=args.max_new_tokens, stop_at_eos=False)
-
-    assert len(slow().token_ids[0]) == args.max_new_tokens
-    results = {}
-    for name, fn in (("prefill", prefill), ("fast", fast), ("slow", slow)):
-        results[name] = _timeit(fn, args.warmup, args.iters, sync)
-
+    # the same timers and code paths as `motvla bench` (motvla.inference.bench)
+    results = bench_backbone(model, image=image, prompt=prompt, max_new_tokens=args.max_new_tokens,
+                             warmup=args.warmup, iters=args.iters, device=dev)  # fmt: skip
     dev_name = (
         torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"CPU x{torch.get_num_threads()} threads"
     )
@@ -145,12 +74,9 @@ def main() -> None:
         "fast": "(b) fast reasoning",
         "slow": f"(c) slow reasoning {args.max_new_tokens} tok",
     }
-    p50 = {}
-    for name, ts in results.items():
-        ts_ms = sorted(t * 1e3 for t in ts)
-        p50[name] = statistics.median(ts_ms)
-        p90 = ts_ms[int(0.9 * (len(ts_ms) - 1))]
-        print(f"{labels[name]:<28}{p50[name]:>10.2f}{p90:>10.2f}{1e3 / p50[name]:>10.1f}")
+    p50 = {k: r["p50_ms"] for k, r in results.items()}
+    for name, r in results.items():
+        print(f"{labels[name]:<28}{r['p50_ms']:>10.2f}{r['p90_ms']:>10.2f}{r['hz']:>10.1f}")
     r1 = p50["fast"] / p50["prefill"]
     r2 = p50["slow"] / p50["fast"]
     print(f"fast / prefill latency: {r1:.2f}x  (goal <= 1.3x: {'PASS' if r1 <= 1.3 else 'FAIL'})")

@@ -111,3 +111,22 @@ def test_act_prints_the_reasoning_and_the_chunk(model, tmp_path, capsys):
         act(str(d), image=str(tmp_path / "f.png"), state="0,0", obs={"privileged": "0,0"})
     with pytest.raises(ValueError, match="it has no \\['gripper'\\]"):
         act(str(d), image=str(tmp_path / "f.png"), state="0,0,0", obs={"privileged": "0,0", "gripper": "1"})
+
+
+def test_bench_times_every_path_of_the_protocol(tmp_path, capsys):
+    from motvla.deploy_commands import bench
+
+    r = bench(preset="debug", iters=3, warmup=1, schedulers=["ddim:2", "ddpm:3"], dtype="fp32",
+              out=str(tmp_path / "b.json"))  # fmt: skip
+    t = r["timings"]
+    assert set(t) == {"prefill", "fast", "slow", "denoise ddim 2", "denoise ddpm 3", "plan", "act"}
+    for s in t.values():
+        assert 0 < s["p50_ms"] <= s["p90_ms"] <= s["p99_ms"]
+    assert t["fast"]["n"] == 3 and t["act"]["n"] == 3 * r["n_action_steps"]  # whole chunks of steps
+    # 16 decoding steps after the prefill cost more than the one forward of fast reasoning
+    assert t["slow"]["p50_ms"] > t["fast"]["p50_ms"] and r["fast_hz_over_slow_hz"] > 1
+    assert 0 < r["action_hz"] and json.loads((tmp_path / "b.json").read_text())["timings"]["act"]["n"] == 24
+    out = capsys.readouterr().out
+    assert "MoTVLA-14B 9 Hz (H100)" in out and "denoise ddpm 3" in out
+    with pytest.raises(ValueError, match="ddim:<steps> or ddpm:<steps>"):
+        bench(preset="debug", schedulers=["euler:4"])

@@ -50,6 +50,7 @@ def _commands() -> dict:
         "serve": (dep.serve, False),
         "chat": (dep.chat, False),
         "act": (dep.act, False),
+        "bench": (dep.bench, False),
         "data": data,
     }
 

@@ -1,5 +1,6 @@
 """The deployment commands: ``motvla serve`` (a trained policy over openpi's websocket protocol), ``motvla chat``
-(dialogue mode, streamed) and ``motvla act`` (one action chunk from a frame and a state, no simulator).
+(dialogue mode, streamed), ``motvla act`` (one action chunk from a frame and a state, no simulator) and ``motvla
+bench`` (the paper's latency protocol).
 
 Each raises ``ValueError`` / ``FileNotFoundError`` with the fix for a mistake a user can make; the CLI prints it on
 one line (:mod:`motvla.cli`).
@@ -373,3 +374,56 @@ def _vector(value: str, name: str) -> np.ndarray:
         return np.asarray([float(x) for x in value.split(",")], np.float32)
     except ValueError as e:
         raise ValueError(f"{name} must be comma-separated numbers or a .npy file, got {value[:60]!r}") from e
+
+
+# ---------------------------------------------------------------------- bench: the paper's latency protocol
+
+
+def bench(
+    checkpoint: str | None = None,
+    preset: str = "small",
+    device: str = "cpu",
+    dtype: str = "bf16",
+    iters: int = 50,
+    warmup: int = 5,
+    max_new_tokens: int = 16,
+    prompt_tokens: int = 32,
+    schedulers: list[str] | None = None,
+    compile: bool = False,
+    threads: int = 0,
+    out: str | None = None,
+) -> dict:
+    """Latency of a checkpoint or a preset by the paper's protocol: prefill, fast reasoning, slow reasoning of 16
+    tokens, denoising per scheduler and step count, one plan, the action rate; p50 / p90 / p99 after warm-up.
+
+    Args:
+        checkpoint: a stage-2 checkpoint or exported policy (default: a random ``preset`` with the shipped action
+            expert: the architecture's cost).
+        preset: the random-init preset when no checkpoint is given (small, 0.5b, 7b, debug).
+        device: cpu or cuda (timings synchronised).
+        dtype: bf16 (the paper's) or fp32 (weights cast).
+        iters: timed iterations (the paper: 50).
+        warmup: untimed iterations first.
+        max_new_tokens: slow reasoning's length (the paper: 16; EOS ignored).
+        prompt_tokens: the task prompt's text length in tokens.
+        schedulers: denoising runs as ``sampler:steps`` (default ``[ddim:10, ddpm:100]``).
+        compile: torch.compile the action expert.
+        threads: CPU threads (0: torch's default).
+        out: write the record as JSON here.
+    """
+    import json
+
+    from motvla.inference.bench import format_record, run
+    from motvla.locks import write_json_atomic
+
+    record = run(checkpoint, preset, device, dtype, iters, warmup, max_new_tokens, prompt_tokens, schedulers,
+                 compile, threads)  # fmt: skip
+    print(format_record(record))
+    if out:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(out, record, indent=2)
+        print(f"[motvla bench] record -> {out}")
+    else:
+        print(json.dumps({"action_hz": record["action_hz"], **({"fast_hz": record["timings"]["fast"]["hz"]}
+                                                               if "fast" in record["timings"] else {})}))  # fmt: skip
+    return record
