@@ -125,7 +125,7 @@ def test_bench_times_every_path_of_the_protocol(tmp_path, capsys):
     assert t["fast"]["n"] == 3 and t["act"]["n"] == 3 * r["n_action_steps"]  # whole chunks of steps
     # 16 decoding steps after the prefill cost more than the one forward of fast reasoning
     assert t["slow"]["p50_ms"] > t["fast"]["p50_ms"] and r["fast_hz_over_slow_hz"] > 1
-    assert 0 < r["action_hz"] and json.loads((tmp_path / "b.json").read_text())["timings"]["act"]["n"] == 24
+    assert r["action_hz"] > 0 and json.loads((tmp_path / "b.json").read_text())["timings"]["act"]["n"] == 24
     out = capsys.readouterr().out
     assert "MoTVLA-14B 9 Hz (H100)" in out and "denoise ddpm 3" in out
     with pytest.raises(ValueError, match="ddim:<steps> or ddpm:<steps>"):

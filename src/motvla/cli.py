@@ -36,6 +36,8 @@ def _commands() -> dict:
         "default": (d.default, False),
         "stats": (d.stats, True),
         "cache-features": (d.cache_features, False),
+        "lerobot": (d.lerobot, False),
+        "to-lerobot": (d.to_lerobot, False),
         "inspect": (d.inspect, True),
         "_help": "build or inspect webdataset shard sets (see docs/data_format.md)",
     }

@@ -162,6 +162,55 @@ def maniskill(
             pool.terminate()
 
 
+def lerobot(
+    repo_dir: str,
+    out: str,
+    camera: str | None = None,
+    state_key: str = "observation.state",
+    action_key: str = "action",
+    env_state_key: str | None = None,
+    image_size: int | None = None,
+    val_episodes: int | None = None,
+    vqa_stride: int = 2,
+) -> None:
+    """A local LeRobot dataset (v2.1 or v3.0: parquet + videos, meta/ with tasks and statistics) -> episode shards
+    (stage 2) and, where its frames carry language (subtasks), robot VQA shards (stage 1). Nothing is downloaded.
+
+    Args:
+        repo_dir: the dataset's root (the directory with meta/info.json).
+        out: where episodes/{train,val} (and vqa/{train,val}) go.
+        camera: the camera feature to take (default: the first, e.g. observation.images.top).
+        state_key: the robot-state feature.
+        action_key: the action feature.
+        env_state_key: a feature kept as the privileged state (e.g. observation.environment_state).
+        image_size: resize frames to this square size (default: keep).
+        val_episodes: the first N episodes held out (default 10%).
+        vqa_stride: one robot VQA sample every N frames.
+    """
+    from motvla.data.lerobot import convert
+
+    print(json.dumps(convert(repo_dir, out, camera=camera, state_key=state_key, action_key=action_key,
+                             env_state_key=env_state_key, image_size=image_size, val_episodes=val_episodes,
+                             vqa_stride=vqa_stride), indent=2))  # fmt: skip
+
+
+def to_lerobot(
+    episodes: str, out: str, fps: float = 20.0, video: bool = True, robot_type: str = "panda"
+) -> None:
+    """Episode shards (e.g. the ManiSkill demos made here) -> a LeRobot v3.0 dataset directory.
+
+    Args:
+        episodes: an episode shard set, e.g. data/default/maniskill/PickCube-v1/episodes/train.
+        out: the dataset directory to write.
+        fps: the frame rate recorded (ManiSkill's Panda tasks: 20 Hz control).
+        video: frames as AV1 video as LeRobot records them (false: lossless PNGs in the parquet).
+        robot_type: info.json's robot_type.
+    """
+    from motvla.data.lerobot import export
+
+    print(f"[motvla data to-lerobot] -> {export(episodes, out, fps=fps, video=video, robot_type=robot_type)}")
+
+
 def scenes(episodes: str, out: str, stride: int = 2, per_frame: int = 2) -> None:
     """Robot-scene descriptions of demo frames from their privileged state (stage 0's general data).
 
