@@ -59,8 +59,9 @@ def _write_demos(out: Path, maker, n: int, settings: dict, until_kept: bool, max
                 f"{kept / attempts:.3f}; filtered: {m['filtered']}). The demos made are kept: rerun with a larger "
                 "--max_attempts to go on from them, or ask for fewer --episodes."
             )
-        # the next estimate from the yield so far (10% spare), at least one more shard, at most the cap
-        more = (n - kept) * attempts / kept * 1.1 if kept else attempts
+        # the seeds the yield so far says are still needed (no spare: a round short of it costs one more small
+        # round, where a spare keeps demos nobody asked for), at least one more shard, at most the cap
+        more = (n - kept) * attempts / kept if kept else attempts
         grown = min(cap, whole(attempts + max(math.ceil(more), 1)))
         if progress:
             print(
