@@ -296,19 +296,12 @@ def test_a_served_policy_plays_pickcube_exactly_as_the_local_one(tmp_path):
     policy on the same seeds (the frames differ as soon as one action does)."""
     import json
 
+    from tests.test_rollout import _untrained_policy
+
     from motvla.commands import evaluate
     from motvla.sim.rollout import eval_seeds, rollout
 
-    torch.manual_seed(0)
-    cfg = ActionExpertConfig(action_dim=4, state_dim=25, action_horizon=8, obs_horizon=2, use_images=True,
-                             image_size=64, width=32, depth=1, heads=2)  # fmt: skip
-    expert = ActionExpert(cfg)
-    with torch.no_grad():
-        for p in expert.parameters():
-            p.add_(torch.randn_like(p) * 0.05)
-    policy = Policy(expert, scheduler_config=SCHED, normalization={"state": _stats(25, -3, 3), "actions": _stats(4)},
-                    state_keys=["state"], hde="none", control_mode="pd_ee_delta_pos", env_id="PickCube-v1",
-                    image_size=64, num_inference_steps=2, n_action_steps=4)  # fmt: skip
+    policy = _untrained_policy(env_id="PickCube-v1")
     seeds = eval_seeds(2)
     local = rollout(policy.fork(), "PickCube-v1", seeds, max_steps=12, video_episodes=2, progress=False)
     with ServerThread(PolicyServer(policy, port=0)) as url:
