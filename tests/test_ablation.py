@@ -208,3 +208,19 @@ def test_every_variants_stage_files_parse(tmp_path, capsys):
         "generalist_only/features/train"
     )
     assert cfg("motvla-stage1.yaml")["trainer"]["logger"]["init_args"]["group"] == "motvla"
+
+
+def test_stage_files_come_from_the_working_directory_then_the_checkout(tmp_path, monkeypatch):
+    """The grid and the table read the shipped stage files from the directory the command runs in, else from the
+    checkout beside the package (a snapshot of src/ elsewhere on PYTHONPATH used to look for /tmp/stages)."""
+    from motvla.ablation import ROOT, stage_path
+
+    monkeypatch.chdir(tmp_path)
+    assert stage_path("de_sft") == ROOT / "stages" / "de_sft.yaml"
+    (tmp_path / "stages").mkdir()
+    (tmp_path / "stages" / "de_sft.yaml").write_text("trainer: {}\n")
+    assert stage_path("de_sft") == tmp_path / "stages" / "de_sft.yaml"
+    with pytest.raises(
+        FileNotFoundError, match=r"no stages/nope.yaml in .*run the command from the motvla checkout"
+    ):
+        stage_path("nope")

@@ -48,6 +48,19 @@ from motvla.sim.intervals import wilson
 ROOT = Path(__file__).resolve().parents[2]
 
 
+def stage_path(name: str) -> Path:
+    """``stages/<name>.yaml``: the working directory's (a checkout where the command runs), else the one beside the
+    package (an editable install run from elsewhere)."""
+    for root in (Path.cwd(), ROOT):
+        p = root / "stages" / f"{name}.yaml"
+        if p.is_file():
+            return p
+    raise FileNotFoundError(
+        f"no stages/{name}.yaml in {Path.cwd()} or {ROOT}: run the command from the motvla checkout (its stages/ "
+        "holds the shipped stage files)"
+    )
+
+
 @dataclass(frozen=True)
 class Variant:
     name: str
@@ -117,7 +130,7 @@ class StepRunner:
         return p.replace("data/default", self.data, 1) if p.startswith("data/default") else p
 
     def _stage_file(self, name: str, variant: str, step: str, steps: int | None) -> dict[str, Any]:
-        cfg = yaml.safe_load((ROOT / "stages" / f"{name}.yaml").read_text())
+        cfg = yaml.safe_load(stage_path(name).read_text())
         d = self.out / variant / step
         t = cfg["trainer"]
         t["default_root_dir"] = str(d)
