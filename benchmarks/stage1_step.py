@@ -31,7 +31,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import time
 
 
 def _batch(preset: str, batch_size: int, state_dim: int):
@@ -132,15 +131,9 @@ def run_mode(mode: str, preset: str, batch_size: int, iters: int, device: str, s
     if device == "cuda":
         torch.cuda.reset_peak_memory_stats()
         base_cuda = torch.cuda.memory_allocated()
-    for _ in range(3):
-        fn()
-    times = []
-    for _ in range(iters):
-        sync()
-        t = time.perf_counter()
-        fn()
-        sync()
-        times.append(time.perf_counter() - t)
+    from motvla.inference.bench import time_fn
+
+    times = time_fn(fn, 3, iters, sync)
     peak = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base_rss) / 1024  # MiB (ru_maxrss is KiB)
     if device == "cuda":
         peak = (torch.cuda.max_memory_allocated() - base_cuda) / 2**20
