@@ -54,8 +54,8 @@ class RequestError(ValueError):
 @dataclass
 class _Session:
     policy: Any  # this connection's Policy (its own episode state, the shared model)
-    started: bool = False
-    requests: int = 0
+    seed: int | None = None
+    """The seed of the last reset (None: the policy's own); a prompt-started episode reuses it."""
 
 
 @dataclass
@@ -179,7 +179,7 @@ class PolicyServer:
         p = session.policy
         prompt = obs.pop("prompt", None)
         if prompt is not None and prompt != p.task_prompt:
-            p.reset(task_prompt=prompt, seed=getattr(p, "episode_seed", None))
+            p.reset(task_prompt=prompt, seed=session.seed)
         missing = [k for k in p.state_keys if k not in obs]
         if missing:
             raise RequestError(f"the observation has no {missing} (this policy reads {list(p.state_keys)})")
@@ -192,7 +192,6 @@ class PolicyServer:
             action = p.act(obs)
         except ValueError as e:
             raise RequestError(str(e)) from e
-        session.started = True
         out = {
             "actions": np.stack([action, *p.queue]).astype(np.float32),
             "planned": planned,
@@ -219,8 +218,7 @@ class PolicyServer:
             session.policy.reset(task_prompt=prompt, seed=None if seed is None else int(seed))
         except ValueError as e:
             raise RequestError(str(e)) from e
-        session.policy.episode_seed = None if seed is None else int(seed)
-        session.started = False
+        session.seed = None if seed is None else int(seed)
         return {
             "ok": True,
             "prompt": session.policy.task_prompt,
@@ -297,7 +295,6 @@ class PolicyServer:
                 except Exception as e:  # a model failure: named to the client, the server goes on
                     await ws.send(f"motvla serve: the policy failed on this request: {type(e).__name__}: {e}")
                     continue
-                session.requests += 1
                 await ws.send(packb(reply))
         except websockets.exceptions.ConnectionClosed:
             pass  # the client went away (mid-request too): its session ends, the others go on
