@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import io
 import json
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -418,17 +417,17 @@ def export(
                 np.concatenate(frames_all), out / "videos" / cam / "chunk-000" / "file-000.mp4", fps, vcodec
             )
 
-        def vec(name: str, d: int) -> dict[str, Any]:
+        def vec(d: int) -> dict[str, Any]:
             return {"dtype": "float32", "shape": [d], "names": None}
 
         features = {
-            "observation.state": vec("state", eps[0].state.shape[1]),
-            "action": vec("action", eps[0].actions.shape[1]),
+            "observation.state": vec(eps[0].state.shape[1]),
+            "action": vec(eps[0].actions.shape[1]),
             cam: {"dtype": "video" if video else "image", "shape": [H, W, 3], "names": ["height", "width", "channels"],
                   **({"info": {"video.height": H, "video.width": W, "video.codec": "av1" if "av1" in vcodec else vcodec,
                                "video.pix_fmt": "yuv420p", "video.is_depth_map": False, "video.fps": fps,
                                "video.channels": 3, "has_audio": False}} if video else {})},
-            **({"observation.environment_state": vec("env", eps[0].privileged.shape[1])} if env_state else {}),
+            **({"observation.environment_state": vec(eps[0].privileged.shape[1])} if env_state else {}),
             "timestamp": {"dtype": "float32", "shape": [1], "names": None},
             "frame_index": {"dtype": "int64", "shape": [1], "names": None},
             "episode_index": {"dtype": "int64", "shape": [1], "names": None},
@@ -499,9 +498,3 @@ def encode_video(frames: np.ndarray, path: Path, fps: float, vcodec: str = "libs
                 container.mux(packet)
         for packet in stream.encode():
             container.mux(packet)
-
-
-def iter_episodes(repo_dir: str | Path) -> Iterator[LeRobotEpisode]:
-    ds = LeRobotDataset(repo_dir)
-    for i in range(len(ds)):
-        yield ds.episode(i)
