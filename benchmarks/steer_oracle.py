@@ -1,0 +1,162 @@
+"""Is the language-steered task (PickCubeChoice-v1) learnable from its demos when the policy is *told* the target?
+
+    python benchmarks/steer_oracle.py                     # about 10 min fit + 5 min rollouts on 2 CPU cores
+
+The steering measurement (README, "Distractors and language steering") found MoTVLA and plain DP both near 0.02
+success on the two-cube task, with h^DE separating the two prompts. That leaves two causes apart: the action
+expert does not use the conditioning it is given, or the task is too hard for this many demos whatever the
+conditioning. This oracle tells them apart. It is the plain-DP stage file (no h^DE) with a one-hot of the named
+target appended to the privileged state, in training and in rollouts: the strongest, simplest conditioning there
+is, through the state token. If the oracle succeeds where MoTVLA does not, the words are not reaching the action
+expert strongly enough; if it fails too, the demos are too few.
+
+Steps (each skipped when its output is complete, so a rerun resumes):
+1. the demos (``--data``, both splits) rewritten with the target one-hot (its colour, named by every prompt of the
+   episode) after the privileged state, and their statistics;
+2. ``motvla fit`` of ``--config`` (default ``stages/ae_dp_privileged_dp.yaml``) on them, ``--steps`` steps, without
+   the end-of-fit rollout callback (the simulator's privileged state lacks the bit);
+3. ``--episodes`` unseen seeds played once with each target named, the bit given from the prompt; it prints
+   success and ``follows`` per target as ``motvla evaluate --steer true`` does, and writes ``results.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from motvla.data.formats import EPISODE_FORMAT
+from motvla.data.shards import load_manifest, read_episodes, update_manifest, write_shards
+from motvla.data.stats import compute_episode_stats
+from motvla.sim.envs import CHOICE_ENV, CHOICE_TARGETS
+
+
+def named_target(texts: list[str]) -> str:
+    """The one target every text names (a prompt of the choice task names its cube's colour)."""
+    found = {t for t in CHOICE_TARGETS for s in texts if f" {t} " in f" {s.lower()} "}
+    if len(found) != 1:
+        raise ValueError(
+            f"expected the texts to name exactly one of {CHOICE_TARGETS}, they name {sorted(found)}: {texts}"
+        )
+    return found.pop()
+
+
+def one_hot(target: str) -> np.ndarray:
+    return np.eye(len(CHOICE_TARGETS), dtype=np.float32)[CHOICE_TARGETS.index(target)]
+
+
+def write_oracle_split(src: Path, dst: Path) -> dict[str, int]:
+    """``src``'s episodes with the target one-hot after the privileged state, shards of 8, statistics included."""
+    if (dst / "manifest.json").exists() and "stats" in load_manifest(dst):
+        eps = list(read_episodes(dst, load_rgb=False))
+        return {t: sum(int(e.privileged[0, -2 + i]) for e in eps) for i, t in enumerate(CHOICE_TARGETS)}
+    eps = list(read_episodes(src, load_rgb=True))
+    counts = dict.fromkeys(CHOICE_TARGETS, 0)
+    for e in eps:
+        t = named_target(e.task_prompts)
+        counts[t] += 1
+        e.privileged = np.concatenate([e.privileged, np.tile(one_hot(t), (len(e.privileged), 1))], axis=1)
+        e.validate()
+    write_shards(dst, eps.__getitem__, len(eps), fmt=EPISODE_FORMAT, prefix="demo", samples_per_shard=8,
+                 desc=f"oracle {dst.name}")  # fmt: skip
+    keep = {k: v for k, v in load_manifest(src).items() if k not in load_manifest(dst) and k != "stats"}
+    update_manifest(
+        dst, **keep, oracle="target one-hot after the privileged state", oracle_order=list(CHOICE_TARGETS)
+    )
+    compute_episode_stats(dst)
+    return counts
+
+
+def stage_file(config: Path, out: Path, data: Path, steps: int) -> Path:
+    cfg = yaml.safe_load(config.read_text())
+    tr = cfg["trainer"]
+    tr["max_steps"] = steps
+    tr["default_root_dir"] = str(out / "fit")
+    tr["logger"]["init_args"]["save_dir"] = str(out / "fit")
+    tr["logger"]["init_args"]["job_type"] = "steer_oracle"
+    cbs = []
+    for cb in tr["callbacks"]:
+        if cb["class_path"].endswith("RolloutEvaluation"):
+            continue  # the simulator's privileged state has no target bit: step 3 gives it
+        if cb["class_path"].endswith("ModelCheckpoint"):
+            cb["init_args"]["dirpath"] = str(out / "fit" / "checkpoints")
+        cbs.append(cb)
+    tr["callbacks"] = cbs
+    d = cfg["data"]["init_args"]
+    if d.get("use_hde") or cfg["model"]["init_args"].get("hde", "none") != "none":
+        raise SystemExit(f"{config} conditions on h^DE: the oracle is the plain-DP file (hde: none)")
+    d["train"], d["val"] = str(data / "train"), str(data / "val")
+    path = out / "steer_oracle.yaml"
+    path.write_text(yaml.safe_dump(cfg, sort_keys=False))
+    return path
+
+
+class OraclePolicy:
+    """A policy trained with the target bit: the bit is taken from the episode's prompt and appended to the
+    simulator's privileged state before every step."""
+
+    def __init__(self, policy) -> None:
+        self.policy = policy
+        self.bit = None
+
+    def __getattr__(self, name):
+        return getattr(self.policy, name)
+
+    def reset(self, task_prompt=None, seed=None) -> None:
+        self.bit = one_hot(named_target([task_prompt]))
+        self.policy.reset(task_prompt=task_prompt, seed=seed)
+
+    def act(self, obs):
+        return self.policy.act({**obs, "privileged": np.concatenate([obs["privileged"], self.bit])})
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument(
+        "--data", default="data/steer/PickCubeChoice-v1/episodes", help="the choice task's episodes"
+    )
+    ap.add_argument("--config", default="stages/ae_dp_privileged_dp.yaml")
+    ap.add_argument("--out", default="runs/steer_oracle")
+    ap.add_argument("--steps", type=int, default=4000, help="the budget of the steering measurement's runs")
+    ap.add_argument("--episodes", type=int, default=50, help="unseen seeds, each played with every target")
+    a = ap.parse_args()
+    out = Path(a.out)
+    data = out / "data"
+    t0 = time.perf_counter()
+    for split in ("train", "val"):
+        print(split, "demos per target:", write_oracle_split(Path(a.data) / split, data / split), flush=True)
+    ckpt = out / "fit" / "checkpoints" / "last.ckpt"
+    done = out / "fit.done"
+    if not done.exists():
+        cfg = stage_file(Path(a.config), out, data, a.steps)
+        cmd = [sys.executable, "-m", "motvla.cli", "fit", "--config", str(cfg)]
+        if ckpt.exists():
+            cmd += ["--ckpt_path", str(ckpt)]
+        t = time.perf_counter()
+        subprocess.run(cmd, check=True)
+        done.write_text(json.dumps({"seconds": round(time.perf_counter() - t, 1), "steps": a.steps}))
+    from motvla.policy import Policy
+    from motvla.sim.rollout import EVAL_SEED_START, format_results, rollout, summarize
+
+    policy = OraclePolicy(Policy.from_checkpoint(ckpt))
+    seeds = range(EVAL_SEED_START, EVAL_SEED_START + a.episodes)
+    per_episode, seconds = [], 0.0
+    for target in CHOICE_TARGETS:
+        r = rollout(policy, CHOICE_ENV, seeds, target=target)
+        per_episode += r["per_episode"]
+        seconds += r["seconds"]
+    res = summarize(CHOICE_ENV, per_episode, seconds, [])
+    res["fit"] = json.loads(done.read_text())
+    (out / "results.json").write_text(json.dumps(res, indent=1))
+    print(format_results([res]))
+    print(f"total {time.perf_counter() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
