@@ -793,6 +793,22 @@ def test_demos_until_kept_extend_the_set_and_keep_its_shards(tmp_path):
     assert m2["num_samples"] >= 16 and calls == list(range(attempted, attempted2))
     assert all((out / n).stat().st_mtime_ns == t for n, t in first.items())
 
+    calls.clear()  # a set that keeps enough already is read back whole: not grown, and not cut to fewer seeds
+    m3, attempted3 = _write_demos(out, make, 12, settings, True, None, 1, None, "demos", False)
+    assert calls == [] and attempted3 == attempted2 and m3["num_samples"] == m2["num_samples"]
+
+    def every(i):
+        calls.append(i)
+        return _episode(i)
+
+    small = tmp_path / "val"  # a split smaller than one shard tries the seeds asked for, not a whole shard
+    val = {**settings, "split": "val"}
+    m4, attempted4 = _write_demos(small, every, 4, val, True, None, 1, None, "val", False)
+    assert attempted4 == 4 and m4["num_samples"] == 4 and calls == [0, 1, 2, 3]
+    calls.clear()
+    _write_demos(small, every, 4, val, True, None, 1, None, "val", False)
+    assert calls == []
+
     with pytest.raises(
         RuntimeError, match=r"kept \d+ of the 40 demos asked for after 64 attempts \(yield 0.3"
     ):

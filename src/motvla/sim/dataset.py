@@ -44,7 +44,10 @@ def _write_demos(out: Path, maker, n: int, settings: dict, until_kept: bool, max
     _migrate_seed_settings(out)
     whole = lambda k: DEMOS_PER_SHARD * math.ceil(k / DEMOS_PER_SHARD)  # noqa: E731
     cap = min(max_attempts or 10 * n, VAL_SEED_OFFSET)  # the training seeds never reach the validation ones
-    attempts = min(whole(n), cap) if until_kept else n
+    # A set already made is read back first: it grows only if it keeps fewer than n. A new one tries whole shards
+    # (a later round then adds shards instead of rewriting a partial one), but no more than n below one shard.
+    made = _attempted(out, settings)
+    attempts = min(made or (whole(n) if n >= DEMOS_PER_SHARD else n), cap) if until_kept else n
     while True:
         record = {"seeds": [settings["seed_start"], settings["seed_start"] + attempts],
                   **({"requested": n} if until_kept else {})}  # fmt: skip
@@ -69,6 +72,19 @@ def _write_demos(out: Path, maker, n: int, settings: dict, until_kept: bool, max
                 flush=True,
             )
         attempts = grown
+
+
+def _attempted(out: Path, settings: dict) -> int:
+    """How many seeds the demo set in ``out`` has tried (its manifest's ``seeds`` range); 0 where there is none,
+    or where it was made with other settings (its shards will be rewritten)."""
+    try:
+        m = load_manifest(out)
+    except (FileNotFoundError, ValueError):
+        return 0
+    if any(m.get(k) != v for k, v in json.loads(json.dumps(settings)).items()) or not m.get("seeds"):
+        return 0
+    lo, hi = m["seeds"]
+    return hi - lo
 
 
 def _migrate_seed_settings(out: Path) -> None:
