@@ -125,6 +125,11 @@ def main() -> None:
     ap.add_argument("--out", default="runs/steer_oracle")
     ap.add_argument("--steps", type=int, default=4000, help="the budget of the steering measurement's runs")
     ap.add_argument("--episodes", type=int, default=50, help="unseen seeds, each played with every target")
+    ap.add_argument(
+        "--training_seeds",
+        action="store_true",
+        help="play the demos' own seeds instead, each with its demo's target (a correctness check)",
+    )
     a = ap.parse_args()
     out = Path(a.out)
     data = out / "data"
@@ -145,15 +150,17 @@ def main() -> None:
     from motvla.sim.rollout import EVAL_SEED_START, format_results, rollout, summarize
 
     policy = OraclePolicy(Policy.from_checkpoint(ckpt))
-    seeds = range(EVAL_SEED_START, EVAL_SEED_START + a.episodes)
+    seeds = range(a.episodes) if a.training_seeds else range(EVAL_SEED_START, EVAL_SEED_START + a.episodes)
     per_episode, seconds = [], 0.0
-    for target in CHOICE_TARGETS:
+    for target in (None,) if a.training_seeds else CHOICE_TARGETS:
         r = rollout(policy, CHOICE_ENV, seeds, target=target)
         per_episode += r["per_episode"]
         seconds += r["seconds"]
     res = summarize(CHOICE_ENV, per_episode, seconds, [])
     res["fit"] = json.loads(done.read_text())
-    (out / "results.json").write_text(json.dumps(res, indent=1))
+    (out / ("results_training_seeds.json" if a.training_seeds else "results.json")).write_text(
+        json.dumps(res, indent=1)
+    )
     print(format_results([res]))
     print(f"total {time.perf_counter() - t0:.0f} s")
 
