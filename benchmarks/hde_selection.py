@@ -1,7 +1,9 @@
-"""Can the action expert choose between two objects by h^DE? Cross-attention only against cross-attention plus
-the global (adaLN) h^DE path, on a synthetic selection task shaped like PickCubeChoice-v1.
+"""Can the action expert choose between two objects by h^DE? Cross-attention only, cross-attention plus the global
+(adaLN) h^DE path, and object tokens (the state split into one token per object), on a synthetic selection task
+shaped like PickCubeChoice-v1.
 
-    python benchmarks/hde_selection.py            # both variants, 2,000 steps each, about 6 min on 2 CPU cores
+    python benchmarks/hde_selection.py            # cross and global, 2,000 steps each, about 6 min on 2 CPU cores
+    python benchmarks/hde_selection.py --variants objects,objects_global --steps 1500
 
 The task: the state window holds two objects' positions in fixed slots (as the choice task's privileged state
 holds the red then the blue cube) and nothing of which is the target; h^DE is 16 query tokens that are the same
@@ -69,7 +71,18 @@ def evaluate(expert: ActionExpert, sched_cfg: dict, data) -> tuple[float, float]
     return (d_named < d_other).float().mean().item(), d_named.mean().item()
 
 
-def run(hde_global: bool, steps: int, report: list[int], seed: int) -> None:
+VARIANTS = {
+    "cross": "cross-attention only",
+    "global": "cross-attention + global",
+    "objects": "object tokens",
+    "objects_global": "object tokens + global",
+}
+"""``objects``: the state window split into one token per object and one for the robot (``state_split``), so that
+attention can pick the named object's token; ``global``: h^DE also pooled into the adaLN modulation."""
+
+
+def run(variant: str, steps: int, report: list[int], seed: int) -> None:
+    hde_global = variant.endswith("global")
     torch.manual_seed(seed)
     sample = make_task(seed)
     held = sample(512, torch.Generator().manual_seed(seed + 1))
@@ -84,6 +97,7 @@ def run(hde_global: bool, steps: int, report: list[int], seed: int) -> None:
         depth=4,
         heads=4,
         hde_global=hde_global,
+        state_split=[3, 3, D_S - 6] if variant.startswith("objects") else None,
     )
     expert = ActionExpert(cfg)
     sched_cfg = scheduler_config(100, "squaredcos_cap_v2", "epsilon")
@@ -102,7 +116,7 @@ def run(hde_global: bool, steps: int, report: list[int], seed: int) -> None:
         opt.step()
         if step in report:
             follows, err = evaluate(expert, sched_cfg, held)
-            name = "cross-attention + global" if hde_global else "cross-attention only"
+            name = VARIANTS[variant]
             print(
                 f"{name:26s} step {step:5d}  loss {loss.item():.4f}  follows {follows:.3f}  err {err:.3f}  "
                 f"{time.perf_counter() - t0:5.0f} s",
@@ -114,13 +128,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--variants", default="cross,global", help="comma-separated: cross, global")
+    ap.add_argument("--variants", default="cross,global", help=f"comma-separated, of {', '.join(VARIANTS)}")
     a = ap.parse_args()
     torch.set_flush_denormal(True)  # as stage 2 does: denormals make CPU matmuls several times slower
     report = sorted({s for s in (250, 500, 1000, 1500, 2000, 3000, 4000, a.steps) if s <= a.steps})
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; chance: follows 0.5")
     for v in a.variants.split(","):
-        run(v == "global", a.steps, report, a.seed)
+        if v not in VARIANTS:
+            raise SystemExit(f"unknown variant {v!r}; the variants: {', '.join(VARIANTS)}")
+        run(v, a.steps, report, a.seed)
 
 
 if __name__ == "__main__":

@@ -51,23 +51,84 @@ def one_hot(target: str) -> np.ndarray:
     return np.eye(len(CHOICE_TARGETS), dtype=np.float32)[CHOICE_TARGETS.index(target)]
 
 
-def write_oracle_split(src: Path, dst: Path) -> dict[str, int]:
-    """``src``'s episodes with the target one-hot after the privileged state, shards of 8, statistics included."""
+CUBE_SLOTS = {"red": slice(29, 42), "blue": slice(42, 55)}
+"""Where PickCubeChoice-v1's privileged state (width 55) keeps each cube: its pose (7), tcp-to-cube (3) and
+cube-to-goal (3), after qpos 9, qvel 9, is_grasped 1, tcp_pose 7 and goal_pos 3 (checked against the simulator by
+:func:`check_cube_slots`)."""
+VARIANTS = ("onehot", "target_first", "red_only")
+"""How the oracle is told the target: ``onehot`` appends a one-hot of it to the privileged state; ``target_first``
+reorders the privileged state so that the named cube's slots come first (a blue episode's cubes swapped), so that
+no choice is left to learn: the policy reads the target where PickCube-v1's policy reads its one cube;
+``red_only`` trains and plays the red episodes only, the blue cube a bystander (nothing to choose, nothing told)."""
+
+
+VARIANTS_TEXT = {
+    "onehot": "target one-hot after the privileged state",
+    "target_first": "privileged state reordered: the named cube's slots first",
+    "red_only": "the red episodes only, the privileged state unchanged",
+}
+
+
+def tell(priv: np.ndarray, target: str, variant: str) -> np.ndarray:
+    """Privileged state(s) (..., 55) as the oracle ``variant`` sees them for an episode whose target is ``target``."""
+    if variant == "onehot":
+        bit = np.broadcast_to(one_hot(target), (*priv.shape[:-1], len(CHOICE_TARGETS)))
+        return np.concatenate([priv, bit], axis=-1)
+    if variant == "target_first" and target == "blue":
+        out = priv.copy()
+        out[..., CUBE_SLOTS["red"]], out[..., CUBE_SLOTS["blue"]] = (
+            priv[..., CUBE_SLOTS["blue"]],
+            priv[..., CUBE_SLOTS["red"]],
+        )
+        return out
+    return priv
+
+
+def check_cube_slots() -> None:
+    """:data:`CUBE_SLOTS` against the simulator: each slot's pose is that cube's pose at a reset."""
+    from motvla.sim.env import make_env
+    from motvla.sim.envs import register_choice_env
+
+    register_choice_env()
+    env = make_env(CHOICE_ENV, obs_mode="state")
+    try:
+        obs, _ = env.reset(seed=0)
+        priv = obs[0].cpu().numpy()
+        for name, sl in CUBE_SLOTS.items():
+            pose = env.unwrapped.cubes[name].pose.raw_pose[0].cpu().numpy()
+            if priv.shape != (55,) or not np.allclose(priv[sl][:7], pose, atol=1e-6):
+                raise SystemExit(f"PickCubeChoice-v1's state layout changed: {name} is not at {sl}")
+    finally:
+        env.close()
+
+
+def write_oracle_split(src: Path, dst: Path, variant: str = "onehot") -> dict[str, int]:
+    """``src``'s episodes as the oracle ``variant`` sees them (:func:`tell`; ``red_only``: the red ones only), shards
+    of 8, statistics included."""
     if (dst / "manifest.json").exists() and "stats" in load_manifest(dst):
-        eps = list(read_episodes(dst, load_rgb=False))
-        return {t: sum(int(e.privileged[0, -2 + i]) for e in eps) for i, t in enumerate(CHOICE_TARGETS)}
-    eps = list(read_episodes(src, load_rgb=True))
+        if load_manifest(dst).get("oracle_variant", "onehot") != variant:
+            raise SystemExit(f"{dst} holds another oracle variant's demos; give another --out")
+        return load_manifest(dst)["oracle_targets"]
+    eps = []
     counts = dict.fromkeys(CHOICE_TARGETS, 0)
-    for e in eps:
+    for e in read_episodes(src, load_rgb=True):
         t = named_target(e.task_prompts)
+        if variant == "red_only" and t != "red":
+            continue
         counts[t] += 1
-        e.privileged = np.concatenate([e.privileged, np.tile(one_hot(t), (len(e.privileged), 1))], axis=1)
+        e.privileged = tell(e.privileged, t, variant)
         e.validate()
+        eps.append(e)
     write_shards(dst, eps.__getitem__, len(eps), fmt=EPISODE_FORMAT, prefix="demo", samples_per_shard=8,
                  desc=f"oracle {dst.name}")  # fmt: skip
     keep = {k: v for k, v in load_manifest(src).items() if k not in load_manifest(dst) and k != "stats"}
     update_manifest(
-        dst, **keep, oracle="target one-hot after the privileged state", oracle_order=list(CHOICE_TARGETS)
+        dst,
+        **keep,
+        oracle=VARIANTS_TEXT[variant],
+        oracle_variant=variant,
+        oracle_order=list(CHOICE_TARGETS),
+        oracle_targets=counts,
     )
     compute_episode_stats(dst)
     return counts
@@ -98,22 +159,24 @@ def stage_file(config: Path, out: Path, data: Path, steps: int) -> Path:
 
 
 class OraclePolicy:
-    """A policy trained with the target bit: the bit is taken from the episode's prompt and appended to the
-    simulator's privileged state before every step."""
-
-    def __init__(self, policy) -> None:
-        self.policy = policy
-        self.bit = None
+    """A policy trained on an oracle variant's demos: the target is taken from the episode's prompt and the
+    simulator's privileged state is shown as the variant showed the demos' (:func:`tell`) before every step."""
 
     def __getattr__(self, name):
         return getattr(self.policy, name)
 
+    def __init__(self, policy, variant: str = "onehot") -> None:
+        self.policy, self.variant = policy, variant
+        self.target = None
+
     def reset(self, task_prompt=None, seed=None) -> None:
-        self.bit = one_hot(named_target([task_prompt]))
+        self.target = named_target([task_prompt])
         self.policy.reset(task_prompt=task_prompt, seed=seed)
 
     def act(self, obs):
-        return self.policy.act({**obs, "privileged": np.concatenate([obs["privileged"], self.bit])})
+        return self.policy.act(
+            {**obs, "privileged": tell(np.asarray(obs["privileged"]), self.target, self.variant)}
+        )
 
 
 def main() -> None:
@@ -130,12 +193,16 @@ def main() -> None:
         action="store_true",
         help="play the demos' own seeds instead, each with its demo's target (a correctness check)",
     )
+    ap.add_argument("--variant", choices=VARIANTS, default="onehot", help="how the target is told (VARIANTS)")
     a = ap.parse_args()
     out = Path(a.out)
     data = out / "data"
     t0 = time.perf_counter()
+    if a.variant == "target_first":
+        check_cube_slots()
     for split in ("train", "val"):
-        print(split, "demos per target:", write_oracle_split(Path(a.data) / split, data / split), flush=True)
+        counts = write_oracle_split(Path(a.data) / split, data / split, a.variant)
+        print(split, "demos per target:", counts, flush=True)
     ckpt = out / "fit" / "checkpoints" / "last.ckpt"
     done = out / "fit.done"
     if not done.exists():
@@ -149,10 +216,11 @@ def main() -> None:
     from motvla.policy import Policy
     from motvla.sim.rollout import EVAL_SEED_START, format_results, rollout, summarize
 
-    policy = OraclePolicy(Policy.from_checkpoint(ckpt))
+    policy = OraclePolicy(Policy.from_checkpoint(ckpt), a.variant)
     seeds = range(a.episodes) if a.training_seeds else range(EVAL_SEED_START, EVAL_SEED_START + a.episodes)
     per_episode, seconds = [], 0.0
-    for target in (None,) if a.training_seeds else CHOICE_TARGETS:
+    targets = ("red",) if a.variant == "red_only" else CHOICE_TARGETS
+    for target in (None,) if a.training_seeds else targets:
         r = rollout(policy, CHOICE_ENV, seeds, target=target)
         per_episode += r["per_episode"]
         seconds += r["seconds"]

@@ -81,6 +81,32 @@ def test_global_hde_path_starts_as_the_cross_attention_expert_then_reads_hde_thr
         _cfg(hde_global=True, hde_dim=None)
 
 
+def test_state_split_gives_one_token_per_part_and_frame_each_reading_only_its_part():
+    torch.manual_seed(0)
+    expert = ActionExpert(_cfg(state_split=[2, 3, 1], use_images=False, hde_global=True))
+    obs = _inputs(expert.config)
+    del obs["rgb"]
+    cond, mask = expert.encode_condition(**obs)
+    H, Q = expert.config.obs_horizon, expert.config.num_queries
+    assert cond.shape == (B, H * 3 + Q, 32) and mask.shape == (B, H * 3 + Q)
+    moved = {**obs, "state": obs["state"].clone()}
+    moved["state"][:, 1, 2:5] += 1.0  # the second part (widths 2, 3, 1) of the second frame only
+    diff = (expert.encode_condition(**moved)[0] - cond).abs().amax(-1)  # (B, L)
+    # tokens are frame-major: frame h's parts at 3h, 3h+1, 3h+2, then the h^DE queries
+    assert bool((diff[:, 4] > 1e-3).all())
+    assert float(diff[:, [i for i in range(H * 3 + Q) if i != 4]].max()) < 1e-6
+    x, k = torch.randn(B, 8, 4), torch.randint(0, 100, (B,))
+    assert expert(x, k, **obs).shape == (B, 8, 4)
+    one = ActionExpert(_cfg(use_images=False))
+    assert one.encode_condition(state=obs["state"], hde=obs["hde"])[0].shape == (B, H + Q, 32)
+    assert sorted(k for k in one.state_dict() if k.startswith("state_in")) == [
+        f"state_in.{i}.{w}" for i in (0, 2) for w in ("bias", "weight")
+    ]  # without a split, the keys of the checkpoints written before it
+    for bad in ([2, 3], [6, 0]):
+        with pytest.raises(ValueError, match="summing to state_dim=6"):
+            _cfg(state_split=bad)
+
+
 def test_keypoint_encoder_gives_each_heat_maps_expected_x_and_y():
     enc = KeypointEncoder(width=16, num_keypoints=2)
     h = w = 8

@@ -45,6 +45,12 @@ class ActionExpertConfig:
     diffusion policy feeds its global condition (FiLM); False = h^DE reaches the chunk through cross-attention
     only. The modulation is multiplicative, which is what choosing between objects by the words needs
     (benchmarks/hde_selection.py measures both)."""
+    state_split: list[int] | None = None
+    """Widths of consecutive parts of the state vector, each its own conditioning token per frame (its own MLP and
+    a learned part embedding), e.g. ``[25, 29, 13, 13]`` for the choice task's robot state, robot-and-goal, red cube
+    and blue cube: object tokens, which the action tokens can pick one of by attention as they pick an image region.
+    None = the whole state vector is one token per frame (the cross-attention then reads both cubes through one
+    linear map, and choosing one of them by the words must be learned inside the state MLP). Sums to ``state_dim``."""
     use_images: bool = True
     image_size: int = 64
     image_grid: int = 2
@@ -79,6 +85,13 @@ class ActionExpertConfig:
             raise ValueError(
                 "hde_global needs h^DE (hde_dim); a policy without reasoning has no h^DE to pool"
             )
+        if self.state_split is not None and (
+            sum(self.state_split) != self.state_dim or min(self.state_split, default=0) < 1
+        ):
+            raise ValueError(
+                f"state_split {self.state_split} must be positive widths summing to state_dim={self.state_dim} (the "
+                "state_keys' widths together, e.g. 25 for the robot state plus the privileged state's)"
+            )
         if self.image_encoder not in ("grid", "keypoints"):
             raise ValueError(f"image_encoder must be 'grid' or 'keypoints', got {self.image_encoder!r}")
         if self.aux_dim and not self.use_images:
@@ -102,6 +115,10 @@ def _stride2_trunk(chans: list[int]) -> list[nn.Module]:
     for cin, cout in itertools.pairwise(chans):
         layers += [nn.Conv2d(cin, cout, 3, stride=2, padding=1), nn.GroupNorm(8, cout), nn.SiLU()]
     return layers
+
+
+def _state_mlp(d: int, width: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(d, width), nn.SiLU(), nn.Linear(width, width))
 
 
 def _unit_range(frames: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
@@ -208,7 +225,11 @@ class ActionExpert(nn.Module):
         self.time_proj = Timesteps(W, flip_sin_to_cos=True, downscale_freq_shift=0)
         self.time_embed = TimestepEmbedding(W, W)
         self.frame_pos = nn.Parameter(torch.randn(c.obs_horizon, W) * 0.02)
-        self.state_in = nn.Sequential(nn.Linear(c.state_dim, W), nn.SiLU(), nn.Linear(W, W))
+        if c.state_split:
+            self.state_in = nn.ModuleList([_state_mlp(d, W) for d in c.state_split])
+            self.state_part = nn.Parameter(torch.randn(len(c.state_split), W) * 0.02)
+        else:
+            self.state_in = _state_mlp(c.state_dim, W)
         self.images: nn.Module | None = None
         if c.use_images:
             self.images = (
@@ -272,8 +293,14 @@ class ActionExpert(nn.Module):
         B = state.shape[0]
         dt = self.action_in.weight.dtype
         frames_out = None
-        toks = [self.state_in(state.to(dt)) + self.frame_pos + self.type_embed[0]]
-        masks = [torch.ones(B, c.obs_horizon, dtype=torch.bool, device=state.device)]
+        if c.state_split:  # (B, H_I, parts, W): one token per part and frame
+            parts = state.to(dt).split(c.state_split, dim=-1)
+            s = torch.stack([mlp(x) for mlp, x in zip(self.state_in, parts, strict=True)], 2)
+            s = (s + self.frame_pos[:, None] + self.state_part[None] + self.type_embed[0]).flatten(1, 2)
+        else:
+            s = self.state_in(state.to(dt)) + self.frame_pos + self.type_embed[0]
+        toks = [s]
+        masks = [torch.ones(B, s.shape[1], dtype=torch.bool, device=state.device)]
         if self.images is not None:
             self._check("rgb", rgb, (c.obs_horizon, c.image_size, c.image_size, 3))
             f = self.images(rgb.flatten(0, 1)).view(B, c.obs_horizon, self.tokens_per_frame, -1)
