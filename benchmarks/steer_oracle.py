@@ -1,21 +1,28 @@
 """Is the language-steered task (PickCubeChoice-v1) learnable from its demos when the policy is *told* the target?
 
-    python benchmarks/steer_oracle.py                     # about 10 min fit + 5 min rollouts on 2 CPU cores
+    python benchmarks/steer_oracle.py                          # about 10 min fit + 5 min rollouts on 2 CPU cores
+    python benchmarks/steer_oracle.py --variant target_first   # the same, with no choice left to learn
 
 The steering measurement (README, "Distractors and language steering") found MoTVLA and plain DP both near 0.02
 success on the two-cube task, with h^DE separating the two prompts. That leaves two causes apart: the action
 expert does not use the conditioning it is given, or the task is too hard for this many demos whatever the
-conditioning. This oracle tells them apart. It is the plain-DP stage file (no h^DE) with a one-hot of the named
-target appended to the privileged state, in training and in rollouts: the strongest, simplest conditioning there
-is, through the state token. If the oracle succeeds where MoTVLA does not, the words are not reaching the action
-expert strongly enough; if it fails too, the demos are too few.
+conditioning. The oracle is the plain-DP stage file (no h^DE) told the target from the prompt, in training and in
+rollouts, in one of three ways (``--variant``):
+
+- ``onehot``: a one-hot of the target appended to the privileged state. It reaches the action chunk the way the
+  cubes do, through the one state token per frame, so choosing by it must still be learned inside the state MLP:
+  the selection is told, not done.
+- ``target_first``: the privileged state reordered so that the named cube's slots come first. Nothing is left to
+  choose: the policy reads its target where PickCube-v1's policy reads its one cube, the other cube a bystander.
+  If this succeeds where ``onehot`` and MoTVLA fail, the choice itself is what is not learned.
+- ``red_only``: the red episodes only, state unchanged, played with the red prompt: the second cube's presence
+  alone, at half the demos.
 
 Steps (each skipped when its output is complete, so a rerun resumes):
-1. the demos (``--data``, both splits) rewritten with the target one-hot (its colour, named by every prompt of the
-   episode) after the privileged state, and their statistics;
+1. the demos (``--data``, both splits) rewritten as the variant shows them, and their statistics;
 2. ``motvla fit`` of ``--config`` (default ``stages/ae_dp_privileged_dp.yaml``) on them, ``--steps`` steps, without
-   the end-of-fit rollout callback (the simulator's privileged state lacks the bit);
-3. ``--episodes`` unseen seeds played once with each target named, the bit given from the prompt; it prints
+   the end-of-fit rollout callback (the simulator's privileged state is not shown as the variant shows it);
+3. ``--episodes`` unseen seeds played once with each target named, the state shown as in training; it prints
    success and ``follows`` per target as ``motvla evaluate --steer true`` does, and writes ``results.json``.
 """
 

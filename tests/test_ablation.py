@@ -4,9 +4,10 @@ import json
 
 import numpy as np
 import pytest
+import yaml
 from tests.test_scenes import _episode
 
-from motvla.ablation import VARIANTS, Grid, collect, markdown, wilson, write_table
+from motvla.ablation import VARIANTS, Grid, StepRunner, collect, markdown, wilson, write_table
 from motvla.data.formats import EPISODE_FORMAT, VQA_FORMAT
 from motvla.data.procedural import procedural_sample
 from motvla.data.shards import write_shards
@@ -224,3 +225,24 @@ def test_stage_files_come_from_the_working_directory_then_the_checkout(tmp_path,
         FileNotFoundError, match=r"no stages/nope.yaml in .*run the command from the motvla checkout"
     ):
         stage_path("nope")
+
+
+def test_overrides_apply_to_every_stage_file_or_to_those_a_pattern_names(tmp_path):
+    # the table's --set: a stage-2 option set on every file would reach stage 1's file too, which refuses it
+    runner = StepRunner(
+        out=tmp_path, overrides=("trainer.max_steps=7", "*-motvla:model.init_args.expert.hde_global=true")
+    )
+
+    def written(variant, step):
+        return yaml.safe_load(
+            runner._write({"trainer": {}, "model": {"init_args": {}}}, variant, step).read_text()
+        )
+
+    motvla, stage1 = written("PickCubeChoice-v1", "motvla"), written("stage1", "fit")
+    assert motvla["trainer"]["max_steps"] == 7 == stage1["trainer"]["max_steps"]
+    assert motvla["model"]["init_args"]["expert"] == {"hde_global": True}
+    assert (
+        "expert" not in stage1["model"]["init_args"] and "expert" not in written("PickCube-v1", "dp")["model"]
+    )
+    with pytest.raises(ValueError, match=r"\[PATTERN:\]key=value"):
+        StepRunner(out=tmp_path, overrides=("no-value",))._write({}, "a", "b")

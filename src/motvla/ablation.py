@@ -115,7 +115,9 @@ class StepRunner:
     out: Path
     data: str = "data/default"
     overrides: tuple[str, ...] = ()
-    """``key=value`` (dotted, YAML values) applied to every derived stage file, e.g. ``data.init_args.num_workers=0``."""
+    """``key=value`` (dotted, YAML values) applied to every derived stage file, e.g. ``data.init_args.num_workers=0``;
+    ``PATTERN:key=value`` only to those whose name (``<variant>-<step>``, as under ``<out>/configs``) matches the shell
+    pattern, e.g. ``*-motvla:model.init_args.expert.hde_global=true`` for the table's MoTVLA column alone."""
     dry_run: bool = False
     """Write every step's stage file and print its command, run nothing (the variants as configs)."""
     run: Callable[[list[str]], None] | None = None
@@ -157,11 +159,18 @@ class StepRunner:
                 data[k] = self._path(data[k])
         return cfg
 
-    def _apply_overrides(self, cfg: dict[str, Any]) -> dict[str, Any]:
+    def _apply_overrides(self, cfg: dict[str, Any], name: str = "") -> dict[str, Any]:
+        import fnmatch
+
         for item in self.overrides:
             key, _, value = item.partition("=")
             if not _:
-                raise ValueError(f"an override is key=value (dotted key), got {item!r}")
+                raise ValueError(f"an override is [PATTERN:]key=value (dotted key), got {item!r}")
+            pattern, colon, dotted = key.partition(":")
+            if colon:
+                if not fnmatch.fnmatchcase(name, pattern):
+                    continue
+                key = dotted
             node = cfg
             parts = key.split(".")
             for p in parts[:-1]:
@@ -172,7 +181,7 @@ class StepRunner:
     def _write(self, cfg: dict[str, Any], variant: str, step: str) -> Path:
         path = self.out / "configs" / f"{variant}-{step}.yaml"
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(yaml.safe_dump(self._apply_overrides(cfg), sort_keys=False))
+        path.write_text(yaml.safe_dump(self._apply_overrides(cfg, path.stem), sort_keys=False))
         return path
 
     # ------------------------------------------------------------------ running

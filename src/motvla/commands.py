@@ -361,7 +361,9 @@ def table(
         stage1_steps, stage2_steps: training steps (default: the stage files').
         episodes: evaluation seeds per task (the steering task: per target).
         workers: demo and evaluation processes.
-        set: ``key=value`` overrides (dotted keys, YAML values) for every derived stage file.
+        set: ``key=value`` overrides (dotted keys, YAML values) for every derived stage file; ``PATTERN:key=value``
+            for those whose name (``<task>-<method>``, ``stage1-fit``) matches the shell pattern, e.g.
+            ``*-motvla:model.init_args.expert.hde_global=true`` for the MoTVLA column only.
         dry_run: write every step's stage file (``<out>/configs``) and print its command; run nothing.
     """
     from motvla.manipulation import TABLE_TASKS, TableRun, collect, markdown, write
@@ -489,7 +491,8 @@ def ablate(
         episodes: evaluation episodes (seeds) per variant; 0 skips evaluation.
         policy: run stage 2 and the evaluation (false: the reasoning rows only).
         set: ``key=value`` overrides (dotted keys, YAML values) applied to every derived stage file, e.g.
-            ``data.init_args.num_workers=0``.
+            ``data.init_args.num_workers=0``; ``PATTERN:key=value`` to those whose name (``<variant>-<step>``)
+            matches the shell pattern.
         dry_run: write every step's stage file (``<out>/configs/<variant>-<step>.yaml``) and print its command; run
             nothing.
     """
