@@ -1,9 +1,10 @@
 """Can the action expert choose between two objects by h^DE? Cross-attention only, cross-attention plus the global
 (adaLN) h^DE path, and object tokens (the state split into one token per object), on a synthetic selection task
-shaped like PickCubeChoice-v1.
+shaped like PickCubeChoice-v1, and the target token, where the words pick one object whose state becomes a token.
 
     python benchmarks/hde_selection.py            # cross and global, 2,000 steps each, about 6 min on 2 CPU cores
     python benchmarks/hde_selection.py --variants objects,objects_global --steps 1500
+    python benchmarks/hde_selection.py --variants select --steps 1000
 
 The task: the state window holds two objects' positions in fixed slots (as the choice task's privileged state
 holds the red then the blue cube) and nothing of which is the target; h^DE is 16 query tokens that are the same
@@ -76,9 +77,11 @@ VARIANTS = {
     "global": "cross-attention + global",
     "objects": "object tokens",
     "objects_global": "object tokens + global",
+    "select": "target token (words pick)",
 }
 """``objects``: the state window split into one token per object and one for the robot (``state_split``), so that
-attention can pick the named object's token; ``global``: h^DE also pooled into the adaLN modulation."""
+attention can pick the named object's token; ``global``: h^DE also pooled into the adaLN modulation; ``select``: object
+tokens plus the target token (``target_parts``): the pooled h^DE picks one object, whose state becomes one more token."""
 
 
 def run(variant: str, steps: int, report: list[int], seed: int) -> None:
@@ -97,7 +100,8 @@ def run(variant: str, steps: int, report: list[int], seed: int) -> None:
         depth=4,
         heads=4,
         hde_global=hde_global,
-        state_split=[3, 3, D_S - 6] if variant.startswith("objects") else None,
+        state_split=[3, 3, D_S - 6] if variant.startswith(("objects", "select")) else None,
+        target_parts=[0, 1] if variant == "select" else None,
     )
     expert = ActionExpert(cfg)
     sched_cfg = scheduler_config(100, "squaredcos_cap_v2", "epsilon")

@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from motvla.ablation import redirect_run
 from motvla.data.formats import EPISODE_FORMAT
 from motvla.data.shards import load_manifest, read_episodes, update_manifest, write_shards
 from motvla.data.stats import compute_episode_stats
@@ -142,20 +143,8 @@ def write_oracle_split(src: Path, dst: Path, variant: str = "onehot") -> dict[st
 
 
 def stage_file(config: Path, out: Path, data: Path, steps: int) -> Path:
-    cfg = yaml.safe_load(config.read_text())
-    tr = cfg["trainer"]
-    tr["max_steps"] = steps
-    tr["default_root_dir"] = str(out / "fit")
-    tr["logger"]["init_args"]["save_dir"] = str(out / "fit")
-    tr["logger"]["init_args"]["job_type"] = "steer_oracle"
-    cbs = []
-    for cb in tr["callbacks"]:
-        if cb["class_path"].endswith("RolloutEvaluation"):
-            continue  # the simulator's privileged state has no target bit: step 3 gives it
-        if cb["class_path"].endswith("ModelCheckpoint"):
-            cb["init_args"]["dirpath"] = str(out / "fit" / "checkpoints")
-        cbs.append(cb)
-    tr["callbacks"] = cbs
+    # no end-of-fit rollouts: the simulator's privileged state is not shown as the variant shows it (step 3 does)
+    cfg = redirect_run(yaml.safe_load(config.read_text()), out / "fit", "steer_oracle", "fit", steps)
     d = cfg["data"]["init_args"]
     if d.get("use_hde") or cfg["model"]["init_args"].get("hde", "none") != "none":
         raise SystemExit(f"{config} conditions on h^DE: the oracle is the plain-DP file (hde: none)")

@@ -107,6 +107,74 @@ def test_state_split_gives_one_token_per_part_and_frame_each_reading_only_its_pa
             _cfg(state_split=bad)
 
 
+def test_target_token_reads_the_chosen_candidate_and_the_words_learn_to_choose():
+    torch.manual_seed(0)
+    cfg = _cfg(state_dim=7, state_split=[2, 2, 2, 1], target_parts=[1, 2], use_images=False)
+    expert = ActionExpert(cfg)
+    obs = _inputs(cfg)
+    del obs["rgb"]
+    H, Q = cfg.obs_horizon, cfg.num_queries
+    cond, mask = expert.encode_condition(**obs)
+    # parts 0 and 3 per frame, then the target token per frame (the candidates 1 and 2 only through it), then h^DE
+    assert cond.shape == (B, H * 2 + H + Q, 32) and mask.shape == (B, H * 2 + H + Q)
+    w = expert.target_choice(obs["state"], obs["hde"], obs["hde_mask"])
+    assert w.shape == (B, 2) and torch.allclose(w.sum(-1), torch.ones(B))
+    # with the choice made (candidate 1, the state's columns 4:6), the target tokens read that candidate only
+    expert.target_weights = lambda *a: torch.tensor([[0.0, 1.0]] * B)
+    cond = expert.encode_condition(**obs)[0]
+    target = slice(H * 2, H * 3)
+    for cols, moves in ((slice(2, 4), False), (slice(4, 6), True), (slice(0, 2), False)):
+        moved = {**obs, "state": obs["state"].clone()}
+        moved["state"][..., cols] += 1.0
+        diff = (expert.encode_condition(**moved)[0] - cond).abs().amax(-1).detach()  # (B, L)
+        assert (float(diff[:, target].max()) > 1e-3) is moves, cols
+        if cols.start == 2:  # the candidate not chosen reaches nothing
+            assert float(diff.max()) < 1e-6
+    del expert.target_weights
+    # learned: h^DE tells which candidate the chunk goes to (one query shifted by +-cls); the weights come to pick it
+    expert = ActionExpert(cfg)
+    opt = torch.optim.AdamW(expert.parameters(), lr=3e-3)
+    g = torch.Generator().manual_seed(1)
+    base, cls = torch.randn(Q, cfg.hde_dim, generator=g), torch.randn(cfg.hde_dim, generator=g)
+
+    def batch(n):
+        t = torch.randint(0, 2, (n,), generator=g)
+        state = torch.randn(n, 1, 7, generator=g).expand(n, H, 7).contiguous()
+        hde = base + torch.where(t[:, None, None] == 1, cls, -cls) * (torch.arange(Q) == 0)[:, None]
+        goal = torch.stack([state[:, 0, 2:4], state[:, 0, 4:6]], 1)[torch.arange(n), t]
+        return state, hde, goal[:, None].expand(n, 8, 2).repeat(1, 1, 2), t
+
+    before = _picks(expert, batch(256))
+    for _ in range(150):
+        state, hde, actions, _ = batch(64)
+        pred = expert(torch.zeros_like(actions), torch.zeros(64, dtype=torch.long), state=state, hde=hde)
+        loss = torch.nn.functional.mse_loss(
+            pred, actions
+        )  # the chunk itself: enough to need the named candidate
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after = _picks(expert, batch(256))
+    # the weight on the named candidate starts near 0.5 (random init) and must end near 1; 0.9 leaves room for
+    # the softmax not being saturated yet at 150 steps
+    assert abs(before - 0.5) < 0.2 and after > 0.9, (before, after)
+    for bad, msg in (
+        (dict(state_split=[2, 2, 2, 1], target_parts=[1, 3]), "widths"),
+        (dict(state_split=[2, 2, 2, 1], target_parts=[1]), "at least two"),
+        (dict(state_split=None, target_parts=[0, 1]), "needs h"),
+    ):
+        with pytest.raises(ValueError, match=msg):
+            _cfg(state_dim=7, use_images=False, **bad)
+
+
+@torch.no_grad()
+def _picks(expert: ActionExpert, data) -> float:
+    """Mean softmax weight on the named candidate."""
+    state, hde, _, t = data
+    w = expert.target_choice(state, hde)
+    return float(w[torch.arange(len(t)), t].mean())
+
+
 def test_keypoint_encoder_gives_each_heat_maps_expected_x_and_y():
     enc = KeypointEncoder(width=16, num_keypoints=2)
     h = w = 8

@@ -106,6 +106,31 @@ TASKS = ("PickCube-v1", "StackCube-v1")
 POLICY_TASK = "StackCube-v1"
 
 
+def redirect_run(
+    cfg: dict[str, Any], run_dir: Path, group: str, step: str, steps: int | None = None
+) -> dict[str, Any]:
+    """A stage file's trainer pointed at ``run_dir`` (its root, W&B save dir and names ``<group>/<step>``, checkpoint
+    dir), ``max_steps`` set when ``steps`` is given, and the end-of-fit rollout callback dropped: a derived run is
+    evaluated on its own seeds by ``motvla evaluate``. Edits ``cfg`` in place and returns it."""
+    t = cfg["trainer"]
+    t["default_root_dir"] = str(run_dir)
+    if steps is not None:
+        t["max_steps"] = steps
+        t["val_check_interval"] = min(int(t.get("val_check_interval") or steps), steps)
+    log = t.get("logger") or {}
+    if "WandbLogger" in str(log.get("class_path", "")):
+        log["init_args"].update(save_dir=str(run_dir), group=group, name=f"{group}/{step}", job_type=step)
+    callbacks = []
+    for cb in t.get("callbacks") or []:
+        if cb["class_path"].endswith("ModelCheckpoint"):
+            cb["init_args"]["dirpath"] = str(run_dir / "checkpoints")
+        if cb["class_path"].endswith("RolloutEvaluation"):
+            continue
+        callbacks.append(cb)
+    t["callbacks"] = callbacks
+    return cfg
+
+
 @dataclass
 class StepRunner:
     """A resumable pipeline of ``motvla`` commands (the ablation grid's, the manipulation table's): each step's
@@ -132,24 +157,9 @@ class StepRunner:
         return p.replace("data/default", self.data, 1) if p.startswith("data/default") else p
 
     def _stage_file(self, name: str, variant: str, step: str, steps: int | None) -> dict[str, Any]:
-        cfg = yaml.safe_load(stage_path(name).read_text())
-        d = self.out / variant / step
-        t = cfg["trainer"]
-        t["default_root_dir"] = str(d)
-        if steps is not None:
-            t["max_steps"] = steps
-            t["val_check_interval"] = min(int(t.get("val_check_interval") or steps), steps)
-        log = t.get("logger") or {}
-        if "WandbLogger" in str(log.get("class_path", "")):
-            log["init_args"].update(save_dir=str(d), group=variant, name=f"{variant}/{step}", job_type=step)
-        callbacks = []
-        for cb in t.get("callbacks") or []:
-            if cb["class_path"].endswith("ModelCheckpoint"):
-                cb["init_args"]["dirpath"] = str(d / "checkpoints")
-            if cb["class_path"].endswith("RolloutEvaluation"):
-                continue  # the grid evaluates on its own seeds (`motvla evaluate`)
-            callbacks.append(cb)
-        t["callbacks"] = callbacks
+        cfg = redirect_run(
+            yaml.safe_load(stage_path(name).read_text()), self.out / variant / step, variant, step, steps
+        )
         data = cfg["data"]["init_args"]
         for k in ("train", "val"):
             if isinstance(data.get(k), list):

@@ -51,6 +51,17 @@ class ActionExpertConfig:
     and blue cube: object tokens, which the action tokens can pick one of by attention as they pick an image region.
     None = the whole state vector is one token per frame (the cross-attention then reads both cubes through one
     linear map, and choosing one of them by the words must be learned inside the state MLP). Sums to ``state_dim``."""
+    target_parts: list[int] | None = None
+    """Indices into ``state_split`` of the candidate objects (parts of one width, laid out alike, e.g. ``[2, 3]`` for
+    the red and the blue cube): the words pick one. A query from the pooled h^DE attends over the candidates (keys:
+    each part's token and its part embedding), and the softmax-weighted mix of their raw state becomes one more
+    token per frame, through one MLP shared by all candidates: the policy then reads its target in one place, as a
+    one-object task's policy reads its one object (``benchmarks/steer_oracle.py --variant target_first`` is this
+    with the choice given). The selection is soft and learned end to end from the denoising loss; it needs h^DE and
+    ``state_split``. The candidates' own tokens are left out of the conditioning: with them in, the chunk reads both
+    objects from them, the target token adds nothing at first and the choice gets no gradient (measured on
+    ``benchmarks/hde_selection.py``'s synthetic choice: the weight on the named object stays at 0.50 for 1,000
+    steps with them, and moves without them). None = no target token (the paper's state space)."""
     use_images: bool = True
     image_size: int = 64
     image_grid: int = 2
@@ -92,6 +103,22 @@ class ActionExpertConfig:
                 f"state_split {self.state_split} must be positive widths summing to state_dim={self.state_dim} (the "
                 "state_keys' widths together, e.g. 25 for the robot state plus the privileged state's)"
             )
+        if self.target_parts is not None:
+            parts = self.state_split or []
+            if self.hde_dim is None or not parts:
+                raise ValueError(
+                    "target_parts needs h^DE (hde_dim) to choose by and state_split to choose among"
+                )
+            if len(set(self.target_parts)) < 2 or not all(0 <= i < len(parts) for i in self.target_parts):
+                raise ValueError(
+                    f"target_parts {self.target_parts} must name at least two distinct parts of state_split {parts}"
+                )
+            widths = {parts[i] for i in self.target_parts}
+            if len(widths) != 1:
+                raise ValueError(
+                    f"target_parts {self.target_parts} have widths {sorted(widths)} in state_split {parts}: the "
+                    "candidates must be laid out alike (one width) for one MLP to read whichever is chosen"
+                )
         if self.image_encoder not in ("grid", "keypoints"):
             raise ValueError(f"image_encoder must be 'grid' or 'keypoints', got {self.image_encoder!r}")
         if self.aux_dim and not self.use_images:
@@ -248,6 +275,11 @@ class ActionExpert(nn.Module):
                 self.hde_global = nn.Sequential(nn.Linear(W, W), nn.SiLU(), nn.Linear(W, W))
                 nn.init.zeros_(self.hde_global[2].weight)
                 nn.init.zeros_(self.hde_global[2].bias)
+        if c.target_parts:
+            self.target_q = nn.Linear(W, W)
+            self.target_k = nn.Linear(W, W)
+            self.target_in = _state_mlp(c.state_split[c.target_parts[0]], W)
+            self.target_embed = nn.Parameter(torch.randn(W) * 0.02)
         self.type_embed = nn.Parameter(torch.randn(3, W) * 0.02)  # state, image, h^DE tokens
         self.cond_norm = nn.LayerNorm(W)
         self.blocks = nn.ModuleList([DiTBlock(W, c.heads, c.mlp_ratio, c.dropout) for _ in range(c.depth)])
@@ -293,14 +325,15 @@ class ActionExpert(nn.Module):
         B = state.shape[0]
         dt = self.action_in.weight.dtype
         frames_out = None
-        if c.state_split:  # (B, H_I, parts, W): one token per part and frame
-            parts = state.to(dt).split(c.state_split, dim=-1)
-            s = torch.stack([mlp(x) for mlp, x in zip(self.state_in, parts, strict=True)], 2)
-            s = (s + self.frame_pos[:, None] + self.state_part[None] + self.type_embed[0]).flatten(1, 2)
-        else:
-            s = self.state_in(state.to(dt)) + self.frame_pos + self.type_embed[0]
-        toks = [s]
-        masks = [torch.ones(B, s.shape[1], dtype=torch.bool, device=state.device)]
+        s = self._state_tokens(state.to(dt))
+        h = self._hde_tokens(hde, hde_mask, B, state.device) if c.hde_dim is not None else None
+        # with target_parts, the candidates reach the chunk through the target token alone (see ActionExpertConfig)
+        kept = [i for i in range(s.shape[2]) if i not in (c.target_parts or ())]
+        toks = [s[:, :, kept].flatten(1, 2)]
+        masks = [torch.ones(B, toks[0].shape[1], dtype=torch.bool, device=state.device)]
+        if c.target_parts:
+            toks.append(self._target_token(state.to(dt), s, *h))
+            masks.append(torch.ones(B, c.obs_horizon, dtype=torch.bool, device=state.device))
         if self.images is not None:
             self._check("rgb", rgb, (c.obs_horizon, c.image_size, c.image_size, 3))
             f = self.images(rgb.flatten(0, 1)).view(B, c.obs_horizon, self.tokens_per_frame, -1)
@@ -309,16 +342,62 @@ class ActionExpert(nn.Module):
             f = f + self.frame_pos[:, None] + self.image_pos[None] + self.type_embed[1]
             toks.append(f.flatten(1, 2))
             masks.append(torch.ones(B, f.shape[1] * f.shape[2], dtype=torch.bool, device=state.device))
-        if c.hde_dim is not None:
-            self._check("hde", hde, (c.num_queries, c.hde_dim))
-            toks.append(self.hde_in(hde.to(dt)) + self.hde_pos + self.type_embed[2])
-            masks.append(
-                hde_mask.bool()
-                if hde_mask is not None
-                else torch.ones(B, c.num_queries, dtype=torch.bool, device=state.device)
-            )
+        if h is not None:  # last: hde_global reads the last num_queries tokens
+            toks.append(h[0])
+            masks.append(h[1])
         out = self.cond_norm(torch.cat(toks, 1)), torch.cat(masks, 1)
         return (*out, frames_out) if return_frames else out
+
+    def _state_tokens(self, state: torch.Tensor) -> torch.Tensor:
+        """(B, H_I, D_s) -> (B, H_I, parts, W) state tokens (one part without ``state_split``)."""
+        c = self.config
+        if not c.state_split:
+            return (self.state_in(state) + self.frame_pos + self.type_embed[0])[:, :, None]
+        parts = state.split(c.state_split, dim=-1)
+        s = torch.stack([mlp(x) for mlp, x in zip(self.state_in, parts, strict=True)], 2)
+        return s + self.frame_pos[:, None] + self.state_part[None] + self.type_embed[0]
+
+    def _hde_tokens(
+        self, hde: torch.Tensor | None, hde_mask: torch.Tensor | None, B: int, device: torch.device
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """h^DE projected to (B, Q, W) tokens, and their (B, Q) bool mask (all True when none is given)."""
+        c = self.config
+        self._check("hde", hde, (c.num_queries, c.hde_dim))
+        mask = (
+            hde_mask.bool()
+            if hde_mask is not None
+            else torch.ones(B, c.num_queries, dtype=torch.bool, device=device)
+        )
+        return self.hde_in(hde.to(self.action_in.weight.dtype)) + self.hde_pos + self.type_embed[2], mask
+
+    @torch.no_grad()
+    def target_choice(
+        self, state: torch.Tensor, hde: torch.Tensor, hde_mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """(B, K) the weight each candidate of ``target_parts`` gets from the words (what the target token reads)."""
+        dt = self.action_in.weight.dtype
+        h, m = self._hde_tokens(hde, hde_mask, state.shape[0], state.device)
+        return self.target_weights(self._state_tokens(state.to(dt)), h, m)
+
+    def target_weights(self, parts: torch.Tensor, h: torch.Tensor, hde_mask: torch.Tensor) -> torch.Tensor:
+        """(B, K) softmax weights of the K candidate objects: the pooled h^DE's query against each candidate's key
+        (its part tokens averaged over the frames). ``parts``: (B, H_I, parts, W) part tokens; ``h``: (B, Q, W)."""
+        m = hde_mask[..., None].to(h.dtype)
+        q = self.target_q((h * m).sum(1) / m.sum(1).clamp(min=1))  # (B, W)
+        k = self.target_k(parts[:, :, self.config.target_parts].mean(1))  # (B, K, W)
+        return torch.einsum("bw,bkw->bk", q, k).div(q.shape[-1] ** 0.5).softmax(-1)
+
+    def _target_token(
+        self, state: torch.Tensor, parts: torch.Tensor, h: torch.Tensor, hde_mask: torch.Tensor
+    ) -> torch.Tensor:
+        """(B, H_I, W): the chosen candidate's raw state per frame (a soft mix), read by the shared target MLP."""
+        c = self.config
+        w = self.target_weights(parts, h, hde_mask)
+        raw = torch.stack(
+            [state.split(c.state_split, dim=-1)[i] for i in c.target_parts], 2
+        )  # (B, H_I, K, d)
+        mixed = (w[:, None, :, None] * raw).sum(2)
+        return self.target_in(mixed) + self.frame_pos + self.target_embed + self.type_embed[0]
 
     def forward(
         self,
