@@ -200,3 +200,24 @@ def test_steered_rollout_names_the_target_and_scores_the_named_cube():
     assert "prompt names blue" in format_results([res])
     with pytest.raises(ValueError, match="no target 'green'"):
         rollout(Still(), "PickCubeChoice-v1", seeds, target="green", progress=False)
+
+    class Chooser(Still):  # a target-token policy's record: each plan's weights on the candidates
+        def reset(self, task_prompt=None, seed=None):
+            self.choices, self.w = [], 0.6 if seed == seeds[0] else 0.9
+
+        def act(self, obs):
+            self.choices.append(np.array([1 - self.w, self.w]))
+            self.w = 1.0
+            return np.zeros(4, np.float32)
+
+    res = rollout(Chooser(), "PickCubeChoice-v1", seeds, max_steps=2, target="blue", progress=False)
+    # the episode's mean over its plans: (0.6 + 1.0) / 2 and (0.9 + 1.0) / 2 on blue; the prompt's mean over both
+    assert [e["choice"] for e in res["per_episode"]] == [[0.2, 0.8], [0.05, 0.95]]
+    assert res["steering"]["blue"]["choice"] == [0.125, 0.875]
+    assert "weights on the candidates [0.125, 0.875]" in format_results([res])
+    assert (
+        "choice"
+        not in rollout(Still(), "PickCubeChoice-v1", seeds[:1], max_steps=1, target="red", progress=False)[
+            "steering"
+        ]["red"]
+    )

@@ -209,6 +209,8 @@ class Policy:
         self.hde_cache: tuple[torch.Tensor, torch.Tensor] | None = None
         self.reasoning: str | None = None
         self.last_chunk: np.ndarray | None = None
+        self.choices: list[np.ndarray] = []
+        """With a target token (``target_parts``): each plan's weights on the candidates, what the words were taken to name."""
         self.generator = torch.Generator(device=self.device).manual_seed(self.seed if seed is None else seed)
 
     def needs_image(self) -> bool:
@@ -283,6 +285,8 @@ class Policy:
         state = torch.from_numpy(np.stack(self.states))[None].to(dev)
         frames = torch.from_numpy(np.stack(self.frames))[None].to(dev) if c.use_images else None
         cond, cond_mask = self.expert.encode_condition(state, frames, hde, hde_mask)
+        if c.target_parts:
+            self.choices.append(self.expert.target_choice(state, hde, hde_mask)[0].float().cpu().numpy())
         chunk = denoise(self.expert, self.scheduler, cond, cond_mask, self.generator)[0].float().cpu().numpy()
         self.timings["denoise"].append(time.perf_counter() - t0)
         actions = self.action_norm.unnormalize(chunk, "predicted actions")

@@ -42,6 +42,9 @@ class EpisodeResult:
     """A language-steered task's target, named in the episode's prompt."""
     placed: list[str] = field(default_factory=list)
     """A steered task's objects (targets) that reached the goal at some step, whichever the prompt named."""
+    choice: list[float] | None = None
+    """A policy with a target token: its weights on the candidate objects (``target_parts`` order), averaged over the
+    episode's plans: which object it took the words to name, apart from whether it then reached it."""
 
 
 def eval_seeds(n: int, start: int = EVAL_SEED_START, training: bool = False) -> list[int]:
@@ -206,6 +209,9 @@ def rollout(
                 if bool(_item(truncated)):
                     break
             res.success_at_end = bool(_item(info.get("success", False)))
+            choices = getattr(policy, "choices", None)
+            if choices:
+                res.choice = [round(float(w), 4) for w in np.mean(choices, 0)]
         except FloatingPointError as e:
             res.error = f"policy: {e}"
         except Exception as e:  # a crashed simulator, renderer or policy: report it, rebuild the env, go on
@@ -273,6 +279,9 @@ def _steering(per_episode: list[dict[str, Any]]) -> dict[str, Any] | None:
             "follows": right / len(moved) if moved else None,
             "follows_ci95": wilson(right, len(moved)) if moved else None,
         }
+        choices = [e["choice"] for e in eps if e.get("choice")]
+        if choices:  # what the target token took the words to name, per candidate
+            out[t]["choice"] = [round(float(w), 3) for w in np.mean(choices, 0)]
     return out
 
 
@@ -301,5 +310,6 @@ def format_results(results: list[dict[str, Any]]) -> str:
             lines.append(
                 f"  {r['env_id']} prompt names {t}: success {s['success_once']:.2f} of {s['episodes']}; an object "
                 f"reached the goal in {s['some_object_placed']}, the named one first in {f}"
+                + (f"; the target token's weights on the candidates {s['choice']}" if s.get("choice") else "")
             )
     return "\n".join(lines)
