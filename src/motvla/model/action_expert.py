@@ -8,7 +8,8 @@ cross-attention, to the conditioning tokens (the paper's state space, section 3.
 * h^DE: the domain expert's hidden states at the Q query positions (fast reasoning), projected, with
   their mask (queries after the first EOS are ignored);
 * visual features of the last ``H_I`` frames (a small trainable CNN, ``image_grid**2`` tokens per frame);
-* robot-state tokens of the same ``H_I`` frames.
+* robot-state tokens of the same ``H_I`` frames (one per frame, or one per part with ``state_split``), and with
+  ``target_parts`` a target token per frame: the candidate object the words pick (not in the paper; off by default).
 
 Attention and feed-forward layers, the sinusoidal timestep projection and its MLP are diffusers'
 building blocks. Axis legend: ``B`` batch, ``H_A`` action horizon, ``H_I`` observation horizon,
@@ -393,9 +394,8 @@ class ActionExpert(nn.Module):
         """(B, H_I, W): the chosen candidate's raw state per frame (a soft mix), read by the shared target MLP."""
         c = self.config
         w = self.target_weights(parts, h, hde_mask)
-        raw = torch.stack(
-            [state.split(c.state_split, dim=-1)[i] for i in c.target_parts], 2
-        )  # (B, H_I, K, d)
+        pieces = state.split(c.state_split, dim=-1)
+        raw = torch.stack([pieces[i] for i in c.target_parts], 2)  # (B, H_I, K, d)
         mixed = (w[:, None, :, None] * raw).sum(2)
         return self.target_in(mixed) + self.frame_pos + self.target_embed + self.type_embed[0]
 
