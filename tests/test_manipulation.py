@@ -107,7 +107,15 @@ def test_table_run_writes_per_task_stage_files_that_differ_only_in_the_condition
           "--tasks", "[PickCube-v1, StackCube-v1, PickCubeChoice-v1]"])  # fmt: skip
     printed = capsys.readouterr().out
     for task in ("PickCube-v1", "StackCube-v1", "PickCubeChoice-v1"):
-        a = _leaves(yaml.safe_load((tmp_path / "configs" / f"{task}-motvla.yaml").read_text()))
+        a = yaml.safe_load((tmp_path / "configs" / f"{task}-motvla.yaml").read_text())
+        # the steering task's MoTVLA reads the named cube through the target token: the robot state, the privileged
+        # state's robot-and-goal part, the red and the blue cube, the last two the candidates (DP has no words)
+        expert = a["model"]["init_args"]["expert"]
+        token = {k: expert.pop(k) for k in ("state_split", "target_parts") if k in expert}
+        assert token == (
+            {"state_split": [25, 29, 13, 13], "target_parts": [2, 3]} if "Choice" in task else {}
+        )
+        a = _leaves(a)
         b = _leaves(yaml.safe_load((tmp_path / "configs" / f"{task}-dp.yaml").read_text()))
         assert a.keys() == b.keys()
         differ = {k for k in a if a[k] != b[k]}
@@ -126,6 +134,10 @@ def test_table_run_writes_per_task_stage_files_that_differ_only_in_the_condition
     assert set(evals) == {f"{t}/eval-{m}" for t in ("PickCube-v1", "StackCube-v1", "PickCubeChoice-v1")
                           for m in ("motvla", "dp")}  # fmt: skip
     assert all(ln.endswith("--steer true") == ("Choice" in k) for k, ln in evals.items())
+    main(["table", "--run", "true", "--dry_run", "true", "--out", str(tmp_path / "paper"), "--backbone", "s.ckpt",
+          "--tasks", "[PickCubeChoice-v1]", "--target_token", "false"])  # fmt: skip
+    paper = yaml.safe_load((tmp_path / "paper" / "configs" / "PickCubeChoice-v1-motvla.yaml").read_text())
+    assert not {"state_split", "target_parts"} & set(paper["model"]["init_args"]["expert"])
 
 
 def test_table_run_refuses_what_it_cannot_run(tmp_path):

@@ -148,6 +148,21 @@ def test_choice_success_is_the_named_cube_and_the_state_hides_the_target():
         info = u.evaluate()
         assert bool(info["blue_placed"]) and bool(info["is_obj_placed"])
 
+        # the target token's layout (TaskSpec.target_state_split, after the 25-wide robot state): each cube's part
+        # starts with its pose, in the order of the targets
+        from motvla.sim.tasks import task
+
+        spec = task("PickCubeChoice-v1")
+        priv = env.reset(seed=5)[0][0].cpu().numpy()
+        widths = spec.target_state_split[1:]
+        assert priv.shape == (sum(widths),)
+        ends = np.cumsum(widths)
+        for name, i in zip(spec.targets, spec.target_parts, strict=True):
+            start = ends[i - 1] - widths[i - 1]
+            np.testing.assert_allclose(
+                priv[start : start + 7], u.cubes[name].pose.raw_pose[0].cpu().numpy(), atol=1e-6
+            )
+
         with pytest.raises(ValueError, match="target must be one of"):
             env.reset(seed=0, options={"target": "green"})
     finally:

@@ -338,6 +338,7 @@ def table(
     stage2_steps: int | None = None,
     episodes: int = 100,
     workers: int = 2,
+    target_token: bool = True,
     set: list[str] | None = None,
     dry_run: bool = False,
 ) -> None:
@@ -361,6 +362,8 @@ def table(
         stage1_steps, stage2_steps: training steps (default: the stage files').
         episodes: evaluation seeds per task (the steering task: per target).
         workers: demo and evaluation processes.
+        target_token: on a steered task, MoTVLA reads the named object through the target token (beyond the paper:
+            measured 0.98 against the paper's state space's 0.06 on PickCubeChoice-v1); false = the paper's.
         set: ``key=value`` overrides (dotted keys, YAML values) for every derived stage file; ``PATTERN:key=value``
             for those whose name (``<task>-<method>``, ``stage1-fit``) matches the shell pattern, e.g.
             ``*-motvla:model.init_args.expert.hde_global=true`` for the MoTVLA column only.
@@ -373,8 +376,8 @@ def table(
             raise ValueError("--run makes the results; drop --results (or drop --run to tabulate them)")
         t = TableRun(out=Path(out), data=data, tasks=tuple(tasks or TABLE_TASKS), demos=demos,
                      distractors=distractors, backbone=backbone, stage1_steps=stage1_steps,
-                     stage2_steps=stage2_steps, episodes=episodes, workers=workers, overrides=tuple(set or ()),
-                     dry_run=dry_run)()  # fmt: skip
+                     stage2_steps=stage2_steps, episodes=episodes, workers=workers, target_token=target_token,
+                     overrides=tuple(set or ()), dry_run=dry_run)()  # fmt: skip
         if dry_run:
             print("\n".join(t["configs"]))
             return

@@ -239,6 +239,10 @@ class TableRun(StepRunner):
     stage2_steps: int | None = None
     episodes: int = 100
     workers: int = 2
+    target_token: bool = True
+    """On a steered task (one with ``target_state_split``), MoTVLA reads the named object through the target token
+    (``expert.state_split`` / ``target_parts``, beyond the paper); false = the paper's state space. DP is unchanged:
+    it has no h^DE to choose by."""
     command: str = "motvla table --run"
 
     def _task_dir(self, env_id: str) -> str:
@@ -283,10 +287,17 @@ class TableRun(StepRunner):
         return str(ckpt)
 
     def stage_file(self, method: str, env_id: str, feats: dict[str, str] | None) -> dict[str, Any]:
-        """The stage-2 file of ``method`` on ``env_id`` (its data paths set; nothing else differs between methods)."""
+        """The stage-2 file of ``method`` on ``env_id``: its data paths set, and on a steered task MoTVLA's target
+        token (:attr:`target_token`); nothing else differs between methods."""
+        from motvla.sim.tasks import task
+
         cfg = self._stage_file(METHODS[method], env_id, method.lower(), self.stage2_steps)
         m, data = cfg["model"]["init_args"], cfg["data"]["init_args"]
         m["backbone_ckpt"] = None  # MoTVLA's cache records its backbone; DP has none
+        spec = task(env_id)
+        if method == "MoTVLA" and self.target_token and spec.target_state_split:
+            m["expert"] = {**(m.get("expert") or {}), "state_split": list(spec.target_state_split),
+                           "target_parts": spec.target_parts}  # fmt: skip
         for split in ("train", "val"):
             data[split] = feats[split] if feats else f"{self._task_dir(env_id)}/episodes/{split}"
         return cfg

@@ -60,6 +60,18 @@ class TaskSpec:
     targets: tuple[str, ...] = ()
     """A language-steered task's targets (``PickCubeChoice-v1``: the cube's colour); its ``steps`` and
     ``prompts`` are templates with ``{target}``, filled by :meth:`texts` with the episode's target."""
+    target_state_split: tuple[int, ...] = ()
+    """A steered task's stage-2 state (the privileged stage files' ``state_keys``: the robot state, then the
+    privileged state) cut into consecutive parts, the last ``len(targets)`` of them the targets in ``targets`` order:
+    how ``motvla table``'s MoTVLA column reads the named object through the target token (``expert.state_split`` and
+    ``target_parts``). PickCubeChoice-v1: robot state 25, then the privileged state's robot-and-goal 29, red cube 13,
+    blue cube 13 (each cube: pose 7, tcp-to-cube 3, cube-to-goal 3; a sim test checks them against the simulator)."""
+
+    @property
+    def target_parts(self) -> list[int]:
+        """The indices of the targets' parts in :attr:`target_state_split` (empty for a task without targets)."""
+        n = len(self.target_state_split)
+        return list(range(n - len(self.targets), n)) if self.target_state_split else []
 
     def texts(self, target: str | None = None) -> tuple[list[str], list[str]]:
         """(motion steps, prompt paraphrases) of an episode; a steered task's name its ``target``."""
@@ -126,6 +138,7 @@ TASKS: dict[str, TaskSpec] = {
             steps=_PICK_STEPS,
             prompts=_PICK_PROMPTS,
             targets=("red", "blue"),
+            target_state_split=(25, 29, 13, 13),
         ),
         TaskSpec(
             env_id="PegInsertionSide-v1",
