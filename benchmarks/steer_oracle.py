@@ -43,6 +43,7 @@ from motvla.data.formats import EPISODE_FORMAT
 from motvla.data.shards import load_manifest, read_episodes, update_manifest, write_shards
 from motvla.data.stats import compute_episode_stats
 from motvla.sim.envs import CHOICE_ENV, CHOICE_TARGETS
+from motvla.sim.tasks import task
 
 
 def named_target(texts: list[str]) -> str:
@@ -59,10 +60,10 @@ def one_hot(target: str) -> np.ndarray:
     return np.eye(len(CHOICE_TARGETS), dtype=np.float32)[CHOICE_TARGETS.index(target)]
 
 
-CUBE_SLOTS = {"red": slice(29, 42), "blue": slice(42, 55)}
-"""Where PickCubeChoice-v1's privileged state (width 55) keeps each cube: its pose (7), tcp-to-cube (3) and
-cube-to-goal (3), after qpos 9, qvel 9, is_grasped 1, tcp_pose 7 and goal_pos 3 (checked against the simulator by
-:func:`check_cube_slots`)."""
+CUBE_SLOTS = task(CHOICE_ENV).target_slots
+"""Where PickCubeChoice-v1's privileged state (width 55) keeps each cube (red 29:42, blue 42:55): its pose (7),
+tcp-to-cube (3) and cube-to-goal (3), after qpos 9, qvel 9, is_grasped 1, tcp_pose 7 and goal_pos 3
+(``TaskSpec.target_slots``; checked against the simulator by :func:`check_cube_slots`)."""
 VARIANTS = ("onehot", "target_first", "red_only")
 """How the oracle is told the target: ``onehot`` appends a one-hot of it to the privileged state; ``target_first``
 reorders the privileged state so that the named cube's slots come first (a blue episode's cubes swapped), so that

@@ -119,6 +119,7 @@ def test_target_token_reads_the_chosen_candidate_and_the_words_learn_to_choose()
     assert cond.shape == (B, H * 2 + H + Q, 32) and mask.shape == (B, H * 2 + H + Q)
     w = expert.target_choice(obs["state"], obs["hde"], obs["hde_mask"])
     assert w.shape == (B, 2) and torch.allclose(w.sum(-1), torch.ones(B))
+    assert torch.equal(expert.last_choice, w)  # what encode_condition used, kept for the policy's record
     # with the choice made (candidate 1, the state's columns 4:6), the target tokens read that candidate only
     expert.target_weights = lambda *a: torch.tensor([[0.0, 1.0]] * B)
     cond = expert.encode_condition(**obs)[0]

@@ -154,14 +154,10 @@ def test_choice_success_is_the_named_cube_and_the_state_hides_the_target():
 
         spec = task("PickCubeChoice-v1")
         priv = env.reset(seed=5)[0][0].cpu().numpy()
-        widths = spec.target_state_split[1:]
-        assert priv.shape == (sum(widths),)
-        ends = np.cumsum(widths)
-        for name, i in zip(spec.targets, spec.target_parts, strict=True):
-            start = ends[i - 1] - widths[i - 1]
-            np.testing.assert_allclose(
-                priv[start : start + 7], u.cubes[name].pose.raw_pose[0].cpu().numpy(), atol=1e-6
-            )
+        assert priv.shape == (sum(spec.target_state_split[1:]),)
+        assert set(spec.target_slots) == set(spec.targets)
+        for name, sl in spec.target_slots.items():
+            np.testing.assert_allclose(priv[sl][:7], u.cubes[name].pose.raw_pose[0].cpu().numpy(), atol=1e-6)
 
         with pytest.raises(ValueError, match="target must be one of"):
             env.reset(seed=0, options={"target": "green"})

@@ -286,7 +286,7 @@ class Policy:
         frames = torch.from_numpy(np.stack(self.frames))[None].to(dev) if c.use_images else None
         cond, cond_mask = self.expert.encode_condition(state, frames, hde, hde_mask)
         if c.target_parts:
-            self.choices.append(self.expert.target_choice(state, hde, hde_mask)[0].float().cpu().numpy())
+            self.choices.append(self.expert.last_choice[0].float().cpu().numpy())  # set by encode_condition
         chunk = denoise(self.expert, self.scheduler, cond, cond_mask, self.generator)[0].float().cpu().numpy()
         self.timings["denoise"].append(time.perf_counter() - t0)
         actions = self.action_norm.unnormalize(chunk, "predicted actions")

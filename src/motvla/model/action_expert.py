@@ -326,14 +326,15 @@ class ActionExpert(nn.Module):
         B = state.shape[0]
         dt = self.action_in.weight.dtype
         frames_out = None
-        s = self._state_tokens(state.to(dt))
+        state = state.to(dt)
+        s = self._state_tokens(state)
         h = self._hde_tokens(hde, hde_mask, B, state.device) if c.hde_dim is not None else None
         # with target_parts, the candidates reach the chunk through the target token alone (see ActionExpertConfig)
         kept = [i for i in range(s.shape[2]) if i not in (c.target_parts or ())]
         toks = [s[:, :, kept].flatten(1, 2)]
         masks = [torch.ones(B, toks[0].shape[1], dtype=torch.bool, device=state.device)]
         if c.target_parts:
-            toks.append(self._target_token(state.to(dt), s, *h))
+            toks.append(self._target_token(state, s, *h))
             masks.append(torch.ones(B, c.obs_horizon, dtype=torch.bool, device=state.device))
         if self.images is not None:
             self._check("rgb", rgb, (c.obs_horizon, c.image_size, c.image_size, 3))
@@ -394,6 +395,7 @@ class ActionExpert(nn.Module):
         """(B, H_I, W): the chosen candidate's raw state per frame (a soft mix), read by the shared target MLP."""
         c = self.config
         w = self.target_weights(parts, h, hde_mask)
+        self.last_choice = w.detach()  # what the policy records per plan, without a second pass
         pieces = state.split(c.state_split, dim=-1)
         raw = torch.stack([pieces[i] for i in c.target_parts], 2)  # (B, H_I, K, d)
         mixed = (w[:, None, :, None] * raw).sum(2)

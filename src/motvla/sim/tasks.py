@@ -8,6 +8,7 @@ them in one motion, as the paper does.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, replace
 
 
@@ -72,6 +73,17 @@ class TaskSpec:
         """The indices of the targets' parts in :attr:`target_state_split` (empty for a task without targets)."""
         n = len(self.target_state_split)
         return list(range(n - len(self.targets), n)) if self.target_state_split else []
+
+    @property
+    def target_slots(self) -> dict[str, slice]:
+        """Each target's columns in the privileged state (the parts of :attr:`target_state_split` after the robot
+        state), e.g. PickCubeChoice-v1's red cube at 29:42 and blue cube at 42:55."""
+        widths = self.target_state_split[1:]
+        ends = list(itertools.accumulate(widths))
+        return {
+            t: slice(ends[i - 1] - widths[i - 1], ends[i - 1])
+            for t, i in zip(self.targets, self.target_parts, strict=True)
+        }
 
     def texts(self, target: str | None = None) -> tuple[list[str], list[str]]:
         """(motion steps, prompt paraphrases) of an episode; a steered task's name its ``target``."""
