@@ -304,15 +304,22 @@ def _fit_on_2(cfg: Path, strategy: str, cwd: Path, *extra: str) -> subprocess.Co
 
 def _cut_and_resume(tmp_path, strategy: str, stage: str, stage1: Path) -> tuple[dict, dict]:
     """2 steps of a stage under ``strategy`` on 2 processes, saved; then ``--ckpt_path last`` to step 4. Returns
-    the consolidated checkpoints at step 2 and at step 4."""
+    the consolidated checkpoints at step 2 and at step 4.
+
+    In fp32 (``32-true``) whatever the stage file says: on a CPU with native bf16 the file's ``bf16-mixed`` is
+    kept, and DeepSpeed's bf16 casts the module to bf16 before its fp32 master copy is made, so a ZeRO run starts
+    from bf16-rounded weights where DDP's autocast keeps fp32 ones (measured: 2.4e-4 apart at a 0.07 scale before
+    any step, while the first 2 steps move a weight by 3e-5). That is DeepSpeed's precision, not the checkpoint's
+    save and load, which is what these runs compare."""
     from motvla.inference.checkpoints import read_checkpoint
 
     tmp_path.mkdir(parents=True)
     cfg = _stage1_yaml(tmp_path, 4) if stage == "de_sft" else _stage2_yaml(tmp_path, stage1, 4)
-    r = _fit_on_2(cfg, strategy, tmp_path, "--trainer.max_steps=2")
+    fp32 = "--trainer.precision=32-true"
+    r = _fit_on_2(cfg, strategy, tmp_path, "--trainer.max_steps=2", fp32)
     assert r.returncode == 0, r.stderr[-5000:]
     at2 = read_checkpoint(tmp_path / "ckpt" / "last.ckpt")
-    r = _fit_on_2(cfg, strategy, tmp_path, "--ckpt_path=last")
+    r = _fit_on_2(cfg, strategy, tmp_path, "--ckpt_path=last", fp32)
     assert r.returncode == 0, r.stderr[-5000:]
     return at2, read_checkpoint(tmp_path / "ckpt" / "last.ckpt")
 
@@ -333,8 +340,10 @@ def test_sharded_checkpoints_resume_at_their_step(strategy, stage1, ddp_resumed,
     moments and schedule restored from the shards as from DDP's file).
 
     The reference is the same cut and resume under DDP, whose checkpoint is one file loaded strictly, so that
-    the comparison is of the sharded save and load alone. Measured: the sharded runs end within 6e-6 (stage 1) and 1e-6 (stage 2) of DDP's, relative to each tensor's
-    largest value; one step moves a tensor by 4e-4 (median; stage 1). The bound, 3e-5, is 5x the measured error
+    the comparison is of the sharded save and load alone (in fp32: see ``_cut_and_resume``). Measured: the sharded
+    runs end within 6e-6 (stage 1) and 1e-6 (stage 2) of DDP's, relative to each tensor's largest value, except
+    stage 1's attention biases under ZeRO-3 (1.4e-5: they start at zero, so their largest value is 4 steps of
+    updates); one step moves a tensor by 4e-4 (median; stage 1). The bound, 3e-5, is 2x the largest measured error
     and 15x below a step, so a resume that lost its weights (the loads are not strict: the frozen base is in no
     checkpoint) or its optimizer's moments fails."""
     pytest.importorskip("deepspeed", reason="the deepspeed extra (scripts/setup.sh installs it by default)")
