@@ -252,3 +252,50 @@ def test_several_checkpoints_of_a_task_are_columns_named_by_checkpoint(tmp_path)
     (d / "results.json").write_text(json.dumps([runs[0], later]))
     with pytest.raises(ValueError, match="name no distinct checkpoint"):
         collect({"MoTVLA": d})
+
+
+def test_the_visual_recipe_variants_differ_from_the_shipped_file_only_in_their_part(tmp_path, monkeypatch):
+    """benchmarks/visual_recipe.py's stage files: each is stages/ae_dp.yaml with the run redirected, the cache as
+    data, the rollout callbacks out (evaluation is its own step), and exactly its variant's keys changed; a variant
+    that changed anything else would not measure its one part."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    import yaml
+
+    root = Path(__file__).parents[1]
+    spec = importlib.util.spec_from_file_location("visual_recipe", root / "benchmarks" / "visual_recipe.py")
+    vr = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "visual_recipe", vr)
+    spec.loader.exec_module(vr)
+    ckpt = tmp_path / "stage1.ckpt"
+    ckpt.write_bytes(b"")
+    vr.RecipeRun(out=tmp_path / "out", backbone=str(ckpt), steps=7, dry_run=True, log=lambda s: None)()
+
+    def flat(d, prefix=""):
+        out = {}
+        for k, v in d.items():
+            key = f"{prefix}{k}"
+            out.update(flat(v, key + ".") if isinstance(v, dict) else {key: v})
+        return out
+
+    base = flat(yaml.safe_load((tmp_path / "out" / "configs" / "recipe-fit.yaml").read_text()))
+    shipped = flat(yaml.safe_load((root / "stages" / "ae_dp.yaml").read_text()))
+    assert base["trainer.max_steps"] == 7 and base["data.init_args.train"] == str(
+        tmp_path / "out/features/train"
+    )
+    assert not any("RolloutEvaluation" in str(c) for c in base["trainer.callbacks"])
+    same = {
+        k for k in shipped if not k.startswith(("trainer.", "data.init_args.train", "data.init_args.val"))
+    }
+    same -= {"model.init_args.backbone_ckpt", "model.init_args.total_steps"}
+    assert {k: base.get(k) for k in same} == {k: shipped[k] for k in same}
+    for name, (_, keys) in vr.VARIANTS.items():
+        got = flat(yaml.safe_load((tmp_path / "out" / "configs" / f"{name}-fit.yaml").read_text()))
+        assert got["trainer.max_steps"] == 7 and got["data.init_args.train"] == base["data.init_args.train"]
+        changed = {
+            k for k in base.keys() | got.keys() if not k.startswith("trainer.") and got.get(k) != base.get(k)
+        }
+        assert changed == {k for k, v in keys.items() if base.get(k) != v}, name
+        assert all(got[k] == v for k, v in keys.items()), name

@@ -1,0 +1,177 @@
+"""What each part of the visual policy's recipe buys: the shipped ``stages/ae_dp.yaml`` beside itself with one part
+taken away, same demos, same stage 1 and h^DE cache, same steps, the same seeds.
+
+    python benchmarks/visual_recipe.py --backbone runs/de_sft/checkpoints/last.ckpt --steps 1000 --episodes 30
+
+The shipped visual recipe (README, "Stage 2") is diffusion-policy practice on top of the paper's visual setting
+(5 frames + robot state + ManiSkill's image-mode extra + h^DE): the spatial-softmax keypoint encoder, +-3 px
+random shifts of each training window, and a training-time auxiliary loss predicting the object poses from each
+frame's visual tokens. The variants (``--variants``):
+
+- ``recipe``: ``stages/ae_dp.yaml`` as shipped;
+- ``no_aux``: without the auxiliary object-pose loss (``aux_weight: 0``);
+- ``no_shift``: without the random shifts (``random_shift: 0``);
+- ``grid``: the ``grid`` encoder (average-pooled ``image_grid^2`` tokens per frame) instead of keypoints;
+- ``plain``: none of the three (grid, no shifts, no aux loss): the recipe before them, the goal still given.
+
+Each variant is one ``motvla fit`` of ``--steps`` steps with the end-of-fit rollout callbacks left out (the
+evaluation is its own step), then ``motvla evaluate`` on ``--episodes`` unseen seeds and on the demos' own first
+``--episodes`` seeds (``--training_seeds true``: the correctness check: a policy that cannot replay its own demos'
+scenes has a bug or too few updates). Every step is skipped when done (``motvla.ablation.StepRunner``), so a rerun
+resumes. It prints, and writes to ``<out>/recipe.md`` / ``recipe.json``, success_once with its Wilson 95% interval
+on both seed sets, success_at_end, and each step's CPU time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from motvla.ablation import StepRunner
+from motvla.locks import write_json_atomic
+from motvla.manipulation import read_results
+from motvla.sim.intervals import wilson
+
+VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
+    "recipe": ("as shipped: keypoints, +-3 px shifts, aux object-pose loss", {}),
+    "no_aux": ("without the aux loss", {"model.init_args.aux_weight": 0.0, "data.init_args.aux_keys": []}),
+    "no_shift": ("without the shifts", {"model.init_args.random_shift": 0}),
+    "grid": ("grid encoder instead of keypoints", {"model.init_args.expert.image_encoder": "grid"}),
+    "plain": (
+        "grid, no shifts, no aux (the goal still given)",
+        {
+            "model.init_args.expert.image_encoder": "grid",
+            "model.init_args.random_shift": 0,
+            "model.init_args.aux_weight": 0.0,
+            "data.init_args.aux_keys": [],
+        },
+    ),
+}
+
+
+def _set(cfg: dict[str, Any], dotted: str, value: Any) -> None:
+    node = cfg
+    *parents, last = dotted.split(".")
+    for p in parents:
+        node = node.setdefault(p, {})
+    node[last] = value
+
+
+@dataclass
+class RecipeRun(StepRunner):
+    env_id: str = "PickCube-v1"
+    backbone: str | None = None
+    steps: int = 1000
+    episodes: int = 30
+    workers: int = 2
+    variants: tuple[str, ...] = tuple(VARIANTS)
+    seconds: dict[str, float] = field(default_factory=dict)
+    command: str = "python benchmarks/visual_recipe.py"
+
+    def stage1(self) -> str:
+        if self.backbone:
+            if not Path(self.backbone).exists():
+                raise FileNotFoundError(
+                    f"no stage-1 checkpoint at {self.backbone}; drop --backbone to train one"
+                )
+            return self.backbone
+        ckpt, _, _ = self._fit("de_sft", "stage1", "fit", None, lambda cfg: None)
+        return str(ckpt)
+
+    def caches(self, backbone: str) -> dict[str, str]:
+        feats = {}
+        for split in ("train", "val"):
+            out = self.out / "features" / split
+            argv = ["data", "cache-features", "--ckpt", backbone, "--episodes",
+                    f"{self.data}/maniskill/{self.env_id}/episodes/{split}", "--out", str(out)]  # fmt: skip
+            self._step("features", f"{split}-cached", argv)
+            feats[split] = str(out)
+        return feats
+
+    def variant(self, name: str, feats: dict[str, str]) -> dict[str, Any]:
+        cfg = self._stage_file("ae_dp", name, "fit", self.steps)
+        cfg["trainer"]["callbacks"] = [
+            c for c in cfg["trainer"]["callbacks"] if not c["class_path"].endswith("RolloutEvaluation")
+        ]
+        cfg["model"]["init_args"]["backbone_ckpt"] = None  # the cache records its backbone
+        cfg["data"]["init_args"].update(train=feats["train"], val=feats["val"])
+        for k, v in VARIANTS[name][1].items():
+            _set(cfg, k, v)
+        path = self._write(cfg, name, "fit")
+        rec = self._step(name, "fit", ["fit", "--config", str(path)], resumable=True)
+        self.seconds[f"{name}/fit"] = rec.get("seconds")
+        ckpt = self.out / name / "fit" / "checkpoints" / "last.ckpt"
+        cells = {}
+        for seeds, extra in (("unseen", []), ("train", ["--training_seeds", "true"])):
+            ev = self.out / name / f"eval-{seeds}"
+            argv = ["evaluate", str(ckpt), "--episodes", str(self.episodes), "--workers", str(self.workers),
+                    "--out", str(ev), *extra]  # fmt: skip
+            rec = self._step(name, f"eval-{seeds}", argv)
+            self.seconds[f"{name}/eval-{seeds}"] = rec.get("seconds")
+            if not self.dry_run:
+                (r,) = read_results(ev)
+                once = sum(bool(e["success_once"]) for e in r["per_episode"])
+                end = sum(bool(e["success_at_end"]) for e in r["per_episode"])
+                n = len(r["per_episode"])
+                cells[seeds] = {"episodes": n, "success_once": once / n, "ci": wilson(once, n),
+                                "success_at_end": end / n}  # fmt: skip
+        return cells
+
+    def __call__(self) -> dict[str, Any]:
+        unknown = [v for v in self.variants if v not in VARIANTS]
+        if unknown:
+            raise ValueError(f"unknown variants {unknown}; choose from {list(VARIANTS)}")
+        t0 = time.perf_counter()
+        feats = self.caches(self.stage1())
+        rows = {v: self.variant(v, feats) for v in self.variants}
+        return {"env_id": self.env_id, "steps": self.steps, "episodes": self.episodes, "rows": rows,
+                "seconds": self.seconds, "wall_seconds_this_call": round(time.perf_counter() - t0, 1)}  # fmt: skip
+
+
+def markdown(res: dict[str, Any]) -> str:
+    lines = [f"{res['env_id']}, {res['steps']} steps each, {res['episodes']} seeds per set (success_once [95% CI]; "
+             "success_at_end)", "",
+             "| variant | what differs | unseen seeds | training seeds | fit s |", "|---|---|---|---|---|"]  # fmt: skip
+
+    def cell(c: dict[str, Any] | None) -> str:
+        if not c:
+            return "-"
+        return f"{c['success_once']:.2f} [{c['ci'][0]:.2f}, {c['ci'][1]:.2f}]; {c['success_at_end']:.2f}"
+
+    for v, cells in res["rows"].items():
+        fit = res["seconds"].get(f"{v}/fit")
+        lines.append(f"| {v} | {VARIANTS[v][0]} | {cell(cells.get('unseen'))} | {cell(cells.get('train'))} | "
+                     f"{'-' if fit is None else round(fit)} |")  # fmt: skip
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default="runs/visual_recipe")
+    ap.add_argument("--data", default="data/default")
+    ap.add_argument("--env_id", default="PickCube-v1")
+    ap.add_argument("--backbone", help="a stage-1 checkpoint (default: train stages/de_sft.yaml on --data)")
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--episodes", type=int, default=30)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    ap.add_argument(
+        "--dry_run", action="store_true", help="write the stage files, print the commands, run nothing"
+    )
+    a = ap.parse_args()
+    run = RecipeRun(out=Path(a.out), data=a.data, env_id=a.env_id, backbone=a.backbone, steps=a.steps,
+                    episodes=a.episodes, workers=a.workers, variants=tuple(a.variants), dry_run=a.dry_run)  # fmt: skip
+    res = run()
+    if a.dry_run:
+        return
+    md = markdown(res)
+    print(md)
+    (run.out / "recipe.md").write_text(md + "\n")
+    write_json_atomic(run.out / "recipe.json", res)
+
+
+if __name__ == "__main__":
+    main()
