@@ -117,7 +117,8 @@ class RecipeRun(StepRunner):
                 end = sum(bool(e["success_at_end"]) for e in r["per_episode"])
                 n = len(r["per_episode"])
                 cells[seeds] = {"episodes": n, "success_once": once / n, "ci": wilson(once, n),
-                                "success_at_end": end / n}  # fmt: skip
+                                "success_at_end": end / n,
+                                "per_seed": {str(e["seed"]): bool(e["success_once"]) for e in r["per_episode"]}}  # fmt: skip
         return cells
 
     def __call__(self) -> dict[str, Any]:
@@ -129,6 +130,36 @@ class RecipeRun(StepRunner):
         rows = {v: self.variant(v, feats) for v in self.variants}
         return {"env_id": self.env_id, "steps": self.steps, "episodes": self.episodes, "rows": rows,
                 "seconds": self.seconds, "wall_seconds_this_call": round(time.perf_counter() - t0, 1)}  # fmt: skip
+
+
+def mcnemar(only_a: int, only_b: int) -> float:
+    """The exact two-sided McNemar p-value of paired outcomes: ``only_a`` seeds won by one side alone, ``only_b``
+    by the other (a binomial test of the discordant pairs at 1/2)."""
+    from math import comb
+
+    n = only_a + only_b
+    if n == 0:
+        return 1.0
+    return min(1.0, 2 * sum(comb(n, i) for i in range(min(only_a, only_b) + 1)) / 2**n)
+
+
+def paired(res: dict[str, Any], base: str = "recipe") -> list[str]:
+    """Each variant against ``base`` on the same seeds, both seed sets pooled: the seeds only one of them solved,
+    and the exact McNemar p-value (the intervals of the table ignore that the seeds are shared)."""
+    lines = []
+    ref = res["rows"].get(base)
+    for v, cells in res["rows"].items():
+        if v == base or not ref:
+            continue
+        a = b = 0
+        for seeds in ("unseen", "train"):
+            x, y = ref[seeds]["per_seed"], cells[seeds]["per_seed"]
+            a += sum(x[k] and not y[k] for k in x)
+            b += sum(y[k] and not x[k] for k in x)
+        lines.append(
+            f"{v} vs {base}: {base} alone solved {a} seeds, {v} alone {b}; McNemar p = {mcnemar(a, b):.3f}"
+        )
+    return lines
 
 
 def markdown(res: dict[str, Any]) -> str:
@@ -145,7 +176,7 @@ def markdown(res: dict[str, Any]) -> str:
         fit = res["seconds"].get(f"{v}/fit")
         lines.append(f"| {v} | {VARIANTS[v][0]} | {cell(cells.get('unseen'))} | {cell(cells.get('train'))} | "
                      f"{'-' if fit is None else round(fit)} |")  # fmt: skip
-    return "\n".join(lines)
+    return "\n".join([*lines, "", *paired(res)])
 
 
 def main() -> None:

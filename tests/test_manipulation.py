@@ -299,3 +299,5 @@ def test_the_visual_recipe_variants_differ_from_the_shipped_file_only_in_their_p
         }
         assert changed == {k for k, v in keys.items() if base.get(k) != v}, name
         assert all(got[k] == v for k, v in keys.items()), name
+    # the paired comparison: 1 of 10 discordant seeds at 1/2 is the textbook two-sided binomial p of 0.0215
+    assert vr.mcnemar(1, 9) == pytest.approx(0.02148, abs=1e-5) and vr.mcnemar(5, 5) == 1.0
