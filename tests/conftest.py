@@ -8,6 +8,15 @@ from motvla.model.prompting import load_tokenizer
 warnings.filterwarnings("ignore", message=".*flex_attention.*")
 
 
+def flat(d, prefix=""):
+    """A nested config dict as {dotted.key: value} (lists kept whole): configs compared key by key."""
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        out.update(flat(v, key + ".") if isinstance(v, dict) else {key: v})
+    return out
+
+
 def make_trainer(root, max_steps, **kw):
     """A quiet CPU Lightning Trainer for the stage tests (no logger, no progress bar, no model summary)."""
     import lightning as L

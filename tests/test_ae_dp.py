@@ -8,7 +8,7 @@ import pytest
 import torch
 import yaml
 
-from conftest import make_trainer
+from conftest import flat, make_trainer
 from motvla.cli import main
 from motvla.data import EpisodeDataModule, write_shards
 from motvla.data.formats import EPISODE_FORMAT, VQA_FORMAT, Episode
@@ -605,13 +605,6 @@ def test_the_dp_baseline_file_differs_from_motvlas_only_in_the_reasoning_conditi
     expert, schedule and data, without h^DE (no backbone, the demos read directly)."""
     import yaml
     from tests.test_de_sft import ROOT
-
-    def flat(d, prefix=""):
-        out = {}
-        for k, v in d.items():
-            key = f"{prefix}{k}"
-            out.update(flat(v, key + ".") if isinstance(v, dict) else {key: v})
-        return out
 
     a = yaml.safe_load((ROOT / "stages" / "ae_dp_privileged.yaml").read_text())
     b = yaml.safe_load((ROOT / "stages" / "ae_dp_privileged_dp.yaml").read_text())

@@ -5,6 +5,7 @@ import json
 
 import pytest
 
+from conftest import flat
 from motvla.cli import main
 from motvla.manipulation import collect, markdown, read_results, write
 from motvla.sim.intervals import newcombe, wilson
@@ -272,13 +273,6 @@ def test_the_visual_recipe_variants_differ_from_the_shipped_file_only_in_their_p
     ckpt = tmp_path / "stage1.ckpt"
     ckpt.write_bytes(b"")
     vr.RecipeRun(out=tmp_path / "out", backbone=str(ckpt), steps=7, dry_run=True, log=lambda s: None)()
-
-    def flat(d, prefix=""):
-        out = {}
-        for k, v in d.items():
-            key = f"{prefix}{k}"
-            out.update(flat(v, key + ".") if isinstance(v, dict) else {key: v})
-        return out
 
     base = flat(yaml.safe_load((tmp_path / "out" / "configs" / "recipe-fit.yaml").read_text()))
     shipped = flat(yaml.safe_load((root / "stages" / "ae_dp.yaml").read_text()))
