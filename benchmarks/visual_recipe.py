@@ -30,10 +30,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from motvla.ablation import StepRunner
+from motvla.ablation import StepRunner, set_dotted
 from motvla.locks import write_json_atomic
-from motvla.manipulation import read_results
-from motvla.sim.intervals import wilson
+from motvla.manipulation import read_results, result_cell
 
 VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "recipe": ("as shipped: keypoints, +-3 px shifts, aux object-pose loss", {}),
@@ -50,14 +49,6 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
         },
     ),
 }
-
-
-def _set(cfg: dict[str, Any], dotted: str, value: Any) -> None:
-    node = cfg
-    *parents, last = dotted.split(".")
-    for p in parents:
-        node = node.setdefault(p, {})
-    node[last] = value
 
 
 @dataclass
@@ -99,7 +90,7 @@ class RecipeRun(StepRunner):
         cfg["model"]["init_args"]["backbone_ckpt"] = None  # the cache records its backbone
         cfg["data"]["init_args"].update(train=feats["train"], val=feats["val"])
         for k, v in VARIANTS[name][1].items():
-            _set(cfg, k, v)
+            set_dotted(cfg, k, v)
         path = self._write(cfg, name, "fit")
         rec = self._step(name, "fit", ["fit", "--config", str(path)], resumable=True)
         self.seconds[f"{name}/fit"] = rec.get("seconds")
@@ -113,12 +104,8 @@ class RecipeRun(StepRunner):
             self.seconds[f"{name}/eval-{seeds}"] = rec.get("seconds")
             if not self.dry_run:
                 (r,) = read_results(ev)
-                once = sum(bool(e["success_once"]) for e in r["per_episode"])
-                end = sum(bool(e["success_at_end"]) for e in r["per_episode"])
-                n = len(r["per_episode"])
-                cells[seeds] = {"episodes": n, "success_once": once / n, "ci": wilson(once, n),
-                                "success_at_end": end / n,
-                                "per_seed": {str(e["seed"]): bool(e["success_once"]) for e in r["per_episode"]}}  # fmt: skip
+                per_seed = {str(e["seed"]): bool(e["success_once"]) for e in r["per_episode"]}
+                cells[seeds] = {**result_cell(r), "per_seed": per_seed}
         return cells
 
     def __call__(self) -> dict[str, Any]:

@@ -131,6 +131,15 @@ def redirect_run(
     return cfg
 
 
+def set_dotted(cfg: dict[str, Any], key: str, value: Any) -> None:
+    """``cfg[a][b][c] = value`` for ``key`` ``a.b.c``, making the dicts on the way."""
+    node = cfg
+    *parents, last = key.split(".")
+    for p in parents:
+        node = node.setdefault(p, {})
+    node[last] = value
+
+
 @dataclass
 class StepRunner:
     """A resumable pipeline of ``motvla`` commands (the ablation grid's, the manipulation table's): each step's
@@ -181,11 +190,7 @@ class StepRunner:
                 if not fnmatch.fnmatchcase(name, pattern):
                     continue
                 key = dotted
-            node = cfg
-            parts = key.split(".")
-            for p in parts[:-1]:
-                node = node.setdefault(p, {})
-            node[parts[-1]] = yaml.safe_load(value)
+            set_dotted(cfg, key, yaml.safe_load(value))
         return cfg
 
     def _write(self, cfg: dict[str, Any], variant: str, step: str) -> Path:

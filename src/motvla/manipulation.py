@@ -51,7 +51,9 @@ def read_results(path: str | Path) -> list[dict[str, Any]]:
     return runs
 
 
-def _cell(r: dict[str, Any]) -> dict[str, Any]:
+def result_cell(r: dict[str, Any]) -> dict[str, Any]:
+    """One evaluation result as a table cell: episodes, successes, success_once with its Wilson interval,
+    success_at_end, errors (and the steering breakdown where there is one)."""
     n = int(r["episodes"])
     once = sum(bool(e["success_once"]) for e in r["per_episode"])
     end = sum(bool(e["success_at_end"]) for e in r["per_episode"])
@@ -86,7 +88,7 @@ def collect(methods: dict[str, str | Path | list[str | Path]]) -> dict[str, Any]
                         raise ValueError(
                             f"{col} has two results for {task} (the second in {path}); give one per task"
                         )
-                    tasks.setdefault(task, {})[col] = _cell(r)
+                    tasks.setdefault(task, {})[col] = result_cell(r)
                     if col not in columns:
                         columns.append(col)
         if not any(c == name or c.startswith(f"{name} @ ") for c in columns):
