@@ -57,6 +57,8 @@ class RecipeRun(StepRunner):
     backbone: str | None = None
     steps: int = 1000
     episodes: int = 30
+    train_episodes: int | None = None
+    curve: tuple[int, ...] = ()
     workers: int = 2
     variants: tuple[str, ...] = tuple(VARIANTS)
     seconds: dict[str, float] = field(default_factory=dict)
@@ -91,21 +93,41 @@ class RecipeRun(StepRunner):
         cfg["data"]["init_args"].update(train=feats["train"], val=feats["val"])
         for k, v in VARIANTS[name][1].items():
             set_dotted(cfg, k, v)
+        every = next((c["init_args"].get("every_n_train_steps") for c in cfg["trainer"]["callbacks"]
+                      if c["class_path"].endswith("ModelCheckpoint")), None)  # fmt: skip
+        off = [s for s in self.curve if s < self.steps and (not every or s % every)]
+        if off:  # named before an hour of training, not when the evaluation finds no checkpoint
+            raise ValueError(f"--curve steps {off} are not saved: the stage file saves every {every} steps")
         path = self._write(cfg, name, "fit")
         rec = self._step(name, "fit", ["fit", "--config", str(path)], resumable=True)
         self.seconds[f"{name}/fit"] = rec.get("seconds")
         ckpt = self.out / name / "fit" / "checkpoints" / "last.ckpt"
-        cells = {}
-        for seeds, extra in (("unseen", []), ("train", ["--training_seeds", "true"])):
+        # the learning curve: the saved steps (ModelCheckpoint's step{step:06d}.ckpt) played on the training seeds
+        # in the same evaluation as last.ckpt, on the same seeds
+        earlier = [s for s in sorted(set(self.curve)) if 0 < s < self.steps]
+        curve_ckpts = [str(ckpt.parent / f"step{s:06d}.ckpt") for s in earlier]
+        cells: dict[str, Any] = {}
+        for seeds, extra, n, more in (
+            ("unseen", [], self.episodes, []),
+            ("train", ["--training_seeds", "true"], self.train_episodes or self.episodes, curve_ckpts),
+        ):
             ev = self.out / name / f"eval-{seeds}"
-            argv = ["evaluate", str(ckpt), "--episodes", str(self.episodes), "--workers", str(self.workers),
+            target = f"[{', '.join([*more, str(ckpt)])}]" if more else str(ckpt)
+            argv = ["evaluate", target, "--episodes", str(n), "--workers", str(self.workers),
                     "--out", str(ev), *extra]  # fmt: skip
             rec = self._step(name, f"eval-{seeds}", argv)
             self.seconds[f"{name}/eval-{seeds}"] = rec.get("seconds")
-            if not self.dry_run:
-                (r,) = read_results(ev)
-                per_seed = {str(e["seed"]): bool(e["success_once"]) for e in r["per_episode"]}
-                cells[seeds] = {**result_cell(r), "per_seed": per_seed}
+            if self.dry_run:
+                continue
+            by_ckpt = {Path(r.get("checkpoint") or ckpt).name: r for r in read_results(ev)}
+            r = by_ckpt[ckpt.name]
+            per_seed = {str(e["seed"]): bool(e["success_once"]) for e in r["per_episode"]}
+            cells[seeds] = {**result_cell(r), "per_seed": per_seed}
+            if more:
+                points = [(s, by_ckpt[Path(c).name]) for s, c in zip(earlier, more, strict=True)]
+                cells[f"{seeds}_curve"] = [
+                    {"step": s, **result_cell(x)} for s, x in [*points, (self.steps, r)]
+                ]
         return cells
 
     def __call__(self) -> dict[str, Any]:
@@ -115,7 +137,8 @@ class RecipeRun(StepRunner):
         t0 = time.perf_counter()
         feats = self.caches(self.stage1())
         rows = {v: self.variant(v, feats) for v in self.variants}
-        return {"env_id": self.env_id, "steps": self.steps, "episodes": self.episodes, "rows": rows,
+        return {"env_id": self.env_id, "steps": self.steps, "episodes": self.episodes,
+                "train_episodes": self.train_episodes or self.episodes, "rows": rows,
                 "seconds": self.seconds, "wall_seconds_this_call": round(time.perf_counter() - t0, 1)}  # fmt: skip
 
 
@@ -150,8 +173,10 @@ def paired(res: dict[str, Any], base: str = "recipe") -> list[str]:
 
 
 def markdown(res: dict[str, Any]) -> str:
-    lines = [f"{res['env_id']}, {res['steps']} steps each, {res['episodes']} seeds per set (success_once [95% CI]; "
-             "success_at_end)", "",
+    n_train = res.get("train_episodes", res["episodes"])
+    seeds = f"{res['episodes']} seeds per set" if n_train == res["episodes"] else (
+        f"{res['episodes']} unseen seeds, {n_train} training seeds")  # fmt: skip
+    lines = [f"{res['env_id']}, {res['steps']} steps each, {seeds} (success_once [95% CI]; success_at_end)", "",
              "| variant | what differs | unseen seeds | training seeds | fit s |", "|---|---|---|---|---|"]  # fmt: skip
 
     def cell(c: dict[str, Any] | None) -> str:
@@ -163,7 +188,13 @@ def markdown(res: dict[str, Any]) -> str:
         fit = res["seconds"].get(f"{v}/fit")
         lines.append(f"| {v} | {VARIANTS[v][0]} | {cell(cells.get('unseen'))} | {cell(cells.get('train'))} | "
                      f"{'-' if fit is None else round(fit)} |")  # fmt: skip
-    return "\n".join([*lines, "", *paired(res)])
+    curves = []
+    for v, cells in res["rows"].items():
+        for key in ("train_curve", "unseen_curve"):
+            if cells.get(key):
+                pts = ", ".join(f"{p['step']}: {cell(p)}" for p in cells[key])
+                curves.append(f"{v} on the {key.split('_')[0]} seeds by step: {pts}")
+    return "\n".join([*lines, "", *paired(res), *(["", *curves] if curves else [])])
 
 
 def main() -> None:
@@ -174,6 +205,13 @@ def main() -> None:
     ap.add_argument("--backbone", help="a stage-1 checkpoint (default: train stages/de_sft.yaml on --data)")
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--episodes", type=int, default=30)
+    ap.add_argument(
+        "--train_episodes", type=int, help="training seeds played (default --episodes; <= the demos)"
+    )
+    ap.add_argument(
+        "--curve", type=int, nargs="*", default=[],
+        help="also play these saved steps (multiples of 500) on the training seeds: a learning curve",
+    )  # fmt: skip
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     ap.add_argument(
@@ -181,7 +219,8 @@ def main() -> None:
     )
     a = ap.parse_args()
     run = RecipeRun(out=Path(a.out), data=a.data, env_id=a.env_id, backbone=a.backbone, steps=a.steps,
-                    episodes=a.episodes, workers=a.workers, variants=tuple(a.variants), dry_run=a.dry_run)  # fmt: skip
+                    episodes=a.episodes, train_episodes=a.train_episodes,
+                    curve=tuple(a.curve), workers=a.workers, variants=tuple(a.variants), dry_run=a.dry_run)  # fmt: skip
     res = run()
     if a.dry_run:
         return

@@ -295,3 +295,18 @@ def test_the_visual_recipe_variants_differ_from_the_shipped_file_only_in_their_p
         assert all(got[k] == v for k, v in keys.items()), name
     # the paired comparison: 1 of 10 discordant seeds at 1/2 is the textbook two-sided binomial p of 0.0215
     assert vr.mcnemar(1, 9) == pytest.approx(0.02148, abs=1e-5) and vr.mcnemar(5, 5) == 1.0
+
+    # the learning curve: the saved steps are played on the training seeds in the one evaluation of last.ckpt
+    logs: list[str] = []
+    kw = dict(
+        backbone=str(ckpt), steps=2000, train_episodes=54, dry_run=True, log=logs.append, variants=("recipe",)
+    )
+    vr.RecipeRun(out=tmp_path / "curve", curve=(500, 1000, 2000), **kw)()
+    (train,) = [line for line in logs if "recipe/eval-train" in line]
+    d = tmp_path / "curve/recipe/fit/checkpoints"
+    assert f"evaluate [{d}/step000500.ckpt, {d}/step001000.ckpt, {d}/last.ckpt] --episodes 54" in train
+    (unseen,) = [line for line in logs if "recipe/eval-unseen" in line]
+    assert f"evaluate {d}/last.ckpt --episodes 30" in unseen
+    with pytest.raises(ValueError, match=r"\[750\] are not saved: the stage file saves every 500 steps"):
+        vr.RecipeRun(out=tmp_path / "bad", curve=(750,), **kw)()
+    assert not (tmp_path / "bad" / "recipe").exists()  # refused before the fit
