@@ -49,6 +49,31 @@ def test_demo_has_contiguous_motion_segments_with_the_task_phrases(env_id):
     assert ep.success and ep.seed < 1_000_000
 
 
+def test_hold_steps_end_a_demo_with_the_arm_still():
+    """``hold_steps`` appends frames of zero motion (gripper kept) after the planner's last action, labelled with
+    the last motion step; the arm comes to rest in them (ManiSkill's Panda is static below 0.2 rad/s on every arm
+    joint, the two finger joints left out) and stay so."""
+    from motvla.sim.demos import demo_episode, hold_action
+
+    ep = _first_demo("PickCube-v1")
+    i = ep.seed
+    held = demo_episode(i, env_id="PickCube-v1", seed_start=0, image_size=32, hold_steps=25)
+    T = len(ep.actions)
+    assert len(held.actions) == T + 25 and len(held.step) == len(held.rgb) == T + 25
+    # the demo itself is unchanged (a reused simulator replays a seed to ~1e-5, not bit for bit)
+    np.testing.assert_allclose(held.actions[:T], ep.actions, atol=1e-4)
+    np.testing.assert_allclose(held.state[:T], ep.state, atol=1e-3)
+    assert (held.actions[T:, :3] == 0).all() and (held.actions[T:, 3] == ep.actions[-1, 3]).all()
+    assert (held.step[T:] == ep.step[-1]).all()
+    qvel = np.abs(held.state[:, 9:16]).max(
+        -1
+    )  # robot state: qpos (9), qvel (7 arm + 2 fingers), tcp pose (7)
+    assert qvel[T + 5 :].max() < 0.2, qvel[T:]  # still from the sixth held frame on, to the last
+    # an absolute controller holds by repeating its last command
+    assert hold_action("pd_joint_pos", np.arange(8.0)).tolist() == list(range(8))
+    assert hold_action("pd_ee_delta_pose", np.ones(7)).tolist() == [0, 0, 0, 0, 0, 0, 1]
+
+
 def test_demo_camera_is_the_tasks_and_recorded():
     from motvla.sim.env import camera_record, make_env
     from motvla.sim.tasks import TASKS

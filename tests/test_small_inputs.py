@@ -146,9 +146,10 @@ def test_data_maniskill_checks_every_env_id_before_generating(tmp_path, monkeypa
     assert made == [] and not (tmp_path / "out").exists()  # nothing was generated before the error
     with pytest.raises(SystemExit):
         main(["data", "maniskill", "--env", "PickCube-v1", "--episodes", "1", "--vqa-stride", "0",
-              "--out", str(tmp_path / "out")])  # fmt: skip
+              "--hold_steps", "-2", "--out", str(tmp_path / "out")])  # fmt: skip
     err = capsys.readouterr().err
     assert "--episodes 1 leaves no training demos" in err and "--vqa_stride must be >= 1, got 0" in err
+    assert "--hold_steps must be >= 0, got -2" in err
     assert made == []
 
 

@@ -109,6 +109,7 @@ def maniskill(
     workers: int = 2,
     vqa_stride: int = 2,
     distractors: int = 0,
+    hold_steps: int = 0,
     until_kept: bool = False,
     max_attempts: int | None = None,
 ) -> None:
@@ -126,12 +127,17 @@ def maniskill(
         vqa_stride: one robot VQA sample every N frames.
         distractors: small cubes of other colours added to every scene (0-5, :mod:`motvla.sim.envs`); the
             task's directory is then ``<out>/<Env>-<N>Distractors-vK``.
+        hold_steps: frames of holding still recorded after each demo's last planned action (zero motion, the
+            gripper kept; recorded in the manifests): the planner stops with the arm still moving, and an
+            evaluation episode goes on and scores its last step (success_at_end).
         until_kept: --episodes (and --val_episodes) count the demos kept, not the seeds attempted: seeds are tried
             until that many succeeded (PegInsertionSide's planner succeeds on about a third); the summary reports
             the yield either way.
         max_attempts: with --until_kept, the most seeds tried per split (default 10 per demo asked for).
     """
-    check_maniskill_args(env, episodes, val_episodes, image_size, seed, workers, vqa_stride, distractors)
+    check_maniskill_args(
+        env, episodes, val_episodes, image_size, seed, workers, vqa_stride, distractors, hold_steps
+    )
     if max_attempts is not None and (not until_kept or max_attempts < 1):
         raise ValueError(
             f"--max_attempts {max_attempts} needs --until_kept true and must be >= 1. Nothing was generated."
@@ -152,6 +158,7 @@ def maniskill(
                 workers=workers,
                 vqa_stride=vqa_stride,
                 distractors=distractors,
+                hold_steps=hold_steps,
                 until_kept=until_kept,
                 max_attempts=max_attempts,
                 pool=pool,
@@ -241,6 +248,7 @@ def check_maniskill_args(
     workers: int,
     vqa_stride: int,
     distractors: int = 0,
+    hold_steps: int = 0,
 ) -> None:
     """Every argument of ``motvla data maniskill`` checked before anything is generated, all problems in one
     error (an unknown env id used to be found only after the demos of the tasks before it, minutes later)."""
@@ -277,6 +285,8 @@ def check_maniskill_args(
         problems.append(
             f"--distractors must be between 0 and {MAX_DISTRACTORS} (one per colour), got {distractors}"
         )
+    if hold_steps < 0:
+        problems.append(f"--hold_steps must be >= 0, got {hold_steps}")
     if problems:
         raise ValueError("; ".join(problems) + ". Nothing was generated; fix the arguments and rerun.")
 

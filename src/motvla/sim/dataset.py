@@ -172,6 +172,7 @@ def build_task_data(
     vqa_stride: int = 2,
     control_mode: str | None = None,
     distractors: int = 0,
+    hold_steps: int = 0,
     until_kept: bool = False,
     max_attempts: int | None = None,
     progress: bool = True,
@@ -181,7 +182,8 @@ def build_task_data(
 
     With ``distractors``, that many distractor cubes are in every scene (:mod:`motvla.sim.envs`) and the
     task's directory is ``<out>/<Env>-<N>Distractors-vK`` (:func:`motvla.sim.envs.distractor_env_id`); the
-    manifests record the setting as ``scene``. Robot-scene descriptions are written for the tasks
+    manifests record the setting as ``scene``. ``hold_steps`` frames of holding still end every demo
+    (:func:`motvla.sim.demos.demo_episode`; recorded in the manifests where set). Robot-scene descriptions are written for the tasks
     :mod:`motvla.sim.scenes` has a layout for, with no distractors (they are not in the privileged state).
 
     ``until_kept``: ``episodes`` (and ``val_episodes``) count the demos *kept*: seeds are attempted, in order and in
@@ -203,6 +205,8 @@ def build_task_data(
 
     spec = task(env_id)
     check_distractors(distractors)
+    if hold_steps < 0:
+        raise ValueError(f"hold_steps must be >= 0, got {hold_steps}")
     control_mode = control_mode or spec.control_mode
     root = Path(out) / distractor_env_id(env_id, distractors)
     n_val = val_episodes if val_episodes is not None else max(1, round(0.1 * episodes))
@@ -231,8 +235,9 @@ def build_task_data(
                 # only where set: a key added to every manifest would make the shards already written stale
                 **({"targets": list(spec.targets)} if spec.targets else {}),
                 **({"scene": scene_record(distractors)} if distractors else {}),
+                **({"hold_steps": hold_steps} if hold_steps else {}),
             }
-            maker = demo_maker(env_id, start, image_size, control_mode, distractors)
+            maker = demo_maker(env_id, start, image_size, control_mode, distractors, hold_steps)
             m, attempted = _write_demos(
                 root / "episodes" / split, maker, n, settings, until_kept, max_attempts, workers, pool,
                 f"{env_id} demos ({split})", progress,

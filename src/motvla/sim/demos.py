@@ -249,12 +249,17 @@ def demo_episode(
     image_size: int,
     control_mode: str | None = None,
     distractors: int = 0,
+    hold_steps: int = 0,
 ) -> Episode | Skip:
     """Demonstration ``index`` (seed ``seed_start + index``): planned, converted, rendered, labelled.
 
     ``control_mode`` defaults to the task's (:attr:`motvla.sim.tasks.TaskSpec.control_mode`); ``distractors``
     cubes are added to the scene (:mod:`motvla.sim.envs`). A language-steered task's episode names the target
-    its seed drew in its motion steps and prompts.
+    its seed drew in its motion steps and prompts. ``hold_steps`` frames of :func:`hold_action` are recorded
+    after the planner's last action (labelled with the last motion step): the planner stops once the task is
+    solved, often with the arm still moving, so without them a policy never sees what to do once there, while
+    an evaluation episode runs on and scores its last step (``success_at_end``; PickCube's success needs the
+    robot still).
     """
     from mani_skill.trajectory.utils.actions.conversion import from_pd_joint_pos
 
@@ -293,6 +298,10 @@ def demo_episode(
         from_pd_joint_pos(control_mode, planned.actions, ori, tgt)
     if not tgt.success_once:
         return Skip(f"replay in {control_mode} did not succeed")
+    if hold_steps:
+        hold = hold_action(control_mode, tgt.frames[-1][1])
+        for _ in range(hold_steps):
+            tgt.step(hold)
     rgb, robot, priv, extra = (np.stack(x) for x in zip(*(f[0] for f in tgt.frames), strict=True))
     actions = np.stack([f[1] for f in tgt.frames])
     planned_step = np.asarray([f[2] for f in tgt.frames])
@@ -318,8 +327,25 @@ def demo_episode(
     )
 
 
+def hold_action(control_mode: str, last: np.ndarray) -> np.ndarray:
+    """The action that keeps the arm where it is after ``last``: a delta controller's zero motion with the
+    gripper as ``last`` left it (the gripper is the last dimension, an absolute command); an absolute
+    controller's ``last`` again."""
+    last = np.asarray(last, np.float32).reshape(-1)
+    if "delta" not in control_mode:
+        return last.copy()
+    hold = np.zeros_like(last)
+    hold[-1] = last[-1]
+    return hold
+
+
 def demo_maker(
-    env_id: str, seed_start: int, image_size: int, control_mode: str | None = None, distractors: int = 0
+    env_id: str,
+    seed_start: int,
+    image_size: int,
+    control_mode: str | None = None,
+    distractors: int = 0,
+    hold_steps: int = 0,
 ):
     """A picklable ``make(i)`` for :func:`motvla.data.shards.write_shards` (worker processes)."""
     return partial(
@@ -329,6 +355,7 @@ def demo_maker(
         image_size=image_size,
         control_mode=control_mode,
         distractors=distractors,
+        hold_steps=hold_steps,
     )
 
 
