@@ -33,6 +33,7 @@ from typing import Any
 from motvla.ablation import StepRunner, set_dotted
 from motvla.locks import write_json_atomic
 from motvla.manipulation import read_results, result_cell
+from motvla.sim.intervals import mcnemar
 
 VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "recipe": ("as shipped: keypoints, +-3 px shifts, aux object-pose loss", {}),
@@ -140,17 +141,6 @@ class RecipeRun(StepRunner):
         return {"env_id": self.env_id, "steps": self.steps, "episodes": self.episodes,
                 "train_episodes": self.train_episodes or self.episodes, "rows": rows,
                 "seconds": self.seconds, "wall_seconds_this_call": round(time.perf_counter() - t0, 1)}  # fmt: skip
-
-
-def mcnemar(only_a: int, only_b: int) -> float:
-    """The exact two-sided McNemar p-value of paired outcomes: ``only_a`` seeds won by one side alone, ``only_b``
-    by the other (a binomial test of the discordant pairs at 1/2)."""
-    from math import comb
-
-    n = only_a + only_b
-    if n == 0:
-        return 1.0
-    return min(1.0, 2 * sum(comb(n, i) for i in range(min(only_a, only_b) + 1)) / 2**n)
 
 
 def paired(res: dict[str, Any], base: str = "recipe") -> list[str]:

@@ -310,3 +310,50 @@ def test_the_visual_recipe_variants_differ_from_the_shipped_file_only_in_their_p
     with pytest.raises(ValueError, match=r"\[750\] are not saved: the stage file saves every 500 steps"):
         vr.RecipeRun(out=tmp_path / "bad", curve=(750,), **kw)()
     assert not (tmp_path / "bad" / "recipe").exists()  # refused before the fit
+
+
+def test_the_hold_still_benchmark_changes_only_the_demos(tmp_path, monkeypatch):
+    """benchmarks/hold_still.py: the held demos are made from the seeds of the given data's demos (its manifests'
+    counts, with --val_episodes kept), and the two stage files differ only in their data and run paths; held or
+    distractor demos given as the baseline are refused."""
+    import importlib.util
+    import json
+    import sys
+    from pathlib import Path
+
+    import yaml
+
+    root = Path(__file__).parents[1]
+    spec = importlib.util.spec_from_file_location("hold_still", root / "benchmarks" / "hold_still.py")
+    hs = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "hold_still", hs)
+    spec.loader.exec_module(hs)
+    eps = tmp_path / "data" / "maniskill" / "PickCube-v1" / "episodes"
+    for split, seeds in (("train", [0, 54]), ("val", [500_000, 500_006])):
+        (eps / split).mkdir(parents=True)
+        (eps / split / "manifest.json").write_text(json.dumps({"seeds": seeds, "seed_start": seeds[0]}))
+    logs: list[str] = []
+    hs.HoldRun(out=tmp_path / "out", data=str(tmp_path / "data"), steps=9, dry_run=True, log=logs.append)()
+    (data,) = [line for line in logs if "data/hold30" in line]
+    assert "--episodes 60 --val_episodes 6 --hold_steps 30" in data
+    made, held = (
+        flat(yaml.safe_load((tmp_path / "out" / "configs" / f"{n}-fit.yaml").read_text()))
+        for n in ("as_made", "hold")
+    )
+    assert made["data.init_args.train"] == str(eps / "train")
+    assert held["data.init_args.train"] == str(tmp_path / "out/data/PickCube-v1/episodes/train")
+    assert made["trainer.max_steps"] == held["trainer.max_steps"] == 9
+    differ = {k for k in made.keys() | held.keys() if made.get(k) != held.get(k)}
+    assert differ == {"data.init_args.train", "data.init_args.val", "trainer.default_root_dir"} | {
+        k for k in differ if k.startswith(("trainer.logger.", "trainer.callbacks"))
+    }
+    assert not any(k.startswith("model.") for k in differ)
+    (eval_line,) = [line for line in logs if "eval/unseen" in line]
+    assert (
+        "as_made/fit/checkpoints/last.ckpt, " in eval_line and "hold/fit/checkpoints/last.ckpt]" in eval_line
+    )
+    (eps / "train" / "manifest.json").write_text(
+        json.dumps({"seeds": [0, 54], "seed_start": 0, "hold_steps": 30})
+    )
+    with pytest.raises(ValueError, match="holds demos with hold_steps or distractors"):
+        hs.HoldRun(out=tmp_path / "o2", data=str(tmp_path / "data"), dry_run=True, log=logs.append)()

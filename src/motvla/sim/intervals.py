@@ -1,4 +1,4 @@
-"""Confidence intervals of success rates."""
+"""Confidence intervals of success rates, and the paired test of two policies played on the same seeds."""
 
 from __future__ import annotations
 
@@ -24,3 +24,13 @@ def newcombe(k1: int, n1: int, k2: int, n2: int, z: float = 1.96) -> tuple[float
     (l1, u1), (l2, u2) = wilson(k1, n1, z), wilson(k2, n2, z)
     d = p1 - p2
     return (d, d - math.sqrt((p1 - l1) ** 2 + (u2 - p2) ** 2), d + math.sqrt((u1 - p1) ** 2 + (p2 - l2) ** 2))
+
+
+def mcnemar(only_a: int, only_b: int) -> float:
+    """The exact two-sided McNemar p-value of paired outcomes: ``only_a`` seeds won by one side alone, ``only_b``
+    by the other (a binomial test of the discordant pairs at 1/2). Two policies played on the same seeds are
+    compared by it more sharply than by their two intervals, which ignore that the seeds are shared."""
+    n = only_a + only_b
+    if n == 0:
+        return 1.0
+    return min(1.0, 2 * sum(math.comb(n, i) for i in range(min(only_a, only_b) + 1)) / 2**n)
