@@ -184,7 +184,45 @@ def markdown(res: dict[str, Any]) -> str:
             if cells.get(key):
                 pts = ", ".join(f"{p['step']}: {cell(p)}" for p in cells[key])
                 curves.append(f"{v} on the {key.split('_')[0]} seeds by step: {pts}")
-    return "\n".join([*lines, "", *paired(res), *(["", *curves] if curves else [])])
+    pairs = paired(res)
+    return "\n".join([*lines, *(["", *pairs] if pairs else []), *(["", *curves] if curves else [])])
+
+
+def curve_figure(res: dict[str, Any], path: Path) -> bool:
+    """success_once (with its Wilson interval) and success_at_end against the training step, one line per variant
+    and seed set that has a curve (``--curve``), with the unseen figure at the last step; False when none has."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.2, 3.4))
+    drawn = False
+    for i, (v, cells) in enumerate(res["rows"].items()):
+        pts = cells.get("train_curve")
+        if not pts:
+            continue
+        drawn = True
+        x = [p["step"] for p in pts]
+        y = [p["success_once"] for p in pts]
+        err = [[p["success_once"] - p["ci"][0] for p in pts], [p["ci"][1] - p["success_once"] for p in pts]]
+        ax.errorbar(x, y, yerr=err, color=f"C{i}", marker="o", capsize=3, label=f"{v}: training seeds")
+        ax.plot(x, [p["success_at_end"] for p in pts], color=f"C{i}", ls=":", label=f"{v}: same, at end")
+        if cells.get("unseen"):
+            u = cells["unseen"]
+            ax.errorbar([res["steps"]], [u["success_once"]], color=f"C{i}", marker="s", capsize=3,
+                        yerr=[[u["success_once"] - u["ci"][0]], [u["ci"][1] - u["success_once"]]],
+                        ls="none", mfc="white", label=f"{v}: unseen seeds")  # fmt: skip
+    if drawn:
+        ax.set_xlabel("training step")
+        ax.set_ylabel("success_once (95% CI)")
+        ax.set_ylim(0, 1.05)
+        ax.set_title(f"{res['env_id']}, visual policy", fontsize=9)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return drawn
 
 
 def main() -> None:
@@ -217,6 +255,8 @@ def main() -> None:
     md = markdown(res)
     print(md)
     (run.out / "recipe.md").write_text(md + "\n")
+    if curve_figure(res, run.out / "recipe_curve.png"):
+        print(f"learning curve: {run.out / 'recipe_curve.png'}")
     write_json_atomic(run.out / "recipe.json", res)
 
 
