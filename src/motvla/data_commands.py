@@ -128,8 +128,8 @@ def maniskill(
         distractors: small cubes of other colours added to every scene (0-5, :mod:`motvla.sim.envs`); the
             task's directory is then ``<out>/<Env>-<N>Distractors-vK``.
         hold_steps: frames of holding still recorded after each demo's last planned action (zero motion, the
-            gripper kept; recorded in the manifests): the planner stops with the arm still moving, and an
-            evaluation episode goes on and scores its last step (success_at_end).
+            gripper kept; recorded in the manifests): the planner stops on success, so no demo shows what comes
+            after, while an evaluation episode goes on and scores its last step (success_at_end).
         until_kept: --episodes (and --val_episodes) count the demos kept, not the seeds attempted: seeds are tried
             until that many succeeded (PegInsertionSide's planner succeeds on about a third); the summary reports
             the yield either way.

@@ -257,7 +257,7 @@ def demo_episode(
     cubes are added to the scene (:mod:`motvla.sim.envs`). A language-steered task's episode names the target
     its seed drew in its motion steps and prompts. ``hold_steps`` frames of :func:`hold_action` are recorded
     after the planner's last action (labelled with the last motion step): the planner stops once the task is
-    solved, often with the arm still moving, so without them a policy never sees what to do once there, while
+    solved (for PickCube with the arm already still), so without them a policy never sees what to do once there, while
     an evaluation episode runs on and scores its last step (``success_at_end``; PickCube's success needs the
     robot still).
     """
