@@ -1,11 +1,24 @@
+import os
 import warnings
 
 import pytest
 import torch
 
+from helpers import artifacts
+from helpers.shared import build_once
 from motvla.model.prompting import load_tokenizer
 
 warnings.filterwarnings("ignore", message=".*flex_attention.*")
+
+
+def pytest_configure(config):
+    """Under pytest-xdist (scripts/test.sh runs 2 workers on this 2-core machine) each worker and the processes its
+    tests start compute on one thread, so the workers do not oversubscribe the cores (MOTVLA_TEST_THREADS to
+    change it)."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        threads = os.environ.get("MOTVLA_TEST_THREADS", "1")
+        os.environ["OMP_NUM_THREADS"] = threads
+        torch.set_num_threads(int(threads))
 
 
 def flat(d, prefix=""):
@@ -35,6 +48,33 @@ def make_trainer(root, max_steps, **kw):
 @pytest.fixture(scope="session")
 def tokenizer():
     return load_tokenizer()
+
+
+# ------------------------------------------------------------------ artifacts built once per run (helpers/shared.py)
+
+
+@pytest.fixture(scope="session")
+def data(tmp_path_factory):
+    """Stage-2 shards: 4 training and 2 held-out demo-like episodes with PickCube-v1's dimensions."""
+    return build_once(tmp_path_factory, "ae_data", artifacts.write_ae_data)
+
+
+@pytest.fixture(scope="session")
+def stage1(tmp_path_factory):
+    """A stage-1 checkpoint of the debug preset after 2 steps with the state token (what stage 2 loads)."""
+    return build_once(tmp_path_factory, "stage1", artifacts.train_stage1) / "last.ckpt"
+
+
+@pytest.fixture(scope="session")
+def shapes(tmp_path_factory):
+    """Procedural VQA shards: 96 training, 32 held-out samples."""
+    return build_once(tmp_path_factory, "shapes", artifacts.write_shapes)
+
+
+@pytest.fixture(scope="session")
+def features(tmp_path_factory, stage1):
+    """Episodes for the multi-process stage-2 runs and their h^DE cache under ``stage1`` (``episodes``, ``features``)."""
+    return build_once(tmp_path_factory, "features", lambda d: artifacts.write_features(d, stage1))
 
 
 @pytest.fixture(autouse=True)

@@ -9,124 +9,16 @@ import torch
 import yaml
 
 from conftest import flat, make_trainer
+from helpers.artifacts import EXTRA_LAYOUT, PROMPTS, demo_like_episode
+from helpers.artifacts import write_episodes as _episodes
 from motvla.cli import main
-from motvla.data import EpisodeDataModule, write_shards
-from motvla.data.formats import EPISODE_FORMAT, VQA_FORMAT, Episode
-from motvla.data.procedural import procedural_sample
-from motvla.data.stats import compute_episode_stats
+from motvla.data import EpisodeDataModule
 from motvla.model.action_expert import ActionExpert, ActionExpertConfig
 from motvla.policy import Policy
 from motvla.stages.ae_dp import ActionExpertDP
-from motvla.stages.checkpointing import AtomicCheckpointIO
-from motvla.stages.de_sft import DomainExpertSFT
 from motvla.stages.features import cache_features
 
 ROOT = Path(__file__).parents[1]
-STEPS = ["Move toward the red cube.", "Grasp the red cube.", "Pick it up and move it to the green goal."]
-PROMPTS = ["Pick up the red cube and move it to the green goal.", "Lift the red cube to the green target."]
-
-
-def demo_like_episode(i: int, T: int = 12, hw: int = 64) -> Episode:
-    """A smooth synthetic trajectory with PickCube's dimensions (robot state 25, privileged 42, actions 4)."""
-    rng = np.random.default_rng(i)
-    t = np.linspace(0, 1, T)[:, None]
-    phase = rng.uniform(0, np.pi)
-    actions = np.concatenate([np.sin(2 * np.pi * t + phase + k) for k in range(4)], 1).astype(np.float32)
-    state = (np.cumsum(actions, 0) @ rng.normal(size=(4, 25))).astype(np.float32)
-    # the privileged part carries what determines the next actions (phase and progress), as object poses do
-    priv = np.concatenate([state, np.full((T, 9), phase, np.float32), np.repeat(t, 8, 1)], 1).astype(
-        np.float32
-    )
-    return Episode(
-        key=f"demo-{i:03d}",
-        rgb=rng.integers(0, 255, (T, hw, hw, 3), dtype=np.uint8),
-        state=state,
-        actions=actions,
-        step=np.minimum((t[:, 0] * 3).astype(np.int64), 2),
-        step_texts=STEPS,
-        task_prompts=PROMPTS,
-        env_id="PickCube-v1",
-        control_mode="pd_ee_delta_pos",
-        seed=i,
-        success=True,
-        privileged=priv,
-        # PickCube's image-mode extra: is_grasped, the tcp pose (the state's last 7), the goal (fixed per episode)
-        extra=np.concatenate([np.zeros((T, 1)), state[:, 18:25], np.full((T, 3), phase)], 1).astype(
-            np.float32
-        ),
-    )
-
-
-EXTRA_LAYOUT = {"keys": ["is_grasped", "tcp_pose", "goal_pos"], "dims": [1, 7, 3]}
-
-
-def _episodes(path, n, start=0, **kw):
-    write_shards(
-        path,
-        lambda i: demo_like_episode(start + i, **kw),
-        n,
-        fmt=EPISODE_FORMAT,
-        prefix="demo",
-        samples_per_shard=2,
-        progress=False,
-        extra={
-            "env_id": "PickCube-v1",
-            "control_mode": "pd_ee_delta_pos",
-            "image_size": 64,
-            "prompts": PROMPTS,
-            "extra_layout": EXTRA_LAYOUT,
-        },
-    )
-    compute_episode_stats(path, progress=False)
-    return path
-
-
-@pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    d = tmp_path_factory.mktemp("ae")
-    _episodes(d / "train", 4)
-    _episodes(d / "val", 2, start=100)
-    return d
-
-
-@pytest.fixture(scope="module")
-def stage1(tmp_path_factory):
-    """A stage-1 checkpoint of the debug preset after 2 steps (the shape of what stage 2 loads), with the state
-    token of stages/de_sft.yaml, trained on robot VQA of demo-like episodes and procedural VQA."""
-    from motvla.data import Source, VQADataModule
-    from motvla.data.stats import RunningStats
-    from motvla.sim.demos import episode_vqa_samples
-
-    d = tmp_path_factory.mktemp("stage1")
-    eps = [demo_like_episode(i) for i in range(4)]
-    robot = [s for ep in eps for s in episode_vqa_samples(ep, 2, [0])]
-    stats = RunningStats()
-    for ep in eps:
-        stats.update(ep.state)
-    write_shards(
-        d / "robot", lambda i: robot[i], len(robot), fmt=VQA_FORMAT, progress=False,
-        extra={"state_stats": stats.to_dict()},
-    )  # fmt: skip
-    write_shards(
-        d / "vqa",
-        lambda i: procedural_sample(i, split="train", image_size=32),
-        32,
-        fmt=VQA_FORMAT,
-        samples_per_shard=32,
-        progress=False,
-    )
-    dm = VQADataModule(
-        train=[Source(str(d / "vqa")), Source(str(d / "robot"))],
-        batch_size=8,
-        num_workers=0,
-        samples_per_epoch=16,
-        state_dim=25,
-    )
-    trainer = _trainer(d, 2, plugins=[AtomicCheckpointIO()])
-    module = DomainExpertSFT(lr=1e-3, warmup_steps=1, total_steps=2, model_overrides={"state_dim": 25})
-    trainer.fit(module, datamodule=dm)
-    trainer.save_checkpoint(d / "last.ckpt")
-    return d / "last.ckpt"
 
 
 def _trainer(root, max_steps, **kw):

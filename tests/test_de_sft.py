@@ -16,28 +16,12 @@ from conftest import make_trainer
 from motvla.cli import main
 from motvla.data import Source, VQADataModule, write_shards
 from motvla.data.formats import VQA_FORMAT, VQASample
-from motvla.data.procedural import procedural_sample
 from motvla.data.vqa import IGNORE, batch_layout
 from motvla.inference.checkpoints import load_stage1
 from motvla.stages.checkpointing import AtomicCheckpointIO
 from motvla.stages.de_sft import DomainExpertSFT
 
 ROOT = Path(__file__).parents[1]
-
-
-@pytest.fixture(scope="module")
-def shapes(tmp_path_factory):
-    d = tmp_path_factory.mktemp("shapes")
-    for split, n in (("train", 96), ("val", 32)):
-        write_shards(
-            d / split,
-            lambda i, split=split: procedural_sample(i, split=split, image_size=32),
-            n,
-            fmt=VQA_FORMAT,
-            samples_per_shard=32,
-            progress=False,
-        )
-    return d
 
 
 STATE_DIM = 25  # the width stages/de_sft.yaml reads (the Panda's robot state)

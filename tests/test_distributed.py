@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
-from tests.test_ae_dp import stage1
 
+from helpers.shared import build_once
 from motvla.data import write_shards
 from motvla.data.formats import VQA_FORMAT
 from motvla.data.procedural import procedural_sample
@@ -116,6 +116,8 @@ def test_a_wedged_collective_ends_with_a_message_instead_of_hanging():
 # ------------------------------------------------------------------------ #15: strategies as configuration
 
 STRATEGIES = ("ddp", "deepspeed_zero2", "deepspeed_zero3", "fsdp2")
+# the tests that read _resumed's runs go to one pytest-xdist worker, which makes them once
+RESUMED = pytest.mark.xdist_group("resumed")
 
 
 def _stage1_yaml(tmp_path, steps: int) -> Path:
@@ -133,19 +135,12 @@ def _stage1_yaml(tmp_path, steps: int) -> Path:
     return cfg
 
 
-def _stage2_yaml(tmp_path, stage1: Path, steps: int) -> Path:
+def _stage2_yaml(tmp_path, features: Path, stage1: Path, steps: int) -> Path:
     """Stage 2 as shipped (images, h^DE from a feature cache: the scale path) on demo-like episodes, a tiny
-    expert, batches of 4."""
-    from tests.test_ae_dp import _episodes, _stage_yaml
+    expert, batches of 4. ``features``: the shared episodes and their cache (conftest's ``features``)."""
+    from tests.test_ae_dp import _stage_yaml
 
-    from motvla.stages.features import cache_features
-
-    data = tmp_path / "episodes"
-    _episodes(data / "train", 4)
-    _episodes(data / "val", 1, start=100, T=13)
-    for split in ("train", "val"):
-        cache_features(stage1, data / split, tmp_path / "features" / split, progress=False)
-    cfg = _stage_yaml(tmp_path, tmp_path / "features", stage1, steps)
+    cfg = _stage_yaml(tmp_path, features / "features", stage1, steps)
     c = yaml.safe_load(cfg.read_text())
     c["model"]["init_args"].update(hde="cache", warmup_steps=1)  # steps that move the weights from the first
     c["data"]["init_args"].update(use_hde=True, prompt_choice="first")
@@ -212,16 +207,28 @@ def test_stage1_trains_under_each_strategy_fragment(strategy, tmp_path):
 
 
 @pytest.mark.distributed
-@pytest.mark.parametrize("strategy", STRATEGIES)
-def test_stage2_trains_under_each_strategy_fragment(strategy, stage1, tmp_path):
+@pytest.mark.parametrize(
+    "strategy",
+    ["deepspeed_zero2", *(pytest.param(s, marks=RESUMED) for s in ("ddp", "deepspeed_zero3", "fsdp2"))],
+)
+def test_stage2_trains_under_each_strategy_fragment(strategy, stage1, features, tmp_path_factory, tmp_path):
     """Stage 2 (the action expert over a feature cache) under each fragment: the expert's parameters and AdamW
     moments split in two under ZeRO-3 / FSDP2 (moments also under ZeRO-2), and the checkpoint's EMA weights
-    (gathered whole from the shards) are the same on both processes and resume under another strategy."""
+    (gathered whole from the shards) are the same on both processes and resume under another strategy.
+
+    Under DDP, ZeRO-3 and FSDP2 what is measured is the resumed half of the cut-and-resume runs (steps 3-4, after
+    the optimizer and the shards were restored from step 2's checkpoint), which the resume comparison runs anyway;
+    ZeRO-2, which that comparison does not run, trains 4 steps of its own."""
     if strategy.startswith("deepspeed"):
         pytest.importorskip(
             "deepspeed", reason="the deepspeed extra (scripts/setup.sh installs it by default)"
         )
-    a, b = _strategy_run(tmp_path, strategy, cfg=_stage2_yaml(tmp_path, stage1, 4))
+    if strategy == "deepspeed_zero2":
+        run = tmp_path
+        a, b = _strategy_run(tmp_path, strategy, cfg=_stage2_yaml(tmp_path, features, stage1, 4))
+    else:
+        run = _resumed(tmp_path_factory, strategy, stage1, features) / "ae_dp"
+        a, b = _reports(run)
     assert a["global_step"] == b["global_step"] == 4
     total, trainable = a["total_params"], a["trainable_params"]
     assert trainable == total  # the action expert trains whole
@@ -233,15 +240,15 @@ def test_stage2_trains_under_each_strategy_fragment(strategy, stage1, tmp_path):
             assert 0.45 * total <= r["local_params"] <= 0.55 * total, (strategy, r["local_params"], total)
     else:
         assert a["local_params"] == b["local_params"] == total
-    assert all(map(math.isfinite, a["losses"] + b["losses"]))
+    assert a["losses"] and all(map(math.isfinite, a["losses"] + b["losses"]))
     from motvla.inference.checkpoints import read_checkpoint
 
-    meta = read_checkpoint(tmp_path / "ckpt" / "last.ckpt")["motvla"]
+    meta = read_checkpoint(run / "ckpt" / "last.ckpt")["motvla"]
     ema = meta["ema_state_dict"]
     assert sum(v.numel() for v in ema.values()) == total  # whole tensors, not this process's part
     from motvla.policy import Policy
 
-    policy = Policy.from_checkpoint(tmp_path / "ckpt" / "last.ckpt")
+    policy = Policy.from_checkpoint(run / "ckpt" / "last.ckpt")
     assert sum(p.numel() for p in policy.expert.parameters()) == total
 
 
@@ -269,9 +276,11 @@ def _fixed_batch_fit(strategy: str, devices: int, tmp_path) -> dict:
     return json.loads(out.read_text())
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def single_process(tmp_path_factory):
-    return _fixed_batch_fit("single", 1, tmp_path_factory.mktemp("single"))
+    """The one-process run the four strategies are compared with, made once per test run (also under xdist)."""
+    d = build_once(tmp_path_factory, "single_process", lambda d: _fixed_batch_fit("single", 1, d))
+    return json.loads((d / "single.json").read_text())
 
 
 @pytest.mark.distributed
@@ -302,9 +311,12 @@ def _fit_on_2(cfg: Path, strategy: str, cwd: Path, *extra: str) -> subprocess.Co
     return subprocess.run(argv, capture_output=True, text=True, timeout=600, cwd=cwd, env=env)
 
 
-def _cut_and_resume(tmp_path, strategy: str, stage: str, stage1: Path) -> tuple[dict, dict]:
-    """2 steps of a stage under ``strategy`` on 2 processes, saved; then ``--ckpt_path last`` to step 4. Returns
-    the consolidated checkpoints at step 2 and at step 4.
+def _cut_and_resume(d: Path, strategy: str, stage: str, stage1: Path, features: Path, rollout: bool) -> None:
+    """2 steps of a stage under ``strategy`` on 2 processes, saved; then ``--ckpt_path last`` to step 4. Writes the
+    consolidated checkpoint at step 2 to ``d/at2.pt`` (step 4's is ``d/ckpt/last.ckpt``) and what each process holds
+    after the resumed run to ``d/report`` (:class:`shard_report.ShardReport`). Stage 2 validates on all 13 windows
+    of its one held-out shard (uneven over 2 processes) and, with ``rollout``, rolls the policy out on ManiSkill at
+    the end of the resumed run (the rollout callback under the strategy).
 
     In fp32 (``32-true``) whatever the stage file says: on a CPU with native bf16 the file's ``bf16-mixed`` is
     kept, and DeepSpeed's bf16 casts the module to bf16 before its fp32 master copy is made, so a ZeRO run starts
@@ -313,28 +325,54 @@ def _cut_and_resume(tmp_path, strategy: str, stage: str, stage1: Path) -> tuple[
     save and load, which is what these runs compare."""
     from motvla.inference.checkpoints import read_checkpoint
 
-    tmp_path.mkdir(parents=True)
-    cfg = _stage1_yaml(tmp_path, 4) if stage == "de_sft" else _stage2_yaml(tmp_path, stage1, 4)
+    cfg = _stage1_yaml(d, 4) if stage == "de_sft" else _stage2_yaml(d, features, stage1, 4)
+    c = yaml.safe_load(cfg.read_text())
+    report = {"class_path": "shard_report.ShardReport", "init_args": {"out": str(d / "report")}}
+    c["trainer"]["callbacks"].append(report)
+    if stage == "ae_dp":
+        c["trainer"]["limit_val_batches"] = None
+    cfg.write_text(yaml.safe_dump(c))
     fp32 = "--trainer.precision=32-true"
-    r = _fit_on_2(cfg, strategy, tmp_path, "--trainer.max_steps=2", fp32)
+    r = _fit_on_2(cfg, strategy, d, "--trainer.max_steps=2", fp32)
     assert r.returncode == 0, r.stderr[-5000:]
-    at2 = read_checkpoint(tmp_path / "ckpt" / "last.ckpt")
-    r = _fit_on_2(cfg, strategy, tmp_path, "--ckpt_path=last", fp32)
+    at2 = read_checkpoint(d / "ckpt" / "last.ckpt")
+    torch.save({"global_step": at2["global_step"], "state_dict": at2["state_dict"]}, d / "at2.pt")
+    if rollout:
+        c["trainer"]["callbacks"].append(
+            {"class_path": "motvla.callbacks.rollout.RolloutEvaluation",
+             "init_args": {"num_episodes": 1, "max_steps": 4, "every_n_validations": 0, "video_episodes": 0,
+                           "progress": False}}
+        )  # fmt: skip
+        c["model"]["init_args"]["num_inference_steps"] = 2
+        cfg.write_text(yaml.safe_dump(c))
+    r = _fit_on_2(cfg, strategy, d, "--ckpt_path=last", fp32)
     assert r.returncode == 0, r.stderr[-5000:]
-    return at2, read_checkpoint(tmp_path / "ckpt" / "last.ckpt")
 
 
-@pytest.fixture(scope="module")
-def ddp_resumed(stage1, tmp_path_factory):
-    """The reference: the same cut and resume under DDP, whose checkpoint is one file loaded strictly."""
-    d = tmp_path_factory.mktemp("ddp_resumed")
-    out = {stage: _cut_and_resume(d / stage, "ddp", stage, stage1) for stage in ("de_sft", "ae_dp")}
-    return {**out, "de_sft_ckpt": d / "de_sft" / "ckpt" / "last.ckpt"}
+def _resumed(tmp_path_factory, strategy: str, stage1: Path, features: Path) -> Path:
+    """Both stages cut and resumed under ``strategy`` (:func:`_cut_and_resume`: ``<dir>/de_sft``, ``<dir>/ae_dp``),
+    run once per test run: the resume comparison, stage 2's strategy test, the rollout under sharding and the
+    held-out split over processes all read these runs (12 launches of 2 processes instead of 19)."""
+    import importlib.util
+
+    rollout = strategy != "ddp" and importlib.util.find_spec("mani_skill") is not None
+
+    def build(d: Path) -> None:
+        for stage in ("de_sft", "ae_dp"):
+            (d / stage).mkdir()
+            _cut_and_resume(d / stage, strategy, stage, stage1, features, rollout and stage == "ae_dp")
+
+    return build_once(tmp_path_factory, f"resumed-{strategy}", build)
+
+
+def _reports(run: Path) -> list[dict]:
+    return [json.loads((run / "report" / f"rank{k}.json").read_text()) for k in range(2)]
 
 
 @pytest.mark.distributed
+@RESUMED
 @pytest.mark.parametrize("strategy", ("deepspeed_zero3", "fsdp2"))
-def test_sharded_checkpoints_resume_at_their_step(strategy, stage1, ddp_resumed, tmp_path):
+def test_sharded_checkpoints_resume_at_their_step(strategy, stage1, features, tmp_path_factory, tmp_path):
     """Stage 1 and stage 2 under a sharding strategy: 2 steps saved as a sharded directory, then resumed with
     ``--ckpt_path last`` to step 4, ending where the same cut and resume under DDP ends (weights, optimizer
     moments and schedule restored from the shards as from DDP's file).
@@ -347,14 +385,18 @@ def test_sharded_checkpoints_resume_at_their_step(strategy, stage1, ddp_resumed,
     and 15x below a step, so a resume that lost its weights (the loads are not strict: the frozen base is in no
     checkpoint) or its optimizer's moments fails."""
     pytest.importorskip("deepspeed", reason="the deepspeed extra (scripts/setup.sh installs it by default)")
-    from motvla.inference.checkpoints import sharded_format
+    from motvla.inference.checkpoints import read_checkpoint, sharded_format
 
+    runs = _resumed(tmp_path_factory, strategy, stage1, features)
+    ref = _resumed(tmp_path_factory, "ddp", stage1, features)
     for stage in ("de_sft", "ae_dp"):
-        at2, got = _cut_and_resume(tmp_path / stage, strategy, stage, stage1)
-        assert sharded_format(tmp_path / stage / "ckpt" / "last.ckpt") == (
+        at2 = torch.load(runs / stage / "at2.pt", weights_only=True)
+        got = read_checkpoint(runs / stage / "ckpt" / "last.ckpt")
+        assert sharded_format(runs / stage / "ckpt" / "last.ckpt") == (
             "deepspeed" if strategy.startswith("deep") else "dcp"
         )
-        ref2, want = ddp_resumed[stage]
+        ref2 = torch.load(ref / stage / "at2.pt", weights_only=True)
+        want = read_checkpoint(ref / stage / "ckpt" / "last.ckpt")
         assert at2["global_step"] == 2 and got["global_step"] == want["global_step"] == 4, stage
         assert set(got["state_dict"]) == set(want["state_dict"]) == set(at2["state_dict"]), stage
         assert got["state_dict"], stage
@@ -370,8 +412,8 @@ def test_sharded_checkpoints_resume_at_their_step(strategy, stage1, ddp_resumed,
     from motvla.cli import main
 
     hidden = []
-    for ckpt, out in ((tmp_path / "de_sft" / "ckpt" / "last.ckpt", tmp_path / "export"),
-                      (ddp_resumed["de_sft_ckpt"], tmp_path / "export_ddp")):  # fmt: skip
+    for ckpt, out in ((runs / "de_sft" / "ckpt" / "last.ckpt", tmp_path / "export"),
+                      (ref / "de_sft" / "ckpt" / "last.ckpt", tmp_path / "export_ddp")):  # fmt: skip
         main(["export", "--ckpt", str(ckpt), "--out", str(out)])
         hidden.append(fast_hidden(MoTVLA.from_pretrained(out)))
     torch.testing.assert_close(hidden[0], hidden[1], rtol=1e-3, atol=1e-4)
@@ -532,32 +574,23 @@ def test_stage1_from_a_weight_directory_trains_built_into_the_shards(strategy, t
 
 @pytest.mark.sim
 @pytest.mark.distributed
+@RESUMED
 @pytest.mark.parametrize("strategy", ("fsdp2", "deepspeed_zero3"))
-def test_stage2_rolls_out_on_maniskill_at_fit_end_under_sharded_strategies(strategy, stage1, tmp_path):
+def test_stage2_rolls_out_on_maniskill_at_fit_end_under_sharded_strategies(
+    strategy, stage1, features, tmp_path_factory
+):
     """The rollout callback under ZeRO-3 / FSDP2: every process gathers the EMA weights whole (a gather on rank 0
-    alone would hang), rank 0 rolls the policy out on ManiSkill and logs the success rate, and both processes end."""
+    alone would hang), rank 0 rolls the policy out on ManiSkill and logs the success rate, and both processes end.
+    The run is the resumed stage-2 run of the cut-and-resume comparison, which carries the callback."""
     if strategy.startswith("deepspeed"):
         pytest.importorskip(
             "deepspeed", reason="the deepspeed extra (scripts/setup.sh installs it by default)"
         )
     pytest.importorskip("mani_skill", reason="the sim extra (scripts/setup.sh installs it by default)")
-    cfg = _stage2_yaml(tmp_path, stage1, 2)
-    c = yaml.safe_load(cfg.read_text())
-    rollout = {
-        "num_episodes": 1,
-        "max_steps": 4,
-        "every_n_validations": 0,
-        "video_episodes": 0,
-        "progress": False,
-    }
-    c["trainer"]["callbacks"].append(
-        {"class_path": "motvla.callbacks.rollout.RolloutEvaluation", "init_args": rollout}
-    )
-    c["model"]["init_args"]["num_inference_steps"] = 2
-    cfg.write_text(yaml.safe_dump(c))
-    a, b = _strategy_run(tmp_path, strategy, steps=2, cfg=cfg)
-    assert a["global_step"] == b["global_step"] == 2
-    rows = [r for f in tmp_path.rglob("metrics.csv") for r in csv.DictReader(f.open())]
+    run = _resumed(tmp_path_factory, strategy, stage1, features) / "ae_dp"
+    a, b = _reports(run)
+    assert a["global_step"] == b["global_step"] == 4
+    rows = [r for f in run.rglob("metrics.csv") for r in csv.DictReader(f.open())]
     logged = [r for r in rows if r.get("rollout/PickCube-v1/success_once")]
     assert len(logged) == 1, [k for k in (rows[0] if rows else {}) if k.startswith("rollout")]
     assert float(logged[0]["rollout/PickCube-v1/errors"]) == 0

@@ -5,8 +5,7 @@ import json
 
 import pytest
 import torch
-from tests.test_ae_dp import data, stage1  # noqa: F401 (fixtures)
-from tests.test_de_sft import PROBE_IMAGE, _dm, shapes  # noqa: F401 (fixtures)
+from tests.test_de_sft import PROBE_IMAGE, _dm
 
 from conftest import make_trainer
 from motvla import MoTVLA
@@ -23,7 +22,7 @@ def fast_hidden(model, state=None):
     return out.hidden
 
 
-def test_export_of_stage1_reloads_strictly_with_the_live_models_outputs(shapes, tmp_path):  # noqa: F811
+def test_export_of_stage1_reloads_strictly_with_the_live_models_outputs(shapes, tmp_path):
     module = DomainExpertSFT(lr=3e-3, warmup_steps=1, model_overrides={"state_dim": 0})
     trainer = make_trainer(tmp_path, 3, limit_val_batches=0, plugins=[AtomicCheckpointIO()])
     trainer.fit(module, datamodule=_dm(shapes))
@@ -41,7 +40,7 @@ def test_export_of_stage1_reloads_strictly_with_the_live_models_outputs(shapes, 
     assert not torch.allclose(fast_hidden(fresh.model), live)
 
 
-def test_export_of_stage2_is_a_policy_directory(data, stage1, tmp_path):  # noqa: F811
+def test_export_of_stage2_is_a_policy_directory(data, stage1, tmp_path):
     from tests.test_ae_dp import _stage_yaml
 
     from motvla.policy import Policy

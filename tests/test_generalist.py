@@ -59,6 +59,10 @@ def _last_checkpoint(root):
     return ModelCheckpoint(dirpath=root / "ckpt", save_last=True, save_top_k=0)
 
 
+# the tests that read `stage0` (60 steps) run on one pytest-xdist worker, which trains it once
+STAGE0 = pytest.mark.xdist_group("stage0")
+
+
 @pytest.fixture(scope="module")
 def stage0(shapes, tmp_path_factory):
     """Stage 0 for 60 steps, with the expert's side and the generalist's weights before it."""
@@ -70,6 +74,7 @@ def stage0(shapes, tmp_path_factory):
     return module, ckpt, before, root
 
 
+@STAGE0
 def test_stage0_trains_exactly_the_generalist_side_and_its_loss_goes_down(stage0):
     module, _, before, _ = stage0
     groups = module.model.parameter_groups()
@@ -105,6 +110,7 @@ def test_stage0_refuses_motion_steps_fast_answers_and_the_expert(shapes, tmp_pat
         GeneralistPretrain(trainable=["generalist", "queries"])
 
 
+@STAGE0
 def test_stage1_starts_from_the_stage0_generalist_with_the_expert_mirrored(stage0, shapes, tmp_path):
     module0, ckpt, _, _ = stage0
     stage1 = DomainExpertSFT(preset=None, generalist_ckpt=str(ckpt), model_overrides={"num_queries": 16})

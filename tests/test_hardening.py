@@ -7,11 +7,11 @@ import shutil
 import pytest
 import torch
 import yaml
-from tests.test_ae_dp import SMALL, data, stage1
+from tests.test_ae_dp import SMALL
 from tests.test_ae_dp import _dm as stage2_dm
 from tests.test_ae_dp import _stage_yaml as stage2_yaml
 from tests.test_ae_dp import _trainer as stage2_trainer
-from tests.test_de_sft import _fit_cli, _stage_yaml, shapes
+from tests.test_de_sft import _fit_cli, _stage_yaml
 
 from motvla.cli import main
 from motvla.inference.checkpoints import UnsafeCheckpointError, load_stage1, read_checkpoint
