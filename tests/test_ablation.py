@@ -1,6 +1,7 @@
 """`motvla ablate`: the table from a grid's outputs, and a small grid through every variant's stages (resumable)."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -87,17 +88,37 @@ def test_a_variant_outside_the_grid_is_named(tmp_path):
 @pytest.fixture(scope="module")
 def data_root(tmp_path_factory):
     """The layout of `motvla data default` with synthetic demos (both tasks' privileged layouts)."""
-    return _grid_data(tmp_path_factory.mktemp("grid_data"))
+    return _grid_data(tmp_path_factory.mktemp("grid_data"), val_frames=8)  # the grid scores all of it 7 times
 
 
-def _grid_data(root):
+def run_without_meteor(ran: list):
+    """A ``run`` for StepRunner that records each command and runs it in this process, with METEOR off in the
+    stage file's ReasoningMetrics (it starts a JVM per run, 5-10 s; tests/test_metrics.py checks the scores)."""
+    from motvla.cli import main
+
+    def run(argv):
+        ran.append(argv)
+        if "--config" in argv:
+            path = Path(argv[argv.index("--config") + 1])
+            cfg = yaml.safe_load(path.read_text())
+            for cb in cfg.get("trainer", {}).get("callbacks") or []:
+                if cb["class_path"].endswith("ReasoningMetrics"):
+                    cb["init_args"] = {**(cb.get("init_args") or {}), "meteor": False}
+            path.write_text(yaml.safe_dump(cfg, sort_keys=False))
+        main(argv)
+
+    return run
+
+
+def _grid_data(root, val_frames=24):
+    """``val_frames``: the held-out episodes' length (the held-out robot and scene VQA is one sample per 2 frames)."""
     for split, n in (("train", 48), ("val", 16)):
         write_shards(root / "shapes" / split, lambda i, s=split: procedural_sample(i, split=s, image_size=32), n,
                      fmt=VQA_FORMAT, samples_per_shard=64, progress=False)  # fmt: skip
     for env_id in ("PickCube-v1", "StackCube-v1"):
         spec, d = task(env_id), root / "maniskill" / env_id
         for split, seeds in (("train", range(4)), ("val", range(100, 102))):
-            eps = [_episode(env_id, s, T=24) for s in seeds]
+            eps = [_episode(env_id, s, T=24 if split == "train" else val_frames) for s in seeds]
             write_shards(d / "episodes" / split, lambda i, e=eps: e[i], len(eps), fmt=EPISODE_FORMAT,
                          samples_per_shard=2, progress=False,
                          extra={"env_id": env_id, "split": split, "image_size": 32, "control_mode": spec.control_mode,
@@ -114,13 +135,8 @@ def _grid_data(root):
 
 @pytest.mark.slow
 def test_a_small_grid_runs_every_variant_through_its_stages_and_resumes(data_root, tmp_path):
-    from motvla.cli import main
-
     ran = []
-
-    def run(argv):
-        ran.append(argv)
-        main(argv)
+    run = run_without_meteor(ran)
 
     csv = f"trainer.logger={{class_path: lightning.pytorch.loggers.CSVLogger, init_args: {{save_dir: {tmp_path}/csv}}}}"
     small = (csv, "trainer.limit_val_batches=1", "data.init_args.num_workers=0",

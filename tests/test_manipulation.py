@@ -184,7 +184,7 @@ def test_table_run_end_to_end_from_real_rollouts_of_tiny_policies_and_resumes(tm
     """Two tasks x two methods, each trained 2 steps on synthetic demos and rolled out in ManiSkill on 2 seeds: the
     table and the figure are written from those rollouts, and a rerun runs nothing."""
     pytest.importorskip("mani_skill")
-    from tests.test_ablation import _grid_data
+    from tests.test_ablation import _grid_data, run_without_meteor
 
     from motvla.manipulation import TableRun
 
@@ -194,11 +194,7 @@ def test_table_run_end_to_end_from_real_rollouts_of_tiny_policies_and_resumes(tm
             "{}"
         )  # the demos are complete: none generated
     ran = []
-
-    def run(argv):
-        ran.append(argv)
-        main(argv)
-
+    run = run_without_meteor(ran)
     csv = f"trainer.logger={{class_path: lightning.pytorch.loggers.CSVLogger, init_args: {{save_dir: {tmp_path}/csv}}}}"
     small = (csv, "trainer.limit_val_batches=1", "data.init_args.num_workers=0", "data.init_args.batch_size=4",
              "data.init_args.samples_per_epoch=16", "model.init_args.warmup_steps=1")  # fmt: skip

@@ -17,7 +17,7 @@ import torch.multiprocessing as mp
 
 
 def _run(rank: int, kind: str, out: str, hp: dict) -> None:
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=os.environ.get("MOTVLA_TEST_PORT", "29533"))
+    os.environ.update(MASTER_ADDR="127.0.0.1")  # MASTER_PORT: a free port the parent chose (__main__)
     os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE="2")
     dist.init_process_group("gloo", rank=rank, world_size=2)
     from torch.distributed.device_mesh import init_device_mesh
@@ -67,4 +67,9 @@ def _run(rank: int, kind: str, out: str, hp: dict) -> None:
 
 
 if __name__ == "__main__":
+    import socket
+
+    with socket.socket() as s:  # a free port, so that runs beside this one (pytest-xdist) do not collide
+        s.bind(("127.0.0.1", 0))
+        os.environ["MASTER_PORT"] = str(s.getsockname()[1])
     mp.spawn(_run, args=(sys.argv[1], sys.argv[2], json.loads(sys.argv[3])), nprocs=2)
