@@ -153,9 +153,7 @@ def _strategy_run(tmp_path, strategy: str, steps: int = 4, cfg: Path | None = No
     returns each rank's :class:`shard_report.ShardReport`."""
     cfg = cfg or _stage1_yaml(tmp_path, steps)
     c = yaml.safe_load(cfg.read_text())
-    c["trainer"]["callbacks"].append(
-        {"class_path": "shard_report.ShardReport", "init_args": {"out": str(tmp_path / "report")}}
-    )
+    c["trainer"]["callbacks"].append(_report_callback(tmp_path))
     c["trainer"]["max_steps"] = steps
     cfg.write_text(yaml.safe_dump(c))
     extra = [f"--config={ROOT / 'configs' / 'strategy' / f'{strategy}.yaml'}"]
@@ -171,7 +169,17 @@ def _strategy_run(tmp_path, strategy: str, steps: int = 4, cfg: Path | None = No
     argv += ["--trainer.accelerator=cpu", "--trainer.devices=2"]
     r = subprocess.run(argv, capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)
     assert r.returncode == 0, r.stderr[-5000:]
-    return [json.loads((tmp_path / "report" / f"rank{k}.json").read_text()) for k in range(2)]
+    return _reports(tmp_path)
+
+
+def _report_callback(run: Path) -> dict:
+    """The :class:`shard_report.ShardReport` entry of a stage file, writing ``run/report/rank<k>.json``."""
+    return {"class_path": "shard_report.ShardReport", "init_args": {"out": str(run / "report")}}
+
+
+def _reports(run: Path) -> list[dict]:
+    """Each rank's :class:`shard_report.ShardReport` of the run in ``run``."""
+    return [json.loads((run / "report" / f"rank{k}.json").read_text()) for k in range(2)]
 
 
 ROOT = Path(__file__).parents[1]
@@ -327,8 +335,7 @@ def _cut_and_resume(d: Path, strategy: str, stage: str, stage1: Path, features: 
 
     cfg = _stage1_yaml(d, 4) if stage == "de_sft" else _stage2_yaml(d, features, stage1, 4)
     c = yaml.safe_load(cfg.read_text())
-    report = {"class_path": "shard_report.ShardReport", "init_args": {"out": str(d / "report")}}
-    c["trainer"]["callbacks"].append(report)
+    c["trainer"]["callbacks"].append(_report_callback(d))
     if stage == "ae_dp":
         c["trainer"]["limit_val_batches"] = None
     cfg.write_text(yaml.safe_dump(c))
@@ -351,8 +358,8 @@ def _cut_and_resume(d: Path, strategy: str, stage: str, stage1: Path, features: 
 
 def _resumed(tmp_path_factory, strategy: str, stage1: Path, features: Path) -> Path:
     """Both stages cut and resumed under ``strategy`` (:func:`_cut_and_resume`: ``<dir>/de_sft``, ``<dir>/ae_dp``),
-    run once per test run: the resume comparison, stage 2's strategy test, the rollout under sharding and the
-    held-out split over processes all read these runs (12 launches of 2 processes instead of 19)."""
+    run once per test run: the resume comparison, stage 2's strategy test (DDP, ZeRO-3, FSDP2) and the rollout
+    under sharding all read these runs (12 launches of 2 processes instead of 19)."""
     import importlib.util
 
     rollout = strategy != "ddp" and importlib.util.find_spec("mani_skill") is not None
@@ -363,10 +370,6 @@ def _resumed(tmp_path_factory, strategy: str, stage1: Path, features: Path) -> P
             _cut_and_resume(d / stage, strategy, stage, stage1, features, rollout and stage == "ae_dp")
 
     return build_once(tmp_path_factory, f"resumed-{strategy}", build)
-
-
-def _reports(run: Path) -> list[dict]:
-    return [json.loads((run / "report" / f"rank{k}.json").read_text()) for k in range(2)]
 
 
 @pytest.mark.distributed
