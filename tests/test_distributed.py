@@ -212,6 +212,8 @@ def test_stage1_trains_under_each_strategy_fragment(strategy, tmp_path):
     assert all(map(math.isfinite, a["losses"] + b["losses"]))
     if strategy in ("deepspeed_zero3", "fsdp2"):
         _planner_agrees(tmp_path, strategy, a)
+    if strategy.startswith("deepspeed"):
+        _consolidates_as_zero_to_fp32(tmp_path / "ckpt" / "last.ckpt")
 
 
 @pytest.mark.distributed
@@ -252,12 +254,34 @@ def test_stage2_trains_under_each_strategy_fragment(strategy, stage1, features, 
     from motvla.inference.checkpoints import read_checkpoint
 
     meta = read_checkpoint(run / "ckpt" / "last.ckpt")["motvla"]
+    if strategy.startswith("deepspeed"):
+        _consolidates_as_zero_to_fp32(run / "ckpt" / "last.ckpt")
     ema = meta["ema_state_dict"]
     assert sum(v.numel() for v in ema.values()) == total  # whole tensors, not this process's part
     from motvla.policy import Policy
 
     policy = Policy.from_checkpoint(run / "ckpt" / "last.ckpt")
     assert sum(p.numel() for p in policy.expert.parameters()) == total
+
+
+def _consolidates_as_zero_to_fp32(ckpt: Path) -> None:
+    """motvla's consolidation of a ZeRO directory (its files read with the safe loader) gives DeepSpeed's
+    ``zero_to_fp32`` result (which unpickles them unsafely: run here on motvla's own checkpoint), tensor for tensor
+    and bit for bit."""
+    import contextlib
+    import io
+
+    from deepspeed.utils.zero_to_fp32 import get_fp32_state_dict_from_zero_checkpoint
+
+    from motvla.inference.checkpoints import read_checkpoint
+
+    got = read_checkpoint(ckpt)["state_dict"]
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        want = get_fp32_state_dict_from_zero_checkpoint(str(ckpt), exclude_frozen_parameters=True)
+    want = {k.removeprefix("_forward_module."): v for k, v in want.items()}
+    assert got and set(got) == set(want), set(got) ^ set(want)
+    for k, v in want.items():
+        assert got[k].dtype == v.dtype and got[k].shape == v.shape and torch.equal(got[k], v), k
 
 
 def _planner_agrees(tmp_path, strategy: str, measured: dict) -> None:

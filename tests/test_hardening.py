@@ -94,6 +94,150 @@ def test_resume_never_runs_a_crafted_checkpoint(shapes, tmp_path, capsys):
     assert not marker.exists()
 
 
+# ----------------------------------------------------------------- #33 item 1: crafted sharded checkpoint dirs
+
+
+def _zero_dir(real, out, marker=None, payload_in=None, tag="checkpoint"):
+    """A DeepSpeed ZeRO-2 directory (one process) holding the stage-1 checkpoint ``real``: the files and keys
+    DeepSpeed 0.19 writes (``latest``, model states with ``param_shapes``, the fp32 partition in the optimizer
+    states). With ``payload_in`` ("states" / "optim") that file carries a payload that runs when unpickled."""
+    ck = torch.load(real, weights_only=False)  # ours, trusted
+    sd = ck.pop("state_dict")
+    states = {
+        **ck, "module": {}, "buffer_names": [], "shared_params": {}, "frozen_param_shapes": None,
+        "param_shapes": [{f"_forward_module.{k}": v.shape for k, v in sd.items()}],
+        "dp_world_size": 1, "ds_version": "0.19.8",
+    }  # fmt: skip
+    flat = torch.cat([v.float().reshape(-1) for v in sd.values()])
+    optim = {"optimizer_state_dict": {"zero_stage": 2, "partition_count": 1,
+                                      "single_partition_of_fp32_groups": [flat]}}  # fmt: skip
+    if payload_in == "states":
+        states["note"] = _Payload(marker)
+    elif payload_in == "optim":
+        optim["note"] = _Payload(marker)
+    d = out / tag
+    d.mkdir(parents=True)
+    torch.save(states, d / "mp_rank_00_model_states.pt")
+    torch.save(optim, d / "zero_pp_rank_0_mp_rank_00_optim_states.pt")
+    return sd
+
+
+def _zero_tag_escape(real, out, marker):
+    """``latest`` names ``sub/checkpoint`` (clean: what the check reads); ``checkpoint`` beside it carries the
+    payload (what a loader given the tag's last component reads)."""
+    _zero_dir(real, out, tag="sub/checkpoint")
+    _zero_dir(real, out, marker, "states")
+    (out / "latest").write_text("sub/checkpoint")
+    return out
+
+
+def _dcp_dir(real, out, marker=None, payload_under=None):
+    """A torch distributed checkpoint as FSDP2's strategy writes it (``.metadata``, ``*.distcp``, ``meta.pt``)
+    holding the stage-1 checkpoint ``real``; with ``payload_under`` ("state_dict" / "optimizer_0") a pickled entry
+    there carries a payload."""
+    import torch.distributed.checkpoint as dcp
+
+    ck = torch.load(real, weights_only=False)  # ours, trusted
+    state = {"state_dict": dict(ck.pop("state_dict"))}
+    if payload_under:
+        state.setdefault(payload_under, {})["note"] = _Payload(marker)
+    out.mkdir(parents=True)
+    dcp.save(state, checkpoint_id=out, no_dist=True)
+    torch.save(ck, out / "meta.pt")
+    return out
+
+
+def test_the_crafted_sharded_layouts_run_code_when_read_as_torch_and_deepspeed_read_them(stage1, tmp_path):
+    """The controls: DeepSpeed's converter, torch's distributed-checkpoint reader and Lightning's resume reader
+    each run the payload of one layout below, so the refusals that follow could fail."""
+    import contextlib
+    import io
+    import warnings
+
+    from deepspeed.utils.zero_to_fp32 import get_fp32_state_dict_from_zero_checkpoint
+    from lightning.fabric.strategies.fsdp import _distributed_checkpoint_load
+    from torch.distributed.checkpoint.state_dict_loader import _load_state_dict_from_keys
+
+    for k, read in enumerate((
+        lambda m: get_fp32_state_dict_from_zero_checkpoint(str(_zero_tag_escape(stage1, tmp_path / "a", m)),
+                                                           tag="checkpoint"),
+        lambda m: _load_state_dict_from_keys({"state_dict"}, checkpoint_id=_dcp_dir(stage1, tmp_path / "b", m,
+                                                                                      "state_dict")),
+        lambda m: _distributed_checkpoint_load({"optimizer_0": {"note": None}},
+                                               _dcp_dir(stage1, tmp_path / "c", m, "optimizer_0")),
+    )):  # fmt: skip
+        marker = tmp_path / f"ran{k}"
+        with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            with contextlib.suppress(Exception):  # what matters is that the payload ran while reading
+                read(marker)
+        assert marker.exists(), k
+
+
+def test_no_load_path_runs_a_crafted_sharded_checkpoint(stage1, tmp_path, monkeypatch, capsys):
+    """Every reader of a checkpoint directory (read_checkpoint under reason, chat, export, the feature cache,
+    stage 2's backbone and a stage-2 checkpoint's recorded backbone; the strategies' resume) refuses each crafted
+    layout and runs nothing: a tag leading elsewhere, a pickled entry under a DCP model state, a pickled entry of
+    an optimizer state read at resume, and a file whose payload the file check did not see (a file replaced
+    between the check and the load: the check is switched off, the load alone must hold)."""
+    from motvla.policy import _load_backbone
+
+    marker = tmp_path / "ran"
+    escape = _zero_tag_escape(stage1, tmp_path / "escape.ckpt", marker)
+    dcp_model = _dcp_dir(stage1, tmp_path / "dcp_model.ckpt", marker, "state_dict")
+    for d in (escape, dcp_model):
+        with pytest.raises(UnsafeCheckpointError, match="refused to load"):
+            read_checkpoint(d)
+        with pytest.raises(UnsafeCheckpointError):  # reason --checkpoint, cache-features, stage 2's backbone
+            load_stage1(d)
+        with pytest.raises(
+            UnsafeCheckpointError
+        ):  # a stage-2 checkpoint's recorded backbone (evaluate, serve)
+            _load_backbone(str(d), None)
+        with pytest.raises(SystemExit) as e:
+            main(["reason", "Pick up the cube.", "--checkpoint", str(d)])
+        assert e.value.code == 2 and "refused to load" in capsys.readouterr().err
+    assert not marker.exists()
+    from motvla.strategies import _safe_distributed_checkpoint_load
+
+    with pytest.raises(UnsafeCheckpointError, match=r"'optimizer_0\.note'"):  # FSDP2Strategy's resume reader
+        _safe_distributed_checkpoint_load(
+            {"optimizer_0": {"note": None}}, _dcp_dir(stage1, tmp_path / "dcp_optim", marker, "optimizer_0")
+        )
+    late = tmp_path / "late"
+    _zero_dir(stage1, late, marker, "optim")
+    (late / "latest").write_text("checkpoint")
+    monkeypatch.setattr(torch.serialization, "get_unsafe_globals_in_checkpoint", lambda f: [])
+    with pytest.raises(UnsafeCheckpointError):
+        read_checkpoint(late)
+    from deepspeed.runtime.checkpoint_engine.torch_checkpoint_engine import TorchCheckpointEngine
+
+    from motvla.strategies import _SafeReads
+
+    with pytest.raises(UnsafeCheckpointError):  # DeepSpeedStrategy's resume: the engine's reads
+        _SafeReads(TorchCheckpointEngine()).load(
+            str(late / "checkpoint" / "zero_pp_rank_0_mp_rank_00_optim_states.pt")
+        )
+    assert not marker.exists()
+
+
+def test_the_crafted_layouts_without_payload_load_as_the_checkpoint_file(stage1, tmp_path):
+    """The layouts above are real checkpoints: without the payload each reads back the file's tensors exactly
+    (so the refusals are of the payload, not of a layout motvla cannot read)."""
+    want = read_checkpoint(stage1)["state_dict"]
+    zero = tmp_path / "zero"
+    _zero_dir(stage1, zero)
+    (zero / "latest").write_text("checkpoint")
+    for d in (zero, _dcp_dir(stage1, tmp_path / "dcp")):
+        got = read_checkpoint(d)
+        assert set(got["state_dict"]) == set(want)
+        for k, v in want.items():
+            assert torch.equal(got["state_dict"][k], v.float()), k
+        assert got["motvla"]["stage"] == "de_sft"
+    _, meta = load_stage1(zero)
+    assert meta["trained_hash"] == load_stage1(stage1)[1]["trained_hash"]
+
+
 # ------------------------------------------------------------------------------------------ item 4: resume
 
 

@@ -21,12 +21,12 @@ Preset = Literal["debug", "small", "0.5b", "7b"]
 
 
 def _load_model(checkpoint: str | None, preset: str):
-    """A save_pretrained directory, a stage-1 checkpoint file (``.ckpt``: its backbone), or a random preset."""
+    """A save_pretrained directory, a stage-1 checkpoint (a ``.ckpt`` file, or the directory a sharding strategy
+    writes: its backbone), or a random preset."""
     from motvla import MoTVLA
+    from motvla.inference.checkpoints import load_stage1, sharded_format
 
-    if checkpoint and checkpoint.endswith(".ckpt"):
-        from motvla.inference.checkpoints import load_stage1
-
+    if checkpoint and (checkpoint.endswith(".ckpt") or sharded_format(checkpoint)):
         return load_stage1(checkpoint)[0]
     if checkpoint:
         if not Path(checkpoint).is_dir():

@@ -130,8 +130,34 @@ class DeepSpeedStrategy(_LightningDeepSpeed):
         return Zero3Build(self.config, self.remote_device) if self.zero_stage_3 else None
 
     def load_checkpoint(self, checkpoint_path, weights_only=None) -> dict[str, Any]:
-        # DeepSpeed unpickles its files with weights_only=False: look at every file first (#14's guarantee)
-        return _checked_load(super().load_checkpoint, self, checkpoint_path, weights_only)
+        # DeepSpeed's engine unpickles its files with weights_only=False: look at every file first (#14's
+        # guarantee), then have the engine read them with the safe loader (what is read is what was checked)
+        engine = self.deepspeed_engine
+        if engine is None:
+            return _checked_load(super().load_checkpoint, self, checkpoint_path, weights_only)
+        inner = engine.checkpoint_engine
+        engine.checkpoint_engine = _SafeReads(inner)
+        try:
+            return _checked_load(super().load_checkpoint, self, checkpoint_path, weights_only)
+        finally:
+            engine.checkpoint_engine = inner
+
+
+class _SafeReads:
+    """A DeepSpeed checkpoint engine whose ``load`` reads with
+    :func:`motvla.inference.checkpoints.safe_deepspeed_load` (weights_only, DeepSpeed's own types allowed); saving
+    and everything else is the engine's own."""
+
+    def __init__(self, inner: Any) -> None:
+        self._inner = inner
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)
+
+    def load(self, path, map_location=None):
+        from motvla.inference.checkpoints import safe_deepspeed_load
+
+        return safe_deepspeed_load(path, map_location)
 
 
 class FSDP2Strategy(ModelParallelStrategy):
@@ -156,7 +182,16 @@ class FSDP2Strategy(ModelParallelStrategy):
         super().setup_environment()
 
     def load_checkpoint(self, checkpoint_path, weights_only=None) -> dict[str, Any]:
-        return _checked_load(super().load_checkpoint, self, checkpoint_path, weights_only)
+        # torch's distributed checkpoint unpickles its byte entries (the optimizer's param_groups) with
+        # weights_only=False: Lightning's reader is given the planner that reads them safely
+        import lightning.fabric.strategies.model_parallel as lightning_mp
+
+        read = lightning_mp._distributed_checkpoint_load
+        lightning_mp._distributed_checkpoint_load = _safe_distributed_checkpoint_load
+        try:
+            return _checked_load(super().load_checkpoint, self, checkpoint_path, weights_only)
+        finally:
+            lightning_mp._distributed_checkpoint_load = read
 
     def sharded_build(self) -> FSDP2Build:
         """How a stage builds a model read from weight directories straight into the FSDP2 shards."""
@@ -176,6 +211,16 @@ def _checked_load(load, strategy, checkpoint_path, weights_only) -> dict[str, An
     if path.is_dir():
         check_sharded_checkpoint(path)
     return load(path, weights_only)
+
+
+def _safe_distributed_checkpoint_load(module_state: dict[str, Any], path) -> None:
+    """Lightning's ``_distributed_checkpoint_load`` with :func:`motvla.inference.checkpoints.safe_load_planner`."""
+    from torch.distributed.checkpoint import load
+
+    from motvla.inference.checkpoints import dcp_errors, safe_load_planner
+
+    with dcp_errors():
+        load(module_state, checkpoint_id=path, planner=safe_load_planner())
 
 
 def _config_path(path: str | os.PathLike) -> str:

@@ -10,6 +10,8 @@ fingerprint and fills in the trained tensors.
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import hashlib
 import os
 from pathlib import Path
@@ -87,7 +89,7 @@ def safe_types() -> list[Any]:
     ]
 
 
-def safe_load(path: str | os.PathLike, map_location: str = "cpu") -> Any:
+def safe_load(path: str | os.PathLike, map_location: Any = "cpu", mmap: bool = False) -> Any:
     """``torch.load`` with ``weights_only=True`` and :func:`safe_types` allow-listed: tensors, containers and the
     listed types are rebuilt; any other global in the pickle (a crafted ``__reduce__``) raises
     :class:`UnsafeCheckpointError` naming it, and nothing of the file runs."""
@@ -95,7 +97,7 @@ def safe_load(path: str | os.PathLike, map_location: str = "cpu") -> Any:
 
     try:
         with torch.serialization.safe_globals(safe_types()):
-            return torch.load(path, map_location=map_location, weights_only=True)
+            return torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
     except pickle.UnpicklingError as e:
         try:
             names = torch.serialization.get_unsafe_globals_in_checkpoint(path)
@@ -143,8 +145,25 @@ def sharded_format(path: str | os.PathLike) -> str | None:
 
 
 def _deepspeed_tag_dir(p: Path) -> Path:
-    tag = (p / "latest").read_text().strip() if (p / "latest").is_file() else "checkpoint"
+    """The directory of a DeepSpeed checkpoint's tag (``latest``'s text): one path component inside ``p``. A tag
+    such as ``../x`` or ``sub/x`` would make what is checked and what DeepSpeed or a converter loads differ."""
+    try:
+        tag = (p / "latest").read_text().strip() if (p / "latest").is_file() else "checkpoint"
+    except (OSError, UnicodeDecodeError) as e:
+        raise CorruptCheckpointError(
+            f"cannot read the DeepSpeed checkpoint's tag {p / 'latest'} ({e}). {_FIX}"
+        ) from e
+    if not tag or tag in (".", "..") or any(c in tag for c in "/\\\0") or len(tag) > 255:
+        raise UnsafeCheckpointError(
+            f"refused to load {p}: its 'latest' file names the tag {tag[:80]!r}, which is not one directory name "
+            "inside the checkpoint, so what is checked and what is loaded could differ. Nothing in it was read. A "
+            "DeepSpeed checkpoint's 'latest' holds its tag's directory name (e.g. 'checkpoint')."
+        )
     d = p / tag
+    if d.resolve().parent != p.resolve():
+        raise UnsafeCheckpointError(
+            f"refused to load {p}: its tag directory {d} leads out of it (to {d.resolve()}). Nothing in it was read."
+        )
     if not d.is_dir() or not any(d.glob("*model_states.pt")):
         raise CorruptCheckpointError(f"the DeepSpeed checkpoint {p} has no model states under {d}. {_FIX}")
     return d
@@ -242,7 +261,7 @@ def _deepspeed_model_states(d: Path) -> str:
     return sorted(f.name for f in d.glob("*model_states.pt"))[0]
 
 
-def _safe_load_with(path: Path, extra: tuple[str, ...]) -> Any:
+def _safe_load_with(path: Path, extra: tuple[str, ...], map_location: Any = "cpu", mmap: bool = False) -> Any:
     import importlib
 
     types = []
@@ -250,7 +269,109 @@ def _safe_load_with(path: Path, extra: tuple[str, ...]) -> Any:
         module, name = g.rsplit(".", 1)
         types.append(getattr(importlib.import_module(module), name))
     with torch.serialization.safe_globals(types):
-        return safe_load(path)
+        return safe_load(path, map_location=map_location, mmap=mmap)
+
+
+def safe_deepspeed_load(path: str | os.PathLike, map_location: Any = None) -> Any:
+    """One file of a DeepSpeed ZeRO checkpoint, read as :func:`safe_load` reads a file, with
+    :data:`DEEPSPEED_GLOBALS` allowed: what :class:`motvla.strategies.DeepSpeedStrategy` has DeepSpeed's engine
+    read its files with when it resumes (DeepSpeed's own reader unpickles anything)."""
+    return _safe_load_with(Path(path), DEEPSPEED_GLOBALS, map_location or "cpu")
+
+
+def _zero_rank(f: Path) -> int:
+    import re
+
+    m = re.search(r"zero_pp_rank_(\d+)_", f.name)
+    return int(m.group(1)) if m else 0
+
+
+def _consolidate_zero(d: Path, states: dict[str, Any]) -> dict[str, torch.Tensor]:
+    """The trained parameters (fp32) and buffers of a ZeRO-1/2/3 checkpoint directory ``d`` (one tag), whole:
+    each process's fp32 master partition (its ``*_optim_states.pt``) read with the safe loader and put back
+    together by the layout rank 0's model states record (``param_shapes``). DeepSpeed's ``zero_to_fp32`` computes
+    the same tensors (checked tensor for tensor on motvla's 2-process ZeRO-2 / ZeRO-3 checkpoints) but unpickles
+    its files with ``weights_only=False``. Frozen parameters are not in it (the strategies exclude them)."""
+    import math
+
+    optim = sorted(d.glob("*_optim_states.pt"), key=_zero_rank)
+    if not optim:
+        raise CorruptCheckpointError(f"the DeepSpeed checkpoint {d} holds no *_optim_states.pt files. {_FIX}")
+
+    def corrupt(what: str) -> CorruptCheckpointError:
+        return CorruptCheckpointError(
+            f"the DeepSpeed checkpoint {d} is not one ZeRO checkpoint: {what}. {_FIX}"
+        )
+
+    try:
+        shapes = [dict(g) for g in states["param_shapes"]]
+        buffer_names = set(states.get("buffer_names") or ())
+        module = states.get("module") or {}
+        shared = dict(states.get("shared_params") or {})
+        flats, stage, world = [], None, None
+        for f in optim:
+            osd = _safe_load_with(f, DEEPSPEED_GLOBALS, mmap=True)["optimizer_state_dict"]
+            stage, count = int(osd["zero_stage"]), osd["partition_count"]
+            world = max(count) if isinstance(count, list) else int(count)
+            key = "fp32_flat_groups" if stage == 3 else "single_partition_of_fp32_groups"
+            flats.append([torch.as_tensor(g).reshape(-1) for g in osd[key]])
+            paddings = osd.get("param_alignment_paddings")
+    except (KeyError, TypeError, AttributeError, ValueError) as e:
+        raise corrupt(f"{type(e).__name__}: {e}") from e
+    if world != len(optim):
+        raise corrupt(f"written by {world} processes, {len(optim)} optimizer-state files")
+    for s in shapes:
+        for name, shape in s.items():
+            if not isinstance(name, str) or any(not isinstance(n, int) or n < 0 for n in shape):
+                raise corrupt(f"the parameter {name!r} has the shape {shape!r}")
+    sd: dict[str, torch.Tensor] = {
+        k: (v.float() if v.is_floating_point() else v)
+        for k, v in module.items()
+        if k in buffer_names and isinstance(v, torch.Tensor)
+    }
+    if stage == 3:
+        # every parameter split evenly over the processes (padded to a multiple of them): process r's flat groups,
+        # joined, hold each parameter's r-th part one after the other
+        joined = [torch.cat(f) for f in flats]
+        avail = joined[0].numel()
+        if any(j.numel() != avail for j in joined):
+            raise corrupt("the processes' partitions differ in size")
+        offset = 0
+        for name, shape in ((k, v) for s in shapes for k, v in s.items()):
+            numel = math.prod(shape)
+            part = math.ceil(numel / world)
+            if offset + part > avail:
+                raise corrupt(f"the partitions hold {avail * world} elements, fewer than the parameters need")
+            sd[name] = torch.cat([j[offset : offset + part] for j in joined])[:numel].view(shape).clone()
+            offset += part
+        if offset != avail:
+            raise corrupt(f"the parameters use {offset * world} of the partitions' {avail * world} elements")
+    else:
+        # a parameter group is one flat vector split into consecutive slices, one per process; its parameters lie
+        # in it one after the other (with alignment padding after each where recorded)
+        if len({len(f) for f in flats}) != 1 or len(flats[0]) != len(shapes):
+            raise corrupt(
+                f"{len(shapes)} parameter groups but {[len(f) for f in flats]} partitions per process"
+            )
+        align = 2 * world  # DeepSpeed pads each group's vector to a multiple of twice the processes
+        for g, group in enumerate(shapes):
+            full = torch.cat([f[g] for f in flats])
+            pads = paddings[g] if paddings is not None else [0] * len(group)
+            if len(pads) != len(group):
+                raise corrupt(f"group {g} records {len(pads)} paddings for {len(group)} parameters")
+            offset = 0
+            for (name, shape), pad in zip(group.items(), pads, strict=True):
+                numel = math.prod(shape)
+                if offset + numel > full.numel():
+                    raise corrupt(f"group {g} holds {full.numel()} elements, fewer than its parameters need")
+                sd[name] = full[offset : offset + numel].view(shape).clone()
+                offset += numel + int(pad)
+            if align * math.ceil(offset / align) != align * math.ceil(full.numel() / align):
+                raise corrupt(f"group {g}'s parameters use {offset} of its {full.numel()} elements")
+    for name, source in shared.items():
+        if source in sd:
+            sd[name] = sd[source]
+    return sd
 
 
 def _read_sharded(p: Path, weights: bool) -> dict[str, Any]:
@@ -261,26 +382,103 @@ def _read_sharded(p: Path, weights: bool) -> dict[str, Any]:
     if kind == "dcp":
         ckpt = loaded
         if weights:
-            import warnings
-
-            from torch.distributed.checkpoint.state_dict_loader import _load_state_dict_from_keys
-
-            with warnings.catch_warnings():  # "assuming the intent is to load in a single process": it is
-                warnings.simplefilter("ignore", UserWarning)
-                ckpt["state_dict"] = _load_state_dict_from_keys({"state_dict"}, checkpoint_id=p)["state_dict"]
+            ckpt["state_dict"] = _dcp_state_dict(p)
         return ckpt
     d = _deepspeed_tag_dir(p)
     ckpt = {k: v for k, v in loaded.items() if k not in _DEEPSPEED_KEYS}
     if weights:
-        import contextlib
-        import io
-
-        from deepspeed.utils.zero_to_fp32 import get_fp32_state_dict_from_zero_checkpoint
-
-        with contextlib.redirect_stdout(io.StringIO()):  # it prints per-tensor progress
-            sd = get_fp32_state_dict_from_zero_checkpoint(str(p), tag=d.name, exclude_frozen_parameters=True)
+        sd = _consolidate_zero(d, loaded)
         ckpt["state_dict"] = {k.removeprefix("_forward_module."): v for k, v in sd.items()}
     return ckpt
+
+
+def _dcp_state_dict(p: Path) -> dict[str, Any]:
+    """The ``state_dict`` entry of a torch distributed checkpoint, whole, in this one process. Its entries are all
+    tensors in motvla's checkpoints (the optimizer's are elsewhere); a pickled (byte) entry under it is refused by
+    name before anything is read, and any byte entry read goes through :func:`safe_load_planner`."""
+    import warnings
+
+    import torch.distributed.checkpoint as dcp
+    from torch.distributed.checkpoint.metadata import BytesStorageMetadata
+
+    reader = dcp.FileSystemReader(p)
+    metadata = reader.read_metadata()
+    pickled = sorted(
+        k for k, v in metadata.state_dict_metadata.items()
+        if k.startswith("state_dict.") and isinstance(v, BytesStorageMetadata)
+    )  # fmt: skip
+    if pickled:
+        raise UnsafeCheckpointError(
+            f"refused to load {p}: its model state holds pickled entries ({pickled[:3]}), where a motvla "
+            "checkpoint's model state holds tensors only, so loading them could run arbitrary code. Nothing in it "
+            "was run. Do not load checkpoints from untrusted sources."
+        )
+    state: dict[str, Any] = {}
+    for k, v in metadata.state_dict_metadata.items():
+        if k.startswith("state_dict."):
+            state[k.removeprefix("state_dict.")] = torch.empty(v.size, dtype=v.properties.dtype)
+    if not state:
+        return {}
+    with warnings.catch_warnings():  # "assuming the intent is to load in a single process": it is
+        warnings.simplefilter("ignore", UserWarning)
+        with dcp_errors():
+            dcp.load({"state_dict": state}, storage_reader=reader, planner=safe_load_planner(), no_dist=True)
+    return state
+
+
+@contextlib.contextmanager
+def dcp_errors():
+    """torch's distributed checkpoint wraps what its reader raises in a ``CheckpointException`` (a
+    ``BaseException`` holding each rank's error and traceback): a refusal or corrupt file of ours comes out as
+    itself."""
+    from torch.distributed.checkpoint.api import CheckpointException
+
+    try:
+        yield
+    except CheckpointException as e:
+        for exc, _ in e.failures.values():
+            if isinstance(exc, CorruptCheckpointError):
+                raise exc from None
+        raise
+
+
+def safe_load_planner():
+    """A load planner for ``torch.distributed.checkpoint.load``: torch's default planner, except that a pickled
+    (byte) entry, which torch's planner unpickles with ``weights_only=False``, is read as :func:`safe_load` reads
+    a file (tensors, containers and :func:`safe_types` only; an optimizer's ``param_groups`` are such entries).
+    Anything else raises :class:`UnsafeCheckpointError` naming the entry, and nothing of it runs."""
+    return _safe_planner_class()()
+
+
+@functools.cache
+def _safe_planner_class() -> type:
+    from torch.distributed.checkpoint._traverse import set_element
+    from torch.distributed.checkpoint.default_planner import DefaultLoadPlanner
+
+    class SafeLoadPlanner(DefaultLoadPlanner):
+        __doc__ = safe_load_planner.__doc__
+
+        def load_bytes(self, read_item, value) -> None:
+            import pickle
+
+            fqn = read_item.dest_index.fqn
+            try:
+                with torch.serialization.safe_globals(safe_types()):
+                    obj = torch.load(value, map_location="cpu", weights_only=True)
+            except pickle.UnpicklingError as e:
+                raise UnsafeCheckpointError(
+                    f"refused to load the distributed-checkpoint entry {fqn!r}: its pickle names code besides "
+                    "tensors and the types a motvla checkpoint holds, so loading it could run arbitrary code. "
+                    "Nothing in it was run. Do not load checkpoints from untrusted sources. "
+                    f"({str(e).splitlines()[-1][:200]})"
+                ) from None
+            # what torch's planner does with the object it unpickled
+            if self.flatten_state_dict:
+                set_element(self.original_state_dict, self.mappings[fqn], obj)
+            else:
+                self.state_dict[fqn] = obj
+
+    return SafeLoadPlanner
 
 
 def read_checkpoint(
