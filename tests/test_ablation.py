@@ -34,7 +34,10 @@ def _test_metrics(path, general, motion, digest, fast=None):
 
 def _eval(path, successes):
     path.mkdir(parents=True, exist_ok=True)
-    eps = [{"seed": i, "success_once": s, "error": None} for i, s in enumerate(successes)]
+    eps = [
+        {"seed": i, "success_once": s, "success_at_end": False, "error": None}
+        for i, s in enumerate(successes)
+    ]
     res = {"env_id": "StackCube-v1", "episodes": len(eps), "success_once": float(np.mean(successes)),
            "success_at_end": 0.0, "errors": 0, "per_episode": eps}  # fmt: skip
     (path / "results.json").write_text(json.dumps([res]))
@@ -68,6 +71,49 @@ def test_the_table_reads_what_each_variant_ran(tmp_path):
     assert "| Component | Action expert | not run | fine-tuned | not run | not run |" in md
     write_table(tmp_path, res)
     assert (tmp_path / "ablation.png").stat().st_size > 10_000 and (tmp_path / "ablation.md").is_file()
+
+
+def test_a_finished_step_whose_outputs_are_gone_runs_again(tmp_path):
+    """#33: a step's .done.json records what later steps read (here its results.json); deleting that output, or
+    a .done.json that cannot be read, runs the step again instead of trusting the record."""
+    ran = []
+
+    def run(argv):  # the pipeline's hook for how a command runs (a subprocess by default)
+        ran.append(argv)
+        out = Path(argv[argv.index("--out") + 1])
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "results.json").write_text("[]")
+
+    lines = []
+    r = StepRunner(out=tmp_path, run=run, log=lines.append)
+    step = tmp_path / "v" / "eval"
+    argv = ["evaluate", "x.ckpt", "--out", str(step)]
+    r._step("v", "eval", argv)
+    r._step("v", "eval", argv)
+    assert len(ran) == 1  # finished: skipped
+    assert json.loads((step / ".done.json").read_text())["outputs"] == [
+        str((step / "results.json").resolve())
+    ]
+    (step / "results.json").unlink()
+    r._step("v", "eval", argv)
+    assert len(ran) == 2 and "are gone: running it again" in lines[-2]
+    (step / ".done.json").write_text("{cut")
+    r._step("v", "eval", argv)
+    assert len(ran) == 3 and "record is unreadable" in lines[-2]
+
+
+def test_the_grid_table_names_a_hand_edited_result(tmp_path):
+    _eval(tmp_path / "motvla" / "eval", [True, False])
+    f = tmp_path / "motvla" / "eval" / "results.json"
+    res = json.loads(f.read_text())
+    res[0]["per_episode"] = res[0]["per_episode"][:1]
+    f.write_text(json.dumps(res))
+    with pytest.raises(ValueError, match=r"'per_episode' holds 1 records for 2 episodes"):
+        collect(tmp_path, ("motvla",))
+    _test_metrics(tmp_path / "motvla" / "after", 0.9, 0.9, "d")
+    (tmp_path / "motvla" / "after" / "test_metrics.json").write_text("[1, 2")
+    with pytest.raises(ValueError, match=r"cannot read the reasoning test's metrics .*test_metrics\.json"):
+        collect(tmp_path, ("motvla",))
 
 
 def test_wilson_interval_is_the_textbook_one():

@@ -175,3 +175,12 @@ def test_evaluation_results_carry_wilson_intervals():
     assert r["success_at_end_ci95"] == wilson(1, 10) and r["env_steps"] == 100
     lo, hi = wilson(3, 10)
     assert f"0.30 [{lo:.2f}, {hi:.2f}]" in format_results([r])
+
+
+@pytest.mark.parametrize(("flag", "value"), [("--episodes", "-3"), ("--episodes", "0"), ("--videos", "-1")])
+def test_evaluate_refuses_a_count_that_runs_nothing(flag, value, tmp_path, capsys):
+    """#33: `evaluate --episodes -3` evaluated nothing and exited 0, as if it had passed."""
+    with pytest.raises(SystemExit) as e:
+        main(["evaluate", str(tmp_path / "x.ckpt"), flag, value])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and f"{flag} must be >=" in err, err

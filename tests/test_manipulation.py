@@ -71,6 +71,33 @@ def test_the_table_command_and_bad_results_named(tmp_path, capsys):
         read_results(tmp_path / "bad")
 
 
+@pytest.mark.parametrize(
+    ("edit", "said"),
+    [
+        (lambda r: r.pop("per_episode"), r"'per_episode' holds 'NoneType' for 10 episodes"),
+        (lambda r: r.update(episodes="10"), r"'episodes' is '10', not a count"),
+        (lambda r: r.update(episodes=0, per_episode=[]), r"'episodes' is 0, not a count of at least 1"),
+        (
+            lambda r: r["per_episode"][3].pop("success_at_end"),
+            r"per_episode\[3\] has no boolean 'success_at_end'",
+        ),
+    ],
+    ids=["no per_episode", "episodes a string", "zero episodes", "a flag missing"],
+)
+def test_a_hand_edited_result_is_named_not_tabulated(tmp_path, capsys, edit, said):
+    """#33: a results.json edited by hand (or cut) is refused naming the key, where the table printed a traceback
+    or, for zero episodes, a figure with a nan interval."""
+    m = _results(tmp_path / "m", {"StackCube-v1": (5, 10)})
+    runs = json.loads((m / "results.json").read_text())
+    edit(runs[0])
+    (m / "results.json").write_text(json.dumps(runs))
+    with pytest.raises(SystemExit) as e:
+        main(["table", "--results", json.dumps({"MoTVLA": str(m)}), "--out", str(tmp_path / "t")])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "result 0 (StackCube-v1)" in err, err
+    assert __import__("re").search(said, err), err
+
+
 # ---------------------------------------------------------------------- the whole table, one command
 
 

@@ -119,3 +119,31 @@ def test_plan_names_what_it_cannot_plan(tmp_path, capsys, monkeypatch):
     with pytest.raises(SystemExit):
         main(["plan", "--config", str(tmp_path / "nope.yaml")])
     assert "no config file" in capsys.readouterr().err
+
+
+def test_plan_refuses_an_absurd_cluster_and_a_strategy_it_cannot_count(tmp_path, capsys):
+    """#33: --gpus 1000000000000 planned as a cluster that fits, and a fragment's unknown strategy was ignored
+    (the table then read as if for the strategy the user named)."""
+    with pytest.raises(SystemExit) as e:
+        main(["plan", "--config", STAGE1, "--gpus", "1000000000000"])
+    assert e.value.code == 2 and "not a cluster a stage runs on" in capsys.readouterr().err
+    frag = tmp_path / "odd.yaml"
+    frag.write_text(yaml.safe_dump({"trainer": {"strategy": {"class_path": "my.pkg.MagicStrategy"}}}))
+    with pytest.raises(SystemExit) as e:
+        main(["plan", "--config", STAGE1, "--config", str(frag)])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "my.pkg.MagicStrategy, which motvla plan cannot count" in err, err
+    main(
+        [
+            "plan",
+            "--config",
+            STAGE1,
+            "--config",
+            str(ROOT / "configs" / "strategy" / "deepspeed_zero3_offload.yaml"),
+        ]
+    )
+    out = capsys.readouterr().out
+    assert (
+        " *deepspeed_zero3_offload " in out
+        and "* the strategy the configs name (deepspeed_zero3_offload)" in out
+    )

@@ -216,7 +216,13 @@ class StepRunner:
         d = self.out / variant / step
         done = d / ".done.json"
         if done.is_file():
-            return json.loads(done.read_text())
+            rec = _done_record(done)
+            gone = None if rec is None else [p for p in rec.get("outputs", []) if not Path(p).exists()]
+            if rec is not None and not gone:
+                return rec
+            why = f"its outputs {gone[:3]} are gone" if gone else "its record is unreadable"
+            self.log(f"[{self.command}] {variant}/{step}: finished before, but {why}: running it again")
+            done.unlink()
         if resumable and (d / "checkpoints" / "last.ckpt").exists():
             argv = [*argv, "--ckpt_path", str(d / "checkpoints" / "last.ckpt")]
             self.log(f"[{self.command}] {variant}/{step}: resuming from its last.ckpt")
@@ -225,7 +231,7 @@ class StepRunner:
             return {"argv": argv}
         t0 = time.perf_counter()
         self._motvla(argv)
-        rec = {"argv": argv, "seconds": round(time.perf_counter() - t0, 1)}
+        rec = {"argv": argv, "seconds": round(time.perf_counter() - t0, 1), "outputs": _outputs(d, argv)}
         d.mkdir(parents=True, exist_ok=True)
         write_json_atomic(done, rec)
         return rec
@@ -368,12 +374,52 @@ class Grid(StepRunner):
         return results
 
 
+# What later steps read from a finished step: recorded in its .done.json, a rerun that finds one gone runs the step
+# again (intermediate checkpoints, logs and W&B files may be deleted to save space without that)
+_KEPT_OUTPUTS = ("last.ckpt", "results.json", "test_metrics.json", "manifest.json")
+
+
+def _outputs(d: Path, argv: list[str]) -> list[str]:
+    """The files under the step's directory and under its ``--out`` (a data or feature directory elsewhere) that a
+    later step reads (:data:`_KEPT_OUTPUTS`), as absolute paths."""
+    roots = [d]
+    for flag in ("--out", "--dir"):
+        if flag in argv[:-1]:
+            roots.append(Path(argv[argv.index(flag) + 1]))
+    found = {str(p.resolve()) for r in roots if r.exists() for n in _KEPT_OUTPUTS for p in r.rglob(n)}
+    return sorted(found)
+
+
+def _done_record(done: Path) -> dict[str, Any] | None:
+    """A step's ``.done.json``, or None if it cannot be read (the step is run again)."""
+    try:
+        rec = json.loads(done.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return None
+    return rec if isinstance(rec, dict) else None
+
+
 # ---------------------------------------------------------------------- the table
 
 
 def _metrics(path: Path) -> dict[str, Any] | None:
     f = path / "test_metrics.json"
-    return json.loads(f.read_text()) if f.is_file() else None
+    if not f.is_file():
+        return None
+    m = _read_json(f, "the reasoning test's metrics")
+    for k in ("tokens", "prediction_digest"):
+        if not isinstance(m.get(k, {}), dict):
+            raise ValueError(
+                f"{f}: {k!r} is not the mapping `motvla test` writes; delete {f.parent} and rerun"
+            )
+    return m
+
+
+def _read_json(f: Path, what: str) -> Any:
+    try:
+        return json.loads(f.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"cannot read {what} {f} ({e}); delete {f.parent} and rerun to make it again") from e
 
 
 GENERAL = ("shapes", "scenes")
@@ -400,7 +446,9 @@ def collect(out: Path, variants: tuple[str, ...] = tuple(VARIANTS)) -> dict[str,
     stage0 = _metrics(out / "stage0" / "test")
     seconds: dict[str, float] = {}
     for done in sorted(out.glob("*/**/.done.json")):
-        seconds[str(done.parent.relative_to(out))] = json.loads(done.read_text())["seconds"]
+        rec = _done_record(done)
+        if rec is not None and isinstance(rec.get("seconds"), int | float):
+            seconds[str(done.parent.relative_to(out))] = rec["seconds"]
     for name in variants:
         v = VARIANTS[name]
         r: dict[str, Any] = {}
@@ -422,7 +470,9 @@ def collect(out: Path, variants: tuple[str, ...] = tuple(VARIANTS)) -> dict[str,
             r["generalist_unchanged"] = b is not None and b == a
         ev = out / name / "eval" / "results.json"
         if ev.is_file():
-            res = json.loads(ev.read_text())[0]
+            from motvla.manipulation import read_results
+
+            res = read_results(ev)[0]
             n = res["episodes"]
             k = sum(bool(e.get("success_once")) for e in res["per_episode"])
             r["success"] = res["success_once"]

@@ -184,6 +184,10 @@ def evaluate(
     """
     if workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
+    if episodes < 1:
+        raise ValueError(f"--episodes must be >= 1 (episodes per task), got {episodes}")
+    if videos < 0:
+        raise ValueError(f"--videos must be >= 0, got {videos}")
     if videos and not out:
         raise ValueError("--videos needs --out (the directory the videos go to)")
     from contextlib import nullcontext

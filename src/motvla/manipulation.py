@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from motvla.ablation import StepRunner
+from motvla.ablation import StepRunner, _done_record
 from motvla.locks import write_json_atomic
 from motvla.sim.intervals import newcombe, wilson
 
@@ -48,7 +48,27 @@ def read_results(path: str | Path) -> list[dict[str, Any]]:
         raise ValueError(f"{f} is not the JSON `motvla evaluate` writes ({e}); rerun the evaluation") from e
     if not isinstance(runs, list) or not all(isinstance(r, dict) and "env_id" in r for r in runs):
         raise ValueError(f"{f} is not a list of per-task results as `motvla evaluate --out` writes them")
+    for i, r in enumerate(runs):
+        _check_result(r, f"{f}, result {i} ({r.get('env_id')})")
     return runs
+
+
+def _check_result(r: dict[str, Any], where: str) -> None:
+    """Raises naming the key unless ``r`` is one task's result as `motvla evaluate` writes it: at least one
+    episode, a per-episode record for each, with its success flags (a hand-edited or cut file is named, not
+    tabulated as figures it does not hold)."""
+    fix = "rerun `motvla evaluate --out` (a result is written whole, never edited)"
+    n = r.get("episodes")
+    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+        raise ValueError(f"{where}: 'episodes' is {n!r}, not a count of at least 1 episode; {fix}")
+    per = r.get("per_episode")
+    if not isinstance(per, list) or len(per) != n:
+        got = f"{len(per)} records" if isinstance(per, list) else repr(type(per).__name__)
+        raise ValueError(f"{where}: 'per_episode' holds {got} for {n} episodes; {fix}")
+    for j, e in enumerate(per):
+        for k in ("success_once", "success_at_end"):
+            if not isinstance(e, dict) or not isinstance(e.get(k), bool | int):
+                raise ValueError(f"{where}: per_episode[{j}] has no boolean {k!r}; {fix}")
 
 
 def result_cell(r: dict[str, Any]) -> dict[str, Any]:
@@ -340,7 +360,7 @@ class TableRun(StepRunner):
             return {"configs": sorted(str(p) for p in (self.out / "configs").glob("*.yaml"))}
         table = collect(evals)
         table["seconds"] = {
-            str(p.parent.relative_to(self.out)): json.loads(p.read_text()).get("seconds")
+            str(p.parent.relative_to(self.out)): (_done_record(p) or {}).get("seconds")
             for p in sorted(self.out.glob("**/.done.json"))
         }
         table["wall_seconds_this_call"] = round(time.perf_counter() - t0, 1)

@@ -295,7 +295,13 @@ def plan(
     strategy, or as one JSON object ``{strategy: {params, grads, optimizer, activations, total}}`` in bytes."""
     if gpus < 1 or nodes < 1:
         raise ValueError(f"--gpus and --nodes must be >= 1, got {gpus} and {nodes}")
+    if gpus > MAX_GPUS_PER_NODE or gpus * nodes > MAX_GPUS:
+        raise ValueError(
+            f"--gpus {gpus} x --nodes {nodes}: more than {MAX_GPUS_PER_NODE} GPUs per node or {MAX_GPUS:,} in all is "
+            "not a cluster a stage runs on (a typo?); --gpus is GPUs per node, --nodes the number of nodes"
+        )
     cfg = load_stage(configs)
+    chosen = named_strategy((cfg.get("trainer") or {}).get("strategy"), configs)
     model = cfg.get("model") or {}
     data = (cfg.get("data") or {}).get("init_args") or {}
     trainer = cfg.get("trainer") or {}
@@ -354,8 +360,74 @@ def plan(
     )
     for s, g, ckpt_total, verdict in rows:
         cells = [g.params, g.grads, g.optimizer, g.activations, g.total, ckpt_total]
-        print(f"  {s:<26}" + "".join(f"{c / GiB:>9.2f}" for c in cells) + f"  {verdict}")
+        mark = "*" if s == chosen else " "
+        print(f" {mark}{s:<26}" + "".join(f"{c / GiB:>9.2f}" for c in cells) + f"  {verdict}")
+    if chosen is not None:
+        print(f"  * the strategy the configs name ({chosen})")
     return out
+
+
+MAX_GPUS_PER_NODE = 1024
+"""More GPUs per node than any machine has (8-16 today; a rack-scale NVLink domain is 72): a larger --gpus is a
+typo, not a plan."""
+MAX_GPUS = 1_000_000
+"""More GPUs than the largest training clusters (about 10^5): a larger --gpus x --nodes is a typo."""
+
+_LIGHTNING_NAMES = {
+    "ddp": "ddp", "ddp_spawn": "ddp", "ddp_find_unused_parameters_true": "ddp", "auto": "ddp",
+    "single_device": "ddp", "deepspeed_stage_2": "deepspeed_zero2", "deepspeed_stage_3": "deepspeed_zero3",
+    "deepspeed_stage_3_offload": "deepspeed_zero3_offload",
+}  # fmt: skip
+
+
+def named_strategy(strategy: Any, configs: list[str]) -> str | None:
+    """Which of :data:`STRATEGIES` ``trainer.strategy`` (as the merged configs give it) is, None when no config
+    names one; a strategy the planner cannot count is refused by name, not ignored."""
+    if strategy is None:
+        return None
+    if isinstance(strategy, str):
+        if strategy in _LIGHTNING_NAMES:
+            return _LIGHTNING_NAMES[strategy]
+        name = strategy
+    elif isinstance(strategy, dict) and isinstance(strategy.get("class_path"), str):
+        name = strategy["class_path"]
+        init = strategy.get("init_args") or {}
+        if name.endswith("FSDP2Strategy"):
+            return "fsdp2"
+        if name.endswith("DDPStrategy"):
+            return "ddp"
+        if name.endswith("DeepSpeedStrategy"):
+            return _deepspeed_kind(init)
+    else:
+        name = repr(strategy)
+    raise ValueError(
+        f"the configs ({', '.join(configs)}) name the strategy {name}, which motvla plan cannot count; it plans "
+        f"{', '.join(STRATEGIES)}: use one of configs/strategy/*.yaml"
+    )
+
+
+def _deepspeed_kind(init: dict[str, Any]) -> str:
+    cfg = init.get("config")
+    if isinstance(cfg, str):
+        from motvla.strategies import _config_path
+
+        try:
+            cfg = json.loads(Path(_config_path(cfg)).read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"cannot read the DeepSpeed config {cfg} of trainer.strategy ({e})") from e
+    zero = (cfg or {}).get("zero_optimization") or {}
+    stage = zero.get("stage", init.get("stage", 2))
+    if stage == 3:
+        return (
+            "deepspeed_zero3_offload"
+            if zero.get("offload_optimizer") or zero.get("offload_param")
+            else ("deepspeed_zero3")
+        )
+    if stage in (1, 2):
+        return "deepspeed_zero2"
+    raise ValueError(
+        f"trainer.strategy's DeepSpeed ZeRO stage is {stage!r}; motvla plan counts stages 2 and 3"
+    )
 
 
 def _advice(strategy: str, g: PerGPU, budget: int, n: int) -> str:
