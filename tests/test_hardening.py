@@ -357,3 +357,44 @@ def test_sigterm_ends_a_run_after_saving_its_step(shapes, tmp_path):
     assert ck["global_step"] > 0
     assert f"SIGTERM: stopped after step {ck['global_step']}" in err
     assert not lock.exists()  # released on the way out
+
+
+# ------------------------------------------------------------- #33 item 8: sizes from files checked before allocation
+
+
+_HUGE_CONFIG = """
+import json, sys
+from pathlib import Path
+from motvla import MoTVLA
+from motvla.model.weights import CheckpointError
+
+d = Path(sys.argv[1])
+cfg = json.loads((d / "config.json").read_text())
+cfg.update(hidden_size=16384, intermediate_size=65536)  # about 40 GB of fp32 parameters
+(d / "config.json").write_text(json.dumps(cfg))
+try:
+    MoTVLA.from_pretrained(d)
+except CheckpointError as e:
+    print("REFUSED", str(e)[:200])
+"""
+
+
+def test_a_config_declaring_huge_widths_is_refused_before_anything_is_allocated(tmp_path):
+    """A save_pretrained directory whose config.json declares widths of about 40 GB: the widths are compared with
+    the weight files' headers first (on the meta device), so the load is refused by name within an address-space
+    limit of 4 GB above the interpreter's own, where building the model first fails to allocate (or, without
+    the limit, is killed for memory)."""
+    import resource
+    import subprocess
+    import sys
+
+    from motvla import MoTVLA
+
+    MoTVLA.from_preset("debug").save_pretrained(tmp_path / "m")
+
+    def limit():  # the child's address space: what python + torch map at start (~3 GB here) and 4 GB more
+        resource.setrlimit(resource.RLIMIT_AS, (7 * 2**30, 7 * 2**30))
+
+    r = subprocess.run([sys.executable, "-c", _HUGE_CONFIG, str(tmp_path / "m")], capture_output=True, text=True,
+                       preexec_fn=limit, timeout=300)  # fmt: skip
+    assert "REFUSED" in r.stdout and "shape mismatch" in r.stdout, (r.stdout, r.stderr[-2000:])

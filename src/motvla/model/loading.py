@@ -383,6 +383,10 @@ def build(cls: type[MoTVLA], plan: BuildPlan, sharding: Any = None) -> MoTVLA:
         )
     seed = torch.initial_seed()
     if sharding is None:
+        # the sizes a config.json declares are checked against the weight files' headers on the meta device
+        # first: a config declaring huge widths is named instead of allocating tens of GB before the comparison
+        with torch.device("meta"):
+            _fill_sets(cls(plan.config, tokenizer=plan.tokenizer), plan)
         model = cls(plan.config, tokenizer=plan.tokenizer)
     else:
         with sharding.context():
