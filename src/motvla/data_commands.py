@@ -183,9 +183,15 @@ def lerobot(
     """A local LeRobot dataset (v2.1 or v3.0: parquet + videos, meta/ with tasks and statistics) -> episode shards
     (stage 2) and, where its frames carry language (subtasks), robot VQA shards (stage 1). Nothing is downloaded.
 
+    The dataset is checked as it is read (meta/info.json's keys and path templates, each episode's frame_index and
+    timestamps against fps and the video's frames, the images): the first problem is named, nothing is written.
+
     Args:
         repo_dir: the dataset's root (the directory with meta/info.json).
-        out: where episodes/{train,val} (and vqa/{train,val}) go.
+        out: where episodes/{train,val} (and vqa/{train,val}) go: a new or empty directory, or an earlier output of
+            this command, which is replaced whole (rebuilt when the dataset was edited since or the settings differ;
+            kept as it is when neither changed); any other non-empty directory is refused. The summary's "output"
+            says which happened.
         camera: the camera feature to take (default: the first, e.g. observation.images.top).
         state_key: the robot-state feature.
         action_key: the action feature.
@@ -208,14 +214,22 @@ def to_lerobot(
 
     Args:
         episodes: an episode shard set, e.g. data/default/maniskill/PickCube-v1/episodes/train.
-        out: the dataset directory to write.
+        out: the dataset directory to write: a new or empty directory, or an earlier export of this command, which is
+            replaced whole (no file of it is left beside the new ones); any other non-empty directory is refused, and
+            so is one equal to, inside or around --episodes.
         fps: the frame rate recorded (ManiSkill's Panda tasks: 20 Hz control).
         video: frames as AV1 video as LeRobot records them (false: lossless PNGs in the parquet).
         robot_type: info.json's robot_type.
     """
+    import os
+    from pathlib import Path
+
     from motvla.data.lerobot import export
 
-    print(f"[motvla data to-lerobot] -> {export(episodes, out, fps=fps, video=video, robot_type=robot_type)}")
+    # export refuses any non-empty --out but an earlier export, so one that held something was replaced
+    earlier = Path(out).is_dir() and any(not e.startswith(".") for e in os.listdir(out))
+    path = export(episodes, out, fps=fps, video=video, robot_type=robot_type)
+    print(f"[motvla data to-lerobot] -> {path} ({'replaced the earlier export whole' if earlier else 'new'})")
 
 
 def scenes(episodes: str, out: str, stride: int = 2, per_frame: int = 2) -> None:
