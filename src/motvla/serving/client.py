@@ -9,14 +9,26 @@ from typing import Any
 
 import numpy as np
 
-from motvla.serving.protocol import packb, unpackb
+from motvla.serving.protocol import ProtocolError, check_token, packb, unpackb
 
 TOKEN_ENV = "MOTVLA_SERVE_TOKEN"
 """The shared token, read from the environment where none is passed (keeps it off command lines)."""
 
 
-class ServerError(RuntimeError):
-    """The server refused a request or failed on it (its message)."""
+class ServerError(RuntimeError, ValueError):
+    """The server refused a request or failed on it (its message), or could not be reached or trusted.
+
+    A RuntimeError, as openpi's client raises a server's error, and a ValueError, the family the ``motvla`` command
+    line prints as one line: what it names (a wrong address or token, a server that refused a request and said why,
+    a reply that is not an action) is the user's to fix, and a client-side traceback would add nothing to it."""
+
+
+class ServerUnreachable(ServerError, ConnectionError):
+    """No policy server answers at the address (nothing listening, not a policy server, full, or gone)."""
+
+
+class TokenRefused(ServerError, PermissionError):
+    """The policy server refused the token (HTTP 401)."""
 
 
 class RemotePolicy:
@@ -28,7 +40,8 @@ class RemotePolicy:
         if not url.startswith(("ws://", "wss://")):
             raise ValueError(f"a policy server's address is ws://HOST:PORT (or wss://), got {url!r}")
         self.url = url
-        token = token if token is not None else os.environ.get(TOKEN_ENV)
+        token = token if token is not None else os.environ.get(TOKEN_ENV) or None
+        check_token(token)
         self._token = token
         headers = {"Authorization": f"Api-Key {token}"} if token else None
         try:
@@ -38,14 +51,32 @@ class RemotePolicy:
         except Exception as e:
             status = getattr(getattr(e, "response", None), "status_code", None)
             if status == 401:
-                raise PermissionError(
-                    f"the policy server at {url} refused the token: pass --token (or set ${TOKEN_ENV})"
+                raise TokenRefused(
+                    f"the policy server at {url} refused the token: pass the server's --token to --token "
+                    f"(or set ${TOKEN_ENV})"
                 ) from e
-            raise ConnectionError(
+            if status == 503:
+                body = (getattr(e.response, "body", b"") or b"HTTP 503").decode(errors="replace").strip()
+                raise ServerUnreachable(
+                    f"the policy server at {url} is full ({body}); or start it with a larger --max_connections"
+                ) from e
+            raise ServerUnreachable(
                 f"no policy server at {url} ({type(e).__name__}: {e}); start one with `motvla serve --checkpoint ...`"
+                " or check the host and port"
             ) from e
         self._timeout = timeout
-        self.metadata: dict[str, Any] = unpackb(self._ws.recv(timeout=timeout))
+        try:
+            meta = self._receive("its metadata")
+        except ServerError:
+            self._ws.close()
+            raise
+        if not isinstance(meta, dict):  # openpi's servers send their own keys: only the form is checked
+            self._ws.close()
+            raise ServerUnreachable(
+                f"the server at {url} is not a policy server (its first message is not the protocol's metadata); "
+                "check the host and port"
+            )
+        self.metadata: dict[str, Any] = meta
         m = self.metadata
         for k in ("env_id", "control_mode", "image_size", "scene", "extra_layout"):
             setattr(self, k, m.get(k))
@@ -62,12 +93,47 @@ class RemotePolicy:
     def __setstate__(self, state):
         self.__init__(state["url"], state["token"], state["timeout"])
 
-    def _call(self, req: dict[str, Any]) -> dict[str, Any]:
-        self._ws.send(packb(req))
-        reply = self._ws.recv(timeout=self._timeout)
+    def _receive(self, what: str) -> Any:
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            reply = self._ws.recv(timeout=self._timeout)
+        except ConnectionClosed as e:
+            why = f"code {e.rcvd.code}: {e.rcvd.reason}" if e.rcvd is not None else "no close frame"
+            raise ServerUnreachable(
+                f"the policy server at {self.url} closed the connection before sending {what} ({why}); "
+                "see the server's log, and start it again if it stopped"
+            ) from e
+        except TimeoutError as e:
+            raise ServerUnreachable(
+                f"the policy server at {self.url} sent no {what} within {self._timeout:g} s; it may be busy "
+                "(another client's dialogue) or stuck: pass a larger timeout or see the server's log"
+            ) from e
         if isinstance(reply, str):
             raise ServerError(reply)
-        return unpackb(reply)
+        try:
+            return unpackb(reply)
+        except ProtocolError as e:
+            raise ServerError(
+                f"the policy server at {self.url} sent {what} that is not the protocol's: {e}"
+            ) from e
+
+    def _call(self, req: dict[str, Any]) -> dict[str, Any]:
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            self._ws.send(packb(req))
+        except ConnectionClosed as e:
+            raise ServerUnreachable(
+                f"the policy server at {self.url} closed the connection; see the server's log, and start it again "
+                "if it stopped"
+            ) from e
+        reply = self._receive("a reply")
+        if not isinstance(reply, dict):
+            raise ServerError(
+                f"the policy server at {self.url} replied with a {type(reply).__name__}, not a map"
+            )
+        return reply
 
     def reset(self, task_prompt: str | None = None, seed: int | None = None) -> None:
         r = self._call({"type": "reset", **({"prompt": task_prompt} if task_prompt else {}),
@@ -82,10 +148,33 @@ class RemotePolicy:
     def act(self, obs: dict[str, Any]) -> np.ndarray:
         req = {k: np.asarray(obs[k]) for k in (*self.state_keys, "rgb") if obs.get(k) is not None}
         r = self._call(req)
+        actions = r.get("actions")
+        d = self.metadata.get("action_dim")  # an openpi server need not say
+        if (
+            not isinstance(actions, np.ndarray)
+            or actions.dtype.kind not in "fiu"
+            or actions.ndim != 2
+            or actions.shape[0] < 1
+            or (isinstance(d, int) and actions.shape[1] != d)
+        ):
+            got = (
+                f"{list(actions.shape)} {actions.dtype}"
+                if isinstance(actions, np.ndarray)
+                else type(actions).__name__
+            )
+            raise ServerError(
+                f"the policy server at {self.url} replied without an (n, {d or 'action_dim'}) numeric 'actions' "
+                f"array (got {got}): it is not this protocol's policy server, or a different version"
+            )
+        if not np.all(np.isfinite(actions)):
+            raise ServerError(  # never executed: a NaN action sent to a robot is undefined motion
+                f"the policy server at {self.url} replied with a non-finite action (NaN or inf) at step "
+                f"{r.get('t')}: its policy is broken (NaN weights or statistics); the action was not used"
+            )
         self.last_reply = r
-        self._needs_image = bool(r["needs_image"])
+        self._needs_image = bool(r.get("needs_image", True))
         self.reasoning = r.get("reasoning")
-        return np.asarray(r["actions"][0], np.float32)
+        return np.asarray(actions[0], np.float32)
 
     def dialogue(self, prompt, image=None, max_new_tokens: int = 64) -> str:
         req: dict[str, Any] = {"type": "dialogue", "prompt": prompt, "max_new_tokens": max_new_tokens}

@@ -7,7 +7,10 @@ talks to an openpi server. On connect the server sends its metadata; then each r
 a text frame (openpi's client raises it as a ``RuntimeError``); the connection stays open.
 
 Decoding refuses what a peer could use to make the server misbehave: object and void dtypes (no pickle), a shape
-whose size disagrees with the bytes, and nesting deeper than :data:`MAX_DEPTH`.
+whose size disagrees with the bytes, more than :data:`MAX_OBJECTS` objects and nesting deeper than :data:`MAX_DEPTH`.
+The last two are checked on the bytes before msgpack builds anything (:func:`scan`): msgpack's own limits bound one
+array or map, not how many there are, so 15 MiB of nested empty arrays would otherwise become 15 million Python lists
+(1.5 GiB, seconds of work holding the GIL).
 """
 
 from __future__ import annotations
@@ -17,11 +20,35 @@ from typing import Any
 import numpy as np
 
 MAX_DEPTH = 16
+"""A request nests 3 levels (request -> array -> shape list; dialogue -> conversation -> message)."""
+MAX_OBJECTS = 1 << 12
+"""4,096 msgpack objects a message. A request is a few arrays (about 15 objects each) and strings, a conversation a
+few hundred messages (5 each); this leaves room for a state sent as a plain list of numbers (up to 4,000 of them;
+a numpy array of any size is one object). Checking costs at most about 1.5 ms (:func:`scan`, pure Python, stopping
+at the limit), which bounds what any message can cost the server's one worker; 16,384 cost 5 ms and let a client
+sending them back to back double another client's step time."""
 _ND, _NG = b"__ndarray__", b"__npgeneric__"
 
 
 class ProtocolError(ValueError):
     """A message that is not the protocol's msgpack (named in the error reply)."""
+
+
+TOKEN_HINT = "make one with `python -c 'import secrets; print(secrets.token_urlsafe(32))'`"
+
+
+def check_token(token: str | None) -> None:
+    """Refuses a shared token that cannot travel in the ``Authorization`` header unchanged: it must be printable
+    ASCII without spaces. HTTP headers are bytes; websockets sends and reads other characters as ISO-8859-1, other
+    clients as UTF-8, so a non-ASCII token would match for some clients and never for others."""
+    if token is None:
+        return
+    if not isinstance(token, str) or not token or not all("!" <= ch <= "~" for ch in token):
+        what = "empty" if token == "" else "not printable ASCII without spaces"
+        raise ValueError(
+            f"the token (--token or $MOTVLA_SERVE_TOKEN) is {what}: it travels in an HTTP header, so it must be "
+            f"letters, digits and ASCII punctuation; {TOKEN_HINT}"
+        )
 
 
 def _pack(obj: Any) -> Any:
@@ -76,25 +103,73 @@ def packb(obj: Any) -> bytes:
     return msgpack.packb(obj, default=_pack)
 
 
-def unpackb(data: bytes) -> Any:
+def unpackb(data: bytes, max_objects: int = MAX_OBJECTS, max_depth: int = MAX_DEPTH) -> Any:
+    """Decodes one message; raises :class:`ProtocolError` for one that is not the protocol's (named)."""
     import msgpack
 
+    scan(data, max_objects, max_depth)
     try:
-        obj = msgpack.unpackb(data, object_hook=_unpack, max_array_len=1 << 20, max_map_len=1 << 16)
+        obj = msgpack.unpackb(data, object_hook=_unpack, max_array_len=max_objects, max_map_len=max_objects,
+                              max_ext_len=0)  # fmt: skip
     except ProtocolError:
         raise
     except Exception as e:  # msgpack's own errors (truncated, extra data, bad type)
         raise ProtocolError(f"the message is not msgpack ({type(e).__name__}: {e})") from e
-    _check_depth(obj, 0)
     return obj
 
 
-def _check_depth(obj: Any, depth: int) -> None:
-    if depth > MAX_DEPTH:
-        raise ProtocolError(f"the message nests deeper than {MAX_DEPTH} levels")
-    if isinstance(obj, dict):
-        for v in obj.values():
-            _check_depth(v, depth + 1)
-    elif isinstance(obj, list | tuple):
-        for v in obj:
-            _check_depth(v, depth + 1)
+# What follows a msgpack type byte (the msgpack spec's formats): a fixed number of bytes (nil, bools, numbers,
+# fixext: type byte and data); a length field of 1, 2 or 4 bytes and that many bytes (bin, str; ext: one more, its
+# type); or a count field of 2 or 4 bytes and that many objects (arrays) or pairs of them (maps).
+_FIXED = {0xC0: 0, 0xC2: 0, 0xC3: 0, 0xCA: 4, 0xCB: 8, 0xCC: 1, 0xCD: 2, 0xCE: 4, 0xCF: 8, 0xD0: 1, 0xD1: 2,
+          0xD2: 4, 0xD3: 8, 0xD4: 2, 0xD5: 3, 0xD6: 5, 0xD7: 9, 0xD8: 17}  # fmt: skip
+_SIZED = {0xC4: (1, 0), 0xC5: (2, 0), 0xC6: (4, 0), 0xC7: (1, 1), 0xC8: (2, 1), 0xC9: (4, 1), 0xD9: (1, 0),
+          0xDA: (2, 0), 0xDB: (4, 0)}  # fmt: skip  # (length field bytes, type bytes)
+_COUNTED = {0xDC: (2, 1), 0xDD: (4, 1), 0xDE: (2, 2), 0xDF: (4, 2)}  # (count field bytes, objects an entry)
+
+
+def scan(data: bytes, max_objects: int = MAX_OBJECTS, max_depth: int = MAX_DEPTH) -> None:
+    """Walks the msgpack bytes without building anything and refuses more than ``max_objects`` objects or nesting
+    deeper than ``max_depth``. It stops at the first object over the limit, so its cost is bounded by the limit,
+    not the message (bin and str payloads are skipped by their length). Malformed bytes are left to msgpack."""
+    n, pos, end = 0, 0, len(data)
+    todo = [1]  # objects still to read at each open level (the message itself: one)
+    while todo:
+        if todo[-1] == 0:
+            todo.pop()
+            continue
+        if pos >= end:
+            return  # truncated: msgpack names it
+        todo[-1] -= 1
+        n += 1
+        if n > max_objects:
+            raise ProtocolError(
+                f"the message holds more than {max_objects} msgpack objects (send arrays as numpy arrays, "
+                "not nested lists)"
+            )
+        b = data[pos]
+        pos += 1
+        if b < 0x80 or b >= 0xE0:  # positive and negative fixint
+            continue
+        if 0xA0 <= b < 0xC0:  # fixstr
+            pos += b & 0x1F
+            continue
+        if b < 0xA0:  # fixmap, fixarray
+            count = (b & 0x0F) * (2 if b < 0x90 else 1)
+        elif b in _FIXED:
+            pos += _FIXED[b]
+            continue
+        elif b in _SIZED:
+            width, extra = _SIZED[b]
+            pos += width + extra + int.from_bytes(data[pos : pos + width], "big")
+            continue
+        elif b in _COUNTED:
+            width, per = _COUNTED[b]
+            count = per * int.from_bytes(data[pos : pos + width], "big")
+            pos += width
+        else:
+            return  # 0xc1, never used: msgpack names it
+        if count:
+            if len(todo) > max_depth:
+                raise ProtocolError(f"the message nests deeper than {max_depth} levels")
+            todo.append(count)

@@ -22,10 +22,20 @@ queue, the sampling generator), and the model itself is shared. Requests are msg
 - ``{"type": "metadata"}``: the metadata again.
 
 A malformed request, a wrong shape or dtype, or an unknown key gets a text-frame error naming it, and the connection
-goes on. The server binds 127.0.0.1 unless told otherwise; with a token, a connection without it (openpi's
-``Authorization: Api-Key <token>`` header, or ``Bearer <token>``) is refused with HTTP 401 before any model work;
-a message over ``max_message_bytes`` closes that connection (websocket code 1009); ``GET /healthz`` answers 200.
-SIGTERM (and Ctrl-C) closes the connections and stops.
+goes on; so does a request the policy fails on (a non-finite action is such a failure: it is never sent). The server
+binds 127.0.0.1 unless told otherwise; with a token, a connection without it (openpi's ``Authorization: Api-Key
+<token>`` header, or ``Bearer <token>``; a missing, repeated or malformed header alike) is refused with HTTP 401
+before any model work; ``GET /healthz`` answers 200. SIGTERM (and Ctrl-C) closes the connections and stops.
+
+One client cannot starve the others. One worker thread decodes and answers the requests in the order they arrive,
+never the event loop, and a message's msgpack objects and nesting are bounded before anything is built
+(:func:`motvla.serving.protocol.scan`), so no message costs the worker more than about 1.5 ms beyond its bytes. What
+a connection buffers is bounded: a message over ``max_message_bytes`` closes that connection (websocket code 1009),
+and reading from a connection pauses once more than ``max_queue`` of its frames wait, so a connection holds about
+``max_queue + 3`` messages at most (the waiting frames, the one being read, the request in hand and its decoded
+copy; tests/test_serve_hardening.py measures it). Beyond ``max_connections`` a new connection is refused with HTTP
+503. Together: at most about ``max_connections * (max_queue + 3) * max_message_bytes`` (16 * 4 * 16 MiB = 1 GiB by
+default; a real request is one frame and a few arrays, under 1 MiB at 224 px).
 """
 
 from __future__ import annotations
@@ -34,16 +44,25 @@ import asyncio
 import hmac
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from motvla.serving.protocol import ProtocolError, packb, unpackb
+from motvla.serving.protocol import ProtocolError, check_token, packb, unpackb
 
 DEFAULT_PORT = 8000
 MAX_MESSAGE_BYTES = 16 << 20
 """16 MiB: a few hundred 224 px frames; a larger message closes the connection (1009)."""
+MAX_CONNECTIONS = 16
+"""16 connections: one per robot, simulator or ``motvla evaluate --workers`` process (one per core of a 16-core
+machine). The model answers one request at a time, so more connections only wait longer for it, and each may hold
+``(max_queue + 3) * max_message_bytes`` of buffers."""
+MAX_QUEUE = 1
+"""1 frame waiting per connection: a client of this protocol sends a request and waits for its reply (openpi's and
+ours), so one waiting frame is all a well-behaved client fills. websockets' default (16) let a client that sends
+without reading park about 20 messages on the server (the issue measured about 0.9 GiB a connection)."""
 MAX_DIALOGUE_TOKENS = 512
 
 
@@ -68,6 +87,8 @@ class PolicyServer:
     port: int = DEFAULT_PORT
     token: str | None = None
     max_message_bytes: int = MAX_MESSAGE_BYTES
+    max_connections: int = MAX_CONNECTIONS
+    max_queue: int = MAX_QUEUE
     keys: dict[str, str] = field(default_factory=dict)
     """Observation key mapping, ``{client's name: ours}`` (e.g. ``{"observation.state": "state"}``)."""
     name: str = "motvla"
@@ -76,6 +97,12 @@ class PolicyServer:
         bad = {k: v for k, v in self.keys.items() if v not in self._known()}
         if bad:
             raise ValueError(f"keys maps to unknown observation keys {bad}; ours are {sorted(self._known())}")
+        check_token(self.token)
+        for name in ("max_message_bytes", "max_connections", "max_queue"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        self._token = None if self.token is None else self.token.encode("ascii")
         self._lock = threading.Lock()  # one model call at a time; each connection's state is its own
         self.connections = 0
 
@@ -136,6 +163,11 @@ class PolicyServer:
             want = self.policy.state_norm[k].dim
             if a.size != want:
                 raise RequestError(f"{k!r} has {a.size} values ({list(a.shape)}), the policy's has {want}")
+            if a.ndim != 1:
+                raise RequestError(
+                    f"{k!r} must be 1-D, shape ({want},), got {list(a.shape)}: one observation's state, not a "
+                    "window or a batch"
+                )
             if not np.all(np.isfinite(a)):
                 raise RequestError(f"{k!r} holds NaN or inf")
             obs[k] = a.astype(np.float32).reshape(-1)
@@ -153,9 +185,10 @@ class PolicyServer:
         if v.ndim == 3 and v.shape[0] == 3 and v.shape[-1] != 3:
             v = v.transpose(1, 2, 0)  # (3, H, W) as LeRobot and torch keep images
         s = self.policy.image_size
-        if v.ndim != 3 or v.shape[-1] != 3 or (s and v.shape[:2] != (s, s)):
+        if v.ndim != 3 or v.shape[-1] != 3 or (s and v.shape[:2] != (s, s)) or 0 in v.shape:
+            want = f"({s}, {s}, 3) or (3, {s}, {s})" if s else "non-empty (H, W, 3) or (3, H, W)"
             raise RequestError(
-                f"{name!r} must be a ({s}, {s}, 3) or (3, {s}, {s}) uint8 image (the demos' camera), got {list(v.shape)}"
+                f"{name!r} must be a {want} uint8 image (the demos' camera), got {list(v.shape)}"
             )
         return np.ascontiguousarray(v)
 
@@ -192,8 +225,14 @@ class PolicyServer:
             action = p.act(obs)
         except ValueError as e:
             raise RequestError(str(e)) from e
+        actions = np.stack([action, *p.queue]).astype(np.float32)
+        if not np.all(np.isfinite(actions)):  # never sent: a robot would execute it
+            raise FloatingPointError(
+                f"the policy produced a non-finite action (NaN or inf) at step {p.t}; its checkpoint's weights or "
+                "statistics hold NaN or inf: retrain or export it again"
+            )
         out = {
-            "actions": np.stack([action, *p.queue]).astype(np.float32),
+            "actions": actions,
             "planned": planned,
             "needs_image": bool(p.needs_image()),
             "reasoning": p.reasoning,
@@ -246,10 +285,16 @@ class PolicyServer:
                 f"'max_new_tokens' must be an integer in [1, {MAX_DIALOGUE_TOKENS}], got {n!r}"
             )
         image = req.get("image")
-        if image is not None and (
-            not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3
-        ):
-            raise RequestError("'image' must be an (H, W, 3) uint8 array")
+        if image is not None:
+            if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
+                raise RequestError("'image' must be an (H, W, 3) uint8 array")
+            if image.ndim == 3 and image.shape[0] == 3 and image.shape[-1] != 3:
+                image = image.transpose(1, 2, 0)  # (3, H, W)
+            if image.ndim != 3 or image.shape[-1] != 3 or 0 in image.shape:
+                raise RequestError(
+                    f"'image' must be a non-empty (H, W, 3) or (3, H, W) uint8 image (RGB; resized to the "
+                    f"backbone's {p.backbone.config.vision.image_size} px), got {list(image.shape)}"
+                )
         try:
             text = p.dialogue(prompt, image=image, max_new_tokens=n)
         except ValueError as e:  # an over-long conversation, a bad message
@@ -259,10 +304,18 @@ class PolicyServer:
     # ------------------------------------------------------------------ the websocket side
 
     def _authorised(self, headers) -> bool:
-        if self.token is None:
+        """Exactly one ``Authorization: Api-Key <token>`` (or ``Bearer``) header holding the token. Compared as
+        bytes (websockets hands header values over decoded as ISO-8859-1, which encodes back to the bytes sent), so
+        no header shape (missing, repeated, non-ASCII, another scheme) raises: each is simply not the token."""
+        if self._token is None:
             return True
-        got = headers.get("Authorization", "")
-        return any(hmac.compare_digest(got, f"{scheme} {self.token}") for scheme in ("Api-Key", "Bearer"))
+        values = headers.get_all("Authorization")
+        if len(values) != 1:
+            return False
+        scheme, _, credential = values[0].strip().partition(" ")
+        if scheme.lower() not in ("api-key", "bearer"):  # auth schemes are case-insensitive (RFC 9110)
+            return False
+        return hmac.compare_digest(credential.strip().encode("iso-8859-1", "replace"), self._token)
 
     def _process_request(self, connection, request):
         from http import HTTPStatus
@@ -271,35 +324,53 @@ class PolicyServer:
             return connection.respond(HTTPStatus.OK, "OK\n")
         if not self._authorised(request.headers):
             return connection.respond(
-                HTTPStatus.UNAUTHORIZED, "a valid token is needed (Authorization: Api-Key <token>)\n"
+                HTTPStatus.UNAUTHORIZED,
+                "a valid token is needed (one Authorization: Api-Key <token> header)\n",
             )
+        if self.connections >= self.max_connections:
+            return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, self._full())
         return None
+
+    def _full(self) -> str:
+        return (
+            f"the server is serving its {self.max_connections} connections (motvla serve --max_connections); "
+            "try again when one closes\n"
+        )
 
     async def _connection(self, ws) -> None:
         import websockets
 
-        session = _Session(self.policy.fork())
+        if self.connections >= self.max_connections:  # handshakes that passed _process_request together
+            await ws.close(1013, self._full().strip()[:120])  # 1013: try again later
+            return
         self.connections += 1
         try:
+            session = _Session(self.policy.fork())
             await ws.send(packb(self.metadata()))
             async for message in ws:
                 t0 = time.perf_counter()
                 try:
                     if isinstance(message, str):
                         raise RequestError("a request is a binary msgpack frame, not text")
-                    req = unpackb(message)
-                    reply = await asyncio.to_thread(self._locked, session, req, t0)
+                    # decoded in the worker too: however costly a message is, the event loop goes on serving others
+                    reply = await asyncio.get_running_loop().run_in_executor(
+                        self._pool, self._request, session, message, t0
+                    )
+                    out = packb(reply)
                 except (RequestError, ProtocolError) as e:
                     await ws.send(f"motvla serve: bad request: {e}")
                     continue
                 except Exception as e:  # a model failure: named to the client, the server goes on
                     await ws.send(f"motvla serve: the policy failed on this request: {type(e).__name__}: {e}")
                     continue
-                await ws.send(packb(reply))
+                await ws.send(out)
         except websockets.exceptions.ConnectionClosed:
             pass  # the client went away (mid-request too): its session ends, the others go on
         finally:
             self.connections -= 1
+
+    def _request(self, session: _Session, message: bytes, t0: float) -> dict[str, Any]:
+        return self._locked(session, unpackb(message), t0)
 
     def _locked(self, session: _Session, req: Any, t0: float) -> dict[str, Any]:
         with self._lock:
@@ -322,15 +393,23 @@ class PolicyServer:
             stop = loop.create_future()
             for sig in (signal.SIGTERM, signal.SIGINT):
                 loop.add_signal_handler(sig, lambda: stop.done() or stop.set_result(None))
-        async with serve(self._connection, self.host, self.port, max_size=self.max_message_bytes,
-                         compression=None, process_request=self._process_request) as server:  # fmt: skip
-            self.port = server.sockets[0].getsockname()[1]  # port 0: the one the OS gave
-            self._loop, self._stop = loop, stop
-            if ready is not None:
-                ready.set()
-            await stop
-            server.close()
-            await server.wait_closed()
+        # One worker decodes and answers every request, in the order they arrive: off the event loop, and never
+        # beside a model call. Decoding beside one (a thread per connection) slowed the model calls of the
+        # others 4-8x while one client sent costly messages: the threads share the GIL and the model's cores.
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="motvla-serve")
+        try:
+            async with serve(self._connection, self.host, self.port, max_size=self.max_message_bytes,
+                             max_queue=self.max_queue, compression=None,
+                             process_request=self._process_request) as server:  # fmt: skip
+                self.port = server.sockets[0].getsockname()[1]  # port 0: the one the OS gave
+                self._loop, self._stop = loop, stop
+                if ready is not None:
+                    ready.set()
+                await stop
+                server.close()
+                await server.wait_closed()
+        finally:
+            self._pool.shutdown(wait=False, cancel_futures=True)
 
     @property
     def url(self) -> str:
