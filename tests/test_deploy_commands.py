@@ -54,7 +54,7 @@ def test_the_chat_command_reads_turns_and_commands(model, monkeypatch, capsys, t
     lines = ["/image " + str(tmp_path / "wrong.png"), "/image " + str(tmp_path / "f.png"), "hello", "/tokens",
              "/reset", "/image nowhere.png", "/exit"]  # fmt: skip
     monkeypatch.setattr("sys.stdin", io.StringIO("\n".join(lines) + "\n"))
-    monkeypatch.setattr("motvla.deploy_commands._chat_model", lambda m, p: model)
+    monkeypatch.setattr("motvla.deploy_commands._chat_model", lambda m, p, force=False: model)
     chat(max_new_tokens=4)
     out = capsys.readouterr().out
     assert f"the vision encoder takes {s}x{s}: pass --resize true" in out

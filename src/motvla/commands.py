@@ -20,7 +20,7 @@ Preset = Literal["debug", "small", "0.5b", "7b"]
 """The named size presets (``motvla.model.config.PRESETS``)."""
 
 
-def _load_model(checkpoint: str | None, preset: str):
+def _load_model(checkpoint: str | None, preset: str, force: bool = False):
     """A save_pretrained directory, a stage-1 checkpoint (a ``.ckpt`` file, or the directory a sharding strategy
     writes: its backbone), or a random preset."""
     from motvla import MoTVLA
@@ -35,6 +35,10 @@ def _load_model(checkpoint: str | None, preset: str):
                 "checkpoint file (runs/de_sft/checkpoints/last.ckpt)."
             )
         return MoTVLA.from_pretrained(checkpoint)
+    from motvla.inference.bench import check_memory, preset_bytes
+
+    # a preset bigger than the memory would be killed by the kernel with no message
+    check_memory(preset_bytes(preset), f"--preset {preset} (built in fp32)", force)
     return MoTVLA.from_preset(preset)
 
 
@@ -98,6 +102,7 @@ def reason(
     checkpoint: str | None = None,
     max_new_tokens: int = 16,
     state: str | None = None,
+    force: bool = False,
 ) -> None:
     """Fast (domain expert, one forward) or slow (generalist, autoregressive) reasoning on one prompt.
 
@@ -110,8 +115,9 @@ def reason(
         max_new_tokens: tokens of a slow answer.
         state: comma-separated robot state for the fast-reasoning state token (models with state_dim > 0);
             write --state=-0.1,0.2 when the first value is negative.
+        force: build a preset even where there is too little memory for it (otherwise refused, with the numbers).
     """
-    model = _load_model(checkpoint, preset).eval()
+    model = _load_model(checkpoint, preset, force).eval()
     images = None
     if image:
         if not Path(image).is_file():

@@ -23,6 +23,8 @@ def serve(
     token: str | None = None,
     keys: dict[str, str] | None = None,
     max_message_mb: float = 16.0,
+    max_connections: int = 16,
+    max_queue: int = 1,
     backbone_ckpt: str | None = None,
     n_action_steps: int | None = None,
     reason_every: int | None = None,
@@ -47,6 +49,10 @@ def serve(
         keys: observation key mapping ``{their name: ours}``, e.g. LeRobot's
             ``'{observation.state: state, observation.images.base: rgb}'``.
         max_message_mb: the largest message accepted; a larger one closes that connection (websocket 1009).
+        max_connections: connections served at once; another is refused with HTTP 503 (16: one per robot,
+            simulator or evaluate worker of a 16-core machine; the model answers one request at a time).
+        max_queue: frames a connection may have waiting before the server stops reading from it (1: a client of
+            this protocol waits for each reply). A connection buffers at most about (max_queue + 3) messages.
         backbone_ckpt: the stage-1 checkpoint (default: the one the policy records).
         n_action_steps, reason_every, sampler, num_inference_steps: as in ``motvla evaluate`` (default: the
             checkpoint's).
@@ -56,6 +62,7 @@ def serve(
 
     from motvla.policy import Policy
     from motvla.serving.client import TOKEN_ENV
+    from motvla.serving.protocol import check_token
     from motvla.serving.server import PolicyServer
 
     if not 0 <= port < 65536:
@@ -63,11 +70,13 @@ def serve(
     if max_message_mb <= 0:
         raise ValueError(f"--max_message_mb must be > 0, got {max_message_mb}")
     token = token if token is not None else os.environ.get(TOKEN_ENV) or None
+    check_token(token)  # before the checkpoint loads: a token no client can send is refused at once
     policy = Policy.from_checkpoint(checkpoint, backbone_ckpt=backbone_ckpt, n_action_steps=n_action_steps,
                                     reason_every=reason_every, sampler=sampler,
                                     num_inference_steps=num_inference_steps, seed=seed)  # fmt: skip
     server = PolicyServer(policy, host=host, port=port, token=token, keys=dict(keys or {}),
-                          max_message_bytes=int(max_message_mb * (1 << 20)))  # fmt: skip
+                          max_message_bytes=int(max_message_mb * (1 << 20)), max_connections=max_connections,
+                          max_queue=max_queue)  # fmt: skip
     if host not in ("127.0.0.1", "localhost", "::1") and token is None:
         print(f"[motvla serve] warning: serving on {host} with no token: anyone who can reach it can drive the robot; "
               f"set --token or ${TOKEN_ENV}", flush=True)  # fmt: skip
@@ -193,10 +202,12 @@ def chat(
     top_p: float = 1.0,
     resize: bool = False,
     seed: int = 0,
+    force: bool = False,
 ) -> None:
     """Dialogue with the generalist (slow reasoning), multi-turn, with images, the answer streamed as it is generated.
 
-    Commands inside the chat: /image PATH (shown with the next message), /reset, /tokens, /exit.
+    Commands inside the chat: /image PATH (shown with the next message), /reset, /tokens, /exit. A line that is
+    not valid UTF-8 is skipped with a note, the conversation kept.
 
     Args:
         model: a MoTVLA.save_pretrained directory (an exported or converted model), a stage-1 checkpoint
@@ -208,20 +219,46 @@ def chat(
         do_sample, temperature, top_p: sampling instead of greedy decoding.
         resize: resize images to the vision encoder's resolution (otherwise one of another size is refused).
         seed: the sampling seed.
+        force: build a random preset even where there is too little memory for it (otherwise refused, with the
+            numbers).
     """
-    m = _chat_model(model, preset)
+    import contextlib
+    import io
+    import sys
+
+    m = _chat_model(model, preset, force)  # a preset bigger than the memory is refused before it is built
     size = m.config.vision.image_size if m.vision is not None else None
     session = Chat(m, max_new_tokens, do_sample, temperature, top_p, seed)
     pending = _load_chat_image(image, size, resize) if image else None
     print(
         f"[motvla chat] {model or 'preset ' + preset}: context {m.config.max_position_embeddings} tokens. {CHAT_HELP}"
     )
+    # Bytes that are not UTF-8 come through as lone surrogates (that line is skipped), instead of a decoding error
+    # that would end the chat and lose the conversation. Only possible before stdin is first read, and it cannot
+    # be undone after (io.TextIOWrapper refuses both): stdin keeps it, which only the rest of this process sees.
+    if getattr(sys.stdin, "errors", None) == "strict" and hasattr(sys.stdin, "reconfigure"):
+        with contextlib.suppress(io.UnsupportedOperation):
+            sys.stdin.reconfigure(errors="surrogateescape")
+    _chat_loop(session, m, size, resize, pending)
+
+
+NOT_UTF8 = "[that line is not valid UTF-8 (another terminal encoding?): skipped; the conversation is kept]"
+
+
+def _chat_loop(session: Chat, m, size: int | None, resize: bool, pending: np.ndarray | None) -> None:
     while True:
         try:
             line = input("you> ")
         except EOFError:
             print()
             return
+        except UnicodeDecodeError:  # stdin read before the chat began: the bad block is lost, not the chat
+            print(NOT_UTF8)
+            continue
+        # surrogateescape's stand-ins for undecodable bytes
+        if any("\udc80" <= ch <= "\udcff" for ch in line):
+            print(NOT_UTF8)
+            continue
         line = line.strip()
         if not line:
             continue
@@ -263,7 +300,7 @@ def _load_chat_image(path: str, size: int | None, resize: bool) -> np.ndarray:
     return img
 
 
-def _chat_model(model: str | None, preset: str):
+def _chat_model(model: str | None, preset: str, force: bool = False):
     """A model for dialogue: a model directory or stage-1 checkpoint, or a stage-2 policy's backbone."""
     from motvla.commands import _load_model
 
@@ -289,7 +326,7 @@ def _chat_model(model: str | None, preset: str):
                     f"{model} is a policy without a reasoning backbone (hde: none): no dialogue mode"
                 )
             return backbone.eval()
-    return _load_model(model, preset).eval()
+    return _load_model(model, preset, force).eval()
 
 
 # ---------------------------------------------------------------------- act: one action chunk, no simulator
@@ -366,14 +403,31 @@ def act(
 
 
 def _vector(value: str, name: str) -> np.ndarray:
-    if value.endswith(".npy"):
+    """``--state`` / an ``--obs`` value (comma-separated numbers or a .npy file) as float32, refused by name if it
+    holds NaN / inf after the cast (``nan`` parses as a float; a float64 1e300 becomes inf in float32)."""
+    from motvla.policy import check_finite
+
+    flag = "--state" if name == "state" else f"--obs {name}"
+    if str(value).endswith(".npy"):
         if not Path(value).is_file():
-            raise FileNotFoundError(f"no file at {value} (--{name})")
-        return np.load(value, allow_pickle=False).astype(np.float32).reshape(-1)
-    try:
-        return np.asarray([float(x) for x in value.split(",")], np.float32)
-    except ValueError as e:
-        raise ValueError(f"{name} must be comma-separated numbers or a .npy file, got {value[:60]!r}") from e
+            raise FileNotFoundError(f"no file at {value} ({flag})")
+        try:
+            raw = np.load(value, allow_pickle=False)
+        except (ValueError, OSError, EOFError) as e:
+            raise ValueError(f"{value} ({flag}) is not a .npy array numpy reads without pickle ({e})") from e
+        if raw.dtype.kind not in "biuf":
+            raise ValueError(f"{value} ({flag}) holds {raw.dtype} values, not numbers")
+        with np.errstate(over="ignore", invalid="ignore"):
+            x = raw.astype(np.float32).reshape(-1)
+    else:
+        try:
+            with np.errstate(over="ignore", invalid="ignore"):
+                x = np.asarray([float(v) for v in str(value).split(",")], np.float32)
+        except ValueError as e:
+            raise ValueError(
+                f"{name} must be comma-separated numbers or a .npy file, got {value[:60]!r}"
+            ) from e
+    return check_finite(x, flag, "pass finite numbers (within float32's range, 3.4e38).")
 
 
 # ---------------------------------------------------------------------- bench: the paper's latency protocol
@@ -392,6 +446,7 @@ def bench(
     compile: bool = False,
     threads: int = 0,
     out: str | None = None,
+    force: bool = False,
 ) -> dict:
     """Latency of a checkpoint or a preset by the paper's protocol: prefill, fast reasoning, slow reasoning of 16
     tokens, denoising per scheduler and step count, one plan, the action rate; p50 / p90 / p99 after warm-up.
@@ -405,11 +460,14 @@ def bench(
         iters: timed iterations (the paper: 50).
         warmup: untimed iterations first.
         max_new_tokens: slow reasoning's length (the paper: 16; EOS ignored).
-        prompt_tokens: the task prompt's text length in tokens.
+        prompt_tokens: the task prompt's text length in tokens (at most the model's context, less the image's
+            tokens and max_new_tokens).
         schedulers: denoising runs as ``sampler:steps`` (default ``[ddim:10, ddpm:100]``).
         compile: torch.compile the action expert.
         threads: CPU threads (0: torch's default).
         out: write the record as JSON here.
+        force: build a preset even where there is too little memory for it (otherwise refused, with the numbers:
+            a preset is built in fp32, 4 bytes a parameter, e.g. about 54 GiB for 7b).
     """
     import json
 
@@ -417,7 +475,7 @@ def bench(
     from motvla.locks import write_json_atomic
 
     record = run(checkpoint, preset, device, dtype, iters, warmup, max_new_tokens, prompt_tokens, schedulers,
-                 compile, threads)  # fmt: skip
+                 compile, threads, force)  # fmt: skip
     print(format_record(record))
     if out:
         Path(out).parent.mkdir(parents=True, exist_ok=True)

@@ -9,6 +9,13 @@ an action chunk with the action expert (EMA weights; DDIM or DDPM) and executes 
 
 Observations are dicts with ``state`` (the robot state vector as recorded in the demos), optionally
 ``privileged`` (the simulator state) and ``rgb`` ((H, W, 3) uint8, the demo camera's view).
+
+Every input is checked where it enters and every output before it leaves (serve, act and evaluate all go through
+:meth:`Policy.act`): a state key with NaN / inf after the cast to float32 (a float64 ``1e300`` becomes inf) is a
+:class:`NonFiniteError`, one outside its training statistics' range by more than :data:`STATE_MARGIN` ranges
+(of at least :data:`STATE_RANGE_FLOOR`) a :class:`StateOutOfRangeError`, and a NaN / inf in h^DE or in the planned
+actions a :class:`NonFiniteError`: never returned to a robot. Both are ``ValueError`` s, which the server names to
+its client and the CLI prints on one line.
 """
 
 from __future__ import annotations
@@ -25,6 +32,52 @@ import torch
 from motvla.data.stats import Normalizer
 from motvla.model.action_expert import ActionExpert, ActionExpertConfig
 from motvla.model.diffusion import Sampler, denoise, sample_scheduler
+
+STATE_MARGIN = 3.0
+"""How far outside its training range a state value may be, in ranges: each dimension of a state key is accepted in
+``[min - k * r, max + k * r]``, ``k = STATE_MARGIN`` and ``r = max(max - min, STATE_RANGE_FLOOR)`` from the training
+statistics. The bound refuses what is not a state of this robot in these units (1e30; a position in mm where the
+policy was trained in m, 1000x; another state vector), not what a closed loop reaches: a rollout leaves the demos'
+range (a policy's own actions give poses and speeds the smooth planned demos never show), and the bound sits far
+above that. Measured with ``motvla evaluate`` over 100 unseen PickCube-v1 seeds of a diffusion policy trained here
+(stages/ae_dp_privileged_dp.yaml on 54 motion-planned demos, 4,000 steps, 80% success_once): no dimension of the
+robot or privileged state went further than 0.20 ``r`` past its demos' range, so k = 3 is 15 times that, and it
+refused nothing."""
+
+STATE_RANGE_FLOOR = 1.0
+"""The least range ``r`` of :data:`STATE_MARGIN`, in the state's own units (m, rad, m/s, a quaternion component): a
+dimension the demos hardly move can move over its whole physical extent in a closed loop. In that evaluation the
+cube's orientation (a quaternion component, privileged[34]) spans [-0.023, 0.0086] in the demos, which lift the cube
+upright, and reached 0.206 when a rollout turned the cube: 6.3 of its own ranges outside, which a bare multiple of
+the range refused (k = 3 without the floor refused seed 1000098), and 0.20 of this floor. One unit admits a whole
+quaternion or a radian of joint travel past a narrow range and still refuses the unit errors and garbage above."""
+
+
+class NonFiniteError(ValueError):
+    """A NaN or inf in an observation (after the cast to the model's dtype) or in what the policy computed from one
+    (h^DE, the action chunk): refused by name, never acted on or returned."""
+
+
+class StateOutOfRangeError(ValueError):
+    """A state value farther than :data:`STATE_MARGIN` ranges outside its training statistics: not a state of the
+    robot (or not in the units) the policy was trained on."""
+
+
+def _where(bad: np.ndarray) -> str:
+    shown = ", ".join(str(int(i)) for i in bad[:5])
+    return f"index {shown}" + (f" (and {bad.size - 5} more)" if bad.size > 5 else "")
+
+
+def check_finite(x: np.ndarray, what: str, fix: str) -> np.ndarray:
+    """``x`` unchanged, or :class:`NonFiniteError` naming ``what``, the first bad indices and values, and ``fix``."""
+    bad = np.flatnonzero(~np.isfinite(x))
+    if bad.size:
+        flat = x.reshape(-1)
+        raise NonFiniteError(
+            f"{what} holds {bad.size} non-finite value(s) at {_where(bad)} ({', '.join(str(flat[i]) for i in bad[:3])}); "
+            + fix
+        )
+    return x
 
 
 class Policy:
@@ -81,6 +134,7 @@ class Policy:
         self.conditioning = conditioning
         self.state_keys = list(state_keys)
         self.state_norm = {k: Normalizer(normalization[k]) for k in self.state_keys}
+        self.state_bounds = {k: accepted_range(normalization[k]) for k in self.state_keys}
         self.action_norm = Normalizer(normalization["actions"])
         self.scheduler_config = scheduler_config
         self.sampler = sampler
@@ -113,11 +167,11 @@ class Policy:
             raise FileNotFoundError(
                 f"no stage-2 checkpoint at {p}; train one with `motvla fit --config stages/ae_dp.yaml`"
             )
-        from motvla.export import POLICY_CONFIG, read_policy_dir
+        from motvla.export import POLICY_CONFIG, check_policy_meta, read_policy_dir
 
         # a `motvla export` directory: no Lightning checkpoint, the backbone inside
         if (p / POLICY_CONFIG).is_file():
-            meta = read_policy_dir(p)
+            meta = read_policy_dir(p)  # policy.json and the weights' header checked before anything is built
             backbone = None
             if meta["hde"] != "none" and backbone_ckpt is None:
                 backbone = _exported_backbone(
@@ -127,17 +181,25 @@ class Policy:
         # a sharded directory (DeepSpeed, FSDP2) holds the whole EMA weights in its checkpoint dict
         ckpt = read_checkpoint(p, weights=False)
         meta = ckpt.get("motvla")
-        if meta is None or meta.get("stage") != "ae_dp":
+        if not isinstance(meta, dict) or meta.get("stage") != "ae_dp":
             raise ValueError(
                 f"{p} is not a stage-2 (ae_dp) checkpoint; pass one written by `motvla fit --config stages/ae_dp.yaml`"
             )
+        check_policy_meta(meta, f"{p} (its 'motvla' section)")
         return cls.from_meta(meta, backbone_ckpt=backbone_ckpt, **overrides)
 
     @classmethod
     def from_meta(
         cls, meta: dict[str, Any], backbone=None, backbone_ckpt: str | None = None, **overrides: Any
     ) -> Policy:
-        expert = ActionExpert(ActionExpertConfig.from_dict(meta["action_expert"]))
+        from motvla.model.action_expert import check_weights_match
+
+        config = ActionExpertConfig.from_dict(meta["action_expert"])
+        weights = meta["ema_state_dict"]
+        # the sizes the config declares are compared with the weights' on the meta device before the real build
+        check_weights_match(config, {k: tuple(v.shape) for k, v in weights.items()},
+                            "the checkpoint's action_expert config and its EMA weights")  # fmt: skip
+        expert = ActionExpert(config)
         missing, unexpected = expert.load_state_dict(meta["ema_state_dict"], strict=False)
         if missing or unexpected:
             raise ValueError(
@@ -229,9 +291,20 @@ class Policy:
                 raise ValueError(
                     f"the observation has no {k!r} (the policy's state_keys are {self.state_keys})"
                 )
-            parts.append(
-                self.state_norm[k].normalize(np.asarray(obs[k], np.float32).reshape(-1), f"observation {k}")
-            )
+            x = _as_float32(obs[k], f"observation {k!r}")
+            y = self.state_norm[k].normalize(x, f"observation {k}")  # the width is checked here first
+            lo, hi = self.state_bounds[k]
+            out = np.flatnonzero((x < lo) | (x > hi))
+            if out.size:
+                st, i = self.state_norm[k].stats, int(out[0])
+                raise StateOutOfRangeError(
+                    f"observation {k!r} is outside the range the policy accepts at {_where(out)}: {k}[{i}] = {x[i]:.6g}, "
+                    f"accepted [{lo[i]:.6g}, {hi[i]:.6g}] (the training data's [{st['min'][i]:.6g}, {st['max'][i]:.6g}] "
+                    f"widened by {STATE_MARGIN:g} ranges, of at least {STATE_RANGE_FLOOR:g}, each side). It is not a "
+                    "state of the robot, units and state layout the policy was trained on: check what is sent as "
+                    f"{k!r} (units, order, the state keys {self.state_keys})."
+                )
+            parts.append(y)
         return np.concatenate(parts)
 
     def _check_rgb(self, rgb) -> np.ndarray:
@@ -249,7 +322,7 @@ class Policy:
         """One environment step: the next action (D_a,) in the environment's units."""
         state = self._state(obs)
         raw = obs.get("state")
-        robot_state = None if raw is None else np.asarray(raw, np.float32).reshape(1, -1)
+        robot_state = None if raw is None else _as_float32(raw, "observation 'state'").reshape(1, -1)
         rgb = obs.get("rgb")
         if rgb is not None:
             rgb = self._check_rgb(rgb)
@@ -281,6 +354,9 @@ class Policy:
                 self.timings["reason"].append(time.perf_counter() - t0)
                 self.hde_cache, self.reasoning, self.last_reason_t = (hde, hde_mask), text, self.t
             hde, hde_mask = self.hde_cache
+            if not torch.isfinite(hde).all():
+                check_finite(hde.float().cpu().numpy(), "h^DE (the backbone's fast reasoning on this frame)",
+                             "the stage-1 backbone's weights or this frame make it diverge; no action was taken.")  # fmt: skip
         t0 = time.perf_counter()
         state = torch.from_numpy(np.stack(self.states))[None].to(dev)
         frames = torch.from_numpy(np.stack(self.frames))[None].to(dev) if c.use_images else None
@@ -289,7 +365,11 @@ class Policy:
             self.choices.append(self.expert.last_choice[0].float().cpu().numpy())  # set by encode_condition
         chunk = denoise(self.expert, self.scheduler, cond, cond_mask, self.generator)[0].float().cpu().numpy()
         self.timings["denoise"].append(time.perf_counter() - t0)
-        actions = self.action_norm.unnormalize(chunk, "predicted actions")
+        fix = "no action was taken. The action expert's weights hold NaN / inf, or it diverged on this observation."
+        check_finite(chunk, "the denoised action chunk", fix)
+        actions = check_finite(
+            self.action_norm.unnormalize(chunk, "predicted actions"), "the action chunk", fix
+        )
         self.last_chunk = actions  # the whole (H_A, D_a) chunk; the first n_action_steps are executed
         return actions[: self.n_action_steps]
 
@@ -323,15 +403,34 @@ class Policy:
         return self.backbone.slow_reason(prompt, images=images, max_new_tokens=max_new_tokens).text[0]
 
 
+def accepted_range(stats: dict[str, list[float]]) -> tuple[np.ndarray, np.ndarray]:
+    """Per dimension, the ``[lo, hi]`` a state value must lie in (:data:`STATE_MARGIN`, :data:`STATE_RANGE_FLOOR`)."""
+    lo, hi = np.asarray(stats["min"], np.float64), np.asarray(stats["max"], np.float64)
+    r = np.maximum(hi - lo, STATE_RANGE_FLOOR)
+    return lo - STATE_MARGIN * r, hi + STATE_MARGIN * r
+
+
+def _as_float32(value: Any, what: str) -> np.ndarray:
+    """``value`` as a flat float32 vector, refused (:class:`NonFiniteError`) if it holds NaN / inf after the cast:
+    the model computes in float32 (or bf16, whose range is float32's), so a float64 1e300 is inf to it."""
+    try:
+        with np.errstate(over="ignore", invalid="ignore"):
+            x = np.asarray(value, dtype=np.float32).reshape(-1)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{what} is not a vector of numbers ({e})") from e
+    return check_finite(x, what, "send finite numbers (a float64 value beyond float32's 3.4e38 becomes inf).")
+
+
 _BACKBONES: dict[tuple[str, str], Any] = {}
 
 
 def _exported_backbone(path: Path, trained_hash: str | None):
     """The stage-1 backbone an exported policy directory holds, checked against the hash the policy recorded."""
     from motvla.inference.checkpoints import trained_fingerprint
-    from motvla.model import MoTVLA
+    from motvla.model import MoTVLA, loading
 
-    model = MoTVLA.from_pretrained(path).eval().requires_grad_(False)
+    plan = check_backbone_dir(path)  # what from_pretrained would build, checked against the files first
+    model = loading.build(MoTVLA, plan).eval().requires_grad_(False)
     got = trained_fingerprint(model)
     if trained_hash is not None and got != trained_hash:
         raise ValueError(
@@ -339,6 +438,51 @@ def _exported_backbone(path: Path, trained_hash: str | None):
             f"({trained_hash[:12]}); export the policy again."
         )
     return model
+
+
+def check_backbone_dir(path: Path):
+    """Checks an exported policy's backbone directory (``save_pretrained``'s) against its ``model.safetensors``
+    headers before anything is built: the layer counts against the layers the weights hold, then every key and
+    shape against a build on the meta device (:func:`motvla.model.loading.check_plan`, which ``from_pretrained``
+    also runs). A config that does not describe the weights (a huge ``hidden_size``, a value of the wrong type)
+    is a :class:`~motvla.model.weights.CheckpointError` naming the file, with nothing allocated. Returns the
+    checked :class:`motvla.model.loading.BuildPlan` (what ``from_pretrained`` builds)."""
+    import re
+
+    from motvla.model import MoTVLA, loading
+    from motvla.model.weights import CheckpointError
+
+    config = Path(path) / "config.json"
+    try:
+        plan = loading.plan_pretrained(path)  # the config and the files' headers: nothing else is read
+        c = plan.config
+        counts = [("layers", c.num_hidden_layers, "num_hidden_layers")]
+        if c.vision is not None:
+            counts.append(
+                ("vision.encoder.encoder.layers", c.vision.num_hidden_layers, "vision.num_hidden_layers")
+            )
+        for prefix, declared, field in counts:
+            found = {
+                int(m.group(1)) for k in plan.weights if (m := re.match(rf"{re.escape(prefix)}\.(\d+)\.", k))
+            }
+            if len(found) != declared:
+                raise CheckpointError(
+                    f"{config}: {field} is {declared!r} but {path}/model.safetensors holds {len(found)} such layers; "
+                    "the config does not describe these weights (export the policy again). Nothing was built."
+                )
+        loading.check_plan(MoTVLA, plan)  # every key and shape, against the headers, on the meta device
+    except CheckpointError as e:
+        if str(config) in str(e):
+            raise
+        raise CheckpointError(f"{config} does not describe the weights beside it: {e}") from e
+    except FileNotFoundError:
+        raise
+    except Exception as e:  # only the config file feeds this: whatever it raises, the file is bad
+        raise CheckpointError(
+            f"{config} is not a backbone config this motvla builds ({type(e).__name__}: {e}); export the policy "
+            "again. Nothing was built."
+        ) from e
+    return plan
 
 
 def _load_backbone(path: str, trained_hash: str | None, stage: str = "de_sft"):

@@ -22,6 +22,7 @@ from __future__ import annotations
 import platform
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -57,37 +58,91 @@ def summary(seconds: list[float]) -> dict[str, float]:
             "mean_ms": float(ms.mean()), "hz": 1e3 / p50 if p50 > 0 else float("inf"), "n": len(ms)}  # fmt: skip
 
 
+PROMPT_WORDS = ("Your", "meta", "task", "is:", "stack", "the", "red", "cube", "on", "top", "of", "the", "green",
+                "cube", "and", "then", "move", "the", "arm", "back")  # fmt: skip
+"""The words :func:`prompt_with_tokens` cycles through."""
+
+
 def prompt_with_tokens(model, n_text: int) -> str:
-    """A task prompt whose chat-templated text (image tokens excluded) is about ``n_text`` tokens."""
-    words = [
-        "Your",
-        "meta",
-        "task",
-        "is:",
-        "stack",
-        "the",
-        "red",
-        "cube",
-        "on",
-        "top",
-        "of",
-        "the",
-        "green",
-        "cube",
-        "and",
-        "then",
-        "move",
-        "the",
-        "arm",
-        "back",
-    ]
-    text, i = "", 0
-    while i < 10 * n_text:
-        cand = (text + " " + words[i % len(words)]).strip()
-        if len(model.prompts.encode([{"role": "user", "content": cand}]).ids) > n_text:
-            break
-        text, i = cand, i + 1
-    return text
+    """The longest task prompt of :data:`PROMPT_WORDS` (cycled) whose chat-templated text (image tokens excluded) is
+    at most ``n_text`` tokens.
+
+    Built in about linear time: the tokens of one cycle of the words are counted once, which gives the word count
+    to expect (a byte-level BPE splits on the spaces before words, so the counts add up), and a few exact encodes
+    correct it, stepping out by doubling and bisecting back where the counts did not add up: a handful of encodes
+    of the prompt instead of one per word (which made ``--prompt_tokens 100000`` run for minutes, quadratic)."""
+
+    def text(k: int) -> str:
+        return " ".join(PROMPT_WORDS[i % len(PROMPT_WORDS)] for i in range(k))
+
+    def count(k: int) -> int:
+        return len(model.prompts.encode([{"role": "user", "content": text(k)}]).ids)
+
+    cap = 10 * max(n_text, 0)  # the longest prompt tried (a word is at least a token: never reached)
+    base, cycle = count(0), count(len(PROMPT_WORDS))
+    if base > n_text:
+        return ""
+    per_word = max(cycle - base, 1) / len(PROMPT_WORDS)
+    guess = min(cap, int((n_text - base) / per_word))
+    # lo: a count known to fit; hi: one known not to (or cap + 1), found by doubling steps from the guess
+    if count(guess) <= n_text:
+        lo, step = guess, 1
+        while lo + step <= cap and count(lo + step) <= n_text:
+            lo, step = lo + step, step * 2
+        hi = min(lo + step, cap + 1)
+    else:
+        hi, step = guess, 1
+        while hi - step > 0 and count(hi - step) > n_text:
+            hi, step = hi - step, step * 2
+        lo = max(hi - step, 0)
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        lo, hi = (mid, hi) if count(mid) <= n_text else (lo, mid)
+    return text(lo)
+
+
+def available_memory() -> int | None:
+    """Bytes of memory a new allocation can still get here: ``MemAvailable`` of /proc/meminfo (the kernel's own
+    estimate of what can be allocated without swapping), else psutil's figure of the same; None where neither is
+    there (then nothing is checked)."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        import psutil
+    except ImportError:
+        return None
+    return int(psutil.virtual_memory().available)
+
+
+def preset_bytes(preset: str) -> int:
+    """The host memory a random ``preset`` build takes at its peak: its parameters and buffers counted on the meta
+    device (no memory, about a second for the 7b preset), 4 bytes each, since :meth:`motvla.MoTVLA.from_preset`
+    builds in fp32 and bench casts to bf16 (or moves to the GPU) only afterwards, one tensor at a time. The
+    count is the one ``motvla plan`` makes of a preset (every parameter, the mirrored expert included)."""
+    from motvla import MoTVLA
+
+    with torch.device("meta"):
+        model = MoTVLA.from_preset(preset)
+    return 4 * (sum(p.numel() for p in model.parameters()) + sum(b.numel() for b in model.buffers()))
+
+
+def check_memory(need: int, what: str, force: bool = False) -> None:
+    """Refuses (ValueError, with both numbers) to build something of ``need`` bytes where less is available, unless
+    ``force``: past it the kernel kills the process with no message (``bench --preset 7b`` on a 24 GB machine)."""
+    have = available_memory()
+    if have is None or need <= have:
+        return
+    gib = 1 << 30
+    msg = (f"{what} needs about {need / gib:.1f} GiB of memory but {have / gib:.1f} GiB is available here; "
+           "the kernel would kill it part-way. Use a smaller preset (debug, small, 0.5b) or a machine with more "
+           "memory, or pass --force true to try anyway")  # fmt: skip
+    if not force:
+        raise ValueError(msg + ".")
+    print(f"[motvla] warning: {msg}: --force given, trying", flush=True)
 
 
 def _sync(device: torch.device) -> Callable[[], None]:
@@ -154,8 +209,11 @@ def bench_policy(policy, *, observation: dict[str, Any], schedulers: list[tuple[
 
 
 def _observation(policy, rng: np.random.Generator) -> dict[str, Any]:
-    obs: dict[str, Any] = {k: rng.uniform(-0.1, 0.1, policy.state_norm[k].dim).astype(np.float32)
-                           for k in policy.state_keys}  # fmt: skip
+    """A random observation inside the policy's training range (a checkpoint's policy refuses states far outside)."""
+    obs: dict[str, Any] = {}
+    for k in policy.state_keys:
+        st = policy.state_norm[k].stats
+        obs[k] = rng.uniform(np.asarray(st["min"]), np.asarray(st["max"])).astype(np.float32)
     s = policy.image_size or policy.expert.config.image_size
     obs["rgb"] = rng.integers(0, 255, (s, s, 3), np.uint8)
     return obs
@@ -192,12 +250,29 @@ def run(
     schedulers: list[str] | None = None,
     compile: bool = False,
     threads: int = 0,
+    force: bool = False,
 ) -> dict[str, Any]:
-    """The record of one benchmark (see the module docstring); ``schedulers``: ``"ddim:10"``-style entries."""
+    """The record of one benchmark (see the module docstring); ``schedulers``: ``"ddim:10"``-style entries.
+    ``force``: build a preset even where :func:`check_memory` finds too little memory for it."""
+    from motvla.model.config import PRESETS
     from motvla.policy import Policy
 
     if iters < 1 or warmup < 0:
         raise ValueError(f"--iters must be >= 1 and --warmup >= 0, got {iters}, {warmup}")
+    if prompt_tokens < 1 or max_new_tokens < 1:
+        raise ValueError(
+            f"--prompt_tokens and --max_new_tokens must be >= 1, got {prompt_tokens}, {max_new_tokens}"
+        )
+    if not checkpoint:
+        if preset not in PRESETS:
+            raise ValueError(f"--preset is one of {sorted(PRESETS)}, got {preset!r}")
+        # before anything is built: the context (a preset's config costs nothing), then the memory
+        _check_context(PRESETS[preset]().max_position_embeddings, prompt_tokens, 0, max_new_tokens)
+        check_memory(
+            preset_bytes(preset),
+            f"bench --preset {preset} (built in fp32{', then cast to bf16' if dtype == 'bf16' else ''})",
+            force,
+        )
     scheds = []
     for s in schedulers or DEFAULT_SCHEDULERS:
         name, _, steps = str(s).partition(":")
@@ -244,6 +319,10 @@ def run(
         m = policy.backbone
         size = m.config.vision.image_size
         image = rng.integers(0, 255, (size, size, 3), np.uint8)
+        # the template and the image's tokens, then the prompt (the refusal before it is built: a long one takes time)
+        overhead = int(m.encode("", image)[0].shape[1])
+        _check_context(m.config.max_position_embeddings, prompt_tokens, overhead,
+                       max(max_new_tokens, m.config.num_queries))  # fmt: skip
         prompt = prompt_with_tokens(m, prompt_tokens)
         record["backbone_params"] = sum(p.numel() for p in m.parameters())
         record["prefix_tokens"] = int(m.encode(prompt, image)[0].shape[1])
@@ -257,6 +336,20 @@ def run(
         record["fast_over_prefill"] = t["fast"]["p50_ms"] / t["prefill"]["p50_ms"]
         record["fast_hz_over_slow_hz"] = t["slow"]["p50_ms"] / t["fast"]["p50_ms"]
     return record
+
+
+def _check_context(limit: int, prompt_tokens: int, overhead: int, after: int) -> None:
+    """Refuses a ``--prompt_tokens`` whose sequence (``overhead`` template and image tokens, the prompt, then
+    ``after`` positions: the new tokens of slow reasoning or the queries of fast reasoning) exceeds the model's
+    ``max_position_embeddings``, by name, before the prompt is built."""
+    if overhead + prompt_tokens + after > limit:
+        raise ValueError(
+            f"--prompt_tokens {prompt_tokens} is longer than the model's context: with "
+            + (f"{overhead} template and image tokens and " if overhead else "")
+            + f"{after} positions after the prompt (--max_new_tokens / the queries) it needs "
+            f"{overhead + prompt_tokens + after} positions, past max_position_embeddings {limit}; pass --prompt_tokens "
+            f"<= {max(limit - overhead - after, 0)}"
+        )
 
 
 def format_record(r: dict[str, Any]) -> str:

@@ -19,8 +19,14 @@ building blocks. Axis legend: ``B`` batch, ``H_A`` action horizon, ``H_I`` obser
 from __future__ import annotations
 
 import itertools
-from dataclasses import asdict, dataclass, fields
+import math
+import numbers
+import re
+import types
+import typing
+from dataclasses import MISSING, asdict, dataclass, fields
 
+import numpy as np
 import torch
 import torch.nn as nn
 from diffusers.models.attention import FeedForward
@@ -83,16 +89,41 @@ class ActionExpertConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> ActionExpertConfig:
+        """The config of ``d`` (a checkpoint's or a ``policy.json``'s ``action_expert``), every value checked
+        against its field's type first: a file's ``width: "32"`` is named here, not a ``TypeError`` inside a
+        layer's constructor."""
+        if not isinstance(d, dict):
+            raise ValueError(f"the action-expert options are a JSON {type(d).__name__}, not an object")
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"unknown action-expert option(s) {unknown}; known: {sorted(known)}")
+        hints = typing.get_type_hints(cls)
+        required = [f.name for f in fields(cls) if f.default is MISSING and f.name not in d]
+        if required:
+            raise ValueError(f"the action-expert options lack {required}")
+        for k, v in d.items():
+            if not _is_a(v, hints[k]):
+                raise ValueError(
+                    f"action-expert option {k!r} is {v!r} ({type(v).__name__}); expected {_type_name(hints[k])}"
+                )
         return cls(**d)
 
     def to_dict(self) -> dict:
         return asdict(self)
 
     def __post_init__(self) -> None:
+        for k in _POSITIVE:
+            v = getattr(self, k)
+            if v is not None and v < 1:
+                raise ValueError(f"action-expert option {k} must be >= 1, got {v}")
+        if self.aux_dim < 0:
+            raise ValueError(f"action-expert option aux_dim must be >= 0, got {self.aux_dim}")
+        if not self.mlp_ratio > 0 or not 0 <= self.dropout < 1:
+            raise ValueError(
+                f"action-expert options mlp_ratio must be > 0 and dropout in [0, 1), got {self.mlp_ratio} and "
+                f"{self.dropout}"
+            )
         if self.hde_global and self.hde_dim is None:
             raise ValueError(
                 "hde_global needs h^DE (hde_dim); a policy without reasoning has no h^DE to pool"
@@ -130,6 +161,91 @@ class ActionExpertConfig:
             raise ValueError(
                 f"image_size must be a multiple of 16 (four stride-2 convolutions), got {self.image_size}"
             )
+
+
+_POSITIVE = ("action_dim", "state_dim", "action_horizon", "obs_horizon", "hde_dim", "num_queries", "image_size",
+             "image_grid", "num_keypoints", "width", "depth", "heads")  # fmt: skip
+"""The sizes that must be at least 1 (``hde_dim`` when set)."""
+
+
+def _is_a(v: object, t: object) -> bool:
+    """Whether ``v`` (from JSON or YAML) is of the annotated field type ``t``: an int is not a bool (nor a bool an
+    int), a float may be given as an int, a list's items are checked."""
+    if t is bool:
+        return isinstance(v, bool | np.bool_)
+    if t is int:
+        return isinstance(v, numbers.Integral) and not isinstance(v, bool | np.bool_)
+    if t is float:
+        return isinstance(v, numbers.Real) and not isinstance(v, bool | np.bool_) and math.isfinite(v)
+    if t is str:
+        return isinstance(v, str)
+    if t is type(None):
+        return v is None
+    args = typing.get_args(t)
+    if typing.get_origin(t) in (typing.Union, types.UnionType):
+        return any(_is_a(v, a) for a in args)
+    if typing.get_origin(t) is list:
+        return isinstance(v, list) and all(_is_a(x, args[0]) for x in v)
+    return True
+
+
+def _type_name(t: object) -> str:
+    return getattr(t, "__name__", None) or str(t)
+
+
+def expected_shapes(config: ActionExpertConfig) -> dict[str, tuple[int, ...]]:
+    """The state-dict shapes of :class:`ActionExpert` with ``config``, from a build on the meta device: no memory,
+    whatever sizes the config declares (a checkpoint's weights are compared with it before the real build)."""
+    with torch.device("meta"):
+        return {k: tuple(v.shape) for k, v in ActionExpert(config).state_dict().items()}
+
+
+def check_weights_match(config: ActionExpertConfig, shapes: dict[str, tuple[int, ...]], where: str) -> None:
+    """Raises :class:`motvla.model.weights.CheckpointError` unless ``shapes`` (the weights' names and shapes, e.g.
+    from a safetensors header) are those of an expert built with ``config``; nothing but the meta device is used.
+
+    The counts of repeated modules (``depth`` blocks, ``state_split`` parts) are compared with the weights' first,
+    so a config declaring millions of blocks is refused without building millions of (meta) modules. ``where``
+    names the config and the weights in the error (e.g. ``DIR/policy.json and DIR/action_expert.safetensors``)."""
+    from motvla.model.weights import CheckpointError, _names
+
+    c = config
+    counts = [("blocks", c.depth, "depth")]
+    if c.state_split:  # without it state_in is one MLP (its Sequential's indices are not parts)
+        counts.append(("state_in", len(c.state_split), "state_split"))
+    for prefix, declared, field in counts:
+        found = {int(m.group(1)) for k in shapes if (m := re.match(rf"{prefix}\.(\d+)\.", k))}
+        if len(found) != declared:
+            raise CheckpointError(
+                f"{where}: the config's action_expert.{field} gives {declared} {prefix} module(s) but the weights "
+                f"hold {len(found)}; the config does not describe these weights (export the policy again)."
+            )
+    want = expected_shapes(c)
+
+    def same(k: str, a: tuple, b: tuple) -> bool:  # the first keypoint checkpoints stored log_temp 0-d
+        return a == b or (k.endswith("log_temp") and {a, b} == {(), (1,)})
+
+    missing = sorted(set(want) - set(shapes))
+    extra = sorted(set(shapes) - set(want))
+    bad = [f"{k}: weights {tuple(shapes[k])} vs config {want[k]}" for k in want
+           if k in shapes and not same(k, tuple(shapes[k]), want[k])]  # fmt: skip
+    if missing or extra or bad:
+        sizes = ", ".join(
+            f"{k} {getattr(c, k)}" for k in ("width", "depth", "heads", "state_dim", "action_dim")
+        )
+        raise CheckpointError(
+            f"{where}: the config's action_expert ({sizes}, ...) does not describe these weights: "
+            + "; ".join(
+                part
+                for part in (
+                    f"shapes differ: {_names(bad, 4)}" if bad else "",
+                    f"missing {_names(missing, 4)}" if missing else "",
+                    f"unexpected {_names(extra, 4)}" if extra else "",
+                )
+                if part
+            )
+            + ". Nothing was built; export the policy again."
+        )
 
 
 ActionExpertOverrides = overrides_class(ActionExpertConfig, "ActionExpertOverrides")

@@ -383,10 +383,7 @@ def build(cls: type[MoTVLA], plan: BuildPlan, sharding: Any = None) -> MoTVLA:
         )
     seed = torch.initial_seed()
     if sharding is None:
-        # the sizes a config.json declares are checked against the weight files' headers on the meta device
-        # first: a config declaring huge widths is named instead of allocating tens of GB before the comparison
-        with torch.device("meta"):
-            _fill_sets(cls(plan.config, tokenizer=plan.tokenizer), plan)
+        check_plan(cls, plan)  # a config declaring huge widths is named, not allocated before the comparison
         model = cls(plan.config, tokenizer=plan.tokenizer)
     else:
         with sharding.context():
@@ -408,6 +405,22 @@ def build(cls: type[MoTVLA], plan: BuildPlan, sharding: Any = None) -> MoTVLA:
     if plan.note:
         warnings.warn(plan.note, stacklevel=3)
     return model
+
+
+def check_plan(cls: type[MoTVLA], plan: BuildPlan) -> None:
+    """Raises :class:`~motvla.model.weights.CheckpointError` unless the weights ``plan`` reads fit the model its
+    config describes, key for key and shape for shape, checked on the meta device: nothing is allocated, so the
+    sizes a ``config.json`` declares are compared with the files' headers before a build would allocate them."""
+    from transformers.utils import logging as hf_logging
+
+    level = hf_logging.get_verbosity()
+    hf_logging.set_verbosity_error()  # the real build says what transformers has to say about the config, once
+    try:
+        with torch.device("meta"):
+            model = cls(plan.config, tokenizer=plan.tokenizer)
+    finally:
+        hf_logging.set_verbosity(level)
+    _fill_sets(model, plan)
 
 
 def _fill_sets(model: MoTVLA, plan: BuildPlan) -> tuple[list[str], list[str], list[str]]:

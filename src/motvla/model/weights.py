@@ -98,25 +98,101 @@ _ST_DTYPES = {
 }
 
 
+_ST_ITEMSIZE = {"F64": 8, "F32": 4, "F16": 2, "BF16": 2, "I64": 8, "I32": 4, "I16": 2, "I8": 1, "U8": 1, "BOOL": 1,
+                "F8_E4M3": 1, "F8_E5M2": 1, "U16": 2, "U32": 4, "U64": 8}  # fmt: skip
+"""Bytes per element of every safetensors dtype (also those motvla does not read: their sizes are still checked)."""
+
+MAX_HEADER_BYTES = 100_000_000
+"""The largest safetensors header read: the safetensors library's own limit (its ``MAX_HEADER_SIZE``). A header
+lists names, dtypes, shapes and offsets, about 100 bytes a tensor: 100 MB is a million tensors, far past any model
+(a 7B one has a few hundred), so a larger length is a corrupt or hostile file, not a big model."""
+
+
 def _header(file: Path) -> dict[str, dict]:
-    """A safetensors file's header (names, dtypes, shapes) without reading its tensors."""
+    """A safetensors file's header (names, dtypes, shapes) without reading its tensors, checked against the file:
+    the header length within :data:`MAX_HEADER_BYTES` and the file, every entry a dtype, a shape of non-negative
+    ints and data offsets inside the file whose length is the shape's bytes. A truncated file, an absurd header
+    length or an absurd shape is a :class:`CheckpointError` naming the file and the tensor, raised before anything
+    is allocated for it."""
     import struct
 
+    size = file.stat().st_size
     with open(file, "rb") as f:
         raw = f.read(8)
         if len(raw) != 8:
             raise CheckpointError(
-                f"{file} is not a safetensors file (shorter than its 8-byte header length)."
+                f"{file} is not a safetensors file ({size} bytes: shorter than its 8-byte header length); it is "
+                "empty or truncated: write it again (export the policy again / re-save the model)."
             )
         (n,) = struct.unpack("<Q", raw)
+        if n > MAX_HEADER_BYTES or n > size - 8:
+            raise CheckpointError(
+                f"{file} is not a readable safetensors file: its header length is {n} bytes but "
+                + (
+                    f"the file holds only {size - 8} after the length (truncated?)"
+                    if n <= MAX_HEADER_BYTES
+                    else f"the most a header can be is {MAX_HEADER_BYTES}"
+                )
+                + "; write it again."
+            )
         try:
             header = json.loads(f.read(n))
         except (json.JSONDecodeError, UnicodeDecodeError) as e:
             raise CheckpointError(
                 f"{file} is not a safetensors file: its header does not parse ({e})."
             ) from e
+    if not isinstance(header, dict):
+        raise CheckpointError(
+            f"{file} is not a safetensors file: its header is a JSON {type(header).__name__}, not an object."
+        )
     header.pop("__metadata__", None)
+    data = size - 8 - n
+    for key, info in header.items():
+        _check_entry(file, key, info, data)
     return header
+
+
+def _check_entry(file: Path, key: str, info: object, data: int) -> None:
+    """One header entry: a known dtype, a shape of non-negative ints, offsets within the ``data`` bytes whose span
+    is the shape's size (so a shape read from the header never asks for more memory than the file holds)."""
+    where = f"{file}: tensor {key!r}"
+    if not isinstance(info, dict):
+        raise CheckpointError(
+            f"{where} is described by a JSON {type(info).__name__}, not an object; write it again."
+        )
+    dtype, shape, offsets = info.get("dtype"), info.get("shape"), info.get("data_offsets")
+    if dtype not in _ST_ITEMSIZE:
+        raise CheckpointError(f"{where} has dtype {dtype!r}, not a safetensors dtype; write it again.")
+    if not isinstance(shape, list) or not all(
+        isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape
+    ):
+        raise CheckpointError(
+            f"{where} has shape {shape!r}, not a list of non-negative ints; write it again."
+        )
+    if (
+        not isinstance(offsets, list)
+        or len(offsets) != 2
+        or not all(isinstance(o, int) and not isinstance(o, bool) for o in offsets)
+        or not 0 <= offsets[0] <= offsets[1] <= data
+    ):
+        raise CheckpointError(
+            f"{where} has data_offsets {offsets!r}, outside the file's {data} bytes of tensor data (truncated?); "
+            "write it again."
+        )
+    need = _ST_ITEMSIZE[dtype]
+    for d in shape:
+        need *= d
+    if need != offsets[1] - offsets[0]:
+        raise CheckpointError(
+            f"{where} declares shape {shape} {dtype} ({need} bytes) but its data spans {offsets[1] - offsets[0]} "
+            "bytes; the file is corrupt: write it again."
+        )
+
+
+def safetensors_shapes(file: Path) -> dict[str, tuple[tuple[int, ...], str]]:
+    """``{name: (shape, dtype)}`` of a safetensors file from its checked header (:func:`_header`): nothing else is
+    read, so what a loader is about to build can be compared with what the file holds first."""
+    return {k: (tuple(v["shape"]), v["dtype"]) for k, v in _header(file).items()}
 
 
 def safetensors_files(path: Path, filename: str = "model.safetensors") -> list[Path]:
