@@ -418,3 +418,27 @@ def test_bench_builds_a_long_prompt_in_a_few_encodes_and_refuses_one_past_the_co
     with pytest.raises(ValueError, match=r"--prompt_tokens 100000 is longer than the model's context.*"
                                          r"max_position_embeddings 512; pass --prompt_tokens <= \d+"):  # fmt: skip
         bench(preset="debug", prompt_tokens=100000)
+
+
+@pytest.mark.parametrize(
+    ("path", "trained_hash", "said"),
+    [
+        ("../../elsewhere", "keep", r"backbone\.path is '\.\./\.\./elsewhere', which leads out"),
+        ("/abs/backbone", "keep", r"backbone\.path is '/abs/backbone', which leads out"),
+        ("backbone", None, r"backbone\.trained_hash is None, not the sha256"),
+    ],
+    ids=["dotdot", "absolute", "no hash"],
+)
+def test_an_exported_policys_backbone_stays_inside_it_and_is_its_own(
+    exported_with_backbone, tmp_path, path, trained_hash, said
+):
+    """#33: policy.json's backbone.path was followed out of the export (``../../..``), and an absolute path with
+    ``trained_hash: null`` loaded a foreign backbone as the policy's."""
+    d = _copy(exported_with_backbone, tmp_path / "p")
+    meta = json.loads((d / "policy.json").read_text())
+    meta["backbone"]["path"] = path
+    if trained_hash != "keep":
+        meta["backbone"]["trained_hash"] = trained_hash
+    (d / "policy.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match=said):
+        Policy.from_checkpoint(d)

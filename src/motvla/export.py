@@ -240,6 +240,18 @@ def read_policy_dir(path: Path) -> dict[str, Any]:
                 f"{config}: backbone is {ref!r}; a policy that reasons (hde {meta['hde']!r}) records its backbone as "
                 '{"path": "backbone", ...} (the directory inside the export). Export the policy again.'
             )
+        rel = Path(ref["path"])
+        if rel.is_absolute() or ".." in rel.parts or not rel.parts:
+            raise CheckpointError(
+                f"{config}: backbone.path is {ref['path']!r}, which leads out of the exported directory; an export "
+                'holds its backbone inside it ("backbone"). Export the policy again.'
+            )
+        h = ref.get("trained_hash")
+        if not isinstance(h, str) or len(h) != 64 or any(c not in "0123456789abcdef" for c in h):
+            raise CheckpointError(
+                f"{config}: backbone.trained_hash is {h!r}, not the sha256 of the backbone the policy was trained "
+                "with; without it any backbone would be taken for the policy's. Export the policy again."
+            )
     if not weights.is_file():
         raise FileNotFoundError(f"{path} has a {POLICY_CONFIG} but no {POLICY_WEIGHTS}; export it again")
     shapes = safetensors_shapes(weights)
