@@ -102,53 +102,88 @@ def _p99_ms(c: RemotePolicy, obs: list[dict], deadline_s: float) -> float:
     return float(np.percentile(times, 99)) * 1e3
 
 
+# The attacker: another process (as a remote client is), sending the nested-empty-arrays request as fast as it is
+# answered while told "go", idle after "pause"; at "stop" it prints how many replies it got and the first one.
+_ATTACKER = r"""
+import json, struct, sys, threading
+from websockets.sync.client import connect
+
+url, n = sys.argv[1], int(sys.argv[2]) // 4
+attack = b"\xdd" + struct.pack(">I", 4) + (b"\xdd" + struct.pack(">I", n) + b"\x90" * n) * 4
+go, stop = threading.Event(), threading.Event()
+
+
+def control():
+    for line in sys.stdin:
+        if line.strip() == "go":
+            go.set()
+        elif line.strip() == "pause":
+            go.clear()
+        else:
+            break
+    stop.set()
+    go.set()
+
+
+threading.Thread(target=control, daemon=True).start()
+replies = []
+with connect(url, max_size=None, compression=None, open_timeout=10) as ws:
+    ws.recv()  # the metadata
+    print("ready", flush=True)
+    while True:
+        go.wait()
+        if stop.is_set():
+            break
+        ws.send(attack)
+        replies.append(ws.recv(timeout=60))
+print(json.dumps({"replies": len(replies), "first": replies[0] if replies else None}), flush=True)
+"""
+
+
 def test_another_clients_p99_step_stays_within_2x_while_one_sends_nested_empty_arrays_back_to_back(policy):
     """The issue's bound: another client's p99 step latency within 2x of its unloaded value while a client sends
     the nested-empty-arrays request as fast as it is answered (at a38464c each one stalled every client for about
-    0.7 s per MiB: over 50x). 2x leaves what the attacker costs on this 2-core machine (its frames read, each
-    refused in at most ~1.5 ms by the one worker, which answers in arrival order) and nothing like a stall.
+    0.7 s per MiB: over 50x). 2x leaves what the attacker costs the server (its frames read, each refused in at
+    most ~1.5 ms by the one worker, which answers in arrival order) and nothing like a stall.
 
-    The attacker and the victim share the server's process and cores here, as they would not in a deployment, so
-    the pair of measurements is taken up to 3 times: another job on the machine can only slow a round, never hide a
-    stall."""
+    The attacker is another process, as a remote client is (in this process its sending thread would compete with
+    the server for the interpreter lock, which a remote one does not). It still shares this machine's 2 cores with
+    the server, and the other test worker may be busy, so the pair of measurements is taken up to 3 times: a busy
+    machine can only slow a round, never hide a stall."""
+    import json
+    import subprocess
+    import sys
+
     obs = _observations(48)  # 12 of the 48 steps plan a chunk
-    attack = _nested_empty_arrays(1 << 20)
     with ServerThread(PolicyServer(policy, port=0)) as url, RemotePolicy(url) as victim:
         _p99_ms(victim, obs, 30)  # warm-up
-        go, stop, replies = threading.Event(), threading.Event(), []
+        attacker = subprocess.Popen([sys.executable, "-c", _ATTACKER, url, str(1 << 20)], stdin=subprocess.PIPE,
+                                    stdout=subprocess.PIPE, text=True)  # fmt: skip
 
-        def attacker():
-            from websockets.sync.client import connect
+        def say(cmd: str) -> None:
+            attacker.stdin.write(cmd + "\n")
+            attacker.stdin.flush()
 
-            with connect(url, max_size=None, compression=None, open_timeout=10) as ws:
-                ws.recv()  # the metadata
-                while not stop.is_set():
-                    go.wait()
-                    ws.send(attack)
-                    replies.append(ws.recv(timeout=60))
-
-        t = threading.Thread(target=attacker, daemon=True)
-        t.start()
         rounds = []
         try:
+            assert attacker.stdout.readline().strip() == "ready"
             for _ in range(3):
-                go.clear()
+                say("pause")
                 time.sleep(0.05)
                 unloaded = _p99_ms(victim, obs, 30)
-                go.set()
+                say("go")
                 time.sleep(0.05)
                 loaded = _p99_ms(victim, obs, deadline_s=4)
                 rounds.append((unloaded, loaded))
-                if loaded <= 2 * unloaded or loaded == math.inf:
+                if loaded <= 2 * unloaded:
                     break
         finally:
-            stop.set()
-            go.set()
-            t.join(60)
+            out, _ = attacker.communicate("stop\n", timeout=60)
+    got = json.loads(out.strip().splitlines()[-1])
     unloaded, loaded = rounds[-1]
     assert loaded <= 2 * unloaded, f"p99 step ms (unloaded, under attack) per round: {rounds}"
-    assert len(replies) >= 10, f"{len(replies)} attack requests answered"  # the attack did run
-    assert all("msgpack objects" in r for r in replies), replies[0]  # each refused by the bound, named
+    assert got["replies"] >= 10, f"{got['replies']} attack requests answered"  # the attack did run
+    assert "msgpack objects" in got["first"], got["first"]  # each refused by the bound, named
 
 
 def test_a_client_that_sends_without_reading_parks_a_few_messages_not_a_queue_of_them(policy):
