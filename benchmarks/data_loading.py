@@ -132,7 +132,7 @@ def main() -> None:
     # Stage-1 step (the fast path with the expert + queries trainable) on a batch from the loader.
     from motvla import MoTVLA
     from motvla.data.vqa import batch_layout
-    from motvla.stages.freezing import set_trainable
+    from motvla.train.freezing import set_trainable
 
     torch.manual_seed(0)
     model = MoTVLA.from_preset("debug")

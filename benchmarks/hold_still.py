@@ -13,7 +13,7 @@ with the gripper kept (:func:`motvla.sim.demos.hold_action`). The demos with the
 difference) is trained on each set. One ``motvla evaluate`` plays both checkpoints on the same seeds. It prints,
 and writes to ``<out>/hold.md`` / ``hold.json``, success_once and success_at_end with their Wilson 95%
 intervals and the exact McNemar test of each on the shared seeds. Every step is skipped when done
-(``motvla.ablation.StepRunner``), so a rerun resumes.
+(``motvla.experiments.ablation.StepRunner``), so a rerun resumes.
 """
 
 from __future__ import annotations
@@ -25,9 +25,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from motvla.ablation import StepRunner
-from motvla.locks import write_json_atomic
-from motvla.manipulation import read_results
+from motvla.core.files import write_json_atomic
+from motvla.experiments.manipulation import read_results
+from motvla.experiments.steps import StepRunner
 from motvla.sim.intervals import mcnemar, wilson
 
 
@@ -63,7 +63,7 @@ class HoldRun(StepRunner):
         argv = ["data", "maniskill", "--env", f"[{self.env_id}]", "--episodes", str(sum(counts.values())),
                 "--val_episodes", str(counts["val"]), "--hold_steps", str(self.hold_steps),
                 "--workers", str(self.workers), "--out", str(self.out / "data")]  # fmt: skip
-        rec = self._step("data", f"hold{self.hold_steps}", argv)
+        rec = self.step("data", f"hold{self.hold_steps}", argv)
         self.seconds["data"] = rec.get("seconds")
         return self.out / "data" / self.env_id
 
@@ -74,18 +74,18 @@ class HoldRun(StepRunner):
         sources = {"as_made": Path(self.data) / "maniskill" / self.env_id, "hold": self.demos()}
         ckpts = {}
         for name, root in sources.items():
-            cfg = self._stage_file(self.stage, name, "fit", self.steps)
+            cfg = self.stage_config(self.stage, name, "fit", self.steps)
             cfg["data"]["init_args"].update(
                 train=str(root / "episodes/train"), val=str(root / "episodes/val")
             )
-            path = self._write(cfg, name, "fit")
-            rec = self._step(name, "fit", ["fit", "--config", str(path)], resumable=True)
+            path = self.write_config(cfg, name, "fit")
+            rec = self.step(name, "fit", ["fit", "--config", str(path)], resumable=True)
             self.seconds[f"{name}/fit"] = rec.get("seconds")
             ckpts[name] = self.out / name / "fit" / "checkpoints" / "last.ckpt"
         ev = self.out / "eval" / "results"
         argv = ["evaluate", f"[{', '.join(str(c) for c in ckpts.values())}]", "--episodes", str(self.episodes),
                 "--workers", str(self.workers), "--out", str(ev)]  # fmt: skip
-        rec = self._step("eval", "unseen", argv)
+        rec = self.step("eval", "unseen", argv)
         self.seconds["eval"] = rec.get("seconds")
         res: dict[str, Any] = {"env_id": self.env_id, "hold_steps": self.hold_steps, "steps": self.steps,
                                "episodes": self.episodes, "stage": self.stage, "seconds": self.seconds}  # fmt: skip

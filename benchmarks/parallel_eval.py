@@ -22,7 +22,7 @@ from functools import partial
 def main() -> None:
     import torch
 
-    from motvla.policy import Policy
+    from motvla.inference.policy import Policy
     from motvla.sim.parallel import make_pool, parallel_rollout
     from motvla.sim.rollout import eval_seeds, rollout
 

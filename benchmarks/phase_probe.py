@@ -90,7 +90,7 @@ def main() -> None:
 
         model, _ = load_stage1(a.ckpt, stage=a.stage)
     else:
-        from motvla.stages.de_sft import DomainExpertSFT
+        from motvla.train.de_sft import DomainExpertSFT
 
         m = DomainExpertSFT(preset="debug")
         m.configure_model()

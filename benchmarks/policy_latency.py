@@ -30,7 +30,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     torch.set_grad_enabled(False)
 
-    from motvla.policy import Policy
+    from motvla.inference.policy import Policy
     from motvla.sim.env import make_env
     from motvla.sim.rollout import eval_seeds, observe, rollout
 

@@ -24,8 +24,8 @@ import torch
 
 
 def _policy(ckpt: str | None):
+    from motvla.inference.policy import Policy
     from motvla.model.action_expert import ActionExpert, ActionExpertConfig
-    from motvla.policy import Policy
 
     if ckpt:
         return Policy.from_checkpoint(ckpt)

@@ -8,8 +8,8 @@ A random Qwen2 (untied head, the Qwen2 vocabulary of 151,936) of the given width
 fp32 safetensors, then each mode runs in fresh processes (``torch.multiprocessing``, gloo, CPU), so each peak is
 its own. ``whole`` is what every strategy did before: each process builds and loads the whole MoTVLA (generalist
 + mirrored expert) and FSDP2 shards it afterwards. ``fsdp2`` and ``zero3``
-are :func:`motvla.model.loading.build` into the shards (:class:`motvla.strategies.FSDP2Build`, meta device then
-``fully_shard``; :class:`motvla.strategies.Zero3Build`, ``deepspeed.zero.Init``). ``rss_MB`` (the peak) includes the Python process with torch and
+are :func:`motvla.model.loading.build` into the shards (:class:`motvla.train.strategies.FSDP2Build`, meta device then
+``fully_shard``; :class:`motvla.train.strategies.Zero3Build`, ``deepspeed.zero.Init``). ``rss_MB`` (the peak) includes the Python process with torch and
 transformers imported (``base_MB``, its resident memory before building, is that floor).
 """
 
@@ -62,7 +62,7 @@ def _rank(rank: int, mode: str, d: str, port: str, out: str) -> None:
     from torch.distributed.device_mesh import init_device_mesh
 
     from motvla.inference.checkpoints import build_stage1_backbone
-    from motvla.strategies import FSDP2Build, Zero3Build, held_by_process, shard_mot
+    from motvla.train.strategies import FSDP2Build, Zero3Build, held_by_process, shard_mot
 
     mesh = init_device_mesh("cpu", (2,))
     base = _status_mb("VmRSS")

@@ -72,7 +72,7 @@ def run_mode(mode: str, preset: str, batch_size: int, iters: int, device: str, s
 
     from motvla.data.vqa import IGNORE, batch_layout
     from motvla.model.losses import linear_cross_entropy
-    from motvla.stages.de_sft import DomainExpertSFT
+    from motvla.train.de_sft import DomainExpertSFT
 
     torch.manual_seed(0)
     module = DomainExpertSFT(preset=preset, model_overrides={"state_dim": state_dim})

@@ -38,10 +38,10 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from motvla.ablation import redirect_run
 from motvla.data.formats import EPISODE_FORMAT
 from motvla.data.shards import load_manifest, read_episodes, update_manifest, write_shards
 from motvla.data.stats import compute_episode_stats
+from motvla.experiments.steps import redirect_run
 from motvla.sim.envs import CHOICE_ENV, CHOICE_TARGETS
 from motvla.sim.tasks import task
 
@@ -210,7 +210,7 @@ def main() -> None:
         t = time.perf_counter()
         subprocess.run(cmd, check=True)
         done.write_text(json.dumps({"seconds": round(time.perf_counter() - t, 1), "steps": a.steps}))
-    from motvla.policy import Policy
+    from motvla.inference.policy import Policy
     from motvla.sim.rollout import EVAL_SEED_START, format_results, rollout, summarize
 
     policy = OraclePolicy(Policy.from_checkpoint(ckpt), a.variant)

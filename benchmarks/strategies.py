@@ -13,7 +13,7 @@ run is its own launch (fresh processes), so its peak memory is its own. Per rank
 - ``rss_MB``: the process's peak resident memory (the model is built whole on each process first, so this is
   the build's peak under every strategy: see ``held_MB`` for what training holds);
 - ``held_MB``: parameters + optimizer state this process holds after training, measured on the tensors
-  (:func:`motvla.strategies.held_by_process`); ``optim_MB`` the optimizer state alone (AdamW's moments of the
+  (:func:`motvla.train.strategies.held_by_process`); ``optim_MB`` the optimizer state alone (AdamW's moments of the
   trainable part: the frozen generalist, most of the parameters, has none).
 
 On CPU processes (gloo) the step times measure the collectives' overhead on a small model, not GPU speed-ups.
@@ -62,8 +62,8 @@ def worker(a: argparse.Namespace) -> None:
     from motvla.data.procedural import procedural_sample
     from motvla.data.vqa import VQAEncoder, collate_vqa
     from motvla.model.prompting import load_tokenizer
-    from motvla.stages.de_sft import DomainExpertSFT
-    from motvla.strategies import held_by_process
+    from motvla.train.de_sft import DomainExpertSFT
+    from motvla.train.strategies import held_by_process
 
     class Batches(L.LightningDataModule):
         def train_dataloader(self):

@@ -7,7 +7,7 @@ the robot-scene quantities from the frames alone, by a tower trained from scratc
 The question behind it: stage 0 trained with the auxiliary scene loss (``model.scene_loss_weight``) still answers
 the scene questions without looking (``benchmarks/image_reliance.py``). This takes the language model out: the
 vision tower and connector of the debug preset (transformers' SigLIP, from scratch) and the stage-0 scene head are
-trained on the scene vectors of the demo frames (``motvla.sim.scenes.scene_vector``, written from privileged
+trained on the scene vectors of the demo frames (``motvla.data.scenes.scene_vector``, written from privileged
 state; every distinct frame once), AdamW, batch 64, then scored on the validation demos' frames (other episodes).
 Configurations:
 
@@ -71,7 +71,7 @@ def _frames(data: Path, split: str, size: int):
 
 
 def _errors(pred: torch.Tensor, y: torch.Tensor, mean: torch.Tensor) -> list[tuple[float, float]]:
-    from motvla.sim.scenes import SCENE_FIELDS
+    from motvla.data.scenes import SCENE_FIELDS
 
     out = []
     for f in SHOWN:
@@ -92,8 +92,8 @@ def _masked_mse(p: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
 def main() -> None:
     from torch import nn
 
-    from motvla.sim.scenes import SCENE_FIELDS
-    from motvla.stages.generalist import GeneralistPretrain, SceneHead
+    from motvla.data.scenes import SCENE_FIELDS
+    from motvla.train.generalist import GeneralistPretrain, SceneHead
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default="data/default/maniskill")
@@ -157,7 +157,7 @@ def main() -> None:
 def _stage0_head(ckpt: str, data: Path):
     """The scene head of a stage-0 checkpoint through its generalist (the prompt: the scene frame alone)."""
     from motvla.data import Source, VQADataModule
-    from motvla.stages.generalist import GeneralistPretrain
+    from motvla.train.generalist import GeneralistPretrain
 
     ck = torch.load(ckpt, map_location="cpu", weights_only=False)
     hp = ck["hyper_parameters"]

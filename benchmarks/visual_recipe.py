@@ -17,7 +17,7 @@ frame's visual tokens. The variants (``--variants``):
 Each variant is one ``motvla fit`` of ``--steps`` steps with the end-of-fit rollout callbacks left out (the
 evaluation is its own step), then ``motvla evaluate`` on ``--episodes`` unseen seeds and on the demos' own first
 ``--episodes`` seeds (``--training_seeds true``: the correctness check: a policy that cannot replay its own demos'
-scenes has a bug or too few updates). Every step is skipped when done (``motvla.ablation.StepRunner``), so a rerun
+scenes has a bug or too few updates). Every step is skipped when done (``motvla.experiments.ablation.StepRunner``), so a rerun
 resumes. It prints, and writes to ``<out>/recipe.md`` / ``recipe.json``, success_once with its Wilson 95% interval
 on both seed sets, success_at_end, and each step's CPU time.
 """
@@ -30,9 +30,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from motvla.ablation import StepRunner, set_dotted
-from motvla.locks import write_json_atomic
-from motvla.manipulation import read_results, result_cell
+from motvla.core.files import write_json_atomic
+from motvla.experiments.manipulation import read_results, result_cell
+from motvla.experiments.steps import StepRunner, set_dotted
 from motvla.sim.intervals import mcnemar
 
 VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
@@ -72,7 +72,7 @@ class RecipeRun(StepRunner):
                     f"no stage-1 checkpoint at {self.backbone}; drop --backbone to train one"
                 )
             return self.backbone
-        ckpt, _, _ = self._fit("de_sft", "stage1", "fit", None, lambda cfg: None)
+        ckpt, _, _ = self.fit("de_sft", "stage1", "fit", None, lambda cfg: None)
         return str(ckpt)
 
     def caches(self, backbone: str) -> dict[str, str]:
@@ -81,12 +81,12 @@ class RecipeRun(StepRunner):
             out = self.out / "features" / split
             argv = ["data", "cache-features", "--ckpt", backbone, "--episodes",
                     f"{self.data}/maniskill/{self.env_id}/episodes/{split}", "--out", str(out)]  # fmt: skip
-            self._step("features", f"{split}-cached", argv)
+            self.step("features", f"{split}-cached", argv)
             feats[split] = str(out)
         return feats
 
     def variant(self, name: str, feats: dict[str, str]) -> dict[str, Any]:
-        cfg = self._stage_file("ae_dp", name, "fit", self.steps)
+        cfg = self.stage_config("ae_dp", name, "fit", self.steps)
         cfg["trainer"]["callbacks"] = [
             c for c in cfg["trainer"]["callbacks"] if not c["class_path"].endswith("RolloutEvaluation")
         ]
@@ -99,8 +99,8 @@ class RecipeRun(StepRunner):
         off = [s for s in self.curve if s < self.steps and (not every or s % every)]
         if off:  # named before an hour of training, not when the evaluation finds no checkpoint
             raise ValueError(f"--curve steps {off} are not saved: the stage file saves every {every} steps")
-        path = self._write(cfg, name, "fit")
-        rec = self._step(name, "fit", ["fit", "--config", str(path)], resumable=True)
+        path = self.write_config(cfg, name, "fit")
+        rec = self.step(name, "fit", ["fit", "--config", str(path)], resumable=True)
         self.seconds[f"{name}/fit"] = rec.get("seconds")
         ckpt = self.out / name / "fit" / "checkpoints" / "last.ckpt"
         # the learning curve: the saved steps (ModelCheckpoint's step{step:06d}.ckpt) played on the training seeds
@@ -116,7 +116,7 @@ class RecipeRun(StepRunner):
             target = f"[{', '.join([*more, str(ckpt)])}]" if more else str(ckpt)
             argv = ["evaluate", target, "--episodes", str(n), "--workers", str(self.workers),
                     "--out", str(ev), *extra]  # fmt: skip
-            rec = self._step(name, f"eval-{seeds}", argv)
+            rec = self.step(name, f"eval-{seeds}", argv)
             self.seconds[f"{name}/eval-{seeds}"] = rec.get("seconds")
             if self.dry_run:
                 continue

@@ -3,7 +3,7 @@
 #   motvla validate --config my_stage.yaml --config callbacks/reasoning_metrics.yaml
 trainer:
   callbacks+:
-    - class_path: motvla.callbacks.reasoning_metrics.ReasoningMetrics
+    - class_path: motvla.train.callbacks.reasoning_metrics.ReasoningMetrics
       init_args:
         meteor: true
         table_rows: 32

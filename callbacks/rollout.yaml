@@ -3,7 +3,7 @@
 #   motvla fit --config stages/ae_dp.yaml --config callbacks/rollout.yaml
 trainer:
   callbacks+:
-    - class_path: motvla.callbacks.rollout.RolloutEvaluation
+    - class_path: motvla.train.callbacks.rollout.RolloutEvaluation
       init_args:
         num_episodes: 10
         every_n_validations: 1

@@ -35,7 +35,7 @@ trainer:
       save_dir: runs/ae_dp
       offline: true  # set false (and `wandb login`) to sync to an account
   plugins:
-    - class_path: motvla.stages.checkpointing.AtomicCheckpointIO
+    - class_path: motvla.train.checkpointing.AtomicCheckpointIO
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
@@ -48,12 +48,12 @@ trainer:
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args:
         logging_interval: step
-    - class_path: motvla.callbacks.rollout.RolloutEvaluation  # the learning curve: <run>/rollout_curve.{jsonl,png}
+    - class_path: motvla.train.callbacks.rollout.RolloutEvaluation  # the learning curve: <run>/rollout_curve.{jsonl,png}
       init_args:
         num_episodes: 10
         every_n_validations: 2  # unseen seeds every 2,000 steps (about 1.7 min each here)
         video_episodes: 1
-    - class_path: motvla.callbacks.rollout.RolloutEvaluation  # ... and on the demos' own seeds: rollout_curve_train
+    - class_path: motvla.train.callbacks.rollout.RolloutEvaluation  # ... and on the demos' own seeds: rollout_curve_train
       init_args:
         num_episodes: 10
         seed_start: 0
@@ -61,13 +61,13 @@ trainer:
         tag: train
         every_n_validations: 2
         video_episodes: 0
-    - class_path: motvla.callbacks.predictions.PredictionWriter  # `motvla predict` output
+    - class_path: motvla.train.callbacks.predictions.PredictionWriter  # `motvla predict` output
       init_args:
         output: predictions.jsonl
-    - class_path: motvla.callbacks.output_lock.OutputDirLock  # one run per checkpoint directory
-    - class_path: motvla.callbacks.preemption.CheckpointOnSigterm  # SIGTERM saves last.ckpt first
+    - class_path: motvla.train.callbacks.output_lock.OutputDirLock  # one run per checkpoint directory
+    - class_path: motvla.train.callbacks.preemption.CheckpointOnSigterm  # SIGTERM saves last.ckpt first
 model:
-  class_path: motvla.stages.ae_dp.ActionExpertDP
+  class_path: motvla.train.ae_dp.ActionExpertDP
   init_args:
     backbone_ckpt: runs/de_sft/checkpoints/last.ckpt
     hde: cache

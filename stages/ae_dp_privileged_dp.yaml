@@ -24,7 +24,7 @@ trainer:
       save_dir: runs/ae_dp_privileged_dp
       offline: true  # set false (and `wandb login`) to sync to an account
   plugins:
-    - class_path: motvla.stages.checkpointing.AtomicCheckpointIO
+    - class_path: motvla.train.checkpointing.AtomicCheckpointIO
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
@@ -37,18 +37,18 @@ trainer:
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args:
         logging_interval: step
-    - class_path: motvla.callbacks.rollout.RolloutEvaluation
+    - class_path: motvla.train.callbacks.rollout.RolloutEvaluation
       init_args:
         num_episodes: 20
         every_n_validations: 0  # only at the end of fit; `motvla evaluate` runs the 50-seed figure
         video_episodes: 1
-    - class_path: motvla.callbacks.predictions.PredictionWriter  # `motvla predict` output
+    - class_path: motvla.train.callbacks.predictions.PredictionWriter  # `motvla predict` output
       init_args:
         output: predictions.jsonl
-    - class_path: motvla.callbacks.output_lock.OutputDirLock  # one run per checkpoint directory
-    - class_path: motvla.callbacks.preemption.CheckpointOnSigterm  # SIGTERM saves last.ckpt first
+    - class_path: motvla.train.callbacks.output_lock.OutputDirLock  # one run per checkpoint directory
+    - class_path: motvla.train.callbacks.preemption.CheckpointOnSigterm  # SIGTERM saves last.ckpt first
 model:
-  class_path: motvla.stages.ae_dp.ActionExpertDP
+  class_path: motvla.train.ae_dp.ActionExpertDP
   init_args:
     backbone_ckpt: null
     hde: none  # no reasoning conditioning: the only difference from ae_dp_privileged.yaml

@@ -24,7 +24,7 @@ trainer:
       save_dir: runs/de_sft
       offline: true  # set false (and `wandb login`) to sync to an account
   plugins:
-    - class_path: motvla.stages.checkpointing.AtomicCheckpointIO
+    - class_path: motvla.train.checkpointing.AtomicCheckpointIO
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
@@ -37,14 +37,14 @@ trainer:
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args:
         logging_interval: step
-    - class_path: motvla.callbacks.reasoning_metrics.ReasoningMetrics
-    - class_path: motvla.callbacks.predictions.PredictionWriter  # `motvla predict` output
+    - class_path: motvla.train.callbacks.reasoning_metrics.ReasoningMetrics
+    - class_path: motvla.train.callbacks.predictions.PredictionWriter  # `motvla predict` output
       init_args:
         output: predictions.jsonl
-    - class_path: motvla.callbacks.output_lock.OutputDirLock  # one run per checkpoint directory
-    - class_path: motvla.callbacks.preemption.CheckpointOnSigterm  # SIGTERM saves last.ckpt first
+    - class_path: motvla.train.callbacks.output_lock.OutputDirLock  # one run per checkpoint directory
+    - class_path: motvla.train.callbacks.preemption.CheckpointOnSigterm  # SIGTERM saves last.ckpt first
 model:
-  class_path: motvla.stages.de_sft.DomainExpertSFT
+  class_path: motvla.train.de_sft.DomainExpertSFT
   init_args:
     preset: debug
     variant: expert

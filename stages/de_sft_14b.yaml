@@ -15,7 +15,7 @@ trainer:
   devices: 8
   num_nodes: 1
   strategy:
-    class_path: motvla.strategies.DeepSpeedStrategy
+    class_path: motvla.train.strategies.DeepSpeedStrategy
     init_args:
       config: configs/deepspeed/zero3.json
       exclude_frozen_parameters: true  # the generalist is rebuilt from bagel_dir: ~28 GB less per checkpoint
@@ -49,14 +49,14 @@ trainer:
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args:
         logging_interval: step
-    - class_path: motvla.callbacks.reasoning_metrics.ReasoningMetrics
-    - class_path: motvla.callbacks.predictions.PredictionWriter  # `motvla predict` output
+    - class_path: motvla.train.callbacks.reasoning_metrics.ReasoningMetrics
+    - class_path: motvla.train.callbacks.predictions.PredictionWriter  # `motvla predict` output
       init_args:
         output: predictions.jsonl
-    - class_path: motvla.callbacks.output_lock.OutputDirLock  # one run per checkpoint directory
-    - class_path: motvla.callbacks.preemption.CheckpointOnSigterm  # SIGTERM saves last.ckpt first
+    - class_path: motvla.train.callbacks.output_lock.OutputDirLock  # one run per checkpoint directory
+    - class_path: motvla.train.callbacks.preemption.CheckpointOnSigterm  # SIGTERM saves last.ckpt first
 model:
-  class_path: motvla.stages.de_sft.DomainExpertSFT
+  class_path: motvla.train.de_sft.DomainExpertSFT
   init_args:
     preset: null
     bagel_dir: ${oc.env:MOTVLA_BAGEL_DIR}

@@ -8,12 +8,13 @@ import pytest
 import yaml
 from tests.test_scenes import _episode
 
-from motvla.ablation import VARIANTS, Grid, StepRunner, collect, markdown, wilson, write_table
 from motvla.data.formats import EPISODE_FORMAT, VQA_FORMAT
 from motvla.data.procedural import procedural_sample
+from motvla.data.robot_vqa import write_robot_vqa, write_scene_vqa
 from motvla.data.shards import write_shards
 from motvla.data.stats import compute_episode_stats
-from motvla.sim.dataset import write_robot_vqa, write_scene_vqa
+from motvla.experiments.ablation import VARIANTS, Grid, collect, markdown, wilson, write_table
+from motvla.experiments.steps import StepRunner
 from motvla.sim.tasks import task
 
 
@@ -88,17 +89,17 @@ def test_a_finished_step_whose_outputs_are_gone_runs_again(tmp_path):
     r = StepRunner(out=tmp_path, run=run, log=lines.append)
     step = tmp_path / "v" / "eval"
     argv = ["evaluate", "x.ckpt", "--out", str(step)]
-    r._step("v", "eval", argv)
-    r._step("v", "eval", argv)
+    r.step("v", "eval", argv)
+    r.step("v", "eval", argv)
     assert len(ran) == 1  # finished: skipped
     assert json.loads((step / ".done.json").read_text())["outputs"] == [
         str((step / "results.json").resolve())
     ]
     (step / "results.json").unlink()
-    r._step("v", "eval", argv)
+    r.step("v", "eval", argv)
     assert len(ran) == 2 and "are gone: running it again" in lines[-2]
     (step / ".done.json").write_text("{cut")
-    r._step("v", "eval", argv)
+    r.step("v", "eval", argv)
     assert len(ran) == 3 and "record is unreadable" in lines[-2]
 
 
@@ -218,7 +219,7 @@ def test_a_small_grid_runs_every_variant_through_its_stages_and_resumes(data_roo
     assert ran == []
     # the generalist-only policy reasons as its cache was written: the generalist's hidden states, no motion step
     from motvla.data.shards import read_episodes
-    from motvla.policy import Policy
+    from motvla.inference.policy import Policy
 
     policy = Policy.from_checkpoint(
         tmp_path / "grid" / "generalist_only" / "stage2" / "checkpoints" / "last.ckpt"
@@ -276,7 +277,7 @@ def test_every_variants_stage_files_parse(tmp_path, capsys):
 def test_stage_files_come_from_the_working_directory_then_the_checkout(tmp_path, monkeypatch):
     """The grid and the table read the shipped stage files from the directory the command runs in, else from the
     checkout beside the package (a snapshot of src/ elsewhere on PYTHONPATH used to look for /tmp/stages)."""
-    from motvla.ablation import ROOT, stage_path
+    from motvla.experiments.steps import ROOT, stage_path
 
     monkeypatch.chdir(tmp_path)
     assert stage_path("de_sft") == ROOT / "stages" / "de_sft.yaml"
@@ -297,7 +298,7 @@ def test_overrides_apply_to_every_stage_file_or_to_those_a_pattern_names(tmp_pat
 
     def written(variant, step):
         return yaml.safe_load(
-            runner._write({"trainer": {}, "model": {"init_args": {}}}, variant, step).read_text()
+            runner.write_config({"trainer": {}, "model": {"init_args": {}}}, variant, step).read_text()
         )
 
     motvla, stage1 = written("PickCubeChoice-v1", "motvla"), written("stage1", "fit")

@@ -13,10 +13,10 @@ from helpers.artifacts import EXTRA_LAYOUT, PROMPTS, demo_like_episode
 from helpers.artifacts import write_episodes as _episodes
 from motvla.cli import main
 from motvla.data import EpisodeDataModule
+from motvla.inference.policy import Policy
 from motvla.model.action_expert import ActionExpert, ActionExpertConfig
-from motvla.policy import Policy
-from motvla.stages.ae_dp import ActionExpertDP
-from motvla.stages.features import cache_features
+from motvla.train.ae_dp import ActionExpertDP
+from motvla.train.features import cache_features
 
 ROOT = Path(__file__).parents[1]
 
@@ -305,7 +305,7 @@ def test_policy_loads_and_acts_without_lightning(data, stage1, tmp_path):
 import json, sys
 import numpy as np
 from motvla import MoTVLA
-from motvla.policy import Policy
+from motvla.inference.policy import Policy
 obs = dict(np.load({str(tmp_path / "obs.npz")!r}))
 p = Policy.from_checkpoint({str(ckpt)!r}, n_action_steps=4, num_inference_steps=3)
 a = p.act(obs)
@@ -378,7 +378,7 @@ def test_motvla_evaluate_takes_several_checkpoints_on_the_same_seeds(data, stage
     strip = [[{k: v for k, v in e.items() if k != "seconds"} for e in r["per_episode"]] for r in res]
     assert strip[1] == strip[2]
     assert (out / "0-PickCube-v1-0.mp4").stat().st_size > 0 and (out / "2-PickCube-v1-0.mp4").exists()
-    from motvla.commands import evaluate
+    from motvla.cli.evaluate import evaluate
 
     with pytest.raises(FileNotFoundError, match=r"no stage-2 checkpoint at .*nope\.ckpt"):  # before any runs
         evaluate([ckpts[0], str(tmp_path / "nope.ckpt")], episodes=1)

@@ -12,12 +12,12 @@ import torch
 
 from conftest import make_trainer
 from helpers.artifacts import demo_like_episode
-from motvla.callbacks.rollout import RolloutEvaluation
 from motvla.data import write_shards
 from motvla.data.formats import EPISODE_FORMAT
 from motvla.data.stats import compute_episode_stats
 from motvla.model.action_expert import ActionExpert, ActionExpertConfig, KeypointEncoder
-from motvla.stages.ae_dp import ActionExpertDP, random_shift
+from motvla.train.ae_dp import ActionExpertDP, random_shift
+from motvla.train.callbacks.rollout import RolloutEvaluation
 from test_ae_dp import _dm as ae_dm
 
 B = 3

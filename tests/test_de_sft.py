@@ -18,8 +18,8 @@ from motvla.data import Source, VQADataModule, write_shards
 from motvla.data.formats import VQA_FORMAT, VQASample
 from motvla.data.vqa import IGNORE, batch_layout
 from motvla.inference.checkpoints import load_stage1
-from motvla.stages.checkpointing import AtomicCheckpointIO
-from motvla.stages.de_sft import DomainExpertSFT
+from motvla.train.checkpointing import AtomicCheckpointIO
+from motvla.train.de_sft import DomainExpertSFT
 
 ROOT = Path(__file__).parents[1]
 
@@ -77,7 +77,7 @@ def test_every_stage_yaml_parses(path, monkeypatch):
     monkeypatch.chdir(ROOT)
     monkeypatch.setenv("MOTVLA_BAGEL_DIR", "/models/BAGEL-7B-MoT")  # the 14B stage's local weights
     cfg = _print_config(path)
-    assert cfg["model"]["class_path"].startswith("motvla.stages.")
+    assert cfg["model"]["class_path"].startswith("motvla.train.")
 
 
 @pytest.mark.parametrize(
@@ -222,7 +222,7 @@ def test_loss_falls_and_frozen_generalist_is_bit_identical(shapes, tmp_path):
 
 @pytest.mark.parametrize(("trainable", "unchanged"), [(None, 1.0), (["expert", "queries", "connector"], 0.0)])
 def test_generalist_check_sees_the_shared_vision_path(shapes, tmp_path, trainable, unchanged):
-    from motvla.callbacks.reasoning_metrics import ReasoningMetrics
+    from motvla.train.callbacks.reasoning_metrics import ReasoningMetrics
 
     cb = ReasoningMetrics(meteor=False, table_rows=0, check_tokens=4)
     module = DomainExpertSFT(lr=1e-2, warmup_steps=1, trainable=trainable)
@@ -548,7 +548,7 @@ def test_architecture_is_typed_in_the_yaml(tmp_path, monkeypatch, capsys):
 def test_preset_literal_names_every_preset():
     import typing
 
-    from motvla.commands import Preset as CommandPreset
+    from motvla.cli.commands import Preset as CommandPreset
     from motvla.model.config import PRESETS, Preset
 
     assert set(typing.get_args(Preset)) == set(PRESETS) == set(typing.get_args(CommandPreset))

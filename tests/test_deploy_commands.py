@@ -10,7 +10,7 @@ import torch
 from PIL import Image
 
 from motvla import MoTVLA
-from motvla.deploy_commands import Chat, act, chat
+from motvla.cli.deploy import Chat, act, chat
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +54,7 @@ def test_the_chat_command_reads_turns_and_commands(model, monkeypatch, capsys, t
     lines = ["/image " + str(tmp_path / "wrong.png"), "/image " + str(tmp_path / "f.png"), "hello", "/tokens",
              "/reset", "/image nowhere.png", "/exit"]  # fmt: skip
     monkeypatch.setattr("sys.stdin", io.StringIO("\n".join(lines) + "\n"))
-    monkeypatch.setattr("motvla.deploy_commands._chat_model", lambda m, p, force=False: model)
+    monkeypatch.setattr("motvla.cli.deploy._chat_model", lambda m, p, force=False: model)
     chat(max_new_tokens=4)
     out = capsys.readouterr().out
     assert f"the vision encoder takes {s}x{s}: pass --resize true" in out
@@ -64,9 +64,9 @@ def test_the_chat_command_reads_turns_and_commands(model, monkeypatch, capsys, t
 
 
 def _served_policy(model, tmp_path):
-    from motvla.export import save_policy
+    from motvla.inference.export import save_policy
+    from motvla.inference.policy import Policy
     from motvla.model.action_expert import ActionExpert, ActionExpertConfig
-    from motvla.policy import Policy
 
     torch.manual_seed(0)
     cfg = ActionExpertConfig(action_dim=4, state_dim=5, action_horizon=6, obs_horizon=2, use_images=False,
@@ -114,7 +114,7 @@ def test_act_prints_the_reasoning_and_the_chunk(model, tmp_path, capsys):
 
 
 def test_bench_times_every_path_of_the_protocol(tmp_path, capsys):
-    from motvla.deploy_commands import bench
+    from motvla.cli.deploy import bench
 
     r = bench(preset="debug", iters=3, warmup=1, schedulers=["ddim:2", "ddpm:3"], dtype="fp32",
               out=str(tmp_path / "b.json"))  # fmt: skip

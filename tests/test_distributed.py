@@ -258,7 +258,7 @@ def test_stage2_trains_under_each_strategy_fragment(strategy, stage1, features, 
         _consolidates_as_zero_to_fp32(run / "ckpt" / "last.ckpt")
     ema = meta["ema_state_dict"]
     assert sum(v.numel() for v in ema.values()) == total  # whole tensors, not this process's part
-    from motvla.policy import Policy
+    from motvla.inference.policy import Policy
 
     policy = Policy.from_checkpoint(run / "ckpt" / "last.ckpt")
     assert sum(p.numel() for p in policy.expert.parameters()) == total
@@ -287,7 +287,7 @@ def _consolidates_as_zero_to_fp32(ckpt: Path) -> None:
 def _planner_agrees(tmp_path, strategy: str, measured: dict) -> None:
     """`motvla plan` for the same stage file, strategy, 2 GPUs and the precision the run used: its parameter and
     optimizer bytes per process within 10% of what a process held (the issue's bound)."""
-    from motvla.plan import count_stage1, per_gpu
+    from motvla.train.plan import count_stage1, per_gpu
 
     cfg = yaml.safe_load(next(tmp_path.glob("de_sft-*.yaml")).read_text())
     m = count_stage1(cfg["model"]["init_args"])
@@ -370,7 +370,7 @@ def _cut_and_resume(d: Path, strategy: str, stage: str, stage1: Path, features: 
     torch.save({"global_step": at2["global_step"], "state_dict": at2["state_dict"]}, d / "at2.pt")
     if rollout:
         c["trainer"]["callbacks"].append(
-            {"class_path": "motvla.callbacks.rollout.RolloutEvaluation",
+            {"class_path": "motvla.train.callbacks.rollout.RolloutEvaluation",
              "init_args": {"num_episodes": 1, "max_steps": 4, "every_n_validations": 0, "video_episodes": 0,
                            "progress": False}}
         )  # fmt: skip
@@ -488,7 +488,7 @@ def test_the_slurm_script_passes_its_job_to_motvla_fit(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     cfg = yaml.safe_load(r.stdout[r.stdout.index("seed_everything") :])
     assert cfg["trainer"]["num_nodes"] == 2 and str(cfg["trainer"]["devices"]) == "8"
-    assert cfg["trainer"]["strategy"]["class_path"] == "motvla.strategies.FSDP2Strategy"
+    assert cfg["trainer"]["strategy"]["class_path"] == "motvla.train.strategies.FSDP2Strategy"
     assert cfg["trainer"]["logger"]["init_args"]["group"] == "slurm-4242"
     assert cfg["ckpt_path"] == "last"
 
@@ -498,7 +498,7 @@ def test_the_slurm_script_passes_its_job_to_motvla_fit(tmp_path):
 def test_a_locked_checkpoint_directory_stops_every_rank(strategy, tmp_path):
     """Another run holds the checkpoint directory: rank 0 is refused the lock and broadcasts it, so both ranks of
     a 2-process `motvla fit` stop at set-up with the message (exit 2) instead of rank 1 waiting at a barrier."""
-    from motvla.locks import OutputLock
+    from motvla.core.files import OutputLock
 
     cfg = _stage1_yaml(tmp_path, 2)
     ckpt = tmp_path / "ckpt"

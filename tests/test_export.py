@@ -10,8 +10,8 @@ from tests.test_de_sft import PROBE_IMAGE, _dm
 from conftest import make_trainer
 from motvla import MoTVLA
 from motvla.cli import main
-from motvla.stages.checkpointing import AtomicCheckpointIO
-from motvla.stages.de_sft import DomainExpertSFT
+from motvla.train.checkpointing import AtomicCheckpointIO
+from motvla.train.de_sft import DomainExpertSFT
 
 
 def fast_hidden(model, state=None):
@@ -43,7 +43,7 @@ def test_export_of_stage1_reloads_strictly_with_the_live_models_outputs(shapes, 
 def test_export_of_stage2_is_a_policy_directory(data, stage1, tmp_path):
     from tests.test_ae_dp import _stage_yaml
 
-    from motvla.policy import Policy
+    from motvla.inference.policy import Policy
 
     main(["fit", "--config", str(_stage_yaml(tmp_path, data, stage1, 2))])
     last = tmp_path / "ckpt" / "last.ckpt"

@@ -12,9 +12,9 @@ from motvla.data import Source, VQADataModule, write_shards
 from motvla.data.formats import VQA_FORMAT
 from motvla.data.procedural import procedural_sample
 from motvla.inference.checkpoints import build_stage1_backbone, load_stage1
-from motvla.stages.checkpointing import AtomicCheckpointIO
-from motvla.stages.de_sft import DomainExpertSFT
-from motvla.stages.generalist import GeneralistPretrain
+from motvla.train.checkpointing import AtomicCheckpointIO
+from motvla.train.de_sft import DomainExpertSFT
+from motvla.train.generalist import GeneralistPretrain
 
 
 @pytest.fixture(scope="module")
@@ -203,8 +203,8 @@ def write_seen_scenes(root):
     import numpy as np
     from tests.test_scenes import _episode
 
-    from motvla.sim.dataset import write_scene_vqa
-    from motvla.sim.scenes import LAYOUTS
+    from motvla.data.robot_vqa import write_scene_vqa
+    from motvla.data.scenes import LAYOUTS
 
     for split, seeds in (("train", range(12)), ("val", range(100, 104))):
         eps = [_episode(e, s, T=16) for e in ("PickCube-v1", "StackCube-v1") for s in seeds]

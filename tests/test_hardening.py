@@ -43,8 +43,8 @@ def test_the_crafted_file_runs_code_when_unpickled_unsafely(stage1, tmp_path):
 
 
 def test_no_load_path_runs_a_crafted_checkpoint(stage1, data, tmp_path, capsys):
-    from motvla.policy import Policy
-    from motvla.stages.ae_dp import ActionExpertDP
+    from motvla.inference.policy import Policy
+    from motvla.train.ae_dp import ActionExpertDP
 
     marker = tmp_path / "ran"
     evil = _crafted(stage1, tmp_path / "evil.ckpt", marker)
@@ -180,7 +180,7 @@ def test_no_load_path_runs_a_crafted_sharded_checkpoint(stage1, tmp_path, monkey
     layout and runs nothing: a tag leading elsewhere, a pickled entry under a DCP model state, a pickled entry of
     an optimizer state read at resume, and a file whose payload the file check did not see (a file replaced
     between the check and the load: the check is switched off, the load alone must hold)."""
-    from motvla.policy import _load_backbone
+    from motvla.inference.policy import _load_backbone
 
     marker = tmp_path / "ran"
     escape = _zero_tag_escape(stage1, tmp_path / "escape.ckpt", marker)
@@ -198,7 +198,7 @@ def test_no_load_path_runs_a_crafted_sharded_checkpoint(stage1, tmp_path, monkey
             main(["reason", "Pick up the cube.", "--checkpoint", str(d)])
         assert e.value.code == 2 and "refused to load" in capsys.readouterr().err
     assert not marker.exists()
-    from motvla.strategies import _safe_distributed_checkpoint_load
+    from motvla.train.strategies import _safe_distributed_checkpoint_load
 
     with pytest.raises(UnsafeCheckpointError, match=r"'optimizer_0\.note'"):  # FSDP2Strategy's resume reader
         _safe_distributed_checkpoint_load(
@@ -212,7 +212,7 @@ def test_no_load_path_runs_a_crafted_sharded_checkpoint(stage1, tmp_path, monkey
         read_checkpoint(late)
     from deepspeed.runtime.checkpoint_engine.torch_checkpoint_engine import TorchCheckpointEngine
 
-    from motvla.strategies import _SafeReads
+    from motvla.train.strategies import _SafeReads
 
     with pytest.raises(UnsafeCheckpointError):  # DeepSpeedStrategy's resume: the engine's reads
         _SafeReads(TorchCheckpointEngine()).load(
@@ -293,7 +293,7 @@ def test_resume_names_a_changed_schedule_length(shapes, tmp_path):
 
 def test_stage2_options_that_must_agree_with_the_data_name_both(data, stage1, tmp_path):
     from motvla.data.shards import update_manifest
-    from motvla.stages.ae_dp import ActionExpertDP
+    from motvla.train.ae_dp import ActionExpertDP
 
     for key, value, said in (
         ("image_size", 96, r"model\.expert\.image_size=96 but the episodes' frames .* gives 64"),
@@ -314,7 +314,7 @@ def test_stage2_options_that_must_agree_with_the_data_name_both(data, stage1, tm
 def test_stage1_options_that_must_agree_with_the_model_name_both(shapes, tmp_path):
     from tests.test_de_sft import _dm as stage1_dm
 
-    from motvla.stages.de_sft import DomainExpertSFT
+    from motvla.train.de_sft import DomainExpertSFT
 
     for key, value in (("image_size", 48), ("num_image_tokens", 4), ("num_queries", 24)):
         module = DomainExpertSFT(model_overrides={"state_dim": 0}, total_steps=2)

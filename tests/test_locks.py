@@ -20,13 +20,13 @@ import numpy as np
 import pytest
 import webdataset as wds
 
+from motvla.core.files import LOCK_NAME, TEMP_RE, OutputLock, OutputLockedError, remove_temp_files, temp_path
 from motvla.data.formats import VQA_FORMAT, VQASample
 from motvla.data.shards import load_manifest, update_manifest, write_shards
-from motvla.locks import LOCK_NAME, TEMP_RE, OutputLock, OutputLockedError, remove_temp_files, temp_path
 
 HOLDER = r"""
 import sys
-from motvla.locks import OutputLock
+from motvla.core.files import OutputLock
 lock = OutputLock(sys.argv[1], what="holder of the test", clean=False)
 lock.acquire()
 print("locked", flush=True)
@@ -42,7 +42,7 @@ import dataclasses, os, signal, sys, time
 from motvla.data.formats import VQA_FORMAT
 from motvla.data.procedural import procedural_sample
 from motvla.data.shards import write_shards
-from motvla.locks import OutputLockedError
+from motvla.core.files import OutputLockedError
 
 out, tag, n, kill_at, delay, go = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), float(sys.argv[5]), sys.argv[6]
 
@@ -162,7 +162,7 @@ def test_a_stale_lock_of_an_exited_process_is_taken_over(tmp_path, caplog):
     dead = _holder(tmp_path, mode="exit")
     assert dead.wait(timeout=10) == 0
     assert json.loads((tmp_path / LOCK_NAME).read_text())["pid"] == dead.pid  # left behind
-    with caplog.at_level(logging.WARNING, logger="motvla.locks"):
+    with caplog.at_level(logging.WARNING, logger="motvla.core.files"):
         m = write_shards(tmp_path, _expected, 4, fmt=VQA_FORMAT, progress=False)
     assert m["num_samples"] == 4
     assert f"the owner (pid {dead.pid}) has exited" in caplog.text and "stale lock" in caplog.text
@@ -213,7 +213,7 @@ def test_leftover_temp_files_are_logged_and_a_live_writers_are_kept(tmp_path, ca
         (tmp_path / "b.tar.tmp").write_bytes(b"x")
         (tmp_path / f".c.tar.tmp-{live.pid}-12345678").write_bytes(b"x")  # a live writer's
         (tmp_path / "keep.tar").write_bytes(b"x")
-        with caplog.at_level(logging.WARNING, logger="motvla.locks"):
+        with caplog.at_level(logging.WARNING, logger="motvla.core.files"):
             removed = remove_temp_files(tmp_path, "test")
         assert sorted(p.name for p in removed) == sorted(
             [f".a.tar.tmp-{int(dead.stdout)}-0badcafe", f".last.ckpt.tmp-{int(dead.stdout)}", "b.tar.tmp"]
@@ -279,7 +279,7 @@ def test_a_lock_is_only_removed_if_it_is_still_ours(tmp_path, caplog):
     lock.acquire()
     other = {"pid": 1, "host": socket.gethostname(), "what": "someone else", "token": "x"}
     (tmp_path / LOCK_NAME).write_text(json.dumps(other))  # replaced by hand while we held it
-    with caplog.at_level(logging.WARNING, logger="motvla.locks"):
+    with caplog.at_level(logging.WARNING, logger="motvla.core.files"):
         lock.release()
     assert json.loads((tmp_path / LOCK_NAME).read_text()) == other
     assert "no longer this process's" in caplog.text
@@ -288,7 +288,7 @@ def test_a_lock_is_only_removed_if_it_is_still_ours(tmp_path, caplog):
 def test_checkpoint_io_uses_unique_temp_names_and_cleans_dead_writers_temps(tmp_path, monkeypatch):
     import torch
 
-    from motvla.stages.checkpointing import AtomicCheckpointIO
+    from motvla.train.checkpointing import AtomicCheckpointIO
 
     dead = subprocess.run(
         [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
@@ -318,7 +318,7 @@ def test_training_holds_its_checkpoint_directory(tmp_path):
     from lightning.pytorch.callbacks import Callback, ModelCheckpoint
     from lightning.pytorch.demos.boring_classes import BoringModel
 
-    from motvla.callbacks.output_lock import OutputDirLock
+    from motvla.train.callbacks.output_lock import OutputDirLock
 
     ckpt = tmp_path / "checkpoints"
 

@@ -7,7 +7,7 @@ import pytest
 
 from conftest import flat
 from motvla.cli import main
-from motvla.manipulation import collect, markdown, read_results, write
+from motvla.experiments.manipulation import collect, markdown, read_results, write
 from motvla.sim.intervals import newcombe, wilson
 from motvla.sim.rollout import summarize
 
@@ -169,7 +169,7 @@ def test_table_run_writes_per_task_stage_files_that_differ_only_in_the_condition
 
 
 def test_table_run_refuses_what_it_cannot_run(tmp_path):
-    from motvla.commands import table
+    from motvla.cli.experiments import table
 
     with pytest.raises(ValueError, match="drop --results"):
         table(results={"MoTVLA": "x"}, run=True, out=str(tmp_path))
@@ -213,7 +213,7 @@ def test_table_run_end_to_end_from_real_rollouts_of_tiny_policies_and_resumes(tm
     pytest.importorskip("mani_skill")
     from tests.test_ablation import _grid_data, run_without_meteor
 
-    from motvla.manipulation import TableRun
+    from motvla.experiments.manipulation import TableRun
 
     data = _grid_data(tmp_path / "data")
     for env_id in ("PickCube-v1", "StackCube-v1"):

@@ -3,7 +3,7 @@
 
 import pytest
 
-from motvla.callbacks.reasoning_metrics import CaptionScorer
+from motvla.train.callbacks.reasoning_metrics import CaptionScorer
 
 pytest.importorskip("pycocoevalcap")
 

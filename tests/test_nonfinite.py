@@ -25,8 +25,8 @@ from motvla.data.procedural import procedural_sample
 from motvla.data.shards import load_manifest
 from motvla.data.stats import Normalizer, compute_episode_stats
 from motvla.model.state import StateEncoder
-from motvla.stages.ae_dp import ActionExpertDP
-from motvla.stages.de_sft import DomainExpertSFT
+from motvla.train.ae_dp import ActionExpertDP
+from motvla.train.de_sft import DomainExpertSFT
 
 
 def _episode(i: int, T: int = 8, **arrays: np.ndarray) -> Episode:

@@ -7,7 +7,7 @@ import pytest
 import yaml
 
 from motvla.cli import main
-from motvla.plan import GiB, count_stage1, load_stage, parse_bytes
+from motvla.train.plan import GiB, count_stage1, load_stage, parse_bytes
 
 ROOT = Path(__file__).parents[1]
 STAGE1 = str(ROOT / "stages" / "de_sft.yaml")
@@ -77,7 +77,7 @@ def test_stage_2_plan_counts_the_action_expert_the_stage_builds(capsys):
     import torch
 
     from motvla.model.action_expert import ActionExpert, ActionExpertConfig
-    from motvla.plan import STAGE2_DATA_DEFAULTS, _stage2_backbone, count_stage2
+    from motvla.train.plan import STAGE2_DATA_DEFAULTS, _stage2_backbone, count_stage2
 
     cfg = load_stage([str(ROOT / "stages" / "ae_dp_14b.yaml")])  # batch_size 64
     main(

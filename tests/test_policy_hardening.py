@@ -2,7 +2,7 @@
 backbone's ``config.json``, chat's stdin, bench's sizes) is refused by name where it is read, before it is used or
 allocated, and a NaN / inf never leaves the policy as an action.
 
-The policies here are real (a small action expert, the debug backbone) saved with :func:`motvla.export.save_policy`,
+The policies here are real (a small action expert, the debug backbone) saved with :func:`motvla.inference.export.save_policy`,
 the directory ``motvla export`` writes; the malformed files are copies of a real one with one thing changed."""
 
 import io
@@ -19,10 +19,10 @@ import pytest
 import torch
 
 from motvla.cli import main
-from motvla.export import save_policy
+from motvla.inference.export import save_policy
+from motvla.inference.policy import Policy
 from motvla.model.action_expert import ActionExpert, ActionExpertConfig
 from motvla.model.weights import CheckpointError
-from motvla.policy import Policy
 
 SCHED = {"num_train_timesteps": 100, "beta_schedule": "squaredcos_cap_v2", "prediction_type": "epsilon",
          "clip_sample": True}  # fmt: skip
@@ -99,7 +99,7 @@ def test_a_finite_state_far_outside_the_training_range_is_refused_and_one_within
             ValueError, match=r"observation 'state' is outside the range .* state\[0\] = -?1e\+30"
         ):
             p.act(_state(extreme))
-    from motvla.policy import STATE_MARGIN, StateOutOfRangeError
+    from motvla.inference.policy import STATE_MARGIN, StateOutOfRangeError
 
     # the statistics span [-1, 1] (range 2): accepted is [-1 - 2k, 1 + 2k]
     edge = 1 + 2 * STATE_MARGIN
@@ -113,7 +113,7 @@ def test_a_finite_state_far_outside_the_training_range_is_refused_and_one_within
 def test_a_dimension_the_demos_hardly_move_may_move_by_the_range_floor():
     """PickCube's evaluation turned the cube: its orientation component spanning [-0.023, 0.0086] in the demos reached
     0.206 (6.3 of its ranges outside); the floor of one unit admits that and still refuses what is past it."""
-    from motvla.policy import STATE_RANGE_FLOOR
+    from motvla.inference.policy import STATE_RANGE_FLOOR
 
     p = _policy()
     narrow = {"min": [-0.023] * 5, "max": [0.0086] * 5, "mean": [0.0] * 5, "std": [0.01] * 5}
@@ -250,7 +250,7 @@ def test_a_malformed_action_expert_safetensors_is_named(exported, tmp_path, case
 # the error and how far the process's peak RSS grew: a size allocated from a file shows up there.
 _MEASURE = """
 import json, resource, sys
-from motvla.policy import Policy
+from motvla.inference.policy import Policy
 
 def peak():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
@@ -352,7 +352,7 @@ def test_an_export_replaces_an_earlier_export_whole_and_refuses_any_other_direct
 
 
 def test_chat_skips_a_line_that_is_not_utf8_and_keeps_the_conversation(monkeypatch, capsys):
-    from motvla.deploy_commands import chat
+    from motvla.cli.deploy import chat
 
     stdin = io.TextIOWrapper(io.BytesIO(b"hello\n\xff\xfe caf\xe9\n/tokens\n/exit\n"), encoding="utf-8")
     monkeypatch.setattr("sys.stdin", stdin)
@@ -365,7 +365,7 @@ def test_chat_skips_a_line_that_is_not_utf8_and_keeps_the_conversation(monkeypat
 
 def test_bench_chat_and_reason_refuse_a_preset_bigger_than_the_memory_before_building_it():
     # a38464c has neither function: there this fails on the import, before a 7b model is built
-    from motvla.deploy_commands import bench, chat
+    from motvla.cli.deploy import bench, chat
     from motvla.inference.bench import available_memory, preset_bytes
 
     need = preset_bytes("7b")
@@ -374,7 +374,7 @@ def test_bench_chat_and_reason_refuse_a_preset_bigger_than_the_memory_before_bui
     )  # 14.6B parameters (the mirrored expert included) at 4 bytes: fp32 is the build's peak
     if (available_memory() or 0) >= need:
         pytest.skip(f"this machine has {need / 2**30:.0f} GiB available: the 7b preset would fit")
-    from motvla.commands import reason
+    from motvla.cli.commands import reason
 
     for call in (
         lambda: bench(preset="7b", dtype="fp32"),
@@ -393,7 +393,7 @@ WORDS = ("Your", "meta", "task", "is:", "stack", "the", "red", "cube", "on", "to
 
 def test_bench_builds_a_long_prompt_in_a_few_encodes_and_refuses_one_past_the_context(monkeypatch):
     from motvla import MoTVLA
-    from motvla.deploy_commands import bench
+    from motvla.cli.deploy import bench
     from motvla.inference.bench import prompt_with_tokens
 
     m = MoTVLA.from_preset("debug")

@@ -5,7 +5,7 @@ import torch
 
 from motvla import MoTVLA, preset
 from motvla.model.config import PRESETS
-from motvla.stages.freezing import set_trainable
+from motvla.train.freezing import set_trainable
 
 
 def _meta(name, **kw):

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
+from motvla.inference.policy import Policy
 from motvla.model.action_expert import ActionExpert, ActionExpertConfig
-from motvla.policy import Policy
 from motvla.sim.demos import EVAL_SEED_START
 from motvla.sim.rollout import eval_seeds, rollout
 

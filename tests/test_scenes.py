@@ -6,10 +6,8 @@ import pytest
 
 from motvla.data import Source, VQADataModule
 from motvla.data.formats import Episode
-from motvla.data.shards import load_manifest, write_shards
-from motvla.model.prompting import META_TEMPLATE
-from motvla.sim.dataset import write_robot_vqa, write_scene_vqa
-from motvla.sim.scenes import (
+from motvla.data.robot_vqa import write_robot_vqa, write_scene_vqa
+from motvla.data.scenes import (
     LAYOUTS,
     SCENE_FIELDS,
     Scene,
@@ -18,6 +16,8 @@ from motvla.sim.scenes import (
     scene_questions,
     scene_vector,
 )
+from motvla.data.shards import load_manifest, write_shards
+from motvla.model.prompting import META_TEMPLATE
 from motvla.sim.tasks import TASKS, task
 
 

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 import torch
 
+from motvla.inference.policy import Policy
 from motvla.model.action_expert import ActionExpert, ActionExpertConfig
-from motvla.policy import Policy
 from motvla.serving import PolicyServer, RemotePolicy, ServerError, ServerThread
 from motvla.serving.protocol import ProtocolError, packb, unpackb
 
@@ -259,7 +259,7 @@ def test_protocol_refuses_arrays_it_cannot_trust():
 
 def test_the_serve_command_stops_cleanly_on_sigterm(tmp_path):
     """``motvla serve`` in its own process: it answers /healthz, a client plays it, and SIGTERM stops it (exit 0)."""
-    from motvla.export import save_policy
+    from motvla.inference.export import save_policy
 
     policy = _policy()
     d = save_policy(policy, tmp_path / "policy")
@@ -298,7 +298,7 @@ def test_a_served_policy_plays_pickcube_exactly_as_the_local_one(tmp_path):
 
     from tests.test_rollout import _untrained_policy
 
-    from motvla.commands import evaluate
+    from motvla.cli.evaluate import evaluate
     from motvla.sim.rollout import eval_seeds, rollout
 
     policy = _untrained_policy(env_id="PickCube-v1")

@@ -251,7 +251,7 @@ def test_connections_beyond_max_connections_get_503_and_the_served_ones_go_on(po
 
 
 def test_a_token_no_header_can_carry_is_refused_at_start_up(policy, tmp_path):
-    from motvla.deploy_commands import serve
+    from motvla.cli.deploy import serve
 
     for bad in ("pässwort", "two words", "tab\there", ""):
         with pytest.raises(ValueError, match=r"token .*(printable ASCII|empty)"):

@@ -20,7 +20,7 @@ from tests.test_nonfinite import _episode as small_episode
 
 from conftest import make_trainer
 from motvla.cli import main
-from motvla.config_checks import UnresolvedInterpolation, check_unresolved
+from motvla.cli.config_checks import UnresolvedInterpolation, check_unresolved
 from motvla.data import EpisodeDataModule, Source, VQADataModule, write_shards
 from motvla.data.formats import EPISODE_FORMAT, Episode
 from motvla.data.pipeline import BadDataTracker, shard_pipeline
@@ -157,7 +157,7 @@ def test_data_maniskill_checks_every_env_id_before_generating(tmp_path, monkeypa
 
 _CHILD = """
 import os, sys, time
-from motvla.callbacks.reasoning_metrics import CaptionScorer
+from motvla.train.callbacks.reasoning_metrics import CaptionScorer
 scorer = CaptionScorer(meteor=True)
 holder = os.fork()  # holds the JVM's stdin open, as a forked dataloader worker does
 if holder == 0:
@@ -205,7 +205,7 @@ def test_the_scorer_closes_its_jvm_when_closed_or_on_a_failed_run():
     pytest.importorskip("pycocoevalcap")
     if shutil.which("java") is None:
         pytest.skip("METEOR needs java (a JRE) on PATH")
-    from motvla.callbacks.reasoning_metrics import CaptionScorer, ReasoningMetrics
+    from motvla.train.callbacks.reasoning_metrics import CaptionScorer, ReasoningMetrics
 
     cb = ReasoningMetrics(check_generalist=False)
     cb._scorer = CaptionScorer(meteor=True)
@@ -275,7 +275,7 @@ def test_missing_stage_1_inputs_name_the_command_that_makes_them(tmp_path):
 
 def test_episodes_without_a_feature_cache_name_the_cache_command(tmp_path):
     """``hde: cache`` over plain episodes names the whole cache-features line, from these episodes."""
-    from motvla.stages.ae_dp import ActionExpertDP
+    from motvla.train.ae_dp import ActionExpertDP
 
     train = _episodes(tmp_path / "eps", env_id="PickCube-v1", split="train")
     dm = EpisodeDataModule(str(train), obs_horizon=2, action_horizon=4, use_hde=True, num_workers=0)
@@ -294,7 +294,7 @@ def test_episodes_without_a_feature_cache_name_the_cache_command(tmp_path):
 def test_bf16_on_a_cpu_without_native_bf16_trains_in_fp32(monkeypatch):
     """An AVX2-only CPU runs bf16 matmuls ~50x slower than fp32 (measured on this session's AMD EPYC), which
     made the demo's stage 1 take over an hour instead of minutes; such a run switches to 32-true, saying so."""
-    import motvla.config_checks as cc
+    import motvla.cli.config_checks as cc
 
     monkeypatch.setattr(cc, "native_bf16", lambda: False)
     assert cc.cpu_precision({"precision": "bf16-mixed", "accelerator": "cpu"}) == "32-true"
@@ -307,7 +307,7 @@ def test_bf16_on_a_cpu_without_native_bf16_trains_in_fp32(monkeypatch):
 
 
 def test_the_fit_command_switches_a_slow_bf16_run_to_fp32(tmp_path, monkeypatch):
-    import motvla.config_checks as cc
+    import motvla.cli.config_checks as cc
 
     monkeypatch.setattr(cc, "native_bf16", lambda: False)
     monkeypatch.chdir(tmp_path)

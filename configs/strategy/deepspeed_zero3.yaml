@@ -1,9 +1,9 @@
 # DeepSpeed zero3: `motvla fit --config stages/<stage>.yaml --config configs/strategy/deepspeed_zero3.yaml`.
-# GPUs (NCCL) or CPU processes (gloo) alike: motvla.strategies.DeepSpeedStrategy. The ZeRO settings are in
+# GPUs (NCCL) or CPU processes (gloo) alike: motvla.train.strategies.DeepSpeedStrategy. The ZeRO settings are in
 # configs/deepspeed/zero3.json (a path relative to the working directory or to the repository).
 trainer:
   strategy:
-    class_path: motvla.strategies.DeepSpeedStrategy
+    class_path: motvla.train.strategies.DeepSpeedStrategy
     init_args:
       config: configs/deepspeed/zero3.json
       # the frozen generalist is rebuilt from its recorded source: saving it in every checkpoint would add ~28 GB at 14B

@@ -7,6 +7,10 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
+from motvla import compat
+
+compat.install()  # the module paths of earlier versions (motvla.policy, motvla.stages.*) keep importing
+
 __version__ = "0.1.0"
 __all__ = ["CheckpointError", "MoTVLA", "MoTVLAConfig", "VisionConfig", "__version__", "preset"]
 _FROM_MODEL = {"CheckpointError", "MoTVLA", "MoTVLAConfig", "VisionConfig", "preset"}

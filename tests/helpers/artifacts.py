@@ -104,10 +104,10 @@ def train_stage1(d: Path) -> Path:
     import torch
 
     from motvla.data import Source, VQADataModule
+    from motvla.data.robot_vqa import episode_vqa_samples
     from motvla.data.stats import RunningStats
-    from motvla.sim.demos import episode_vqa_samples
-    from motvla.stages.checkpointing import AtomicCheckpointIO
-    from motvla.stages.de_sft import DomainExpertSFT
+    from motvla.train.checkpointing import AtomicCheckpointIO
+    from motvla.train.de_sft import DomainExpertSFT
 
     torch.manual_seed(0)
     eps = [demo_like_episode(i) for i in range(4)]
@@ -147,7 +147,7 @@ def train_stage1(d: Path) -> Path:
 def write_features(d: Path, stage1: Path) -> Path:
     """Episodes for the multi-process stage-2 runs (4 training; one held-out shard of 13 windows, which 2 processes
     split unevenly) in ``d/episodes`` and their h^DE feature cache under ``stage1`` in ``d/features``."""
-    from motvla.stages.features import cache_features
+    from motvla.train.features import cache_features
 
     write_episodes(d / "episodes" / "train", 4)
     write_episodes(d / "episodes" / "val", 1, start=100, T=13)

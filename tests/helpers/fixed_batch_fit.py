@@ -21,7 +21,7 @@ from motvla.data.pipeline import to_torch
 from motvla.data.procedural import procedural_sample
 from motvla.data.vqa import VQAEncoder, collate_vqa
 from motvla.model.prompting import load_tokenizer
-from motvla.stages.de_sft import DomainExpertSFT
+from motvla.train.de_sft import DomainExpertSFT
 
 ROOT = Path(__file__).parents[2]
 STEPS, GLOBAL_BATCH = 6, 8

@@ -1,6 +1,6 @@
 """A callback for tests/test_distributed.py: what each process holds after a few steps under a strategy.
 
-Writes ``<out>/rank<k>.json``: :func:`motvla.strategies.held_by_process` (parameter elements this process holds:
+Writes ``<out>/rank<k>.json``: :func:`motvla.train.strategies.held_by_process` (parameter elements this process holds:
 ZeRO-3 partitions, FSDP2 shards or whole tensors; the model's total, trainable totals; optimizer-state elements
 it holds), the precision and the training losses it logged.
 """
@@ -10,7 +10,7 @@ from pathlib import Path
 
 import lightning as L
 
-from motvla.strategies import held_by_process
+from motvla.train.strategies import held_by_process
 
 
 class ShardReport(L.Callback):

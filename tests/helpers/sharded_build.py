@@ -3,7 +3,7 @@ ZeRO-3 partitions on each of 2 CPU processes (gloo) and compares every process's
 whole build.
 
 ``python sharded_build.py <fsdp2|zero3> <out.json> <hp as JSON>``: rank 0 writes ``out.json`` with, per process,
-what it holds (:func:`motvla.strategies.held_by_process`), the largest difference from the whole build's part (and
+what it holds (:func:`motvla.train.strategies.held_by_process`), the largest difference from the whole build's part (and
 the parameter where it is) and whether the buffers equal the whole build's.
 """
 
@@ -24,7 +24,7 @@ def _run(rank: int, kind: str, out: str, hp: dict) -> None:
     from torch.distributed.tensor import distribute_tensor
 
     from motvla.inference.checkpoints import build_stage1_backbone, is_sharded_build
-    from motvla.strategies import FSDP2Build, Zero3Build, held_by_process
+    from motvla.train.strategies import FSDP2Build, Zero3Build, held_by_process
 
     if kind == "fsdp2":
         mesh = init_device_mesh("cpu", (2,))

@@ -12,7 +12,7 @@ import torch.multiprocessing as mp
 def run(rank: int, port: str) -> None:
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=port, MOTVLA_COLLECTIVE_TIMEOUT="3")
     dist.init_process_group("gloo", rank=rank, world_size=2)
-    from motvla.distributed import deadline
+    from motvla.train.distributed import deadline
 
     if rank == 0:
         time.sleep(60)  # stands for a rank stuck elsewhere (another collective, a long step)

@@ -1,4 +1,8 @@
-"""Shard formats, writers and DataModules. Knows no LightningModule.
+"""Data: shard formats, writers and readers, normalisation statistics, the DataModules, the LeRobot and LLaVA
+converters, procedural VQA, and the simulator-free robot VQA written from episodes (motion steps, scene
+descriptions). Knows no LightningModule.
+
+May import: core, model, Lightning (the DataModules). Must never import: sim, train, inference, serving, cli.
 
 Names load lazily, so that inference (which needs the formats and the normalisation statistics, never a
 DataModule) does not import Lightning."""

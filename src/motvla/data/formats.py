@@ -39,13 +39,15 @@ from typing import Any, Literal
 
 import numpy as np
 
+from motvla.core.errors import DataError
+
 FORMAT_VERSION = 1
 VQA_FORMAT = "motvla.vqa"
 EPISODE_FORMAT = "motvla.episode"
 Mode = Literal["fast", "slow"]
 
 
-class BadSample(ValueError):
+class BadSample(DataError):
     """A sample that cannot be used; the message says what is wrong with it."""
 
 
@@ -191,7 +193,7 @@ class VQASample:
     """(D_s,) float32 robot state of the frame (robot samples), read by the fast-reasoning state token."""
     scene: np.ndarray | None = None
     """(D_c,) float32 scene quantities of the frame written from the simulator's privileged state (robot-scene
-    samples: :func:`motvla.sim.scenes.scene_vector`), NaN where one does not apply (a second cube the task lacks);
+    samples: :func:`motvla.data.scenes.scene_vector`), NaN where one does not apply (a second cube the task lacks);
     the target of stage 0's auxiliary scene loss."""
 
     def __post_init__(self) -> None:

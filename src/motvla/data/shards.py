@@ -7,7 +7,7 @@ writes the same bytes, and an interrupted run resumes at the first shard that is
 shard is written to a temporary name and renamed when done, with a small ``.info.json`` beside it.
 
 One writer at a time: :func:`write_shards` and :func:`update_manifest` hold an
-:class:`~motvla.locks.OutputLock` on the directory (a second writer is refused, naming the first), and the
+:class:`~motvla.core.files.OutputLock` on the directory (a second writer is refused, naming the first), and the
 temporary files of a killed run are removed when the next one starts.
 """
 
@@ -21,8 +21,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from motvla.core.files import OutputLock, temp_path, write_json_atomic
 from motvla.data.formats import EPISODE_FORMAT, FORMAT_VERSION, VQA_FORMAT, Episode, VQASample
-from motvla.locks import OutputLock, temp_path, write_json_atomic
 
 MANIFEST = "manifest.json"
 
@@ -68,7 +68,7 @@ def write_shards(
     set is extended: the shards already written stay valid).
 
     ``out_dir`` is locked while it is written: a second writer (another process, or another thread) raises
-    :class:`~motvla.locks.OutputLockedError` naming this one, instead of replacing its shards.
+    :class:`~motvla.core.files.OutputLockedError` naming this one, instead of replacing its shards.
     """
     if samples_per_shard < 1:
         raise ValueError(f"samples_per_shard must be >= 1, got {samples_per_shard}")

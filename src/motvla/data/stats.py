@@ -14,9 +14,9 @@ from typing import Any
 
 import numpy as np
 
+from motvla.core.files import OutputLock
 from motvla.data.formats import EPISODE_FORMAT, BadSample, Episode
 from motvla.data.shards import load_manifest, shard_urls, update_manifest
-from motvla.locks import OutputLock
 from motvla.model.state import check_finite_stats, minmax_scaling
 
 

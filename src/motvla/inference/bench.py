@@ -223,8 +223,8 @@ def preset_policy(preset: str, seed: int = 0):
     """A random MoTVLA of ``preset`` with an action expert of the shipped stage-2 size (what ``motvla bench
     --preset`` times when no checkpoint is given): the cost of the architecture, not of trained weights."""
     from motvla import MoTVLA
+    from motvla.inference.policy import Policy
     from motvla.model.action_expert import ActionExpert, ActionExpertConfig
-    from motvla.policy import Policy
 
     torch.manual_seed(seed)
     backbone = MoTVLA.from_preset(preset).eval()
@@ -254,8 +254,8 @@ def run(
 ) -> dict[str, Any]:
     """The record of one benchmark (see the module docstring); ``schedulers``: ``"ddim:10"``-style entries.
     ``force``: build a preset even where :func:`check_memory` finds too little memory for it."""
+    from motvla.inference.policy import Policy
     from motvla.model.config import PRESETS
-    from motvla.policy import Policy
 
     if iters < 1 or warmup < 0:
         raise ValueError(f"--iters must be >= 1 and --warmup >= 0, got {iters}, {warmup}")

@@ -1,4 +1,7 @@
-"""MoTVLA model code: plain ``torch.nn``; imports nothing of training, data, simulator or CLI."""
+"""MoTVLA model code, plain ``torch.nn``: the Mixture-of-Transformers backbone, the action expert, configs,
+prompting, weights and their loading.
+
+May import: :mod:`motvla.core` and no other motvla package. Everything else may import it."""
 
 from motvla.model.backbone import FastOutput, KVCache, MoTBackbone
 from motvla.model.config import PRESETS, MoTVLAConfig, VisionConfig, preset

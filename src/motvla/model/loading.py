@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
-from motvla.locks import OutputLock, temp_path
+from motvla.core.files import OutputLock, temp_path
 from motvla.model import lora
 from motvla.model import weights as W
 from motvla.model.config import MoTVLAConfig, VisionConfig, preset
@@ -368,8 +368,8 @@ def build(cls: type[MoTVLA], plan: BuildPlan, sharding: Any = None) -> MoTVLA:
     """Builds ``plan``: whole on this process, or, with ``sharding``, never whole on any.
 
     Without ``sharding``: the model is built and initialised, then filled from the weights (read all at once),
-    the expert mirrored. With ``sharding`` (:class:`motvla.strategies.FSDP2Build` or
-    :class:`motvla.strategies.Zero3Build`): the model is built inside ``sharding.context()`` (parameters on the
+    the expert mirrored. With ``sharding`` (:class:`motvla.train.strategies.FSDP2Build` or
+    :class:`motvla.train.strategies.Zero3Build`): the model is built inside ``sharding.context()`` (parameters on the
     meta device, or partitioned as they are made by ``deepspeed.zero.Init``), ``sharding.place`` makes each
     process's part real, and the weight files are read one tensor at a time, each process writing only its part
     (``sharding.write``); the expert is mirrored part by part. The parameters the files do not hold (queries, the

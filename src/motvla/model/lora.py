@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from motvla.locks import temp_path
+from motvla.core.files import temp_path
 
 LORA_TARGETS = r".*\.exp\.(self_attn\.[qkvo]_proj|mlp\.(gate|up|down)_proj)"
 """The expert's linear layers that stage 1's LoRA adapters wrap (peft ``target_modules``)."""

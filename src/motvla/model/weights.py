@@ -23,6 +23,8 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file
 
+from motvla.core.errors import CheckpointError
+
 # Per-layer parameter suffixes of one expert (transformers' Qwen2DecoderLayer names + QK-norm).
 LAYER_SUFFIXES = (
     "self_attn.q_proj.weight",
@@ -39,10 +41,6 @@ LAYER_SUFFIXES = (
     "post_attention_layernorm.weight",
 )
 QK_NORM_SUFFIXES = ("q_norm.weight", "k_norm.weight")
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that does not match what MoTVLA expects (layout, keys, shapes)."""
 
 
 class LazyTensor:

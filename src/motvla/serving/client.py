@@ -1,5 +1,5 @@
 """``RemotePolicy``: a served policy (``motvla serve``, or any openpi websocket policy server) behind the interface
-of :class:`motvla.policy.Policy` (``reset`` / ``needs_image`` / ``act`` / ``dialogue``), so that
+of :class:`motvla.inference.policy.Policy` (``reset`` / ``needs_image`` / ``act`` / ``dialogue``), so that
 :func:`motvla.sim.rollout.rollout` and ``motvla evaluate ws://HOST:PORT`` play it exactly as a local one."""
 
 from __future__ import annotations
@@ -9,13 +9,14 @@ from typing import Any
 
 import numpy as np
 
+from motvla.core.errors import MotvlaError
 from motvla.serving.protocol import ProtocolError, check_token, packb, unpackb
 
 TOKEN_ENV = "MOTVLA_SERVE_TOKEN"
 """The shared token, read from the environment where none is passed (keeps it off command lines)."""
 
 
-class ServerError(RuntimeError, ValueError):
+class ServerError(MotvlaError, RuntimeError, ValueError):
     """The server refused a request or failed on it (its message), or could not be reached or trusted.
 
     A RuntimeError, as openpi's client raises a server's error, and a ValueError, the family the ``motvla`` command

@@ -9,7 +9,7 @@ queue, the sampling generator), and the model itself is shared. Requests are msg
   episode's starts a new episode with it). Other names are mapped with ``keys`` (LeRobot's ``observation.state`` ->
   ``state``, ``observation.images.<camera>`` -> ``rgb``). The reply: ``actions`` (n, D_a) in the environment's units,
   the actions of the current chunk from this step on (``actions[0]`` is this step's; the local
-  :class:`~motvla.policy.Policy` returns the same action for the same observations and seed), ``chunk`` (H_A, D_a),
+  :class:`~motvla.inference.policy.Policy` returns the same action for the same observations and seed), ``chunk`` (H_A, D_a),
   the whole denoised chunk when one was planned at this step, ``planned``, ``needs_image`` (for the next step),
   ``reasoning`` (the fast-reasoning text), ``t`` and ``server_timing`` (``infer_ms``, ``queue_ms``).
 
@@ -79,7 +79,7 @@ class _Session:
 
 @dataclass
 class PolicyServer:
-    """Serves a :class:`~motvla.policy.Policy`. ``serve_forever`` runs it (asyncio); :class:`ServerThread` runs it in
+    """Serves a :class:`~motvla.inference.policy.Policy`. ``serve_forever`` runs it (asyncio); :class:`ServerThread` runs it in
     a thread (tests, notebooks)."""
 
     policy: Any

@@ -8,7 +8,7 @@ Layout under ``<out>/<env_id>/``::
     vqa/val                           the same on the held-out (val) episodes, canonical prompt
     vqa/val_alt                       the val episodes with the held-out paraphrase (steerability, Table 1 †)
     scenes/train, scenes/val          robot-scene descriptions of the same frames from their privileged state
-                                      (general data for stage 0, :mod:`motvla.sim.scenes`; no motion steps)
+                                      (general data for stage 0, :mod:`motvla.data.scenes`; no motion steps)
 
 Train and val episodes come from disjoint seed ranges, and both lie below the evaluation seeds
 (``EVAL_SEED_START``); all of them are recorded in the manifests.
@@ -18,15 +18,15 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from motvla.data.formats import EPISODE_FORMAT, VQA_FORMAT, VQASample
-from motvla.data.shards import IndexedStream, load_manifest, read_episodes, write_shards
+from motvla.core.files import OutputLock, temp_path
+from motvla.data.formats import EPISODE_FORMAT, VQA_FORMAT
+from motvla.data.robot_vqa import write_robot_vqa, write_scene_vqa
+from motvla.data.shards import load_manifest, write_shards
 from motvla.data.stats import compute_episode_stats
-from motvla.locks import OutputLock, temp_path
-from motvla.sim.demos import EVAL_SEED_START, demo_maker, episode_vqa_samples, extra_layout
+from motvla.sim.demos import EVAL_SEED_START, demo_maker, extra_layout
 from motvla.sim.env import camera_record
 from motvla.sim.tasks import task
 
@@ -90,7 +90,7 @@ def _attempted(out: Path, settings: dict) -> int:
 def _migrate_seed_settings(out: Path) -> None:
     """Demo shards written when their settings held ``seeds: [start, start + attempted]`` (before a set could be
     extended) hold ``seed_start`` instead, so that they stay valid: the attempted count is the manifest's alone."""
-    from motvla.locks import write_json_atomic
+    from motvla.core.files import write_json_atomic
 
     for info_path in out.glob(".demo-*.info.json"):
         info = json.loads(info_path.read_text())
@@ -98,66 +98,6 @@ def _migrate_seed_settings(out: Path) -> None:
         if "seeds" in st and "seed_start" not in st:
             st["seed_start"] = st.pop("seeds")[0]
             write_json_atomic(info_path, info, indent=2)
-
-
-def write_robot_vqa(
-    ep_dir: Path,
-    out: Path,
-    stride: int,
-    prompt_indices: list[int],
-    progress: bool = True,
-    state_stats: dict | None = None,
-) -> dict:
-    """Robot VQA shards from an episode shard set: one sample every ``stride`` frames of every episode, each
-    with the frame's robot state. ``state_stats`` (the training episodes' ``stats.state``) go into the
-    manifest: stage 1 scales the state token's input with them."""
-
-    def stream() -> Iterator[VQASample]:
-        for ep in read_episodes(ep_dir):
-            yield from episode_vqa_samples(ep, stride, prompt_indices)
-
-    n = sum(-(-ep.state.shape[0] // stride) for ep in read_episodes(ep_dir, load_rgb=False))
-    return write_shards(
-        out,
-        IndexedStream(stream),
-        n,
-        fmt=VQA_FORMAT,
-        prefix="robot",
-        samples_per_shard=512,
-        extra={
-            "episodes": str(ep_dir),
-            "episodes_camera": load_manifest(ep_dir).get("camera"),
-            "stride": stride,
-            "prompt_indices": prompt_indices,
-            "state_stats": state_stats,
-        },
-        desc=f"robot VQA {out.parent.parent.name}/{out.name}",
-        progress=progress,
-    )
-
-
-def write_scene_vqa(ep_dir: Path, out: Path, stride: int, per_frame: int = 2, progress: bool = True) -> dict:
-    """Robot-scene description shards (:mod:`motvla.sim.scenes`) of an episode shard set: ``per_frame`` questions
-    on every ``stride``-th frame, answered from the frame's privileged state. The manifest names its episodes as
-    ``scenes_of`` (not ``episodes``, which marks the motion-step sets stage 0 refuses)."""
-    from motvla.sim.scenes import episode_scene_samples
-
-    def stream() -> Iterator[VQASample]:
-        for ep in read_episodes(ep_dir):
-            yield from episode_scene_samples(ep, stride, per_frame)
-
-    n = sum(-(-ep.state.shape[0] // stride) * per_frame for ep in read_episodes(ep_dir, load_rgb=False))
-    return write_shards(
-        out,
-        IndexedStream(stream),
-        n,
-        fmt=VQA_FORMAT,
-        prefix="scenes",
-        samples_per_shard=512,
-        extra={"scenes_of": str(ep_dir), "stride": stride, "per_frame": per_frame},
-        desc=f"robot scenes {out.parent.parent.name}/{out.name}",
-        progress=progress,
-    )
 
 
 def build_task_data(
@@ -184,7 +124,7 @@ def build_task_data(
     task's directory is ``<out>/<Env>-<N>Distractors-vK`` (:func:`motvla.sim.envs.distractor_env_id`); the
     manifests record the setting as ``scene``. ``hold_steps`` frames of holding still end every demo
     (:func:`motvla.sim.demos.demo_episode`; recorded in the manifests where set). Robot-scene descriptions are written for the tasks
-    :mod:`motvla.sim.scenes` has a layout for, with no distractors (they are not in the privileged state).
+    :mod:`motvla.data.scenes` has a layout for, with no distractors (they are not in the privileged state).
 
     ``until_kept``: ``episodes`` (and ``val_episodes``) count the demos *kept*: seeds are attempted, in order and in
     whole shards of :data:`DEMOS_PER_SHARD`, until that many succeeded (a few more may be kept from the last shard)
@@ -200,8 +140,8 @@ def build_task_data(
     """
     import time
 
+    from motvla.data.scenes import LAYOUTS
     from motvla.sim.envs import check_distractors, distractor_env_id, scene_record
-    from motvla.sim.scenes import LAYOUTS
 
     spec = task(env_id)
     check_distractors(distractors)
@@ -285,7 +225,7 @@ def is_complete(out: str | os.PathLike, env_id: str) -> bool:
         episodes.get("extra_layout") is not None
     )  # the image-mode extra (episodes' extra.npy), added later
     has_state = vqa.get("state_stats") is not None and has_extra
-    from motvla.sim.scenes import LAYOUTS
+    from motvla.data.scenes import LAYOUTS
 
     # added later: older builds gain them (tasks with a scene layout only)
     has_scenes = env_id not in LAYOUTS or (root / "scenes" / "val" / "manifest.json").is_file()

@@ -23,9 +23,8 @@ from functools import partial
 
 import numpy as np
 
-from motvla.data.formats import Episode, VQASample
+from motvla.data.formats import Episode
 from motvla.data.shards import Skip
-from motvla.model.prompting import META_TEMPLATE
 from motvla.sim.env import make_env, require_maniskill
 from motvla.sim.tasks import task
 
@@ -357,22 +356,3 @@ def demo_maker(
         distractors=distractors,
         hold_steps=hold_steps,
     )
-
-
-def episode_vqa_samples(ep: Episode, stride: int, prompt_indices: list[int]) -> list[VQASample]:
-    """Robot VQA samples of one episode: "Your meta task is: <task>" + frame t -> the motion step at t."""
-    out = []
-    for j, t in enumerate(range(0, len(ep.step), stride)):
-        p = ep.task_prompts[prompt_indices[j % len(prompt_indices)]]
-        out.append(
-            VQASample(
-                key=f"{ep.key}-t{t:04d}",
-                prompt=META_TEMPLATE.format(task=p),
-                answer=ep.step_texts[int(ep.step[t])],
-                source=f"maniskill/{ep.env_id}",
-                mode="fast",
-                images=[ep.rgb[t]],
-                state=ep.state[t],
-            )
-        )
-    return out

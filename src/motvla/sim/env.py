@@ -5,6 +5,8 @@ from __future__ import annotations
 import os
 from typing import Any
 
+from motvla.core.errors import SimulatorError
+
 INSTALL_HINT = "pip install -e '.[sim]' (mani-skill 3.0.1, sapien 3.0.3, mplib 0.1.1)"
 RENDER_HINT = (
     "ManiSkill cannot render on this machine: SAPIEN found no usable Vulkan device. On CPU it needs a "
@@ -13,7 +15,7 @@ RENDER_HINT = (
 )
 
 
-class SimulatorUnavailable(RuntimeError):
+class SimulatorUnavailable(SimulatorError):
     """ManiSkill (or its renderer) cannot run here; the message says how to fix it."""
 
 

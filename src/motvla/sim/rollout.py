@@ -118,7 +118,7 @@ def rollout(
     """Runs one episode per seed; returns aggregate metrics, the per-episode results and videos.
 
     Args:
-        policy: a :class:`motvla.policy.Policy` (anything with ``reset(seed=)``, ``needs_image()``, ``act(obs)``).
+        policy: a :class:`motvla.inference.policy.Policy` (anything with ``reset(seed=)``, ``needs_image()``, ``act(obs)``).
         max_steps: episode length (default: the task's ``eval_steps``; ManiSkill's registered limit is
             shorter than the demos).
         image_size: camera resolution (default: the policy's, i.e. the demos').

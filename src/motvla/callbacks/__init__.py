@@ -1,1 +1,0 @@
-"""Lightning callbacks: thin adapters over the metrics and the simulator code."""

@@ -1,0 +1,386 @@
+"""The ``motvla`` command: one typed command surface.
+
+``motvla fit|validate|test|predict --config stages/<stage>.yaml`` runs LightningCLI (jsonargparse, with
+omegaconf interpolation); the stage modules' and data modules' typed ``__init__`` signatures are the schema
+and ``--print_config`` shows a run's whole configuration. Every other command is a typed function
+(:mod:`motvla.cli.commands`, :mod:`motvla.cli.data`) exposed through jsonargparse the same way: ``--config``,
+``--print_config``, help and defaults on every argument (``--max_new_tokens`` and ``--max-new-tokens`` both
+work).
+
+A mistake a user can make (a bad path, a corrupt or wrong-stage checkpoint, a missing renderer or extra, a
+bad value) prints one line ``motvla <command>: error: ...`` with the fix and exits 2; ``MOTVLA_DEBUG=1``
+shows the traceback instead. Nothing heavy is imported to print ``--help``.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import sys
+from pathlib import Path
+
+LIGHTNING_SUBCOMMANDS = ("fit", "validate", "test", "predict")
+
+
+def _commands() -> dict:
+    """name -> (function, required arguments positional?) or a nested group ``{name: ..., "_help": str}``."""
+    from motvla.cli import commands as c
+    from motvla.cli import data as d
+    from motvla.cli import deploy as dep
+    from motvla.cli import evaluate as ev
+    from motvla.cli import experiments as ex
+
+    data = {
+        "procedural": (d.procedural, False),
+        "llava": (d.llava, False),
+        "maniskill": (d.maniskill, False),
+        "scenes": (d.scenes, False),
+        "default": (d.default, False),
+        "stats": (d.stats, True),
+        "cache-features": (d.cache_features, False),
+        "lerobot": (d.lerobot, False),
+        "to-lerobot": (d.to_lerobot, False),
+        "inspect": (d.inspect, True),
+        "_help": "build or inspect webdataset shard sets (see docs/data_format.md)",
+    }
+    return {
+        "evaluate": (ev.evaluate, True),
+        "ablate": (ex.ablate, False),
+        "table": (ex.table, False),
+        "demo": (c.demo, False),
+        "reason": (c.reason, True),
+        "doctor": (c.doctor, False),
+        "export": (c.export, False),
+        "serve": (dep.serve, False),
+        "chat": (dep.chat, False),
+        "act": (dep.act, False),
+        "bench": (dep.bench, False),
+        "data": data,
+    }
+
+
+def _first_line(fn) -> str:
+    return (fn.__doc__ or "").strip().splitlines()[0]
+
+
+def _add(sub, name: str, spec) -> None:
+    from jsonargparse import ActionConfigFile, ArgumentParser
+
+    if isinstance(spec, dict):
+        p = ArgumentParser(description=spec["_help"])
+        sub.add_subcommand(name, p, help=spec["_help"])  # jsonargparse wants the levels added in order
+        inner = p.add_subcommands(dest="kind")
+        for k, v in spec.items():
+            if k != "_help":
+                _add(inner, k, v)
+        return
+    fn, positional = spec
+    p = ArgumentParser(description=(fn.__doc__ or "").split("\n\n")[0].strip(), exit_on_error=False)
+    p.add_argument("--config", action=ActionConfigFile, help="a YAML file of this command's arguments")
+    p.add_function_arguments(fn, as_positional=positional)
+    sub.add_subcommand(name, p, help=_first_line(fn))
+
+
+def parser(specs: dict | None = None):
+    """The parser of motvla's own commands (LightningCLI builds its own for fit / validate / test / predict)."""
+    from jsonargparse import ArgumentParser
+
+    p = ArgumentParser(
+        prog="motvla",
+        description="MoTVLA: train, evaluate and deploy. Training and held-out scoring: motvla "
+        + "|".join(LIGHTNING_SUBCOMMANDS)
+        + " --config stages/<stage>.yaml (LightningCLI; `motvla fit --help`).",
+        exit_on_error=False,
+    )
+    sub = p.add_subcommands(dest="command")
+    for name in LIGHTNING_SUBCOMMANDS:
+        sub.add_subcommand(
+            name, ArgumentParser(add_help=False), help=f"LightningCLI {name} (see `motvla {name} --help`)"
+        )
+    sub.add_subcommand(
+        "plan",
+        ArgumentParser(add_help=False),
+        help="per-GPU memory of a stage under each strategy: motvla plan --config stages/<stage>.yaml "
+        "[--config configs/strategy/<s>.yaml] --gpus 8 [--nodes M] [--gpu-memory 80GB] [--json]",
+    )
+    for name, spec in (specs or _commands()).items():
+        _add(sub, name, spec)
+    return p
+
+
+def _run_plan(argv: list[str]) -> None:
+    """``motvla plan``: its own parser, because it takes several ``--config`` files (a stage and fragments) where
+    the other commands' ``--config`` is a file of their own arguments."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog="motvla plan", description=_plan_doc())
+    p.add_argument("--config", action="append", default=[], help="a stage file, then fragments (repeatable)")
+    p.add_argument("--gpus", type=int, default=8, help="GPUs per node")
+    p.add_argument("--nodes", type=int, default=1)
+    p.add_argument("--gpu-memory", "--gpu_memory", default="80GB", help="memory of one GPU, e.g. 80GB")
+    p.add_argument("--json", action="store_true", help="print one JSON object of bytes per GPU per strategy")
+    p.add_argument(
+        "--preset",
+        help="count the backbone as this preset (7b, 0.5b, ...): plan a stage whose weights are not on disk yet",
+    )
+    a = p.parse_args(argv)
+    from motvla.train.plan import plan
+
+    try:
+        plan(a.config, gpus=a.gpus, nodes=a.nodes, gpu_memory=a.gpu_memory, as_json=a.json, preset=a.preset)
+    except (ValueError, FileNotFoundError) as e:
+        if os.environ.get("MOTVLA_DEBUG"):
+            raise
+        _fail("plan", str(e))
+
+
+def _plan_doc() -> str:
+    return "Per-GPU memory of a stage under each strategy (parameters, gradients, optimizer, activations)."
+
+
+def lightning_cli(args: list[str] | None) -> None:
+    """LightningCLI over any LightningModule / LightningDataModule named by ``class_path`` in the YAML."""
+    from lightning.pytorch import LightningDataModule, LightningModule
+    from lightning.pytorch.cli import LightningCLI, SaveConfigCallback
+
+    class SaveAndLogConfig(SaveConfigCallback):
+        """Writes the resolved config next to the run (LightningCLI's own) and logs it to the logger (W&B)."""
+
+        def save_config(self, trainer, pl_module, stage: str) -> None:
+            if trainer.logger is not None:
+                trainer.logger.log_hyperparams({"config": self.config.as_dict()})
+
+    class MotvlaCLI(LightningCLI):
+        def _parse_ckpt_path(self) -> None:
+            """Keeps the command line's model arguments on resume. LightningCLI would replace them with the
+            checkpoint's (silently, and swapping the module class for another stage's checkpoint); the stage
+            modules compare the two instead and refuse what differs (:mod:`motvla.train.resume`)."""
+
+        def before_instantiate_classes(self) -> None:
+            """A ``${...}`` left after parsing (a command-line value: only YAML files are interpolated) is refused,
+            naming the key, before anything is built from it (it used to become a folder of that name)."""
+            from motvla.cli.config_checks import check_unresolved
+
+            config = self.config[self.subcommand] if self.subcommand else self.config
+            check_unresolved(config.as_dict())
+            self._cpu_precision(config)
+
+        def _cpu_precision(self, config) -> None:
+            """bf16 autocast on a CPU without native bf16 is 10-40x slower than fp32 for a stage-1 step: such a
+            run trains in 32-true instead, said in a warning (``MOTVLA_KEEP_PRECISION=1`` keeps the file's)."""
+            import warnings
+
+            from motvla.cli.config_checks import cpu_precision
+
+            trainer = config.get("trainer")
+            if trainer is None or os.environ.get("MOTVLA_KEEP_PRECISION"):
+                return
+            new = cpu_precision(dict(trainer))
+            if new is not None:
+                warnings.warn(
+                    f"trainer.precision={trainer['precision']} runs bf16 matmuls, which this CPU does not have "
+                    f"natively (no AVX512-BF16 / AMX / BF16 flag; 48x slower than fp32 where measured): training "
+                    f"in {new} instead. MOTVLA_KEEP_PRECISION=1 keeps the configured precision.",
+                    stacklevel=2,
+                )
+                trainer["precision"] = new
+
+    MotvlaCLI(
+        LightningModule,
+        LightningDataModule,
+        subclass_mode_model=True,
+        subclass_mode_data=True,
+        parser_kwargs={"parser_mode": "omegaconf"},
+        save_config_callback=SaveAndLogConfig,
+        save_config_kwargs={"overwrite": True},
+        args=args,
+        auto_configure_optimizers=False,
+    )
+
+
+def _ckpt_arg(argv: list[str]) -> str | None:
+    for i, a in enumerate(argv):
+        if a.startswith("--ckpt_path="):
+            return a.split("=", 1)[1]
+        if a == "--ckpt_path" and i + 1 < len(argv):
+            return argv[i + 1]
+    return None
+
+
+_FLAG = re.compile(r"^--([a-z0-9]+(?:-[a-z0-9]+)+)(=.*)?$")
+
+
+def _underscored(argv: list[str]) -> list[str]:
+    """``--max-new-tokens 4`` -> ``--max_new_tokens 4`` (flag names only; values are left alone)."""
+    out = []
+    for a in argv:
+        m = _FLAG.match(a)
+        out.append(f"--{m.group(1).replace('-', '_')}{m.group(2) or ''}" if m else a)
+    return out
+
+
+def _command_of(argv: list[str], specs: dict):
+    """(the command's name as typed, e.g. ``data stats``, and its function or None)."""
+    if not argv or argv[0] not in specs:
+        return (argv[0] if argv and not argv[0].startswith("-") else ""), None
+    spec = specs[argv[0]]
+    if isinstance(spec, dict):
+        if len(argv) > 1 and argv[1] in spec and argv[1] != "_help":
+            return f"{argv[0]} {argv[1]}", spec[argv[1]][0]
+        return argv[0], None
+    return argv[0], spec[0]
+
+
+def _lists(argv: list[str], fn) -> list[str]:
+    """``--env A B`` -> ``--env [A,B]`` for the function's list-typed arguments (jsonargparse wants a list)."""
+    import inspect
+
+    lists = {
+        f"--{n}" for n, q in inspect.signature(fn).parameters.items() if str(q.annotation).startswith("list[")
+    }
+    out, i = [], 0
+    while i < len(argv):
+        a = argv[i]
+        if a in lists and i + 1 < len(argv) and not argv[i + 1].startswith(("[", "--")):
+            j = i + 1
+            while j < len(argv) and not argv[j].startswith("--"):
+                j += 1
+            out += [a, "[" + ",".join(argv[i + 1 : j]) + "]"]
+            i = j
+        else:
+            out.append(a)
+            i += 1
+    return out
+
+
+def _known_errors(training: bool = False) -> tuple[type[BaseException], ...]:
+    """What a user can cause: a bad path or value, a checkpoint that is not the right one, a missing renderer
+    or optional dependency; in training (``training``) also bad data and a non-finite loss. Everything else is a
+    bug and keeps its traceback (``MOTVLA_DEBUG=1`` keeps it for these too)."""
+    from motvla.core.files import OutputLockedError
+    from motvla.inference.checkpoints import CorruptCheckpointError
+    from motvla.model.weights import CheckpointError
+
+    known: list[type[BaseException]] = [
+        FileNotFoundError,
+        NotADirectoryError,
+        ValueError,
+        CheckpointError,
+        CorruptCheckpointError,
+        OutputLockedError,
+        ImportError,
+    ]
+    if "motvla.sim.env" in sys.modules:
+        known.append(sys.modules["motvla.sim.env"].SimulatorUnavailable)
+    if training:
+        from motvla.data.pipeline import BadDataError
+
+        known += [BadDataError, FloatingPointError]
+    return tuple(known)
+
+
+def _fail(command: str, message: str) -> None:
+    print(f"motvla {command}: error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def _run_lightning(argv: list[str], explicit: bool) -> None:
+    ckpt = _ckpt_arg(argv)
+    if ckpt and ckpt not in ("last", "best", "hpc", "registry") and not ckpt.startswith("registry:"):
+        # LightningCLI reads the checkpoint's hyper-parameters itself, before any checkpoint IO of ours: look at
+        # the file first, so that a missing or corrupt one is named instead of failing deep inside torch.
+        from motvla.inference.checkpoints import (
+            CorruptCheckpointError,
+            check_checkpoint_file,
+            check_sharded_checkpoint,
+        )
+
+        try:
+            if Path(ckpt).is_dir():  # DeepSpeed / FSDP2 write a directory
+                check_sharded_checkpoint(ckpt)
+            else:
+                check_checkpoint_file(ckpt)
+        except (FileNotFoundError, CorruptCheckpointError) as e:
+            _fail(argv[0], str(e))
+    from lightning.pytorch.utilities.exceptions import SIGTERMException
+
+    try:
+        # From the console LightningCLI reads sys.argv itself (passing both makes it warn).
+        lightning_cli(argv if explicit else None)
+    except SIGTERMException:
+        # Lightning's SIGTERM exception is a SystemExit with code 0: a stopped run must not read as a finished one
+        print(f"motvla {argv[0]}: stopped by SIGTERM (the line above says what was saved)", file=sys.stderr)
+        raise SystemExit(128 + 15) from None
+    except Exception as e:
+        from omegaconf.errors import OmegaConfBaseException
+
+        if isinstance(e, OmegaConfBaseException):
+            # An interpolation that cannot be resolved: say which, not a traceback from deep in omegaconf.
+            _fail(argv[0], f"in the configuration: {e}")
+        if isinstance(e, _known_errors(training=True)) and not os.environ.get("MOTVLA_DEBUG"):
+            # A refused checkpoint or resume, bad data, a non-finite loss: one line naming it and the fix.
+            _fail(argv[0], f"{e}".strip().replace("\n", " "))
+        raise
+
+
+def _call(ns, name: str, spec) -> None:
+    """Calls the command ``name`` with its parsed arguments (a nested group recurses)."""
+    if isinstance(spec, dict):
+        kind = ns[name]["kind"]
+        return _call(ns[name], kind, spec[kind])
+    fn, _ = spec
+    args = {k: v for k, v in ns[name].items() if k not in ("config", "__path__")}
+    return fn(**args)
+
+
+def main(argv: list[str] | None = None) -> None:
+    explicit = argv is not None
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in LIGHTNING_SUBCOMMANDS:
+        import torch
+
+        # Denormal floats (they appear in optimiser / EMA state after some hundred steps) make CPU matmuls
+        # several times slower; flush them to zero first thing, before torch starts its intra-op thread pool.
+        torch.set_flush_denormal(True)
+        _run_lightning(argv, explicit)
+        return
+    if argv and argv[0] == "plan":
+        _run_plan(argv[1:])
+        return
+    from jsonargparse import ArgumentError
+
+    specs = _commands()
+    command, fn = _command_of(argv, specs)
+    argv = _underscored(argv)
+    if fn is not None:
+        argv = _lists(argv, fn)
+    p = parser(specs)
+    try:
+        ns = p.parse_args(argv)
+    except ArgumentError as e:
+        msg = " ".join(str(e).split())
+        known = command.split(" ")[0] in specs
+        _fail(command, f"{msg} (see `motvla {command + ' ' if known else ''}--help`)")
+    if ns.get("command") is None:
+        p.print_help()
+        raise SystemExit(2)
+    sub = ns[ns.command]
+    try:
+        if ns.command == "evaluate" and sub.get("out"):
+            # an evaluation's settings are kept beside its results, written under its lock (a second
+            # evaluation into the same directory is refused before it replaces anything)
+            from motvla.core.files import OutputLock
+
+            with OutputLock(sub["out"], what="motvla evaluate"):
+                (Path(sub["out"]) / "config.yaml").write_text(p.dump(ns, skip_none=False))
+                _call(ns, ns.command, specs[ns.command])
+        else:
+            _call(ns, ns.command, specs[ns.command])
+    except _known_errors() as e:
+        if os.environ.get("MOTVLA_DEBUG"):
+            raise
+        _fail(command, f"{e}".strip().replace("\n", " "))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,195 @@
+"""motvla's own commands (everything but LightningCLI's ``fit|validate|test|predict``), as typed functions.
+
+Their signatures and docstrings are the command line (:mod:`motvla.cli` exposes them through jsonargparse, as
+litgpt does): every argument has a type, a default where it is optional, and its help from the ``Args:``
+section; each command takes ``--config`` (a YAML of its arguments) and ``--print_config``. Heavy imports
+(torch, the simulator) happen inside the functions, so ``motvla --help`` answers without them. A user mistake
+raises ``ValueError`` / ``FileNotFoundError`` (or a checkpoint, simulator or missing-extra error) whose message
+says what to change; the CLI prints it on one line and exits 2.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Literal
+
+Preset = Literal["debug", "small", "0.5b", "7b"]
+"""The named size presets (``motvla.model.config.PRESETS``)."""
+
+
+def load_model(checkpoint: str | None, preset: str, force: bool = False):
+    """A save_pretrained directory, a stage-1 checkpoint (a ``.ckpt`` file, or the directory a sharding strategy
+    writes: its backbone), or a random preset."""
+    from motvla import MoTVLA
+    from motvla.inference.checkpoints import load_stage1, sharded_format
+
+    if checkpoint and (checkpoint.endswith(".ckpt") or sharded_format(checkpoint)):
+        return load_stage1(checkpoint)[0]
+    if checkpoint:
+        if not Path(checkpoint).is_dir():
+            raise FileNotFoundError(
+                f"no model directory at {checkpoint}; pass a MoTVLA.save_pretrained directory or a stage-1 "
+                "checkpoint file (runs/de_sft/checkpoints/last.ckpt)."
+            )
+        return MoTVLA.from_pretrained(checkpoint)
+    from motvla.inference.bench import check_memory, preset_bytes
+
+    # a preset bigger than the memory would be killed by the kernel with no message
+    check_memory(preset_bytes(preset), f"--preset {preset} (built in fp32)", force)
+    return MoTVLA.from_preset(preset)
+
+
+def _demo_image(size: int):
+    """A deterministic test scene: a red and a green square on a grey table."""
+    import numpy as np
+
+    img = np.full((size, size, 3), 128, np.uint8)
+    s = max(size // 6, 1)
+    img[size // 2 : size // 2 + s, size // 5 : size // 5 + s] = (200, 30, 30)
+    img[size // 2 : size // 2 + s, 3 * size // 5 : 3 * size // 5 + s] = (30, 180, 40)
+    return img
+
+
+def demo(
+    preset: Preset = "debug", checkpoint: str | None = None, max_new_tokens: int = 16, seed: int = 0
+) -> None:
+    """Fast vs slow reasoning on the embedded default (random weights unless a checkpoint is given), on CPU.
+
+    Args:
+        preset: the random-init preset to build when no checkpoint is given.
+        checkpoint: a MoTVLA.save_pretrained directory or a stage-1 checkpoint file.
+        max_new_tokens: tokens of the slow-reasoning answer.
+        seed: torch seed of the random init.
+    """
+    import torch
+
+    torch.manual_seed(seed)
+    t0 = time.perf_counter()
+    model = load_model(checkpoint, preset).eval()
+    n_params = sum(p.numel() for p in model.parameters())
+    print(
+        f"[motvla demo] model: {checkpoint or 'preset ' + preset} ({n_params / 1e6:.1f}M params, built in "
+        f"{time.perf_counter() - t0:.1f}s)"
+    )
+    img = _demo_image(model.config.vision.image_size) if model.config.vision is not None else None
+    task = "Your meta task is: stack the red cube on top of the green cube."
+    question = "What do you see in the image?"
+    model.fast_reason(task, img)  # warm-up
+    t = time.perf_counter()
+    fast = model.fast_reason(task, img)
+    t_fast = time.perf_counter() - t
+    t = time.perf_counter()
+    slow = model.slow_reason(question, img, max_new_tokens=max_new_tokens, stop_at_eos=False)
+    t_slow = time.perf_counter() - t
+    print(f"[fast reasoning] prompt: {task!r}")
+    print(f"  one forward, {model.config.num_queries} queries -> {fast.text[0]!r}")
+    print(f"  h^DE {tuple(fast.hidden.shape)}, valid queries {int(fast.mask.sum())}, {t_fast * 1e3:.1f} ms")
+    print(f"[slow reasoning] prompt: {question!r}")
+    print(f"  {len(slow.token_ids[0])} tokens autoregressively -> {slow.text[0]!r}, {t_slow * 1e3:.1f} ms")
+    print(f"[motvla demo] fast is {t_slow / t_fast:.1f}x the speed of {max_new_tokens}-token slow reasoning")
+    if checkpoint is None:
+        print("  (random weights: the text is noise until the stages are trained; see README.md)")
+
+
+def reason(
+    prompt: str,
+    mode: Literal["fast", "slow"] = "fast",
+    image: str | None = None,
+    preset: Preset = "debug",
+    checkpoint: str | None = None,
+    max_new_tokens: int = 16,
+    state: str | None = None,
+    force: bool = False,
+) -> None:
+    """Fast (domain expert, one forward) or slow (generalist, autoregressive) reasoning on one prompt.
+
+    Args:
+        prompt: the prompt, e.g. "Your meta task is: stack the red cube."
+        mode: fast (token-wise prediction of the queries) or slow (generation by the generalist).
+        image: an image file at the vision encoder's resolution.
+        preset: the random-init preset when no checkpoint is given.
+        checkpoint: a MoTVLA.save_pretrained directory or a stage-1 checkpoint (runs/de_sft/checkpoints/last.ckpt).
+        max_new_tokens: tokens of a slow answer.
+        state: comma-separated robot state for the fast-reasoning state token (models with state_dim > 0);
+            write --state=-0.1,0.2 when the first value is negative.
+        force: build a preset even where there is too little memory for it (otherwise refused, with the numbers).
+    """
+    model = load_model(checkpoint, preset, force).eval()
+    images = None
+    if image:
+        if not Path(image).is_file():
+            raise FileNotFoundError(f"no image file at {image}")
+        from PIL import Image
+
+        try:
+            images = Image.open(image)
+            images.load()
+        except OSError as e:  # PIL's UnidentifiedImageError among them
+            raise ValueError(f"{image} is not an image file PIL can read ({e}); pass a PNG or JPEG.") from e
+    if mode == "fast":
+        values = None
+        if state:
+            try:
+                values = [float(x) for x in state.split(",")]
+            except ValueError as e:
+                raise ValueError(f"--state must be comma-separated numbers, got {state!r}") from e
+        print(model.fast_reason(prompt, images, state=values).text[0])
+    else:
+        print(model.slow_reason(prompt, images, max_new_tokens=max_new_tokens).text[0])
+
+
+def doctor() -> None:
+    """Checks what the optional parts need (simulator, CPU rendering, Java for METEOR) and says the fix for each."""
+    import shutil
+    import subprocess
+
+    ok = True
+
+    def report(name: str, good: bool, detail: str) -> None:
+        nonlocal ok
+        ok &= good
+        print(f"[{'ok' if good else 'FAIL'}] {name}: {detail}")
+
+    try:
+        from motvla.sim.env import check_rendering, require_maniskill
+
+        require_maniskill()
+        import mani_skill
+
+        report("ManiSkill", True, f"mani-skill {mani_skill.__version__}")
+        try:
+            info = check_rendering()
+            report("CPU rendering", True, f"{info['env_id']} camera {info['image_shape']}")
+        except Exception as e:
+            report("CPU rendering", False, str(e))
+    except Exception as e:
+        report("ManiSkill", False, str(e))
+    java = shutil.which("java")
+    if java:
+        v = subprocess.run([java, "-version"], capture_output=True, text=True).stderr.splitlines()[:1]
+        report("Java (METEOR)", True, v[0] if v else java)
+    else:
+        report(
+            "Java (METEOR)",
+            False,
+            "java not found; METEOR needs a JRE: apt-get install -y openjdk-17-jre-headless",
+        )
+    if not ok:
+        raise SystemExit(1)
+
+
+def export(ckpt: str, out: str, merge_lora: bool = False) -> None:
+    """Consolidates a stage checkpoint (a .ckpt file or a DeepSpeed / FSDP2 sharded directory) into a directory
+    that loads without Lightning: MoTVLA.from_pretrained for stage 1, Policy.from_checkpoint for stage 2.
+
+    Args:
+        ckpt: the checkpoint (runs/<stage>/checkpoints/last.ckpt: a file, or a directory under ZeRO / FSDP2).
+        out: the directory to write (config.json, model.safetensors, tokenizer; stage 2: policy.json,
+            action_expert.safetensors and backbone/).
+        merge_lora: fold LoRA adapters into the expert's weights instead of writing peft's adapter files.
+    """
+    from motvla.inference.export import export as run
+
+    path = run(ckpt, out, merge_lora=merge_lora)
+    print(f"exported {ckpt} -> {path}")

@@ -1,0 +1,4 @@
+"""The floor everything stands on: motvla's error classes (:mod:`motvla.core.errors`) and safe file writing
+(:mod:`motvla.core.files`: atomic writes, one-writer output locks, stale temp files).
+
+May import: the standard library only. Every other motvla package may import it; it imports none of them."""

@@ -1,0 +1,32 @@
+"""motvla's own errors: what a user can cause and fix (a bad value or path, a checkpoint that is not the right
+one, bad data, a simulator that cannot run here). The CLI prints these as one line, ``motvla <command>: error:
+...``, naming the problem and the fix; anything else is a bug and keeps its traceback.
+
+Each class also derives from the builtin error that code catching it before this hierarchy existed expects
+(``ValueError`` for a bad value, ``RuntimeError`` for what cannot run)."""
+
+from __future__ import annotations
+
+
+class MotvlaError(Exception):
+    """Base of every error a user can cause; the message names the problem and the fix."""
+
+
+class ConfigError(MotvlaError, ValueError):
+    """A configuration or argument that cannot work: a bad value, a missing or conflicting option."""
+
+
+class CheckpointError(MotvlaError, ValueError):
+    """A checkpoint or weight directory that does not match what motvla expects (layout, keys, shapes), or
+    that is not safe to read."""
+
+
+class DataError(MotvlaError, ValueError):
+    """Data that cannot be used as it is: a shard, a sample, a dataset on disk, an observation."""
+
+
+class SimulatorError(MotvlaError, RuntimeError):
+    """The simulator (ManiSkill or its renderer) cannot run here or failed."""
+
+
+__all__ = ["CheckpointError", "ConfigError", "DataError", "MotvlaError", "SimulatorError"]

@@ -1,1 +1,0 @@
-"""Training stages (LightningModules) joining the model and the data."""
