@@ -34,7 +34,7 @@ def main() -> None:
     a = ap.parse_args()
     load = partial(Policy.from_checkpoint, a.ckpt)
     policy = load()
-    env_id = a.env or policy.env_id
+    env_id = a.env or policy.spec.env_id
     seeds = eval_seeds(a.episodes)
     cores = os.cpu_count() or 1
     torch.set_num_threads(cores)

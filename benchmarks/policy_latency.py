@@ -37,21 +37,24 @@ def main() -> None:
     policy = Policy.from_checkpoint(args.ckpt)
     c = policy.expert.config
     env = make_env(
-        policy.env_id, obs_mode="state", control_mode=policy.control_mode, image_size=policy.image_size
+        policy.spec.env_id,
+        obs_mode="state",
+        control_mode=policy.spec.control_mode,
+        image_size=policy.spec.image_size,
     )
     obs, _ = env.reset(seed=1_000_000)
     o = observe(env, obs, render=True)
     print(
         f"checkpoint {args.ckpt}: action expert {sum(p.numel() for p in policy.expert.parameters()) / 1e6:.2f}M params "
         f"(width {c.width}, depth {c.depth}), H_I={c.obs_horizon}, H_A={c.action_horizon}, "
-        f"n_action_steps={policy.n_action_steps}, h^DE={policy.hde}, images={c.use_images}, {args.threads} threads"
+        f"n_action_steps={policy.spec.n_action_steps}, h^DE={policy.spec.hde}, images={c.use_images}, {args.threads} threads"
     )
 
     # fast reasoning, denoising per scheduler, one plan and the policy step: motvla bench's timers
     from motvla.inference.bench import bench_policy, summary, time_fn
 
     rows = {}
-    if policy.hde != "none":
+    if policy.spec.reasons:
         robot_state = np.asarray(o["state"], np.float32).reshape(1, -1)
         rows["fast reasoning"] = summary(time_fn(lambda: policy.reason(o["rgb"], robot_state), 3, args.iters))
     rows.update(bench_policy(policy, observation=o, schedulers=[("ddpm", 100), ("ddim", 10)], warmup=2,
@@ -63,11 +66,11 @@ def main() -> None:
     for k in ("denoise ddpm 100", "denoise ddim 10"):
         per_chunk = reason + rows[k]["p50_ms"]
         print(
-            f"end-to-end ({k}): {per_chunk:.1f} ms per chunk of {policy.n_action_steps} -> "
-            f"{1000 * policy.n_action_steps / per_chunk:.1f} actions/s (policy only); "
+            f"end-to-end ({k}): {per_chunk:.1f} ms per chunk of {policy.spec.n_action_steps} -> "
+            f"{1000 * policy.spec.n_action_steps / per_chunk:.1f} actions/s (policy only); "
             f"{1000 / per_chunk:.1f} chunks/s"
         )
-    print(f"policy step (Policy.act, mean over chunks, DDIM {policy.num_inference_steps}): "
+    print(f"policy step (Policy.act, mean over chunks, DDIM {policy.spec.num_inference_steps}): "
           f"{1e3 / rows['act']['mean_ms']:.1f} actions/s")  # fmt: skip
 
     # rollout loop vs raw env stepping
@@ -79,10 +82,10 @@ def main() -> None:
             n += 1
     raw = n / (time.perf_counter() - t0)
     env.close()
-    res = rollout(policy, policy.env_id, eval_seeds(args.episodes), progress=False)
+    res = rollout(policy, policy.spec.env_id, eval_seeds(args.episodes), progress=False)
     print(
-        f"rollout {policy.env_id}: {res['env_steps_per_s']:.1f} env steps/s with the policy (DDIM "
-        f"{policy.num_inference_steps}, renders only to reason) vs raw ManiSkill {raw:.1f} steps/s "
+        f"rollout {policy.spec.env_id}: {res['env_steps_per_s']:.1f} env steps/s with the policy (DDIM "
+        f"{policy.spec.num_inference_steps}, renders only to reason) vs raw ManiSkill {raw:.1f} steps/s "
         f"(state obs, random actions) = {res['env_steps_per_s'] / raw:.2f}x"
     )
 

@@ -32,7 +32,7 @@ def _policy(ckpt: str | None):
     torch.manual_seed(0)
     cfg = ActionExpertConfig(action_dim=4, state_dim=25, image_size=64, use_images=True)
     stats = lambda d: {"min": [-1.0] * d, "max": [1.0] * d, "mean": [0.0] * d, "std": [1.0] * d}  # noqa: E731
-    return Policy(ActionExpert(cfg).eval(), scheduler_config={"num_train_timesteps": 100,
+    return Policy.build(ActionExpert(cfg).eval(), scheduler={"num_train_timesteps": 100,
                   "beta_schedule": "squaredcos_cap_v2", "prediction_type": "epsilon", "clip_sample": True},
                   normalization={"state": stats(25), "actions": stats(4)}, state_keys=["state"], hde="none",
                   image_size=64, env_id="PickCube-v1", control_mode="pd_ee_delta_pos")  # fmt: skip
@@ -40,8 +40,8 @@ def _policy(ckpt: str | None):
 
 def _observations(policy, n: int) -> list[dict]:
     rng = np.random.default_rng(0)
-    s = policy.image_size or 64
-    return [{**{k: rng.uniform(-0.1, 0.1, policy.state_norm[k].dim).astype(np.float32) for k in policy.state_keys},
+    s = policy.spec.image_size or 64
+    return [{**{k: rng.uniform(-0.1, 0.1, policy.state_norm[k].dim).astype(np.float32) for k in policy.spec.state_keys},
              "rgb": rng.integers(0, 255, (s, s, 3), np.uint8)} for _ in range(n)]  # fmt: skip
 
 
@@ -76,7 +76,7 @@ def main() -> None:
 
     policy = _policy(args.ckpt)
     obs = _observations(policy, args.steps)
-    n = policy.n_action_steps
+    n = policy.spec.n_action_steps
     print(f"policy: {args.ckpt or 'untrained action expert, shipped size'}; {args.steps} steps, a chunk every {n}; "
           f"{args.threads} torch threads; loopback websocket")  # fmt: skip
     print(f"{'':34s} {'local/s':>9s} {'served/s':>9s} {'p50 loc':>9s} {'p50 srv':>9s} {'p99 loc':>9s} "

@@ -6,7 +6,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
-EXTRAS=${MOTVLA_EXTRAS:-dev,sim,metrics,deepspeed,serve,lerobot}
+EXTRAS=${MOTVLA_EXTRAS:-dev,sim,metrics,deepspeed,serve,lerobot,docs}
 VENV=${MOTVLA_VENV:-.venv}
 if [ ! -x "$VENV/bin/python" ]; then
   echo "[setup] creating $VENV"

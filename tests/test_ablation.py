@@ -6,16 +6,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from tests.test_scenes import _episode
 
-from motvla.data.formats import EPISODE_FORMAT, VQA_FORMAT
-from motvla.data.procedural import procedural_sample
-from motvla.data.robot_vqa import write_robot_vqa, write_scene_vqa
-from motvla.data.shards import write_shards
-from motvla.data.stats import compute_episode_stats
+from helpers.grid import run_without_meteor, write_grid_data
 from motvla.experiments.ablation import VARIANTS, Grid, collect, markdown, wilson, write_table
 from motvla.experiments.steps import StepRunner
-from motvla.sim.tasks import task
 
 
 def _test_metrics(path, general, motion, digest, fast=None):
@@ -135,49 +129,8 @@ def test_a_variant_outside_the_grid_is_named(tmp_path):
 @pytest.fixture(scope="module")
 def data_root(tmp_path_factory):
     """The layout of `motvla data default` with synthetic demos (both tasks' privileged layouts)."""
-    return _grid_data(tmp_path_factory.mktemp("grid_data"), val_frames=8)  # the grid scores all of it 7 times
-
-
-def run_without_meteor(ran: list):
-    """A ``run`` for StepRunner that records each command and runs it in this process, with METEOR off in the
-    stage file's ReasoningMetrics (it starts a JVM per run, 5-10 s; tests/test_metrics.py checks the scores)."""
-    from motvla.cli import main
-
-    def run(argv):
-        ran.append(argv)
-        if "--config" in argv:
-            path = Path(argv[argv.index("--config") + 1])
-            cfg = yaml.safe_load(path.read_text())
-            for cb in cfg.get("trainer", {}).get("callbacks") or []:
-                if cb["class_path"].endswith("ReasoningMetrics"):
-                    cb["init_args"] = {**(cb.get("init_args") or {}), "meteor": False}
-            path.write_text(yaml.safe_dump(cfg, sort_keys=False))
-        main(argv)
-
-    return run
-
-
-def _grid_data(root, val_frames=24):
-    """``val_frames``: the held-out episodes' length (the held-out robot and scene VQA is one sample per 2 frames)."""
-    for split, n in (("train", 48), ("val", 16)):
-        write_shards(root / "shapes" / split, lambda i, s=split: procedural_sample(i, split=s, image_size=32), n,
-                     fmt=VQA_FORMAT, samples_per_shard=64, progress=False)  # fmt: skip
-    for env_id in ("PickCube-v1", "StackCube-v1"):
-        spec, d = task(env_id), root / "maniskill" / env_id
-        for split, seeds in (("train", range(4)), ("val", range(100, 102))):
-            eps = [_episode(env_id, s, T=24 if split == "train" else val_frames) for s in seeds]
-            write_shards(d / "episodes" / split, lambda i, e=eps: e[i], len(eps), fmt=EPISODE_FORMAT,
-                         samples_per_shard=2, progress=False,
-                         extra={"env_id": env_id, "split": split, "image_size": 32, "control_mode": spec.control_mode,
-                                "steps": list(spec.steps), "prompts": list(spec.prompts)})  # fmt: skip
-        stats = compute_episode_stats(d / "episodes" / "train", progress=False)["state"]
-        write_robot_vqa(d / "episodes" / "train", d / "vqa" / "train", 2, [0, 1], False, stats)
-        write_robot_vqa(d / "episodes" / "val", d / "vqa" / "val", 2, [0], False, stats)
-        write_robot_vqa(d / "episodes" / "val", d / "vqa" / "val_alt", 2, [1], False, stats)
-        compute_episode_stats(d / "episodes" / "val", progress=False)
-        write_scene_vqa(d / "episodes" / "train", d / "scenes" / "train", 2, progress=False)
-        write_scene_vqa(d / "episodes" / "val", d / "scenes" / "val", 2, progress=False)
-    return root
+    # short held-out episodes: the grid scores all of it 7 times
+    return write_grid_data(tmp_path_factory.mktemp("grid_data"), val_frames=8)
 
 
 @pytest.mark.slow
@@ -199,7 +152,14 @@ def test_a_small_grid_runs_every_variant_through_its_stages_and_resumes(data_roo
     assert kinds.count(("data", "cache-features")) == 4 * 2
     rows = res["rows"]
     for name in ("scratch", "motvla", "finetuned"):
-        assert 0 <= rows[name]["fast_motion"] <= 1 and 0 <= rows[name]["slow_general"] <= 1, name
+        # the table's figure is the pooled token accuracy the variant's `motvla test` wrote, over a scored set
+        m = json.loads((tmp_path / "grid" / name / "after" / "test_metrics.json").read_text())["tokens"]
+        for key, sources in (
+            ("fast_motion", ("fast/motion",)),
+            ("slow_general", ("slow/shapes", "slow/scenes")),
+        ):
+            correct, total = (sum(m[s][i] for s in sources if s in m) for i in (0, 1))
+            assert total > 0 and rows[name][key] == pytest.approx(correct / total), (name, key)
     assert rows["motvla"]["generalist_unchanged"] is True  # frozen: the same predictions, sample by sample
     assert rows["finetuned"]["generalist_unchanged"] is False  # trained (on the motion steps as dialogue too)
     assert (
@@ -224,7 +184,7 @@ def test_a_small_grid_runs_every_variant_through_its_stages_and_resumes(data_roo
     policy = Policy.from_checkpoint(
         tmp_path / "grid" / "generalist_only" / "stage2" / "checkpoints" / "last.ckpt"
     )
-    assert policy.conditioning == "generalist"
+    assert policy.spec.conditioning == "generalist"
     ep = next(iter(read_episodes(tmp_path / "grid" / "generalist_only" / "features" / "val")))
     h, mask, text = policy.reason(ep.rgb[0])
     assert text == "" and h.shape[1:] == ep.hde.shape[1:] and bool(mask.all())
@@ -308,4 +268,4 @@ def test_overrides_apply_to_every_stage_file_or_to_those_a_pattern_names(tmp_pat
         "expert" not in stage1["model"]["init_args"] and "expert" not in written("PickCube-v1", "dp")["model"]
     )
     with pytest.raises(ValueError, match=r"\[PATTERN:\]key=value"):
-        StepRunner(out=tmp_path, overrides=("no-value",))._write({}, "a", "b")
+        StepRunner(out=tmp_path, overrides=("no-value",)).write_config({}, "a", "b")

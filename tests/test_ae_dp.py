@@ -1,45 +1,19 @@
-"""Stage 2 (action-expert diffusion policy): the DiT, the feature cache, fit + resume, the Policy, overfitting."""
+"""Stage 2 (action-expert diffusion policy): the DiT, fit + resume, the Policy, overfitting (the h^DE feature cache:
+tests/test_feature_cache.py)."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-import yaml
 
-from conftest import flat, make_trainer
-from helpers.artifacts import EXTRA_LAYOUT, PROMPTS, demo_like_episode
-from helpers.artifacts import write_episodes as _episodes
+from conftest import flat
+from helpers.artifacts import EXTRA_LAYOUT, demo_like_episode
+from helpers.stages import ROOT, TINY_EXPERT, stage2_datamodule, stage2_trainer, stage2_yaml
 from motvla.cli import main
-from motvla.data import EpisodeDataModule
 from motvla.inference.policy import Policy
 from motvla.model.action_expert import ActionExpert, ActionExpertConfig
 from motvla.train.ae_dp import ActionExpertDP
-from motvla.train.features import cache_features
-
-ROOT = Path(__file__).parents[1]
-
-
-def _trainer(root, max_steps, **kw):
-    kw.setdefault("enable_checkpointing", False)
-    return make_trainer(root, max_steps, num_sanity_val_steps=0, **kw)
-
-
-def _dm(train, val=None, **kw):
-    kw = {
-        "batch_size": 8,
-        "num_workers": 0,
-        "samples_per_epoch": 32,
-        "obs_horizon": 2,
-        "action_horizon": 4,
-        **kw,
-    }
-    return EpisodeDataModule(str(train), None if val is None else str(val), **kw)
-
-
-SMALL = {"width": 32, "depth": 1, "heads": 2}
-
 
 # ---------------------------------------------------------------------------------------------- the DiT
 
@@ -76,145 +50,11 @@ def test_action_expert_starts_at_zero_and_respects_the_hde_mask():
         ActionExpertConfig.from_dict({"action_dim": 4, "state_dim": 6, "widht": 3})
 
 
-# ---------------------------------------------------------------------------------------------- h^DE cache
-
-
-def test_feature_cache_gives_the_same_conditioning_as_online(data, stage1, tmp_path):
-    cache = tmp_path / "cache"
-    m = cache_features(stage1, data / "train", cache, progress=False)
-    assert m["features"]["num_queries"] == 16 and m["features"]["backbone"]["trained_hash"]
-    kw = {"prompt_choice": "first", "resample": False, "samples_per_epoch": None, "shuffle_buffer": 0}
-    cached = _dm(cache, use_hde=True, **kw)
-    online = _dm(data / "train", **kw)
-    cached.setup(), online.setup()
-    assert cached.stats == online.stats
-    module = ActionExpertDP(backbone_ckpt=str(stage1), hde="online", expert=SMALL)
-    module._trainer = type("T", (), {"datamodule": online})()
-    module.configure_model()
-    n, first = 0, None
-    for a, b in zip(cached.train_dataloader(), online.train_dataloader(), strict=True):
-        first = a["hde"] if first is None else first
-        assert a["key"] == b["key"] and a["t"].tolist() == b["t"].tolist()
-        h, mask = module.online_hde(b["frame"], b["task_prompt"], b["robot_state"])
-        assert torch.equal(a["hde_mask"], mask)
-        # the cache stores float16: equal up to its rounding
-        torch.testing.assert_close(a["hde"].float(), h.float(), atol=2e-3, rtol=2e-3)
-        if n == 0:  # the backbone's state token reads the frame's robot state: another state, another h^DE
-            moved, _ = module.online_hde(b["frame"], b["task_prompt"], b["robot_state"] + 0.5)
-            assert not torch.allclose(moved.float(), h.float(), atol=1e-2)
-            with pytest.raises(ValueError, match="no robot states were given"):
-                module.online_hde(b["frame"], b["task_prompt"])
-        n += len(b["key"])
-    assert n == sum(len(demo_like_episode(i).state) for i in range(4))
-    # a cache from another stage-1 checkpoint is rewritten, not resumed
-    other = tmp_path / "other.ckpt"
-    ck = torch.load(stage1, weights_only=False)
-    k0 = next(iter(ck["state_dict"]))
-    ck["state_dict"][k0] = ck["state_dict"][k0] + 1
-    torch.save(ck, other)
-    m2 = cache_features(other, data / "train", cache, progress=False)
-    assert m2["features"]["backbone"]["trained_hash"] != m["features"]["backbone"]["trained_hash"]
-    again = _dm(cache, use_hde=True, **kw)
-    again.setup()
-    assert not torch.equal(next(iter(again.train_dataloader()))["hde"], first)
-
-
-def test_feature_cache_of_every_paraphrase_gives_each_window_its_own_wordings_hde(data, stage1, tmp_path):
-    """``--prompts all``: one h^DE per task prompt paraphrase; a window drawn with a random wording carries that
-    wording's h^DE, the online path's for the same prompt (stage 2 varies the language as stage 1 does)."""
-    m = cache_features(stage1, data / "train", tmp_path / "all", progress=False, prompts="all")
-    assert m["features"]["prompt"] == "all"
-    kw = {"resample": False, "samples_per_epoch": None, "shuffle_buffer": 0, "batch_size": 64}
-    dm = _dm(tmp_path / "all", use_hde=True, prompt_choice="random", **kw)
-    online = _dm(data / "train", **kw)
-    dm.setup(), online.setup()
-    module = ActionExpertDP(backbone_ckpt=str(stage1), hde="online", expert=SMALL)
-    module._trainer = type("T", (), {"datamodule": online})()
-    module.configure_model()
-    frames = {(b_key, int(t)): (f, s) for b in online.train_dataloader()
-              for b_key, t, f, s in zip(b["key"], b["t"], b["frame"], b["robot_state"], strict=True)}  # fmt: skip
-    seen = set()
-    for a in dm.train_dataloader():
-        frame = torch.stack([frames[(k, int(t))][0] for k, t in zip(a["key"], a["t"], strict=True)])
-        state = torch.stack([frames[(k, int(t))][1] for k, t in zip(a["key"], a["t"], strict=True)])
-        h, _ = module.online_hde(frame, a["task_prompt"], state)
-        torch.testing.assert_close(a["hde"].float(), h.float(), atol=2e-3, rtol=2e-3)
-        seen |= set(a["task_prompt"])
-    assert seen == set(PROMPTS)  # both wordings drawn
-    first = _dm(tmp_path / "all", use_hde=True, prompt_choice="first", **kw)
-    first.setup()
-    b = next(iter(first.train_dataloader()))
-    h, _ = module.online_hde(
-        torch.stack([frames[(k, int(t))][0] for k, t in zip(b["key"], b["t"], strict=True)]),
-        [PROMPTS[1]] * len(b["key"]),
-        torch.stack([frames[(k, int(t))][1] for k, t in zip(b["key"], b["t"], strict=True)]),
-    )
-    assert set(b["task_prompt"]) == {PROMPTS[0]}
-    assert not torch.allclose(b["hde"].float(), h.float(), atol=1e-2)  # the other wording's h^DE differs
-    with pytest.raises(ValueError, match="prompts must be one of"):
-        cache_features(stage1, data / "train", tmp_path / "x", progress=False, prompts="some")
-
-
-def test_feature_cache_in_bfloat16_is_the_float32_cache_within_bf16_rounding(data, stage1, tmp_path):
-    """``dtype="bfloat16"`` halves the backbone's memory: h^DE within bf16 rounding of the float32 cache (bf16 keeps
-    8 bits of mantissa, a relative step of 2**-8 = 0.4% per operation; 3% of the largest value bounds what a few
-    layers accumulate, and fails a cache that reasoned on other frames or prompts). A rerun in the other dtype
-    rewrites the cache instead of resuming it."""
-    import json
-
-    def hde(d):
-        kw = {"prompt_choice": "first", "resample": False, "samples_per_epoch": None, "shuffle_buffer": 0}
-        dm = _dm(d, use_hde=True, **kw)
-        dm.setup()
-        return torch.cat([b["hde"].float() for b in dm.train_dataloader()])
-
-    m32 = cache_features(stage1, data / "train", tmp_path / "f32", progress=False)
-    m16 = cache_features(stage1, data / "train", tmp_path / "bf16", progress=False, dtype="bfloat16")
-    assert (m32["features"]["dtype"], m16["features"]["dtype"]) == ("float32", "bfloat16")
-    a, b = hde(tmp_path / "f32"), hde(tmp_path / "bf16")
-    err = float((a - b).abs().max()) / float(a.abs().max())
-    assert 0 < err < 0.03, err
-    cache_features(stage1, data / "train", tmp_path / "bf16", progress=False)  # float32 over the bf16 cache
-    assert json.loads((tmp_path / "bf16" / ".features-backbone.json").read_text())["dtype"] == "float32"
-    assert torch.equal(hde(tmp_path / "bf16"), a)
-    with pytest.raises(ValueError, match="dtype must be one of"):
-        cache_features(stage1, data / "train", tmp_path / "x", progress=False, dtype="float16")
-
-
 # ---------------------------------------------------------------------------------------------- fit, resume, checkpoints
 
 
-def _stage_yaml(tmp_path, data, stage1, max_steps, name="ae_dp.yaml", **model):
-    """A shipped stage-2 YAML pointed at tiny data, a tiny expert and a temporary run directory."""
-    cfg = yaml.safe_load((ROOT / "stages" / name).read_text())
-    t = cfg["trainer"]
-    t.update(
-        max_steps=max_steps,
-        val_check_interval=2,
-        limit_val_batches=1,
-        logger={
-            "class_path": "lightning.pytorch.loggers.CSVLogger",
-            "init_args": {"save_dir": str(tmp_path)},
-        },
-        enable_progress_bar=False,
-        default_root_dir=str(tmp_path),
-    )
-    t["callbacks"] = [c for c in t["callbacks"] if "RolloutEvaluation" not in c["class_path"]]
-    t["callbacks"][0]["init_args"].update(dirpath=str(tmp_path / "ckpt"), every_n_train_steps=2)
-    d = cfg["data"]["init_args"]
-    # the online h^DE path (the shipped file reads a feature cache, covered by the cache test)
-    d.update(train=str(data / "train"), val=str(data / "val"), num_workers=0, samples_per_epoch=16, batch_size=4,
-             use_hde=False, prompt_choice="random")  # fmt: skip
-    cfg["model"]["init_args"]["hde"] = "online"
-    init = cfg["model"]["init_args"]
-    init.update(backbone_ckpt=str(stage1), total_steps=8, expert={**init.get("expert", {}), **SMALL}, **model)
-    path = tmp_path / f"{name}-{max_steps}"
-    path.write_text(yaml.safe_dump(cfg))
-    return path
-
-
 def test_cli_fit_then_resume_continues_with_ema_and_stats(data, stage1, tmp_path):
-    main(["fit", "--config", str(_stage_yaml(tmp_path, data, stage1, 2))])
+    main(["fit", "--config", str(stage2_yaml(tmp_path, data, stage1, 2))])
     last = tmp_path / "ckpt" / "last.ckpt"
     ck = torch.load(last, weights_only=False)
     meta = ck["motvla"]
@@ -226,13 +66,13 @@ def test_cli_fit_then_resume_continues_with_ema_and_stats(data, stage1, tmp_path
         and meta["scheduler"]["num_train_timesteps"] == 100
     )
     assert ck["ema"]["optimization_step"] == 2
-    main(["fit", "--config", str(_stage_yaml(tmp_path, data, stage1, 4)), "--ckpt_path=last"])
+    main(["fit", "--config", str(stage2_yaml(tmp_path, data, stage1, 4)), "--ckpt_path=last"])
     ck = torch.load(last, weights_only=False)
     assert ck["global_step"] == 4 and ck["ema"]["optimization_step"] == 4
 
 
 def test_resume_refuses_another_backbone_or_state_layout(data, stage1, tmp_path):
-    main(["fit", "--config", str(_stage_yaml(tmp_path, data, stage1, 2))])
+    main(["fit", "--config", str(stage2_yaml(tmp_path, data, stage1, 2))])
     last = tmp_path / "ckpt" / "last.ckpt"
     ck = torch.load(last, weights_only=False)
     ck["motvla"]["backbone"]["trained_hash"] = "0" * 64
@@ -241,36 +81,36 @@ def test_resume_refuses_another_backbone_or_state_layout(data, stage1, tmp_path)
     hp = {k: v for k, v in ck["hyper_parameters"].items() if not k.startswith("_")}
     module = ActionExpertDP(**hp)
     # the shipped visual file's data (its aux loss reads the privileged poses)
-    dm = _dm(data / "train", data / "val", obs_horizon=5, action_horizon=16, state_keys=["state", "extra"],
+    dm = stage2_datamodule(data / "train", data / "val", obs_horizon=5, action_horizon=16, state_keys=["state", "extra"],
              aux_keys=["privileged"])  # fmt: skip
     with pytest.raises(ValueError, match="another stage-1 backbone"):
-        _trainer(tmp_path, 4).fit(module, datamodule=dm, ckpt_path=tmp_path / "other_backbone.ckpt")
+        stage2_trainer(tmp_path, 4).fit(module, datamodule=dm, ckpt_path=tmp_path / "other_backbone.ckpt")
     module = ActionExpertDP(**hp)
-    dm = _dm(data / "train", data / "val", obs_horizon=5, action_horizon=16, state_keys=["state", "privileged"],
+    dm = stage2_datamodule(data / "train", data / "val", obs_horizon=5, action_horizon=16, state_keys=["state", "privileged"],
              aux_keys=["privileged"])  # fmt: skip
     with pytest.raises(ValueError, match="action_expert differs"):
-        _trainer(tmp_path, 4).fit(module, datamodule=dm, ckpt_path=last)
+        stage2_trainer(tmp_path, 4).fit(module, datamodule=dm, ckpt_path=last)
 
 
 def test_missing_stage1_checkpoint_and_mismatched_options_say_what_to_do(data, tmp_path):
-    module = ActionExpertDP(backbone_ckpt=str(tmp_path / "nope.ckpt"), expert=SMALL, total_steps=2)
+    module = ActionExpertDP(backbone_ckpt=str(tmp_path / "nope.ckpt"), expert=TINY_EXPERT, total_steps=2)
     with pytest.raises(FileNotFoundError, match="train stage 1 first"):
-        _trainer(tmp_path, 2).fit(module, datamodule=_dm(data / "train"))
-    module = ActionExpertDP(hde="cache", backbone_ckpt=None, expert=SMALL, total_steps=2)
+        stage2_trainer(tmp_path, 2).fit(module, datamodule=stage2_datamodule(data / "train"))
+    module = ActionExpertDP(hde="cache", backbone_ckpt=None, expert=TINY_EXPERT, total_steps=2)
     with pytest.raises(ValueError, match=r"data\.use_hde: true"):
-        _trainer(tmp_path, 2).fit(module, datamodule=_dm(data / "train"))
+        stage2_trainer(tmp_path, 2).fit(module, datamodule=stage2_datamodule(data / "train"))
     with pytest.raises(ValueError, match="num_inference_steps"):
         ActionExpertDP(num_inference_steps=0)
 
 
 def test_policy_from_checkpoint_acts_and_checks_its_inputs(data, stage1, tmp_path):
-    main(["fit", "--config", str(_stage_yaml(tmp_path, data, stage1, 2))])
+    main(["fit", "--config", str(stage2_yaml(tmp_path, data, stage1, 2))])
     policy = Policy.from_checkpoint(tmp_path / "ckpt" / "last.ckpt", n_action_steps=4, num_inference_steps=3)
     ep = demo_like_episode(7)
     policy.reset()
     assert policy.needs_image()  # the visual variant sees an image window every step
     # it reads the robot state and the image-mode extra (the goal), as the shipped file says, and knows its layout
-    assert policy.state_keys == ["state", "extra"] and policy.extra_layout == EXTRA_LAYOUT
+    assert policy.spec.state_keys == ("state", "extra") and policy.spec.extra_layout == EXTRA_LAYOUT
     with pytest.raises(ValueError, match="the observation has no 'extra'"):
         policy.act({"state": ep.state[0], "rgb": ep.rgb[0]})
     policy.reset()
@@ -294,7 +134,7 @@ def test_policy_loads_and_acts_without_lightning(data, stage1, tmp_path):
     import subprocess
     import sys
 
-    main(["fit", "--config", str(_stage_yaml(tmp_path, data, stage1, 2))])
+    main(["fit", "--config", str(stage2_yaml(tmp_path, data, stage1, 2))])
     ckpt = tmp_path / "ckpt" / "last.ckpt"
     ep = demo_like_episode(7)
     np.savez(tmp_path / "obs.npz", state=ep.state[0], extra=ep.extra[0], rgb=ep.rgb[0])
@@ -329,7 +169,7 @@ def test_overfits_a_few_episodes(data, tmp_path):
     1000, 0.007 at 1500.
     """
     torch.manual_seed(0)
-    dm = _dm(data / "train", data / "train", use_rgb=False, state_keys=["state", "privileged"], batch_size=16,
+    dm = stage2_datamodule(data / "train", data / "train", use_rgb=False, state_keys=["state", "privileged"], batch_size=16,
              samples_per_epoch=16 * 50, action_horizon=8)  # fmt: skip
     module = ActionExpertDP(
         hde="none", backbone_ckpt=None, expert={"use_images": False, "width": 64, "depth": 2, "heads": 4},
@@ -341,7 +181,7 @@ def test_overfits_a_few_episodes(data, tmp_path):
     val = next(iter(dm.val_dataloader()))
     before = float(module.open_loop_mse(val, module.ema_expert(), torch.Generator().manual_seed(0)))
     module._trainer = None
-    _trainer(tmp_path, 1200, limit_val_batches=0).fit(module, datamodule=dm)
+    stage2_trainer(tmp_path, 1200, limit_val_batches=0).fit(module, datamodule=dm)
     after = float(module.open_loop_mse(val, module.ema_expert(), torch.Generator().manual_seed(0)))
     var = float(val["actions"].var())
     assert before > var, (before, var)
@@ -352,7 +192,7 @@ def test_overfits_a_few_episodes(data, tmp_path):
 def test_motvla_evaluate_runs_a_checkpoint_on_maniskill(data, stage1, tmp_path, capsys):
     import json
 
-    main(["fit", "--config", str(_stage_yaml(tmp_path, data, stage1, 2))])
+    main(["fit", "--config", str(stage2_yaml(tmp_path, data, stage1, 2))])
     out = tmp_path / "eval"
     main(["evaluate", str(tmp_path / "ckpt" / "last.ckpt"), "--episodes", "2", "--max-steps", "6",
           "--num-inference-steps", "2", "--videos", "1", "--out", str(out)])  # fmt: skip
@@ -366,7 +206,7 @@ def test_motvla_evaluate_runs_a_checkpoint_on_maniskill(data, stage1, tmp_path, 
 
 @pytest.mark.sim
 def test_motvla_evaluate_takes_several_checkpoints_on_the_same_seeds(data, stage1, tmp_path, capsys):
-    main(["fit", "--config", str(_stage_yaml(tmp_path, data, stage1, 4))])
+    main(["fit", "--config", str(stage2_yaml(tmp_path, data, stage1, 4))])
     ckpts = [str(tmp_path / "ckpt" / n) for n in ("step000002.ckpt", "last.ckpt", "step000004.ckpt")]
     out = tmp_path / "eval"
     main(["evaluate", f"[{', '.join(ckpts)}]", "--episodes", "2", "--max-steps", "4", "--num-inference-steps", "2",
@@ -389,7 +229,7 @@ def test_cli_test_and_predict_on_the_held_out_episodes(data, stage1, tmp_path):
     chunk per held-out window, in the environment's units, beside the demonstration's."""
     import json
 
-    cfg = _stage_yaml(tmp_path, data, stage1, 2)
+    cfg = stage2_yaml(tmp_path, data, stage1, 2)
     main(["fit", "--config", str(cfg)])
     last = str(tmp_path / "ckpt" / "last.ckpt")
     main(["test", "--config", str(cfg), "--ckpt_path", last])
@@ -409,9 +249,9 @@ def test_a_non_finite_loss_stops_training_and_keeps_the_checkpoint(data, tmp_pat
     """A NaN loss ends the run with an error before the optimiser step; the checkpoint written before it is
     untouched and finite (it used to be overwritten with NaN weights)."""
     module = ActionExpertDP(
-        hde="none", backbone_ckpt=None, expert={**SMALL, "use_images": False}, total_steps=8
+        hde="none", backbone_ckpt=None, expert={**TINY_EXPERT, "use_images": False}, total_steps=8
     )
-    dm = _dm(data / "train", use_rgb=False)
+    dm = stage2_datamodule(data / "train", use_rgb=False)
     real = module._loss
     calls = []
 
@@ -425,7 +265,7 @@ def test_a_non_finite_loss_stops_training_and_keeps_the_checkpoint(data, tmp_pat
 
     ckpt = ModelCheckpoint(dirpath=tmp_path / "ckpt", every_n_train_steps=1, save_last=True)
     with pytest.raises(FloatingPointError, match=r"training loss is nan at step 2 \(batch samples \['demo-"):
-        _trainer(tmp_path, 8, enable_checkpointing=True, callbacks=[ckpt], limit_val_batches=0).fit(
+        stage2_trainer(tmp_path, 8, enable_checkpointing=True, callbacks=[ckpt], limit_val_batches=0).fit(
             module, datamodule=dm
         )
     last = torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=False)
@@ -464,39 +304,10 @@ def test_sharded_ema_follows_diffusers_ema_model():
     torch.testing.assert_close(again.full_state()["0.weight"], ours.full_state()["0.weight"])
 
 
-def test_feature_cache_shared_by_processes_is_the_one_process_cache(stage1, tmp_path):
-    """`motvla data cache-features` launched as 2 processes (torchrun's RANK / WORLD_SIZE): each writes every
-    other shard, rank 0 waits and writes the manifest; every file is byte for byte the one-process cache."""
-    import os
-    import subprocess
-    import sys
-
-    _episodes(tmp_path / "episodes", 6)  # 3 shards of 2 episodes: rank 0 writes 2, rank 1 writes 1
-    one = cache_features(stage1, tmp_path / "episodes", tmp_path / "one", progress=False)
-    argv = [sys.executable, "-m", "motvla.cli", "data", "cache-features", "--ckpt", str(stage1),
-            "--episodes", str(tmp_path / "episodes"), "--out", str(tmp_path / "two")]  # fmt: skip
-    procs = []
-    for r in (1, 0):  # rank 1 first: rank 0 must wait for it, not race it
-        env = {**os.environ, "RANK": str(r), "WORLD_SIZE": "2"}
-        procs.append(
-            subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        )
-    outs = [p.communicate(timeout=300) for p in procs]
-    assert all(p.returncode == 0 for p in procs), [o[1][-2000:] for o in outs]
-    assert "this part of" in outs[0][0]
-    names = sorted(f.name for f in (tmp_path / "one").glob("*.tar"))
-    assert len(names) == 3 and names == sorted(f.name for f in (tmp_path / "two").glob("*.tar"))
-    for n in names:
-        assert (tmp_path / "one" / n).read_bytes() == (tmp_path / "two" / n).read_bytes(), n
-    two = json.loads((tmp_path / "two" / "manifest.json").read_text())
-    assert two == one
-
-
 def test_the_dp_baseline_file_differs_from_motvlas_only_in_the_reasoning_conditioning():
     """stages/ae_dp_privileged_dp.yaml is the paper's DP column of stages/ae_dp_privileged.yaml: the same budget,
     expert, schedule and data, without h^DE (no backbone, the demos read directly)."""
     import yaml
-    from tests.test_de_sft import ROOT
 
     a = yaml.safe_load((ROOT / "stages" / "ae_dp_privileged.yaml").read_text())
     b = yaml.safe_load((ROOT / "stages" / "ae_dp_privileged_dp.yaml").read_text())

@@ -12,13 +12,13 @@ import torch
 
 from conftest import make_trainer
 from helpers.artifacts import demo_like_episode
+from helpers.stages import stage2_datamodule
 from motvla.data import write_shards
 from motvla.data.formats import EPISODE_FORMAT
 from motvla.data.stats import compute_episode_stats
 from motvla.model.action_expert import ActionExpert, ActionExpertConfig, KeypointEncoder
 from motvla.train.ae_dp import ActionExpertDP, random_shift
 from motvla.train.callbacks.rollout import RolloutEvaluation
-from test_ae_dp import _dm as ae_dm
 
 B = 3
 
@@ -256,7 +256,7 @@ def data(tmp_path_factory):
 
 
 def _dm(d, **kw):
-    return ae_dm(d / "train", d / "val", **kw)
+    return stage2_datamodule(d / "train", d / "val", **kw)
 
 
 def test_aux_target_is_the_normalised_privileged_window_and_its_loss_trains_the_image_encoder(data, tmp_path):

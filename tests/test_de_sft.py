@@ -1,64 +1,26 @@
-"""Stage 1 (domain-expert SFT): configs, frozen sets, loss, resume, checkpoints, the generalist check."""
+"""Stage 1 (domain-expert SFT): configs, frozen sets, loss, checkpoints, the generalist check (fit, resume,
+test / predict through the command line and the robot-state token: tests/test_de_sft_runs.py)."""
 
-import csv
 import io
 from contextlib import redirect_stdout
 from pathlib import Path
 
 import lightning as L
-import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
 import yaml
 
 from conftest import make_trainer
+from helpers.models import PROBE_IMAGE
+from helpers.stages import ROOT, stage1_datamodule
 from motvla.cli import main
-from motvla.data import Source, VQADataModule, write_shards
+from motvla.data import write_shards
 from motvla.data.formats import VQA_FORMAT, VQASample
 from motvla.data.vqa import IGNORE, batch_layout
 from motvla.inference.checkpoints import load_stage1
 from motvla.train.checkpointing import AtomicCheckpointIO
 from motvla.train.de_sft import DomainExpertSFT
-
-ROOT = Path(__file__).parents[1]
-
-
-STATE_DIM = 25  # the width stages/de_sft.yaml reads (the Panda's robot state)
-STEPS = ("Grasp the cube.", "Lift the cube.")
-TASK = "Your meta task is: pick up the cube."
-
-
-def _state_sample(i, split):
-    """A robot-like sample whose motion step is in the state only: the image is blank, state[0] decides."""
-    rng = np.random.default_rng(i + (100_000 if split == "val" else 0))
-    state = rng.uniform(-1, 1, STATE_DIM).astype(np.float32)
-    return VQASample(
-        key=f"robot-{split}-{i:06d}",
-        prompt=TASK,
-        answer=STEPS[int(state[0] > 0)],
-        source="robot",
-        mode="fast",
-        images=[np.full((32, 32, 3), 128, np.uint8)],
-        state=state,
-    )
-
-
-@pytest.fixture(scope="module")
-def robot(tmp_path_factory):
-    d = tmp_path_factory.mktemp("robot")
-    stats = {"min": [-1.0] * STATE_DIM, "max": [1.0] * STATE_DIM}
-    for split, n in (("train", 256), ("val", 64)):
-        write_shards(
-            d / split,
-            lambda i, split=split: _state_sample(i, split),
-            n,
-            fmt=VQA_FORMAT,
-            samples_per_shard=64,
-            progress=False,
-            extra={"state_stats": stats},
-        )
-    return d
 
 
 def _print_config(*configs):
@@ -111,21 +73,6 @@ def test_every_callback_fragment_is_tested():
     assert frags == {"callbacks/reasoning_metrics.yaml", "callbacks/rollout.yaml"}
 
 
-def _dm(data, name="shapes", **kw):
-    """A VQA data module over ``data``/train, validating on ``data``/val under ``name``."""
-    kw = {"batch_size": 8, "val_batch_size": 16, "num_workers": 0, "samples_per_epoch": 64, **kw}
-    return VQADataModule(
-        train=[Source(str(data / "train"))], val=[Source(str(data / "val"), name=name)], **kw
-    )
-
-
-def _trainer(tmp_path, max_steps, **kw):
-    return make_trainer(tmp_path, max_steps, **kw)
-
-
-PROBE_IMAGE = torch.rand(3, 32, 32, generator=torch.Generator().manual_seed(0))
-
-
 def _probe(module):
     m = module.model
     ids, layout, pv = m.encode(
@@ -136,7 +83,7 @@ def _probe(module):
 
 
 def _train_batch(shapes):
-    dm = _dm(shapes)
+    dm = stage1_datamodule(shapes)
     dm.setup()
     return next(iter(dm.train_dataloader()))
 
@@ -161,7 +108,7 @@ def test_chunked_loss_equals_the_plain_head(shapes):
 
 
 def test_slow_loss_equals_full_logits_cross_entropy(shapes):
-    dm = _dm(shapes)
+    dm = stage1_datamodule(shapes)
     dm.setup()
     batch = next(b for b in dm.train_dataloader() if (b["labels"] != IGNORE).any())
     m = DomainExpertSFT(preset="debug", variant="generalist", slow_loss_weight=1.0)
@@ -190,8 +137,8 @@ def test_exact_trainable_set_and_optimizer_state(shapes, tmp_path):
     }
     assert set(module.trainable_names) == want
     assert {n for n, p in module.model.named_parameters() if p.requires_grad} == want
-    trainer = _trainer(tmp_path, 2, enable_checkpointing=False)
-    trainer.fit(module, datamodule=_dm(shapes))
+    trainer = make_trainer(tmp_path, 2, enable_checkpointing=False)
+    trainer.fit(module, datamodule=stage1_datamodule(shapes))
     opt = trainer.optimizers[0]
     in_opt = {id(p) for g in opt.param_groups for p in g["params"]}
     named = dict(module.model.named_parameters())
@@ -205,7 +152,7 @@ def test_loss_falls_and_frozen_generalist_is_bit_identical(shapes, tmp_path):
     module = DomainExpertSFT(lr=2e-3, warmup_steps=5)
     module.configure_model()
     before = _probe(module)
-    trainer = _trainer(tmp_path, 60, enable_checkpointing=False, log_every_n_steps=1)
+    trainer = make_trainer(tmp_path, 60, enable_checkpointing=False, log_every_n_steps=1)
     losses = []
 
     class Record(L.Callback):
@@ -213,7 +160,7 @@ def test_loss_falls_and_frozen_generalist_is_bit_identical(shapes, tmp_path):
             losses.append(float(outputs["loss"]))
 
     trainer.callbacks.append(Record())
-    trainer.fit(module, datamodule=_dm(shapes, samples_per_epoch=480))
+    trainer.fit(module, datamodule=stage1_datamodule(shapes, samples_per_epoch=480))
     assert len(losses) == 60
     first, last = sum(losses[:10]) / 10, sum(losses[-10:]) / 10
     assert last < 0.8 * first, (first, last)  # an untrained model stays at ~10.2 (ln V is 11.9)
@@ -226,10 +173,10 @@ def test_generalist_check_sees_the_shared_vision_path(shapes, tmp_path, trainabl
 
     cb = ReasoningMetrics(meteor=False, table_rows=0, check_tokens=4)
     module = DomainExpertSFT(lr=1e-2, warmup_steps=1, trainable=trainable)
-    trainer = _trainer(
+    trainer = make_trainer(
         tmp_path, 3, enable_checkpointing=False, callbacks=[cb], limit_val_batches=1, val_check_interval=3
     )
-    trainer.fit(module, datamodule=_dm(shapes))
+    trainer.fit(module, datamodule=stage1_datamodule(shapes))
     assert any("<image>" in p for p in cb._probe_prompts)
     # the connector is shared with the generalist: training it changes what the generalist sees
     assert trainer.callback_metrics["val/generalist_unchanged"].item() == unchanged
@@ -240,7 +187,7 @@ def test_generalist_variant_changes_the_generalist(shapes, tmp_path):
     module.configure_model()
     assert any(".gen." in n for n in module.trainable_names)
     before = _probe(module)
-    _trainer(tmp_path, 3, enable_checkpointing=False).fit(module, datamodule=_dm(shapes))
+    make_trainer(tmp_path, 3, enable_checkpointing=False).fit(module, datamodule=stage1_datamodule(shapes))
     assert not torch.equal(_probe(module), before)
 
 
@@ -252,198 +199,10 @@ def test_lora_trains_adapters_only(shapes, tmp_path):
     assert any(".exp.self_attn.q_proj.lora_A" in n for n in names)
     assert not any(".gen." in n for n in names)
     before = {n: p.detach().clone() for n, p in module.model.named_parameters()}
-    _trainer(tmp_path, 2, enable_checkpointing=False).fit(module, datamodule=_dm(shapes))
+    make_trainer(tmp_path, 2, enable_checkpointing=False).fit(module, datamodule=stage1_datamodule(shapes))
     changed = {n for n, p in module.model.named_parameters() if not torch.equal(p, before[n])}
     assert changed <= names  # the base expert, the generalist and vision are untouched
     assert any(".lora_B." in n for n in changed)  # lora_B starts at zero: the adapters learned something
-
-
-def _stage_yaml(tmp_path, shapes, max_steps, robot=None, **model):
-    """stages/de_sft.yaml as shipped, pointed at tiny data and a temporary run directory."""
-    cfg = yaml.safe_load((ROOT / "stages" / "de_sft.yaml").read_text())
-    t = cfg["trainer"]
-    t.update(
-        max_steps=max_steps,
-        val_check_interval=2,
-        limit_val_batches=1,
-        logger={
-            "class_path": "lightning.pytorch.loggers.CSVLogger",
-            "init_args": {"save_dir": str(tmp_path)},
-        },
-        enable_progress_bar=False,
-        default_root_dir=str(tmp_path),
-    )
-    t["callbacks"][0]["init_args"].update(dirpath=str(tmp_path / "ckpt"), every_n_train_steps=2)
-    t["callbacks"][2]["init_args"] = {"meteor": False}
-    d = cfg["data"]["init_args"]
-    d.update(
-        train=[{"shards": str(shapes / "train")}],
-        val=[{"shards": str(shapes / "val"), "name": "shapes"}],
-        num_workers=0,
-        samples_per_epoch=32,
-    )
-    if robot is not None:  # the shipped YAML's state token needs robot samples with states
-        d["train"].append({"shards": str(robot / "train")})
-        d["val"].append({"shards": str(robot / "val"), "name": "robot"})
-    else:
-        d["state_dim"] = 0
-        cfg["model"]["init_args"]["model_overrides"] = {"state_dim": 0}
-    cfg["model"]["init_args"].update(total_steps=8, **model)
-    path = tmp_path / f"de_sft-{max_steps}.yaml"
-    path.write_text(yaml.safe_dump(cfg))
-    return path
-
-
-def _fit_cli(tmp_path, shapes, max_steps, *extra, robot=None, **model):
-    main(["fit", "--config", str(_stage_yaml(tmp_path, shapes, max_steps, robot, **model)), *extra])
-
-
-def test_cli_fit_then_resume_from_last(shapes, robot, tmp_path):
-    _fit_cli(tmp_path, shapes, 2, robot=robot)  # the shipped YAML, state token included
-    last = tmp_path / "ckpt" / "last.ckpt"
-    ck = torch.load(last, weights_only=False)
-    assert ck["global_step"] == 2
-    assert ck["motvla"]["stage"] == "de_sft" and ck["motvla"]["base_hash"]
-    assert ck["motvla"]["config"]["state_dim"] == STATE_DIM
-    # only what trained, and the state token's scaling (data statistics, not parameters)
-    scaling = {"model.state_encoder.lo", "model.state_encoder.scale", "model.state_encoder.has_stats"}
-    assert set(ck["state_dict"]) == {f"model.{n}" for n in ck["motvla"]["trainable"]} | scaling
-    assert any(n.startswith("state_encoder.") for n in ck["motvla"]["trainable"])
-    _fit_cli(tmp_path, shapes, 4, "--ckpt_path=last", robot=robot)
-    ck = torch.load(last, weights_only=False)
-    assert ck["global_step"] == 4
-
-
-def test_corrupt_or_foreign_checkpoint_is_refused(shapes, tmp_path, capsys):
-    _fit_cli(tmp_path, shapes, 2)
-    last = tmp_path / "ckpt" / "last.ckpt"
-    # The same arguments over another base (changed weights on disk, here its recorded fingerprint); other
-    # arguments are refused before this check (tests/test_hardening.py).
-    ck = torch.load(last, weights_only=True)
-    ck["motvla"]["base_hash"] = "0" * 64
-    torch.save(ck, tmp_path / "foreign.ckpt")
-    module = DomainExpertSFT(**{k: v for k, v in ck["hyper_parameters"].items() if not k.startswith("_")})
-    with pytest.raises(ValueError, match="trained on another frozen base"):
-        _trainer(tmp_path, 4, enable_checkpointing=False).fit(
-            module, datamodule=_dm(shapes, state_dim=0), ckpt_path=tmp_path / "foreign.ckpt"
-        )
-    bad = tmp_path / "bad.ckpt"
-    bad.write_bytes(last.read_bytes()[:1000])
-    with pytest.raises(SystemExit) as e:  # named from the file, before LightningCLI reads it
-        _fit_cli(tmp_path, shapes, 4, f"--ckpt_path={bad}")
-    assert e.value.code == 2
-    assert (
-        f"motvla fit: error: cannot read the checkpoint {bad}: it is not a torch checkpoint"
-        in capsys.readouterr().err
-    )
-
-
-@pytest.mark.slow
-def test_killed_run_resumes_to_the_same_final_step(shapes, tmp_path):
-    import signal
-    import subprocess
-    import sys
-    import time
-
-    cfg = _stage_yaml(tmp_path, shapes, 40)  # (state_dim 0: the paper's image-only expert)
-    # Checkpoint every 2 steps; 32 samples per epoch = 4 steps, so the kill lands mid-epoch.
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "motvla.cli", "fit", "--config", str(cfg)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    target = tmp_path / "ckpt" / "step000006.ckpt"
-    deadline = time.time() + 240
-    while not target.exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.2)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert target.exists(), "the run never reached step 6"
-    killed_at = torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=False)["global_step"]
-    # Lightning writes the step file before it refreshes last.ckpt, so a kill between the two leaves
-    # last.ckpt one save behind (step 4), whole: each file is written atomically.
-    assert 4 <= killed_at < 40
-    main(["fit", "--config", str(cfg), "--ckpt_path=last"])
-    assert torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=False)["global_step"] == 40
-    # The resumed run continued rather than restarted: its first logged step is past the kill.
-    resumed = sorted((tmp_path / "lightning_logs").glob("version_*"))[-1] / "metrics.csv"
-    steps = [int(row["step"]) for row in csv.DictReader(resumed.open()) if row["step"]]
-    assert min(steps) >= killed_at, (killed_at, min(steps))
-
-
-def _robot_dm(robot, state_dim=STATE_DIM, **kw):
-    kw = {"batch_size": 16, "val_batch_size": 64, "samples_per_epoch": 256, **kw}
-    return _dm(robot, "robot", state_dim=state_dim, **kw)
-
-
-def _exact_match(module):
-    recs = [r for r in module.val_records if r["source"] == "robot"]
-    assert len(recs) == 64
-    return sum(r["correct"] == r["total"] for r in recs) / len(recs)
-
-
-def test_state_token_reads_the_motion_step_from_the_robot_state(robot, tmp_path):
-    """The step is in the state only (blank images): the state token learns it, the image-only expert
-    cannot; the checkpoint restores the state scaling, and the restored backbone reasons from a state."""
-    scores = {}
-    for state_dim in (STATE_DIM, 0):
-        torch.manual_seed(0)
-        module = DomainExpertSFT(lr=3e-3, warmup_steps=5, model_overrides={"state_dim": state_dim})
-        trainer = _trainer(
-            tmp_path / str(state_dim), 120, limit_val_batches=1, plugins=[AtomicCheckpointIO()]
-        )
-        trainer.fit(module, datamodule=_robot_dm(robot, state_dim, samples_per_epoch=120 * 16))
-        scores[state_dim] = _exact_match(module)
-        if state_dim:
-            groups = module.model.parameter_groups()
-            assert set(module.trainable_names) == {*groups["expert"], *groups["queries"], *groups["state"]}
-            assert groups["state"]
-    # The step is state[0] > 0 (two equally likely answers) and the images are blank, so an expert without the
-    # state guesses: exact match ~0.5, and 0.65 is 2.4 standard deviations above that on 64 samples. 0.85 is
-    # far outside guessing: the state token read the rule. (Measured: 0.94 and 0.41.)
-    assert scores[STATE_DIM] >= 0.85 and scores[0] <= 0.65, scores
-    ckpt = next((tmp_path / str(STATE_DIM)).rglob("*.ckpt"))
-    model, meta = load_stage1(ckpt)
-    assert meta["config"]["state_dim"] == STATE_DIM
-    assert bool(model.state_encoder.has_stats) and torch.equal(
-        model.state_encoder.lo, torch.full((STATE_DIM,), -1.0)
-    )
-    img = np.full((32, 32, 3), 128, np.uint8)
-    states = np.stack([_state_sample(i, "val").state for i in range(8)])
-    out = model.fast_reason([TASK] * 8, [img] * 8, state=states)
-    want = [_state_sample(i, "val").answer for i in range(8)]
-    assert sum(a.strip() == b for a, b in zip(out.text, want, strict=True)) >= 7, (out.text, want)
-    # the same from the command line: `motvla reason` takes the stage-1 checkpoint, a frame and a state
-    from PIL import Image
-
-    Image.fromarray(img).save(tmp_path / "frame.png")
-    said = []
-    for i in range(8):
-        buf = io.StringIO()
-        state = ",".join(f"{x:.6f}" for x in states[i])
-        with redirect_stdout(buf):
-            main(
-                [
-                    "reason",
-                    TASK,
-                    f"--checkpoint={ckpt}",
-                    f"--image={tmp_path / 'frame.png'}",
-                    f"--state={state}",
-                ]
-            )
-        said.append(buf.getvalue().strip())
-    assert said == [t.strip() for t in out.text]
-
-
-def test_state_token_settings_must_agree_with_the_data(robot, shapes, tmp_path):
-    module = DomainExpertSFT(model_overrides={"state_dim": STATE_DIM})
-    with pytest.raises(ValueError, match=r"data\.state_dim=0"):
-        _trainer(tmp_path, 1, enable_checkpointing=False).fit(module, datamodule=_robot_dm(robot, 0))
-    module = DomainExpertSFT(model_overrides={"state_dim": STATE_DIM})
-    with pytest.raises(ValueError, match="no training source records robot state statistics"):
-        _trainer(tmp_path, 1, enable_checkpointing=False).fit(
-            module, datamodule=_dm(shapes, state_dim=STATE_DIM)
-        )
 
 
 def test_stage1_on_a_bagel_base_tokenises_as_bagel(shapes, tmp_path, tokenizer):
@@ -459,13 +218,13 @@ def test_stage1_on_a_bagel_base_tokenises_as_bagel(shapes, tmp_path, tokenizer):
     ref.write_checkpoint(d, c, tokenizer)
     kw = {"image_size": 32, "num_image_tokens": 64}  # the fixture's full 8x8 grid of 4 px patches
     with pytest.raises(ValueError, match=r"prompt_format is 'bagel' but data\.prompt_format='chatml'"):
-        _trainer(tmp_path, 1, enable_checkpointing=False).fit(
+        make_trainer(tmp_path, 1, enable_checkpointing=False).fit(
             DomainExpertSFT(preset=None, bagel_dir=str(d)),
-            datamodule=_dm(shapes, prompt_format="chatml", **kw),
+            datamodule=stage1_datamodule(shapes, prompt_format="chatml", **kw),
         )
-    dm = _dm(shapes)  # resolution, image tokens and prompt format: taken from the BAGEL model
+    dm = stage1_datamodule(shapes)  # resolution, image tokens and prompt format: taken from the BAGEL model
     module = DomainExpertSFT(preset=None, bagel_dir=str(d), lr=1e-3, warmup_steps=1)
-    trainer = _trainer(tmp_path / "run", 3, enable_checkpointing=False)
+    trainer = make_trainer(tmp_path / "run", 3, enable_checkpointing=False)
     trainer.fit(module, datamodule=dm)
     model = module.model
     batch = next(iter(dm.train_dataloader()))
@@ -501,32 +260,10 @@ def test_data_tokenised_with_another_chat_template_is_refused(shapes, hf_qwen2_d
         "{% for m in messages %}<|im_start|>{{ m['role'] }}: {{ m['content'] }}<|im_end|>{% endfor %}"
         "{% if add_generation_prompt %}<|im_start|>assistant: {% endif %}"
     )
-    dm = _dm(shapes, prompt_format="chat_template", tokenizer_dir=str(tok))
+    dm = stage1_datamodule(shapes, prompt_format="chat_template", tokenizer_dir=str(tok))
     module = DomainExpertSFT(preset=None, generalist_dir=str(hf_qwen2_dir))
     with pytest.raises(ValueError, match=r"data\.tokenizer_dir=.*tokenises prompts differently"):
-        _trainer(tmp_path, 1, enable_checkpointing=False).fit(module, datamodule=dm)
-
-
-def test_cli_test_and_predict_on_the_held_out_split(shapes, robot, tmp_path, capsys):
-    """`motvla test` scores the held-out sources with the reasoning metrics; `motvla predict` writes fast and
-    slow reasoning per held-out sample as JSONL."""
-    import json
-
-    _fit_cli(tmp_path, shapes, 2, robot=robot)
-    cfg = _stage_yaml(tmp_path, shapes, 2, robot)
-    capsys.readouterr()
-    main(["test", "--config", str(cfg), "--ckpt_path", str(tmp_path / "ckpt" / "last.ckpt")])
-    out = capsys.readouterr().out
-    assert "reasoning metrics on the held-out split" in out and "robot" in out
-    header = {c for f in tmp_path.rglob("metrics.csv") for c in f.read_text().splitlines()[0].split(",")}
-    assert {"test/loss", "test/robot/token_acc", "test/robot/bleu4", "test/shapes/cider"} <= header
-    main(["predict", "--config", str(cfg), "--ckpt_path", str(tmp_path / "ckpt" / "last.ckpt")])
-    lines = (tmp_path / "predictions.jsonl").read_text().splitlines()
-    recs = [json.loads(x) for x in lines]
-    assert len(recs) == 32 + 64  # every held-out sample of both sources, once
-    assert {r["source"] for r in recs} == {"shapes", "robot"}
-    assert all(isinstance(r["fast"], str) and isinstance(r["slow"], str) and r["prompt"] for r in recs)
-    assert len({r["key"] for r in recs}) == len(recs)
+        make_trainer(tmp_path, 1, enable_checkpointing=False).fit(module, datamodule=dm)
 
 
 def test_architecture_is_typed_in_the_yaml(tmp_path, monkeypatch, capsys):
@@ -558,14 +295,16 @@ def test_data_takes_the_models_settings(shapes, tmp_path):
     """Resolution, image tokens, queries, state width and prompt format come from the model unless set; set to
     another value, the data module names both."""
     module = DomainExpertSFT(model_overrides={"state_dim": 0, "num_queries": 24})
-    dm = _dm(shapes)
-    _trainer(tmp_path, 1, enable_checkpointing=False).fit(module, datamodule=dm)
+    dm = stage1_datamodule(shapes)
+    make_trainer(tmp_path, 1, enable_checkpointing=False).fit(module, datamodule=dm)
     assert dm.model_settings["num_queries"] == 24 and dm.encoder.num_queries == 24
     batch = next(iter(dm.train_dataloader()))
     assert batch["query_targets"].shape[1] == 24
     module = DomainExpertSFT(model_overrides={"state_dim": 0})
     with pytest.raises(ValueError, match=r"model's num_queries is 16 but data\.num_queries=24"):
-        _trainer(tmp_path, 1, enable_checkpointing=False).fit(module, datamodule=_dm(shapes, num_queries=24))
+        make_trainer(tmp_path, 1, enable_checkpointing=False).fit(
+            module, datamodule=stage1_datamodule(shapes, num_queries=24)
+        )
 
 
 def test_a_non_finite_loss_stops_stage_1(shapes, tmp_path):
@@ -580,7 +319,9 @@ def test_a_non_finite_loss_stops_stage_1(shapes, tmp_path):
     with pytest.raises(
         FloatingPointError, match=r"training loss is nan at step 1 \(batch samples \['procedural"
     ):
-        _trainer(tmp_path, 4, enable_checkpointing=False).fit(module, datamodule=_dm(shapes))
+        make_trainer(tmp_path, 4, enable_checkpointing=False).fit(
+            module, datamodule=stage1_datamodule(shapes)
+        )
 
 
 def test_activation_checkpointing_gives_the_same_loss_and_gradients(shapes):
@@ -611,34 +352,6 @@ def test_activation_checkpointing_gives_the_same_loss_and_gradients(shapes):
     assert c1 == 1 and c2 == 2
 
 
-@pytest.mark.parametrize("num_workers", [0, 2])
-def test_a_run_resumed_at_an_epoch_boundary_trains_on_what_a_straight_run_reads(
-    shapes, tmp_path, num_workers
-):
-    """4 steps of 2 epochs straight, and 2 steps then `--ckpt_path last` to 4: the same weights exactly. The data
-    streams are keyed by the trainer's epoch (restored on resume), not by how many epochs the process has run,
-    so the resumed run reads epoch 1's samples (measured before: it re-read epoch 0's, 1e-4 off after 4 steps)."""
-    ends = {}
-    for name in ("straight", "cut"):
-        d = tmp_path / name
-        d.mkdir()
-        cfg = _stage_yaml(d, shapes, 4)
-        c = yaml.safe_load(cfg.read_text())
-        c["data"]["init_args"].update(samples_per_epoch=16, batch_size=8, num_workers=num_workers)
-        cfg.write_text(yaml.safe_dump(c))
-        if name == "cut":
-            main(["fit", "--config", str(cfg), "--trainer.max_steps=2"])
-            main(["fit", "--config", str(cfg), "--ckpt_path=last"])
-        else:
-            main(["fit", "--config", str(cfg)])
-        ends[name] = torch.load(d / "ckpt" / "last.ckpt", weights_only=True)
-    a, b = ends["straight"], ends["cut"]
-    assert a["global_step"] == b["global_step"] == 4 and a["epoch"] == b["epoch"]
-    assert a["state_dict"].keys() == b["state_dict"].keys()
-    for k, v in a["state_dict"].items():
-        assert torch.equal(b["state_dict"][k], v), k
-
-
 def test_a_base_read_from_files_is_fingerprinted_from_its_files(shapes, hf_qwen2_dir, tmp_path, monkeypatch):
     """A generalist from a model directory is identified by its files (names, sizes, sha256; cached per file),
     not by hashing its tensors; a changed weight file is another base, refused on load; a checkpoint that
@@ -656,8 +369,8 @@ def test_a_base_read_from_files_is_fingerprinted_from_its_files(shapes, hf_qwen2
                      answer=["red", "blue"][i % 2], source="text", mode="fast"), 16, fmt=VQA_FORMAT,
                      progress=False)  # fmt: skip
     module = DomainExpertSFT(preset=None, generalist_dir=str(base), lr=1e-3, warmup_steps=1)
-    trainer = _trainer(tmp_path / "run", 1, limit_val_batches=0, plugins=[AtomicCheckpointIO()])
-    trainer.fit(module, datamodule=_dm(text, batch_size=4))
+    trainer = make_trainer(tmp_path / "run", 1, limit_val_batches=0, plugins=[AtomicCheckpointIO()])
+    trainer.fit(module, datamodule=stage1_datamodule(text, batch_size=4))
     assert module.base_hash.startswith("files:")
     # the same hash from tensors that hold nothing (meta: as ZeRO-3's placeholders): no tensor byte is read
     from motvla.inference.checkpoints import base_fingerprint

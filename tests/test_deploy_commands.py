@@ -76,7 +76,7 @@ def _served_policy(model, tmp_path):
         for p in expert.parameters():
             p.add_(torch.randn_like(p) * 0.02)
     stats = lambda d: {"min": [-1.0] * d, "max": [1.0] * d, "mean": [0.0] * d, "std": [1.0] * d}  # noqa: E731
-    policy = Policy(expert, scheduler_config={"num_train_timesteps": 100, "beta_schedule": "squaredcos_cap_v2",
+    policy = Policy.build(expert, scheduler={"num_train_timesteps": 100, "beta_schedule": "squaredcos_cap_v2",
                                               "prediction_type": "epsilon", "clip_sample": True},
                     normalization={"state": stats(3), "privileged": stats(2), "actions": stats(4)},
                     state_keys=["state", "privileged"], backbone=model, hde="online",

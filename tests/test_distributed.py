@@ -1,4 +1,6 @@
-"""Sharded and multi-process behaviour on CPU (2 processes over gloo)."""
+"""Sharded and multi-process training on CPU (2 processes over gloo): the strategy fragments, what each process
+holds, sharded checkpoints resumed, weight directories built into the shards (launchers, validation and shard
+reading on 2 processes: tests/test_multiprocess.py)."""
 
 import csv
 import json
@@ -12,135 +14,24 @@ import pytest
 import torch
 import yaml
 
+from helpers.models import fast_hidden, tiny_siglip_dir
+from helpers.multi_process import EXT_DIR, HELPERS_DIR, fit_on_2, procedural_stage1_yaml
 from helpers.shared import build_once
-from motvla.data import write_shards
-from motvla.data.formats import VQA_FORMAT
-from motvla.data.procedural import procedural_sample
-
-HELPERS = Path(__file__).parent / "helpers"
-
-
-@pytest.mark.distributed
-def test_ddp_ranks_and_workers_split_the_shards(tmp_path):
-    write_shards(
-        tmp_path / "shards",
-        lambda i: procedural_sample(i, image_size=32),
-        48,
-        fmt=VQA_FORMAT,
-        samples_per_shard=6,
-        progress=False,
-    )
-    out = tmp_path / "out"
-    out.mkdir()
-    r = subprocess.run(
-        [sys.executable, str(HELPERS / "ddp_read_keys.py"), str(tmp_path / "shards"), str(out)],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert r.returncode == 0, r.stderr[-3000:]
-    a = json.loads((out / "rank0.json").read_text())
-    b = json.loads((out / "rank1.json").read_text())
-    assert len(a) == len(set(a)) == 24 and len(b) == len(set(b)) == 24
-    assert not set(a) & set(b)
-    assert len(set(a) | set(b)) == 48
-
-
-# ------------------------------------------------------------------------ #14: validation on 2 processes
-
-
-def _ddp_fit(config: Path, root: Path, *extra: str) -> subprocess.CompletedProcess:
-    """``motvla fit`` on 2 CPU processes (gloo), as the README's multi-device recipe runs it."""
-    argv = [sys.executable, "-m", "motvla.cli", "fit", "--config", str(config)]
-    argv += ["--trainer.accelerator=cpu", "--trainer.devices=2", "--trainer.strategy=ddp"]
-    argv += ["--trainer.limit_val_batches=null", *extra]
-    env = {**os.environ, "MOTVLA_COLLECTIVE_TIMEOUT": "120"}
-    # 5 minutes: two processes each start torch, build the debug model and run a few steps (about a minute);
-    # the hang this guards against lasted until killed
-    return subprocess.run(argv, capture_output=True, text=True, timeout=300, cwd=root, env=env)
-
-
-@pytest.mark.distributed
-def test_stage1_trains_and_validates_on_2_processes_with_one_val_shard(tmp_path):
-    """One validation shard of 13 samples, 2 processes x 2 loader workers: shards split per process would leave
-    one rank without a batch (the hang of #14); the held-out share gives every rank the same batches."""
-    from tests.test_de_sft import _stage_yaml
-
-    data = tmp_path / "shapes"
-    for split, n in (("train", 64), ("val", 13)):
-        write_shards(data / split, lambda i, s=split: procedural_sample(i, split=s, image_size=32), n,
-                     fmt=VQA_FORMAT, samples_per_shard=64, progress=False)  # fmt: skip
-    cfg = _stage_yaml(tmp_path, data, 4)
-    c = yaml.safe_load(cfg.read_text())
-    c["data"]["init_args"].update(num_workers=2, val_batch_size=4, samples_per_epoch=16)
-    cfg.write_text(yaml.safe_dump(c))
-    r = _ddp_fit(cfg, tmp_path)
-    assert r.returncode == 0, r.stderr[-4000:]
-    ck = torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=True)
-    assert ck["global_step"] == 4
-    metrics = (next(tmp_path.rglob("metrics.csv"))).read_text()
-    assert "val/loss" in metrics and "val/shapes/token_acc" in metrics
-
-
-@pytest.mark.distributed
-def test_stage2_trains_and_validates_on_2_processes_with_one_val_shard(stage1, tmp_path):
-    from tests.test_ae_dp import _episodes, _stage_yaml
-
-    data = tmp_path / "episodes"
-    _episodes(data / "train", 4)
-    _episodes(data / "val", 1, start=100, T=13)  # one shard, 13 windows over 2 ranks
-    r = _ddp_fit(_stage_yaml(tmp_path, data, stage1, 4), tmp_path)
-    assert r.returncode == 0, r.stderr[-4000:]
-    ck = torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=True)
-    assert ck["global_step"] == 4
-    assert "val/action_mse" in (next(tmp_path.rglob("metrics.csv"))).read_text()
-
-
-@pytest.mark.distributed
-def test_a_wedged_collective_ends_with_a_message_instead_of_hanging():
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = str(s.getsockname()[1])
-    r = subprocess.run(
-        [sys.executable, str(HELPERS / "wedged_collective.py"), port],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert "rank1 exit 3" in r.stdout, r.stdout + r.stderr[-3000:]
-    assert "rank 1/2: a test gather did not complete within 3 s" in r.stderr
-
+from helpers.stages import ROOT, stage2_yaml
 
 # ------------------------------------------------------------------------ #15: strategies as configuration
 
+
 STRATEGIES = ("ddp", "deepspeed_zero2", "deepspeed_zero3", "fsdp2")
+
 # the tests that read _resumed's runs go to one pytest-xdist worker, which makes them once
 RESUMED = pytest.mark.xdist_group("resumed")
-
-
-def _stage1_yaml(tmp_path, steps: int) -> Path:
-    """Stage 1 as shipped (debug preset, state token off) on procedural VQA, batches of 4."""
-    from tests.test_de_sft import _stage_yaml
-
-    data = tmp_path / "shapes"
-    for split, n in (("train", 64), ("val", 13)):
-        write_shards(data / split, lambda i, s=split: procedural_sample(i, split=s, image_size=32), n,
-                     fmt=VQA_FORMAT, samples_per_shard=64, progress=False)  # fmt: skip
-    cfg = _stage_yaml(tmp_path, data, steps)
-    c = yaml.safe_load(cfg.read_text())
-    c["data"]["init_args"].update(batch_size=4, samples_per_epoch=16)
-    cfg.write_text(yaml.safe_dump(c))
-    return cfg
 
 
 def _stage2_yaml(tmp_path, features: Path, stage1: Path, steps: int) -> Path:
     """Stage 2 as shipped (images, h^DE from a feature cache: the scale path) on demo-like episodes, a tiny
     expert, batches of 4. ``features``: the shared episodes and their cache (conftest's ``features``)."""
-    from tests.test_ae_dp import _stage_yaml
-
-    cfg = _stage_yaml(tmp_path, features / "features", stage1, steps)
+    cfg = stage2_yaml(tmp_path, features / "features", stage1, steps)
     c = yaml.safe_load(cfg.read_text())
     c["model"]["init_args"].update(hde="cache", warmup_steps=1)  # steps that move the weights from the first
     c["data"]["init_args"].update(use_hde=True, prompt_choice="first")
@@ -151,7 +42,7 @@ def _stage2_yaml(tmp_path, features: Path, stage1: Path, steps: int) -> Path:
 def _strategy_run(tmp_path, strategy: str, steps: int = 4, cfg: Path | None = None) -> list[dict]:
     """A stage file (stage 1's by default) for ``steps`` steps on 2 CPU processes under the strategy fragment;
     returns each rank's :class:`shard_report.ShardReport`."""
-    cfg = cfg or _stage1_yaml(tmp_path, steps)
+    cfg = cfg or procedural_stage1_yaml(tmp_path, steps)
     c = yaml.safe_load(cfg.read_text())
     c["trainer"]["callbacks"].append(_report_callback(tmp_path))
     c["trainer"]["max_steps"] = steps
@@ -164,7 +55,7 @@ def _strategy_run(tmp_path, strategy: str, steps: int = 4, cfg: Path | None = No
         ds["zero_optimization"]["stage3_param_persistence_threshold"] = 0
         (tmp_path / "zero3.json").write_text(json.dumps(ds))
         extra.append(f"--trainer.strategy.init_args.config={tmp_path / 'zero3.json'}")
-    env = {**os.environ, "PYTHONPATH": str(HELPERS), "TORCH_EXTENSIONS_DIR": str(EXT_DIR)}
+    env = {**os.environ, "PYTHONPATH": str(HELPERS_DIR), "TORCH_EXTENSIONS_DIR": str(EXT_DIR)}
     argv = [sys.executable, "-m", "motvla.cli", "fit", "--config", str(cfg), *extra]
     argv += ["--trainer.accelerator=cpu", "--trainer.devices=2"]
     r = subprocess.run(argv, capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)
@@ -180,11 +71,6 @@ def _report_callback(run: Path) -> dict:
 def _reports(run: Path) -> list[dict]:
     """Each rank's :class:`shard_report.ShardReport` of the run in ``run``."""
     return [json.loads((run / "report" / f"rank{k}.json").read_text()) for k in range(2)]
-
-
-ROOT = Path(__file__).parents[1]
-# DeepSpeed compiles a shared-memory communication op on first use (about a minute); keep it between runs
-EXT_DIR = Path(os.environ.get("TORCH_EXTENSIONS_DIR", Path.home() / ".cache" / "motvla-torch-extensions"))
 
 
 @pytest.mark.distributed
@@ -301,7 +187,7 @@ def _fixed_batch_fit(strategy: str, devices: int, tmp_path) -> dict:
     out = tmp_path / f"{strategy}.json"
     env = {**os.environ, "TORCH_EXTENSIONS_DIR": str(EXT_DIR)}
     r = subprocess.run(
-        [sys.executable, str(HELPERS / "fixed_batch_fit.py"), strategy, str(devices), str(out)],
+        [sys.executable, str(HELPERS_DIR / "fixed_batch_fit.py"), strategy, str(devices), str(out)],
         capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env,
     )  # fmt: skip
     assert r.returncode == 0, r.stderr[-5000:]
@@ -335,14 +221,6 @@ def test_two_processes_train_like_one_on_the_same_global_batch(strategy, single_
     assert got["train_losses"][-1] < got["train_losses"][0]
 
 
-def _fit_on_2(cfg: Path, strategy: str, cwd: Path, *extra: str) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": str(HELPERS), "TORCH_EXTENSIONS_DIR": str(EXT_DIR)}
-    argv = [sys.executable, "-m", "motvla.cli", "fit", "--config", str(cfg)]
-    argv += [f"--config={ROOT / 'configs' / 'strategy' / f'{strategy}.yaml'}"]
-    argv += ["--trainer.accelerator=cpu", "--trainer.devices=2", *extra]
-    return subprocess.run(argv, capture_output=True, text=True, timeout=600, cwd=cwd, env=env)
-
-
 def _cut_and_resume(d: Path, strategy: str, stage: str, stage1: Path, features: Path, rollout: bool) -> None:
     """2 steps of a stage under ``strategy`` on 2 processes, saved; then ``--ckpt_path last`` to step 4. Writes the
     consolidated checkpoint at step 2 to ``d/at2.pt`` (step 4's is ``d/ckpt/last.ckpt``) and what each process holds
@@ -357,14 +235,14 @@ def _cut_and_resume(d: Path, strategy: str, stage: str, stage1: Path, features: 
     save and load, which is what these runs compare."""
     from motvla.inference.checkpoints import read_checkpoint
 
-    cfg = _stage1_yaml(d, 4) if stage == "de_sft" else _stage2_yaml(d, features, stage1, 4)
+    cfg = procedural_stage1_yaml(d, 4) if stage == "de_sft" else _stage2_yaml(d, features, stage1, 4)
     c = yaml.safe_load(cfg.read_text())
     c["trainer"]["callbacks"].append(_report_callback(d))
     if stage == "ae_dp":
         c["trainer"]["limit_val_batches"] = None
     cfg.write_text(yaml.safe_dump(c))
     fp32 = "--trainer.precision=32-true"
-    r = _fit_on_2(cfg, strategy, d, "--trainer.max_steps=2", fp32)
+    r = fit_on_2(cfg, strategy, d, "--trainer.max_steps=2", fp32)
     assert r.returncode == 0, r.stderr[-5000:]
     at2 = read_checkpoint(d / "ckpt" / "last.ckpt")
     torch.save({"global_step": at2["global_step"], "state_dict": at2["state_dict"]}, d / "at2.pt")
@@ -376,7 +254,7 @@ def _cut_and_resume(d: Path, strategy: str, stage: str, stage1: Path, features: 
         )  # fmt: skip
         c["model"]["init_args"]["num_inference_steps"] = 2
         cfg.write_text(yaml.safe_dump(c))
-    r = _fit_on_2(cfg, strategy, d, "--ckpt_path=last", fp32)
+    r = fit_on_2(cfg, strategy, d, "--ckpt_path=last", fp32)
     assert r.returncode == 0, r.stderr[-5000:]
 
 
@@ -433,8 +311,6 @@ def test_sharded_checkpoints_resume_at_their_step(strategy, stage1, features, tm
             scale = float(v.float().abs().max()) + 1e-8
             assert err <= 3e-5 * scale, (stage, k, err, scale, moved)
     # the sharded stage-1 directory exported and reloaded strictly reasons as DDP's checkpoint file does
-    from tests.test_export import fast_hidden
-
     from motvla import MoTVLA
     from motvla.cli import main
 
@@ -446,88 +322,24 @@ def test_sharded_checkpoints_resume_at_their_step(strategy, stage1, features, tm
     torch.testing.assert_close(hidden[0], hidden[1], rtol=1e-3, atol=1e-4)
 
 
-# ------------------------------------------------------------------------ #15: launchers
-
-
-@pytest.mark.distributed
-def test_torchrun_launches_a_stage_as_lightning_does(tmp_path):
-    """`torchrun --nproc-per-node 2 -m motvla.cli fit ...`: Lightning takes the ranks from torchrun's environment
-    (no second launch of its own) and the run trains both ranks to the last step."""
-    import socket
-
-    cfg = _stage1_yaml(tmp_path, 2)
-    with socket.socket() as s:  # torchrun's rendezvous port (its "0" is not a free port for both ranks)
-        s.bind(("127.0.0.1", 0))
-        port = str(s.getsockname()[1])
-    argv = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", port,
-            "-m", "motvla.cli", "fit", "--config", str(cfg), f"--config={ROOT / 'configs/strategy/ddp.yaml'}",
-            "--trainer.accelerator=cpu", "--trainer.devices=2"]  # fmt: skip
-    env = {**os.environ, "MOTVLA_COLLECTIVE_TIMEOUT": "120"}
-    r = subprocess.run(argv, capture_output=True, text=True, timeout=300, cwd=tmp_path, env=env)
-    assert r.returncode == 0, r.stderr[-4000:]
-    assert torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=True)["global_step"] == 2
-
-
-def test_the_slurm_script_passes_its_job_to_motvla_fit(tmp_path):
-    """scripts/slurm_fit.sbatch run as SLURM would run it (its environment, `srun` on PATH): the `motvla fit`
-    it starts parses, with the job's nodes, GPUs per node and W&B group, and a requeued job resumes."""
-    bindir = tmp_path / "bin"
-    bindir.mkdir()
-    # srun: drop its own options, run the command with --print_config (the configuration the ranks would train)
-    (bindir / "srun").write_text(
-        '#!/bin/bash\nwhile [[ "$1" == --* ]]; do shift; done\nexec "$@" --print_config\n'
-    )
-    (bindir / "srun").chmod(0o755)
-    (bindir / "python").write_text(f'#!/bin/bash\nexec {sys.executable} "$@"\n')  # this venv's
-    (bindir / "python").chmod(0o755)
-    env = {**os.environ, "PATH": f"{bindir}:{os.environ['PATH']}", "SLURM_JOB_NUM_NODES": "2",
-           "SLURM_GPUS_ON_NODE": "8", "SLURM_JOB_ID": "4242", "SLURM_RESTART_COUNT": "1"}  # fmt: skip
-    r = subprocess.run(["bash", str(ROOT / "scripts" / "slurm_fit.sbatch"), "stages/de_sft.yaml",
-                        "--config", "configs/strategy/fsdp2.yaml"],
-                       capture_output=True, text=True, timeout=120, cwd=ROOT, env=env)  # fmt: skip
-    assert r.returncode == 0, r.stderr[-3000:]
-    cfg = yaml.safe_load(r.stdout[r.stdout.index("seed_everything") :])
-    assert cfg["trainer"]["num_nodes"] == 2 and str(cfg["trainer"]["devices"]) == "8"
-    assert cfg["trainer"]["strategy"]["class_path"] == "motvla.train.strategies.FSDP2Strategy"
-    assert cfg["trainer"]["logger"]["init_args"]["group"] == "slurm-4242"
-    assert cfg["ckpt_path"] == "last"
-
-
-@pytest.mark.distributed
-@pytest.mark.parametrize("strategy", ("ddp", "fsdp2"))
-def test_a_locked_checkpoint_directory_stops_every_rank(strategy, tmp_path):
-    """Another run holds the checkpoint directory: rank 0 is refused the lock and broadcasts it, so both ranks of
-    a 2-process `motvla fit` stop at set-up with the message (exit 2) instead of rank 1 waiting at a barrier."""
-    from motvla.core.files import OutputLock
-
-    cfg = _stage1_yaml(tmp_path, 2)
-    ckpt = tmp_path / "ckpt"
-    with OutputLock(ckpt, what="another motvla fit"):
-        r = _fit_on_2(cfg, strategy, tmp_path)
-    assert r.returncode == 2, r.stderr[-4000:]
-    assert "another motvla fit" in r.stderr and "motvla fit: error:" in r.stderr
-    assert not list(ckpt.glob("*.ckpt"))  # nothing was written into the other run's directory
-
-
 def _weight_dirs(tmp_path, kind: str, tokenizer) -> dict:
     """A stage-1 model source of each kind a sharded build reads: a Qwen2 + SigLIP pair (the connector is not in
     the files), a BAGEL directory (the patch embedding is transformed on read) and a save_pretrained directory
     (every tensor from the file, the state token's scaling a buffer)."""
-    from tests.test_loading import _tiny_siglip_dir
     from transformers import Qwen2ForCausalLM
 
     from conftest import tiny_qwen2_config
     from motvla.model import MoTVLA
 
     if kind == "bagel":
-        sys.path.insert(0, str(HELPERS))
+        sys.path.insert(0, str(HELPERS_DIR))
         import bagel_reference as ref
 
         ref.write_checkpoint(tmp_path / "bagel", ref.TinyBagel(), tokenizer)
         return {"bagel_dir": str(tmp_path / "bagel"), "model_overrides": {"vision": {"image_size": 24}}}
     Qwen2ForCausalLM(tiny_qwen2_config(tie_word_embeddings=False)).save_pretrained(tmp_path / "qwen2")
     tokenizer.save_pretrained(tmp_path / "qwen2")
-    siglip, _ = _tiny_siglip_dir(tmp_path / "siglip")
+    siglip, _ = tiny_siglip_dir(tmp_path / "siglip")
     src = {"generalist_dir": str(tmp_path / "qwen2"), "vision_dir": str(siglip)}
     if kind == "qwen2+siglip":
         return {**src, "model_overrides": {"state_dim": 4}}
@@ -557,7 +369,7 @@ def test_weight_directories_load_into_the_shards_as_the_whole_build(strategy, ki
     out = tmp_path / "report.json"
     env = {**os.environ, "TORCH_EXTENSIONS_DIR": str(EXT_DIR)}
     r = subprocess.run(
-        [sys.executable, str(HELPERS / "sharded_build.py"), strategy, str(out), json.dumps(hp)],
+        [sys.executable, str(HELPERS_DIR / "sharded_build.py"), strategy, str(out), json.dumps(hp)],
         capture_output=True, text=True, timeout=300, cwd=tmp_path, env=env,
     )  # fmt: skip
     assert r.returncode == 0, r.stderr[-5000:]
@@ -580,7 +392,7 @@ def test_stage1_from_a_weight_directory_trains_built_into_the_shards(strategy, t
             "deepspeed", reason="the deepspeed extra (scripts/setup.sh installs it by default)"
         )
     hp = _weight_dirs(tmp_path, "qwen2+siglip", tokenizer)
-    cfg = _stage1_yaml(tmp_path, 4)
+    cfg = procedural_stage1_yaml(tmp_path, 4)
     c = yaml.safe_load(cfg.read_text())
     c["model"]["init_args"].update(
         preset=None, generalist_dir=hp["generalist_dir"], vision_dir=hp["vision_dir"]
@@ -632,7 +444,7 @@ def test_stage0_trains_the_generalist_side_under_each_strategy_fragment(strategy
         pytest.importorskip(
             "deepspeed", reason="the deepspeed extra (scripts/setup.sh installs it by default)"
         )
-    stage1 = yaml.safe_load(_stage1_yaml(tmp_path, 4).read_text())
+    stage1 = yaml.safe_load(procedural_stage1_yaml(tmp_path, 4).read_text())
     c = yaml.safe_load((ROOT / "stages" / "generalist_pretrain.yaml").read_text())
     c["trainer"].update(
         {k: stage1["trainer"][k] for k in ("logger", "default_root_dir", "enable_progress_bar")}

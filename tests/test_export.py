@@ -5,27 +5,20 @@ import json
 
 import pytest
 import torch
-from tests.test_de_sft import PROBE_IMAGE, _dm
 
 from conftest import make_trainer
+from helpers.models import fast_hidden
+from helpers.stages import stage1_datamodule, stage2_yaml
 from motvla import MoTVLA
 from motvla.cli import main
 from motvla.train.checkpointing import AtomicCheckpointIO
 from motvla.train.de_sft import DomainExpertSFT
 
 
-def fast_hidden(model, state=None):
-    """The fast-reasoning hidden states (h^DE) of a fixed two-prompt probe, one with an image."""
-    out = model.eval().fast_reason(
-        ["Describe the scene.", "What colour is the circle?"], [[], [PROBE_IMAGE]], state=state
-    )
-    return out.hidden
-
-
 def test_export_of_stage1_reloads_strictly_with_the_live_models_outputs(shapes, tmp_path):
     module = DomainExpertSFT(lr=3e-3, warmup_steps=1, model_overrides={"state_dim": 0})
     trainer = make_trainer(tmp_path, 3, limit_val_batches=0, plugins=[AtomicCheckpointIO()])
-    trainer.fit(module, datamodule=_dm(shapes))
+    trainer.fit(module, datamodule=stage1_datamodule(shapes))
     ckpt = tmp_path / "last.ckpt"
     trainer.save_checkpoint(ckpt)
     live = fast_hidden(module.model)
@@ -41,11 +34,10 @@ def test_export_of_stage1_reloads_strictly_with_the_live_models_outputs(shapes, 
 
 
 def test_export_of_stage2_is_a_policy_directory(data, stage1, tmp_path):
-    from tests.test_ae_dp import _stage_yaml
 
     from motvla.inference.policy import Policy
 
-    main(["fit", "--config", str(_stage_yaml(tmp_path, data, stage1, 2))])
+    main(["fit", "--config", str(stage2_yaml(tmp_path, data, stage1, 2))])
     last = tmp_path / "ckpt" / "last.ckpt"
     main(["export", "--ckpt", str(last), "--out", str(tmp_path / "policy")])
     a, b = Policy.from_checkpoint(last), Policy.from_checkpoint(tmp_path / "policy")
@@ -54,8 +46,8 @@ def test_export_of_stage2_is_a_policy_directory(data, stage1, tmp_path):
     size = a.backbone.config.vision.image_size
     frame = torch.randint(0, 255, (size, size, 3), dtype=torch.uint8).numpy()
     state = torch.zeros(a.backbone.config.state_dim).numpy()  # the robot state (the expert also reads extra)
-    ha = a.backbone.fast_reason(a.task_prompts[0], [frame], state=state).hidden
-    hb = b.backbone.fast_reason(b.task_prompts[0], [frame], state=state).hidden
+    ha = a.backbone.fast_reason(a.spec.task_prompts[0], [frame], state=state).hidden
+    hb = b.backbone.fast_reason(b.spec.task_prompts[0], [frame], state=state).hidden
     torch.testing.assert_close(hb, ha)
 
 

@@ -4,9 +4,11 @@ import lightning as L
 import pytest
 import torch
 import yaml
-from tests.test_de_sft import ROOT
 
 from conftest import make_trainer
+from helpers.episodes import scene_episode
+from helpers.models import tiny_siglip_dir
+from helpers.stages import ROOT
 from motvla.cli import main
 from motvla.data import Source, VQADataModule, write_shards
 from motvla.data.formats import VQA_FORMAT
@@ -174,9 +176,8 @@ def test_stage0_continues_pretraining_of_a_local_qwen2(hf_qwen2_dir, shapes, tmp
     """Real weights: a local Qwen2 directory with a SigLIP tower trains its generalist side from the files' weights
     (the connector, which such a pair lacks, from its seeded init)."""
     from safetensors.torch import load_file
-    from tests.test_loading import _tiny_siglip_dir
 
-    siglip, _ = _tiny_siglip_dir(tmp_path / "siglip")
+    siglip, _ = tiny_siglip_dir(tmp_path / "siglip")
     with pytest.warns(UserWarning, match="connector"):
         module = GeneralistPretrain(preset=None, generalist_dir=str(hf_qwen2_dir), vision_dir=str(siglip), lr=1e-3,
                                     warmup_steps=1)  # fmt: skip
@@ -201,13 +202,12 @@ def write_seen_scenes(root):
     """Scene sets (train / val: other episodes) whose frames show where the red cube is relative to the gripper: a
     red square displaced from the frame's centre by the cube - gripper offset (x down, y across)."""
     import numpy as np
-    from tests.test_scenes import _episode
 
     from motvla.data.robot_vqa import write_scene_vqa
     from motvla.data.scenes import LAYOUTS
 
     for split, seeds in (("train", range(12)), ("val", range(100, 104))):
-        eps = [_episode(e, s, T=16) for e in ("PickCube-v1", "StackCube-v1") for s in seeds]
+        eps = [scene_episode(e, s, T=16) for e in ("PickCube-v1", "StackCube-v1") for s in seeds]
         for ep in eps:
             lay = LAYOUTS[ep.env_id]
             for t, p in enumerate(ep.privileged):

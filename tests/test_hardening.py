@@ -7,12 +7,16 @@ import shutil
 import pytest
 import torch
 import yaml
-from tests.test_ae_dp import SMALL
-from tests.test_ae_dp import _dm as stage2_dm
-from tests.test_ae_dp import _stage_yaml as stage2_yaml
-from tests.test_ae_dp import _trainer as stage2_trainer
-from tests.test_de_sft import _fit_cli, _stage_yaml
 
+from helpers.stages import (
+    TINY_EXPERT,
+    fit_cli,
+    stage1_datamodule,
+    stage1_yaml,
+    stage2_datamodule,
+    stage2_trainer,
+    stage2_yaml,
+)
 from motvla.cli import main
 from motvla.inference.checkpoints import UnsafeCheckpointError, load_stage1, read_checkpoint
 
@@ -58,7 +62,7 @@ def test_no_load_path_runs_a_crafted_checkpoint(stage1, data, tmp_path, capsys):
         Policy.from_checkpoint(evil)
     module = ActionExpertDP(backbone_ckpt=str(evil), hde="online", total_steps=2)
     with pytest.raises(UnsafeCheckpointError):  # stage 2's backbone
-        stage2_trainer(tmp_path, 1).fit(module, datamodule=stage2_dm(data / "train"))
+        stage2_trainer(tmp_path, 1).fit(module, datamodule=stage2_datamodule(data / "train"))
     for argv in (
         ["reason", "Pick up the cube.", "--checkpoint", str(evil)],
         [
@@ -80,16 +84,16 @@ def test_no_load_path_runs_a_crafted_checkpoint(stage1, data, tmp_path, capsys):
 
 
 def test_resume_never_runs_a_crafted_checkpoint(shapes, tmp_path, capsys):
-    _fit_cli(tmp_path, shapes, 2)
+    fit_cli(tmp_path, shapes, 2)
     marker = tmp_path / "ran"
     last = tmp_path / "ckpt" / "last.ckpt"
     evil = _crafted(last, tmp_path / "evil.ckpt", marker)
     with pytest.raises(SystemExit) as e:  # --ckpt_path FILE
-        _fit_cli(tmp_path, shapes, 4, f"--ckpt_path={evil}")
+        fit_cli(tmp_path, shapes, 4, f"--ckpt_path={evil}")
     assert e.value.code == 2 and "refused to load" in capsys.readouterr().err
     shutil.copy(evil, last)
     with pytest.raises(SystemExit) as e:  # --ckpt_path last
-        _fit_cli(tmp_path, shapes, 4, "--ckpt_path=last")
+        fit_cli(tmp_path, shapes, 4, "--ckpt_path=last")
     assert e.value.code == 2 and "refused to load" in capsys.readouterr().err
     assert not marker.exists()
 
@@ -180,7 +184,7 @@ def test_no_load_path_runs_a_crafted_sharded_checkpoint(stage1, tmp_path, monkey
     layout and runs nothing: a tag leading elsewhere, a pickled entry under a DCP model state, a pickled entry of
     an optimizer state read at resume, and a file whose payload the file check did not see (a file replaced
     between the check and the load: the check is switched off, the load alone must hold)."""
-    from motvla.inference.policy import _load_backbone
+    from motvla.inference.backbones import load_backbone
 
     marker = tmp_path / "ran"
     escape = _zero_tag_escape(stage1, tmp_path / "escape.ckpt", marker)
@@ -193,15 +197,15 @@ def test_no_load_path_runs_a_crafted_sharded_checkpoint(stage1, tmp_path, monkey
         with pytest.raises(
             UnsafeCheckpointError
         ):  # a stage-2 checkpoint's recorded backbone (evaluate, serve)
-            _load_backbone(str(d), None)
+            load_backbone(str(d), None)
         with pytest.raises(SystemExit) as e:
             main(["reason", "Pick up the cube.", "--checkpoint", str(d)])
         assert e.value.code == 2 and "refused to load" in capsys.readouterr().err
     assert not marker.exists()
-    from motvla.train.strategies import _safe_distributed_checkpoint_load
+    from motvla.train.strategies import safe_distributed_checkpoint_load
 
     with pytest.raises(UnsafeCheckpointError, match=r"'optimizer_0\.note'"):  # FSDP2Strategy's resume reader
-        _safe_distributed_checkpoint_load(
+        safe_distributed_checkpoint_load(
             {"optimizer_0": {"note": None}}, _dcp_dir(stage1, tmp_path / "dcp_optim", marker, "optimizer_0")
         )
     late = tmp_path / "late"
@@ -212,10 +216,10 @@ def test_no_load_path_runs_a_crafted_sharded_checkpoint(stage1, tmp_path, monkey
         read_checkpoint(late)
     from deepspeed.runtime.checkpoint_engine.torch_checkpoint_engine import TorchCheckpointEngine
 
-    from motvla.train.strategies import _SafeReads
+    from motvla.train.strategies import SafeReads
 
     with pytest.raises(UnsafeCheckpointError):  # DeepSpeedStrategy's resume: the engine's reads
-        _SafeReads(TorchCheckpointEngine()).load(
+        SafeReads(TorchCheckpointEngine()).load(
             str(late / "checkpoint" / "zero_pp_rank_0_mp_rank_00_optim_states.pt")
         )
     assert not marker.exists()
@@ -242,12 +246,12 @@ def test_the_crafted_layouts_without_payload_load_as_the_checkpoint_file(stage1,
 
 
 def test_resume_with_a_changed_model_argument_is_refused_with_the_list(shapes, tmp_path, capsys):
-    _fit_cli(tmp_path, shapes, 2)
+    fit_cli(tmp_path, shapes, 2)
     last = tmp_path / "ckpt" / "last.ckpt"
     before = last.read_bytes()
     for extra in (["--ckpt_path=last"], [f"--ckpt_path={last}"]):  # both ways of naming it
         with pytest.raises(SystemExit) as e:
-            _fit_cli(tmp_path, shapes, 4, *extra, "--model.lr=0.01", "--model.lora_rank=4")
+            fit_cli(tmp_path, shapes, 4, *extra, "--model.lr=0.01", "--model.lora_rank=4")
         err = capsys.readouterr().err
         assert e.value.code == 2
         assert "2 differ" in err and "model.lr: 0.001 in the checkpoint, 0.01 now" in err, err
@@ -258,17 +262,17 @@ def test_resume_with_a_changed_model_argument_is_refused_with_the_list(shapes, t
 
 def test_resume_keeps_the_command_lines_model_arguments(shapes, tmp_path):
     """LightningCLI would replace them with the checkpoint's; a changed free argument is applied instead."""
-    _fit_cli(tmp_path, shapes, 2)
+    fit_cli(tmp_path, shapes, 2)
     last = tmp_path / "ckpt" / "last.ckpt"
     with pytest.warns(UserWarning, match=r"applied: model\.max_val_records: 2000 in the checkpoint, 7 now"):
-        _fit_cli(tmp_path, shapes, 4, f"--ckpt_path={last}", "--model.max_val_records=7")
+        fit_cli(tmp_path, shapes, 4, f"--ckpt_path={last}", "--model.max_val_records=7")
     ck = read_checkpoint(last)
     assert ck["global_step"] == 4
     assert ck["hyper_parameters"]["max_val_records"] == 7  # recorded as applied
 
 
 def test_a_checkpoint_of_the_other_stage_is_named(shapes, data, stage1, tmp_path, capsys):
-    _fit_cli(tmp_path / "s1", shapes, 2) if (tmp_path / "s1").mkdir() is None else None
+    fit_cli(tmp_path / "s1", shapes, 2) if (tmp_path / "s1").mkdir() is None else None
     s1 = tmp_path / "s1" / "ckpt" / "last.ckpt"
     (tmp_path / "s2").mkdir()
     with pytest.raises(SystemExit) as e:
@@ -279,7 +283,7 @@ def test_a_checkpoint_of_the_other_stage_is_named(shapes, data, stage1, tmp_path
 
 
 def test_resume_names_a_changed_schedule_length(shapes, tmp_path):
-    cfg = _stage_yaml(tmp_path, shapes, 2)
+    cfg = stage1_yaml(tmp_path, shapes, 2)
     c = yaml.safe_load(cfg.read_text())
     c["model"]["init_args"]["total_steps"] = None  # the schedule follows trainer.max_steps
     cfg.write_text(yaml.safe_dump(c))
@@ -300,26 +304,24 @@ def test_stage2_options_that_must_agree_with_the_data_name_both(data, stage1, tm
         ("num_queries", 8, r"model\.expert\.num_queries=8 but the stage-1 backbone's queries gives 16"),
         ("action_horizon", 8, r"model\.expert\.action_horizon=8 but data\.action_horizon gives 4"),
     ):
-        module = ActionExpertDP(backbone_ckpt=str(stage1), expert={**SMALL, key: value}, total_steps=2)
+        module = ActionExpertDP(backbone_ckpt=str(stage1), expert={**TINY_EXPERT, key: value}, total_steps=2)
         with pytest.raises(ValueError, match=said):
-            stage2_trainer(tmp_path, 1).fit(module, datamodule=stage2_dm(data / "train"))
+            stage2_trainer(tmp_path, 1).fit(module, datamodule=stage2_datamodule(data / "train"))
     val = tmp_path / "val"
     shutil.copytree(data / "val", val)
     update_manifest(val, image_size=96)
-    module = ActionExpertDP(backbone_ckpt=str(stage1), expert=SMALL, total_steps=2)
+    module = ActionExpertDP(backbone_ckpt=str(stage1), expert=TINY_EXPERT, total_steps=2)
     with pytest.raises(ValueError, match=r"data\.val .* has image_size 96 but data\.train .* has 64"):
-        stage2_trainer(tmp_path, 1).fit(module, datamodule=stage2_dm(data / "train", val))
+        stage2_trainer(tmp_path, 1).fit(module, datamodule=stage2_datamodule(data / "train", val))
 
 
 def test_stage1_options_that_must_agree_with_the_model_name_both(shapes, tmp_path):
-    from tests.test_de_sft import _dm as stage1_dm
-
     from motvla.train.de_sft import DomainExpertSFT
 
     for key, value in (("image_size", 48), ("num_image_tokens", 4), ("num_queries", 24)):
         module = DomainExpertSFT(model_overrides={"state_dim": 0}, total_steps=2)
         with pytest.raises(ValueError, match=rf"the model's {key} is \d+ but data\.{key}={value}"):
-            stage2_trainer(tmp_path, 1).fit(module, datamodule=stage1_dm(shapes, **{key: value}))
+            stage2_trainer(tmp_path, 1).fit(module, datamodule=stage1_datamodule(shapes, **{key: value}))
 
 
 # ------------------------------------------------------------------------------- item 2: SIGTERM
@@ -332,7 +334,7 @@ def test_sigterm_ends_a_run_after_saving_its_step(shapes, tmp_path):
     import sys
     import time
 
-    cfg = _stage_yaml(tmp_path, shapes, 100000)
+    cfg = stage1_yaml(tmp_path, shapes, 100000)
     c = yaml.safe_load(cfg.read_text())
     c["trainer"]["callbacks"][0]["init_args"]["every_n_train_steps"] = 10000
     c["trainer"]["val_check_interval"] = 10000

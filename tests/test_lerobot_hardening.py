@@ -14,8 +14,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from tests.test_lerobot import _episode, _v21
 
+from helpers.lerobot_data import ramp_episode, write_v21_dataset
 from motvla.data.formats import EPISODE_FORMAT
 from motvla.data.lerobot import LeRobotDataset, convert, decode_video, export
 from motvla.data.shards import read_episodes, write_shards
@@ -30,7 +30,9 @@ FPS = 20.0  # export's default
 def made(tmp_path_factory):
     root = tmp_path_factory.mktemp("lerobot_hardening")
     demos = root / "demos"
-    write_shards(demos, _episode, 4, fmt=EPISODE_FORMAT, prefix="demo", samples_per_shard=2, progress=False)
+    write_shards(
+        demos, ramp_episode, 4, fmt=EPISODE_FORMAT, prefix="demo", samples_per_shard=2, progress=False
+    )
     img = export(demos, root / "img", video=False, progress=False)
     vid = export(demos, root / "vid", video=True, progress=False)
     return SimpleNamespace(demos=demos, img=img, vid=vid)
@@ -93,7 +95,7 @@ def test_timestamps_within_half_a_period_convert(made, tmp_path):
     _edit_table(ds.joinpath(*DATA), jitter)
     got = LeRobotDataset(ds).episode(3).images["observation.images.base"].astype(float)
     # AV1 at crf 30 is lossy (test_lerobot: > 30 dB); a frame off by one differs by the ramp and the moving block
-    assert 10 * np.log10(255**2 / ((got - _episode(3).rgb) ** 2).mean()) > 30
+    assert 10 * np.log10(255**2 / ((got - ramp_episode(3).rgb) ** 2).mean()) > 30
 
 
 @pytest.mark.parametrize(
@@ -173,7 +175,7 @@ def test_video_path_and_v21_templates_are_restricted(made, tmp_path):
         ValueError, match=r"video_path .* attribute access in the field \{video_key\.__init__"
     ):
         LeRobotDataset(ds).episode(0)
-    _v21(
+    write_v21_dataset(
         tmp_path / "towel", n=1, T=4
     )  # v2.1 fills {episode_chunk}, {episode_index}: v3.0's {chunk_index} is unknown
     _edit_info(
@@ -350,13 +352,13 @@ def test_to_lerobot_replaces_its_earlier_export_whole(made, tmp_path, capsys):
 
     out = _copy(made.vid, tmp_path, "lr")
     two = tmp_path / "two"
-    write_shards(two, _episode, 2, fmt=EPISODE_FORMAT, prefix="demo", samples_per_shard=2, progress=False)
+    write_shards(two, ramp_episode, 2, fmt=EPISODE_FORMAT, prefix="demo", samples_per_shard=2, progress=False)
     main(["data", "to-lerobot", "--episodes", str(two), "--out", str(out), "--video", "false"])
     assert not (out / "videos").exists() and sorted(os.listdir(out)) == ["data", "meta"]
     ds = LeRobotDataset(out)
     assert len(ds) == 2
     for i in range(2):
-        np.testing.assert_array_equal(ds.episode(i).images["observation.images.base"], _episode(i).rgb)
+        np.testing.assert_array_equal(ds.episode(i).images["observation.images.base"], ramp_episode(i).rgb)
     assert "replaced the earlier export whole" in capsys.readouterr().out
 
 

@@ -7,7 +7,8 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from motvla import CheckpointError, MoTVLA, preset
+from helpers.models import tiny_siglip_dir
+from motvla import CheckpointError, MoTVLA
 
 
 def _same_fast(a, b, prompt="Your meta task is: pick up the cube.", images=None):
@@ -118,34 +119,9 @@ def test_from_pretrained_rejects_other_layouts(tmp_path, hf_qwen2_dir):
         MoTVLA.from_pretrained(tmp_path)
 
 
-def _tiny_siglip_dir(tmp_path, full=False):
-    from transformers import SiglipConfig, SiglipModel, SiglipVisionModel
-
-    v = preset("debug").vision  # the tower the debug preset builds
-    if full:
-        m = SiglipModel(
-            SiglipConfig(
-                vision_config=v.to_hf().to_dict(),
-                text_config=dict(
-                    hidden_size=32,
-                    intermediate_size=64,
-                    num_hidden_layers=1,
-                    num_attention_heads=2,
-                    vocab_size=100,
-                ),
-            )
-        )
-        vis = m.vision_model
-    else:
-        m = SiglipVisionModel(v.to_hf())
-        vis = m
-    m.save_pretrained(tmp_path)
-    return tmp_path, vis
-
-
 @pytest.mark.parametrize("full", [False, True], ids=["vision-model", "full-siglip"])
 def test_siglip_directory(hf_qwen2_dir, tmp_path, full):
-    d, vis = _tiny_siglip_dir(tmp_path, full)
+    d, vis = tiny_siglip_dir(tmp_path, full)
     with pytest.warns(UserWarning, match="connector is randomly initialised"):
         model = MoTVLA.from_generalist(hf_qwen2_dir, vision_dir=d)
     px = torch.rand(1, 3, 32, 32)
@@ -169,7 +145,7 @@ def test_hf_base_uses_its_tokenizers_chat_template(hf_qwen2_dir, tmp_path):
     assert ids[0].tolist() == model.tokenizer(want, add_special_tokens=False).input_ids
     assert layout.position_ids[0].tolist() == list(range(ids.shape[1]))
     with pytest.warns(UserWarning, match="connector"):
-        vis = MoTVLA.from_generalist(hf_qwen2_dir, vision_dir=_tiny_siglip_dir(tmp_path / "siglip")[0])
+        vis = MoTVLA.from_generalist(hf_qwen2_dir, vision_dir=tiny_siglip_dir(tmp_path / "siglip")[0])
     ids, layout, _ = vis.encode("<image> What is it?", images=torch.rand(3, 32, 32))
     rendered = vis.tokenizer.apply_chat_template(
         [{"role": "user", "content": "<image> What is it?"}], add_generation_prompt=True, tokenize=False
@@ -236,7 +212,7 @@ def test_what_the_files_lack_is_drawn_per_name_from_the_seed(hf_qwen2_dir, tmp_p
     """Queries, the state token and a Qwen2 + SigLIP pair's connector are not in the files: each is drawn from its
     own generator (seed and name), so a build into shards, which makes them in another order, gets the same values.
     Same seed, same values; another seed, others; biases zero, norms one, weights at the init's 0.02."""
-    siglip, _ = _tiny_siglip_dir(tmp_path / "siglip")
+    siglip, _ = tiny_siglip_dir(tmp_path / "siglip")
 
     def build(seed):
         torch.manual_seed(seed)

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 import webdataset as wds
 
+from helpers.episodes import small_episode
 from motvla.core.files import LOCK_NAME, TEMP_RE, OutputLock, OutputLockedError, remove_temp_files, temp_path
 from motvla.data.formats import VQA_FORMAT, VQASample
 from motvla.data.shards import load_manifest, update_manifest, write_shards
@@ -361,11 +362,11 @@ def test_training_holds_its_checkpoint_directory(tmp_path):
 
 def _episodes(path: Path) -> None:
     """3 episodes of 4 frames (the small episodes of tests/test_nonfinite.py)."""
-    from tests.test_nonfinite import _episode
-
     from motvla.data.formats import EPISODE_FORMAT
 
-    write_shards(path, lambda i: _episode(i, T=4), 3, fmt=EPISODE_FORMAT, samples_per_shard=2, progress=False)
+    write_shards(
+        path, lambda i: small_episode(i, T=4), 3, fmt=EPISODE_FORMAT, samples_per_shard=2, progress=False
+    )
 
 
 def test_stats_are_refused_while_a_writer_holds_the_set(tmp_path):

@@ -6,6 +6,7 @@ import json
 import pytest
 
 from conftest import flat
+from helpers.grid import run_without_meteor, write_grid_data
 from motvla.cli import main
 from motvla.experiments.manipulation import collect, markdown, read_results, write
 from motvla.sim.intervals import newcombe, wilson
@@ -211,11 +212,9 @@ def test_table_run_end_to_end_from_real_rollouts_of_tiny_policies_and_resumes(tm
     """Two tasks x two methods, each trained 2 steps on synthetic demos and rolled out in ManiSkill on 2 seeds: the
     table and the figure are written from those rollouts, and a rerun runs nothing."""
     pytest.importorskip("mani_skill")
-    from tests.test_ablation import _grid_data, run_without_meteor
-
     from motvla.experiments.manipulation import TableRun
 
-    data = _grid_data(tmp_path / "data")
+    data = write_grid_data(tmp_path / "data")
     for env_id in ("PickCube-v1", "StackCube-v1"):
         (data / "maniskill" / env_id / "summary.json").write_text(
             "{}"
@@ -234,8 +233,10 @@ def test_table_run_end_to_end_from_real_rollouts_of_tiny_policies_and_resumes(tm
     for task in ("PickCube-v1", "StackCube-v1"):
         for m in ("MoTVLA", "DP"):
             c = t["tasks"][task][m]
-            assert c["episodes"] == 2 and c["errors"] == 0 and 0 <= c["success_once"] <= 1
+            assert c["episodes"] == 2 and c["errors"] == 0
             res = json.loads((tmp_path / "table" / task / f"eval-{m.lower()}" / "results.json").read_text())
+            # the cell is the rollouts' own rate: the episodes that succeeded at some step, of the two
+            assert c["success_once"] == sum(bool(e["success_once"]) for e in res[0]["per_episode"]) / 2
             assert [e["seed"] for e in res[0]["per_episode"]] == [1_000_000, 1_000_001]
             assert all(e["steps"] > 0 for e in res[0]["per_episode"])  # rolled out in the simulator
     md = (tmp_path / "table" / "table.md").read_text()

@@ -73,3 +73,29 @@ def test_scores_equal_pycocoevalcaps_pipeline_in_one_tokenizer_run(monkeypatch):
         want = _reference(TARGETS[src], PREDICTIONS[src])
         assert got[src] == pytest.approx(want, abs=1e-9), src
         assert 0 < want["bleu4"] < 1  # neither trivial nor perfect: the tokenisation decides the value
+
+
+def test_teacher_forced_slow_records_get_token_accuracy_but_no_text_metric():
+    """A teacher-forced slow record's decoded "prediction" of a model that copies its input is the target shifted
+    by one, which reads as the target once stripped: BLEU-4 1.0 at token accuracy 0.0 (what stage 1's output showed
+    for slow/shapes). Such records get token accuracy and exact match only; a fast source beside them keeps its
+    text metrics."""
+    from types import SimpleNamespace
+
+    from motvla.train.callbacks.reasoning_metrics import ReasoningMetrics
+
+    def record(source, **extra):
+        text = "there is a red cube left of the green cube"  # long enough for 4-grams: BLEU-4 1.0 when equal
+        return {"source": source, "key": "k", "prompt": "What is it?", "target": text, "prediction": text,
+                "correct": 0, "total": 9, "image": None, **extra}  # fmt: skip
+
+    logged = {}
+    module = SimpleNamespace(
+        val_records=[record("slow/shapes", teacher_forced=True, exact=False), record("shapes")],
+        log=lambda k, v, **kw: logged.__setitem__(k, v),
+    )
+    cb = ReasoningMetrics(meteor=False, table_rows=0, check_generalist=False)
+    cb._score(SimpleNamespace(sanity_checking=False, is_global_zero=True, logger=None), module, "val")
+    assert logged["val/slow/shapes/token_acc"] == 0.0 and logged["val/slow/shapes/exact_match"] == 0.0
+    assert not any(k.startswith("val/slow/shapes/") and k.endswith(("bleu4", "cider")) for k in logged)
+    assert logged["val/shapes/bleu4"] > 0.99  # the same text on a fast record is scored

@@ -17,6 +17,7 @@ import pytest
 import torch
 
 from conftest import make_trainer
+from helpers.episodes import small_episode
 from motvla.cli import main
 from motvla.data import EpisodeDataModule, Source, VQADataModule, write_shards
 from motvla.data.formats import EPISODE_FORMAT, VQA_FORMAT, BadSample, Episode
@@ -29,31 +30,8 @@ from motvla.train.ae_dp import ActionExpertDP
 from motvla.train.de_sft import DomainExpertSFT
 
 
-def _episode(i: int, T: int = 8, **arrays: np.ndarray) -> Episode:
-    """A small episode (robot state 5, privileged 6, actions 3); ``arrays`` replace its own."""
-    rng = np.random.default_rng(i)
-    kw = {
-        "rgb": rng.integers(0, 255, (T, 8, 8, 3), dtype=np.uint8),
-        "state": rng.normal(size=(T, 5)).astype(np.float32),
-        "actions": rng.normal(size=(T, 3)).astype(np.float32),
-        "privileged": rng.normal(size=(T, 6)).astype(np.float32),
-        **arrays,
-    }
-    return Episode(
-        key=f"ep-{i:04d}",
-        step=np.zeros(T, np.int64),
-        step_texts=["Move toward the red cube."],
-        task_prompts=["Pick up the red cube."],
-        env_id="PickCube-v1",
-        control_mode="pd_ee_delta_pos",
-        seed=i,
-        success=True,
-        **kw,
-    )
-
-
 def _write_episodes(path: Path, n: int = 6, stats: bool = True) -> Path:
-    write_shards(path, _episode, n, fmt=EPISODE_FORMAT, prefix="ep", samples_per_shard=2, progress=False)
+    write_shards(path, small_episode, n, fmt=EPISODE_FORMAT, prefix="ep", samples_per_shard=2, progress=False)
     if stats:
         compute_episode_stats(path, progress=False)
     return path
@@ -95,24 +73,24 @@ def _shard_of(path: Path, key: str) -> Path:
 @pytest.mark.parametrize("name", ["state", "actions", "privileged"])
 @pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
 def test_an_episode_with_a_non_finite_array_cannot_be_made(name, value):
-    good = _episode(0)
+    good = small_episode(0)
     a = getattr(good, name).copy()
     a[2, 1] = value
     with pytest.raises(
         BadSample, match=rf"{name} of episode 'ep-0000' holds 1 non-finite value.*{name}\[2, 1\]"
     ):
-        _episode(0, **{name: a})
+        small_episode(0, **{name: a})
 
 
 def test_a_non_finite_episode_is_not_written(tmp_path):
     """An array changed after the episode was made (as the feature cache adds ``hde``) is checked again on write."""
-    ep = _episode(1)
+    ep = small_episode(1)
     ep.actions[4, 0] = np.nan
     with pytest.raises(BadSample, match=r"actions of episode 'ep-0001'"):
         ep.to_wds()
 
     def make(i: int) -> Episode:
-        e = _episode(i)
+        e = small_episode(i)
         if i == 3:
             e.state[0, 0] = np.inf
         return e

@@ -20,11 +20,12 @@ def test_a_worker_reloads_only_for_another_loader(monkeypatch):
     LOADS.clear()
     a = partial(_load, "a.ckpt", n_action_steps=4)
     again = pickle.loads(pickle.dumps(a))  # each chunk arrives as a new, unpickled partial
-    assert par._chunk(a, "PickCube-v1", [1], {}) == {"policy": "a.ckpt", "n": 4}
-    assert par._chunk(again, "PickCube-v1", [2], {})["policy"] == "a.ckpt"
+    assert par.rollout_chunk(a, "PickCube-v1", [1], {}) == {"policy": "a.ckpt", "n": 4}
+    assert par.rollout_chunk(again, "PickCube-v1", [2], {})["policy"] == "a.ckpt"
     assert LOADS == ["a.ckpt"]  # loaded once for both chunks of the same checkpoint
     assert (
-        par._chunk(partial(_load, "b.ckpt", n_action_steps=4), "PickCube-v1", [1], {})["policy"] == "b.ckpt"
+        par.rollout_chunk(partial(_load, "b.ckpt", n_action_steps=4), "PickCube-v1", [1], {})["policy"]
+        == "b.ckpt"
     )
-    assert par._chunk(partial(_load, "b.ckpt", n_action_steps=8), "PickCube-v1", [1], {})["n"] == 8
+    assert par.rollout_chunk(partial(_load, "b.ckpt", n_action_steps=8), "PickCube-v1", [1], {})["n"] == 8
     assert LOADS == ["a.ckpt", "b.ckpt", "b.ckpt"]

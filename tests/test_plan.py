@@ -77,7 +77,7 @@ def test_stage_2_plan_counts_the_action_expert_the_stage_builds(capsys):
     import torch
 
     from motvla.model.action_expert import ActionExpert, ActionExpertConfig
-    from motvla.train.plan import STAGE2_DATA_DEFAULTS, _stage2_backbone, count_stage2
+    from motvla.train.plan import STAGE2_DATA_DEFAULTS, count_stage2, stage2_backbone
 
     cfg = load_stage([str(ROOT / "stages" / "ae_dp_14b.yaml")])  # batch_size 64
     main(
@@ -94,7 +94,7 @@ def test_stage_2_plan_counts_the_action_expert_the_stage_builds(capsys):
     )
     out = {64: json.loads(capsys.readouterr().out)}
     args = cfg["model"]["init_args"]
-    m32, _ = count_stage2(args, cfg["data"]["init_args"], _stage2_backbone(args, "7b"), 32)
+    m32, _ = count_stage2(args, cfg["data"]["init_args"], stage2_backbone(args, "7b"), 32)
     expert = dict(cfg["model"]["init_args"]["expert"])
     with torch.device("meta"):
         built = ActionExpert(ActionExpertConfig(

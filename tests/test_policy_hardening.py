@@ -47,7 +47,7 @@ def _policy(backbone=None) -> Policy:
     if backbone is not None:
         kw = {"hde": "online", "backbone": backbone, "task_prompts": ["Pick up the red cube."],
               "image_size": backbone.config.vision.image_size}  # fmt: skip
-    return Policy(expert, scheduler_config=SCHED, normalization={"state": _stats(5), "actions": _stats(4)},
+    return Policy.build(expert, scheduler=SCHED, normalization={"state": _stats(5), "actions": _stats(4)},
                   state_keys=["state"], num_inference_steps=2, n_action_steps=3, **kw)  # fmt: skip
 
 
@@ -117,7 +117,7 @@ def test_a_dimension_the_demos_hardly_move_may_move_by_the_range_floor():
 
     p = _policy()
     narrow = {"min": [-0.023] * 5, "max": [0.0086] * 5, "mean": [0.0] * 5, "std": [0.01] * 5}
-    p = Policy(p.expert, scheduler_config=SCHED, normalization={"state": narrow, "actions": _stats(4)},
+    p = Policy.build(p.expert, scheduler=SCHED, normalization={"state": narrow, "actions": _stats(4)},
                state_keys=["state"], hde="none", num_inference_steps=2, n_action_steps=3)  # fmt: skip
     assert np.isfinite(p.act({"state": np.full(5, 0.206, np.float32)})).all()
     p.reset()
@@ -344,7 +344,7 @@ def test_an_export_replaces_an_earlier_export_whole_and_refuses_any_other_direct
     (other / "keep.txt").write_text("mine")
     with pytest.raises(SystemExit) as e:
         main(["export", "--ckpt", str(stage1), "--out", str(other)])
-    assert e.value.code == 2 and "is not an earlier motvla export" in capsys.readouterr().err
+    assert e.value.code == 2 and "is not an earlier output of motvla export" in capsys.readouterr().err
     assert sorted(os.listdir(other)) == ["keep.txt"] and sorted(os.listdir(tmp_path)) == ["notes", "out"]
 
 

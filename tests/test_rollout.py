@@ -4,36 +4,15 @@ import numpy as np
 import pytest
 import torch
 
-from motvla.inference.policy import Policy
-from motvla.model.action_expert import ActionExpert, ActionExpertConfig
+from helpers.serving import untrained_pickcube_policy
 from motvla.sim.demos import EVAL_SEED_START
-from motvla.sim.rollout import eval_seeds, rollout
+from motvla.sim.rollout import ScriptedSpec, eval_seeds, rollout
 
 pytestmark = pytest.mark.sim
 
 
-def _stats(d, lo=-1.0, hi=1.0):
-    return {"min": [lo] * d, "max": [hi] * d, "mean": [0.0] * d, "std": [1.0] * d}
-
-
-def _untrained_policy(use_images=True, **kw):
-    """A real Policy around an untrained action expert with PickCube's dimensions (no backbone: hde none)."""
-    torch.manual_seed(0)
-    cfg = ActionExpertConfig(action_dim=4, state_dim=25, action_horizon=8, obs_horizon=2, use_images=use_images,
-                             image_size=64, width=32, depth=1, heads=2)  # fmt: skip
-    expert = ActionExpert(cfg)
-    with torch.no_grad():
-        for p in expert.parameters():
-            p.add_(torch.randn_like(p) * 0.02)  # move off the zero init so actions vary
-    return Policy(expert, scheduler_config={"num_train_timesteps": 100, "beta_schedule": "squaredcos_cap_v2",
-                                            "prediction_type": "epsilon", "clip_sample": True},
-                  normalization={"state": _stats(25, -3, 3), "actions": _stats(4)}, state_keys=["state"],
-                  hde="none", control_mode="pd_ee_delta_pos", image_size=64, num_inference_steps=2,
-                  n_action_steps=4, **kw)  # fmt: skip
-
-
 def test_rollout_of_a_real_policy_reports_per_episode_metrics():
-    policy = _untrained_policy()
+    policy = untrained_pickcube_policy()
     res = rollout(policy, "PickCube-v1", eval_seeds(2), max_steps=12, video_episodes=1, progress=False)
     assert res["episodes"] == 2 and res["errors"] == 0
     assert [e["seed"] for e in res["per_episode"]] == [EVAL_SEED_START, EVAL_SEED_START + 1]
@@ -51,8 +30,9 @@ def test_rollout_of_a_real_policy_reports_per_episode_metrics():
 class _Scripted:
     """A policy that outputs fixed actions (tests the loop's handling of what a policy may return)."""
 
-    image_size = 64
-    control_mode = "pd_ee_delta_pos"
+    spec = ScriptedSpec(image_size=64, control_mode="pd_ee_delta_pos")
+    reasoning = None
+    choices = ()
 
     def __init__(self, action):
         self.action = np.asarray(action, np.float32)
@@ -101,7 +81,7 @@ def test_a_crashed_env_or_failed_render_fails_one_episode_only():
             env.unwrapped._get_obs_sensor_data = broken
         return env
 
-    policy = _untrained_policy()
+    policy = untrained_pickcube_policy()
     res = rollout(policy, "PickCube-v1", eval_seeds(3), max_steps=6, progress=False, make=flaky_make)
     errs = [e["error"] for e in res["per_episode"]]
     assert "simulated crash" in errs[0]  # reported, env rebuilt
@@ -111,7 +91,7 @@ def test_a_crashed_env_or_failed_render_fails_one_episode_only():
 
 
 def test_policy_without_image_window_renders_only_to_reason():
-    policy = _untrained_policy(use_images=False)
+    policy = untrained_pickcube_policy(use_images=False)
     policy.reset()
     assert not policy.needs_image()  # no reasoning (hde none) and no image window: never renders
     res = rollout(policy, "PickCube-v1", eval_seeds(1), max_steps=8, progress=False)
@@ -133,12 +113,12 @@ def test_parallel_rollout_gives_the_episodes_of_one_process():
     torch.set_num_threads(1)  # the workers' setting below: the same float reductions
     try:
         one = rollout(
-            _untrained_policy(), "PickCube-v1", seeds, max_steps=16, video_episodes=1, progress=False
+            untrained_pickcube_policy(), "PickCube-v1", seeds, max_steps=16, video_episodes=1, progress=False
         )
     finally:
         torch.set_num_threads(threads)
-    two = parallel_rollout(_untrained_policy, "PickCube-v1", seeds, workers=2, threads=1, max_steps=16,
-                           video_episodes=1, progress=False)  # fmt: skip
+    two = parallel_rollout(untrained_pickcube_policy, "PickCube-v1", seeds, workers=2, threads=1,
+                           max_steps=16, video_episodes=1, progress=False)  # fmt: skip
     assert len(chunks(seeds, 2)) == 4  # one episode per chunk here: both workers take several
     assert two["per_episode"] == one["per_episode"]
     assert {k: two[k] for k in ("episodes", "success_once", "success_at_end", "errors", "env_steps")} == {

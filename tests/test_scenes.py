@@ -4,8 +4,8 @@ motion steps, the layouts against a live ManiSkill environment."""
 import numpy as np
 import pytest
 
+from helpers.episodes import privileged_state, scene_episode
 from motvla.data import Source, VQADataModule
-from motvla.data.formats import Episode
 from motvla.data.robot_vqa import write_robot_vqa, write_scene_vqa
 from motvla.data.scenes import (
     LAYOUTS,
@@ -18,34 +18,22 @@ from motvla.data.scenes import (
 )
 from motvla.data.shards import load_manifest, write_shards
 from motvla.model.prompting import META_TEMPLATE
-from motvla.sim.tasks import TASKS, task
-
-
-def _priv(env_id, tcp, objects, gap=0.08, grasped=0.0):
-    """A privileged state of ``env_id`` with the TCP and object positions given (identity orientations)."""
-    lay = LAYOUTS[env_id]
-    p = np.zeros(lay.width, np.float32)
-    p[lay.qpos.start + 7 : lay.qpos.start + 9] = gap / 2
-    p[lay.tcp_pose.start : lay.tcp_pose.start + 3] = tcp
-    for name, xyz in objects.items():
-        s = lay.objects[name]
-        p[s.start : s.start + 3] = xyz
-        p[s.start + 3] = 1.0
-    if lay.is_grasped is not None:
-        p[lay.is_grasped] = grasped
-    return p
+from motvla.sim.tasks import TASKS
 
 
 def test_facts_come_from_the_privileged_state():
     # PickCube: the cube on the table below an open gripper
-    sc = Scene.from_state("PickCube-v1", _priv("PickCube-v1", (0, 0, 0.2), {"red cube": (0, 0, 0.02)}))
+    sc = Scene.from_state(
+        "PickCube-v1", privileged_state("PickCube-v1", (0, 0, 0.2), {"red cube": (0, 0, 0.02)})
+    )
     assert sc.gripper == "open" and sc.support("red cube") == "table"
     answers = {k: a for k, _, a, _ in scene_questions(sc)}
     assert answers["to_gripper/red cube"] == "It is below the gripper."
     assert answers["colour"] == "It is red." and answers["count"] == "One."
     # PickCube's own is_grasped flag, the cube lifted with it
     sc = Scene.from_state(
-        "PickCube-v1", _priv("PickCube-v1", (0, 0, 0.1), {"red cube": (0, 0, 0.1)}, gap=0.04, grasped=1.0)
+        "PickCube-v1",
+        privileged_state("PickCube-v1", (0, 0, 0.1), {"red cube": (0, 0, 0.1)}, gap=0.04, grasped=1.0),
     )
     answers = {k: a for k, _, a, _ in scene_questions(sc)}
     assert answers["gripper"] == "The gripper is holding the red cube."
@@ -53,14 +41,14 @@ def test_facts_come_from_the_privileged_state():
     assert answers["to_gripper/red cube"] == "It is in the gripper."
     # StackCube (no is_grasped flag): fingers closed on the red cube, which sits on the green one
     stack = {"red cube": (0.1, 0.0, 0.06), "green cube": (0.1, 0.0, 0.02)}
-    sc = Scene.from_state("StackCube-v1", _priv("StackCube-v1", (0.1, 0.0, 0.06), stack, gap=0.04))
+    sc = Scene.from_state("StackCube-v1", privileged_state("StackCube-v1", (0.1, 0.0, 0.06), stack, gap=0.04))
     answers = {k: a for k, _, a, _ in scene_questions(sc)}
     assert sc.gripper == "holding" and answers["support/red cube"] == "It is on the green cube."
     assert answers["to_object/red cube"] == "It is on top of the green cube."
     assert answers["objects"] == "A red cube and a green cube." and answers["count"] == "Two."
     # closed on nothing
     apart = {"red cube": (0.1, 0.1, 0.02), "green cube": (0.1, -0.1, 0.02)}
-    sc = Scene.from_state("StackCube-v1", _priv("StackCube-v1", (0.1, 0.1, 0.2), apart, gap=0.0))
+    sc = Scene.from_state("StackCube-v1", privileged_state("StackCube-v1", (0.1, 0.1, 0.2), apart, gap=0.0))
     assert sc.gripper == "closed"
     answers = {k: a for k, _, a, _ in scene_questions(sc)}
     assert answers["to_object/red cube"] == "It is to the left of the green cube."  # +y is the robot's left
@@ -70,7 +58,9 @@ def test_scene_vector_is_the_privileged_state_in_decimetres():
     f = {name: i for i, name in enumerate(SCENE_FIELDS)}
     sc = Scene.from_state(
         "PickCube-v1",
-        _priv("PickCube-v1", (0.05, 0.0, 0.1), {"red cube": (0.0, 0.02, 0.1)}, gap=0.04, grasped=1.0),
+        privileged_state(
+            "PickCube-v1", (0.05, 0.0, 0.1), {"red cube": (0.0, 0.02, 0.1)}, gap=0.04, grasped=1.0
+        ),
     )
     v = scene_vector(sc)
     assert v.shape == (len(SCENE_FIELDS),) and v.dtype == np.float32
@@ -82,7 +72,9 @@ def test_scene_vector_is_the_privileged_state_in_decimetres():
     green = [i for n, i in f.items() if n.startswith("green cube")]
     assert np.isnan(v[green]).all() and np.isfinite(np.delete(v, green)).all()  # PickCube has no green cube
     apart = {"red cube": (0.1, 0.1, 0.02), "green cube": (0.1, -0.1, 0.02)}
-    v = scene_vector(Scene.from_state("StackCube-v1", _priv("StackCube-v1", (0.1, 0.1, 0.2), apart, gap=0.0)))
+    v = scene_vector(
+        Scene.from_state("StackCube-v1", privileged_state("StackCube-v1", (0.1, 0.1, 0.2), apart, gap=0.0))
+    )
     assert np.isfinite(v).all() and v[f["green cube - gripper y"]] == pytest.approx(-2.0)
     assert v[f["holding"]] == 0.0 and v[f["green cube height"]] == pytest.approx(0.0, abs=1e-6)
 
@@ -101,40 +93,8 @@ def test_a_state_of_another_width_is_refused():
         Scene.from_state("PegInsertionSide-v1", np.zeros(48, np.float32))
 
 
-def _episode(env_id, seed, T=12):
-    rng = np.random.default_rng(seed)
-    spec = task(env_id)
-    names = list(LAYOUTS[env_id].objects)
-    priv = np.stack(
-        [
-            _priv(
-                env_id,
-                rng.uniform(-0.1, 0.2, 3),
-                {n: rng.uniform(-0.1, 0.1, 3) for n in names},
-                gap=float(rng.uniform(0, 0.08)),
-                grasped=float(rng.random() < 0.5),
-            )
-            for _ in range(T)
-        ]
-    )
-    return Episode(
-        key=f"{env_id}-seed{seed:07d}",
-        rgb=rng.integers(0, 255, (T, 32, 32, 3), dtype=np.uint8),
-        state=rng.normal(size=(T, 25)).astype(np.float32),
-        actions=rng.normal(size=(T, 4)).astype(np.float32),
-        step=np.sort(rng.integers(0, len(spec.steps), T)),
-        step_texts=list(spec.steps),
-        task_prompts=list(spec.prompts),
-        env_id=env_id,
-        control_mode=spec.control_mode,
-        seed=seed,
-        success=True,
-        privileged=priv,
-    )
-
-
 def test_samples_regenerate_bit_for_bit_and_vary_their_phrasing():
-    ep = _episode("StackCube-v1", 3, T=40)
+    ep = scene_episode("StackCube-v1", 3, T=40)
     a, b = list(episode_scene_samples(ep, 2)), list(episode_scene_samples(ep, 2))
     assert [(s.key, s.prompt, s.answer) for s in a] == [(s.key, s.prompt, s.answer) for s in b]
     assert len(a) == 2 * 20 and len({s.key for s in a}) == len(a)
@@ -147,7 +107,7 @@ def sets(tmp_path_factory):
     """An episode set of both tasks, its robot VQA (motion steps) and its scene descriptions, as the data commands
     write them."""
     root = tmp_path_factory.mktemp("scenes")
-    eps = [_episode(e, s) for e in ("PickCube-v1", "StackCube-v1") for s in range(3)]
+    eps = [scene_episode(e, s) for e in ("PickCube-v1", "StackCube-v1") for s in range(3)]
     write_shards(root / "episodes", lambda i: eps[i], len(eps), fmt="motvla.episode", samples_per_shard=4,
                  progress=False)  # fmt: skip
     write_robot_vqa(root / "episodes", root / "vqa", 2, [0], progress=False)

@@ -15,40 +15,10 @@ import numpy as np
 import pytest
 import torch
 
+from helpers.serving import openpi_client, served_observations, served_policy, untrained_pickcube_policy
 from motvla.inference.policy import Policy
-from motvla.model.action_expert import ActionExpert, ActionExpertConfig
 from motvla.serving import PolicyServer, RemotePolicy, ServerError, ServerThread
 from motvla.serving.protocol import ProtocolError, packb, unpackb
-
-SCHED = {"num_train_timesteps": 100, "beta_schedule": "squaredcos_cap_v2", "prediction_type": "epsilon",
-         "clip_sample": True}  # fmt: skip
-
-
-def _stats(d, lo=-1.0, hi=1.0):
-    return {"min": [lo] * d, "max": [hi] * d, "mean": [0.0] * d, "std": [1.0] * d}
-
-
-def _policy(backbone=None, **kw):
-    """A real Policy around an untrained action expert (moved off its zero init, so that actions vary)."""
-    torch.manual_seed(0)
-    hde_dim = backbone.config.hidden_size if backbone is not None else None
-    cfg = ActionExpertConfig(action_dim=4, state_dim=25, action_horizon=8, obs_horizon=2, use_images=True,
-                             image_size=32, width=32, depth=1, heads=2, hde_dim=hde_dim)  # fmt: skip
-    expert = ActionExpert(cfg)
-    with torch.no_grad():
-        for p in expert.parameters():
-            p.add_(torch.randn_like(p) * 0.02)
-    return Policy(expert, scheduler_config=SCHED, normalization={"state": _stats(25, -3, 3), "actions": _stats(4)},
-                  state_keys=["state"], hde="online" if backbone is not None else "none", backbone=backbone,
-                  task_prompts=["Pick up the red cube."] if backbone is not None else None,
-                  control_mode="pd_ee_delta_pos", env_id="PickCube-v1", image_size=32, num_inference_steps=2,
-                  n_action_steps=4, **kw)  # fmt: skip
-
-
-def _observations(n, seed=0):
-    rng = np.random.default_rng(seed)
-    return [{"state": rng.normal(size=25).astype(np.float32), "rgb": rng.integers(0, 255, (32, 32, 3), np.uint8)}
-            for _ in range(n)]  # fmt: skip
 
 
 def _local_actions(policy, obs, seed, prompt=None):
@@ -59,17 +29,11 @@ def _local_actions(policy, obs, seed, prompt=None):
 
 @pytest.fixture(scope="module")
 def policy():
-    return _policy()
-
-
-def _openpi(url, **kw):
-    from openpi_client.websocket_client_policy import WebsocketClientPolicy
-
-    return WebsocketClientPolicy(host=url, **kw)
+    return served_policy()
 
 
 def test_both_clients_get_the_local_policys_actions(policy):
-    obs = _observations(10)
+    obs = served_observations(10)
     want = _local_actions(policy, obs, seed=3)
     with ServerThread(PolicyServer(policy, port=0)) as url:
         with RemotePolicy(url) as ours:
@@ -78,7 +42,8 @@ def test_both_clients_get_the_local_policys_actions(policy):
             got = np.stack([ours.act(o) for o in obs])
             np.testing.assert_array_equal(got, want)
             assert ours.last_reply["t"] == 10 and ours.last_reply["server_timing"]["infer_ms"] > 0
-        theirs = _openpi(url)  # openpi's own client, unchanged: observation dicts in, `actions` chunks out
+        # openpi's own client, unchanged: observation dicts in, `actions` chunks out
+        theirs = openpi_client(url)
         meta = theirs.get_server_metadata()
         assert meta["protocol"] == "openpi-websocket-msgpack" and meta["action_horizon"] == 8
         replies = [theirs.infer(o) for o in obs]  # a new connection: a new episode with the default seed 0
@@ -92,9 +57,9 @@ def test_both_clients_get_the_local_policys_actions(policy):
 
 
 def test_bad_requests_are_named_and_the_server_goes_on(policy):
-    obs = _observations(2)
+    obs = served_observations(2)
     with ServerThread(PolicyServer(policy, port=0)) as url:
-        c = _openpi(url)
+        c = openpi_client(url)
         bad = [
             ({"state": obs[0]["state"][:3], "rgb": obs[0]["rgb"]}, "'state' has 3 values"),
             (
@@ -135,9 +100,9 @@ def test_a_wrong_or_missing_token_is_refused_before_any_model_work(policy):
         from websockets.exceptions import InvalidStatus
 
         with pytest.raises(InvalidStatus, match="401"):
-            _openpi(url, api_key="wrong")
+            openpi_client(url, api_key="wrong")
         assert calls == []
-        assert _openpi(url, api_key="s3cret").infer(_observations(1)[0])["actions"].shape[1] == 4
+        assert openpi_client(url, api_key="s3cret").infer(served_observations(1)[0])["actions"].shape[1] == 4
         with RemotePolicy(url, token="s3cret") as c:
             c.reset()
         health = urllib.request.urlopen(url.replace("ws://", "http://") + "/healthz", timeout=10)
@@ -148,15 +113,15 @@ def test_an_oversize_message_closes_that_connection_only(policy):
     from websockets.exceptions import ConnectionClosed
 
     with ServerThread(PolicyServer(policy, port=0, max_message_bytes=64 << 10)) as url:
-        big, small = _openpi(url), _openpi(url)
+        big, small = openpi_client(url), openpi_client(url)
         with pytest.raises(ConnectionClosed) as e:
             big.infer({"state": np.zeros(25, np.float32), "rgb": np.zeros((200, 200, 3), np.uint8)})
         assert e.value.rcvd.code == 1009  # message too big
-        assert small.infer(_observations(1)[0])["actions"].shape == (4, 4)
+        assert small.infer(served_observations(1)[0])["actions"].shape == (4, 4)
 
 
 def test_concurrent_clients_keep_their_own_episodes_and_a_dropped_one_disturbs_none(policy):
-    runs = {s: _observations(8, seed=s) for s in (1, 2, 3)}
+    runs = {s: served_observations(8, seed=s) for s in (1, 2, 3)}
     want = {s: _local_actions(policy, o, seed=s) for s, o in runs.items()}
     server = PolicyServer(policy, port=0)
     with ServerThread(server) as url:
@@ -171,7 +136,7 @@ def test_concurrent_clients_keep_their_own_episodes_and_a_dropped_one_disturbs_n
                 errors.append(e)
 
         def dropper():  # sends a request and goes away before the reply
-            c = _openpi(url)
+            c = openpi_client(url)
             c._ws.send(packb(runs[1][0]))
             c._ws.close()
 
@@ -194,12 +159,12 @@ def test_concurrent_clients_keep_their_own_episodes_and_a_dropped_one_disturbs_n
 
 
 def test_prompt_reset_key_mapping_and_chw_images(policy):
-    obs = _observations(3)
+    obs = served_observations(3)
     server = PolicyServer(
         policy, port=0, keys={"observation.state": "state", "observation.images.base": "rgb"}
     )
     with ServerThread(server) as url:
-        c = _openpi(url)
+        c = openpi_client(url)
         lerobot = [{"observation.state": o["state"], "observation.images.base": o["rgb"].transpose(2, 0, 1)}
                    for o in obs]  # fmt: skip
         got = np.stack([c.infer(o)["actions"][0] for o in lerobot])
@@ -216,8 +181,8 @@ def test_reasoning_and_dialogue_through_the_server():
 
     torch.manual_seed(0)
     backbone = MoTVLA.from_preset("debug").eval()
-    policy = _policy(backbone)
-    obs = _observations(5)
+    policy = served_policy(backbone)
+    obs = served_observations(5)
     local = policy.fork()
     local.reset(seed=0)
     want = np.stack([local.act(o) for o in obs])
@@ -261,7 +226,7 @@ def test_the_serve_command_stops_cleanly_on_sigterm(tmp_path):
     """``motvla serve`` in its own process: it answers /healthz, a client plays it, and SIGTERM stops it (exit 0)."""
     from motvla.inference.export import save_policy
 
-    policy = _policy()
+    policy = served_policy()
     d = save_policy(policy, tmp_path / "policy")
     assert not Policy.from_checkpoint(d).expert.training  # loads back without Lightning
     proc = subprocess.Popen([sys.executable, "-m", "motvla.cli", "serve", "--checkpoint", str(d), "--port", "0"],
@@ -276,8 +241,8 @@ def test_the_serve_command_stops_cleanly_on_sigterm(tmp_path):
         url = "ws://" + line.split("ws://")[1].split()[0]
         with RemotePolicy(url) as c:
             c.reset(seed=3)
-            got = np.stack([c.act(o) for o in _observations(4)])
-        np.testing.assert_array_equal(got, _local_actions(policy, _observations(4), seed=3))
+            got = np.stack([c.act(o) for o in served_observations(4)])
+        np.testing.assert_array_equal(got, _local_actions(policy, served_observations(4), seed=3))
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(30) == 0
         assert "stopped" in proc.stdout.read()
@@ -296,12 +261,10 @@ def test_a_served_policy_plays_pickcube_exactly_as_the_local_one(tmp_path):
     policy on the same seeds (the frames differ as soon as one action does)."""
     import json
 
-    from tests.test_rollout import _untrained_policy
-
     from motvla.cli.evaluate import evaluate
     from motvla.sim.rollout import eval_seeds, rollout
 
-    policy = _untrained_policy(env_id="PickCube-v1")
+    policy = untrained_pickcube_policy(env_id="PickCube-v1")
     seeds = eval_seeds(2)
     local = rollout(policy.fork(), "PickCube-v1", seeds, max_steps=12, video_episodes=2, progress=False)
     with ServerThread(PolicyServer(policy, port=0)) as url:

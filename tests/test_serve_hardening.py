@@ -18,8 +18,8 @@ import tracemalloc
 import numpy as np
 import pytest
 import torch
-from tests.test_serve import _observations, _openpi, _policy
 
+from helpers.serving import openpi_client, served_observations, served_policy
 from motvla.serving import PolicyServer, RemotePolicy, ServerError, ServerThread
 from motvla.serving.protocol import ProtocolError, packb, unpackb
 
@@ -28,7 +28,7 @@ TOKEN = "s3cret-Token_1"
 
 @pytest.fixture(scope="module")
 def policy():
-    return _policy()
+    return served_policy()
 
 
 def _nested_empty_arrays(n_bytes: int) -> bytes:
@@ -154,7 +154,7 @@ def test_another_clients_p99_step_stays_within_2x_while_one_sends_nested_empty_a
     import subprocess
     import sys
 
-    obs = _observations(48)  # 12 of the 48 steps plan a chunk
+    obs = served_observations(48)  # 12 of the 48 steps plan a chunk
     with ServerThread(PolicyServer(policy, port=0)) as url, RemotePolicy(url) as victim:
         _p99_ms(victim, obs, 30)  # warm-up
         attacker = subprocess.Popen([sys.executable, "-c", _ATTACKER, url, str(1 << 20)], stdin=subprocess.PIPE,
@@ -228,7 +228,7 @@ def test_a_client_that_sends_without_reading_parks_a_few_messages_not_a_queue_of
 
 
 def test_connections_beyond_max_connections_get_503_and_the_served_ones_go_on(policy):
-    obs = _observations(2)
+    obs = served_observations(2)
     server = PolicyServer(policy, port=0, max_connections=2)
     with ServerThread(server) as url:
         a, b = RemotePolicy(url), RemotePolicy(url)
@@ -313,7 +313,7 @@ def test_evaluate_names_a_missing_server_or_a_wrong_token_in_one_line(policy, ca
 
 
 def test_a_server_gone_mid_session_is_a_named_error(policy):
-    obs = _observations(1)[0]
+    obs = served_observations(1)[0]
     with ServerThread(PolicyServer(policy, port=0)) as url:
         c = RemotePolicy(url)
         c.reset()
@@ -330,13 +330,13 @@ def reasoning_policy():
     from motvla import MoTVLA
 
     torch.manual_seed(0)
-    return _policy(MoTVLA.from_preset("debug").eval())
+    return served_policy(MoTVLA.from_preset("debug").eval())
 
 
 def test_a_state_or_image_of_the_right_size_but_the_wrong_shape_is_refused_by_name(reasoning_policy):
-    o = _observations(1)[0]
+    o = served_observations(1)[0]
     with ServerThread(PolicyServer(reasoning_policy, port=0)) as url:
-        c = _openpi(url)
+        c = openpi_client(url)
         for state in (o["state"].reshape(5, 5), o["state"][None]):  # 25 values, not a (25,) state
             with pytest.raises(RuntimeError, match=r"'state' must be 1-D, shape \(25,\)"):
                 c.infer({"state": state, "rgb": o["rgb"]})
@@ -363,13 +363,13 @@ def test_a_state_or_image_of_the_right_size_but_the_wrong_shape_is_refused_by_na
 
 
 def test_a_policy_producing_nan_gets_an_error_reply_and_the_server_goes_on():
-    broken = _policy()
+    broken = served_policy()
     with torch.no_grad():
         for p in broken.expert.parameters():
             p.fill_(float("nan"))
-    o = _observations(1)[0]
+    o = served_observations(1)[0]
     with ServerThread(PolicyServer(broken, port=0)) as url:
-        ours, theirs = RemotePolicy(url), _openpi(url)
+        ours, theirs = RemotePolicy(url), openpi_client(url)
         ours.reset()
         with pytest.raises(ServerError, match=r"non-finite|NaN"):
             ours.act(o)

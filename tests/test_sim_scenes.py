@@ -83,8 +83,11 @@ def test_distractor_demos_record_the_scene_and_the_rollout_builds_it(tmp_path):
         made.append(kw.get("distractors", 0))
         return make_env(env_id, **kw)
 
+    from motvla.sim.rollout import ScriptedSpec
+
     class Still:
-        scene = manifest["scene"]
+        spec = ScriptedSpec(scene=manifest["scene"])
+        reasoning, choices = None, ()
 
         def reset(self, seed=None):
             pass
@@ -99,9 +102,7 @@ def test_distractor_demos_record_the_scene_and_the_rollout_builds_it(tmp_path):
     assert made == [2] and res["episodes"] == 1 and res["errors"] == 0
 
     class ReadsStackCubesExtra(Still):
-        def __init__(self):
-            self.state_keys = ("state", "extra")
-            self.extra_layout = {"keys": ["tcp_pose"], "dims": [7]}
+        spec = ScriptedSpec(scene=manifest["scene"], extra_layout={"keys": ["tcp_pose"], "dims": [7]})
 
     with pytest.raises(ValueError, match="image-mode extra laid out as"):
         rollout(ReadsStackCubesExtra(), "PickCube-v1", [1_000_000], max_steps=2, progress=False)
@@ -189,11 +190,13 @@ def test_choice_demo_names_its_target_and_takes_that_cube_to_the_goal():
 
 
 def test_steered_rollout_names_the_target_and_scores_the_named_cube():
-    from motvla.sim.rollout import format_results, rollout
+    from motvla.sim.rollout import ScriptedSpec, format_results, rollout
 
     prompts = []
 
     class Still:
+        spec, reasoning, choices = ScriptedSpec(), None, ()
+
         def reset(self, task_prompt=None, seed=None):
             prompts.append(task_prompt)
 

@@ -16,9 +16,9 @@ import time
 from pathlib import Path
 
 import pytest
-from tests.test_nonfinite import _episode as small_episode
 
 from conftest import make_trainer
+from helpers.episodes import small_episode
 from motvla.cli import main
 from motvla.cli.config_checks import UnresolvedInterpolation, check_unresolved
 from motvla.data import EpisodeDataModule, Source, VQADataModule, write_shards

@@ -10,6 +10,8 @@ work).
 A mistake a user can make (a bad path, a corrupt or wrong-stage checkpoint, a missing renderer or extra, a
 bad value) prints one line ``motvla <command>: error: ...`` with the fix and exits 2; ``MOTVLA_DEBUG=1``
 shows the traceback instead. Nothing heavy is imported to print ``--help``.
+
+May import: every motvla package (it is the top of the layout). Must never be imported by any of them.
 """
 
 from __future__ import annotations
@@ -20,6 +22,25 @@ import sys
 from pathlib import Path
 
 LIGHTNING_SUBCOMMANDS = ("fit", "validate", "test", "predict")
+
+BENIGN_WARNINGS = (
+    # Lightning, once per loader: the shard streams define __len__ as the epoch length they were given
+    # (samples_per_epoch), and each worker reads its own shards, so the length is exact
+    r".*IterableDataset.*has `__len__` defined.*",
+    # numpy, on importing torch's / scipy's float info on some CPUs: the subnormals it reports are never used here
+    r".*The value of the smallest subnormal for <class 'numpy.float.*'> type is zero.*",
+)
+"""Third-party warnings that say nothing about a motvla run (each says why); the CLI filters them so that what
+is left is worth reading. ``MOTVLA_ALL_WARNINGS=1`` shows them."""
+
+
+def quiet_benign_warnings() -> None:
+    import warnings
+
+    if os.environ.get("MOTVLA_ALL_WARNINGS"):
+        return
+    for message in BENIGN_WARNINGS:
+        warnings.filterwarnings("ignore", message=message)
 
 
 def _commands() -> dict:
@@ -164,6 +185,21 @@ def lightning_cli(args: list[str] | None) -> None:
             config = self.config[self.subcommand] if self.subcommand else self.config
             check_unresolved(config.as_dict())
             self._cpu_precision(config)
+
+        def _instantiate_trainer(self, config, callbacks):
+            """The step-counted progress bar (:class:`motvla.train.callbacks.progress.StepProgressBar`) in place of
+            Lightning's default, unless the bar is off or a stage file names one."""
+            from lightning.pytorch.callbacks import ProgressBar
+
+            from motvla.train.callbacks.progress import StepProgressBar
+
+            given = config.get("callbacks") or []
+            given = given if isinstance(given, list) else [given]
+            if config.get("enable_progress_bar", True) is not False and not any(
+                isinstance(c, ProgressBar) for c in [*given, *callbacks]
+            ):
+                callbacks = [*callbacks, StepProgressBar()]
+            return super()._instantiate_trainer(config, callbacks)
 
         def _cpu_precision(self, config) -> None:
             """bf16 autocast on a CPU without native bf16 is 10-40x slower than fp32 for a stage-1 step: such a
@@ -335,6 +371,7 @@ def _call(ns, name: str, spec) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     explicit = argv is not None
+    quiet_benign_warnings()
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in LIGHTNING_SUBCOMMANDS:
         import torch

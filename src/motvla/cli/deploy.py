@@ -367,18 +367,20 @@ def act(
     policy = Policy.from_checkpoint(checkpoint, seed=seed)
     observation: dict[str, Any] = {}
     given = {"state": state, **(obs or {})}
-    unknown = sorted(set(given) - set(policy.state_keys))
+    unknown = sorted(set(given) - set(policy.spec.state_keys))
     if unknown:
-        raise ValueError(f"this policy reads {policy.state_keys}; it has no {unknown}")
-    for k in policy.state_keys:
+        raise ValueError(f"this policy reads {policy.spec.state_keys}; it has no {unknown}")
+    for k in policy.spec.state_keys:
         if given.get(k) is None:
             flag = "--state" if k == "state" else f"--obs '{{{k}: FILE.npy}}'"
             raise ValueError(f"this policy reads {k!r} ({policy.state_norm[k].dim} values): pass {flag}")
         observation[k] = _vector(given[k], k)
     if image:
-        observation["rgb"] = _read_image(image, policy.image_size if resize else None)
+        observation["rgb"] = _read_image(image, policy.spec.image_size if resize else None)
     elif policy.needs_image():
-        raise ValueError(f"this policy needs a camera frame ({policy.image_size} px): pass --image FRAME.png")
+        raise ValueError(
+            f"this policy needs a camera frame ({policy.spec.image_size} px): pass --image FRAME.png"
+        )
     policy.reset(task_prompt=prompt, seed=seed)
     try:
         for _ in range(steps):
@@ -387,7 +389,7 @@ def act(
         raise ValueError(f"{e} (from --image / --state / --obs)") from e
     out = {"checkpoint": checkpoint, "prompt": policy.task_prompt, "reasoning": policy.reasoning,
            "action": action.tolist(), "chunk": policy.last_chunk.tolist(),
-           "n_action_steps": policy.n_action_steps, "control_mode": policy.control_mode}  # fmt: skip
+           "n_action_steps": policy.spec.n_action_steps, "control_mode": policy.spec.control_mode}  # fmt: skip
     if json_out:
         print(json.dumps(out))
         return out
@@ -395,8 +397,8 @@ def act(
     print(
         f"reasoning: {out['reasoning'] if out['reasoning'] is not None else '(none: this policy does not reason)'}"
     )
-    print(f"chunk ({len(out['chunk'])} x {len(out['action'])}, {policy.control_mode}; the first "
-          f"{policy.n_action_steps} are executed):")  # fmt: skip
+    print(f"chunk ({len(out['chunk'])} x {len(out['action'])}, {policy.spec.control_mode}; the first "
+          f"{policy.spec.n_action_steps} are executed):")  # fmt: skip
     for i, a in enumerate(out["chunk"]):
         print(f"  {i:2d} " + " ".join(f"{v:+.4f}" for v in a))
     return out

@@ -148,7 +148,12 @@ def _evaluate(
             policy = load()  # here too: a bad checkpoint fails before any worker starts
             if pool is None and workers > 1:
                 pool = make_pool(workers)
-            envs = env or [policy.env_id]
+            recorded = None if policy.spec is None else policy.spec.env_id
+            if not env and recorded is None:
+                raise ValueError(
+                    f"{checkpoint} records no task (another openpi server's policy): pass --env ENV_ID"
+                )
+            envs = env or [recorded]
             if steer and not all(task(e).targets for e in envs):
                 raise ValueError(
                     f"--steer needs language-steered tasks (with targets, e.g. PickCubeChoice-v1); {envs} has "

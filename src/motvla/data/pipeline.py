@@ -23,13 +23,13 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from motvla.core.errors import DataError
+from motvla.core.errors import MotvlaError
 from motvla.data.formats import BadSample
 
 log = logging.getLogger("motvla.data")
 
 
-class BadDataError(DataError, RuntimeError):
+class BadDataError(MotvlaError, RuntimeError):
     """Too many bad samples: the data, not the run, needs fixing."""
 
 

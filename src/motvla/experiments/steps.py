@@ -19,7 +19,7 @@ import yaml
 
 from motvla.core.files import write_json_atomic
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def stage_path(name: str) -> Path:

@@ -188,7 +188,7 @@ def bench_policy(policy, *, observation: dict[str, Any], schedulers: list[tuple[
     frames = torch.from_numpy(np.stack(policy.frames))[None].to(device) if c.use_images else None
     hde, mask = policy.hde_cache if policy.hde_cache else (None, None)
     for sampler, steps in schedulers:
-        sched = sample_scheduler(policy.scheduler_config, sampler, steps)
+        sched = sample_scheduler(policy.spec.scheduler, sampler, steps)
 
         def run(sched=sched):
             cond, cm = policy.expert.encode_condition(state, frames, hde, mask)
@@ -203,7 +203,7 @@ def bench_policy(policy, *, observation: dict[str, Any], schedulers: list[tuple[
 
     out["plan"] = summary(time_fn(plan, warmup, iters, sync))
     policy.reset(seed=0)
-    n = policy.n_action_steps
+    n = policy.spec.n_action_steps
     out["act"] = summary(time_fn(lambda: policy.act(observation), warmup * n, iters * n, sync))
     return out
 
@@ -211,10 +211,10 @@ def bench_policy(policy, *, observation: dict[str, Any], schedulers: list[tuple[
 def _observation(policy, rng: np.random.Generator) -> dict[str, Any]:
     """A random observation inside the policy's training range (a checkpoint's policy refuses states far outside)."""
     obs: dict[str, Any] = {}
-    for k in policy.state_keys:
+    for k in policy.spec.state_keys:
         st = policy.state_norm[k].stats
         obs[k] = rng.uniform(np.asarray(st["min"]), np.asarray(st["max"])).astype(np.float32)
-    s = policy.image_size or policy.expert.config.image_size
+    s = policy.spec.image_size or policy.expert.config.image_size
     obs["rgb"] = rng.integers(0, 255, (s, s, 3), np.uint8)
     return obs
 
@@ -231,8 +231,8 @@ def preset_policy(preset: str, seed: int = 0):
     cfg = ActionExpertConfig(action_dim=7, state_dim=25, hde_dim=backbone.config.hidden_size, image_size=64,
                              num_queries=backbone.config.num_queries)  # fmt: skip
     stats = lambda d: {"min": [-1.0] * d, "max": [1.0] * d, "mean": [0.0] * d, "std": [1.0] * d}  # noqa: E731
-    return Policy(ActionExpert(cfg).eval(), backbone=backbone, hde="online", task_prompts=["Pick up the red cube."],
-                  scheduler_config={"num_train_timesteps": 100, "beta_schedule": "squaredcos_cap_v2",
+    return Policy.build(ActionExpert(cfg).eval(), backbone=backbone, hde="online", task_prompts=["Pick up the red cube."],
+                  scheduler={"num_train_timesteps": 100, "beta_schedule": "squaredcos_cap_v2",
                                     "prediction_type": "epsilon", "clip_sample": True},
                   normalization={"state": stats(25), "actions": stats(7)}, state_keys=["state"],
                   image_size=64, control_mode="pd_ee_delta_pose")  # fmt: skip
@@ -311,7 +311,7 @@ def run(
         "source": source,
         "device": torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"CPU ({platform.processor() or platform.machine()}), {torch.get_num_threads()} threads",
         "dtype": dtype, "iters": iters, "warmup": warmup, "max_new_tokens": max_new_tokens, "compile": compiled,
-        "torch": torch.__version__, "n_action_steps": policy.n_action_steps,
+        "torch": torch.__version__, "n_action_steps": policy.spec.n_action_steps,
         "action_expert_params": sum(p.numel() for p in policy.expert.parameters()),
         "timings": {},
     }  # fmt: skip

@@ -13,10 +13,10 @@ from typing import Any
 
 import torch
 
-from motvla.core.errors import CheckpointError
+from motvla.core.errors import MotvlaError
 
 
-class CorruptCheckpointError(CheckpointError, RuntimeError):
+class CorruptCheckpointError(MotvlaError, RuntimeError):
     """A checkpoint file that cannot be read (truncated, corrupt, or not a checkpoint)."""
 
 

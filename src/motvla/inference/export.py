@@ -15,21 +15,20 @@ in the same parent) and swapped in, so no file of an earlier export survives (a 
 leaves no ``policy.json`` for ``chat`` or ``serve`` to read). Only an empty directory or an earlier export
 (``policy.json`` or ``motvla_export.json``) is replaced; any other non-empty directory is refused, nothing written.
 
-:func:`read_policy_dir` checks ``policy.json`` (:func:`check_policy_meta`) and the weights' safetensors header
+:func:`read_policy_dir` checks ``policy.json`` (:meth:`motvla.inference.spec.PolicySpec.from_dict`) and the weights' safetensors header
 against it before anything is built or read: a malformed file is a :class:`motvla.model.weights.CheckpointError`
 naming the file and the key.
 """
 
 from __future__ import annotations
 
-import math
-import numbers
 import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from motvla.core.files import replace_dir, temp_path, write_json_atomic
+from motvla.inference.spec import PolicySpec
 from motvla.model.weights import CheckpointError
 
 EXPORT_INFO = "motvla_export.json"
@@ -91,10 +90,12 @@ def write_export_dir(out: str | os.PathLike, what: str, write: Callable[[Path], 
 
 def _export_stage1(src: Path, out: Path, merge_lora: bool) -> dict[str, Any]:
     from motvla.inference.checkpoints import load_stage1
-    from motvla.model.loading import _save
+    from motvla.model.loading import write_pretrained_unlocked
 
     model, meta = load_stage1(src)
-    _save(model, out, merge_lora)  # under the caller's lock (save_pretrained would take it again)
+    write_pretrained_unlocked(
+        model, out, merge_lora
+    )  # under the caller's lock (save_pretrained would take it again)
     info = {
         "stage": "de_sft",
         "exported_from": str(src.resolve()),
@@ -148,34 +149,16 @@ def save_policy(policy, out: str | os.PathLike) -> Path:
 
     out = Path(out)
     p = policy
-    config: dict[str, Any] = {
-        "stage": "ae_dp",
-        "action_expert": p.expert.config.to_dict(),
-        "scheduler": dict(p.scheduler_config),
-        "normalization": {**{k: p.state_norm[k].stats for k in p.state_keys}, "actions": p.action_norm.stats},
-        "state_keys": list(p.state_keys),
-        "hde": p.hde,
-        "conditioning": p.conditioning,
-        "task_prompts": list(p.task_prompts),
-        "control_mode": p.control_mode,
-        "env_id": p.env_id,
-        "image_size": p.image_size,
-        "camera": p.camera,
-        "scene": p.scene,
-        "extra_layout": p.extra_layout,
-        "sampler": p.sampler,
-        "num_inference_steps": p.num_inference_steps,
-        "n_action_steps": p.n_action_steps,
-        "reason_every": p.reason_every,
-    }
+    config: dict[str, Any] = {"stage": "ae_dp", **p.spec.to_dict()}
 
     def write(d: Path) -> None:
-        if p.hde != "none":
-            from motvla.model.loading import _save
+        if p.spec.reasons:
+            from motvla.model.loading import write_pretrained_unlocked
 
             (d / "backbone").mkdir(parents=True, exist_ok=True)
-            _save(p.backbone, d / "backbone", False)
-            config["backbone"] = {"path": "backbone", "trained_hash": trained_fingerprint(p.backbone)}
+            write_pretrained_unlocked(p.backbone, d / "backbone", False)
+            ref = p.spec.backbone.to_dict() if p.spec.backbone is not None else {}
+            config["backbone"] = {**ref, "path": "backbone", "trained_hash": trained_fingerprint(p.backbone)}
         weights = {k: v.detach().contiguous().cpu() for k, v in p.expert.state_dict().items()}
         tmp = temp_path(d / POLICY_WEIGHTS)
         save_file(weights, str(tmp), metadata={"format": "pt"})
@@ -189,7 +172,7 @@ def save_policy(policy, out: str | os.PathLike) -> Path:
 def read_policy_dir(path: Path) -> dict[str, Any]:
     """The stage-2 ``motvla`` section of an exported policy directory (``ema_state_dict`` from its safetensors).
 
-    ``policy.json`` is checked key by key (:func:`check_policy_meta`) and the safetensors header (its length, each
+    ``policy.json`` is checked key by key (:meth:`motvla.inference.spec.PolicySpec.from_dict`) and the safetensors header (its length, each
     tensor's dtype, shape and offsets within the file, :func:`motvla.model.weights.safetensors_shapes`) against the
     expert that file describes, built on the meta device, before any tensor is read or module built: the sizes a
     file declares allocate nothing until the weights agree with them. Then the weights are read and refused if
@@ -203,7 +186,7 @@ def read_policy_dir(path: Path) -> dict[str, Any]:
 
     config, weights = path / POLICY_CONFIG, path / POLICY_WEIGHTS
     meta = read_json(config, "an exported policy directory has a policy.json")
-    cfg = check_policy_meta(meta, str(config))
+    cfg = PolicySpec.from_dict(meta, str(config)).action_expert
     if meta["hde"] != "none":
         ref = meta.get("backbone")
         if not isinstance(ref, dict) or not isinstance(ref.get("path"), str):
@@ -246,150 +229,3 @@ def read_policy_dir(path: Path) -> dict[str, Any]:
             )
     meta["ema_state_dict"] = state
     return meta
-
-
-HDE_SOURCES = ("online", "cache", "none")
-CONDITIONING = ("domain_expert", "generalist")
-MAX_TRAIN_TIMESTEPS = 10_000
-"""The most diffusion steps a policy config may declare: the schedulers allocate a table per step, so the number is
-read from the file before it sizes anything. DDPM used 1,000 and diffusion policy 100 (this project's default); ten
-times the largest in use is room for any real schedule and refuses a corrupt ``1e9``."""
-
-
-def check_policy_meta(meta: Any, where: str):
-    """Checks a stage-2 policy's config (an exported ``policy.json`` or a checkpoint's ``motvla`` section, named by
-    ``where``) key by key, and returns its :class:`~motvla.model.action_expert.ActionExpertConfig`.
-
-    Raises :class:`~motvla.model.weights.CheckpointError` naming ``where`` and the key: not a JSON object, a
-    missing key, a value of the wrong type or range (``action_expert.width: "32"``), a scheduler diffusers cannot
-    build (an unknown ``beta_schedule``), statistics whose widths are not the expert's state and action widths, or
-    that hold NaN / inf. Nothing is allocated: every size is checked before it is used."""
-    from motvla.model.action_expert import ActionExpertConfig
-
-    def fail(key: str, problem: str) -> CheckpointError:
-        return CheckpointError(f"{where}: {key} {problem}. Export the policy again (`motvla export`).")
-
-    if not isinstance(meta, dict):
-        raise CheckpointError(
-            f"{where} holds a JSON {type(meta).__name__}, not an object: not a stage-2 policy config (export the "
-            "policy again with `motvla export`)."
-        )
-    missing = [
-        k for k in ("action_expert", "scheduler", "normalization", "state_keys", "hde") if k not in meta
-    ]
-    if missing:
-        raise fail(", ".join(missing), "missing (a stage-2 policy config records each)")
-    if meta.get("stage", "ae_dp") != "ae_dp":
-        raise fail("stage", f"is {meta['stage']!r}, not 'ae_dp' (a stage-2 policy)")
-    try:
-        cfg = ActionExpertConfig.from_dict(meta["action_expert"])
-    except ValueError as e:
-        raise fail("action_expert", f"is not an action-expert config: {e}") from e
-
-    def integer(v: Any) -> bool:
-        return isinstance(v, numbers.Integral) and not isinstance(v, bool)
-
-    sched = meta["scheduler"]
-    if not isinstance(sched, dict):
-        raise fail("scheduler", f"is a JSON {type(sched).__name__}, not an object")
-    n = sched.get("num_train_timesteps")
-    if not integer(n) or not 1 <= n <= MAX_TRAIN_TIMESTEPS:
-        raise fail(
-            "scheduler.num_train_timesteps", f"is {n!r}; expected an int in [1, {MAX_TRAIN_TIMESTEPS}]"
-        )
-    if sched.get("prediction_type", "epsilon") not in ("epsilon", "sample"):
-        raise fail(
-            "scheduler.prediction_type", f"is {sched['prediction_type']!r}; expected 'epsilon' or 'sample'"
-        )
-    if not isinstance(sched.get("clip_sample", True), bool):
-        raise fail("scheduler.clip_sample", f"is {sched['clip_sample']!r}; expected true or false")
-    sampler = meta.get("sampler", "ddim")
-    if sampler not in ("ddim", "ddpm"):
-        raise fail("sampler", f"is {sampler!r}; expected 'ddim' or 'ddpm'")
-    from diffusers import DDIMScheduler, DDPMScheduler
-
-    for cls in {DDPMScheduler, DDIMScheduler if sampler == "ddim" else DDPMScheduler}:
-        try:
-            cls(**sched)
-        except (TypeError, ValueError, NotImplementedError) as e:
-            key = "scheduler.beta_schedule" if isinstance(e, NotImplementedError) else "scheduler"
-            raise fail(key, f"is not a schedule diffusers' {cls.__name__} builds ({e})") from e
-    steps = meta.get("num_inference_steps", 10)
-    if not integer(steps) or not 1 <= steps <= n:
-        raise fail(
-            "num_inference_steps",
-            f"is {steps!r}; expected an int in [1, {n}] (scheduler.num_train_timesteps)",
-        )
-    k = meta.get("n_action_steps")
-    if k is not None and (not integer(k) or not 1 <= k <= cfg.action_horizon):
-        raise fail(
-            "n_action_steps", f"is {k!r}; expected an int in [1, {cfg.action_horizon}] (the action horizon)"
-        )
-    r = meta.get("reason_every")
-    if r is not None and (not integer(r) or r < 1):
-        raise fail("reason_every", f"is {r!r}; expected an int >= 1 or null")
-    keys = meta["state_keys"]
-    if (
-        not isinstance(keys, list)
-        or not keys
-        or not all(isinstance(x, str) for x in keys)
-        or len(set(keys)) != len(keys)
-    ):
-        raise fail("state_keys", f'is {keys!r}; expected a non-empty list of distinct names, e.g. ["state"]')
-    if meta["hde"] not in HDE_SOURCES:
-        raise fail("hde", f"is {meta['hde']!r}; expected one of {list(HDE_SOURCES)}")
-    if meta.get("conditioning", "domain_expert") not in CONDITIONING:
-        raise fail("conditioning", f"is {meta['conditioning']!r}; expected one of {list(CONDITIONING)}")
-    if meta["hde"] == "none" and cfg.hde_dim is not None:
-        raise fail("hde", f"is 'none' but action_expert.hde_dim is {cfg.hde_dim}: the expert reads h^DE")
-    norm = meta["normalization"]
-    if not isinstance(norm, dict):
-        raise fail("normalization", f"is a JSON {type(norm).__name__}, not an object")
-    widths = {}
-    for key in (*keys, "actions"):
-        st = norm.get(key)
-        if not isinstance(st, dict):
-            raise fail(
-                f"normalization.{key}", f"is {st!r}; expected the statistics {{min: [...], max: [...]}}"
-            )
-        for part in ("min", "max"):
-            v = st.get(part)
-            if (
-                not isinstance(v, list)
-                or not v
-                or not all(
-                    isinstance(x, numbers.Real) and not isinstance(x, bool) and math.isfinite(x) for x in v
-                )
-            ):
-                raise fail(f"normalization.{key}.{part}", "is not a non-empty list of finite numbers")
-        if len(st["min"]) != len(st["max"]):
-            raise fail(f"normalization.{key}", f"has {len(st['min'])} min but {len(st['max'])} max values")
-        widths[key] = len(st["min"])
-    state_width = sum(widths[x] for x in keys)
-    if state_width != cfg.state_dim:
-        raise fail(
-            "normalization",
-            f"gives the state keys {keys} {state_width} values in all but action_expert.state_dim is {cfg.state_dim}",
-        )
-    if widths["actions"] != cfg.action_dim:
-        raise fail(
-            "normalization.actions",
-            f"has {widths['actions']} values but action_expert.action_dim is {cfg.action_dim}",
-        )
-    prompts = meta.get("task_prompts")
-    if prompts is not None and (
-        not isinstance(prompts, list) or not all(isinstance(x, str) for x in prompts)
-    ):
-        raise fail("task_prompts", f"is {prompts!r}; expected a list of strings or null")
-    for key in ("control_mode", "env_id"):
-        if meta.get(key) is not None and not isinstance(meta[key], str):
-            raise fail(key, f"is {meta[key]!r}; expected a string or null")
-    size = meta.get("image_size")
-    if size is not None and (not integer(size) or size < 1):
-        raise fail("image_size", f"is {size!r}; expected a positive int or null")
-    ref = meta.get("backbone")
-    if ref is not None and (
-        not isinstance(ref, dict) or not isinstance(ref.get("path", ""), str | type(None))
-    ):
-        raise fail("backbone", f"is {ref!r}; expected {{path: ..., trained_hash: ...}} or null")
-    return cfg

@@ -42,7 +42,8 @@ def hde_features(backbone, frames, prompts: list[str], states=None) -> tuple[tor
     return out.hidden, out.mask
 
 
-CONDITIONINGS = ("domain_expert", "generalist")
+from motvla.inference.spec import CONDITIONING as CONDITIONINGS  # noqa: E402
+
 """What the action expert is conditioned on: the domain expert's hidden states at the queries (h^DE, the paper's
 MoTVLA), or the generalist's alone (the paper's "Bagel w/ DP" baseline, which has no domain expert)."""
 

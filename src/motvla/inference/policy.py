@@ -31,8 +31,10 @@ import torch
 
 from motvla.core.errors import DataError
 from motvla.data.stats import Normalizer
-from motvla.model.action_expert import ActionExpert, ActionExpertConfig
-from motvla.model.diffusion import Sampler, denoise, sample_scheduler
+from motvla.inference.backbones import exported_backbone, load_backbone
+from motvla.inference.spec import BackboneRef, PolicySpec
+from motvla.model.action_expert import ActionExpert
+from motvla.model.diffusion import denoise, sample_scheduler
 
 STATE_MARGIN = 3.0
 """How far outside its training range a state value may be, in ranges: each dimension of a state key is accepted in
@@ -82,74 +84,36 @@ def check_finite(x: np.ndarray, what: str, fix: str) -> np.ndarray:
 
 
 class Policy:
-    def __init__(
-        self,
-        expert: ActionExpert,
-        *,
-        scheduler_config: dict[str, Any],
-        normalization: dict[str, dict[str, list[float]]],
-        state_keys: list[str],
-        backbone=None,
-        hde: str = "online",
-        conditioning: str = "domain_expert",
-        task_prompts: list[str] | None = None,
-        control_mode: str | None = None,
-        env_id: str | None = None,
-        image_size: int | None = None,
-        camera: dict | str | None = "unrecorded",
-        scene: dict | None = None,
-        extra_layout: dict | None = None,
-        sampler: Sampler = "ddim",
-        num_inference_steps: int = 10,
-        n_action_steps: int = 8,
-        reason_every: int | None = None,
-        seed: int = 0,
-    ) -> None:
+    """A trained stage-2 policy acting in closed loop: the action expert (EMA weights), the frozen stage-1 backbone
+    it reasons with (unless ``spec.hde == 'none'``), and its :class:`~motvla.inference.spec.PolicySpec` (statistics,
+    schedule, task, chunk execution). Build one with :meth:`from_checkpoint` (a stage-2 checkpoint or an exported
+    directory) or :meth:`from_spec`."""
+
+    def __init__(self, expert: ActionExpert, spec: PolicySpec, backbone=None, *, seed: int = 0) -> None:
         """
         Args:
-            expert: the action expert (EMA weights), in eval mode.
-            normalization: per-key statistics (``state_keys`` + ``actions``) from the training data.
-            backbone: the frozen stage-1 MoTVLA (needed unless ``hde == 'none'``).
-            conditioning: what the expert was conditioned on (the feature cache's): ``domain_expert`` (h^DE) or
-                ``generalist`` (the generalist-only baseline: the hidden states of a stage-0 backbone's generalist).
-            n_action_steps: actions executed per denoised chunk (<= the action horizon).
-            reason_every: environment steps between fast-reasoning calls (default: once per chunk).
-            camera: the demo camera of the training frames (the episode manifest's ``camera``; None: the
-                env's own); rollouts refuse a task whose demo camera is now another.
-            scene: the training demos' added objects (the manifest's ``scene``, :func:`motvla.sim.envs.scene_record`;
-                None: the task's own scene); rollouts build the same scene.
-            extra_layout: the layout of the image-mode extra the policy reads (``state_keys`` with ``extra``);
-                rollouts refuse an environment whose extra is laid out otherwise.
+            expert: the action expert (EMA weights), in eval mode; its config is ``spec.action_expert``.
+            spec: what the policy is (:class:`~motvla.inference.spec.PolicySpec`).
+            backbone: the frozen stage-1 MoTVLA (needed unless ``spec.hde == 'none'``).
+            seed: the sampler's noise generator seed at :meth:`reset`.
         """
         c = expert.config
-        if not 1 <= n_action_steps <= c.action_horizon:
+        if c.to_dict() != spec.action_expert.to_dict():
             raise ValueError(
-                f"n_action_steps must be in [1, {c.action_horizon}] (the action horizon), got {n_action_steps}"
+                "the expert's config is not the spec's action_expert: build it from spec.action_expert"
             )
-        if hde != "none" and backbone is None:
+        spec.check_execution()
+        if spec.reasons and backbone is None:
             raise ValueError("this policy reasons with the stage-1 backbone (h^DE) but none was given")
         torch.set_flush_denormal(True)  # denormals slow CPU matmuls several-fold (see ActionExpertDP.setup)
+        self.spec = spec
         self.expert = expert.eval()
         self.backbone = backbone
-        self.hde = hde
-        self.conditioning = conditioning
-        self.state_keys = list(state_keys)
-        self.state_norm = {k: Normalizer(normalization[k]) for k in self.state_keys}
-        self.state_bounds = {k: accepted_range(normalization[k]) for k in self.state_keys}
-        self.action_norm = Normalizer(normalization["actions"])
-        self.scheduler_config = scheduler_config
-        self.sampler = sampler
-        self.num_inference_steps = num_inference_steps
-        self.scheduler = sample_scheduler(scheduler_config, sampler, num_inference_steps)
-        self.n_action_steps = n_action_steps
-        self.reason_every = reason_every or n_action_steps
-        self.task_prompts = list(task_prompts or [])
-        self.control_mode = control_mode
-        self.env_id = env_id
-        self.image_size = image_size
-        self.camera = camera
-        self.scene = scene
-        self.extra_layout = extra_layout
+        self.state_norm = {k: Normalizer(spec.normalization[k]) for k in spec.state_keys}
+        self.state_bounds = {k: accepted_range(spec.normalization[k]) for k in spec.state_keys}
+        self.action_norm = Normalizer(spec.normalization["actions"])
+        self.scheduler = sample_scheduler(spec.scheduler, spec.sampler, spec.num_inference_steps)
+        self.reason_every = spec.reason_every or spec.n_action_steps
         self.seed = seed
         self.device = next(expert.parameters()).device
         self.timings: dict[str, list[float]] = {"reason": [], "denoise": []}
@@ -168,17 +132,18 @@ class Policy:
             raise FileNotFoundError(
                 f"no stage-2 checkpoint at {p}; train one with `motvla fit --config stages/ae_dp.yaml`"
             )
-        from motvla.inference.export import POLICY_CONFIG, check_policy_meta, read_policy_dir
+        from motvla.inference.export import POLICY_CONFIG, read_policy_dir
 
         # a `motvla export` directory: no Lightning checkpoint, the backbone inside
         if (p / POLICY_CONFIG).is_file():
             meta = read_policy_dir(p)  # policy.json and the weights' header checked before anything is built
+            seed = overrides.pop("seed", None)
+            spec = PolicySpec.from_dict(meta, str(p / POLICY_CONFIG)).replace(**overrides)
             backbone = None
-            if meta["hde"] != "none" and backbone_ckpt is None:
-                backbone = _exported_backbone(
-                    p / meta["backbone"]["path"], meta["backbone"].get("trained_hash")
-                )
-            return cls.from_meta(meta, backbone=backbone, backbone_ckpt=backbone_ckpt, **overrides)
+            if spec.reasons and backbone_ckpt is None:
+                backbone = exported_backbone(p / spec.backbone.path, spec.backbone.trained_hash)
+            return cls.from_spec(spec, meta["ema_state_dict"], backbone=backbone, backbone_ckpt=backbone_ckpt,
+                                 seed=seed or 0)  # fmt: skip
         # a sharded directory (DeepSpeed, FSDP2) holds the whole EMA weights in its checkpoint dict
         ckpt = read_checkpoint(p, weights=False)
         meta = ckpt.get("motvla")
@@ -186,53 +151,54 @@ class Policy:
             raise ValueError(
                 f"{p} is not a stage-2 (ae_dp) checkpoint; pass one written by `motvla fit --config stages/ae_dp.yaml`"
             )
-        check_policy_meta(meta, f"{p} (its 'motvla' section)")
-        return cls.from_meta(meta, backbone_ckpt=backbone_ckpt, **overrides)
+        return cls.from_meta(
+            meta, backbone_ckpt=backbone_ckpt, where=f"{p} (its 'motvla' section)", **overrides
+        )
+
+    @classmethod
+    def build(cls, expert: ActionExpert, backbone=None, *, seed: int = 0, **spec: Any) -> Policy:
+        """A policy from an expert and the fields of its spec (``scheduler``, ``normalization``, ``state_keys``,
+        ``hde``, ...; ``action_expert`` is the expert's config), checked as a file's are
+        (:meth:`PolicySpec.from_dict`): for policies made in code (tests, benchmarks, a random preset)."""
+        d = {"action_expert": expert.config.to_dict(), **spec}
+        return cls(expert, PolicySpec.from_dict(d, "Policy.build's spec"), backbone, seed=seed)
 
     @classmethod
     def from_meta(
-        cls, meta: dict[str, Any], backbone=None, backbone_ckpt: str | None = None, **overrides: Any
-    ) -> Policy:
+        cls, meta: dict[str, Any], backbone=None, backbone_ckpt: str | None = None, where: str = "the checkpoint",
+        **overrides: Any,
+    ) -> Policy:  # fmt: skip
+        """A policy from a checkpoint's ``motvla`` section (its spec and ``ema_state_dict``); ``overrides``: spec
+        fields to change (None: keep), e.g. ``n_action_steps``."""
+        seed = overrides.pop("seed", None)
+        spec = PolicySpec.from_dict(meta, where).replace(**overrides)
+        return cls.from_spec(spec, meta["ema_state_dict"], backbone=backbone, backbone_ckpt=backbone_ckpt,
+                             seed=seed or 0)  # fmt: skip
+
+    @classmethod
+    def from_spec(cls, spec: PolicySpec, weights: dict[str, torch.Tensor], backbone=None,
+                  backbone_ckpt: str | None = None, seed: int = 0) -> Policy:  # fmt: skip
+        """A policy from its spec and the action expert's weights; the backbone is loaded from the spec's reference
+        (or ``backbone_ckpt``) unless given."""
         from motvla.model.action_expert import check_weights_match
 
-        config = ActionExpertConfig.from_dict(meta["action_expert"])
-        weights = meta["ema_state_dict"]
+        config = spec.action_expert
         # the sizes the config declares are compared with the weights' on the meta device before the real build
         check_weights_match(config, {k: tuple(v.shape) for k, v in weights.items()},
                             "the checkpoint's action_expert config and its EMA weights")  # fmt: skip
         expert = ActionExpert(config)
-        missing, unexpected = expert.load_state_dict(meta["ema_state_dict"], strict=False)
+        missing, unexpected = expert.load_state_dict(weights, strict=False)
         if missing or unexpected:
             raise ValueError(
                 f"the checkpoint's action expert does not match its config: missing {missing[:5]}, unexpected {unexpected[:5]}"
             )
-        if meta["hde"] != "none" and backbone is None:
-            ref = backbone_ckpt or (meta.get("backbone") or {}).get("path")
+        if spec.reasons and backbone is None:
+            ref = backbone_ckpt or (spec.backbone.path if spec.backbone is not None else None)
             if ref is None:
                 raise ValueError("the checkpoint records no stage-1 backbone; pass backbone_ckpt")
-            recorded = meta.get("backbone") or {}
-            backbone = _load_backbone(ref, recorded.get("trained_hash"), recorded.get("stage", "de_sft"))
-        kw = dict(
-            scheduler_config=meta["scheduler"],
-            normalization=meta["normalization"],
-            state_keys=meta["state_keys"],
-            backbone=backbone,
-            hde=meta["hde"],
-            conditioning=meta.get("conditioning", "domain_expert"),
-            task_prompts=meta.get("task_prompts"),
-            control_mode=meta.get("control_mode"),
-            env_id=meta.get("env_id"),
-            image_size=meta.get("image_size"),
-            camera=meta.get("camera", "unrecorded"),
-            scene=meta.get("scene"),
-            extra_layout=meta.get("extra_layout"),
-            sampler=meta.get("sampler", "ddim"),
-            num_inference_steps=meta.get("num_inference_steps", 10),
-            n_action_steps=meta.get("n_action_steps", 8),  # recorded by export.save_policy
-            reason_every=meta.get("reason_every"),
-        )
-        kw.update({k: v for k, v in overrides.items() if v is not None})
-        return cls(expert.eval(), **kw)
+            recorded = spec.backbone or BackboneRef(path=ref)
+            backbone = load_backbone(ref, recorded.trained_hash, recorded.stage)
+        return cls(expert.eval(), spec, backbone, seed=seed)
 
     @classmethod
     def from_module(cls, module, weights: dict[str, Any] | None = None, **overrides: Any) -> Policy:
@@ -261,9 +227,9 @@ class Policy:
 
     def reset(self, task_prompt: str | None = None, seed: int | None = None) -> None:
         """Starts an episode: empties the windows and the action queue; ``task_prompt`` defaults to the canonical one."""
-        if task_prompt is None and self.hde != "none" and not self.task_prompts:
+        if task_prompt is None and self.spec.reasons and not self.spec.task_prompts:
             raise ValueError("no task prompt: pass reset(task_prompt=...)")
-        self.task_prompt = task_prompt or (self.task_prompts[0] if self.task_prompts else "")
+        self.task_prompt = task_prompt or (self.spec.task_prompts[0] if self.spec.task_prompts else "")
         self.states: deque = deque(maxlen=self.expert.config.obs_horizon)
         self.frames: deque = deque(maxlen=self.expert.config.obs_horizon)
         self.queue: deque = deque()
@@ -281,16 +247,16 @@ class Policy:
         return self.expert.config.use_images or (not self.queue and self._reason_due())
 
     def _reason_due(self) -> bool:
-        return self.hde != "none" and (
+        return self.spec.reasons and (
             self.last_reason_t is None or self.t - self.last_reason_t >= self.reason_every
         )
 
     def _state(self, obs: dict[str, Any]) -> np.ndarray:
         parts = []
-        for k in self.state_keys:
+        for k in self.spec.state_keys:
             if obs.get(k) is None:
                 raise ValueError(
-                    f"the observation has no {k!r} (the policy's state_keys are {self.state_keys})"
+                    f"the observation has no {k!r} (the policy's state_keys are {self.spec.state_keys})"
                 )
             x = _as_float32(obs[k], f"observation {k!r}")
             y = self.state_norm[k].normalize(x, f"observation {k}")  # the width is checked here first
@@ -303,7 +269,7 @@ class Policy:
                     f"accepted [{lo[i]:.6g}, {hi[i]:.6g}] (the training data's [{st['min'][i]:.6g}, {st['max'][i]:.6g}] "
                     f"widened by {STATE_MARGIN:g} ranges, of at least {STATE_RANGE_FLOOR:g}, each side). It is not a "
                     "state of the robot, units and state layout the policy was trained on: check what is sent as "
-                    f"{k!r} (units, order, the state keys {self.state_keys})."
+                    f"{k!r} (units, order, the state keys {self.spec.state_keys})."
                 )
             parts.append(y)
         return np.concatenate(parts)
@@ -348,7 +314,7 @@ class Policy:
         c = self.expert.config
         dev = self.device
         hde = hde_mask = None
-        if self.hde != "none":
+        if self.spec.reasons:
             if self._reason_due():
                 t0 = time.perf_counter()
                 hde, hde_mask, text = self.reason(rgb, robot_state)
@@ -372,7 +338,7 @@ class Policy:
             self.action_norm.unnormalize(chunk, "predicted actions"), "the action chunk", fix
         )
         self.last_chunk = actions  # the whole (H_A, D_a) chunk; the first n_action_steps are executed
-        return actions[: self.n_action_steps]
+        return actions[: self.spec.n_action_steps]
 
     def reason(self, rgb, robot_state: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor, str]:
         """Fast reasoning on one frame (H, W, 3) uint8 with the episode's task prompt: h^DE (1, Q, D), its mask
@@ -383,7 +349,7 @@ class Policy:
         from motvla.inference.frames import generalist_features, reason_on_frames
 
         if (
-            self.conditioning == "generalist"
+            self.spec.conditioning == "generalist"
         ):  # the generalist-only baseline: no domain expert, no motion step
             h, m = generalist_features(self.backbone, rgb[None], [self.task_prompt])
             return h.to(self.device), m.to(self.device), ""
@@ -420,82 +386,3 @@ def _as_float32(value: Any, what: str) -> np.ndarray:
     except (TypeError, ValueError) as e:
         raise ValueError(f"{what} is not a vector of numbers ({e})") from e
     return check_finite(x, what, "send finite numbers (a float64 value beyond float32's 3.4e38 becomes inf).")
-
-
-_BACKBONES: dict[tuple[str, str], Any] = {}
-
-
-def _exported_backbone(path: Path, trained_hash: str | None):
-    """The stage-1 backbone an exported policy directory holds, checked against the hash the policy recorded."""
-    from motvla.inference.checkpoints import trained_fingerprint
-    from motvla.model import MoTVLA, loading
-
-    plan = check_backbone_dir(path)  # what from_pretrained would build, checked against the files first
-    model = loading.build(MoTVLA, plan).eval().requires_grad_(False)
-    got = trained_fingerprint(model)
-    if trained_hash is not None and got != trained_hash:
-        raise ValueError(
-            f"the exported backbone {path} holds other weights (hash {got[:12]}) than the policy was trained with "
-            f"({trained_hash[:12]}); export the policy again."
-        )
-    return model
-
-
-def check_backbone_dir(path: Path):
-    """Checks an exported policy's backbone directory (``save_pretrained``'s) against its ``model.safetensors``
-    headers before anything is built: the layer counts against the layers the weights hold, then every key and
-    shape against a build on the meta device (:func:`motvla.model.loading.check_plan`, which ``from_pretrained``
-    also runs). A config that does not describe the weights (a huge ``hidden_size``, a value of the wrong type)
-    is a :class:`~motvla.model.weights.CheckpointError` naming the file, with nothing allocated. Returns the
-    checked :class:`motvla.model.loading.BuildPlan` (what ``from_pretrained`` builds)."""
-    import re
-
-    from motvla.model import MoTVLA, loading
-    from motvla.model.weights import CheckpointError
-
-    config = Path(path) / "config.json"
-    try:
-        plan = loading.plan_pretrained(path)  # the config and the files' headers: nothing else is read
-        c = plan.config
-        counts = [("layers", c.num_hidden_layers, "num_hidden_layers")]
-        if c.vision is not None:
-            counts.append(
-                ("vision.encoder.encoder.layers", c.vision.num_hidden_layers, "vision.num_hidden_layers")
-            )
-        for prefix, declared, field in counts:
-            found = {
-                int(m.group(1)) for k in plan.weights if (m := re.match(rf"{re.escape(prefix)}\.(\d+)\.", k))
-            }
-            if len(found) != declared:
-                raise CheckpointError(
-                    f"{config}: {field} is {declared!r} but {path}/model.safetensors holds {len(found)} such layers; "
-                    "the config does not describe these weights (export the policy again). Nothing was built."
-                )
-        loading.check_plan(MoTVLA, plan)  # every key and shape, against the headers, on the meta device
-    except CheckpointError as e:
-        if str(config) in str(e):
-            raise
-        raise CheckpointError(f"{config} does not describe the weights beside it: {e}") from e
-    except FileNotFoundError:
-        raise
-    except Exception as e:  # only the config file feeds this: whatever it raises, the file is bad
-        raise CheckpointError(
-            f"{config} is not a backbone config this motvla builds ({type(e).__name__}: {e}); export the policy "
-            "again. Nothing was built."
-        ) from e
-    return plan
-
-
-def _load_backbone(path: str, trained_hash: str | None, stage: str = "de_sft"):
-    from motvla.inference.checkpoints import load_stage1
-
-    if (path, stage) not in _BACKBONES:
-        _BACKBONES[(path, stage)] = load_stage1(path, stage=stage)
-    model, meta = _BACKBONES[(path, stage)]
-    if trained_hash is not None and meta["trained_hash"] != trained_hash:
-        raise ValueError(
-            f"the stage-1 checkpoint {path} holds other weights (hash {meta['trained_hash'][:12]}) than the backbone "
-            f"the policy was trained with ({trained_hash[:12]}); pass the stage-1 checkpoint it was trained on "
-            "(backbone_ckpt)."
-        )
-    return model

@@ -174,3 +174,6 @@ def _type_name(t: object) -> str:
 ActionExpertOverrides = overrides_class(ActionExpertConfig, "ActionExpertOverrides")
 """Stage 2's ``expert`` option: the ActionExpertConfig fields to set (width, depth, heads, use_images, ...); the
 dims, horizons and h^DE width come from the data and the backbone unless set here."""
+# A checkpoint records an instance by its class's module: the one it had before this file was split from
+# motvla.model.action_expert (which re-exports it), so that checkpoints of either version name one allowed type.
+ActionExpertOverrides.__module__ = "motvla.model.action_expert"

@@ -357,7 +357,7 @@ def check_weights_match(config: ActionExpertConfig, shapes: dict[str, tuple[int,
     The counts of repeated modules (``depth`` blocks, ``state_split`` parts) are compared with the weights' first,
     so a config declaring millions of blocks is refused without building millions of (meta) modules. ``where``
     names the config and the weights in the error (e.g. ``DIR/policy.json and DIR/action_expert.safetensors``)."""
-    from motvla.model.weights import CheckpointError, _names
+    from motvla.model.weights import CheckpointError, key_names
 
     c = config
     counts = [("blocks", c.depth, "depth")]
@@ -388,9 +388,9 @@ def check_weights_match(config: ActionExpertConfig, shapes: dict[str, tuple[int,
             + "; ".join(
                 part
                 for part in (
-                    f"shapes differ: {_names(bad, 4)}" if bad else "",
-                    f"missing {_names(missing, 4)}" if missing else "",
-                    f"unexpected {_names(extra, 4)}" if extra else "",
+                    f"shapes differ: {key_names(bad, 4)}" if bad else "",
+                    f"missing {key_names(missing, 4)}" if missing else "",
+                    f"unexpected {key_names(extra, 4)}" if extra else "",
                 )
                 if part
             )

@@ -42,11 +42,11 @@ def save_pretrained(model: MoTVLA, path: str | os.PathLike, merge_lora: bool = F
     """
     path = Path(path)
     with OutputLock(path, what="save_pretrained"):  # two saves into one directory would mix their files
-        _save(model, path, merge_lora)
+        write_pretrained_unlocked(model, path, merge_lora)
     return path
 
 
-def _save(model: MoTVLA, path: Path, merge_lora: bool) -> None:
+def write_pretrained_unlocked(model: MoTVLA, path: Path, merge_lora: bool) -> None:
     from safetensors.torch import save_file
 
     cfg = {"model_type": "motvla", "format_version": FORMAT_VERSION, **model.config.to_dict()}

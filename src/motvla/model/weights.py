@@ -272,7 +272,7 @@ def apply_key_map(
             unknown.append(key)
     if unknown:
         raise CheckpointError(
-            f"{len(unknown)} unexpected key(s) in the {what}: {_names(unknown)}. The checkpoint does not have "
+            f"{len(unknown)} unexpected key(s) in the {what}: {key_names(unknown)}. The checkpoint does not have "
             "the layout this loader expects (wrong model family, or a modified architecture)."
         )
     return out
@@ -289,12 +289,12 @@ def check_keys(
     extra = sorted(k for k in loaded if k not in model_state)
     if missing:
         raise CheckpointError(
-            f"the {what} lacks {len(missing)} key(s) the model needs: {_names(missing)}. It is truncated, "
+            f"the {what} lacks {len(missing)} key(s) the model needs: {key_names(missing)}. It is truncated, "
             "from a different configuration, or not this kind of checkpoint."
         )
     if extra:
         raise CheckpointError(
-            f"the {what} has {len(extra)} key(s) the model does not: {_names(extra)}. Check that its "
+            f"the {what} has {len(extra)} key(s) the model does not: {key_names(extra)}. Check that its "
             "config matches (number of layers, QK-norm, tied embeddings)."
         )
     bad = [
@@ -303,10 +303,10 @@ def check_keys(
         if tuple(v.shape) != tuple(model_state[k].shape)
     ]
     if bad:
-        raise CheckpointError(f"shape mismatch in the {what}: {_names(bad)}")
+        raise CheckpointError(f"shape mismatch in the {what}: {key_names(bad)}")
 
 
-def _names(keys: list[str], limit: int = 12) -> str:
+def key_names(keys: list[str], limit: int = 12) -> str:
     shown = ", ".join(keys[:limit])
     return shown + (f", ... (+{len(keys) - limit} more)" if len(keys) > limit else "")
 

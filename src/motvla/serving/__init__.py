@@ -1,6 +1,6 @@
 """Serving a trained policy: ``motvla serve`` (openpi's websocket policy protocol) and the client that plays it.
 
-May import: core and the standard library (the server is handed a policy; it builds none). Must never import:
+May import: core and the policy spec (:mod:`motvla.inference.spec`: the server is handed a policy; it builds none). Must never import:
 Lightning, train, sim, experiments, cli.
 
 Needs the ``serve`` extra (websockets, msgpack): ``pip install -e '.[serve]'`` (scripts/setup.sh installs it)."""

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from motvla.core.errors import MotvlaError
-from motvla.serving.protocol import ProtocolError, check_token, packb, unpackb
+from motvla.serving.protocol import SERVER_FIELDS, ProtocolError, check_token, packb, unpackb
 
 TOKEN_ENV = "MOTVLA_SERVE_TOKEN"
 """The shared token, read from the environment where none is passed (keeps it off command lines)."""
@@ -78,15 +78,27 @@ class RemotePolicy:
                 "check the host and port"
             )
         self.metadata: dict[str, Any] = meta
-        m = self.metadata
-        for k in ("env_id", "control_mode", "image_size", "scene", "extra_layout"):
-            setattr(self, k, m.get(k))
-        self.camera = m.get("camera", "unrecorded")
-        self.state_keys = list(m.get("state_keys", ["state"]))
-        self.task_prompts = list(m.get("task_prompts") or [])
+        self.spec = self._spec(meta)
+        """The served policy's :class:`~motvla.inference.spec.PolicySpec`, rebuilt from the metadata; None for a
+        server that is not motvla's (openpi's send no spec: the rollout's arguments decide)."""
         self.reasoning: str | None = None
+        self.choices: list = []  # a served policy's target-token weights do not cross the protocol
         self.last_reply: dict[str, Any] = {}
         self._needs_image = True
+
+    def _spec(self, meta: dict[str, Any]):
+        if "action_expert" not in meta:
+            return None
+        from motvla.inference.spec import PolicySpec
+
+        try:
+            return PolicySpec.from_dict({k: v for k, v in meta.items() if k not in SERVER_FIELDS},
+                                        f"the metadata of the policy server at {self.url}")  # fmt: skip
+        except ValueError as e:
+            self._ws.close()
+            raise ServerError(
+                f"{e} (the server sent a policy spec this motvla cannot read: update one of them)"
+            ) from e
 
     def __getstate__(self):  # a worker process of a parallel evaluation connects on its own
         return {"url": self.url, "token": self._token, "timeout": self._timeout}
@@ -147,7 +159,8 @@ class RemotePolicy:
         return self._needs_image
 
     def act(self, obs: dict[str, Any]) -> np.ndarray:
-        req = {k: np.asarray(obs[k]) for k in (*self.state_keys, "rgb") if obs.get(k) is not None}
+        keys = self.spec.state_keys if self.spec is not None else self.metadata.get("state_keys", ["state"])
+        req = {k: np.asarray(obs[k]) for k in (*keys, "rgb") if obs.get(k) is not None}
         r = self._call(req)
         actions = r.get("actions")
         d = self.metadata.get("action_dim")  # an openpi server need not say

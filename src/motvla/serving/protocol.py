@@ -173,3 +173,8 @@ def scan(data: bytes, max_objects: int = MAX_OBJECTS, max_depth: int = MAX_DEPTH
             if len(todo) > max_depth:
                 raise ProtocolError(f"the message nests deeper than {max_depth} levels")
             todo.append(count)
+
+
+SERVER_FIELDS = ("server", "protocol", "action_dim", "action_horizon", "obs_horizon", "state_dims", "uses_images",
+                 "reasons", "keys", "dialogue")  # fmt: skip
+"""The metadata's fields beside the policy's spec: the server's own, and what follows from the spec."""

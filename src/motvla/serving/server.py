@@ -109,29 +109,24 @@ class PolicyServer:
     # ------------------------------------------------------------------ what the server says about itself
 
     def _known(self) -> set[str]:
-        return {*self.policy.state_keys, "rgb", "prompt"}
+        return {*self.policy.spec.state_keys, "rgb", "prompt"}
 
     def metadata(self) -> dict[str, Any]:
+        """The policy's spec (:meth:`motvla.inference.spec.PolicySpec.to_dict`: what
+        :class:`~motvla.serving.client.RemotePolicy` rebuilds it from) and the server's own fields
+        (:data:`motvla.serving.protocol.SERVER_FIELDS`: what an openpi client reads without knowing motvla)."""
         p = self.policy
-        c = p.expert.config
+        c = p.spec.action_expert
         return {
+            **p.spec.to_dict(),
             "server": self.name,
             "protocol": "openpi-websocket-msgpack",
-            "env_id": p.env_id,
-            "control_mode": p.control_mode,
             "action_dim": c.action_dim,
             "action_horizon": c.action_horizon,
-            "n_action_steps": p.n_action_steps,
             "obs_horizon": c.obs_horizon,
-            "state_keys": list(p.state_keys),
-            "state_dims": {k: p.state_norm[k].dim for k in p.state_keys},
+            "state_dims": p.spec.state_dims(),
             "uses_images": bool(c.use_images),
-            "reasons": p.hde != "none",
-            "image_size": p.image_size,
-            "task_prompts": list(p.task_prompts),
-            "camera": p.camera,
-            "scene": p.scene,
-            "extra_layout": p.extra_layout,
+            "reasons": p.spec.reasons,
             "keys": dict(self.keys),
             "dialogue": p.backbone is not None,
         }
@@ -151,7 +146,7 @@ class PolicyServer:
             if ours in obs:
                 raise RequestError(f"the observation gives {ours!r} twice (under two names)")
             obs[ours] = v
-        for k in self.policy.state_keys:
+        for k in self.policy.spec.state_keys:
             if k not in obs:
                 continue
             v = obs[k]
@@ -184,7 +179,7 @@ class PolicyServer:
             raise RequestError(f"{name!r} must be uint8 (0-255), got {v.dtype}")
         if v.ndim == 3 and v.shape[0] == 3 and v.shape[-1] != 3:
             v = v.transpose(1, 2, 0)  # (3, H, W) as LeRobot and torch keep images
-        s = self.policy.image_size
+        s = self.policy.spec.image_size
         if v.ndim != 3 or v.shape[-1] != 3 or (s and v.shape[:2] != (s, s)) or 0 in v.shape:
             want = f"({s}, {s}, 3) or (3, {s}, {s})" if s else "non-empty (H, W, 3) or (3, H, W)"
             raise RequestError(
@@ -213,9 +208,11 @@ class PolicyServer:
         prompt = obs.pop("prompt", None)
         if prompt is not None and prompt != p.task_prompt:
             p.reset(task_prompt=prompt, seed=session.seed)
-        missing = [k for k in p.state_keys if k not in obs]
+        missing = [k for k in p.spec.state_keys if k not in obs]
         if missing:
-            raise RequestError(f"the observation has no {missing} (this policy reads {list(p.state_keys)})")
+            raise RequestError(
+                f"the observation has no {missing} (this policy reads {list(p.spec.state_keys)})"
+            )
         if "rgb" not in obs and p.needs_image():
             raise RequestError(
                 "this step needs 'rgb' (an image window or fast reasoning is due): see needs_image"

@@ -35,7 +35,7 @@ VAL_SEED_OFFSET = 500_000
 DEMOS_PER_SHARD = 8
 
 
-def _write_demos(out: Path, maker, n: int, settings: dict, until_kept: bool, max_attempts: int | None, workers: int,
+def write_demos(out: Path, maker, n: int, settings: dict, until_kept: bool, max_attempts: int | None, workers: int,
                  pool: Any, desc: str, progress: bool) -> tuple[dict[str, Any], int]:  # fmt: skip
     """One split's demo shards: ``n`` seeds attempted, or with ``until_kept`` as many as it takes to keep ``n`` (the
     set is extended shard by shard, so a resumed or extended run keeps what it made). Returns (manifest, attempted)."""
@@ -178,7 +178,7 @@ def build_task_data(
                 **({"hold_steps": hold_steps} if hold_steps else {}),
             }
             maker = demo_maker(env_id, start, image_size, control_mode, distractors, hold_steps)
-            m, attempted = _write_demos(
+            m, attempted = write_demos(
                 root / "episodes" / split, maker, n, settings, until_kept, max_attempts, workers, pool,
                 f"{env_id} demos ({split})", progress,
             )  # fmt: skip

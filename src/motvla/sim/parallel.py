@@ -38,7 +38,7 @@ def _loader_key(load_policy: Callable[[], Any]) -> Any:
     return load_policy
 
 
-def _chunk(
+def rollout_chunk(
     load_policy: Callable[[], Any], env_id: str, seeds: list[int], kw: dict[str, Any]
 ) -> dict[str, Any]:
     global _POLICY
@@ -97,7 +97,7 @@ def parallel_rollout(
         for i, part in enumerate(parts):
             kw = {"max_steps": max_steps, "video_episodes": max(0, min(len(part), video_episodes - start)),
                   "target": target}  # fmt: skip
-            futures[pool.submit(_chunk, load_policy, env_id, part, kw)] = i
+            futures[pool.submit(rollout_chunk, load_policy, env_id, part, kw)] = i
             start += len(part)
         for f in as_completed(futures):
             done[futures[f]] = f.result()  # a worker's error is raised here, with its traceback

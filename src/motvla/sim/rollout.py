@@ -18,7 +18,7 @@ import contextlib
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -26,6 +26,51 @@ from motvla.sim.demos import EVAL_SEED_START, image_obs_extra, robot_state
 from motvla.sim.env import RENDER_HINT, SimulatorUnavailable, camera_record, make_env
 from motvla.sim.intervals import wilson
 from motvla.sim.tasks import task
+
+
+class RolloutSpec(Protocol):
+    """What a rollout reads of a policy's description (:class:`motvla.inference.spec.PolicySpec` has it all): the
+    task and camera it was trained on, the scene, and what it observes."""
+
+    env_id: str | None
+    control_mode: str | None
+    image_size: int | None
+    camera: dict[str, Any] | str | None
+    scene: dict[str, Any] | None
+    extra_layout: dict[str, Any] | None
+    state_keys: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class ScriptedSpec:
+    """A :class:`RolloutSpec` for a policy that was not trained (a scripted or an oracle one): the task's own
+    control mode and scene unless given, the state and the extra observed."""
+
+    env_id: str | None = None
+    control_mode: str | None = None
+    image_size: int | None = None
+    camera: dict[str, Any] | str | None = "unrecorded"
+    scene: dict[str, Any] | None = None
+    extra_layout: dict[str, Any] | None = None
+    state_keys: tuple[str, ...] = ("state", "extra")
+
+
+class RolloutPolicy(Protocol):
+    """What a rollout needs of a policy: a local :class:`motvla.inference.policy.Policy`, a
+    :class:`motvla.serving.client.RemotePolicy`, or any object with these. ``spec`` is None for a policy served by
+    another openpi server (nothing recorded: the rollout's arguments and the task's defaults decide);
+    ``reasoning`` is the last decoded motion step (None if it does not reason), ``choices`` a target-token
+    policy's weights on the candidates, one per plan (empty otherwise)."""
+
+    spec: RolloutSpec | None
+    reasoning: str | None
+    choices: list
+
+    def reset(self, task_prompt: str | None = None, seed: int | None = None) -> None: ...
+
+    def needs_image(self) -> bool: ...
+
+    def act(self, obs: dict[str, Any]) -> np.ndarray: ...
 
 
 @dataclass
@@ -83,10 +128,10 @@ def observe(env, obs, render: bool, extra: bool = True) -> dict[str, Any]:
     return out
 
 
-def _check_extra(policy, env, env_id: str) -> None:
+def _check_extra(spec: RolloutSpec | None, env, env_id: str) -> None:
     """A policy that reads the image-mode extra gets the layout it was trained on, or the rollout stops, named."""
-    want = getattr(policy, "extra_layout", None)
-    if want is None or "extra" not in getattr(policy, "state_keys", ()):
+    want = None if spec is None else spec.extra_layout
+    if want is None or "extra" not in spec.state_keys:
         return
     env.reset(seed=EVAL_SEED_START)
     have = image_obs_extra(env)[1]
@@ -102,7 +147,7 @@ def _item(x) -> Any:
 
 
 def rollout(
-    policy,
+    policy: RolloutPolicy,
     env_id: str,
     seeds: Iterable[int],
     *,
@@ -118,7 +163,7 @@ def rollout(
     """Runs one episode per seed; returns aggregate metrics, the per-episode results and videos.
 
     Args:
-        policy: a :class:`motvla.inference.policy.Policy` (anything with ``reset(seed=)``, ``needs_image()``, ``act(obs)``).
+        policy: a :class:`RolloutPolicy` (a :class:`motvla.inference.policy.Policy`, a served one, a scripted one).
         max_steps: episode length (default: the task's ``eval_steps``; ManiSkill's registered limit is
             shorter than the demos).
         image_size: camera resolution (default: the policy's, i.e. the demos').
@@ -133,16 +178,17 @@ def rollout(
     seeds = list(seeds)
     spec = task(env_id)
     max_steps = max_steps or spec.eval_steps
-    image_size = image_size or getattr(policy, "image_size", None) or 64
-    control_mode = control_mode or getattr(policy, "control_mode", None) or spec.control_mode
+    trained = policy.spec  # None: a policy that records nothing (another openpi server's)
+    image_size = image_size or (trained and trained.image_size) or 64
+    control_mode = control_mode or (trained and trained.control_mode) or spec.control_mode
     make = make or make_env
     if target is not None and target not in spec.targets:
         raise ValueError(f"{env_id} has no target {target!r} (its targets: {list(spec.targets) or 'none'})")
     if distractors is None:
-        distractors = (getattr(policy, "scene", None) or {}).get("distractors", 0)
+        distractors = ((trained and trained.scene) or {}).get("distractors", 0)
     scene_kw = {"distractors": distractors} if distractors else {}
-    trained_camera = getattr(policy, "camera", "unrecorded")
-    if trained_camera != "unrecorded" and getattr(policy, "env_id", None) == env_id:
+    trained_camera = "unrecorded" if trained is None else trained.camera
+    if trained_camera != "unrecorded" and trained.env_id == env_id:
         now = camera_record(env_id)
         if trained_camera != now:
             raise ValueError(
@@ -162,10 +208,8 @@ def rollout(
         )
 
     env = build()  # an unusable simulator fails here, with the doctor's message
-    reads_extra = "extra" in getattr(
-        policy, "state_keys", ("extra",)
-    )  # unknown: give it (a duck-typed policy)
-    _check_extra(policy, env, env_id)  # and a policy trained on another observation here, before any episode
+    reads_extra = trained is None or "extra" in trained.state_keys  # unknown: give it
+    _check_extra(trained, env, env_id)  # and a policy trained on another observation here, before any episode
     results: list[EpisodeResult] = []
     videos: list[np.ndarray] = []
     t_start = time.perf_counter()
@@ -197,7 +241,7 @@ def rollout(
                 res.clipped_steps += int(not np.array_equal(clipped, action))
                 obs, _, terminated, truncated, info = env.step(clipped)
                 res.steps += 1
-                text = getattr(policy, "reasoning", None)
+                text = policy.reasoning
                 if text is not None and (not res.reasoning or res.reasoning[-1] != text):
                     res.reasoning.append(text)
                 res.success_once |= bool(_item(info.get("success", False)))
@@ -209,7 +253,7 @@ def rollout(
                 if bool(_item(truncated)):
                     break
             res.success_at_end = bool(_item(info.get("success", False)))
-            choices = getattr(policy, "choices", None)
+            choices = policy.choices
             if choices:
                 res.choice = [round(float(w), 4) for w in np.mean(choices, 0)]
         except FloatingPointError as e:

@@ -11,8 +11,8 @@ frames, the robot state of those frames and h^DE. h^DE is either
 * ``none``: no fast-reasoning conditioning (the "w/o reasoning" ablation).
 
 EMA weights (:class:`motvla.model.ema.ShardedEMA`: diffusers ``EMAModel``'s schedule, kept where the weights are
-under ZeRO-3 / FSDP2) are used for validation sampling, rollouts and the exported policy. A checkpoint holds the action expert, its EMA, the optimiser state, the normalisation
-statistics, the scheduler configuration and a reference (path + hash) to the stage-1 backbone.
+under ZeRO-3 / FSDP2) are used for validation sampling, rollouts and the exported policy. A checkpoint holds the
+action expert, its EMA, the optimiser state and the policy's spec (:class:`motvla.inference.spec.PolicySpec`).
 
 Logged: ``train/loss``, ``val/loss``, ``val/action_mse`` (open-loop, EMA weights, normalised units); with the aux
 loss, ``{train,val,test}/loss`` is the optimised sum and ``/denoise_loss`` and ``/aux_loss`` its parts.
@@ -29,33 +29,22 @@ import torch.nn.functional as F
 from motvla.data.pipeline import is_pad, real_count
 from motvla.inference.checkpoints import backbone_ref, load_stage1
 from motvla.inference.frames import hde_features
+from motvla.inference.spec import UNRECORDED, PolicySpec
 from motvla.model.action_expert import ActionExpert, ActionExpertConfig, ActionExpertOverrides
 from motvla.model.config import overrides_dict
 from motvla.model.diffusion import Sampler, denoise, sample_scheduler, scheduler_config, train_scheduler
 from motvla.model.ema import ShardedEMA, full_weights
+from motvla.train.augment import random_shift
 from motvla.train.optim import adamw_warmup_cosine, check_finite_grads, check_finite_loss
-from motvla.train.resume import OPTIMIZER_ARGS, check_resume, schedule_total
+from motvla.train.resume import OPTIMIZER_ARGS, check_resume, check_same_policy, schedule_total
 
 HdeSource = Literal["online", "cache", "none"]
 
 
-# Resuming with other values of these is applied (see motvla.train.resume): validation's sampling, and the
-# stage-1 checkpoint's path (its content is checked by the trained-backbone hash).
+# Applied when resuming with other values (motvla.train.resume): validation's sampling, the stage-1 path (hash-checked).
 RESUME_FREE = ("sampler", "num_inference_steps", "open_loop_batches", "backbone_ckpt")
 # The optimiser, schedule and EMA: free when a checkpoint is tested or predicted from, fixed when training resumes.
 TRAINING_ARGS = (*OPTIMIZER_ARGS, "ema_decay", "ema_power")
-
-
-def random_shift(rgb: torch.Tensor, pad: int) -> torch.Tensor:
-    """(B, H_I, H, W, 3) frames, each window shifted by up to ``pad`` pixels each way (one shift for all of a
-    window's frames, so motion between them is kept), the border edge-padded: diffusion policy's random crop."""
-    B, T, H, W, C = rgb.shape
-    x = rgb.permute(0, 1, 4, 2, 3).reshape(B, T * C, H, W).float()
-    x = F.pad(x, (pad, pad, pad, pad), mode="replicate")
-    off = torch.randint(0, 2 * pad + 1, (B, 2), device=rgb.device)
-    # a slice per window: measured faster on CPU than one gather of all of them (29 vs 50 ms for 64 x 5 x 64 px)
-    out = torch.stack([x[b, :, oy : oy + H, ox : ox + W] for b, (oy, ox) in enumerate(off.tolist())])
-    return out.view(B, T, C, H, W).permute(0, 1, 3, 4, 2).to(rgb.dtype)
 
 
 class ActionExpertDP(L.LightningModule):
@@ -230,26 +219,30 @@ class ActionExpertDP(L.LightningModule):
             from motvla.train.strategies import shard_action_expert
 
             shard_action_expert(self.expert, self._device_mesh)
-        self.meta = {
-            "stage": "ae_dp",
-            "action_expert": cfg.to_dict(),
-            "scheduler": self.sched_config,
-            "sampler": hp.sampler,
-            "num_inference_steps": hp.num_inference_steps,
-            "hde": hp.hde,
-            "conditioning": conditioning,
-            "backbone": ref,
-            "backbone_image_size": backbone_image,
-            "normalization": {k: dm.stats[k] for k in (*dm.state_keys, "actions")},
-            "state_keys": list(dm.state_keys),
-            "env_id": dm.manifest.get("env_id"),
-            "control_mode": dm.manifest.get("control_mode"),
-            "image_size": dm.manifest.get("image_size"),
-            "task_prompts": dm.manifest.get("prompts"),
-            **({"camera": dm.manifest["camera"]} if "camera" in dm.manifest else {}),
-            **({"scene": dm.manifest["scene"]} if dm.manifest.get("scene") else {}),
-            **({"extra_layout": dm.manifest["extra_layout"]} if "extra" in dm.state_keys else {}),
-        }
+        manifest = dm.manifest
+        self.spec = PolicySpec.from_dict(
+            {
+                "action_expert": cfg.to_dict(),
+                "scheduler": self.sched_config,
+                "sampler": hp.sampler,
+                "num_inference_steps": hp.num_inference_steps,
+                "hde": hp.hde,
+                "conditioning": conditioning,
+                "backbone": ref,
+                "backbone_image_size": backbone_image,
+                "normalization": {k: dm.stats[k] for k in (*dm.state_keys, "actions")},
+                "state_keys": list(dm.state_keys),
+                "env_id": manifest.get("env_id"),
+                "control_mode": manifest.get("control_mode"),
+                "image_size": manifest.get("image_size"),
+                "task_prompts": manifest.get("prompts"),
+                "camera": manifest.get("camera", UNRECORDED),
+                "scene": manifest.get("scene") or None,
+                "extra_layout": manifest["extra_layout"] if "extra" in dm.state_keys else None,
+            },
+            "stage 2's policy (from the data's manifest and the model options)",
+        )
+        self.meta = {"stage": "ae_dp", **self.spec.to_dict()}  # what a checkpoint records beside the weights
 
     def state_dict(self, *args, **kwargs):
         # the frozen backbone is not part of this stage's state (the checkpoint references it)
@@ -496,19 +489,7 @@ class ActionExpertDP(L.LightningModule):
                 "this checkpoint was not written by the ae_dp stage (no 'motvla' section with stage 'ae_dp'); "
                 "resume with a checkpoint of `motvla fit --config stages/ae_dp.yaml`."
             )
-        for key in ("action_expert", "normalization", "state_keys"):
-            if meta[key] != self.meta.get(key):
-                raise ValueError(
-                    f"the checkpoint's {key} differs from this run's: checkpoint {_short(meta[key])} vs run "
-                    f"{_short(self.meta.get(key))}. Resume with the same data and expert options."
-                )
-        theirs, ours = (meta.get("backbone") or {}), (self.meta.get("backbone") or {})
-        if theirs.get("trained_hash") != ours.get("trained_hash"):
-            raise ValueError(
-                f"the checkpoint was trained on another stage-1 backbone ({theirs.get('path')}, hash "
-                f"{str(theirs.get('trained_hash'))[:12]}) than this run uses ({ours.get('path')}, hash "
-                f"{str(ours.get('trained_hash'))[:12]}); use the same backbone_ckpt / feature cache."
-            )
+        check_same_policy(meta, self.meta)
         if self.hparams.use_ema:
             if "ema" not in checkpoint:
                 raise ValueError(
@@ -517,8 +498,3 @@ class ActionExpertDP(L.LightningModule):
             # diffusers' EMAModel state (checkpoints before ShardedEMA) has the same step counter
             step = checkpoint["ema"]["optimization_step"]
             self._ema, self._ema_loaded = None, (meta["ema_state_dict"], step)
-
-
-def _short(x: Any) -> str:
-    s = repr(x)
-    return s if len(s) < 120 else s[:117] + "..."

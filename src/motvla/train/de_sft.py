@@ -39,6 +39,7 @@ from motvla.model.config import BackboneOverrides, Preset, overrides_dict
 from motvla.model.losses import head_cross_entropy
 from motvla.train.freezing import keep_frozen_in_eval, set_trainable
 from motvla.train.optim import adamw_warmup_cosine, check_finite_grads, check_finite_loss
+from motvla.train.records import fast_records, slow_records
 from motvla.train.resume import OPTIMIZER_ARGS, check_resume, schedule_total
 
 Variant = Literal["expert", "generalist", "scratch"]
@@ -378,56 +379,15 @@ class DomainExpertSFT(L.LightningModule):
             flag = torch.tensor(float(has_slow), device=batch["input_ids"].device)
             has_slow = bool(trainer.strategy.reduce(flag, reduce_op="max") > 0)
         if has_slow:
-            self._slow_records(batch, self._slow_tokens(batch)[1])
+            room = self.hparams.max_val_records - len(self.val_records)
+            self.val_records += slow_records(batch, self._slow_tokens(batch)[1], self.model.tokenizer, room)
         # every batch logs the loss (its rows without query targets add nothing), so that every rank logs alike
         loss, st = self._fast_loss(batch, full_logits=True)
-        B = len(batch["source"])
         # held-out padding (multi-process) has no targets: it adds nothing to the loss, nor to the weights
         self.log(f"{prefix}/loss", loss, batch_size=real_count(batch["key"]), sync_dist=True)
-        first_image = torch.cumsum(batch["num_images"], 0) - batch["num_images"]
         texts, _ = self.model.decode_queries(st["pred"])
-        for i in range(B):
-            if batch["mode"][i] != "fast" or len(self.val_records) >= self.hparams.max_val_records:
-                continue
-            self.val_records.append(
-                {
-                    "source": batch["source"][i],
-                    "key": batch["key"][i],
-                    "prompt": batch["prompt"][i],
-                    "target": batch["answer"][i],
-                    "prediction": texts[i].strip(),
-                    "correct": int(st["correct"][i].sum()),
-                    "total": int(st["valid"][i].sum()),
-                    "image": _image(batch, i, first_image) if len(self.val_records) < 256 else None,
-                }
-            )
-
-    def _slow_records(self, batch, st: dict[str, Any]) -> None:
-        """One record per slow-mode sample of teacher-forced slow reasoning: the answer's tokens predicted one by one
-        after the prompt and the answer so far (token accuracy: what greedy decoding gets right token by token)."""
-        tok = self.model.tokenizer
-        for i in range(len(batch["source"])):
-            if batch["mode"][i] != "slow" or len(self.val_records) >= self.hparams.max_val_records:
-                continue
-            ids = st["pred"][i][st["valid"][i]].tolist()
-            correct, total = int(st["correct"][i].sum()), int(st["valid"][i].sum())
-            self.val_records.append(
-                {
-                    "source": f"slow/{batch['source'][i]}",
-                    "key": batch["key"][i],
-                    "prompt": batch["prompt"][i],
-                    "target": batch["answer"][i],
-                    "prediction": tok.decode(ids, skip_special_tokens=True).strip(),
-                    "correct": correct,
-                    "total": total,
-                    # summed over the answer: any change of the generalist shows here
-                    "nll": float(st["nll"][i]),
-                    # every token right; the decoded text would not tell (a model that copies its input decodes,
-                    # one position behind, to the target's text once stripped)
-                    "exact": correct == total,
-                    "image": None,
-                }
-            )
+        room = self.hparams.max_val_records - len(self.val_records)
+        self.val_records += fast_records(batch, st, texts, room, images=max(0, 256 - len(self.val_records)))
 
     def on_validation_epoch_start(self) -> None:
         self.val_records = []
@@ -522,11 +482,3 @@ class DomainExpertSFT(L.LightningModule):
         full = {f"model.{k}": v for k, v in self.model.state_dict().items()}
         full.update(checkpoint["state_dict"])
         checkpoint["state_dict"] = full
-
-
-def _image(batch, i: int, first_image: torch.Tensor):
-    """The first image of sample ``i`` as uint8 (H, W, 3), for the predictions table."""
-    if batch["pixel_values"] is None or int(batch["num_images"][i]) == 0:
-        return None
-    x = batch["pixel_values"][int(first_image[i])].float()
-    return ((x * 0.5 + 0.5).clamp(0, 1) * 255).byte().permute(1, 2, 0).cpu().numpy()

@@ -35,6 +35,7 @@ from motvla.model.backbone import COMPONENTS, EXPERT_SIDE, component_of
 from motvla.model.config import BackboneOverrides, Preset
 from motvla.train.de_sft import DomainExpertSFT
 from motvla.train.optim import check_finite_loss
+from motvla.train.records import slow_records
 
 GENERALIST_SIDE = [c for c in COMPONENTS if c not in EXPERT_SIDE]
 """What stage 0 trains by default: everything but the expert's side (expert, queries, state token)."""
@@ -244,7 +245,8 @@ class GeneralistPretrain(DomainExpertSFT):
         if scene is not None:
             self.log(f"{prefix}/scene_loss", scene[0], batch_size=scene[2], sync_dist=True)
             self.log(f"{prefix}/scene_offset_cm", scene[1], batch_size=scene[2], sync_dist=True)
-        self._slow_records(batch, st)
+        room = self.hparams.max_val_records - len(self.val_records)
+        self.val_records += slow_records(batch, st, self.model.tokenizer, room)
 
     # ------------------------------------------------------------------ checkpoints
 

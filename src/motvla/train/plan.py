@@ -262,7 +262,7 @@ def _with_preset(args: dict[str, Any], preset: str | None) -> dict[str, Any]:
     }
 
 
-def _stage2_backbone(args: dict[str, Any], preset: str | None) -> ModelCount | None:
+def stage2_backbone(args: dict[str, Any], preset: str | None) -> ModelCount | None:
     """The stage-1 backbone stage 2 reasons with: ``preset``'s, else the recorded one of the stage-1 checkpoint
     when it is there, else None (the h^DE width unknown: give --preset)."""
     if args.get("hde") == "none":
@@ -312,7 +312,7 @@ def plan(
         m = count_stage1(_with_preset(dict(model.get("init_args") or {}), preset))
     elif kind.endswith("ActionExpertDP"):
         args = dict(model.get("init_args") or {})
-        backbone = _stage2_backbone(args, preset)
+        backbone = stage2_backbone(args, preset)
         m, dims = count_stage2(args, data, backbone, batch)
         seq = int(data.get("action_horizon", 16))
         note = (
@@ -409,10 +409,10 @@ def named_strategy(strategy: Any, configs: list[str]) -> str | None:
 def _deepspeed_kind(init: dict[str, Any]) -> str:
     cfg = init.get("config")
     if isinstance(cfg, str):
-        from motvla.train.strategies import _config_path
+        from motvla.train.strategies import deepspeed_config_path
 
         try:
-            cfg = json.loads(Path(_config_path(cfg)).read_text())
+            cfg = json.loads(Path(deepspeed_config_path(cfg)).read_text())
         except (OSError, json.JSONDecodeError) as e:
             raise ValueError(f"cannot read the DeepSpeed config {cfg} of trainer.strategy ({e})") from e
     zero = (cfg or {}).get("zero_optimization") or {}

@@ -147,3 +147,21 @@ def check_schedule(checkpoint: dict[str, Any], total: int | None) -> None:
             "jumps. Set model.total_steps to the run's length to keep one schedule across resumes.",
             stacklevel=2,
         )
+
+
+def check_same_policy(meta: dict[str, Any], ours: dict[str, Any]) -> None:
+    """Stage 2 resumes only the policy it was training: the same expert, statistics, state keys and backbone
+    (``meta``: the checkpoint's ``motvla`` section, ``ours``: this run's)."""
+    for key in ("action_expert", "normalization", "state_keys"):
+        if meta[key] != ours.get(key):
+            raise ValueError(
+                f"the checkpoint's {key} differs from this run's: checkpoint {_short(meta[key])} vs run "
+                f"{_short(ours.get(key))}. Resume with the same data and expert options."
+            )
+    theirs, ours = (meta.get("backbone") or {}), (ours.get("backbone") or {})
+    if theirs.get("trained_hash") != ours.get("trained_hash"):
+        raise ValueError(
+            f"the checkpoint was trained on another stage-1 backbone ({theirs.get('path')}, hash "
+            f"{str(theirs.get('trained_hash'))[:12]}) than this run uses ({ours.get('path')}, hash "
+            f"{str(ours.get('trained_hash'))[:12]}); use the same backbone_ckpt / feature cache."
+        )

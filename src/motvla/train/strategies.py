@@ -51,7 +51,7 @@ class DeepSpeedStrategy(_LightningDeepSpeed):
         if _on_cpu():
             kwargs.setdefault("process_group_backend", "gloo")
         if isinstance(kwargs.get("config"), str | os.PathLike):
-            kwargs["config"] = _config_path(kwargs["config"])
+            kwargs["config"] = deepspeed_config_path(kwargs["config"])
         super().__init__(*args, **kwargs)
 
     def _cpu(self) -> bool:
@@ -136,14 +136,14 @@ class DeepSpeedStrategy(_LightningDeepSpeed):
         if engine is None:
             return _checked_load(super().load_checkpoint, self, checkpoint_path, weights_only)
         inner = engine.checkpoint_engine
-        engine.checkpoint_engine = _SafeReads(inner)
+        engine.checkpoint_engine = SafeReads(inner)
         try:
             return _checked_load(super().load_checkpoint, self, checkpoint_path, weights_only)
         finally:
             engine.checkpoint_engine = inner
 
 
-class _SafeReads:
+class SafeReads:
     """A DeepSpeed checkpoint engine whose ``load`` reads with
     :func:`motvla.inference.checkpoints.safe_deepspeed_load` (weights_only, DeepSpeed's own types allowed); saving
     and everything else is the engine's own."""
@@ -187,7 +187,7 @@ class FSDP2Strategy(ModelParallelStrategy):
         import lightning.fabric.strategies.model_parallel as lightning_mp
 
         read = lightning_mp._distributed_checkpoint_load
-        lightning_mp._distributed_checkpoint_load = _safe_distributed_checkpoint_load
+        lightning_mp._distributed_checkpoint_load = safe_distributed_checkpoint_load
         try:
             return _checked_load(super().load_checkpoint, self, checkpoint_path, weights_only)
         finally:
@@ -213,7 +213,7 @@ def _checked_load(load, strategy, checkpoint_path, weights_only) -> dict[str, An
     return load(path, weights_only)
 
 
-def _safe_distributed_checkpoint_load(module_state: dict[str, Any], path) -> None:
+def safe_distributed_checkpoint_load(module_state: dict[str, Any], path) -> None:
     """Lightning's ``_distributed_checkpoint_load`` with :func:`motvla.inference.checkpoints.safe_load_planner`."""
     from torch.distributed.checkpoint import load
 
@@ -223,7 +223,7 @@ def _safe_distributed_checkpoint_load(module_state: dict[str, Any], path) -> Non
         load(module_state, checkpoint_id=path, planner=safe_load_planner())
 
 
-def _config_path(path: str | os.PathLike) -> str:
+def deepspeed_config_path(path: str | os.PathLike) -> str:
     """A DeepSpeed JSON path as given (relative to the working directory), else relative to the repository
     (``configs/deepspeed/zero3.json`` works from any directory of a source checkout)."""
     from pathlib import Path
@@ -231,7 +231,7 @@ def _config_path(path: str | os.PathLike) -> str:
     p = Path(path)
     if p.is_file() or p.is_absolute():
         return str(p)
-    repo = Path(__file__).resolve().parents[2] / p
+    repo = Path(__file__).resolve().parents[3] / p
     if repo.is_file():
         return str(repo)
     raise FileNotFoundError(

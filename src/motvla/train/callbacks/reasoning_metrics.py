@@ -318,6 +318,9 @@ class ReasoningMetrics(L.Callback):
             try:
                 if self._scorer is None:
                     self._scorer = CaptionScorer(meteor=self.meteor)
+                # no text metric on teacher-forced records: each token is predicted after the true ones, so the
+                # decoded "prediction" of a model that copies its input is the target shifted by one, which reads
+                # as the target once stripped (BLEU-4 1.0 at token accuracy 0.0)
                 scores = self._scorer.score_sources(
                     {
                         src: (
@@ -325,6 +328,7 @@ class ReasoningMetrics(L.Callback):
                             {str(i): r["prediction"] for i, r in enumerate(rs)},
                         )
                         for src, rs in by_source.items()
+                        if not any(r.get("teacher_forced") for r in rs)
                     }
                 )
                 for src, per in scores.items():

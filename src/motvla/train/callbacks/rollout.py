@@ -89,7 +89,7 @@ class RolloutEvaluation(L.Callback):
             weights = pl_module.ema_weights()
         if self._disabled or not trainer.is_global_zero:
             return None
-        env_id = self.env_id or pl_module.meta.get("env_id")
+        env_id = self.env_id or pl_module.spec.env_id
         was_training = pl_module.training
         pl_module.eval()
         try:
