@@ -3,7 +3,7 @@
     python benchmarks/steer_oracle.py                          # about 10 min fit + 5 min rollouts on 2 CPU cores
     python benchmarks/steer_oracle.py --variant target_first   # the same, with no choice left to learn
 
-The steering measurement (README, "Distractors and language steering") found MoTVLA and plain DP both near 0.02
+The steering measurement (docs/results.md, "Distractors and language steering") found MoTVLA and plain DP both near 0.02
 success on the two-cube task, with h^DE separating the two prompts. That leaves two causes apart: the action
 expert does not use the conditioning it is given, or the task is too hard for this many demos whatever the
 conditioning. The oracle is the plain-DP stage file (no h^DE) told the target from the prompt, in training and in

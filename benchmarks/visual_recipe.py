@@ -3,7 +3,7 @@ taken away, same demos, same stage 1 and h^DE cache, same steps, the same seeds.
 
     python benchmarks/visual_recipe.py --backbone runs/de_sft/checkpoints/last.ckpt --steps 1000 --episodes 30
 
-The shipped visual recipe (README, "Stage 2") is diffusion-policy practice on top of the paper's visual setting
+The shipped visual recipe (docs/stages.md, "Stage 2" and docs/visual_policy.md) is diffusion-policy practice on top of the paper's visual setting
 (5 frames + robot state + ManiSkill's image-mode extra + h^DE): the spatial-softmax keypoint encoder, +-3 px
 random shifts of each training window, and a training-time auxiliary loss predicting the object poses from each
 frame's visual tokens. The variants (``--variants``):

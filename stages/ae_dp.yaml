@@ -11,7 +11,7 @@
 # ~2x slower per step at the debug preset (the backbone's 152k-token head decides h^DE's mask).
 # stages/ae_dp_privileged.yaml adds the object poses to the state and drops the frames: a quick CPU check.
 # This recipe (keypoint encoder, +-3 px shifts, the aux object-pose loss) reached 0.69 [0.59, 0.77] on 100 unseen
-# PickCube seeds after 60 min on 2 CPU cores (3,354 steps; README "Stage 2"), and in a second run 0.72 [0.63, 0.80]
+# PickCube seeds after 60 min on 2 CPU cores (3,354 steps; docs/visual_policy.md, "Closed-loop success"), and in a second run 0.72 [0.63, 0.80]
 # unseen and 0.98 [0.90, 1.00] on its 54 training seeds at 5,000 steps (59 min, no rollouts during fit).
 seed_everything: 0
 trainer:

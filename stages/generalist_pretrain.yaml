@@ -9,7 +9,7 @@ trainer:
   accelerator: auto
   devices: 1
   precision: bf16-mixed
-  max_steps: 500  # the validation curve is flat after step 500 (README, "Time")
+  max_steps: 500  # the validation curve is flat after step 500 (docs/ablations.md, "Time")
   val_check_interval: 250
   check_val_every_n_epoch: null
   limit_val_batches: 40

@@ -58,3 +58,84 @@ def test_the_docs_site_builds_strictly(tmp_path):
                        cwd=ROOT, capture_output=True, text=True, env={**__import__("os").environ, "NO_MKDOCS_2_WARNING": "1"})  # fmt: skip
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     assert (tmp_path / "site" / "reference" / "index.html").is_file()
+
+
+# ---------------------------------------------------------------------- the commands the pages quote
+
+
+def quoted_commands(text: str) -> list[str]:
+    """Every ``motvla ...`` command a page quotes: inline code, and code-block lines (joined over trailing ``\\``
+    and over indented continuation lines)."""
+    import re
+
+    out = [m.group(1) for m in re.finditer(r"`(motvla [^`]+)`", text)]
+    for block in re.findall(r"```[a-z]*\n(.*?)```", text, re.S):
+        lines, cur = [], ""
+        for line in block.splitlines():
+            stripped = line.split(" #")[0].rstrip()
+            if cur and (cur.endswith("\\") or line.startswith((" ", "\t"))):
+                cur = cur.rstrip("\\").rstrip() + " " + stripped.strip()
+                continue
+            if cur:
+                lines.append(cur)
+            cur = stripped.strip()
+        lines.append(cur)
+        out += [c for c in lines if c.startswith(("motvla ", ".venv/bin/motvla "))]
+    return [c.removeprefix(".venv/bin/") for c in out]
+
+
+def _options(fn) -> set[str]:
+    import inspect
+
+    return {n for n in inspect.signature(fn).parameters} | {"config", "print_config", "help"}
+
+
+def command_problems(cmd: str) -> list[str]:
+    """What a quoted command names that the CLI does not have: the command (and ``data`` kind), and every
+    ``--option`` (``-`` and ``_`` spellings alike). Placeholders (``CKPT``, ``[...]``, ``<stage>``) are not options."""
+    from motvla.cli import LIGHTNING_SUBCOMMANDS, commands_map
+
+    words = cmd.replace("[", " ").replace("]", " ").replace("|", " ").split()[1:]
+    if not words or words[0].startswith(("-", "<")) or "/" in words[0] or words[0].endswith(":"):
+        return []  # `motvla --help`, `motvla <command> --help`, `motvla reason/evaluate`, an error line
+    specs = commands_map()
+    name = words[0]
+    if name in LIGHTNING_SUBCOMMANDS:
+        top = {"config", "print_config", "ckpt_path", "help", "trainer", "model", "data", "seed_everything", "optimizer", "lr_scheduler"}  # fmt: skip
+        bad = [w for w in words if w.startswith("--") and w[2:].split("=")[0].split(".")[0] not in top]
+        return [f"{cmd}: {name} has no option {b}" for b in bad]
+    if name == "plan":
+        from motvla.cli import plan_options
+
+        allowed = plan_options()
+    elif name not in specs:
+        return [f"{cmd}: no command {name!r}"]
+    elif isinstance(specs[name], dict):
+        kinds = [w for w in words[1:] if not w.startswith("-")]
+        if not kinds or kinds[0] == "...":
+            return []
+        if kinds[0] not in specs[name]:
+            return [f"{cmd}: no `motvla {name} {kinds[0]}`"]
+        allowed = _options(specs[name][kinds[0]][0])
+    else:
+        allowed = _options(specs[name][0])
+    opts = [w[2:].split("=")[0].replace("-", "_") for w in words if w.startswith("--")]
+    return [f"{cmd}: `motvla {name}` has no option --{o}" for o in opts if o and o not in allowed]
+
+
+def test_every_quoted_command_names_commands_and_options_that_exist():
+    """A renamed command or option cannot leave a stale quotation behind in the README or the docs."""
+    pages = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), ROOT / "stages" / "README.md",
+             ROOT / "configs" / "README.md", ROOT / "callbacks" / "README.md"]  # fmt: skip
+    quoted = [(p.name, c) for p in pages for c in quoted_commands(p.read_text())]
+    assert len(quoted) > 100  # the pages quote about 190 commands: the extraction found them
+    problems = [f"{page}: {pr}" for page, c in quoted for pr in command_problems(c)]
+    assert not problems, "\n".join(problems)
+
+
+def test_the_command_check_sees_a_stale_name():
+    assert command_problems("motvla evaluate CKPT --episodes 5") == []
+    assert command_problems("motvla evaluate CKPT --episode 5")  # a renamed option
+    assert command_problems("motvla evalute CKPT")  # a renamed command
+    assert command_problems("motvla data cache-feature --out x")  # a renamed data kind
+    assert command_problems("motvla fit --config stages/de_sft.yaml --trainer.devices 8") == []

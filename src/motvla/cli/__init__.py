@@ -43,7 +43,7 @@ def quiet_benign_warnings() -> None:
         warnings.filterwarnings("ignore", message=message)
 
 
-def _commands() -> dict:
+def commands_map() -> dict:
     """name -> (function, required arguments positional?) or a nested group ``{name: ..., "_help": str}``."""
     from motvla.cli import commands as c
     from motvla.cli import data as d
@@ -124,26 +124,36 @@ def parser(specs: dict | None = None):
         help="per-GPU memory of a stage under each strategy: motvla plan --config stages/<stage>.yaml "
         "[--config configs/strategy/<s>.yaml] --gpus 8 [--nodes M] [--gpu-memory 80GB] [--json]",
     )
-    for name, spec in (specs or _commands()).items():
+    for name, spec in (specs or commands_map()).items():
         _add(sub, name, spec)
     return p
 
 
-def _run_plan(argv: list[str]) -> None:
-    """``motvla plan``: its own parser, because it takes several ``--config`` files (a stage and fragments) where
-    the other commands' ``--config`` is a file of their own arguments."""
+def plan_parser():
+    """``motvla plan``'s parser: it takes several ``--config`` files (a stage and fragments) where the other
+    commands' ``--config`` is a file of their own arguments."""
     import argparse
 
     p = argparse.ArgumentParser(prog="motvla plan", description=_plan_doc())
     p.add_argument("--config", action="append", default=[], help="a stage file, then fragments (repeatable)")
     p.add_argument("--gpus", type=int, default=8, help="GPUs per node")
-    p.add_argument("--nodes", type=int, default=1)
+    p.add_argument("--nodes", type=int, default=1, help="nodes")
     p.add_argument("--gpu-memory", "--gpu_memory", default="80GB", help="memory of one GPU, e.g. 80GB")
     p.add_argument("--json", action="store_true", help="print one JSON object of bytes per GPU per strategy")
     p.add_argument(
         "--preset",
         help="count the backbone as this preset (7b, 0.5b, ...): plan a stage whose weights are not on disk yet",
     )
+    return p
+
+
+def plan_options() -> set[str]:
+    """The option names ``motvla plan`` takes (``-`` spelled ``_``)."""
+    return {o.lstrip("-").replace("-", "_") for a in plan_parser()._actions for o in a.option_strings}
+
+
+def _run_plan(argv: list[str]) -> None:
+    p = plan_parser()
     a = p.parse_args(argv)
     from motvla.train.plan import plan
 
@@ -386,7 +396,7 @@ def main(argv: list[str] | None = None) -> None:
         return
     from jsonargparse import ArgumentError
 
-    specs = _commands()
+    specs = commands_map()
     command, fn = _command_of(argv, specs)
     argv = _underscored(argv)
     if fn is not None:
@@ -401,18 +411,8 @@ def main(argv: list[str] | None = None) -> None:
     if ns.get("command") is None:
         p.print_help()
         raise SystemExit(2)
-    sub = ns[ns.command]
     try:
-        if ns.command == "evaluate" and sub.get("out"):
-            # an evaluation's settings are kept beside its results, written under its lock (a second
-            # evaluation into the same directory is refused before it replaces anything)
-            from motvla.core.files import OutputLock
-
-            with OutputLock(sub["out"], what="motvla evaluate"):
-                (Path(sub["out"]) / "config.yaml").write_text(p.dump(ns, skip_none=False))
-                _call(ns, ns.command, specs[ns.command])
-        else:
-            _call(ns, ns.command, specs[ns.command])
+        _call(ns, ns.command, specs[ns.command])
     except _known_errors() as e:
         if os.environ.get("MOTVLA_DEBUG"):
             raise

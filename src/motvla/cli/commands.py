@@ -18,7 +18,7 @@ Preset = Literal["debug", "small", "0.5b", "7b"]
 """The named size presets (``motvla.model.config.PRESETS``)."""
 
 
-def load_model(checkpoint: str | None, preset: str, force: bool = False):
+def load_model(checkpoint: str | None, preset: Preset, force: bool = False):
     """A save_pretrained directory, a stage-1 checkpoint (a ``.ckpt`` file, or the directory a sharding strategy
     writes: its backbone), or a random preset."""
     from motvla import MoTVLA

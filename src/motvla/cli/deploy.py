@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from motvla.cli.commands import Preset
+
 
 def serve(
     checkpoint: str,
@@ -54,8 +56,11 @@ def serve(
         max_queue: frames a connection may have waiting before the server stops reading from it (1: a client of
             this protocol waits for each reply). A connection buffers at most about (max_queue + 3) messages.
         backbone_ckpt: the stage-1 checkpoint (default: the one the policy records).
-        n_action_steps, reason_every, sampler, num_inference_steps: as in ``motvla evaluate`` (default: the
-            checkpoint's).
+        n_action_steps: actions executed per denoised chunk (default: the checkpoint's).
+        reason_every: environment steps between fast-reasoning calls (default: the checkpoint's, else once per
+            chunk).
+        sampler: the denoising sampler, ddim or ddpm (default: the checkpoint's).
+        num_inference_steps: denoising steps per action chunk (default: the checkpoint's).
         seed: the sampling seed of every episode that is not reset with its own.
     """
     import asyncio
@@ -194,7 +199,7 @@ CHAT_HELP = (
 
 def chat(
     model: str | None = None,
-    preset: str = "debug",
+    preset: Preset = "debug",
     image: str | None = None,
     max_new_tokens: int = 128,
     do_sample: bool = False,
@@ -216,7 +221,10 @@ def chat(
         preset: the random-init preset when no model is given.
         image: an image shown with the first message.
         max_new_tokens: the longest answer.
-        do_sample, temperature, top_p: sampling instead of greedy decoding.
+        do_sample: sample each token (with ``temperature`` and ``top_p``) instead of greedy decoding.
+        temperature: the sampling temperature, > 0 (1.0: the model's distribution); unused without ``do_sample``.
+        top_p: nucleus sampling: sample from the most likely tokens whose probabilities sum to ``top_p`` (1.0: all
+            tokens); unused without ``do_sample``.
         resize: resize images to the vision encoder's resolution (otherwise one of another size is refused).
         seed: the sampling seed.
         force: build a random preset even where there is too little memory for it (otherwise refused, with the
@@ -300,7 +308,7 @@ def _load_chat_image(path: str, size: int | None, resize: bool) -> np.ndarray:
     return img
 
 
-def _chat_model(model: str | None, preset: str, force: bool = False):
+def _chat_model(model: str | None, preset: Preset, force: bool = False):
     """A model for dialogue: a model directory or stage-1 checkpoint, or a stage-2 policy's backbone."""
     from motvla.cli.commands import load_model
 
@@ -437,7 +445,7 @@ def _vector(value: str, name: str) -> np.ndarray:
 
 def bench(
     checkpoint: str | None = None,
-    preset: str = "small",
+    preset: Preset = "small",
     device: str = "cpu",
     dtype: str = "bf16",
     iters: int = 50,

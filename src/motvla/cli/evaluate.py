@@ -56,6 +56,7 @@ def evaluate(
             policy solves the scenes it was trained on (a correctness check; the figure to report is unseen seeds).
         token: a served policy's shared token (default ``$MOTVLA_SERVE_TOKEN``).
     """
+    arguments = dict(locals())  # the evaluation's config.yaml (read back with --config)
     if workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
     if episodes < 1:
@@ -70,23 +71,27 @@ def evaluate(
 
     # ``out`` is locked from the start: a second evaluation into it is refused before it runs, instead of
     # replacing this one's results and videos when it finishes.
-    checkpoints = [checkpoint] if isinstance(checkpoint, str) else list(checkpoint)
-    if not checkpoints:
-        raise ValueError("no checkpoint given: pass a stage-2 checkpoint or a list of them")
-    served = [c for c in checkpoints if _is_url(c)]
-    if served and any(
-        v is not None for v in (n_action_steps, reason_every, sampler, num_inference_steps, backbone_ckpt)
-    ):
-        raise ValueError(
-            "a served policy's n_action_steps, reason_every, sampler, num_inference_steps and backbone are the "
-            "server's: pass them to `motvla serve`, not to evaluate"
-        )
-    missing = [c for c in checkpoints if not _is_url(c) and not Path(c).exists()]
-    if missing:  # all of them named before any is evaluated
-        raise FileNotFoundError(
-            f"no stage-2 checkpoint at {', '.join(missing)}; train one with `motvla fit --config stages/ae_dp.yaml`"
-        )
     with OutputLock(out, what="motvla evaluate") if out else nullcontext():
+        checkpoints = [checkpoint] if isinstance(checkpoint, str) else list(checkpoint)
+        if not checkpoints:
+            raise ValueError("no checkpoint given: pass a stage-2 checkpoint or a list of them")
+        served = [c for c in checkpoints if _is_url(c)]
+        if served and any(
+            v is not None for v in (n_action_steps, reason_every, sampler, num_inference_steps, backbone_ckpt)
+        ):
+            raise ValueError(
+                "a served policy's n_action_steps, reason_every, sampler, num_inference_steps and backbone are the "
+                "server's: pass them to `motvla serve`, not to evaluate"
+            )
+        missing = [c for c in checkpoints if not _is_url(c) and not Path(c).exists()]
+        if missing:  # all of them named before any is evaluated
+            raise FileNotFoundError(
+                f"no stage-2 checkpoint at {', '.join(missing)}; train one with `motvla fit --config stages/ae_dp.yaml`"
+            )
+        if out:  # the settings beside the results, under the lock (a second evaluation never replaces them)
+            import yaml
+
+            (Path(out) / "config.yaml").write_text(yaml.safe_dump(arguments, sort_keys=False))
         return _evaluate(checkpoints, env, episodes, seed_start, max_steps, n_action_steps, reason_every,
                          sampler, num_inference_steps, backbone_ckpt, videos, out, workers, steer,
                          training_seeds, token)  # fmt: skip

@@ -40,7 +40,9 @@ def table(
         demos: demos kept for a task whose demos are missing, seeds tried until then (default 80; 300 for the peg and
             the tool).
         distractors: distractor cubes in every scene (0-5).
-        stage1_steps, stage2_steps: training steps (default: the stage files').
+        stage1_steps: stage 1's training steps (``trainer.max_steps``; default: stages/de_sft.yaml's).
+        stage2_steps: training steps of each task's MoTVLA and DP fits (``trainer.max_steps``; default: their stage
+            files').
         episodes: evaluation seeds per task (the steering task: per target).
         workers: demo and evaluation processes.
         target_token: on a steered task, MoTVLA reads the named object through the target token (beyond the paper:
@@ -100,7 +102,10 @@ def ablate(
         data: the data root (``motvla data default --out <data>``).
         variants: which columns (default all): generalist_only, scratch, motvla, finetuned, dp.
         state_dim: the domain expert's state token width (0: the paper's image-only expert; 25: the Panda's state).
-        stage0_steps, stage1_steps, stage2_steps: training steps (default: the stage files').
+        stage0_steps: stage 0's training steps (``trainer.max_steps``; default: stages/generalist_pretrain.yaml's).
+        stage1_steps: each variant's stage-1 training steps (``trainer.max_steps``; default: stages/de_sft.yaml's).
+        stage2_steps: each variant's stage-2 training steps (``trainer.max_steps``; default:
+            stages/ae_dp_privileged.yaml's).
         episodes: evaluation episodes (seeds) per variant; 0 skips evaluation.
         policy: run stage 2 and the evaluation (false: the reasoning rows only).
         set: ``key=value`` overrides (dotted keys, YAML values) applied to every derived stage file, e.g.

@@ -190,8 +190,14 @@ class EpisodeDataModule(L.LightningDataModule):
         """
         Args:
             train: episode shard set (a directory with a manifest holding normalisation statistics).
+            val: held-out episode shard set for validation, ``motvla test`` and ``motvla predict``, normalised with
+                ``train``'s statistics (default: none, no validation).
             obs_horizon: H_I, observation frames per window (the paper: 5).
             action_horizon: H_A, actions per window.
+            use_rgb: windows carry their frames (``rgb``, ``frame``, ``robot_state``); false decodes no images (an
+                expert with ``use_images: false`` and no online h^DE).
+            use_hde: windows carry the cached h^DE of their frame (``hde``, ``hde_mask``): the shards must be a
+                feature cache (``motvla data cache-features``; stage 2's ``hde: cache``).
             state_keys: episode arrays concatenated into the state vector: ``state`` (the robot's joint
                 positions / velocities and end-effector pose), ``privileged`` (the simulator's full
                 state with object poses: the quick-validation variant) and/or ``extra`` (what ManiSkill's image
@@ -206,6 +212,15 @@ class EpisodeDataModule(L.LightningDataModule):
             normalize: scale state and actions to [-1, 1] with the manifest's statistics
                 (``motvla data stats DIR`` computes them).
             samples_per_epoch: windows per rank and epoch; ``None`` reads every window once (``resample: false``).
+            batch_size: windows per batch, per process.
+            num_workers: dataloader worker processes per process (0: load in the main process).
+            shuffle_buffer: training windows held in the shuffle buffer (0: no shuffling); held-out sets are read in
+                order.
+            resample: training shards are drawn with replacement, an endless seeded stream (false: each process and
+                worker reads its split of the shards in turn).
+            max_bad_fraction: largest share of bad episodes (undecodable, truncated shards) skipped with a
+                warning, per worker; more stops the run with an error naming them (0.01: 1%).
+            seed: seed of the shard draws, shuffle and prompt choice (each training process adds its rank).
         """
         super().__init__()
         self.save_hyperparameters()

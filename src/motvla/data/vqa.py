@@ -295,10 +295,20 @@ class VQADataModule(L.LightningDataModule):
                 takes them from it (:meth:`use_backbone`), so model and data cannot disagree; set, they must
                 equal the model's. Without a model they default to the debug preset's (32, 16, 16, 0, chatml).
             max_tokens: longest sequence (prompt + images + targets); longer samples are bad samples.
+            tokenizer_dir: local directory of the model base's tokenizer (e.g. its Qwen2.5 or BAGEL directory);
+                default: the embedded Qwen2 tokenizer (the presets'). Stage 1 refuses one that tokenises otherwise.
+            batch_size: training samples per batch, per process.
+            val_batch_size: held-out samples per batch, per process (default: ``batch_size``).
+            num_workers: dataloader worker processes per process (0: load in the main process).
+            shuffle_buffer: training samples held in each source's shuffle buffer (0: no shuffling); held-out
+                sources are read in order.
             samples_per_epoch: training samples per rank and epoch (rounded to whole batches per worker);
                 ``None`` reads each shard once per epoch (needs ``resample: false``).
             resample: draw training shards with replacement (webdataset's recommended DDP mode).
+            resize_images: resize images of another size to ``image_size`` (PIL bicubic); false makes them bad
+                samples.
             max_bad_fraction: stop with an error once this fraction of samples seen is bad.
+            seed: seed of the shard draws, shuffles and source mixture (offset per source and training process).
             state_dim: width of the robot state of robot samples, passed to the model's state token (the
                 model's ``state_dim``); 0 leaves the states out of the batches.
             prompt_format: how prompts become tokens (``MoTVLAConfig.prompt_format``): the model's, which

@@ -29,13 +29,13 @@ import torch.nn.functional as F
 from motvla.data.pipeline import is_pad, real_count
 from motvla.inference.checkpoints import backbone_ref, load_stage1
 from motvla.inference.frames import hde_features
-from motvla.inference.spec import UNRECORDED, PolicySpec
 from motvla.model.action_expert import ActionExpert, ActionExpertConfig, ActionExpertOverrides
 from motvla.model.config import overrides_dict
 from motvla.model.diffusion import Sampler, denoise, sample_scheduler, scheduler_config, train_scheduler
 from motvla.model.ema import ShardedEMA, full_weights
 from motvla.train.augment import random_shift
 from motvla.train.optim import adamw_warmup_cosine, check_finite_grads, check_finite_loss
+from motvla.train.policy_spec import stage2_spec
 from motvla.train.resume import OPTIMIZER_ARGS, check_resume, check_same_policy, schedule_total
 
 HdeSource = Literal["online", "cache", "none"]
@@ -84,12 +84,23 @@ class ActionExpertDP(L.LightningModule):
                 from ``motvla data cache-features``; set ``data.use_hde: true``) or ``none``.
             expert: ActionExpertConfig options (width, depth, heads, image_grid, use_images, ...); the action /
                 state dims, horizons and h^DE width come from the data and the backbone.
-            num_train_timesteps, beta_schedule, prediction_type, clip_sample: the DDPMScheduler.
-            sampler, num_inference_steps: sampling for validation and rollouts (DDIM 10 by default).
-            use_ema, ema_decay, ema_power: EMA of the expert's weights (diffusers EMAModel's warm-up schedule).
-            warmup_steps, total_steps, min_lr_ratio: linear warm-up then cosine decay (``total_steps`` defaults
-                to the trainer's ``max_steps``).
+            num_train_timesteps: the DDPMScheduler's diffusion steps (noise levels trained on).
+            beta_schedule: the DDPMScheduler's noise schedule (diffusers' names: ``squaredcos_cap_v2``, ``linear``).
+            prediction_type: what the expert predicts: ``epsilon`` (the noise) or ``sample`` (the clean chunk).
+            clip_sample: clip the predicted clean chunk to [-1, 1] at each denoising step (diffusers').
+            sampler: ``ddim`` or ``ddpm``, for validation and rollouts; recorded as the policy's default.
+            num_inference_steps: denoising steps per chunk when sampling (1 to ``num_train_timesteps``; recorded).
+            use_ema: validate, roll out and export an EMA of the expert's weights (false: the weights themselves).
+            ema_decay: the EMA's largest decay (diffusers EMAModel's ``decay``).
+            ema_power: the EMA's warm-up: decay at step t is ``1 - (1 + t)^-ema_power``, capped at ``ema_decay``.
+            lr: AdamW's peak learning rate.
+            weight_decay: AdamW's decoupled weight decay, on weight matrices only (biases and norms: none).
+            betas: AdamW's (beta1, beta2).
+            warmup_steps: optimiser steps of linear warm-up to ``lr``.
+            total_steps: the schedule's length in optimiser steps (default: the trainer's ``max_steps``).
+            min_lr_ratio: cosine decay after warm-up to ``min_lr_ratio * lr`` at ``total_steps`` (0: to zero).
             open_loop_batches: validation batches sampled end to end (EMA weights) for ``val/action_mse``.
+            init_seed: seed of the action expert's initial weights.
             aux_weight: > 0 adds an auxiliary loss (times this weight) that predicts ``data.aux_keys`` (e.g. the
                 privileged object poses) from each frame's visual tokens: a training-time signal that teaches the
                 image encoder where the objects are; the policy never reads it. Logged as ``train/aux_loss``.
@@ -219,29 +230,7 @@ class ActionExpertDP(L.LightningModule):
             from motvla.train.strategies import shard_action_expert
 
             shard_action_expert(self.expert, self._device_mesh)
-        manifest = dm.manifest
-        self.spec = PolicySpec.from_dict(
-            {
-                "action_expert": cfg.to_dict(),
-                "scheduler": self.sched_config,
-                "sampler": hp.sampler,
-                "num_inference_steps": hp.num_inference_steps,
-                "hde": hp.hde,
-                "conditioning": conditioning,
-                "backbone": ref,
-                "backbone_image_size": backbone_image,
-                "normalization": {k: dm.stats[k] for k in (*dm.state_keys, "actions")},
-                "state_keys": list(dm.state_keys),
-                "env_id": manifest.get("env_id"),
-                "control_mode": manifest.get("control_mode"),
-                "image_size": manifest.get("image_size"),
-                "task_prompts": manifest.get("prompts"),
-                "camera": manifest.get("camera", UNRECORDED),
-                "scene": manifest.get("scene") or None,
-                "extra_layout": manifest["extra_layout"] if "extra" in dm.state_keys else None,
-            },
-            "stage 2's policy (from the data's manifest and the model options)",
-        )
+        self.spec = stage2_spec(dm, cfg, self.sched_config, hp, conditioning, ref, backbone_image)
         self.meta = {"stage": "ae_dp", **self.spec.to_dict()}  # what a checkpoint records beside the weights
 
     def state_dict(self, *args, **kwargs):

@@ -103,7 +103,9 @@ class DomainExpertSFT(L.LightningModule):
         Args:
             preset: random init of a named preset (``debug``, ``small``, ``0.5b``, ``7b``); the weights are a
                 function of ``init_seed``. Exactly one of preset / generalist_dir / bagel_dir / init_dir.
-            generalist_dir: local HF Qwen2/Qwen2.5 directory (``vision_dir``: optional local SigLIP).
+            generalist_dir: local HF Qwen2/Qwen2.5 directory.
+            vision_dir: local SigLIP directory, the vision tower beside ``generalist_dir`` (its connector is
+                randomly initialised; default: none, a text-only model).
             bagel_dir: local BAGEL checkpoint directory.
             init_dir: a directory written by ``MoTVLA.save_pretrained`` (e.g. an exported stage-1 model).
             generalist_ckpt: a stage-0 checkpoint (``motvla fit --config stages/generalist_pretrain.yaml``): its
@@ -114,10 +116,17 @@ class DomainExpertSFT(L.LightningModule):
             trainable: parts to train (components ``generalist|expert|queries|vision|connector`` or globs over
                 parameter names); default by variant. Everything else is frozen.
             lora_rank: > 0 trains LoRA adapters (peft) on the expert's linear layers instead of the expert.
-            warmup_steps, total_steps, min_lr_ratio: linear warm-up then cosine decay to ``min_lr_ratio * lr``
-                over ``total_steps`` (default: the trainer's ``max_steps``).
+            lora_alpha: the LoRA scaling numerator (peft ``lora_alpha``: updates scaled by alpha / rank).
+            lr: AdamW's peak learning rate.
+            weight_decay: AdamW's decoupled weight decay, on weight matrices only (biases and norms: none).
+            betas: AdamW's (beta1, beta2).
+            warmup_steps: optimiser steps of linear warm-up to ``lr``.
+            total_steps: the schedule's length in optimiser steps (default: the trainer's ``max_steps``).
+            min_lr_ratio: cosine decay after warm-up to ``min_lr_ratio * lr`` at ``total_steps``.
             slow_loss_weight: weight of the next-token loss on ``slow`` samples (generalist dialogue targets);
                 only meaningful when the generalist trains (ignored, with a warning, otherwise).
+            init_seed: seed the backbone is built under (a preset's weights, a new connector or state token; not
+                the LoRA adapters).
             max_val_records: validation predictions kept per run for the metrics callback.
             predict_max_new_tokens: longest slow-reasoning answer ``motvla predict`` generates per sample.
             activation_checkpointing: recompute each trained layer's activations in backward instead of keeping

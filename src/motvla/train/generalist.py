@@ -13,7 +13,7 @@ the gripper and the cubes, their offsets, the finger gap, heights, holding: :fun
 The paper's generalist comes with a vision tower pre-trained on web-scale images; a tower trained from scratch on
 a few thousand question-answer pairs learns the questions' language and not to look, and this loss is the small
 backbone's attempt at a stand-in for that pre-training (on the embedded default it does not make the model read the
-frames: README, "Teaching it to see"). The head is stage 0's own (kept in its checkpoints for resuming, never
+frames: docs/visual_policy.md, "Teaching it to see"). The head is stage 0's own (kept in its checkpoints for resuming, never
 in the backbone stage 1 loads).
 
 Its checkpoint holds the trained generalist side; stage 1 starts from it with ``model.generalist_ckpt`` (the expert
@@ -98,11 +98,28 @@ class GeneralistPretrain(DomainExpertSFT):
     ) -> None:
         """
         Args:
-            preset, generalist_dir, vision_dir, bagel_dir, init_dir, model_overrides, init_seed: the model source, as
-                in stage 1 (a preset from scratch, or continued pre-training of a local Qwen2.5 / BAGEL).
+            preset: random init of a named preset (``debug``, ``small``, ``0.5b``, ``7b``): pre-training from
+                scratch. Exactly one of preset / generalist_dir / bagel_dir / init_dir, as in stage 1.
+            generalist_dir: local HF Qwen2/Qwen2.5 directory (continued pre-training).
+            vision_dir: local SigLIP directory, the vision tower beside ``generalist_dir`` (default: none).
+            bagel_dir: local BAGEL checkpoint directory (continued pre-training).
+            init_dir: a directory written by ``MoTVLA.save_pretrained``.
+            model_overrides: MoTVLAConfig fields applied on top (e.g. ``{num_queries: 24}``).
             trainable: parts to train; default the generalist side the model has (``generalist``, ``vision``,
                 ``connector``). The expert's side (``expert``, ``queries``, ``state``, ``.exp.`` parameters) is refused.
-            lr, weight_decay, betas, warmup_steps, total_steps, min_lr_ratio: AdamW with warm-up and cosine decay.
+            lr: AdamW's peak learning rate.
+            weight_decay: AdamW's decoupled weight decay, on weight matrices only (biases and norms: none).
+            betas: AdamW's (beta1, beta2).
+            warmup_steps: optimiser steps of linear warm-up to ``lr``.
+            total_steps: the schedule's length in optimiser steps (default: the trainer's ``max_steps``).
+            min_lr_ratio: cosine decay after warm-up to ``min_lr_ratio * lr`` at ``total_steps``.
+            init_seed: seed the backbone is built under (a preset's weights, a new vision connector).
+            max_val_records: validation predictions kept per run for the metrics callback.
+            chunked_loss: compute the loss through the head chunk by chunk over the vocabulary, without the (N, V)
+                logits (as in stage 1); False applies ``lm_head`` and ``F.cross_entropy``.
+            predict_max_new_tokens: longest answer ``motvla predict`` generates per sample.
+            activation_checkpointing: recompute each trained layer's activations in backward instead of keeping
+                them (less memory, one more forward).
             scene_loss_weight: weight of the auxiliary scene loss (module docstring) beside the next-token loss;
                 0 (the paper's setting) trains on the next-token loss alone. The robot-scene shards must carry
                 the scene quantities (``motvla data default`` writes them; older shards: ``motvla data scenes``).

@@ -43,6 +43,13 @@ class DeepSpeedStrategy(_LightningDeepSpeed):
 
     A preset is built whole on each process and partitioned by ``deepspeed.initialize``; under ZeRO-3 a model read
     from weight directories is built straight into the partitions (:meth:`sharded_build`), never whole.
+
+    Lightning's options that Lightning's docstrings leave undocumented (``--help`` shows them without text:
+    jsonargparse reads an inherited option's help from the class that declares it, not from this one):
+    ``accelerator``, ``parallel_devices``, ``cluster_environment`` and ``precision_plugin`` are filled in by the
+    Trainer (from ``trainer.accelerator``, ``devices``, ``plugins`` and ``precision``: leave them unset);
+    ``process_group_backend`` is the torch.distributed backend (Lightning's; default nccl on GPU, gloo on CPU);
+    ``timeout`` the process group's timeout for collectives (Lightning's; default 30 minutes).
     """
 
     strategy_name = "motvla_deepspeed"
@@ -164,7 +171,12 @@ class FSDP2Strategy(ModelParallelStrategy):
     """FSDP2 over every process: Lightning's ``ModelParallelStrategy`` with the data-parallel (sharding) group
     spanning all processes of all nodes and no tensor parallelism (Lightning's ``"auto"`` would make the
     sharding group the nodes and the processes of a node a tensor-parallel group). The stage modules shard
-    the model in ``configure_model`` with :func:`shard_mot`."""
+    the model in ``configure_model`` with :func:`shard_mot`.
+
+    Lightning's options that Lightning's docstring leaves undocumented (``--help`` shows them without text, as for
+    :class:`DeepSpeedStrategy`): ``process_group_backend``, the torch.distributed backend (Lightning's; default nccl
+    on GPU, gloo on CPU), and ``timeout``, the process group's timeout for collectives (Lightning's; default 30
+    minutes)."""
 
     strategy_name = "motvla_fsdp2"
 

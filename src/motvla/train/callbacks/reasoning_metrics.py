@@ -192,6 +192,9 @@ class ReasoningMetrics(L.Callback):
             table_rows: rows of the W&B table of prompt / target / prediction.
             check_generalist: compare slow reasoning of the generalist on ``check_prompts`` held-out prompts
                 (``check_tokens`` greedy tokens, and the logits bit for bit) with the outputs before training.
+            check_prompts: prompts the generalist check uses, of its 4 fixed ones (every other one with a fixed
+                image when the model has a vision tower).
+            check_tokens: greedy tokens the generalist check generates per prompt (past EOS too).
         """
         self.meteor = meteor
         self.table_rows = table_rows

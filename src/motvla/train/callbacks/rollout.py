@@ -45,9 +45,15 @@ class RolloutEvaluation(L.Callback):
         Args:
             env_id: the task (default: the one the training episodes come from).
             num_episodes: episodes per evaluation (seeds ``seed_start ..``, disjoint from the demos).
+            seed_start: the first seed (default 1,000,000, the first unseen one; with ``training_seeds`` one below
+                it, e.g. 0).
             every_n_validations: run on every N-th validation (0: only at the end of fit).
+            at_fit_end: also evaluate once at the end of fit (unless the last evaluation was at the final step).
             max_steps: episode length (default: the task's evaluation length).
             n_action_steps: actions executed per chunk (default: the policy's).
+            video_episodes: the first N episodes are recorded and logged as videos (0: none).
+            video_fps: the logged videos' frame rate (frames per second).
+            progress: show a progress bar over the episodes.
             training_seeds: play the demos' own seeds (``seed_start`` from 0: the training scenes, a correctness
                 check) instead of unseen ones.
             tag: names this instance's metrics (``rollout/<env>/<tag>/...``) and curve files, so that two
