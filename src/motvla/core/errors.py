@@ -3,7 +3,10 @@ one, bad data, a simulator that cannot run here). The CLI prints these as one li
 ...``, naming the problem and the fix; anything else is a bug and keeps its traceback.
 
 Each class also derives from the builtin error that code catching it before this hierarchy existed expects
-(``ValueError`` for a bad value, ``RuntimeError`` for what cannot run)."""
+(``ValueError`` for a bad value, ``RuntimeError`` for what cannot run). Two errors that were RuntimeErrors derive
+from :class:`MotvlaError` directly and stay RuntimeErrors, so that no ``except ValueError`` starts catching them:
+:class:`motvla.inference.checkpoint_files.CorruptCheckpointError` (a checkpoint that cannot be read, or is refused
+as unsafe) and :class:`motvla.data.pipeline.BadDataError` (too many bad samples to go on)."""
 
 from __future__ import annotations
 
