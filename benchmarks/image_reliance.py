@@ -1,8 +1,8 @@
 """Does the model read the image? Held-out exact answers with each sample's own frames against the same prompts
 with another sample's frames.
 
-    python benchmarks/image_reliance.py --ckpt runs/de_sft/checkpoints/last.ckpt
-    python benchmarks/image_reliance.py --ckpt runs/generalist_pretrain/checkpoints/last.ckpt \
+    python benchmarks/image_reliance.py --checkpoint runs/de_sft/checkpoints/last.ckpt
+    python benchmarks/image_reliance.py --checkpoint runs/generalist_pretrain/checkpoints/last.ckpt \
         --stage generalist_pretrain --modes slow
 
 Teacher-forced token accuracy credits every token an answer shares with its question's other answers ("The
@@ -67,7 +67,10 @@ def main() -> None:
 
     ap = argparse.ArgumentParser()
     ap.add_argument(
-        "--ckpt", required=True, help="a stage-1 (or, with --stage generalist_pretrain, stage-0) checkpoint"
+        "--checkpoint",
+        "--ckpt",
+        required=True,
+        help="a stage-1 (or, with --stage generalist_pretrain, stage-0) checkpoint",
     )
     ap.add_argument("--stage", default="de_sft", choices=["de_sft", "generalist_pretrain"])
     ap.add_argument("--data", default="data/default/maniskill")
@@ -80,9 +83,9 @@ def main() -> None:
     a = ap.parse_args()
 
     torch.manual_seed(0)
-    model, meta = load_stage1(a.ckpt, stage=a.stage)
+    model, meta = load_stage1(a.checkpoint, stage=a.stage)
     size = model.config.vision.image_size
-    print(f"{a.ckpt} (step {meta.get('global_step')}), frames at {size} px", flush=True)
+    print(f"{a.checkpoint} (step {meta.get('global_step')}), frames at {size} px", flush=True)
     rows = []
     runs = [("-", "shapes")] if "shapes" in a.sets else []
     runs += [(task, name) for task in a.tasks for name in a.sets if name != "shapes"]

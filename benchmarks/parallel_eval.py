@@ -1,7 +1,7 @@
 """Closed-loop evaluation in one process against several: episodes per second, the speed-up, and whether the
 per-episode results are the same.
 
-    python benchmarks/parallel_eval.py --ckpt runs/ae_dp_privileged/checkpoints/last.ckpt [--episodes 20]
+    python benchmarks/parallel_eval.py --checkpoint runs/ae_dp_privileged/checkpoints/last.ckpt [--episodes 20]
                                        [--workers 2] [--env PickCube-v1]
 
 Runs the same unseen seeds twice, as `motvla evaluate` does: in this process (torch with the machine's cores) and
@@ -27,12 +27,12 @@ def main() -> None:
     from motvla.sim.rollout import eval_seeds, rollout
 
     ap = argparse.ArgumentParser()
-    ap.add_argument("--ckpt", default="runs/ae_dp_privileged/checkpoints/last.ckpt")
+    ap.add_argument("--checkpoint", "--ckpt", default="runs/ae_dp_privileged/checkpoints/last.ckpt")
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--env", default=None, help="task (default: the checkpoint's)")
     a = ap.parse_args()
-    load = partial(Policy.from_checkpoint, a.ckpt)
+    load = partial(Policy.from_checkpoint, a.checkpoint)
     policy = load()
     env_id = a.env or policy.spec.env_id
     seeds = eval_seeds(a.episodes)

@@ -1,7 +1,7 @@
 """How well can a motion step be told from what stage 1 sees? Held-out accuracy of simple classifiers.
 
     python benchmarks/phase_probe.py [--data data/default/maniskill] [--tasks PickCube-v1 StackCube-v1]
-                                     [--size 32] [--ckpt runs/de_sft/checkpoints/last.ckpt]
+                                     [--size 32] [--checkpoint runs/de_sft/checkpoints/last.ckpt]
                                      [--stage generalist_pretrain] [--skip_cnn]
 
 For each task, on the robot VQA shards (train -> val, disjoint demo seeds), the motion-step label of a
@@ -11,7 +11,7 @@ frame is predicted by classifiers trained here:
   that learned this domain could carry; the ceiling of the image path, near enough);
 - ``frozen tower + attention pooling``: learnable queries attending over the frozen vision tower's tokens
   (its connector output, what the generalist and the expert read) of the debug preset, or of the
-  stage-1 checkpoint given with ``--ckpt``;
+  stage-1 checkpoint given with ``--checkpoint``;
 - ``mlp on robot state``: the 25-d robot state of the same frames (joint positions, velocities, TCP pose).
 
 Stage 1's token accuracy on the robot sources cannot exceed what its image path carries; the table says
@@ -77,7 +77,12 @@ def main() -> None:
     ap.add_argument("--data", default="data/default/maniskill")
     ap.add_argument("--tasks", nargs="+", default=["PickCube-v1", "StackCube-v1"])
     ap.add_argument("--size", type=int, default=None, help="the CNN's frame size (default: the backbone's)")
-    ap.add_argument("--ckpt", default=None, help="a stage-1 checkpoint (default: the debug preset, seed 0)")
+    ap.add_argument(
+        "--checkpoint",
+        "--ckpt",
+        default=None,
+        help="a stage-1 checkpoint (default: the debug preset, seed 0)",
+    )
     ap.add_argument("--stage", default="de_sft", choices=["de_sft", "generalist_pretrain"],
                     help="the checkpoint's stage (generalist_pretrain: a stage-0 checkpoint's tower)")  # fmt: skip
     ap.add_argument("--skip_cnn", action="store_true", help="only the tower's and the state's classifiers")
@@ -85,10 +90,10 @@ def main() -> None:
     a = ap.parse_args()
 
     torch.manual_seed(0)
-    if a.ckpt:
+    if a.checkpoint:
         from motvla.inference.checkpoints import load_stage1
 
-        model, _ = load_stage1(a.ckpt, stage=a.stage)
+        model, _ = load_stage1(a.checkpoint, stage=a.stage)
     else:
         from motvla.train.de_sft import DomainExpertSFT
 

@@ -8,7 +8,7 @@ Prints, for a stage-2 checkpoint (default: the privileged variant's last checkpo
 * rollout env steps/s on ManiSkill with the policy beside the raw ManiSkill step rate (random actions,
   state observations, no rendering): how much the policy costs the loop.
 
-    .venv/bin/python benchmarks/policy_latency.py [--ckpt runs/ae_dp_privileged/checkpoints/last.ckpt]
+    .venv/bin/python benchmarks/policy_latency.py [--checkpoint runs/ae_dp_privileged/checkpoints/last.ckpt]
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import torch
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--ckpt", default="runs/ae_dp_privileged/checkpoints/last.ckpt")
+    ap.add_argument("--checkpoint", "--ckpt", default="runs/ae_dp_privileged/checkpoints/last.ckpt")
     ap.add_argument("--iters", type=int, default=30)
     ap.add_argument("--episodes", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
@@ -34,7 +34,7 @@ def main() -> None:
     from motvla.sim.env import make_env
     from motvla.sim.rollout import eval_seeds, observe, rollout
 
-    policy = Policy.from_checkpoint(args.ckpt)
+    policy = Policy.from_checkpoint(args.checkpoint)
     c = policy.expert.config
     env = make_env(
         policy.spec.env_id,
@@ -45,7 +45,7 @@ def main() -> None:
     obs, _ = env.reset(seed=1_000_000)
     o = observe(env, obs, render=True)
     print(
-        f"checkpoint {args.ckpt}: action expert {sum(p.numel() for p in policy.expert.parameters()) / 1e6:.2f}M params "
+        f"checkpoint {args.checkpoint}: action expert {sum(p.numel() for p in policy.expert.parameters()) / 1e6:.2f}M params "
         f"(width {c.width}, depth {c.depth}), H_I={c.obs_horizon}, H_A={c.action_horizon}, "
         f"n_action_steps={policy.spec.n_action_steps}, h^DE={policy.spec.hde}, images={c.use_images}, {args.threads} threads"
     )

@@ -6,10 +6,10 @@ server's overhead as the ratio of the rates (local / served; alternating rounds 
 serialised by the server). Two policy costs: the policy's own step (a chunk planned every n_action_steps, the rest
 popped from the queue) and the protocol alone (a step that only pops: the wire's cost per request).
 
-    .venv/bin/python benchmarks/serve_overhead.py [--ckpt runs/ae_dp_privileged/checkpoints/last.ckpt]
+    .venv/bin/python benchmarks/serve_overhead.py [--checkpoint runs/ae_dp_privileged/checkpoints/last.ckpt]
         [--steps 400] [--clients 4]
 
-Without ``--ckpt``: an untrained action expert of the shipped size on PickCube's observation (64 px frames,
+Without ``--checkpoint``: an untrained action expert of the shipped size on PickCube's observation (64 px frames,
 state), no reasoning backbone.
 """
 
@@ -65,7 +65,7 @@ def _row(name: str, local: list[float], served: list[float]) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--ckpt", default=None)
+    ap.add_argument("--checkpoint", "--ckpt", default=None)
     ap.add_argument("--steps", type=int, default=400)
     ap.add_argument("--clients", type=int, default=4)
     ap.add_argument("--threads", type=int, default=2)
@@ -74,10 +74,10 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     from motvla.serving import PolicyServer, RemotePolicy, ServerThread
 
-    policy = _policy(args.ckpt)
+    policy = _policy(args.checkpoint)
     obs = _observations(policy, args.steps)
     n = policy.spec.n_action_steps
-    print(f"policy: {args.ckpt or 'untrained action expert, shipped size'}; {args.steps} steps, a chunk every {n}; "
+    print(f"policy: {args.checkpoint or 'untrained action expert, shipped size'}; {args.steps} steps, a chunk every {n}; "
           f"{args.threads} torch threads; loopback websocket")  # fmt: skip
     print(f"{'':34s} {'local/s':>9s} {'served/s':>9s} {'p50 loc':>9s} {'p50 srv':>9s} {'p99 loc':>9s} "
           f"{'p99 srv':>9s} {'loc/srv':>9s}")  # fmt: skip

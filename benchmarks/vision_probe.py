@@ -2,7 +2,7 @@
 the robot-scene quantities from the frames alone, by a tower trained from scratch on them, against a small CNN.
 
     python benchmarks/vision_probe.py [--data data/default/maniskill] [--steps 2000]
-                                      [--configs debug patch4 64px wide cnn] [--ckpt STAGE0.ckpt]
+                                      [--configs debug patch4 64px wide cnn] [--checkpoint STAGE0.ckpt]
 
 The question behind it: stage 0 trained with the auxiliary scene loss (``model.scene_loss_weight``) still answers
 the scene questions without looking (``benchmarks/image_reliance.py``). This takes the language model out: the
@@ -15,7 +15,7 @@ Configurations:
 - ``patch4``: the same at patch 4 (64 tokens); ``64px``: 64 px frames at patch 8 (64 tokens);
 - ``wide``: patch 4, width 96, 4 layers;
 - ``cnn``: a three-layer CNN (32-64-64 channels, the one of ``benchmarks/phase_probe.py``) on the 32 px frames;
-- with ``--ckpt``: the scene head of a stage-0 checkpoint trained with the auxiliary loss, through its whole
+- with ``--checkpoint``: the scene head of a stage-0 checkpoint trained with the auxiliary loss, through its whole
   generalist (what stage 0 learned), not retrained.
 
 Printed per configuration: the held-out mean absolute error of a few quantities (decimetres; the gap and heights
@@ -101,7 +101,10 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
     ap.add_argument(
-        "--ckpt", default=None, help="a stage-0 checkpoint trained with model.scene_loss_weight > 0"
+        "--checkpoint",
+        "--ckpt",
+        default=None,
+        help="a stage-0 checkpoint trained with model.scene_loss_weight > 0",
     )
     a = ap.parse_args()
     data = Path(a.data)
@@ -144,8 +147,8 @@ def main() -> None:
             pred = torch.cat([fwd(xv[i : i + 256]) for i in range(0, len(xv), 256)])
         rows.append((name, len(xt), time.time() - t0, _errors(pred, yv, torch.nanmean(yt, 0))))
         print(f"  {name}: {rows[-1][2]:.0f} s", flush=True)
-    if a.ckpt:
-        rows.append(_stage0_head(a.ckpt, data))
+    if a.checkpoint:
+        rows.append(_stage0_head(a.checkpoint, data))
     head = "| configuration | train frames | s | " + " | ".join(SHOWN) + " |"
     print("\nheld-out mean absolute error, trained / image-blind (decimetres; holding 0-1)\n")
     print(head)
@@ -157,9 +160,10 @@ def main() -> None:
 def _stage0_head(ckpt: str, data: Path):
     """The scene head of a stage-0 checkpoint through its generalist (the prompt: the scene frame alone)."""
     from motvla.data import Source, VQADataModule
+    from motvla.inference.checkpoint_files import read_checkpoint
     from motvla.train.generalist import GeneralistPretrain
 
-    ck = torch.load(ckpt, map_location="cpu", weights_only=False)
+    ck = read_checkpoint(ckpt)  # the safe reader: a crafted checkpoint runs nothing
     hp = ck["hyper_parameters"]
     if not hp.get("scene_loss_weight"):
         raise SystemExit(f"{ckpt} was trained without the auxiliary scene loss: it has no scene head")

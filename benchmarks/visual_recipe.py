@@ -79,7 +79,7 @@ class RecipeRun(StepRunner):
         feats = {}
         for split in ("train", "val"):
             out = self.out / "features" / split
-            argv = ["data", "cache-features", "--ckpt", backbone, "--episodes",
+            argv = ["data", "cache-features", "--checkpoint", backbone, "--shards",
                     f"{self.data}/maniskill/{self.env_id}/episodes/{split}", "--out", str(out)]  # fmt: skip
             self.step("features", f"{split}-cached", argv)
             feats[split] = str(out)

@@ -16,8 +16,8 @@ SECONDS=0
 $M data default --out data/default
 $M fit --config stages/de_sft.yaml "$@"
 for split in train val; do
-  $M data cache-features --ckpt runs/de_sft/checkpoints/last.ckpt \
-    --episodes "data/default/maniskill/PickCube-v1/episodes/$split" --out "runs/features/PickCube-v1/$split"
+  $M data cache-features --checkpoint runs/de_sft/checkpoints/last.ckpt \
+    --shards "data/default/maniskill/PickCube-v1/episodes/$split" --out "runs/features/PickCube-v1/$split"
 done
 $M fit --config stages/ae_dp_privileged.yaml "$@"
 $M evaluate runs/ae_dp_privileged/checkpoints/last.ckpt --episodes "${MOTVLA_EVAL_EPISODES:-50}" --videos 2 \

@@ -3,8 +3,8 @@
 # `motvla fit --config stages/ae_dp.yaml`
 # Needs stage 1 (`motvla fit --config stages/de_sft.yaml` -> runs/de_sft/checkpoints/last.ckpt) and its h^DE
 # feature cache of the episodes (written once; the episodes keep their frames):
-#   motvla data cache-features --ckpt runs/de_sft/checkpoints/last.ckpt \
-#     --episodes data/default/maniskill/PickCube-v1/episodes/train --out runs/features/PickCube-v1/train
+#   motvla data cache-features --checkpoint runs/de_sft/checkpoints/last.ckpt \
+#     --shards data/default/maniskill/PickCube-v1/episodes/train --out runs/features/PickCube-v1/train
 #   (the same for episodes/val -> runs/features/PickCube-v1/val)
 # To reason online instead (the backbone in the training loop, every prompt paraphrase): model.hde: online,
 # data.use_hde: false, data.prompt_choice: random, data.train/val: the episode directories. On this CPU that is

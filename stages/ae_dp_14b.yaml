@@ -2,7 +2,7 @@
 # visual setting, on 8 GPUs per node under DDP (the DiT is small; the 14B backbone never enters the training
 # loop: h^DE comes from a feature cache written once, on every GPU in parallel):
 #   torchrun --nproc-per-node 8 -m motvla.cli data cache-features \
-#     --ckpt runs/de_sft_14b/checkpoints/last.ckpt --episodes data/default/maniskill/PickCube-v1/episodes/train \
+#     --checkpoint runs/de_sft_14b/checkpoints/last.ckpt --shards data/default/maniskill/PickCube-v1/episodes/train \
 #     --out runs/features_14b/PickCube-v1/train          (the same for episodes/val -> .../val)
 #   motvla plan --config stages/ae_dp_14b.yaml --gpus 8 --preset 7b
 #   motvla fit --config stages/ae_dp_14b.yaml [--trainer.num_nodes N]

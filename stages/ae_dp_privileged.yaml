@@ -2,8 +2,8 @@
 # vector that adds the simulator's privileged object poses to the robot state (no image window), for checking
 # the whole loop on CPU in minutes. `motvla fit --config stages/ae_dp_privileged.yaml`
 # Needs: stage 1 (`motvla fit --config stages/de_sft.yaml`) and its feature cache:
-#   motvla data cache-features --ckpt runs/de_sft/checkpoints/last.ckpt \
-#     --episodes data/default/maniskill/PickCube-v1/episodes/train --out runs/features/PickCube-v1/train
+#   motvla data cache-features --checkpoint runs/de_sft/checkpoints/last.ckpt \
+#     --shards data/default/maniskill/PickCube-v1/episodes/train --out runs/features/PickCube-v1/train
 #   (the same for episodes/val -> runs/features/PickCube-v1/val)
 # The paper's visual setting is stages/ae_dp.yaml.
 seed_everything: 0

@@ -8,7 +8,7 @@
 # From Qwen2.5-7B-Instruct + SigLIP instead: model.bagel_dir: null, model.generalist_dir: <dir>,
 # model.vision_dir: <dir>. Other strategies: a second --config configs/strategy/<name>.yaml (fsdp2,
 # deepspeed_zero3_offload for one GPU). Checkpoints are sharded directories (runs/de_sft_14b/checkpoints/
-# last.ckpt/); `motvla export --ckpt <dir> --out <dir>` consolidates one into a save_pretrained directory.
+# last.ckpt/); `motvla export --checkpoint <dir> --out <dir>` consolidates one into a save_pretrained directory.
 seed_everything: 0
 trainer:
   accelerator: gpu

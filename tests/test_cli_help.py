@@ -3,8 +3,8 @@
 The parsers are jsonargparse's over typed functions and classes: each option's help is the matching entry of the
 docstring's Google-style ``Args:`` section (a function's docstring; a class's ``__init__`` or class docstring). An
 option left out of it, or documented under a misspelt or combined name (``a, b: ...``), shows no help. The walk
-covers every ``motvla <command>`` (:func:`motvla.cli.commands_map`, the ``data`` kinds included), ``motvla plan``
-(argparse) and every motvla class a YAML file of ``stages/``, ``configs/`` or ``callbacks/`` names by
+covers every ``motvla <command>`` (:func:`motvla.cli.commands_map`, the ``data`` kinds and ``plan`` included)
+and every motvla class a YAML file of ``stages/``, ``configs/`` or ``callbacks/`` names by
 ``class_path:``. Nothing is built: parsers only.
 """
 
@@ -20,7 +20,7 @@ from typing import Any
 import yaml
 from jsonargparse import ArgumentParser
 
-from motvla.cli import commands_map, plan_parser
+from motvla.cli import commands_map
 
 ROOT = Path(__file__).resolve().parents[1]
 YAML_DIRS = ("stages", "configs", "callbacks")
@@ -122,7 +122,6 @@ def test_every_option_has_help():
     classes = yaml_classes()
     assert classes, f"no motvla class_path found under {YAML_DIRS}"
     missing = [f"{name}: {o}" for name, fn, pos in commands(commands_map()) for o in function_options_without_help(fn, pos)]  # fmt: skip
-    missing += [f"plan: {o}" for o in missing_help(plan_parser())]
     missing += [f"{path}: {o}" for path, cls in classes.items() for o in class_options_without_help(cls)]
     assert not missing, (
         "options without help text (add them to the docstring's Args: section, one `name: ...` entry each):\n"
@@ -152,4 +151,6 @@ def test_walker_reports_undocumented_options():
     assert function_options_without_help(_throwaway, positional=True) == ["forgotten", "misspelt"]
     assert class_options_without_help(_Throwaway) == ["forgotten"]
     # the walk reaches the nested `data` kinds
-    assert {"data stats", "data inspect", "serve"} <= {name for name, _, _ in commands(commands_map())}
+    assert {"data stats", "data inspect", "serve", "plan"} <= {
+        name for name, _, _ in commands(commands_map())
+    }

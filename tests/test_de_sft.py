@@ -283,12 +283,15 @@ def test_architecture_is_typed_in_the_yaml(tmp_path, monkeypatch, capsys):
 
 
 def test_preset_literal_names_every_preset():
+    """One Literal (motvla.core.presets) names the presets the model builds, for the stages and every command."""
     import typing
 
-    from motvla.cli.commands import Preset as CommandPreset
-    from motvla.model.config import PRESETS, Preset
+    from motvla.cli import commands, deploy
+    from motvla.core.presets import Preset
+    from motvla.model import config
 
-    assert set(typing.get_args(Preset)) == set(PRESETS) == set(typing.get_args(CommandPreset))
+    assert set(typing.get_args(Preset)) == set(config.PRESETS)
+    assert config.Preset is commands.Preset is deploy.Preset is Preset
 
 
 def test_data_takes_the_models_settings(shapes, tmp_path):

@@ -91,7 +91,7 @@ def test_act_prints_the_reasoning_and_the_chunk(model, tmp_path, capsys):
     Image.fromarray(frame).save(tmp_path / "f.png")
     np.save(tmp_path / "p.npy", np.array([0.1, -0.2], np.float32))
     out = act(str(d), image=str(tmp_path / "f.png"), state="-0.1,0.2,0.3", obs={"privileged": str(tmp_path / "p.npy")},
-              prompt="Pick up the blue cube.", json_out=True)  # fmt: skip
+              prompt="Pick up the blue cube.", json=True)  # fmt: skip
     local = policy.fork()
     local.reset(task_prompt="Pick up the blue cube.", seed=0)
     a = local.act({"state": np.array([-0.1, 0.2, 0.3], np.float32), "privileged": np.array([0.1, -0.2], np.float32),

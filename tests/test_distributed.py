@@ -317,7 +317,7 @@ def test_sharded_checkpoints_resume_at_their_step(strategy, stage1, features, tm
     hidden = []
     for ckpt, out in ((runs / "de_sft" / "ckpt" / "last.ckpt", tmp_path / "export"),
                       (ref / "de_sft" / "ckpt" / "last.ckpt", tmp_path / "export_ddp")):  # fmt: skip
-        main(["export", "--ckpt", str(ckpt), "--out", str(out)])
+        main(["export", "--checkpoint", str(ckpt), "--out", str(out)])
         hidden.append(fast_hidden(MoTVLA.from_pretrained(out)))
     torch.testing.assert_close(hidden[0], hidden[1], rtol=1e-3, atol=1e-4)
 

@@ -104,11 +104,7 @@ def command_problems(cmd: str) -> list[str]:
         top = {"config", "print_config", "ckpt_path", "help", "trainer", "model", "data", "seed_everything", "optimizer", "lr_scheduler"}  # fmt: skip
         bad = [w for w in words if w.startswith("--") and w[2:].split("=")[0].split(".")[0] not in top]
         return [f"{cmd}: {name} has no option {b}" for b in bad]
-    if name == "plan":
-        from motvla.cli import plan_options
-
-        allowed = plan_options()
-    elif name not in specs:
+    if name not in specs:
         return [f"{cmd}: no command {name!r}"]
     elif isinstance(specs[name], dict):
         kinds = [w for w in words[1:] if not w.startswith("-")]
@@ -138,4 +134,8 @@ def test_the_command_check_sees_a_stale_name():
     assert command_problems("motvla evaluate CKPT --episode 5")  # a renamed option
     assert command_problems("motvla evalute CKPT")  # a renamed command
     assert command_problems("motvla data cache-feature --out x")  # a renamed data kind
+    # the spellings of earlier versions still run (with a note), but the pages quote only the current names
+    assert command_problems("motvla export --ckpt x.ckpt --out y")
+    assert command_problems("motvla export --checkpoint x.ckpt --out y") == []
+    assert command_problems("motvla plan --config stages/de_sft.yaml --gpus 8 --gpu-memory 80GB --json") == []
     assert command_problems("motvla fit --config stages/de_sft.yaml --trainer.devices 8") == []

@@ -22,7 +22,7 @@ def test_export_of_stage1_reloads_strictly_with_the_live_models_outputs(shapes, 
     ckpt = tmp_path / "last.ckpt"
     trainer.save_checkpoint(ckpt)
     live = fast_hidden(module.model)
-    main(["export", "--ckpt", str(ckpt), "--out", str(tmp_path / "export")])
+    main(["export", "--checkpoint", str(ckpt), "--out", str(tmp_path / "export")])
     info = json.loads((tmp_path / "export" / "motvla_export.json").read_text())
     assert info["stage"] == "de_sft" and info["global_step"] == 3
     reloaded = MoTVLA.from_pretrained(tmp_path / "export")  # strict: every key of the model must be there
@@ -39,7 +39,7 @@ def test_export_of_stage2_is_a_policy_directory(data, stage1, tmp_path):
 
     main(["fit", "--config", str(stage2_yaml(tmp_path, data, stage1, 2))])
     last = tmp_path / "ckpt" / "last.ckpt"
-    main(["export", "--ckpt", str(last), "--out", str(tmp_path / "policy")])
+    main(["export", "--checkpoint", str(last), "--out", str(tmp_path / "policy")])
     a, b = Policy.from_checkpoint(last), Policy.from_checkpoint(tmp_path / "policy")
     for (k, v), (k2, v2) in zip(a.expert.state_dict().items(), b.expert.state_dict().items(), strict=True):
         assert k == k2 and torch.equal(v, v2), k
@@ -54,7 +54,7 @@ def test_export_of_stage2_is_a_policy_directory(data, stage1, tmp_path):
 def test_export_refuses_a_checkpoint_that_is_not_a_stage_checkpoint(tmp_path):
     torch.save({"state_dict": {}}, tmp_path / "x.ckpt")
     with pytest.raises(SystemExit) as e:
-        main(["export", "--ckpt", str(tmp_path / "x.ckpt"), "--out", str(tmp_path / "out")])
+        main(["export", "--checkpoint", str(tmp_path / "x.ckpt"), "--out", str(tmp_path / "out")])
     assert e.value.code == 2
     with pytest.raises(SystemExit):
-        main(["export", "--ckpt", str(tmp_path / "missing.ckpt"), "--out", str(tmp_path / "out")])
+        main(["export", "--checkpoint", str(tmp_path / "missing.ckpt"), "--out", str(tmp_path / "out")])

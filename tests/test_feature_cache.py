@@ -123,8 +123,8 @@ def test_feature_cache_shared_by_processes_is_the_one_process_cache(stage1, tmp_
 
     write_episodes(tmp_path / "episodes", 6)  # 3 shards of 2 episodes: rank 0 writes 2, rank 1 writes 1
     one = cache_features(stage1, tmp_path / "episodes", tmp_path / "one", progress=False)
-    argv = [sys.executable, "-m", "motvla.cli", "data", "cache-features", "--ckpt", str(stage1),
-            "--episodes", str(tmp_path / "episodes"), "--out", str(tmp_path / "two")]  # fmt: skip
+    argv = [sys.executable, "-m", "motvla.cli", "data", "cache-features", "--checkpoint", str(stage1),
+            "--shards", str(tmp_path / "episodes"), "--out", str(tmp_path / "two")]  # fmt: skip
     procs = []
     for r in (1, 0):  # rank 1 first: rank 0 must wait for it, not race it
         env = {**os.environ, "RANK": str(r), "WORLD_SIZE": "2"}

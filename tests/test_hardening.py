@@ -68,9 +68,9 @@ def test_no_load_path_runs_a_crafted_checkpoint(stage1, data, tmp_path, capsys):
         [
             "data",
             "cache-features",
-            "--ckpt",
+            "--checkpoint",
             str(evil),
-            "--episodes",
+            "--shards",
             str(data / "train"),
             "--out",
             str(tmp_path / "c"),

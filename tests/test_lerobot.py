@@ -105,7 +105,7 @@ def test_a_v21_dataset_converts(tmp_path):
 def test_the_commands(tmp_path, demos, capsys):
     from motvla.cli import main
 
-    main(["data", "to-lerobot", "--episodes", str(demos), "--out", str(tmp_path / "lr"), "--video", "false"])
+    main(["data", "to-lerobot", "--shards", str(demos), "--out", str(tmp_path / "lr"), "--video", "false"])
     main(
         [
             "data",

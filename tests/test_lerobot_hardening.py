@@ -353,7 +353,7 @@ def test_to_lerobot_replaces_its_earlier_export_whole(made, tmp_path, capsys):
     out = _copy(made.vid, tmp_path, "lr")
     two = tmp_path / "two"
     write_shards(two, ramp_episode, 2, fmt=EPISODE_FORMAT, prefix="demo", samples_per_shard=2, progress=False)
-    main(["data", "to-lerobot", "--episodes", str(two), "--out", str(out), "--video", "false"])
+    main(["data", "to-lerobot", "--shards", str(two), "--out", str(out), "--video", "false"])
     assert not (out / "videos").exists() and sorted(os.listdir(out)) == ["data", "meta"]
     ds = LeRobotDataset(out)
     assert len(ds) == 2

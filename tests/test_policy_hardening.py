@@ -328,7 +328,7 @@ def test_an_export_replaces_an_earlier_export_whole_and_refuses_any_other_direct
     from motvla import MoTVLA
 
     out = _copy(exported, tmp_path / "out")  # a stage-2 export
-    main(["export", "--ckpt", str(stage1), "--out", str(out)])  # stage 1 over it
+    main(["export", "--checkpoint", str(stage1), "--out", str(out)])  # stage 1 over it
     names = sorted(os.listdir(out))
     assert "policy.json" not in names and "action_expert.safetensors" not in names, (
         names
@@ -343,7 +343,7 @@ def test_an_export_replaces_an_earlier_export_whole_and_refuses_any_other_direct
     other.mkdir()
     (other / "keep.txt").write_text("mine")
     with pytest.raises(SystemExit) as e:
-        main(["export", "--ckpt", str(stage1), "--out", str(other)])
+        main(["export", "--checkpoint", str(stage1), "--out", str(other)])
     assert e.value.code == 2 and "is not an earlier output of motvla export" in capsys.readouterr().err
     assert sorted(os.listdir(other)) == ["keep.txt"] and sorted(os.listdir(tmp_path)) == ["notes", "out"]
 

@@ -227,8 +227,8 @@ def test_missing_stage_2_inputs_name_the_command_that_makes_them(tmp_path):
     with pytest.raises(FileNotFoundError) as e:
         EpisodeDataModule(str(cache), use_hde=True).setup()
     assert (
-        "make the feature cache with `motvla data cache-features --ckpt runs/de_sft/checkpoints/last.ckpt "
-        f"--episodes data/default/maniskill/PickCube-v1/episodes/train --out {cache}`" in str(e.value)
+        "make the feature cache with `motvla data cache-features --checkpoint runs/de_sft/checkpoints/last.ckpt "
+        f"--shards data/default/maniskill/PickCube-v1/episodes/train --out {cache}`" in str(e.value)
     )
     assert "motvla fit --config stages/de_sft.yaml" in str(e.value)  # what makes the checkpoint it needs
     default = tmp_path / "data" / "default" / "maniskill" / "PickCube-v1" / "episodes" / "train"
@@ -283,7 +283,7 @@ def test_episodes_without_a_feature_cache_name_the_cache_command(tmp_path):
     with pytest.raises(ValueError) as e:
         make_trainer(tmp_path, 1, num_sanity_val_steps=0).fit(module, datamodule=dm)
     assert (
-        "`motvla data cache-features --ckpt runs/de_sft/checkpoints/last.ckpt --episodes "
+        "`motvla data cache-features --checkpoint runs/de_sft/checkpoints/last.ckpt --shards "
         f"{train} --out runs/features/PickCube-v1/train`" in str(e.value)
     )
 

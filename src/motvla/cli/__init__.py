@@ -3,13 +3,15 @@
 ``motvla fit|validate|test|predict --config stages/<stage>.yaml`` runs LightningCLI (jsonargparse, with
 omegaconf interpolation); the stage modules' and data modules' typed ``__init__`` signatures are the schema
 and ``--print_config`` shows a run's whole configuration. Every other command is a typed function
-(:mod:`motvla.cli.commands`, :mod:`motvla.cli.data`) exposed through jsonargparse the same way: ``--config``,
-``--print_config``, help and defaults on every argument (``--max_new_tokens`` and ``--max-new-tokens`` both
-work).
+(:mod:`motvla.cli.commands`, :mod:`motvla.cli.data`, ...) exposed through jsonargparse the same way:
+``--config``, ``--print_config``, help and defaults on every argument, and one grammar
+(:mod:`motvla.cli.grammar`: ``-`` or ``_`` spellings, space-separated lists, bare booleans, the renamed options
+of earlier versions).
 
 A mistake a user can make (a bad path, a corrupt or wrong-stage checkpoint, a missing renderer or extra, a
-bad value) prints one line ``motvla <command>: error: ...`` with the fix and exits 2; ``MOTVLA_DEBUG=1``
-shows the traceback instead. Nothing heavy is imported to print ``--help``.
+bad value) raises one of motvla's own errors (:mod:`motvla.core.errors`), which prints as one line
+``motvla <command>: error: ...`` with the fix and exits 2 (``MOTVLA_DEBUG=1`` shows the traceback instead);
+any other exception is a bug and keeps its traceback. Nothing heavy is imported to print ``--help``.
 
 May import: every motvla package (it is the top of the layout). Must never be imported by any of them.
 """
@@ -17,9 +19,10 @@ May import: every motvla package (it is the top of the layout). Must never be im
 from __future__ import annotations
 
 import os
-import re
 import sys
 from pathlib import Path
+
+from motvla.core.errors import MotvlaError
 
 LIGHTNING_SUBCOMMANDS = ("fit", "validate", "test", "predict")
 
@@ -72,6 +75,7 @@ def commands_map() -> dict:
         "reason": (c.reason, True),
         "doctor": (c.doctor, False),
         "export": (c.export, False),
+        "plan": (c.plan, False),
         "serve": (dep.serve, False),
         "chat": (dep.chat, False),
         "act": (dep.act, False),
@@ -84,26 +88,37 @@ def _first_line(fn) -> str:
     return (fn.__doc__ or "").strip().splitlines()[0]
 
 
-def _add(sub, name: str, spec) -> None:
+OWN_CONFIG = {"plan"}
+"""Commands whose ``--config`` is one of their own arguments (``plan``: the stage file and fragments, repeatable
+as ``motvla fit``'s) rather than a YAML file of their arguments."""
+
+
+def _add(sub, name: str, spec, path: str = "") -> None:
     from jsonargparse import ActionConfigFile, ArgumentParser
 
+    from motvla.cli import grammar
+
+    command = f"{path} {name}".strip()
     if isinstance(spec, dict):
         p = ArgumentParser(description=spec["_help"])
         sub.add_subcommand(name, p, help=spec["_help"])  # jsonargparse wants the levels added in order
         inner = p.add_subcommands(dest="kind")
         for k, v in spec.items():
             if k != "_help":
-                _add(inner, k, v)
+                _add(inner, k, v, command)
         return
     fn, positional = spec
     p = ArgumentParser(description=(fn.__doc__ or "").split("\n\n")[0].strip(), exit_on_error=False)
-    p.add_argument("--config", action=ActionConfigFile, help="a YAML file of this command's arguments")
+    if command not in OWN_CONFIG:
+        p.add_argument("--config", action=ActionConfigFile, help="a YAML file of this command's arguments")
     p.add_function_arguments(fn, as_positional=positional)
+    grammar.apply(p, command)
     sub.add_subcommand(name, p, help=_first_line(fn))
 
 
 def parser(specs: dict | None = None):
-    """The parser of motvla's own commands (LightningCLI builds its own for fit / validate / test / predict)."""
+    """The parser of every motvla command but LightningCLI's fit / validate / test / predict (which builds its
+    own from the stage file's classes)."""
     from jsonargparse import ArgumentParser
 
     p = ArgumentParser(
@@ -118,55 +133,9 @@ def parser(specs: dict | None = None):
         sub.add_subcommand(
             name, ArgumentParser(add_help=False), help=f"LightningCLI {name} (see `motvla {name} --help`)"
         )
-    sub.add_subcommand(
-        "plan",
-        ArgumentParser(add_help=False),
-        help="per-GPU memory of a stage under each strategy: motvla plan --config stages/<stage>.yaml "
-        "[--config configs/strategy/<s>.yaml] --gpus 8 [--nodes M] [--gpu-memory 80GB] [--json]",
-    )
     for name, spec in (specs or commands_map()).items():
         _add(sub, name, spec)
     return p
-
-
-def plan_parser():
-    """``motvla plan``'s parser: it takes several ``--config`` files (a stage and fragments) where the other
-    commands' ``--config`` is a file of their own arguments."""
-    import argparse
-
-    p = argparse.ArgumentParser(prog="motvla plan", description=_plan_doc())
-    p.add_argument("--config", action="append", default=[], help="a stage file, then fragments (repeatable)")
-    p.add_argument("--gpus", type=int, default=8, help="GPUs per node")
-    p.add_argument("--nodes", type=int, default=1, help="nodes")
-    p.add_argument("--gpu-memory", "--gpu_memory", default="80GB", help="memory of one GPU, e.g. 80GB")
-    p.add_argument("--json", action="store_true", help="print one JSON object of bytes per GPU per strategy")
-    p.add_argument(
-        "--preset",
-        help="count the backbone as this preset (7b, 0.5b, ...): plan a stage whose weights are not on disk yet",
-    )
-    return p
-
-
-def plan_options() -> set[str]:
-    """The option names ``motvla plan`` takes (``-`` spelled ``_``)."""
-    return {o.lstrip("-").replace("-", "_") for a in plan_parser()._actions for o in a.option_strings}
-
-
-def _run_plan(argv: list[str]) -> None:
-    p = plan_parser()
-    a = p.parse_args(argv)
-    from motvla.train.plan import plan
-
-    try:
-        plan(a.config, gpus=a.gpus, nodes=a.nodes, gpu_memory=a.gpu_memory, as_json=a.json, preset=a.preset)
-    except (ValueError, FileNotFoundError) as e:
-        if os.environ.get("MOTVLA_DEBUG"):
-            raise
-        _fail("plan", str(e))
-
-
-def _plan_doc() -> str:
-    return "Per-GPU memory of a stage under each strategy (parameters, gradients, optimizer, activations)."
 
 
 def lightning_cli(args: list[str] | None) -> None:
@@ -253,76 +222,14 @@ def _ckpt_arg(argv: list[str]) -> str | None:
     return None
 
 
-_FLAG = re.compile(r"^--([a-z0-9]+(?:-[a-z0-9]+)+)(=.*)?$")
-
-
-def _underscored(argv: list[str]) -> list[str]:
-    """``--max-new-tokens 4`` -> ``--max_new_tokens 4`` (flag names only; values are left alone)."""
-    out = []
-    for a in argv:
-        m = _FLAG.match(a)
-        out.append(f"--{m.group(1).replace('-', '_')}{m.group(2) or ''}" if m else a)
-    return out
-
-
-def _command_of(argv: list[str], specs: dict):
-    """(the command's name as typed, e.g. ``data stats``, and its function or None)."""
+def _command_name(argv: list[str], specs: dict) -> str:
+    """The command as typed, for messages: ``evaluate``, ``data stats``, or ``""`` before any command."""
     if not argv or argv[0] not in specs:
-        return (argv[0] if argv and not argv[0].startswith("-") else ""), None
+        return argv[0] if argv and not argv[0].startswith("-") else ""
     spec = specs[argv[0]]
-    if isinstance(spec, dict):
-        if len(argv) > 1 and argv[1] in spec and argv[1] != "_help":
-            return f"{argv[0]} {argv[1]}", spec[argv[1]][0]
-        return argv[0], None
-    return argv[0], spec[0]
-
-
-def _lists(argv: list[str], fn) -> list[str]:
-    """``--env A B`` -> ``--env [A,B]`` for the function's list-typed arguments (jsonargparse wants a list)."""
-    import inspect
-
-    lists = {
-        f"--{n}" for n, q in inspect.signature(fn).parameters.items() if str(q.annotation).startswith("list[")
-    }
-    out, i = [], 0
-    while i < len(argv):
-        a = argv[i]
-        if a in lists and i + 1 < len(argv) and not argv[i + 1].startswith(("[", "--")):
-            j = i + 1
-            while j < len(argv) and not argv[j].startswith("--"):
-                j += 1
-            out += [a, "[" + ",".join(argv[i + 1 : j]) + "]"]
-            i = j
-        else:
-            out.append(a)
-            i += 1
-    return out
-
-
-def _known_errors(training: bool = False) -> tuple[type[BaseException], ...]:
-    """What a user can cause: a bad path or value, a checkpoint that is not the right one, a missing renderer
-    or optional dependency; in training (``training``) also bad data and a non-finite loss. Everything else is a
-    bug and keeps its traceback (``MOTVLA_DEBUG=1`` keeps it for these too)."""
-    from motvla.core.files import OutputLockedError
-    from motvla.inference.checkpoints import CorruptCheckpointError
-    from motvla.model.weights import CheckpointError
-
-    known: list[type[BaseException]] = [
-        FileNotFoundError,
-        NotADirectoryError,
-        ValueError,
-        CheckpointError,
-        CorruptCheckpointError,
-        OutputLockedError,
-        ImportError,
-    ]
-    if "motvla.sim.env" in sys.modules:
-        known.append(sys.modules["motvla.sim.env"].SimulatorUnavailable)
-    if training:
-        from motvla.data.pipeline import BadDataError
-
-        known += [BadDataError, FloatingPointError]
-    return tuple(known)
+    if isinstance(spec, dict) and len(argv) > 1 and argv[1] in spec and argv[1] != "_help":
+        return f"{argv[0]} {argv[1]}"
+    return argv[0]
 
 
 def _fail(command: str, message: str) -> None:
@@ -335,18 +242,16 @@ def _run_lightning(argv: list[str], explicit: bool) -> None:
     if ckpt and ckpt not in ("last", "best", "hpc", "registry") and not ckpt.startswith("registry:"):
         # LightningCLI reads the checkpoint's hyper-parameters itself, before any checkpoint IO of ours: look at
         # the file first, so that a missing or corrupt one is named instead of failing deep inside torch.
-        from motvla.inference.checkpoints import (
-            CorruptCheckpointError,
-            check_checkpoint_file,
-            check_sharded_checkpoint,
-        )
+        from motvla.inference.checkpoints import check_checkpoint_file, check_sharded_checkpoint
 
         try:
             if Path(ckpt).is_dir():  # DeepSpeed / FSDP2 write a directory
                 check_sharded_checkpoint(ckpt)
             else:
                 check_checkpoint_file(ckpt)
-        except (FileNotFoundError, CorruptCheckpointError) as e:
+        except MotvlaError as e:
+            if os.environ.get("MOTVLA_DEBUG"):
+                raise
             _fail(argv[0], str(e))
     from lightning.pytorch.utilities.exceptions import SIGTERMException
 
@@ -363,7 +268,7 @@ def _run_lightning(argv: list[str], explicit: bool) -> None:
         if isinstance(e, OmegaConfBaseException):
             # An interpolation that cannot be resolved: say which, not a traceback from deep in omegaconf.
             _fail(argv[0], f"in the configuration: {e}")
-        if isinstance(e, _known_errors(training=True)) and not os.environ.get("MOTVLA_DEBUG"):
+        if isinstance(e, MotvlaError) and not os.environ.get("MOTVLA_DEBUG"):
             # A refused checkpoint or resume, bad data, a non-finite loss: one line naming it and the fix.
             _fail(argv[0], f"{e}".strip().replace("\n", " "))
         raise
@@ -375,11 +280,15 @@ def _call(ns, name: str, spec) -> None:
         kind = ns[name]["kind"]
         return _call(ns[name], kind, spec[kind])
     fn, _ = spec
-    args = {k: v for k, v in ns[name].items() if k not in ("config", "__path__")}
+    drop = ("__path__",) if name in OWN_CONFIG else ("config", "__path__")
+    args = {k: v for k, v in ns[name].items() if k not in drop}
     return fn(**args)
 
 
 def main(argv: list[str] | None = None) -> None:
+    """``motvla``: LightningCLI for fit / validate / test / predict, the typed command map for the rest. A
+    :class:`motvla.core.errors.MotvlaError` (what a user can cause and fix) prints as one line and exits 2;
+    anything else is a bug and keeps its traceback."""
     explicit = argv is not None
     quiet_benign_warnings()
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -391,16 +300,10 @@ def main(argv: list[str] | None = None) -> None:
         torch.set_flush_denormal(True)
         _run_lightning(argv, explicit)
         return
-    if argv and argv[0] == "plan":
-        _run_plan(argv[1:])
-        return
     from jsonargparse import ArgumentError
 
     specs = commands_map()
-    command, fn = _command_of(argv, specs)
-    argv = _underscored(argv)
-    if fn is not None:
-        argv = _lists(argv, fn)
+    command = _command_name(argv, specs)
     p = parser(specs)
     try:
         ns = p.parse_args(argv)
@@ -413,7 +316,7 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(2)
     try:
         _call(ns, ns.command, specs[ns.command])
-    except _known_errors() as e:
+    except MotvlaError as e:
         if os.environ.get("MOTVLA_DEBUG"):
             raise
         _fail(command, f"{e}".strip().replace("\n", " "))

@@ -4,8 +4,8 @@ Their signatures and docstrings are the command line (:mod:`motvla.cli` exposes 
 litgpt does): every argument has a type, a default where it is optional, and its help from the ``Args:``
 section; each command takes ``--config`` (a YAML of its arguments) and ``--print_config``. Heavy imports
 (torch, the simulator) happen inside the functions, so ``motvla --help`` answers without them. A user mistake
-raises ``ValueError`` / ``FileNotFoundError`` (or a checkpoint, simulator or missing-extra error) whose message
-says what to change; the CLI prints it on one line and exits 2.
+raises one of motvla's own errors (:mod:`motvla.core.errors`: config, checkpoint, data, simulator, a missing path
+or extra) whose message says what to change; the CLI prints it on one line and exits 2.
 """
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ import time
 from pathlib import Path
 from typing import Literal
 
-Preset = Literal["debug", "small", "0.5b", "7b"]
-"""The named size presets (``motvla.model.config.PRESETS``)."""
+from motvla.core.errors import ConfigError, DataError, MissingPathError
+from motvla.core.presets import Preset
 
 
 def load_model(checkpoint: str | None, preset: Preset, force: bool = False):
@@ -28,7 +28,7 @@ def load_model(checkpoint: str | None, preset: Preset, force: bool = False):
         return load_stage1(checkpoint)[0]
     if checkpoint:
         if not Path(checkpoint).is_dir():
-            raise FileNotFoundError(
+            raise MissingPathError(
                 f"no model directory at {checkpoint}; pass a MoTVLA.save_pretrained directory or a stage-1 "
                 "checkpoint file (runs/de_sft/checkpoints/last.ckpt)."
             )
@@ -119,21 +119,21 @@ def reason(
     images = None
     if image:
         if not Path(image).is_file():
-            raise FileNotFoundError(f"no image file at {image}")
+            raise MissingPathError(f"no image file at {image}")
         from PIL import Image
 
         try:
             images = Image.open(image)
             images.load()
         except OSError as e:  # PIL's UnidentifiedImageError among them
-            raise ValueError(f"{image} is not an image file PIL can read ({e}); pass a PNG or JPEG.") from e
+            raise DataError(f"{image} is not an image file PIL can read ({e}); pass a PNG or JPEG.") from e
     if mode == "fast":
         values = None
         if state:
             try:
                 values = [float(x) for x in state.split(",")]
             except ValueError as e:
-                raise ValueError(f"--state must be comma-separated numbers, got {state!r}") from e
+                raise ConfigError(f"--state must be comma-separated numbers, got {state!r}") from e
         print(model.fast_reason(prompt, images, state=values).text[0])
     else:
         print(model.slow_reason(prompt, images, max_new_tokens=max_new_tokens).text[0])
@@ -179,17 +179,44 @@ def doctor() -> None:
         raise SystemExit(1)
 
 
-def export(ckpt: str, out: str, merge_lora: bool = False) -> None:
+def export(checkpoint: str, out: str, merge_lora: bool = False) -> None:
     """Consolidates a stage checkpoint (a .ckpt file or a DeepSpeed / FSDP2 sharded directory) into a directory
     that loads without Lightning: MoTVLA.from_pretrained for stage 1, Policy.from_checkpoint for stage 2.
 
     Args:
-        ckpt: the checkpoint (runs/<stage>/checkpoints/last.ckpt: a file, or a directory under ZeRO / FSDP2).
+        checkpoint: the checkpoint (runs/<stage>/checkpoints/last.ckpt: a file, or a directory under ZeRO /
+            FSDP2).
         out: the directory to write (config.json, model.safetensors, tokenizer; stage 2: policy.json,
             action_expert.safetensors and backbone/).
         merge_lora: fold LoRA adapters into the expert's weights instead of writing peft's adapter files.
     """
     from motvla.inference.export import export as run
 
-    path = run(ckpt, out, merge_lora=merge_lora)
-    print(f"exported {ckpt} -> {path}")
+    path = run(checkpoint, out, merge_lora=merge_lora)
+    print(f"exported {checkpoint} -> {path}")
+
+
+def plan(
+    config: list[str],
+    gpus: int = 8,
+    nodes: int = 1,
+    gpu_memory: str = "80GB",
+    json: bool = False,
+    preset: Preset | None = None,
+) -> None:
+    """Per-GPU memory of a stage under each strategy (parameters, gradients, optimizer, activations), with a
+    verdict per strategy against the GPU's memory.
+
+    Args:
+        config: the stage file, then fragments (``configs/strategy/<s>.yaml``), merged in order as ``motvla fit``
+            merges its ``--config`` files; repeatable: ``--config stages/de_sft.yaml --config
+            configs/strategy/zero3.yaml``.
+        gpus: GPUs per node.
+        nodes: nodes.
+        gpu_memory: the memory of one GPU, e.g. 80GB.
+        json: print one JSON object of bytes per GPU per strategy instead of the table.
+        preset: count the backbone as this preset: plan a stage whose weights are not on disk yet.
+    """
+    from motvla.train.plan import plan as run
+
+    run(config, gpus=gpus, nodes=nodes, gpu_memory=gpu_memory, as_json=json, preset=preset)

@@ -6,6 +6,8 @@ import json
 import time
 from typing import Literal
 
+from motvla.core.errors import ConfigError
+
 
 def _summary(m: dict) -> None:
     keys = ("format", "num_samples", "num_shards", "sources", "modes", "filtered")
@@ -54,7 +56,7 @@ def procedural(
 
 
 def llava(
-    json: str,
+    annotations: str,
     image_root: str,
     out: str,
     max_answer_tokens: int = 16,
@@ -66,7 +68,7 @@ def llava(
     """LLaVA-OneVision-style JSON -> VQA shards.
 
     Args:
-        json: the conversations JSON (LLaVA's format).
+        annotations: the conversations JSON file (LLaVA's format).
         image_root: the directory its image paths are relative to.
         out: the shard directory to write.
         max_answer_tokens: answers (+ EOS) up to this length are fast samples (the domain expert's targets).
@@ -80,7 +82,7 @@ def llava(
     from motvla.data.shards import write_shards
     from motvla.model.prompting import load_tokenizer
 
-    items = read_items(json)
+    items = read_items(annotations)
     make = llava_maker(
         items, image_root, load_tokenizer(tokenizer_dir), max_answer_tokens=max_answer_tokens,
         long_answers=long_answers, source=source,
@@ -93,8 +95,8 @@ def llava(
             fmt=VQA_FORMAT,
             prefix=source,
             samples_per_shard=samples_per_shard,
-            extra={"input": str(json), "max_answer_tokens": max_answer_tokens},
-            desc=f"LLaVA-OV {json}",
+            extra={"input": str(annotations), "max_answer_tokens": max_answer_tokens},
+            desc=f"LLaVA-OV {annotations}",
         )
     )
 
@@ -139,7 +141,7 @@ def maniskill(
         env, episodes, val_episodes, image_size, seed, workers, vqa_stride, distractors, hold_steps
     )
     if max_attempts is not None and (not until_kept or max_attempts < 1):
-        raise ValueError(
+        raise ConfigError(
             f"--max_attempts {max_attempts} needs --until_kept true and must be >= 1. Nothing was generated."
         )
     from motvla.data.shards import worker_pool
@@ -208,15 +210,15 @@ def lerobot(
 
 
 def to_lerobot(
-    episodes: str, out: str, fps: float = 20.0, video: bool = True, robot_type: str = "panda"
+    shards: str, out: str, fps: float = 20.0, video: bool = True, robot_type: str = "panda"
 ) -> None:
     """Episode shards (e.g. the ManiSkill demos made here) -> a LeRobot v3.0 dataset directory.
 
     Args:
-        episodes: an episode shard set, e.g. data/default/maniskill/PickCube-v1/episodes/train.
+        shards: an episode shard set, e.g. data/default/maniskill/PickCube-v1/episodes/train.
         out: the dataset directory to write: a new or empty directory, or an earlier export of this command, which is
             replaced whole (no file of it is left beside the new ones); any other non-empty directory is refused, and
-            so is one equal to, inside or around --episodes.
+            so is one equal to, inside or around --shards.
         fps: the frame rate recorded (ManiSkill's Panda tasks: 20 Hz control).
         video: frames as AV1 video as LeRobot records them (false: lossless PNGs in the parquet).
         robot_type: info.json's robot_type.
@@ -228,18 +230,18 @@ def to_lerobot(
 
     # export refuses any non-empty --out but an earlier export, so one that held something was replaced
     earlier = Path(out).is_dir() and any(not e.startswith(".") for e in os.listdir(out))
-    path = export(episodes, out, fps=fps, video=video, robot_type=robot_type)
+    path = export(shards, out, fps=fps, video=video, robot_type=robot_type)
     print(f"[motvla data to-lerobot] -> {path} ({'replaced the earlier export whole' if earlier else 'new'})")
 
 
-def scenes(episodes: str, out: str, stride: int = 2, per_frame: int = 2) -> None:
+def scenes(shards: str, out: str, stride: int = 2, per_frame: int = 2) -> None:
     """Robot-scene descriptions of demo frames from their privileged state (stage 0's general data).
 
     ``motvla data maniskill`` and ``motvla data default`` write them beside each task's demos
     (``<Env-vN>/scenes/{train,val}``); this rewrites them for another episode set or sampling.
 
     Args:
-        episodes: an episode shard set with privileged state, e.g. data/default/maniskill/PickCube-v1/episodes/val.
+        shards: an episode shard set with privileged state, e.g. data/default/maniskill/PickCube-v1/episodes/val.
         out: the shard directory to write.
         stride: questions on every N-th frame.
         per_frame: questions (of distinct kinds) per frame.
@@ -249,8 +251,8 @@ def scenes(episodes: str, out: str, stride: int = 2, per_frame: int = 2) -> None
     from motvla.data.robot_vqa import write_scene_vqa
 
     if stride < 1 or per_frame < 1:
-        raise ValueError(f"stride and per_frame must be >= 1, got {stride} and {per_frame}")
-    _summary(write_scene_vqa(Path(episodes), Path(out), stride, per_frame))
+        raise ConfigError(f"stride and per_frame must be >= 1, got {stride} and {per_frame}")
+    _summary(write_scene_vqa(Path(shards), Path(out), stride, per_frame))
 
 
 def check_maniskill_args(
@@ -302,7 +304,7 @@ def check_maniskill_args(
     if hold_steps < 0:
         problems.append(f"--hold_steps must be >= 0, got {hold_steps}")
     if problems:
-        raise ValueError("; ".join(problems) + ". Nothing was generated; fix the arguments and rerun.")
+        raise ConfigError("; ".join(problems) + ". Nothing was generated; fix the arguments and rerun.")
 
 
 def default(out: str = "data/default", workers: int = 2) -> None:
@@ -327,23 +329,23 @@ def default(out: str = "data/default", workers: int = 2) -> None:
         )
 
 
-def stats(dir: str) -> None:
+def stats(shards: str) -> None:
     """Normalisation statistics of an episode shard set (written into its manifest).
 
     Args:
-        dir: the episode shard directory.
+        shards: the episode shard directory.
     """
     from motvla.data.stats import compute_episode_stats
 
-    s = compute_episode_stats(dir)
+    s = compute_episode_stats(shards)
     print(
-        f"[motvla data stats] {s['num_episodes']} episodes, {s['num_frames']} frames -> {dir}/manifest.json"
+        f"[motvla data stats] {s['num_episodes']} episodes, {s['num_frames']} frames -> {shards}/manifest.json"
     )
 
 
 def cache_features(
-    ckpt: str,
-    episodes: str,
+    checkpoint: str,
+    shards: str,
     out: str,
     batch_size: int = 64,
     device: str = "auto",
@@ -357,8 +359,8 @@ def cache_features(
     cache-features ...`` or ``srun``): each computes every N-th shard, rank 0 writes the manifest.
 
     Args:
-        ckpt: the stage-1 checkpoint (runs/de_sft/checkpoints/last.ckpt: a file or a sharded directory).
-        episodes: an episode shard set, e.g. data/default/maniskill/PickCube-v1/episodes/train.
+        checkpoint: the stage-1 checkpoint (runs/de_sft/checkpoints/last.ckpt: a file or a sharded directory).
+        shards: an episode shard set, e.g. data/default/maniskill/PickCube-v1/episodes/train.
         out: the feature-cache directory to write.
         batch_size: frames per fast-reasoning batch.
         device: where the backbone reasons: auto (this process's GPU, else the CPU), cpu, cuda:0, ...
@@ -370,7 +372,7 @@ def cache_features(
     """
     from motvla.train.features import cache_features as run
 
-    m = run(ckpt, episodes, out, batch_size=batch_size, device=device, dtype=dtype, conditioning=conditioning,
+    m = run(checkpoint, shards, out, batch_size=batch_size, device=device, dtype=dtype, conditioning=conditioning,
             prompts=prompts)  # fmt: skip
     if m is None:  # another rank writes the manifest
         print(f"[motvla data cache-features] this part of {out} is written")
@@ -381,12 +383,12 @@ def cache_features(
     )
 
 
-def inspect(dir: str) -> None:
+def inspect(shards: str) -> None:
     """Prints a shard set's manifest summary.
 
     Args:
-        dir: the shard directory.
+        shards: the shard directory.
     """
     from motvla.data.shards import load_manifest
 
-    _summary(load_manifest(dir))
+    _summary(load_manifest(shards))

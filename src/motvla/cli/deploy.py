@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from motvla.cli.commands import Preset
+from motvla.core.errors import ConfigError, DataError, MissingPathError
 
 
 def serve(
@@ -71,9 +72,9 @@ def serve(
     from motvla.serving.server import PolicyServer
 
     if not 0 <= port < 65536:
-        raise ValueError(f"--port must be in [0, 65535], got {port}")
+        raise ConfigError(f"--port must be in [0, 65535], got {port}")
     if max_message_mb <= 0:
-        raise ValueError(f"--max_message_mb must be > 0, got {max_message_mb}")
+        raise ConfigError(f"--max_message_mb must be > 0, got {max_message_mb}")
     token = token if token is not None else os.environ.get(TOKEN_ENV) or None
     check_token(token)  # before the checkpoint loads: a token no client can send is refused at once
     policy = Policy.from_checkpoint(checkpoint, backbone_ckpt=backbone_ckpt, n_action_steps=n_action_steps,
@@ -104,9 +105,7 @@ def serve(
     try:
         asyncio.run(main())
     except OSError as e:
-        raise ValueError(
-            f"cannot listen on {host}:{port} ({e}); pick another --port (0: any free one)"
-        ) from e
+        raise DataError(f"cannot listen on {host}:{port} ({e}); pick another --port (0: any free one)") from e
     print("[motvla serve] stopped", flush=True)
 
 
@@ -118,12 +117,12 @@ def _read_image(path: str, size: int | None = None) -> np.ndarray:
     from PIL import Image, UnidentifiedImageError
 
     if not Path(path).is_file():
-        raise FileNotFoundError(f"no image file at {path}")
+        raise MissingPathError(f"no image file at {path}")
     try:
         with Image.open(path) as im:
             img = np.asarray(im.convert("RGB"))
     except (UnidentifiedImageError, OSError) as e:
-        raise ValueError(f"{path} is not an image file PIL can read ({e})") from e
+        raise DataError(f"{path} is not an image file PIL can read ({e})") from e
     if size is not None and img.shape[:2] != (size, size):
         from motvla.model.vision import resize_image
 
@@ -184,7 +183,7 @@ class Chat:
             self.messages.pop()
             if image is not None:
                 self.images.pop()
-            raise ValueError(f"{e} The conversation so far is kept: /reset starts a new one.") from e
+            raise ConfigError(f"{e} The conversation so far is kept: /reset starts a new one.") from e
         answer = out.text[0]
         if stream is not None and len(answer) > len(shown[0]):
             stream(answer[len(shown[0]) :])
@@ -198,7 +197,7 @@ CHAT_HELP = (
 
 
 def chat(
-    model: str | None = None,
+    checkpoint: str | None = None,
     preset: Preset = "debug",
     image: str | None = None,
     max_new_tokens: int = 128,
@@ -215,10 +214,10 @@ def chat(
     not valid UTF-8 is skipped with a note, the conversation kept.
 
     Args:
-        model: a MoTVLA.save_pretrained directory (an exported or converted model), a stage-1 checkpoint
+        checkpoint: a MoTVLA.save_pretrained directory (an exported or converted model), a stage-1 checkpoint
             (runs/de_sft/checkpoints/last.ckpt), or a stage-2 checkpoint / exported policy (its backbone); default:
             a random ``preset`` (a smoke test).
-        preset: the random-init preset when no model is given.
+        preset: the random-init preset when no checkpoint is given.
         image: an image shown with the first message.
         max_new_tokens: the longest answer.
         do_sample: sample each token (with ``temperature`` and ``top_p``) instead of greedy decoding.
@@ -234,12 +233,14 @@ def chat(
     import io
     import sys
 
-    m = _chat_model(model, preset, force)  # a preset bigger than the memory is refused before it is built
+    m = _chat_model(
+        checkpoint, preset, force
+    )  # a preset bigger than the memory is refused before it is built
     size = m.config.vision.image_size if m.vision is not None else None
     session = Chat(m, max_new_tokens, do_sample, temperature, top_p, seed)
     pending = _load_chat_image(image, size, resize) if image else None
     print(
-        f"[motvla chat] {model or 'preset ' + preset}: context {m.config.max_position_embeddings} tokens. {CHAT_HELP}"
+        f"[motvla chat] {checkpoint or 'preset ' + preset}: context {m.config.max_position_embeddings} tokens. {CHAT_HELP}"
     )
     # Bytes that are not UTF-8 come through as lone surrogates (that line is skipped), instead of a decoding error
     # that would end the chat and lose the conversation. Only possible before stdin is first read, and it cannot
@@ -300,10 +301,10 @@ def _chat_loop(session: Chat, m, size: int | None, resize: bool, pending: np.nda
 
 def _load_chat_image(path: str, size: int | None, resize: bool) -> np.ndarray:
     if size is None:
-        raise ValueError("this model has no vision tower: it takes no images")
+        raise ConfigError("this model has no vision tower: it takes no images")
     img = _read_image(path, size if resize else None)
     if img.shape[:2] != (size, size):
-        raise ValueError(f"{path} is {img.shape[1]}x{img.shape[0]}; the vision encoder takes {size}x{size}: pass "
+        raise DataError(f"{path} is {img.shape[1]}x{img.shape[0]}; the vision encoder takes {size}x{size}: pass "
                          "--resize true (or resize it yourself)")  # fmt: skip
     return img
 
@@ -317,7 +318,7 @@ def _chat_model(model: str | None, preset: Preset, force: bool = False):
 
         backbone = Policy.from_checkpoint(model).backbone
         if backbone is None:
-            raise ValueError(
+            raise ConfigError(
                 f"{model} is a policy without a reasoning backbone (hde: none): it has no dialogue mode"
             )
         return backbone.eval()
@@ -330,7 +331,7 @@ def _chat_model(model: str | None, preset: Preset, force: bool = False):
 
             backbone = Policy.from_checkpoint(model).backbone
             if backbone is None:
-                raise ValueError(
+                raise ConfigError(
                     f"{model} is a policy without a reasoning backbone (hde: none): no dialogue mode"
                 )
             return backbone.eval()
@@ -349,7 +350,7 @@ def act(
     steps: int = 1,
     resize: bool = False,
     seed: int = 0,
-    json_out: bool = False,
+    json: bool = False,
 ) -> dict:
     """The fast-reasoning text and the action chunk of a stage-2 checkpoint for one observation: a check of a
     checkpoint without a simulator.
@@ -364,29 +365,29 @@ def act(
         steps: feed the same observation this many times (fills the H_I window as a still scene would).
         resize: resize the image to the policy's size (otherwise another size is refused).
         seed: the sampling seed.
-        json_out: print one JSON object instead of the table.
+        json: print one JSON object instead of the table.
     """
-    import json
+    import json as json_module
 
     from motvla.inference.policy import Policy
 
     if steps < 1:
-        raise ValueError(f"--steps must be >= 1, got {steps}")
+        raise ConfigError(f"--steps must be >= 1, got {steps}")
     policy = Policy.from_checkpoint(checkpoint, seed=seed)
     observation: dict[str, Any] = {}
     given = {"state": state, **(obs or {})}
     unknown = sorted(set(given) - set(policy.spec.state_keys))
     if unknown:
-        raise ValueError(f"this policy reads {policy.spec.state_keys}; it has no {unknown}")
+        raise ConfigError(f"this policy reads {policy.spec.state_keys}; it has no {unknown}")
     for k in policy.spec.state_keys:
         if given.get(k) is None:
             flag = "--state" if k == "state" else f"--obs '{{{k}: FILE.npy}}'"
-            raise ValueError(f"this policy reads {k!r} ({policy.state_norm[k].dim} values): pass {flag}")
+            raise ConfigError(f"this policy reads {k!r} ({policy.state_norm[k].dim} values): pass {flag}")
         observation[k] = _vector(given[k], k)
     if image:
         observation["rgb"] = _read_image(image, policy.spec.image_size if resize else None)
     elif policy.needs_image():
-        raise ValueError(
+        raise ConfigError(
             f"this policy needs a camera frame ({policy.spec.image_size} px): pass --image FRAME.png"
         )
     policy.reset(task_prompt=prompt, seed=seed)
@@ -394,12 +395,12 @@ def act(
         for _ in range(steps):
             action = policy.act(observation)
     except ValueError as e:
-        raise ValueError(f"{e} (from --image / --state / --obs)") from e
+        raise ConfigError(f"{e} (from --image / --state / --obs)") from e
     out = {"checkpoint": checkpoint, "prompt": policy.task_prompt, "reasoning": policy.reasoning,
            "action": action.tolist(), "chunk": policy.last_chunk.tolist(),
            "n_action_steps": policy.spec.n_action_steps, "control_mode": policy.spec.control_mode}  # fmt: skip
-    if json_out:
-        print(json.dumps(out))
+    if json:
+        print(json_module.dumps(out))
         return out
     print(f"prompt:    {out['prompt']}")
     print(
@@ -420,13 +421,13 @@ def _vector(value: str, name: str) -> np.ndarray:
     flag = "--state" if name == "state" else f"--obs {name}"
     if str(value).endswith(".npy"):
         if not Path(value).is_file():
-            raise FileNotFoundError(f"no file at {value} ({flag})")
+            raise MissingPathError(f"no file at {value} ({flag})")
         try:
             raw = np.load(value, allow_pickle=False)
         except (ValueError, OSError, EOFError) as e:
-            raise ValueError(f"{value} ({flag}) is not a .npy array numpy reads without pickle ({e})") from e
+            raise DataError(f"{value} ({flag}) is not a .npy array numpy reads without pickle ({e})") from e
         if raw.dtype.kind not in "biuf":
-            raise ValueError(f"{value} ({flag}) holds {raw.dtype} values, not numbers")
+            raise DataError(f"{value} ({flag}) holds {raw.dtype} values, not numbers")
         with np.errstate(over="ignore", invalid="ignore"):
             x = raw.astype(np.float32).reshape(-1)
     else:
@@ -434,7 +435,7 @@ def _vector(value: str, name: str) -> np.ndarray:
             with np.errstate(over="ignore", invalid="ignore"):
                 x = np.asarray([float(v) for v in str(value).split(",")], np.float32)
         except ValueError as e:
-            raise ValueError(
+            raise ConfigError(
                 f"{name} must be comma-separated numbers or a .npy file, got {value[:60]!r}"
             ) from e
     return check_finite(x, flag, "pass finite numbers (within float32's range, 3.4e38).")

@@ -8,6 +8,8 @@ import sys
 from pathlib import Path
 from typing import Literal
 
+from motvla.core.errors import ConfigError, MissingPathError
+
 
 def evaluate(
     checkpoint: str | list[str],
@@ -58,13 +60,13 @@ def evaluate(
     """
     arguments = dict(locals())  # the evaluation's config.yaml (read back with --config)
     if workers < 1:
-        raise ValueError(f"--workers must be >= 1, got {workers}")
+        raise ConfigError(f"--workers must be >= 1, got {workers}")
     if episodes < 1:
-        raise ValueError(f"--episodes must be >= 1 (episodes per task), got {episodes}")
+        raise ConfigError(f"--episodes must be >= 1 (episodes per task), got {episodes}")
     if videos < 0:
-        raise ValueError(f"--videos must be >= 0, got {videos}")
+        raise ConfigError(f"--videos must be >= 0, got {videos}")
     if videos and not out:
-        raise ValueError("--videos needs --out (the directory the videos go to)")
+        raise ConfigError("--videos needs --out (the directory the videos go to)")
     from contextlib import nullcontext
 
     from motvla.core.files import OutputLock
@@ -74,18 +76,18 @@ def evaluate(
     with OutputLock(out, what="motvla evaluate") if out else nullcontext():
         checkpoints = [checkpoint] if isinstance(checkpoint, str) else list(checkpoint)
         if not checkpoints:
-            raise ValueError("no checkpoint given: pass a stage-2 checkpoint or a list of them")
+            raise ConfigError("no checkpoint given: pass a stage-2 checkpoint or a list of them")
         served = [c for c in checkpoints if _is_url(c)]
         if served and any(
             v is not None for v in (n_action_steps, reason_every, sampler, num_inference_steps, backbone_ckpt)
         ):
-            raise ValueError(
+            raise ConfigError(
                 "a served policy's n_action_steps, reason_every, sampler, num_inference_steps and backbone are the "
                 "server's: pass them to `motvla serve`, not to evaluate"
             )
         missing = [c for c in checkpoints if not _is_url(c) and not Path(c).exists()]
         if missing:  # all of them named before any is evaluated
-            raise FileNotFoundError(
+            raise MissingPathError(
                 f"no stage-2 checkpoint at {', '.join(missing)}; train one with `motvla fit --config stages/ae_dp.yaml`"
             )
         if out:  # the settings beside the results, under the lock (a second evaluation never replaces them)
@@ -155,12 +157,12 @@ def _evaluate(
                 pool = make_pool(workers)
             recorded = None if policy.spec is None else policy.spec.env_id
             if not env and recorded is None:
-                raise ValueError(
+                raise ConfigError(
                     f"{checkpoint} records no task (another openpi server's policy): pass --env ENV_ID"
                 )
             envs = env or [recorded]
             if steer and not all(task(e).targets for e in envs):
-                raise ValueError(
+                raise ConfigError(
                     f"--steer needs language-steered tasks (with targets, e.g. PickCubeChoice-v1); {envs} has "
                     f"{[e for e in envs if not task(e).targets]} without"
                 )

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from motvla.core.errors import ConfigError
+
 
 def table(
     results: dict[str, str | list[str]] | None = None,
@@ -56,7 +58,7 @@ def table(
 
     if run:
         if results:
-            raise ValueError("--run makes the results; drop --results (or drop --run to tabulate them)")
+            raise ConfigError("--run makes the results; drop --results (or drop --run to tabulate them)")
         t = TableRun(out=Path(out), data=data, tasks=tuple(tasks or TABLE_TASKS), demos=demos,
                      distractors=distractors, backbone=backbone, stage1_steps=stage1_steps,
                      stage2_steps=stage2_steps, episodes=episodes, workers=workers, target_token=target_token,
@@ -68,7 +70,7 @@ def table(
         print(f"[motvla table] -> {Path(out) / 'table.md'}, {Path(out) / 'table.png'}")
         return
     if not results:
-        raise ValueError(
+        raise ConfigError(
             "pass --results '{MoTVLA: DIR, DP: DIR}' (evaluations to tabulate) or --run (make them)"
         )
     t = collect(results)

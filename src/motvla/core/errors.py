@@ -32,4 +32,25 @@ class SimulatorError(MotvlaError, RuntimeError):
     """The simulator (ManiSkill or its renderer) cannot run here or failed."""
 
 
-__all__ = ["CheckpointError", "ConfigError", "DataError", "MotvlaError", "SimulatorError"]
+class MissingPathError(ConfigError, FileNotFoundError):
+    """A file or directory the user named (an argument, a key of a config) does not exist."""
+
+
+class MissingExtraError(MotvlaError, ImportError):
+    """An optional dependency is not installed; the message names the extra that brings it."""
+
+
+class DivergedError(MotvlaError, FloatingPointError):
+    """A non-finite loss, gradient, action or observation: the message names where, and what to change."""
+
+
+__all__ = [
+    "CheckpointError",
+    "ConfigError",
+    "DataError",
+    "DivergedError",
+    "MissingExtraError",
+    "MissingPathError",
+    "MotvlaError",
+    "SimulatorError",
+]

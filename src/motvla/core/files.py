@@ -33,7 +33,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
-from motvla.core.errors import ConfigError, MotvlaError
+from motvla.core.errors import ConfigError, MissingPathError, MotvlaError
 
 log = logging.getLogger("motvla.core.files")
 
@@ -199,7 +199,7 @@ class OutputLock:
         if self.create:
             self.directory.mkdir(parents=True, exist_ok=True)
         elif not self.directory.is_dir():
-            raise FileNotFoundError(f"{self.directory} not found (nothing to write into)")
+            raise MissingPathError(f"{self.directory} not found (nothing to write into)")
         key = self._key
         with _HELD_GUARD:
             held = _HELD.get(key)
@@ -412,7 +412,7 @@ def replace_dir(out: str | os.PathLike, build: Callable[[Path], T], what: str, i
             "delete from under this shell: run from elsewhere, or pass another --out"
         )
     if out.exists() and not out.is_dir():
-        raise NotADirectoryError(f"--out {out} is a file; pass a directory (new, or an earlier output)")
+        raise ConfigError(f"--out {out} is a file; pass a directory (new, or an earlier output)")
     created = not out.exists()
     try:
         return _swap_in(out, build, what, ours, is_ours, created)

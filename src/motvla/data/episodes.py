@@ -26,6 +26,7 @@ from typing import Any, Literal
 import lightning as L
 import numpy as np
 
+from motvla.core.errors import ConfigError, DataError
 from motvla.data.formats import EPISODE_FORMAT, BadSample, Episode
 from motvla.data.pipeline import (
     PAD_KEY,
@@ -225,25 +226,25 @@ class EpisodeDataModule(L.LightningDataModule):
         super().__init__()
         self.save_hyperparameters()
         if samples_per_epoch is None and resample:
-            raise ValueError("samples_per_epoch=None (one pass over the shards) needs resample=False")
+            raise ConfigError("samples_per_epoch=None (one pass over the shards) needs resample=False")
         if obs_horizon < 1 or action_horizon < 1:
-            raise ValueError(
+            raise ConfigError(
                 f"obs_horizon and action_horizon must be >= 1, got {obs_horizon}, {action_horizon}"
             )
         if prompt_choice not in ("random", "first"):
-            raise ValueError(f"prompt_choice must be 'random' or 'first', got {prompt_choice!r}")
+            raise ConfigError(f"prompt_choice must be 'random' or 'first', got {prompt_choice!r}")
         self.state_keys = tuple(state_keys or ["state"])
         bad = [k for k in self.state_keys if k not in ("state", "privileged", "extra")]
         if bad or not self.state_keys:
-            raise ValueError(
+            raise ConfigError(
                 f"state_keys must be a non-empty list of 'state' / 'privileged' / 'extra', got {state_keys}"
             )
         self.aux_keys = tuple(aux_keys or [])
         bad = [k for k in self.aux_keys if k not in ("state", "privileged", "extra")]
         if bad:
-            raise ValueError(f"aux_keys must name 'state' / 'privileged' / 'extra' arrays, got {aux_keys}")
+            raise ConfigError(f"aux_keys must name 'state' / 'privileged' / 'extra' arrays, got {aux_keys}")
         if self.aux_keys and not normalize:
-            raise ValueError(
+            raise ConfigError(
                 "aux_keys targets are normalised with the manifest's statistics: set normalize: true"
             )
         self.state_norm: dict[str, Normalizer] | None = None
@@ -263,18 +264,18 @@ class EpisodeDataModule(L.LightningDataModule):
         manifest = load_manifest(self.hparams.train)
         self.manifest = manifest
         if manifest.get("format") != EPISODE_FORMAT:
-            raise ValueError(f"{self.hparams.train} holds {manifest.get('format')!r} shards, not episodes.")
+            raise DataError(f"{self.hparams.train} holds {manifest.get('format')!r} shards, not episodes.")
         stats = manifest.get("stats")
         if self.hparams.normalize:
             if stats is None:
-                raise ValueError(
+                raise DataError(
                     f"{self.hparams.train}/manifest.json has no normalisation statistics; run "
                     f"`motvla data stats {self.hparams.train}` first (or set normalize: false)."
                 )
             keys = tuple(dict.fromkeys((*self.state_keys, *self.aux_keys)))
             missing = [k for k in keys if k not in stats]
             if missing:
-                raise ValueError(
+                raise DataError(
                     f"{self.hparams.train}/manifest.json has no statistics for {missing}; the episodes were "
                     f"written without them or before they were computed: run `motvla data stats {self.hparams.train}`."
                 )
@@ -297,27 +298,27 @@ class EpisodeDataModule(L.LightningDataModule):
             if k == "image_size" and not hp.use_rgb:
                 continue
             if k in train and k in val and train[k] != val[k]:
-                raise ValueError(
+                raise DataError(
                     f"data.val ({hp.val}) has {k} {val[k]!r} but data.train ({hp.train}) has {train[k]!r}; "
                     "validate on episodes recorded like the training ones (regenerate one of them)."
                 )
         ts, vs = train.get("stats") or {}, val.get("stats") or {}
         for k in (*self.state_keys, "actions"):
             if k in ts and k in vs and len(ts[k]["min"]) != len(vs[k]["min"]):
-                raise ValueError(
+                raise DataError(
                     f"data.val ({hp.val}) has {k} of width {len(vs[k]['min'])} but data.train ({hp.train}) "
                     f"{len(ts[k]['min'])}: another robot or action space; validate on episodes of the same one."
                 )
         if hp.use_hde:
             tf, vf = train.get("features"), val.get("features")
             if vf is None:
-                raise ValueError(
+                raise DataError(
                     f"data.use_hde reads the feature cache, but data.val ({hp.val}) holds none; write it with "
-                    f"`motvla data cache-features --ckpt <stage-1 ckpt> --episodes <val episodes> --out {hp.val}`."
+                    f"`motvla data cache-features --checkpoint <stage-1 ckpt> --shards <val episodes> --out {hp.val}`."
                 )
             for k in ("hde_dim", "num_queries", "backbone"):
                 if tf is not None and tf.get(k) != vf.get(k):
-                    raise ValueError(
+                    raise DataError(
                         f"the feature caches of data.train and data.val differ in {k} ({tf.get(k)!r} vs "
                         f"{vf.get(k)!r}): cache both with the same stage-1 checkpoint."
                     )
@@ -390,7 +391,7 @@ class EpisodeDataModule(L.LightningDataModule):
 
     def _held_out(self, what: str) -> Loader:
         if self.hparams.val is None:
-            raise ValueError(
+            raise ConfigError(
                 f"`motvla {what}` reads the held-out episodes, but data.val is not set; set data.val."
             )
         return self.val_dataloader()

@@ -23,6 +23,7 @@ from typing import Literal
 
 import numpy as np
 
+from motvla.core.errors import DataError, MissingPathError
 from motvla.data.formats import VQASample
 from motvla.data.shards import Skip
 
@@ -32,7 +33,7 @@ ROLES = {"human": "user", "user": "user", "gpt": "assistant", "assistant": "assi
 def read_items(path: str | os.PathLike) -> list[dict]:
     p = Path(path)
     if not p.is_file():
-        raise FileNotFoundError(f"{p} not found: pass the LLaVA-OneVision JSON (or JSONL) annotation file.")
+        raise MissingPathError(f"{p} not found: pass the LLaVA-OneVision JSON (or JSONL) annotation file.")
     text = p.read_text()
     try:
         items = json.loads(text)
@@ -40,9 +41,9 @@ def read_items(path: str | os.PathLike) -> list[dict]:
         try:
             items = [json.loads(line) for line in text.splitlines() if line.strip()]
         except json.JSONDecodeError as e:
-            raise ValueError(f"{p} is neither a JSON list nor JSON lines ({e}).") from e
+            raise DataError(f"{p} is neither a JSON list nor JSON lines ({e}).") from e
     if not isinstance(items, list):
-        raise ValueError(f"{p} must hold a list of items, got {type(items).__name__}.")
+        raise DataError(f"{p} must hold a list of items, got {type(items).__name__}.")
     return items
 
 

@@ -4,7 +4,7 @@ The shipped layouts (``scripts/demo.sh``, the README) tell what a path is from i
 
     <root>/default/{shapes,maniskill}/...           motvla data default --out <root>/default
     <out>/<Env-vN>/{episodes,vqa,scenes}/<split>    motvla data maniskill --env <Env-vN> --episodes 100 --out <out>
-    .../features/<Env-vN>/<split>                   motvla data cache-features --ckpt ... --episodes ... --out <path>
+    .../features/<Env-vN>/<split>                   motvla data cache-features --checkpoint ... --shards ... --out <path>
 
 Anything else gets the list of ``motvla data`` commands that write shard sets.
 """
@@ -31,7 +31,7 @@ def cache_features_command(out: str, episodes: str | None = None, ckpt: str = ST
             if _ENV_ID.match(env) and split in ("train", "val")
             else "EPISODE_DIR"
         )
-    return f"motvla data cache-features --ckpt {ckpt} --episodes {episodes} --out {out}"
+    return f"motvla data cache-features --checkpoint {ckpt} --shards {episodes} --out {out}"
 
 
 def how_to_make(path: str | os.PathLike) -> str:

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from motvla.core.errors import MotvlaError
+from motvla.core.errors import ConfigError, MotvlaError
 from motvla.data.formats import BadSample
 
 log = logging.getLogger("motvla.data")
@@ -38,7 +38,7 @@ class BadDataTracker:
 
     def __init__(self, max_bad_fraction: float = 0.01, min_samples: int = 50, name: str = "data") -> None:
         if not 0 <= max_bad_fraction <= 1:
-            raise ValueError(f"max_bad_fraction must be in [0, 1], got {max_bad_fraction}")
+            raise ConfigError(f"max_bad_fraction must be in [0, 1], got {max_bad_fraction}")
         self.max_bad_fraction = max_bad_fraction
         self.min_samples = min_samples
         self.name = name
@@ -231,7 +231,7 @@ def shard_pipeline(
 
     if held_out is not None:
         if resample or shuffle_buffer:
-            raise ValueError("a held-out set is read once, in order: no resampling or shuffling")
+            raise ConfigError("a held-out set is read once, in order: no resampling or shuffling")
         return wds.DataPipeline(
             wds.SimpleShardList(urls),
             read_shards(tracker, expected),
@@ -318,9 +318,9 @@ class Mixture(IterableDataset):
     ) -> None:
         super().__init__()
         if len(pipelines) != len(weights) or not pipelines:
-            raise ValueError("a mixture needs one weight per source and at least one source")
+            raise ConfigError("a mixture needs one weight per source and at least one source")
         if any(w < 0 for w in weights) or sum(weights) <= 0:
-            raise ValueError(f"mixture weights must be >= 0 with a positive sum, got {weights}")
+            raise ConfigError(f"mixture weights must be >= 0 with a positive sum, got {weights}")
         self.pipelines = pipelines
         self.weights = [w / sum(weights) for w in weights]
         self.samples_per_epoch = samples_per_epoch

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from motvla.core.errors import ConfigError
 from motvla.data.formats import VQASample
 
 COLORS = {
@@ -119,7 +120,7 @@ def _question(objs: list[dict], rng: np.random.Generator) -> tuple[str, str, str
 def procedural_sample(index: int, *, split: str = "train", seed: int = 0, image_size: int = 64) -> VQASample:
     """Sample ``index`` of the procedural set (a pure function of its arguments)."""
     if split not in SPLIT_SEED:
-        raise ValueError(f"split must be one of {list(SPLIT_SEED)}, got {split!r}")
+        raise ConfigError(f"split must be one of {list(SPLIT_SEED)}, got {split!r}")
     rng = np.random.default_rng([seed, SPLIT_SEED[split], index])
     objs = _scene(rng, image_size)
     img = _render(objs, image_size, rng)

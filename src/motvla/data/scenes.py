@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from motvla.core.errors import ConfigError, DataError
 from motvla.data.formats import Episode, VQASample
 
 NEAR = 0.03
@@ -72,7 +73,7 @@ CUBE_HALF = {"PickCube-v1": 0.02, "StackCube-v1": 0.02}
 
 def layout(env_id: str) -> Layout:
     if env_id not in LAYOUTS:
-        raise ValueError(
+        raise ConfigError(
             f"no privileged-state layout for {env_id!r} (robot-scene descriptions exist for {sorted(LAYOUTS)})"
         )
     return LAYOUTS[env_id]
@@ -96,7 +97,7 @@ class Scene:
     def from_state(cls, env_id: str, priv: np.ndarray) -> Scene:
         lay = layout(env_id)
         if priv.shape != (lay.width,):
-            raise ValueError(
+            raise DataError(
                 f"{env_id}'s privileged state has {lay.width} values (ManiSkill's state observation), "
                 f"got shape {priv.shape}; were the demos recorded with another ManiSkill version?"
             )
@@ -297,7 +298,7 @@ def episode_scene_samples(ep: Episode, stride: int, per_frame: int = 2, seed: in
     """``per_frame`` scene questions (distinct kinds, random phrasings) on every ``stride``-th frame of ``ep``,
     drawn from ``(seed, episode seed, frame)`` alone (a set regenerates bit for bit)."""
     if ep.privileged is None:
-        raise ValueError(f"episode {ep.key} has no privileged state: scene descriptions are written from it")
+        raise DataError(f"episode {ep.key} has no privileged state: scene descriptions are written from it")
     for t in range(0, len(ep.step), stride):
         sc = Scene.from_state(ep.env_id, ep.privileged[t])
         qs = scene_questions(sc)

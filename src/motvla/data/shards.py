@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from motvla.core.errors import ConfigError, DataError, MissingPathError
 from motvla.core.files import OutputLock, temp_path, write_json_atomic
 from motvla.data.formats import EPISODE_FORMAT, FORMAT_VERSION, VQA_FORMAT, Episode, VQASample
 
@@ -71,10 +72,10 @@ def write_shards(
     :class:`~motvla.core.files.OutputLockedError` naming this one, instead of replacing its shards.
     """
     if samples_per_shard < 1:
-        raise ValueError(f"samples_per_shard must be >= 1, got {samples_per_shard}")
+        raise ConfigError(f"samples_per_shard must be >= 1, got {samples_per_shard}")
     rank, world = part
     if not 0 <= rank < world:
-        raise ValueError(f"part (rank, world) must have 0 <= rank < world, got {part}")
+        raise ConfigError(f"part (rank, world) must have 0 <= rank < world, got {part}")
     args = (
         make,
         num_samples,
@@ -278,12 +279,12 @@ def load_manifest(shard_dir: str | os.PathLike) -> dict[str, Any]:
     if not path.is_file():
         from motvla.data.making import how_to_make
 
-        raise FileNotFoundError(
+        raise MissingPathError(
             f"{path} not found: {shard_dir} is not a motvla shard set; {how_to_make(shard_dir)}."
         )
     m = json.loads(path.read_text())
     if m.get("version") != FORMAT_VERSION:
-        raise ValueError(f"{path} has format version {m.get('version')}; this motvla reads {FORMAT_VERSION}.")
+        raise DataError(f"{path} has format version {m.get('version')}; this motvla reads {FORMAT_VERSION}.")
     return m
 
 
@@ -322,21 +323,21 @@ def shard_urls(spec: str | os.PathLike | list[str], fmt: str | None = None) -> l
     if os.path.isdir(spec):
         m = load_manifest(spec)
         if fmt is not None and m.get("format") != fmt:
-            raise ValueError(f"{spec} holds {m.get('format')!r} shards, expected {fmt!r}.")
+            raise DataError(f"{spec} holds {m.get('format')!r} shards, expected {fmt!r}.")
         urls = [os.path.join(spec, s["name"]) for s in m["shards"] if s["count"] > 0]
     elif any(c in spec for c in "*?["):
         urls = sorted(glob.glob(spec))
     elif "://" not in spec and "{" not in spec and not spec.endswith(".tar") and not os.path.exists(spec):
         from motvla.data.making import how_to_make  # a shard-set directory that is not there
 
-        raise FileNotFoundError(f"{spec} not found: no such shard set; {how_to_make(spec)}.")
+        raise MissingPathError(f"{spec} not found: no such shard set; {how_to_make(spec)}.")
     else:
         urls = list(wds.shardlists.expand_urls(spec))
     if not urls:
-        raise FileNotFoundError(f"no shards found for {spec!r}.")
+        raise MissingPathError(f"no shards found for {spec!r}.")
     missing = [u for u in urls if "://" not in u and not os.path.exists(u)]
     if missing:
-        raise FileNotFoundError(f"shards not found: {missing[:5]}{' ...' if len(missing) > 5 else ''}")
+        raise MissingPathError(f"shards not found: {missing[:5]}{' ...' if len(missing) > 5 else ''}")
     return urls
 
 

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from motvla.core.errors import DataError
 from motvla.core.files import OutputLock
 from motvla.data.formats import EPISODE_FORMAT, BadSample, Episode
 from motvla.data.shards import load_manifest, shard_urls, update_manifest
@@ -33,7 +34,7 @@ class RunningStats:
     def update(self, x: np.ndarray) -> None:
         x = np.asarray(x, np.float64)
         if not np.isfinite(x).all():  # one NaN would make every statistic of its dimension NaN
-            raise ValueError(f"RunningStats.update got {int((~np.isfinite(x)).sum())} non-finite value(s)")
+            raise DataError(f"RunningStats.update got {int((~np.isfinite(x)).sum())} non-finite value(s)")
         if self.sum is None:
             self.sum = x.sum(0)
             self.sq = (x**2).sum(0)
@@ -41,7 +42,7 @@ class RunningStats:
             self.max = x.max(0)
         else:
             if x.shape[1] != self.sum.shape[0]:
-                raise ValueError(
+                raise DataError(
                     f"dimension changed from {self.sum.shape[0]} to {x.shape[1]} between episodes"
                 )
             self.sum += x.sum(0)
@@ -86,7 +87,7 @@ def _episode_stats(shard_dir: str | os.PathLike, progress: bool) -> dict[str, An
             try:
                 ep = Episode.from_wds(raw, load_rgb=False)  # refuses NaN / inf in state, actions, privileged
             except BadSample as e:
-                raise ValueError(
+                raise DataError(
                     f"{url}: sample {raw.get('__key__', '?')!r} cannot go into the statistics: {e} No statistics "
                     "were written; regenerate the shard set without that episode, then rerun `motvla data stats`."
                 ) from e
@@ -100,7 +101,7 @@ def _episode_stats(shard_dir: str | os.PathLike, progress: bool) -> dict[str, An
             bar.update(1)
     bar.close()
     if n_eps == 0:
-        raise ValueError(f"{shard_dir} holds no episodes.")
+        raise DataError(f"{shard_dir} holds no episodes.")
     stats = {
         "state": state.to_dict(),
         "actions": actions.to_dict(),
@@ -147,7 +148,7 @@ class Normalizer:
 
     def _check(self, x: np.ndarray, what: str) -> None:
         if x.shape[-1] != self.dim:
-            raise ValueError(
+            raise DataError(
                 f"{what} has {x.shape[-1]} dimensions but the normalisation statistics have {self.dim}; the data "
                 "(or the policy's observations) come from a different robot, control mode or state layout."
             )

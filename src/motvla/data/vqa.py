@@ -25,6 +25,7 @@ from typing import Any, Literal
 import lightning as L
 import numpy as np
 
+from motvla.core.errors import ConfigError, DataError
 from motvla.data.formats import BadSample, VQASample
 from motvla.data.pipeline import (
     PAD_KEY,
@@ -320,7 +321,7 @@ class VQADataModule(L.LightningDataModule):
         super().__init__()
         self.save_hyperparameters()
         if samples_per_epoch is None and resample:
-            raise ValueError("samples_per_epoch=None (one pass over the shards) needs resample=False")
+            raise ConfigError("samples_per_epoch=None (one pass over the shards) needs resample=False")
         self.train_sources = list(train)
         self.val_sources = list(val or [])
         self.tokenizer = None
@@ -349,7 +350,7 @@ class VQADataModule(L.LightningDataModule):
         for k, v in theirs.items():
             mine = self.hparams[k]
             if mine is not None and mine != v:
-                raise ValueError(
+                raise ConfigError(
                     f"the model's {k} is {v!r} but data.{k}={mine!r}; leave data.{k} unset (the data module takes "
                     f"it from the model) or set it to {v!r}."
                 )
@@ -398,7 +399,7 @@ class VQADataModule(L.LightningDataModule):
             return None
         dims = {len(st["min"]) for _, st in found}
         if len(dims) > 1:
-            raise ValueError(
+            raise DataError(
                 "the training sources' robot states have different widths "
                 f"{ {d: len(st['min']) for d, st in found} }; stage 1 reads one state layout (one robot)."
             )
@@ -491,7 +492,7 @@ class VQADataModule(L.LightningDataModule):
 
     def _held_out(self, what: str) -> Loader:
         if not self.val_sources:
-            raise ValueError(
+            raise ConfigError(
                 f"`motvla {what}` reads the held-out sources, but data.val is empty; set data.val."
             )
         return self.val_dataloader()

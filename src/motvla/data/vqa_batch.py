@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from motvla.core.errors import DataError
 from motvla.model.masks import TokenLayout
 from motvla.model.vision import normalize_uint8
 
@@ -65,7 +66,7 @@ def pack_batch(samples: list[dict[str, Any]], pad_id: int) -> dict[str, Any]:
     if any(s.get("scene") is not None for s in samples):
         widths = {len(s["scene"]) for s in samples if s.get("scene") is not None}
         if len(widths) > 1:
-            raise ValueError(
+            raise DataError(
                 f"scene vectors of different widths {sorted(widths)} in one batch: one layout per set"
             )
         scene = np.full((B, widths.pop()), np.nan, dtype=np.float32)

@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from motvla.core.errors import ConfigError, DataError
 from motvla.core.files import write_json_atomic
 from motvla.experiments.steps import StepRunner, done_record
 from motvla.sim.intervals import wilson
@@ -169,7 +170,7 @@ class Grid(StepRunner):
         if v.conditioning != "none":
             for split in ("train", "val"):
                 out = self.out / v.name / "features" / split
-                argv = ["data", "cache-features", "--ckpt", str(backbone), "--episodes",
+                argv = ["data", "cache-features", "--checkpoint", str(backbone), "--shards",
                         f"{self.data}/maniskill/{POLICY_TASK}/episodes/{split}", "--out", str(out),
                         "--conditioning", v.conditioning]  # fmt: skip
                 self.step(v.name, f"features/{split}-cached", argv)
@@ -198,7 +199,7 @@ class Grid(StepRunner):
     def __call__(self) -> dict[str, Any]:
         unknown = [v for v in self.variants if v not in VARIANTS]
         if unknown:
-            raise ValueError(f"unknown variants {unknown}; the grid has {list(VARIANTS)}")
+            raise ConfigError(f"unknown variants {unknown}; the grid has {list(VARIANTS)}")
         t0 = time.perf_counter()
         chosen = [VARIANTS[v] for v in self.variants]
         stage0 = self.stage0() if any(v.generalist == "stage0" for v in chosen) else None
@@ -232,7 +233,7 @@ def _metrics(path: Path) -> dict[str, Any] | None:
     m = _read_json(f, "the reasoning test's metrics")
     for k in ("tokens", "prediction_digest"):
         if not isinstance(m.get(k, {}), dict):
-            raise ValueError(
+            raise DataError(
                 f"{f}: {k!r} is not the mapping `motvla test` writes; delete {f.parent} and rerun"
             )
     return m
@@ -242,7 +243,7 @@ def _read_json(f: Path, what: str) -> Any:
     try:
         return json.loads(f.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ValueError(f"cannot read {what} {f} ({e}); delete {f.parent} and rerun to make it again") from e
+        raise DataError(f"cannot read {what} {f} ({e}); delete {f.parent} and rerun to make it again") from e
 
 
 GENERAL = ("shapes", "scenes")

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from motvla.core.errors import ConfigError, DataError, MissingPathError
 from motvla.core.files import write_json_atomic
 from motvla.experiments.steps import StepRunner, done_record
 from motvla.sim.intervals import newcombe, wilson
@@ -41,13 +42,13 @@ def read_results(path: str | Path) -> list[dict[str, Any]]:
     p = Path(path)
     f = p / "results.json" if p.is_dir() else p
     if not f.exists():
-        raise FileNotFoundError(f"no evaluation results at {f}: run `motvla evaluate CKPT --out {p}` first")
+        raise MissingPathError(f"no evaluation results at {f}: run `motvla evaluate CKPT --out {p}` first")
     try:
         runs = json.loads(f.read_text())
     except json.JSONDecodeError as e:
-        raise ValueError(f"{f} is not the JSON `motvla evaluate` writes ({e}); rerun the evaluation") from e
+        raise DataError(f"{f} is not the JSON `motvla evaluate` writes ({e}); rerun the evaluation") from e
     if not isinstance(runs, list) or not all(isinstance(r, dict) and "env_id" in r for r in runs):
-        raise ValueError(f"{f} is not a list of per-task results as `motvla evaluate --out` writes them")
+        raise DataError(f"{f} is not a list of per-task results as `motvla evaluate --out` writes them")
     for i, r in enumerate(runs):
         _check_result(r, f"{f}, result {i} ({r.get('env_id')})")
     return runs
@@ -60,15 +61,15 @@ def _check_result(r: dict[str, Any], where: str) -> None:
     fix = "rerun `motvla evaluate --out` (a result is written whole, never edited)"
     n = r.get("episodes")
     if not isinstance(n, int) or isinstance(n, bool) or n < 1:
-        raise ValueError(f"{where}: 'episodes' is {n!r}, not a count of at least 1 episode; {fix}")
+        raise DataError(f"{where}: 'episodes' is {n!r}, not a count of at least 1 episode; {fix}")
     per = r.get("per_episode")
     if not isinstance(per, list) or len(per) != n:
         got = f"{len(per)} records" if isinstance(per, list) else repr(type(per).__name__)
-        raise ValueError(f"{where}: 'per_episode' holds {got} for {n} episodes; {fix}")
+        raise DataError(f"{where}: 'per_episode' holds {got} for {n} episodes; {fix}")
     for j, e in enumerate(per):
         for k in ("success_once", "success_at_end"):
             if not isinstance(e, dict) or not isinstance(e.get(k), bool | int):
-                raise ValueError(f"{where}: per_episode[{j}] has no boolean {k!r}; {fix}")
+                raise DataError(f"{where}: per_episode[{j}] has no boolean {k!r}; {fix}")
 
 
 def result_cell(r: dict[str, Any]) -> dict[str, Any]:
@@ -88,7 +89,7 @@ def collect(methods: dict[str, str | Path | list[str | Path]]) -> dict[str, Any]
     file with several checkpoints of one task (``motvla evaluate '[a.ckpt, b.ckpt]'``) gives one column per
     checkpoint, ``<method> @ <checkpoint stem>`` (``MoTVLA @ step003000``), in the order evaluated."""
     if not methods:
-        raise ValueError("no results given: pass --results '{MoTVLA: DIR, DP: DIR}'")
+        raise ConfigError("no results given: pass --results '{MoTVLA: DIR, DP: DIR}'")
     tasks: dict[str, dict[str, Any]] = {}
     columns: list[str] = []
     for name, paths in methods.items():
@@ -100,12 +101,12 @@ def collect(methods: dict[str, str | Path | list[str | Path]]) -> dict[str, Any]
             for task, rs in per_task.items():
                 stems = [Path(r["checkpoint"]).stem if r.get("checkpoint") else None for r in rs]
                 if len(rs) > 1 and (None in stems or len(set(stems)) < len(stems)):
-                    raise ValueError(f"{path} has {len(rs)} results for {task} that name no distinct checkpoint; "
+                    raise DataError(f"{path} has {len(rs)} results for {task} that name no distinct checkpoint; "
                                      "give one result per task and checkpoint")  # fmt: skip
                 for r, stem in zip(rs, stems, strict=True):
                     col = f"{name} @ {stem}" if len(rs) > 1 else name
                     if col in tasks.get(task, {}):
-                        raise ValueError(
+                        raise DataError(
                             f"{col} has two results for {task} (the second in {path}); give one per task"
                         )
                     tasks.setdefault(task, {})[col] = result_cell(r)
@@ -288,7 +289,7 @@ class TableRun(StepRunner):
     def stage1(self) -> str:
         if self.backbone:
             if not self.dry_run and not Path(self.backbone).exists():
-                raise FileNotFoundError(
+                raise MissingPathError(
                     f"no stage-1 checkpoint at {self.backbone}; drop --backbone to train one"
                 )
             return self.backbone
@@ -332,7 +333,7 @@ class TableRun(StepRunner):
             feats = {}
             for split in ("train", "val"):
                 out = self.out / env_id / "features" / split
-                argv = ["data", "cache-features", "--ckpt", str(backbone), "--episodes",
+                argv = ["data", "cache-features", "--checkpoint", str(backbone), "--shards",
                         f"{self._task_dir(env_id)}/episodes/{split}", "--out", str(out)]  # fmt: skip
                 self.step(env_id, f"features/{split}-cached", argv)
                 feats[split] = str(out)

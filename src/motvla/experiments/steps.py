@@ -17,9 +17,15 @@ from typing import Any
 
 import yaml
 
+from motvla.core.errors import ConfigError, MissingPathError, MotvlaError
 from motvla.core.files import write_json_atomic
 
 ROOT = Path(__file__).resolve().parents[3]
+
+
+class StepFailed(MotvlaError, RuntimeError):
+    """A ``motvla`` command of a pipeline exited non-zero; its own error is printed above, and rerunning the
+    pipeline resumes after the last finished step."""
 
 
 def stage_path(name: str) -> Path:
@@ -29,7 +35,7 @@ def stage_path(name: str) -> Path:
         p = root / "stages" / f"{name}.yaml"
         if p.is_file():
             return p
-    raise FileNotFoundError(
+    raise MissingPathError(
         f"no stages/{name}.yaml in {Path.cwd()} or {ROOT}: run the command from the motvla checkout (its stages/ "
         "holds the shipped stage files)"
     )
@@ -113,7 +119,7 @@ class StepRunner:
         for item in self.overrides:
             key, _, value = item.partition("=")
             if not _:
-                raise ValueError(f"an override is [PATTERN:]key=value (dotted key), got {item!r}")
+                raise ConfigError(f"an override is [PATTERN:]key=value (dotted key), got {item!r}")
             pattern, colon, dotted = key.partition(":")
             if colon:
                 if not fnmatch.fnmatchcase(name, pattern):
@@ -137,7 +143,7 @@ class StepRunner:
         cmd = [sys.executable, "-m", "motvla.cli", *argv]
         r = subprocess.run(cmd, env={**os.environ, "PYTHONUNBUFFERED": "1"})
         if r.returncode != 0:
-            raise RuntimeError(
+            raise StepFailed(
                 f"`motvla {' '.join(argv)}` failed (exit {r.returncode}); rerun `{self.command}` to resume"
             )
 

@@ -7,6 +7,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from motvla.core.errors import CheckpointError
+
 LOADED: dict[tuple[str, str], Any] = {}
 """Stage-1 backbones loaded in this process, by (checkpoint, stage): policies on one backbone share it."""
 
@@ -20,7 +22,7 @@ def exported_backbone(path: Path, trained_hash: str | None):
     model = loading.build(MoTVLA, plan).eval().requires_grad_(False)
     got = trained_fingerprint(model)
     if trained_hash is not None and got != trained_hash:
-        raise ValueError(
+        raise CheckpointError(
             f"the exported backbone {path} holds other weights (hash {got[:12]}) than the policy was trained with "
             f"({trained_hash[:12]}); export the policy again."
         )
@@ -37,7 +39,6 @@ def check_backbone_dir(path: Path):
     import re
 
     from motvla.model import MoTVLA, loading
-    from motvla.model.weights import CheckpointError
 
     config = Path(path) / "config.json"
     try:
@@ -79,7 +80,7 @@ def load_backbone(path: str, trained_hash: str | None, stage: str = "de_sft"):
         LOADED[(path, stage)] = load_stage1(path, stage=stage)
     model, meta = LOADED[(path, stage)]
     if trained_hash is not None and meta["trained_hash"] != trained_hash:
-        raise ValueError(
+        raise CheckpointError(
             f"the stage-1 checkpoint {path} holds other weights (hash {meta['trained_hash'][:12]}) than the backbone "
             f"the policy was trained with ({trained_hash[:12]}); pass the stage-1 checkpoint it was trained on "
             "(backbone_ckpt)."

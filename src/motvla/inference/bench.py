@@ -28,6 +28,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from motvla.core.errors import ConfigError
+
 PAPER_REASONING_HZ = {"MoTVLA-14B": {"H100": 9, "A6000": 4}, "MoTVLA-1B": {"H100": 20, "A6000": 11}}
 """The paper's reasoning frequency (fast reasoning, bf16, 16-token limit, 50 iterations), its appendix table."""
 
@@ -141,7 +143,7 @@ def check_memory(need: int, what: str, force: bool = False) -> None:
            "the kernel would kill it part-way. Use a smaller preset (debug, small, 0.5b) or a machine with more "
            "memory, or pass --force true to try anyway")  # fmt: skip
     if not force:
-        raise ValueError(msg + ".")
+        raise ConfigError(msg + ".")
     print(f"[motvla] warning: {msg}: --force given, trying", flush=True)
 
 
@@ -258,14 +260,14 @@ def run(
     from motvla.model.config import PRESETS
 
     if iters < 1 or warmup < 0:
-        raise ValueError(f"--iters must be >= 1 and --warmup >= 0, got {iters}, {warmup}")
+        raise ConfigError(f"--iters must be >= 1 and --warmup >= 0, got {iters}, {warmup}")
     if prompt_tokens < 1 or max_new_tokens < 1:
-        raise ValueError(
+        raise ConfigError(
             f"--prompt_tokens and --max_new_tokens must be >= 1, got {prompt_tokens}, {max_new_tokens}"
         )
     if not checkpoint:
         if preset not in PRESETS:
-            raise ValueError(f"--preset is one of {sorted(PRESETS)}, got {preset!r}")
+            raise ConfigError(f"--preset is one of {sorted(PRESETS)}, got {preset!r}")
         # before anything is built: the context (a preset's config costs nothing), then the memory
         _check_context(PRESETS[preset]().max_position_embeddings, prompt_tokens, 0, max_new_tokens)
         check_memory(
@@ -277,16 +279,16 @@ def run(
     for s in schedulers or DEFAULT_SCHEDULERS:
         name, _, steps = str(s).partition(":")
         if name not in ("ddim", "ddpm") or not steps.isdigit() or int(steps) < 1:
-            raise ValueError(f"a scheduler is ddim:<steps> or ddpm:<steps> (e.g. ddim:10), got {s!r}")
+            raise ConfigError(f"a scheduler is ddim:<steps> or ddpm:<steps> (e.g. ddim:10), got {s!r}")
         scheds.append((name, int(steps)))
     dev = torch.device(device)
     if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda but no CUDA device is visible; use --device cpu")
+        raise ConfigError("--device cuda but no CUDA device is visible; use --device cpu")
     if threads:
         torch.set_num_threads(threads)
     dt = {"bf16": torch.bfloat16, "fp32": torch.float32}.get(dtype)
     if dt is None:
-        raise ValueError(f"--dtype is bf16 or fp32, got {dtype!r}")
+        raise ConfigError(f"--dtype is bf16 or fp32, got {dtype!r}")
     if checkpoint:
         policy = Policy.from_checkpoint(checkpoint)
         source = checkpoint
@@ -343,7 +345,7 @@ def _check_context(limit: int, prompt_tokens: int, overhead: int, after: int) ->
     ``after`` positions: the new tokens of slow reasoning or the queries of fast reasoning) exceeds the model's
     ``max_position_embeddings``, by name, before the prompt is built."""
     if overhead + prompt_tokens + after > limit:
-        raise ValueError(
+        raise ConfigError(
             f"--prompt_tokens {prompt_tokens} is longer than the model's context: with "
             + (f"{overhead} template and image tokens and " if overhead else "")
             + f"{after} positions after the prompt (--max_new_tokens / the queries) it needs "

@@ -13,7 +13,7 @@ from typing import Any
 
 import torch
 
-from motvla.core.errors import MotvlaError
+from motvla.core.errors import MissingPathError, MotvlaError
 
 
 class CorruptCheckpointError(MotvlaError, RuntimeError):
@@ -30,7 +30,7 @@ def check_checkpoint_file(path: str | os.PathLike) -> Path:
 
     p = Path(path)
     if not p.is_file():
-        raise FileNotFoundError(f"no checkpoint at {p}")
+        raise MissingPathError(f"no checkpoint at {p}")
     if not zipfile.is_zipfile(p):
         raise CorruptCheckpointError(
             f"cannot read the checkpoint {p}: it is not a torch checkpoint archive (truncated, corrupt or another "

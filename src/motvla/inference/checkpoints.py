@@ -16,6 +16,7 @@ from typing import Any
 
 import torch
 
+from motvla.core.errors import CheckpointError, ConfigError, MissingPathError
 from motvla.inference.checkpoint_files import (  # noqa: F401  (the names this module has always had)
     DEEPSPEED_GLOBALS,
     CorruptCheckpointError,
@@ -103,7 +104,7 @@ def stage0_generalist(path: str | os.PathLike, overrides: dict[str, Any]) -> MoT
         allowed = {"num_queries", "expert_qk_norm", "state_dim"}
         bad = sorted(set(overrides) - allowed)
         if bad:
-            raise ValueError(
+            raise ConfigError(
                 f"model_overrides {bad} would change the stage-0 generalist of {path}; with generalist_ckpt only "
                 f"the expert's side may be overridden ({sorted(allowed)})."
             )
@@ -147,12 +148,12 @@ def check_stage1(
     """Raises unless ``meta`` (a checkpoint's ``motvla`` section) is a checkpoint of ``stage`` (stage 1, or stage
     0's ``generalist_pretrain``) of this base (same fingerprint) in this prompt format."""
     if meta is None or meta.get("stage") != stage:
-        raise ValueError(
+        raise CheckpointError(
             f"this checkpoint was not written by the {stage} stage (no 'motvla' section with stage {stage!r}); "
             f"pass a checkpoint from `motvla fit --config {STAGE_CONFIGS[stage]}`."
         )
     if meta["base_hash"] != base_hash:
-        raise ValueError(
+        raise CheckpointError(
             f"the checkpoint was trained on another frozen base ({meta['base_source']}, hash "
             f"{str(meta['base_hash'])[:12]}) than this run builds ({source}, hash {str(base_hash)[:12]}); "
             "use the same model source and init_seed as the run that wrote it."
@@ -160,7 +161,7 @@ def check_stage1(
     # Checkpoints from before prompt formats existed were all ChatML.
     fmt = meta.get("config", {}).get("prompt_format", "chatml")
     if fmt != model.config.prompt_format:
-        raise ValueError(
+        raise CheckpointError(
             f"the checkpoint was trained with prompt format {fmt!r} but this run builds "
             f"{model.config.prompt_format!r}; a checkpoint is reasoned with its own format: drop the "
             "prompt_format override (or set model_overrides.prompt_format to the checkpoint's)."
@@ -178,7 +179,7 @@ def stage1_saved_names(model: MoTVLA | None, trainable: list[str] | set[str]) ->
 def check_trained_keys(want: set[str], have: set[str]) -> None:
     if want != have:
         missing, extra = sorted(want - have), sorted(have - want)
-        raise ValueError(
+        raise CheckpointError(
             f"the checkpoint's trained parameters differ from this run's: missing {missing[:5]}, unexpected "
             f"{extra[:5]}. Was it trained with another `trainable` / `lora_rank` setting?"
         )
@@ -193,7 +194,7 @@ def load_stage1(path: str | os.PathLike, stage: str = "de_sft") -> tuple[MoTVLA,
     config = STAGE_CONFIGS[stage]
     if not p.exists():
         name = STAGE_NAMES[stage]
-        raise FileNotFoundError(
+        raise MissingPathError(
             f"no {name} checkpoint at {p}; train {name} first (`motvla fit --config {config}`, which writes "
             f"runs/{stage}/checkpoints/last.ckpt) or point the option at an existing one."
         )
@@ -201,7 +202,7 @@ def load_stage1(path: str | os.PathLike, stage: str = "de_sft") -> tuple[MoTVLA,
     meta = ckpt.get("motvla")
     if "hyper_parameters" not in ckpt or (meta or {}).get("stage") != stage:
         found = (meta or {}).get("stage")
-        raise ValueError(
+        raise CheckpointError(
             f"{p} is not a {stage} checkpoint (its 'motvla' section names stage {found!r}); pass the checkpoint "
             f"of `motvla fit --config {config}`."
         )

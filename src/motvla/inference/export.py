@@ -27,9 +27,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from motvla.core.errors import CheckpointError, ConfigError, MissingPathError
 from motvla.core.files import replace_dir, temp_path, write_json_atomic
 from motvla.inference.spec import PolicySpec
-from motvla.model.weights import CheckpointError
 
 EXPORT_INFO = "motvla_export.json"
 POLICY_CONFIG = "policy.json"
@@ -42,14 +42,14 @@ def export(ckpt: str | os.PathLike, out: str | os.PathLike, merge_lora: bool = F
 
     src, out = Path(ckpt), Path(out)
     if not src.exists():
-        raise FileNotFoundError(
+        raise MissingPathError(
             f"no checkpoint at {src}; pass a stage checkpoint (runs/<stage>/checkpoints/last.ckpt: a file, or the "
             "directory DeepSpeed / FSDP2 write)."
         )
     if out.resolve() == src.resolve() or src.resolve() in out.resolve().parents:
-        raise ValueError(f"--out {out} must be outside the checkpoint {src}")
+        raise ConfigError(f"--out {out} must be outside the checkpoint {src}")
     if out.resolve() in src.resolve().parents:
-        raise ValueError(
+        raise ConfigError(
             f"--out {out} holds the checkpoint {src}, and an export replaces its directory whole; pass another --out"
         )
     meta = read_checkpoint(src, weights=False).get("motvla") or {}
@@ -59,7 +59,7 @@ def export(ckpt: str | os.PathLike, out: str | os.PathLike, merge_lora: bool = F
     elif stage == "ae_dp":
         write_export_dir(out, "motvla export", lambda d: _export_policy(src, d, meta, merge_lora))
     else:
-        raise ValueError(
+        raise CheckpointError(
             f"{src} is not a motvla stage checkpoint (its 'motvla' section names stage {stage!r}, expected 'de_sft' "
             "or 'ae_dp'); pass a checkpoint written by `motvla fit --config stages/<stage>.yaml`."
         )
@@ -117,17 +117,19 @@ def _export_policy(src: Path, out: Path, meta: dict[str, Any], merge_lora: bool)
     if meta.get("hde") != "none":
         ref = meta.get("backbone") or {}
         if not ref.get("path"):
-            raise ValueError(f"{src} records no stage-1 backbone; it cannot be exported with its reasoning")
+            raise CheckpointError(
+                f"{src} records no stage-1 backbone; it cannot be exported with its reasoning"
+            )
         backbone = Path(ref["path"])
         if not backbone.exists():
-            raise FileNotFoundError(
+            raise MissingPathError(
                 f"{src} was trained on the stage-1 checkpoint {backbone}, which is not there any more; the exported "
                 "policy needs that backbone. Restore it (or export it from where it is: the path is recorded)."
             )
         (out / "backbone").mkdir(parents=True, exist_ok=True)
         info = _export_stage1(backbone, out / "backbone", merge_lora)
         if ref.get("trained_hash") and info["trained_hash"] != ref["trained_hash"]:
-            raise ValueError(
+            raise CheckpointError(
                 f"the stage-1 checkpoint {backbone} now holds other weights (hash {info['trained_hash'][:12]}) than "
                 f"the policy was trained with ({ref['trained_hash'][:12]})."
             )
@@ -207,7 +209,7 @@ def read_policy_dir(path: Path) -> dict[str, Any]:
                 "with; without it any backbone would be taken for the policy's. Export the policy again."
             )
     if not weights.is_file():
-        raise FileNotFoundError(f"{path} has a {POLICY_CONFIG} but no {POLICY_WEIGHTS}; export it again")
+        raise MissingPathError(f"{path} has a {POLICY_CONFIG} but no {POLICY_WEIGHTS}; export it again")
     shapes = safetensors_shapes(weights)
     odd = sorted(k for k, (_, dtype) in shapes.items() if dtype not in ("F32", "F16", "BF16", "F64"))
     if odd:

@@ -10,6 +10,7 @@ from typing import Any
 
 import torch
 
+from motvla.core.errors import MissingPathError
 from motvla.model import MoTVLA
 
 SOURCES = ("generalist_dir", "bagel_dir", "init_dir")
@@ -74,7 +75,7 @@ def files_fingerprint(dirs: dict[str, str | os.PathLike]) -> str:
         files = sorted({f for pat in _WEIGHT_FILES for f in root.rglob(pat) if f.is_file()})
         files = [f for f in files if not f.name.startswith(".")]
         if not files:
-            raise FileNotFoundError(f"{role}={root} holds no weight or config files")
+            raise MissingPathError(f"{role}={root} holds no weight or config files")
         for f in files:
             h.update(f"{role}/{f.relative_to(root)}:{f.stat().st_size}:{_file_sha256(f)};".encode())
     return h.hexdigest()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from motvla.core.errors import ConfigError, DataError
 from motvla.model.prompting import META_TEMPLATE
 from motvla.model.vision import resize_image
 
@@ -26,7 +27,7 @@ def reason_on_frames(backbone, frames, prompts: list[str], states=None):
     if backbone.state_encoder is None:
         states = None
     elif states is None:
-        raise ValueError(
+        raise DataError(
             "this stage-1 backbone has a state token (state_dim="
             f"{backbone.config.state_dim}) but no robot states were given for fast reasoning (a policy "
             "observation needs its 'state')."
@@ -60,7 +61,7 @@ def generalist_features(backbone, frames, prompts: list[str]) -> tuple[torch.Ten
     )
     q = backbone.config.num_queries
     if ids.shape[1] < q:
-        raise ValueError(
+        raise ConfigError(
             f"the prompt is {ids.shape[1]} tokens, fewer than the {q} positions the features take"
         )
     hidden = backbone.generalist_hidden(ids, layout, pv)
@@ -72,5 +73,5 @@ def conditioning_features(backbone, frames, prompts: list[str], states=None, sou
     if source == "generalist":
         return generalist_features(backbone, frames, prompts)
     if source != "domain_expert":
-        raise ValueError(f"the conditioning comes from one of {CONDITIONINGS}, got {source!r}")
+        raise ConfigError(f"the conditioning comes from one of {CONDITIONINGS}, got {source!r}")
     return hde_features(backbone, frames, prompts, states)

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from motvla.core.errors import DataError
+from motvla.core.errors import CheckpointError, ConfigError, DataError, MissingPathError
 from motvla.data.stats import Normalizer
 from motvla.inference.backbones import exported_backbone, load_backbone
 from motvla.inference.spec import BackboneRef, PolicySpec
@@ -99,12 +99,12 @@ class Policy:
         """
         c = expert.config
         if c.to_dict() != spec.action_expert.to_dict():
-            raise ValueError(
+            raise ConfigError(
                 "the expert's config is not the spec's action_expert: build it from spec.action_expert"
             )
         spec.check_execution()
         if spec.reasons and backbone is None:
-            raise ValueError("this policy reasons with the stage-1 backbone (h^DE) but none was given")
+            raise ConfigError("this policy reasons with the stage-1 backbone (h^DE) but none was given")
         torch.set_flush_denormal(True)  # denormals slow CPU matmuls several-fold (see ActionExpertDP.setup)
         self.spec = spec
         self.expert = expert.eval()
@@ -129,7 +129,7 @@ class Policy:
 
         p = Path(path)
         if not p.exists():
-            raise FileNotFoundError(
+            raise MissingPathError(
                 f"no stage-2 checkpoint at {p}; train one with `motvla fit --config stages/ae_dp.yaml`"
             )
         from motvla.inference.export import POLICY_CONFIG, read_policy_dir
@@ -148,7 +148,7 @@ class Policy:
         ckpt = read_checkpoint(p, weights=False)
         meta = ckpt.get("motvla")
         if not isinstance(meta, dict) or meta.get("stage") != "ae_dp":
-            raise ValueError(
+            raise CheckpointError(
                 f"{p} is not a stage-2 (ae_dp) checkpoint; pass one written by `motvla fit --config stages/ae_dp.yaml`"
             )
         return cls.from_meta(
@@ -189,13 +189,13 @@ class Policy:
         expert = ActionExpert(config)
         missing, unexpected = expert.load_state_dict(weights, strict=False)
         if missing or unexpected:
-            raise ValueError(
+            raise CheckpointError(
                 f"the checkpoint's action expert does not match its config: missing {missing[:5]}, unexpected {unexpected[:5]}"
             )
         if spec.reasons and backbone is None:
             ref = backbone_ckpt or (spec.backbone.path if spec.backbone is not None else None)
             if ref is None:
-                raise ValueError("the checkpoint records no stage-1 backbone; pass backbone_ckpt")
+                raise CheckpointError("the checkpoint records no stage-1 backbone; pass backbone_ckpt")
             recorded = spec.backbone or BackboneRef(path=ref)
             backbone = load_backbone(ref, recorded.trained_hash, recorded.stage)
         return cls(expert.eval(), spec, backbone, seed=seed)
@@ -228,7 +228,7 @@ class Policy:
     def reset(self, task_prompt: str | None = None, seed: int | None = None) -> None:
         """Starts an episode: empties the windows and the action queue; ``task_prompt`` defaults to the canonical one."""
         if task_prompt is None and self.spec.reasons and not self.spec.task_prompts:
-            raise ValueError("no task prompt: pass reset(task_prompt=...)")
+            raise ConfigError("no task prompt: pass reset(task_prompt=...)")
         self.task_prompt = task_prompt or (self.spec.task_prompts[0] if self.spec.task_prompts else "")
         self.states: deque = deque(maxlen=self.expert.config.obs_horizon)
         self.frames: deque = deque(maxlen=self.expert.config.obs_horizon)
@@ -255,7 +255,7 @@ class Policy:
         parts = []
         for k in self.spec.state_keys:
             if obs.get(k) is None:
-                raise ValueError(
+                raise DataError(
                     f"the observation has no {k!r} (the policy's state_keys are {self.spec.state_keys})"
                 )
             x = _as_float32(obs[k], f"observation {k!r}")
@@ -279,7 +279,7 @@ class Policy:
         s = self.expert.config.image_size
         want = (s, s, 3) if self.expert.config.use_images else None
         if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[-1] != 3 or (want and rgb.shape != want):
-            raise ValueError(
+            raise DataError(
                 f"obs['rgb'] must be a ({s}, {s}, 3) uint8 image (the demos' camera), got {rgb.shape} {rgb.dtype}"
             )
         return rgb
@@ -294,7 +294,7 @@ class Policy:
         if rgb is not None:
             rgb = self._check_rgb(rgb)
         elif self.needs_image():
-            raise ValueError(
+            raise DataError(
                 "this step needs obs['rgb'] (image window or fast reasoning); see Policy.needs_image()"
             )
         if not self.states:  # the episode start: the window is padded with the first observation
@@ -345,7 +345,7 @@ class Policy:
         (1, Q) and the decoded motion step. ``robot_state``: the raw robot state (1, D_s) for a backbone with a
         state token."""
         if self.backbone is None:
-            raise ValueError("this policy has no stage-1 backbone (hde='none'): it does not reason")
+            raise ConfigError("this policy has no stage-1 backbone (hde='none'): it does not reason")
         from motvla.inference.frames import generalist_features, reason_on_frames
 
         if (
@@ -361,7 +361,7 @@ class Policy:
     def dialogue(self, prompt: str, image=None, max_new_tokens: int = 64) -> str:
         """Slow reasoning by the generalist (Algorithm 1's dialogue mode); no action is taken."""
         if self.backbone is None:
-            raise ValueError("dialogue needs the stage-1 backbone")
+            raise ConfigError("dialogue needs the stage-1 backbone")
         images = None
         if image is not None:
             from motvla.inference.frames import resize_frames
@@ -384,5 +384,5 @@ def _as_float32(value: Any, what: str) -> np.ndarray:
         with np.errstate(over="ignore", invalid="ignore"):
             x = np.asarray(value, dtype=np.float32).reshape(-1)
     except (TypeError, ValueError) as e:
-        raise ValueError(f"{what} is not a vector of numbers ({e})") from e
+        raise DataError(f"{what} is not a vector of numbers ({e})") from e
     return check_finite(x, what, "send finite numbers (a float64 value beyond float32's 3.4e38 becomes inf).")

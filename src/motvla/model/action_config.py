@@ -11,6 +11,7 @@ from dataclasses import MISSING, asdict, dataclass, fields
 
 import numpy as np
 
+from motvla.core.errors import ConfigError
 from motvla.model.config import overrides_class
 
 
@@ -71,18 +72,18 @@ class ActionExpertConfig:
         against its field's type first: a file's ``width: "32"`` is named here, not a ``TypeError`` inside a
         layer's constructor."""
         if not isinstance(d, dict):
-            raise ValueError(f"the action-expert options are a JSON {type(d).__name__}, not an object")
+            raise ConfigError(f"the action-expert options are a JSON {type(d).__name__}, not an object")
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
-            raise ValueError(f"unknown action-expert option(s) {unknown}; known: {sorted(known)}")
+            raise ConfigError(f"unknown action-expert option(s) {unknown}; known: {sorted(known)}")
         hints = typing.get_type_hints(cls)
         required = [f.name for f in fields(cls) if f.default is MISSING and f.name not in d]
         if required:
-            raise ValueError(f"the action-expert options lack {required}")
+            raise ConfigError(f"the action-expert options lack {required}")
         for k, v in d.items():
             if not _is_a(v, hints[k]):
-                raise ValueError(
+                raise ConfigError(
                     f"action-expert option {k!r} is {v!r} ({type(v).__name__}); expected {_type_name(hints[k])}"
                 )
         return cls(**d)
@@ -94,49 +95,49 @@ class ActionExpertConfig:
         for k in _POSITIVE:
             v = getattr(self, k)
             if v is not None and v < 1:
-                raise ValueError(f"action-expert option {k} must be >= 1, got {v}")
+                raise ConfigError(f"action-expert option {k} must be >= 1, got {v}")
         if self.aux_dim < 0:
-            raise ValueError(f"action-expert option aux_dim must be >= 0, got {self.aux_dim}")
+            raise ConfigError(f"action-expert option aux_dim must be >= 0, got {self.aux_dim}")
         if not self.mlp_ratio > 0 or not 0 <= self.dropout < 1:
-            raise ValueError(
+            raise ConfigError(
                 f"action-expert options mlp_ratio must be > 0 and dropout in [0, 1), got {self.mlp_ratio} and "
                 f"{self.dropout}"
             )
         if self.hde_global and self.hde_dim is None:
-            raise ValueError(
+            raise ConfigError(
                 "hde_global needs h^DE (hde_dim); a policy without reasoning has no h^DE to pool"
             )
         if self.state_split is not None and (
             sum(self.state_split) != self.state_dim or min(self.state_split, default=0) < 1
         ):
-            raise ValueError(
+            raise ConfigError(
                 f"state_split {self.state_split} must be positive widths summing to state_dim={self.state_dim} (the "
                 "state_keys' widths together, e.g. 25 for the robot state plus the privileged state's)"
             )
         if self.target_parts is not None:
             parts = self.state_split or []
             if self.hde_dim is None or not parts:
-                raise ValueError(
+                raise ConfigError(
                     "target_parts needs h^DE (hde_dim) to choose by and state_split to choose among"
                 )
             if len(set(self.target_parts)) < 2 or not all(0 <= i < len(parts) for i in self.target_parts):
-                raise ValueError(
+                raise ConfigError(
                     f"target_parts {self.target_parts} must name at least two distinct parts of state_split {parts}"
                 )
             widths = {parts[i] for i in self.target_parts}
             if len(widths) != 1:
-                raise ValueError(
+                raise ConfigError(
                     f"target_parts {self.target_parts} have widths {sorted(widths)} in state_split {parts}: the "
                     "candidates must be laid out alike (one width) for one MLP to read whichever is chosen"
                 )
         if self.image_encoder not in ("grid", "keypoints"):
-            raise ValueError(f"image_encoder must be 'grid' or 'keypoints', got {self.image_encoder!r}")
+            raise ConfigError(f"image_encoder must be 'grid' or 'keypoints', got {self.image_encoder!r}")
         if self.aux_dim and not self.use_images:
-            raise ValueError("aux_dim predicts from the visual tokens: it needs use_images: true")
+            raise ConfigError("aux_dim predicts from the visual tokens: it needs use_images: true")
         if self.width % self.heads:
-            raise ValueError(f"width {self.width} is not divisible by heads {self.heads}")
+            raise ConfigError(f"width {self.width} is not divisible by heads {self.heads}")
         if self.use_images and self.image_size % 16:
-            raise ValueError(
+            raise ConfigError(
                 f"image_size must be a multiple of 16 (four stride-2 convolutions), got {self.image_size}"
             )
 

@@ -27,6 +27,7 @@ from diffusers.models.attention import FeedForward
 from diffusers.models.attention_processor import Attention
 from diffusers.models.embeddings import TimestepEmbedding, Timesteps
 
+from motvla.core.errors import DataError
 from motvla.model.action_config import (  # noqa: F401  (imported from here by earlier code)
     ActionExpertConfig,
     ActionExpertOverrides,
@@ -194,9 +195,9 @@ class ActionExpert(nn.Module):
 
     def _check(self, name: str, x: torch.Tensor | None, shape: tuple) -> None:
         if x is None:
-            raise ValueError(f"the action expert needs {name!r} ({shape}) but got None")
+            raise DataError(f"the action expert needs {name!r} ({shape}) but got None")
         if tuple(x.shape[1:]) != shape:
-            raise ValueError(
+            raise DataError(
                 f"{name} has shape {tuple(x.shape)}, expected (B, {', '.join(map(str, shape))}); the data do not "
                 "match the action expert's configuration (obs_horizon, state_keys, image size, backbone width)."
             )

@@ -29,6 +29,7 @@ import torch
 from torch import nn
 from transformers.models.qwen2.modeling_qwen2 import Qwen2RMSNorm, Qwen2RotaryEmbedding
 
+from motvla.core.errors import CheckpointError, ConfigError
 from motvla.model.config import MoTVLAConfig
 from motvla.model.layers import KV, MoTLayer, attend
 from motvla.model.masks import TokenLayout, append_layout, block_mask, dense_mask
@@ -182,7 +183,7 @@ class MoTBackbone(nn.Module):
             int(hashlib.sha256(f"{seed}:{name}".encode()).hexdigest()[:15], 16)
         )
         if name.startswith("vision.encoder"):
-            raise ValueError(
+            raise CheckpointError(
                 f"{name} is SigLIP's (transformers' init), not initialised by name: load it from the vision weights."
             )
         if name in ("queries", "state_encoder.null") or (isinstance(module, nn.Linear) and attr == "weight"):
@@ -252,18 +253,18 @@ class MoTBackbone(nn.Module):
         n_pad = int(img.sum())
         if n_pad == 0:
             if pixel_values is not None and len(pixel_values):
-                raise ValueError(
+                raise ConfigError(
                     f"{len(pixel_values)} image(s) given but the prompt has no {IMAGE_PLACEHOLDER} placeholder."
                 )
             return h
         if self.vision is None:
-            raise ValueError(
+            raise ConfigError(
                 "the prompt contains image tokens but this model has no vision tower (vision=None)."
             )
         P = self.config.vision.num_image_tokens
         n_img = 0 if pixel_values is None else pixel_values.shape[0]
         if n_pad != n_img * P:
-            raise ValueError(
+            raise ConfigError(
                 f"the prompts hold {n_pad // P} image placeholder(s) but {n_img} image(s) were given; give one "
                 f"image per {IMAGE_PLACEHOLDER}."
             )
@@ -333,7 +334,7 @@ class MoTBackbone(nn.Module):
         hq = hq.to(dtype)
         if self.state_encoder is None:
             if state is not None:
-                raise ValueError(
+                raise ConfigError(
                     "a robot state was given but this model has no state token (state_dim=0); build it with "
                     "model_overrides.state_dim=<robot state width>, or leave the state out."
                 )
@@ -420,7 +421,7 @@ class MoTBackbone(nn.Module):
     def check_length(self, n: int, what: str) -> None:
         limit = self.config.max_position_embeddings
         if n > limit:
-            raise ValueError(
+            raise ConfigError(
                 f"{what} is {n} tokens, longer than the context of {limit} tokens (max_position_embeddings); "
                 "shorten the prompt, use fewer or smaller images, or lower max_new_tokens."
             )

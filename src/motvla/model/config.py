@@ -12,9 +12,10 @@ from typing import Any, Literal
 
 from transformers import Qwen2Config, SiglipVisionConfig
 
+from motvla.core.errors import ConfigError
+from motvla.core.presets import Preset  # noqa: F401 - the names of PRESETS (a test keeps the two equal)
+
 AttnBackend = Literal["auto", "sdpa", "flex"]
-Preset = Literal["debug", "small", "0.5b", "7b"]
-"""The names of :data:`PRESETS` (a test keeps the two equal)."""
 PromptFormat = Literal["chatml", "chat_template", "bagel"]
 PROMPT_FORMATS = ("chatml", "chat_template", "bagel")
 
@@ -45,7 +46,7 @@ class VisionConfig:
     def __post_init__(self) -> None:
         if self.pos_embed_grid > 0:
             if self.image_size % self.patch_size:
-                raise ValueError(
+                raise ConfigError(
                     f"vision.image_size={self.image_size} is not a multiple of patch_size={self.patch_size}, "
                     "which BAGEL's NaViT patching needs (pos_embed_grid > 0); use "
                     f"{self.image_size // self.patch_size * self.patch_size} (BAGEL resizes to a multiple of the "
@@ -53,7 +54,7 @@ class VisionConfig:
                 )
             side = self.image_size // self.patch_size
             if side > self.pos_embed_grid:
-                raise ValueError(
+                raise ConfigError(
                     f"vision.image_size={self.image_size} gives a {side}x{side} patch grid, larger than the "
                     f"position table's {self.pos_embed_grid}x{self.pos_embed_grid}; use image_size <= "
                     f"{self.pos_embed_grid * self.patch_size}."
@@ -130,24 +131,24 @@ class MoTVLAConfig:
             self.vision = VisionConfig(**self.vision)
         if self.head_dim is None:
             if self.hidden_size % self.num_attention_heads:
-                raise ValueError(
+                raise ConfigError(
                     f"hidden_size={self.hidden_size} is not divisible by num_attention_heads="
                     f"{self.num_attention_heads}; set head_dim explicitly."
                 )
             self.head_dim = self.hidden_size // self.num_attention_heads
         if self.num_attention_heads % self.num_key_value_heads:
-            raise ValueError(
+            raise ConfigError(
                 f"num_attention_heads={self.num_attention_heads} must be a multiple of "
                 f"num_key_value_heads={self.num_key_value_heads} (grouped-query attention)."
             )
         if self.num_queries < 1:
-            raise ValueError(f"num_queries must be >= 1, got {self.num_queries}.")
+            raise ConfigError(f"num_queries must be >= 1, got {self.num_queries}.")
         if self.state_dim < 0:
-            raise ValueError(f"state_dim must be >= 0 (0 = no state token), got {self.state_dim}.")
+            raise ConfigError(f"state_dim must be >= 0 (0 = no state token), got {self.state_dim}.")
         if self.prompt_format not in PROMPT_FORMATS:
-            raise ValueError(f"prompt_format must be one of {PROMPT_FORMATS}, got {self.prompt_format!r}.")
+            raise ConfigError(f"prompt_format must be one of {PROMPT_FORMATS}, got {self.prompt_format!r}.")
         if self.attn_backend not in ("auto", "sdpa", "flex"):
-            raise ValueError(f"attn_backend must be 'auto', 'sdpa' or 'flex', got {self.attn_backend!r}.")
+            raise ConfigError(f"attn_backend must be 'auto', 'sdpa' or 'flex', got {self.attn_backend!r}.")
 
     @property
     def num_expert_tokens(self) -> int:
@@ -186,7 +187,7 @@ class MoTVLAConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:
-            raise ValueError(f"unknown MoTVLAConfig fields {unknown}; known fields: {sorted(names)}")
+            raise ConfigError(f"unknown MoTVLAConfig fields {unknown}; known fields: {sorted(names)}")
         return cls(**d)
 
     def replace(self, **overrides: Any) -> MoTVLAConfig:
@@ -194,7 +195,7 @@ class MoTVLAConfig:
         names = {f.name for f in dataclasses.fields(self)}
         unknown = sorted(set(overrides) - names)
         if unknown:
-            raise ValueError(f"unknown MoTVLAConfig overrides {unknown}; known fields: {sorted(names)}")
+            raise ConfigError(f"unknown MoTVLAConfig overrides {unknown}; known fields: {sorted(names)}")
         vision = overrides.pop("vision", self.vision)
         if isinstance(vision, dict):
             base = self.vision if self.vision is not None else VisionConfig()
@@ -292,7 +293,7 @@ PRESETS = {
 def preset(name: str, **overrides: Any) -> MoTVLAConfig:
     """The config of preset ``name`` with ``overrides`` applied."""
     if name not in PRESETS:
-        raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+        raise ConfigError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
     return PRESETS[name]().replace(**overrides)
 
 
@@ -358,7 +359,7 @@ def overrides_dict(o: Any, base: type = MoTVLAConfig, what: str = "model_overrid
     if isinstance(o, dict):
         unknown = sorted(set(o) - names)
         if unknown:
-            raise ValueError(
+            raise ConfigError(
                 f"unknown {what} field(s) {unknown}; the fields of {base.__name__} are {sorted(names)}"
             )
         return dict(o)

@@ -12,6 +12,8 @@ from typing import Any, Literal
 import torch
 from diffusers import DDIMScheduler, DDPMScheduler
 
+from motvla.core.errors import ConfigError
+
 Sampler = Literal["ddpm", "ddim"]
 
 
@@ -22,7 +24,7 @@ def scheduler_config(
     clip_sample: bool = True,
 ) -> dict[str, Any]:
     if prediction_type not in ("epsilon", "sample"):
-        raise ValueError(f"prediction_type must be 'epsilon' or 'sample', got {prediction_type!r}")
+        raise ConfigError(f"prediction_type must be 'epsilon' or 'sample', got {prediction_type!r}")
     return {
         "num_train_timesteps": int(num_train_timesteps),
         "beta_schedule": beta_schedule,
@@ -39,9 +41,9 @@ def sample_scheduler(
     config: dict[str, Any], sampler: Sampler, num_steps: int
 ) -> DDPMScheduler | DDIMScheduler:
     if sampler not in ("ddpm", "ddim"):
-        raise ValueError(f"sampler must be 'ddpm' or 'ddim', got {sampler!r}")
+        raise ConfigError(f"sampler must be 'ddpm' or 'ddim', got {sampler!r}")
     if not 1 <= num_steps <= config["num_train_timesteps"]:
-        raise ValueError(
+        raise ConfigError(
             f"num_inference_steps must be in [1, {config['num_train_timesteps']}], got {num_steps}"
         )
     sched = DDPMScheduler(**config) if sampler == "ddpm" else DDIMScheduler(**config)

@@ -18,6 +18,8 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
+from motvla.core.errors import CheckpointError
+
 
 def _is_zero3(p: torch.Tensor) -> bool:
     return hasattr(p, "ds_tensor")
@@ -111,7 +113,7 @@ class ShardedEMA:
 
         missing = [n for n in self.names if n not in state]
         if missing:
-            raise ValueError(
+            raise CheckpointError(
                 f"the checkpoint's EMA weights lack {missing[:5]} of the action expert; it was written by another "
                 "expert configuration."
             )
@@ -119,7 +121,7 @@ class ShardedEMA:
             full = state[name].float()
             want = tuple(p.ds_shape if _is_zero3(p) else p.shape)
             if tuple(full.shape) != want:
-                raise ValueError(
+                raise CheckpointError(
                     f"the checkpoint's EMA weight {name} has shape {tuple(full.shape)}, the action expert's {want}"
                 )
             if _is_zero3(p):

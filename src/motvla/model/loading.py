@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
+from motvla.core.errors import ConfigError
 from motvla.core.files import OutputLock, temp_path
 from motvla.model import lora
 from motvla.model import weights as W
@@ -377,7 +378,7 @@ def build(cls: type[MoTVLA], plan: BuildPlan, sharding: Any = None) -> MoTVLA:
     per name (:meth:`motvla.model.backbone.MoTBackbone.init_tensor`) from the seed of torch's default generator,
     in both ways, so the two give the same model."""
     if sharding is not None and plan.lora_dir is not None:
-        raise ValueError(
+        raise ConfigError(
             f"{plan.what} has LoRA adapters, which are attached to a whole model: build it without sharding (or "
             "export it with the adapters merged: save_pretrained(merge_lora=True))."
         )

@@ -17,6 +17,7 @@ from typing import Any
 
 import torch
 
+from motvla.core.errors import ConfigError
 from motvla.model import loading
 from motvla.model.backbone import (  # noqa: F401 - FastOutput, KVCache re-exported
     FastOutput,
@@ -63,7 +64,7 @@ class MoTVLA(MoTBackbone):
         n_img = config.vision.num_image_tokens if config.vision is not None else 0
         prompts = PromptEncoder(tokenizer, n_img, fmt=config.prompt_format)
         if len(tokenizer) > config.vocab_size:
-            raise ValueError(
+            raise ConfigError(
                 f"the tokenizer has {len(tokenizer)} tokens but vocab_size={config.vocab_size}; "
                 "use a vocab_size at least as large as the tokenizer."
             )
@@ -124,7 +125,7 @@ class MoTVLA(MoTBackbone):
                 conv[last_user]["content"] = IMAGE_PLACEHOLDER * len(imgs) + conv[last_user]["content"]
                 n_ph = len(imgs)
             if n_ph != len(imgs):
-                raise ValueError(
+                raise ConfigError(
                     f"prompt {i} has {n_ph} {IMAGE_PLACEHOLDER} placeholder(s) but {len(imgs)} image(s); give one "
                     "image per placeholder."
                 )
@@ -134,7 +135,7 @@ class MoTVLA(MoTBackbone):
         pixel_values = None
         if flat_images:
             if self.vision is None:
-                raise ValueError("images were given but this model has no vision tower (vision=None).")
+                raise ConfigError("images were given but this model has no vision tower (vision=None).")
             pixel_values = self.vision.preprocess(flat_images)
         dev = self.embed_tokens.weight.device
         pv = None if pixel_values is None else pixel_values.to(dev)
@@ -200,10 +201,10 @@ class MoTVLA(MoTBackbone):
         called with each generated token id as it is picked (one prompt only): streaming, e.g. ``motvla chat``.
         """
         if max_new_tokens < 1:
-            raise ValueError(f"max_new_tokens must be >= 1, got {max_new_tokens}.")
+            raise ConfigError(f"max_new_tokens must be >= 1, got {max_new_tokens}.")
         input_ids, layout, pixel_values = self.encode(prompt, images)
         if on_token is not None and input_ids.shape[0] != 1:
-            raise ValueError(f"on_token streams one prompt's tokens; got a batch of {input_ids.shape[0]}")
+            raise ConfigError(f"on_token streams one prompt's tokens; got a batch of {input_ids.shape[0]}")
         self.check_length(input_ids.shape[1] + max_new_tokens, "prompt + max_new_tokens")
         B = input_ids.shape[0]
         cache = KVCache()
@@ -239,7 +240,7 @@ def _pick(logits: torch.Tensor, do_sample: bool, temperature: float, top_p: floa
     if not do_sample:
         return logits.max(-1).indices
     if temperature <= 0:
-        raise ValueError(f"temperature must be > 0 when sampling, got {temperature}.")
+        raise ConfigError(f"temperature must be > 0 when sampling, got {temperature}.")
     probs = torch.softmax(logits.float() / temperature, -1)
     if top_p < 1.0:
         sorted_p, idx = probs.sort(-1, descending=True)
@@ -259,7 +260,7 @@ def _as_conversations(prompt: Any) -> list[list[Message]]:
             return [list(prompt)]
         if all(isinstance(p, list) for p in prompt):
             return [list(p) for p in prompt]
-    raise ValueError(
+    raise ConfigError(
         "a prompt must be a str, a list of str (a batch), a list of messages {'role', 'content'} (one "
         f"conversation) or a list of such lists; got {type(prompt).__name__}: {str(prompt)[:80]!r}"
     )
@@ -273,7 +274,7 @@ def _split_images(images: Any, batch: int) -> list[list[Any]]:
     if batch == 1 and not (len(images) == 1 and isinstance(images[0], list | tuple)):
         return [list(images)]
     if len(images) != batch:
-        raise ValueError(
+        raise ConfigError(
             f"{len(images)} image entries for {batch} prompts; give one entry (image or list) per prompt."
         )
     return [list(i) if isinstance(i, list | tuple) else ([] if i is None else [i]) for i in images]

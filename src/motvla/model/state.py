@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from motvla.core.errors import CheckpointError, ConfigError, DataError
 from motvla.model.vision import Connector
 
 MIN_RANGE = 1e-2
@@ -36,13 +37,13 @@ def check_finite_stats(
     (NaN loss, then NaN weights). ``where`` names them in the error, e.g. ``DIR/manifest.json stats.state``."""
     for k in keys:
         if k not in stats:
-            raise ValueError(
+            raise DataError(
                 f"{where} has no {k!r}; recompute the statistics (`motvla data stats EPISODE_DIR`)."
             )
         v = np.asarray(stats[k], dtype=np.float64)
         bad = np.flatnonzero(~np.isfinite(v))
         if bad.size:
-            raise ValueError(
+            raise DataError(
                 f"{where} {k} holds {bad.size} non-finite value(s) ({k}[{int(bad[0])}] = {v[bad[0]]}): the episodes "
                 "it was computed from held NaN or inf. Regenerate those episodes, then recompute the statistics "
                 "(`motvla data stats EPISODE_DIR`, which names the bad episode)."
@@ -80,7 +81,7 @@ class StateEncoder(nn.Module):
         lo = np.asarray(stats["min"], dtype=np.float64)
         hi = np.asarray(stats["max"], dtype=np.float64)
         if lo.shape != (self.state_dim,) or hi.shape != (self.state_dim,):
-            raise ValueError(
+            raise ConfigError(
                 f"state statistics have {lo.size} / {hi.size} dimensions (min / max) but the model's state "
                 f"token reads state_dim={self.state_dim}; set model_overrides.state_dim to the robot state's width."
             )
@@ -94,7 +95,7 @@ class StateEncoder(nn.Module):
         for name in ("lo", "scale"):
             t = state_dict.get(prefix + name)
             if isinstance(t, torch.Tensor) and not t.is_meta and not bool(torch.isfinite(t).all()):
-                raise ValueError(
+                raise CheckpointError(
                     f"the state token's scaling {prefix}{name} in this checkpoint holds NaN or inf: it was trained "
                     "on statistics of non-finite data. Recompute the statistics (`motvla data stats EPISODE_DIR`) "
                     "and retrain stage 1, or use an earlier checkpoint."
@@ -113,10 +114,10 @@ class StateEncoder(nn.Module):
         null = self.null.to(dtype)[None, None].expand(batch, 1, -1)
         if state is None:
             if has_state is not None and bool(has_state.any()):
-                raise ValueError("has_state marks rows with a robot state but no state was given.")
+                raise DataError("has_state marks rows with a robot state but no state was given.")
             return null
         if state.ndim != 2 or state.shape[0] != batch or state.shape[1] != self.state_dim:
-            raise ValueError(
+            raise DataError(
                 f"state must be (B={batch}, state_dim={self.state_dim}) robot states, got {tuple(state.shape)}; "
                 "give the robot state vector as recorded in the demos (one row per prompt)."
             )
@@ -131,6 +132,6 @@ class StateEncoder(nn.Module):
             self._warned = True
         ok = torch.isfinite(state).all(-1)
         if bool((has_state & ~ok).any()):
-            raise ValueError("the robot state holds NaN or inf values.")
+            raise DataError("the robot state holds NaN or inf values.")
         tok = self.mlp(self.normalize(torch.where(has_state[:, None], state, 0.0)).to(dtype))
         return torch.where(has_state[:, None, None], tok[:, None], null)

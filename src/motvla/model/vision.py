@@ -13,6 +13,7 @@ from torch import nn
 from transformers import SiglipVisionModel
 from transformers.activations import ACT2FN
 
+from motvla.core.errors import ConfigError, DataError
 from motvla.model.config import VisionConfig
 
 # SigLIP's preprocessing: pixel values in [0, 1] normalised with mean 0.5, std 0.5 -> [-1, 1].
@@ -78,7 +79,7 @@ def sincos_2d(grid: int, dim: int) -> torch.Tensor:
     the channels encodes the column, the second the row, each as [sin | cos] over ``dim // 4`` frequencies
     ``10000 ** (-k / (dim // 4))`` (MAE's and DiT's table, which BAGEL's ``vit_pos_embed`` holds)."""
     if dim % 4:
-        raise ValueError(f"a 2-D sin-cos table needs a width divisible by 4, got {dim}.")
+        raise ConfigError(f"a 2-D sin-cos table needs a width divisible by 4, got {dim}.")
     quarter = dim // 4
     omega = 1.0 / 10000 ** (torch.arange(quarter, dtype=torch.float64) / quarter)
     idx = torch.arange(grid, dtype=torch.float64)
@@ -103,7 +104,7 @@ def preprocess_images(images: Sequence, size: int) -> torch.Tensor:
     for i, img in enumerate(images):
         t = _to_chw_float(img, i)
         if t.shape[1:] != (size, size):
-            raise ValueError(
+            raise DataError(
                 f"image {i} is {t.shape[2]}x{t.shape[1]} (WxH) but the vision encoder expects "
                 f"{size}x{size}; resize or crop it to {size}x{size} first (e.g. "
                 f"PIL.Image.resize(({size}, {size}))), or build the model with vision.image_size={t.shape[1]}."
@@ -137,13 +138,13 @@ def _to_chw_float(img, index: int) -> torch.Tensor:
         if t.dtype == torch.uint8:
             t = t.float() / 255.0
         if t.ndim != 3 or t.shape[0] != 3:
-            raise ValueError(f"image {index}: a tensor image must be (3, H, W), got {tuple(t.shape)}.")
+            raise DataError(f"image {index}: a tensor image must be (3, H, W), got {tuple(t.shape)}.")
         return t.float()
     if hasattr(img, "convert"):  # PIL
         img = np.asarray(img.convert("RGB"))
     arr = np.asarray(img)
     if arr.ndim != 3 or arr.shape[2] != 3:
-        raise ValueError(f"image {index}: an array image must be (H, W, 3), got {arr.shape}.")
+        raise DataError(f"image {index}: an array image must be (H, W, 3), got {arr.shape}.")
     if arr.dtype != np.uint8:
-        raise ValueError(f"image {index}: an array image must be uint8, got {arr.dtype}.")
+        raise DataError(f"image {index}: an array image must be uint8, got {arr.dtype}.")
     return torch.from_numpy(arr.copy()).permute(2, 0, 1).float() / 255.0

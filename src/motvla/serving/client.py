@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from motvla.core.errors import MotvlaError
+from motvla.core.errors import ConfigError, MotvlaError
 from motvla.serving.protocol import SERVER_FIELDS, ProtocolError, check_token, packb, unpackb
 
 TOKEN_ENV = "MOTVLA_SERVE_TOKEN"
@@ -39,7 +39,7 @@ class RemotePolicy:
         from websockets.sync.client import connect
 
         if not url.startswith(("ws://", "wss://")):
-            raise ValueError(f"a policy server's address is ws://HOST:PORT (or wss://), got {url!r}")
+            raise ConfigError(f"a policy server's address is ws://HOST:PORT (or wss://), got {url!r}")
         self.url = url
         token = token if token is not None else os.environ.get(TOKEN_ENV) or None
         check_token(token)

@@ -19,6 +19,8 @@ from typing import Any
 
 import numpy as np
 
+from motvla.core.errors import ConfigError
+
 MAX_DEPTH = 16
 """A request nests 3 levels (request -> array -> shape list; dialogue -> conversation -> message)."""
 MAX_OBJECTS = 1 << 12
@@ -45,7 +47,7 @@ def check_token(token: str | None) -> None:
         return
     if not isinstance(token, str) or not token or not all("!" <= ch <= "~" for ch in token):
         what = "empty" if token == "" else "not printable ASCII without spaces"
-        raise ValueError(
+        raise ConfigError(
             f"the token (--token or $MOTVLA_SERVE_TOKEN) is {what}: it travels in an HTTP header, so it must be "
             f"letters, digits and ASCII punctuation; {TOKEN_HINT}"
         )

@@ -50,6 +50,7 @@ from typing import Any
 
 import numpy as np
 
+from motvla.core.errors import ConfigError, DivergedError
 from motvla.serving.protocol import ProtocolError, check_token, packb, unpackb
 
 DEFAULT_PORT = 8000
@@ -96,12 +97,14 @@ class PolicyServer:
     def __post_init__(self) -> None:
         bad = {k: v for k, v in self.keys.items() if v not in self._known()}
         if bad:
-            raise ValueError(f"keys maps to unknown observation keys {bad}; ours are {sorted(self._known())}")
+            raise ConfigError(
+                f"keys maps to unknown observation keys {bad}; ours are {sorted(self._known())}"
+            )
         check_token(self.token)
         for name in ("max_message_bytes", "max_connections", "max_queue"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+                raise ConfigError(f"{name} must be an integer >= 1, got {v!r}")
         self._token = None if self.token is None else self.token.encode("ascii")
         self._lock = threading.Lock()  # one model call at a time; each connection's state is its own
         self.connections = 0
@@ -224,7 +227,7 @@ class PolicyServer:
             raise RequestError(str(e)) from e
         actions = np.stack([action, *p.queue]).astype(np.float32)
         if not np.all(np.isfinite(actions)):  # never sent: a robot would execute it
-            raise FloatingPointError(
+            raise DivergedError(
                 f"the policy produced a non-finite action (NaN or inf) at step {p.t}; its checkpoint's weights or "
                 "statistics hold NaN or inf: retrain or export it again"
             )

@@ -21,6 +21,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+from motvla.core.errors import ConfigError, SimulatorError
 from motvla.core.files import OutputLock, temp_path
 from motvla.data.formats import EPISODE_FORMAT, VQA_FORMAT
 from motvla.data.robot_vqa import write_robot_vqa, write_scene_vqa
@@ -57,7 +58,7 @@ def write_demos(out: Path, maker, n: int, settings: dict, until_kept: bool, max_
         if not until_kept or kept >= n:
             return m, attempts
         if attempts >= cap:
-            raise RuntimeError(
+            raise SimulatorError(
                 f"{desc}: kept {kept} of the {n} demos asked for after {attempts} attempts (yield "
                 f"{kept / attempts:.3f}; filtered: {m['filtered']}). The demos made are kept: rerun with a larger "
                 "--max_attempts to go on from them, or ask for fewer --episodes."
@@ -146,16 +147,16 @@ def build_task_data(
     spec = task(env_id)
     check_distractors(distractors)
     if hold_steps < 0:
-        raise ValueError(f"hold_steps must be >= 0, got {hold_steps}")
+        raise ConfigError(f"hold_steps must be >= 0, got {hold_steps}")
     control_mode = control_mode or spec.control_mode
     root = Path(out) / distractor_env_id(env_id, distractors)
     n_val = val_episodes if val_episodes is not None else max(1, round(0.1 * episodes))
     n_train = episodes - n_val
     if n_train < 1:
-        raise ValueError(f"episodes={episodes} leaves no training demos after {n_val} validation demos")
+        raise ConfigError(f"episodes={episodes} leaves no training demos after {n_val} validation demos")
     seed_start = seed * 1_000 if seed else 0
     if seed_start + VAL_SEED_OFFSET + n_val >= EVAL_SEED_START:
-        raise ValueError(f"seed={seed} pushes demo seeds into the evaluation seeds (>= {EVAL_SEED_START})")
+        raise ConfigError(f"seed={seed} pushes demo seeds into the evaluation seeds (>= {EVAL_SEED_START})")
     with OutputLock(root, what=f"motvla data maniskill ({env_id})"):
         summary: dict[str, Any] = {"env_id": env_id}
         layout = extra_layout(env_id, distractors)

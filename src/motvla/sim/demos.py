@@ -23,6 +23,7 @@ from functools import partial
 
 import numpy as np
 
+from motvla.core.errors import ConfigError
 from motvla.data.formats import Episode
 from motvla.data.shards import Skip
 from motvla.sim.env import make_env, require_maniskill
@@ -266,7 +267,7 @@ def demo_episode(
     control_mode = control_mode or spec.control_mode
     seed = seed_start + index
     if seed >= EVAL_SEED_START:
-        raise ValueError(f"demo seed {seed} reaches into the evaluation seeds (>= {EVAL_SEED_START}).")
+        raise ConfigError(f"demo seed {seed} reaches into the evaluation seeds (>= {EVAL_SEED_START}).")
     planned = plan_demo(env_id, seed, distractors)
     if not planned.success:
         return Skip("motion planner failed")

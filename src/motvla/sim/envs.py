@@ -19,6 +19,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from motvla.core.errors import ConfigError
+
 DISTRACTOR_COLOURS = {
     "blue": (0.1, 0.3, 1.0, 1.0),
     "yellow": (1.0, 0.85, 0.1, 1.0),
@@ -67,7 +69,7 @@ def scene_record(distractors: int) -> dict[str, Any] | None:
 
 def check_distractors(n: int) -> None:
     if not 0 <= n <= MAX_DISTRACTORS:
-        raise ValueError(f"distractors must be between 0 and {MAX_DISTRACTORS} (one per colour), got {n}")
+        raise ConfigError(f"distractors must be between 0 and {MAX_DISTRACTORS} (one per colour), got {n}")
 
 
 def register_distractor_env(env_id: str, n: int) -> str:
@@ -80,7 +82,7 @@ def register_distractor_env(env_id: str, n: int) -> str:
     from mani_skill.utils.registration import REGISTERED_ENVS, register_env
 
     if env_id not in REGISTERED_ENVS:
-        raise ValueError(f"cannot add distractors to {env_id!r}: not a registered ManiSkill environment")
+        raise ConfigError(f"cannot add distractors to {env_id!r}: not a registered ManiSkill environment")
     base = REGISTERED_ENVS[env_id].cls
     steps = gym.spec(env_id).max_episode_steps
     cls = type(
@@ -183,7 +185,7 @@ def register_choice_env() -> str:
                 drawn = CHOICE_TARGETS[int(torch.rand(()) < 0.5)]
             target = (options or {}).get("target", drawn)
             if target not in CHOICE_TARGETS:
-                raise ValueError(f"target must be one of {CHOICE_TARGETS}, got {target!r}")
+                raise ConfigError(f"target must be one of {CHOICE_TARGETS}, got {target!r}")
             self.target = target
             self.cube = self.cubes[target]  # what PickCube's evaluate(), reward and the planner act on
 

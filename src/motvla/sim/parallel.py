@@ -17,6 +17,7 @@ from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any
 
+from motvla.core.errors import ConfigError
 from motvla.sim.rollout import rollout, summarize
 
 _POLICY: tuple[Any, Any] | None = None
@@ -81,7 +82,7 @@ def parallel_rollout(
     from tqdm.auto import tqdm
 
     if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
+        raise ConfigError(f"workers must be >= 1, got {workers}")
     seeds = list(seeds)
     parts = chunks(seeds, workers)
     t0 = time.perf_counter()

@@ -22,6 +22,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from motvla.core.errors import CheckpointError, ConfigError, DivergedError
 from motvla.sim.demos import EVAL_SEED_START, image_obs_extra, robot_state
 from motvla.sim.env import RENDER_HINT, SimulatorUnavailable, camera_record, make_env
 from motvla.sim.intervals import wilson
@@ -97,10 +98,10 @@ def eval_seeds(n: int, start: int = EVAL_SEED_START, training: bool = False) -> 
     (below it), for the check that a policy solves the scenes it was trained on."""
     if training:
         if start < 0 or start + n > EVAL_SEED_START:
-            raise ValueError(f"training seeds are in [0, {EVAL_SEED_START}), got {start} .. {start + n}")
+            raise ConfigError(f"training seeds are in [0, {EVAL_SEED_START}), got {start} .. {start + n}")
         return list(range(start, start + n))
     if start < EVAL_SEED_START:
-        raise ValueError(
+        raise ConfigError(
             f"evaluation seeds must be >= {EVAL_SEED_START} (below are demonstration seeds), got {start}; "
             "to play the demos' own seeds (a correctness check), ask for training seeds (training_seeds: true)"
         )
@@ -136,7 +137,7 @@ def _check_extra(spec: RolloutSpec | None, env, env_id: str) -> None:
     env.reset(seed=EVAL_SEED_START)
     have = image_obs_extra(env)[1]
     if have != want:
-        raise ValueError(
+        raise ConfigError(
             f"this policy reads {env_id}'s image-mode extra laid out as {want}, but the environment gives {have}: "
             "evaluate it on the task it was trained on, or regenerate the demos and retrain stage 2"
         )
@@ -183,7 +184,7 @@ def rollout(
     control_mode = control_mode or (trained and trained.control_mode) or spec.control_mode
     make = make or make_env
     if target is not None and target not in spec.targets:
-        raise ValueError(f"{env_id} has no target {target!r} (its targets: {list(spec.targets) or 'none'})")
+        raise ConfigError(f"{env_id} has no target {target!r} (its targets: {list(spec.targets) or 'none'})")
     if distractors is None:
         distractors = ((trained and trained.scene) or {}).get("distractors", 0)
     scene_kw = {"distractors": distractors} if distractors else {}
@@ -191,7 +192,7 @@ def rollout(
     if trained_camera != "unrecorded" and trained.env_id == env_id:
         now = camera_record(env_id)
         if trained_camera != now:
-            raise ValueError(
+            raise CheckpointError(
                 f"this policy was trained on {env_id} frames from the camera {trained_camera}, but the task's "
                 f"demo camera is now {now} (motvla.sim.tasks): regenerate the demos (`motvla data default`) "
                 "and retrain stage 2, or evaluate with the code version it was trained with."
@@ -234,7 +235,7 @@ def rollout(
                     frames.append(o["rgb"])
                 action = np.asarray(policy.act(o), np.float32).reshape(low.shape)
                 if not np.all(np.isfinite(action)):
-                    raise FloatingPointError(
+                    raise DivergedError(
                         f"the policy returned a non-finite action at step {res.steps}: {action}"
                     )
                 clipped = np.clip(action, low, high)

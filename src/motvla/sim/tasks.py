@@ -11,6 +11,8 @@ from __future__ import annotations
 import itertools
 from dataclasses import dataclass, replace
 
+from motvla.core.errors import ConfigError
+
 
 @dataclass(frozen=True)
 class Camera:
@@ -90,7 +92,7 @@ class TaskSpec:
         if not self.targets:
             return list(self.steps), list(self.prompts)
         if target not in self.targets:
-            raise ValueError(f"{self.env_id} needs a target, one of {self.targets}; got {target!r}")
+            raise ConfigError(f"{self.env_id} needs a target, one of {self.targets}; got {target!r}")
         return [s.format(target=target) for s in self.steps], [p.format(target=target) for p in self.prompts]
 
 
@@ -196,5 +198,5 @@ TASKS: dict[str, TaskSpec] = {
 
 def task(env_id: str) -> TaskSpec:
     if env_id not in TASKS:
-        raise ValueError(f"no motion decomposition for {env_id!r}; supported tasks: {sorted(TASKS)}")
+        raise ConfigError(f"no motion decomposition for {env_id!r}; supported tasks: {sorted(TASKS)}")
     return TASKS[env_id]

@@ -26,6 +26,7 @@ import lightning as L
 import torch
 import torch.nn.functional as F
 
+from motvla.core.errors import CheckpointError, ConfigError, DataError
 from motvla.data.pipeline import is_pad, real_count
 from motvla.inference.checkpoints import backbone_ref, load_stage1
 from motvla.inference.frames import hde_features
@@ -112,11 +113,11 @@ class ActionExpertDP(L.LightningModule):
         # a plain dict in the checkpoint (named and checked here; the parser already checked a YAML's)
         self.hparams["expert"] = overrides_dict(expert, ActionExpertConfig, "expert")
         if hde not in ("online", "cache", "none"):
-            raise ValueError(f"hde must be 'online', 'cache' or 'none', got {hde!r}")
+            raise ConfigError(f"hde must be 'online', 'cache' or 'none', got {hde!r}")
         if aux_weight < 0 or random_shift < 0:
-            raise ValueError(f"aux_weight and random_shift must be >= 0, got {aux_weight}, {random_shift}")
+            raise ConfigError(f"aux_weight and random_shift must be >= 0, got {aux_weight}, {random_shift}")
         if hde == "online" and not backbone_ckpt:
-            raise ValueError("hde: online needs backbone_ckpt (a stage-1 checkpoint)")
+            raise ConfigError("hde: online needs backbone_ckpt (a stage-1 checkpoint)")
         self.sched_config = scheduler_config(num_train_timesteps, beta_schedule, prediction_type, clip_sample)
         self.noise_scheduler = train_scheduler(self.sched_config)
         sample_scheduler(self.sched_config, sampler, num_inference_steps)  # validates the options now
@@ -133,11 +134,11 @@ class ActionExpertDP(L.LightningModule):
     def _datamodule(self):
         dm = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
         if dm is None or not hasattr(dm, "stats"):
-            raise ValueError(
+            raise ConfigError(
                 "ActionExpertDP needs an EpisodeDataModule (data.class_path: motvla.data.EpisodeDataModule)"
             )
         if dm.stats is None:
-            raise ValueError("the action expert needs normalised data: set data.normalize: true")
+            raise ConfigError("the action expert needs normalised data: set data.normalize: true")
         return dm
 
     def setup(self, stage: str) -> None:
@@ -155,7 +156,7 @@ class ActionExpertDP(L.LightningModule):
         conditioning = "domain_expert"
         if hp.hde == "online":
             if not dh.use_rgb:
-                raise ValueError("hde: online reasons on the current frame: set data.use_rgb: true")
+                raise ConfigError("hde: online reasons on the current frame: set data.use_rgb: true")
             self.backbone, meta = load_stage1(hp.backbone_ckpt)
             cfg = self.backbone.config
             hde_dim, num_queries = cfg.hidden_size, cfg.num_queries
@@ -163,7 +164,7 @@ class ActionExpertDP(L.LightningModule):
             backbone_image = cfg.vision.image_size if cfg.vision is not None else None
         elif hp.hde == "cache":
             if not dh.use_hde:
-                raise ValueError(
+                raise ConfigError(
                     "hde: cache reads h^DE from the episode shards: set data.use_hde: true and point data.train at "
                     "the output of `motvla data cache-features`."
                 )
@@ -175,7 +176,7 @@ class ActionExpertDP(L.LightningModule):
                 command = cache_features_command(
                     f"runs/features/{env}/{split}", str(dh.train), hp.backbone_ckpt or STAGE1_CKPT
                 )
-                raise ValueError(
+                raise DataError(
                     f"{dh.train} holds no feature cache (its manifest has no 'features' entry); write one with "
                     f"`{command}` (and the same for the val episodes), then point data.train / data.val at them."
                 )
@@ -186,18 +187,18 @@ class ActionExpertDP(L.LightningModule):
         overrides = dict(hp.expert or {})
         use_images = overrides.pop("use_images", True)
         if use_images and not dh.use_rgb:
-            raise ValueError(
+            raise ConfigError(
                 "the action expert sees images (expert.use_images: true) but data.use_rgb is false"
             )
         aux_dim = getattr(dm, "aux_dim", 0)
         if hp.aux_weight > 0 and not aux_dim:
-            raise ValueError(
+            raise ConfigError(
                 "aux_weight > 0 needs a target: set data.aux_keys (e.g. [privileged], the object poses)"
             )
         if hp.aux_weight > 0 and not use_images:
-            raise ValueError("aux_weight trains the image encoder: it needs expert.use_images: true")
+            raise ConfigError("aux_weight trains the image encoder: it needs expert.use_images: true")
         if hp.random_shift and not use_images:
-            raise ValueError("random_shift augments the frames: it needs expert.use_images: true")
+            raise ConfigError("random_shift augments the frames: it needs expert.use_images: true")
         derived = {
             "action_dim": (len(dm.stats["actions"]["min"]), "the data's actions"),
             "state_dim": (dm.state_dim, "the data's state (data.state_keys)"),
@@ -210,7 +211,7 @@ class ActionExpertDP(L.LightningModule):
         }
         for k, (v, source) in derived.items():
             if k in overrides and overrides[k] != v:
-                raise ValueError(
+                raise ConfigError(
                     f"model.expert.{k}={overrides[k]!r} but {source} gives {v!r}; leave model.expert.{k} unset "
                     "(the action expert takes it from the data and the backbone) or change that side."
                 )
@@ -221,7 +222,7 @@ class ActionExpertDP(L.LightningModule):
             torch.manual_seed(hp.init_seed)
             self.expert = ActionExpert(cfg)
         if hp.hde == "online" and getattr(getattr(self._trainer, "strategy", None), "zero_stage_3", False):
-            raise ValueError(
+            raise ConfigError(
                 "hde: online reasons with the stage-1 backbone inside the training step, and ZeRO-3 would partition "
                 "that frozen backbone too. Under ZeRO-3 train from a feature cache (hde: cache, `motvla data "
                 "cache-features`: the scale path), or use ddp / deepspeed_zero2 / fsdp2 for online h^DE."
@@ -474,14 +475,14 @@ class ActionExpertDP(L.LightningModule):
         check_resume(checkpoint, self, "ae_dp", RESUME_FREE, TRAINING_ARGS)
         meta = checkpoint.get("motvla")
         if meta is None or meta.get("stage") != "ae_dp":
-            raise ValueError(
+            raise CheckpointError(
                 "this checkpoint was not written by the ae_dp stage (no 'motvla' section with stage 'ae_dp'); "
                 "resume with a checkpoint of `motvla fit --config stages/ae_dp.yaml`."
             )
         check_same_policy(meta, self.meta)
         if self.hparams.use_ema:
             if "ema" not in checkpoint:
-                raise ValueError(
+                raise CheckpointError(
                     "the checkpoint has no EMA state but this run uses EMA (model.use_ema: true)"
                 )
             # diffusers' EMAModel state (checkpoints before ShardedEMA) has the same step counter

@@ -21,6 +21,7 @@ import lightning as L
 import torch
 import torch.nn.functional as F
 
+from motvla.core.errors import ConfigError, DataError
 from motvla.data.pipeline import is_pad, real_count
 from motvla.data.vqa import IGNORE, batch_layout
 from motvla.inference.checkpoints import (
@@ -145,13 +146,13 @@ class DomainExpertSFT(L.LightningModule):
         self.hparams["model_overrides"] = overrides_dict(model_overrides)
         sources = [s for s in MODEL_SOURCES if getattr(self.hparams, s, None)]
         if len(sources) > 1 or (sources and preset not in (None, "debug")):
-            raise ValueError(f"give exactly one model source, got preset={preset!r} and {sources}")
+            raise ConfigError(f"give exactly one model source, got preset={preset!r} and {sources}")
         if not sources and preset is None:
-            raise ValueError(
+            raise ConfigError(
                 "no model source: set preset, generalist_dir, bagel_dir, init_dir or generalist_ckpt"
             )
         if lora_rank < 0:
-            raise ValueError(f"lora_rank must be >= 0, got {lora_rank}")
+            raise ConfigError(f"lora_rank must be >= 0, got {lora_rank}")
         self.model: MoTVLA | None = None
         self.val_records: list[dict[str, Any]] = []
         self.trainable_names: list[str] = []
@@ -221,7 +222,7 @@ class DomainExpertSFT(L.LightningModule):
             return  # without a data module (load_stage1) the checkpoint holds the statistics
         stats = dm.state_stats() if hasattr(dm, "state_stats") else None
         if stats is None:
-            raise ValueError(
+            raise DataError(
                 f"state_dim={model.config.state_dim} but no training source records robot state statistics "
                 "(robot VQA manifests carry 'state_stats'); regenerate the robot data with `motvla data maniskill` "
                 "or `motvla data default`, or set state_dim to 0."
@@ -239,7 +240,7 @@ class DomainExpertSFT(L.LightningModule):
         if enc is not None:  # same format name, but the data's tokenizer (its chat template) may differ
             probe = [{"role": "user", "content": "Your meta task is: check the prompt format."}]
             if enc.prompts.encode(probe).ids != model.prompts.encode(probe).ids:
-                raise ValueError(
+                raise ConfigError(
                     f"the data's tokenizer (data.tokenizer_dir={dm.hparams.get('tokenizer_dir')!r}) tokenises prompts "
                     f"differently from the model's (prompt format {model.config.prompt_format!r}): another chat "
                     "template or vocabulary; set data.tokenizer_dir to the base's directory."
@@ -248,7 +249,7 @@ class DomainExpertSFT(L.LightningModule):
     def on_fit_start(self) -> None:
         enc = self.model.state_encoder
         if enc is not None and not bool(enc.has_stats):
-            raise ValueError(
+            raise ConfigError(
                 "the state token has no scaling statistics: fit with a data module that has state_stats() (the "
                 "VQADataModule over robot VQA shards), or call model.state_encoder.set_stats(...) first."
             )

@@ -16,6 +16,8 @@ import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 
+from motvla.core.errors import ConfigError
+
 DEFAULT_SECONDS = 600.0
 EXIT_CODE = 3
 
@@ -37,9 +39,9 @@ def timeout_seconds() -> float:
     try:
         value = float(raw)
     except ValueError:
-        raise ValueError(f"MOTVLA_COLLECTIVE_TIMEOUT={raw!r} is not a number of seconds") from None
+        raise ConfigError(f"MOTVLA_COLLECTIVE_TIMEOUT={raw!r} is not a number of seconds") from None
     if value <= 0:
-        raise ValueError(f"MOTVLA_COLLECTIVE_TIMEOUT must be > 0 seconds, got {raw!r}")
+        raise ConfigError(f"MOTVLA_COLLECTIVE_TIMEOUT must be > 0 seconds, got {raw!r}")
     return value
 
 

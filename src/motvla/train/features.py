@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from motvla.core.errors import ConfigError, DataError
 from motvla.core.files import write_json_atomic
 from motvla.data.formats import EPISODE_FORMAT, Episode
 from motvla.data.shards import load_manifest, part_lock, write_shards
@@ -123,17 +124,17 @@ def cache_features(
     from motvla.inference.frames import CONDITIONINGS
 
     if prompts not in PROMPTS:
-        raise ValueError(f"prompts must be one of {list(PROMPTS)}, got {prompts!r}")
+        raise ConfigError(f"prompts must be one of {list(PROMPTS)}, got {prompts!r}")
     if conditioning not in CONDITIONINGS:
-        raise ValueError(f"conditioning must be one of {list(CONDITIONINGS)}, got {conditioning!r}")
+        raise ConfigError(f"conditioning must be one of {list(CONDITIONINGS)}, got {conditioning!r}")
     if dtype not in _DTYPES:
-        raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {dtype!r}")
+        raise ConfigError(f"dtype must be one of {sorted(_DTYPES)}, got {dtype!r}")
     src = Path(episodes)
     manifest = load_manifest(src)
     if manifest.get("format") != EPISODE_FORMAT:
-        raise ValueError(f"{src} holds {manifest.get('format')!r} shards, not episodes")
+        raise DataError(f"{src} holds {manifest.get('format')!r} shards, not episodes")
     if Path(out).resolve() == src.resolve():
-        raise ValueError("--out must differ from --episodes (the source shards are read while writing)")
+        raise ConfigError("--out must differ from --episodes (the source shards are read while writing)")
     rank, world = part or launch_part()
     # Locked before the (slow) backbone load, so a second writer is refused at once; write_shards' own lock
     # on the same directory (or this part's) nests inside this one.

@@ -6,6 +6,7 @@ import fnmatch
 
 from torch import nn
 
+from motvla.core.errors import ConfigError
 from motvla.model import MoTVLA
 from motvla.model.backbone import COMPONENTS as GROUPS
 
@@ -24,7 +25,7 @@ def set_trainable(model: MoTVLA, trainable: list[str]) -> list[str]:
     for entry in trainable:
         hit = set(groups[entry]) if entry in groups else {n for n in names if fnmatch.fnmatchcase(n, entry)}
         if not hit:
-            raise ValueError(
+            raise ConfigError(
                 f"trainable entry {entry!r} matches no parameter; use one of {list(GROUPS)} or a glob over "
                 f"parameter names such as 'layers.*.exp.*' (e.g. {names[:3]})."
             )

@@ -29,6 +29,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from motvla.core.errors import CheckpointError, ConfigError, DataError
 from motvla.data.pipeline import real_count
 from motvla.data.scenes import DECIMETRE, SCENE_FIELDS
 from motvla.model.backbone import COMPONENTS, EXPERT_SIDE, component_of
@@ -125,10 +126,10 @@ class GeneralistPretrain(DomainExpertSFT):
                 the scene quantities (``motvla data default`` writes them; older shards: ``motvla data scenes``).
         """
         if scene_loss_weight < 0:
-            raise ValueError(f"model.scene_loss_weight must be >= 0, got {scene_loss_weight}")
+            raise ConfigError(f"model.scene_loss_weight must be >= 0, got {scene_loss_weight}")
         expert_side = [t for t in trainable or () if t in EXPERT_SIDE or ".exp." in t]
         if expert_side:
-            raise ValueError(
+            raise ConfigError(
                 f"stage 0 trains the generalist side only; {expert_side} are the domain expert's (stage 1 trains "
                 "them): drop them from model.trainable."
             )
@@ -175,7 +176,7 @@ class GeneralistPretrain(DomainExpertSFT):
             self.scene_head = SceneHead(c.hidden_size, c.num_attention_heads, len(SCENE_FIELDS))
         on_expert_side = [n for n in self.trainable_names if component_of(n) in EXPERT_SIDE]
         if on_expert_side:  # a glob the constructor could not tell (e.g. "layers.*")
-            raise ValueError(
+            raise ConfigError(
                 f"stage 0 trains the generalist side only; model.trainable selects the domain expert's "
                 f"{on_expert_side[:5]}: narrow it to the generalist's parameters."
             )
@@ -186,7 +187,7 @@ class GeneralistPretrain(DomainExpertSFT):
             return
         mode = getattr(dm, "hparams", {}).get("answer_mode")
         if mode != "slow":
-            raise ValueError(
+            raise ConfigError(
                 f"stage 0 trains on answers as dialogue: set data.answer_mode: slow (it is {mode!r}); "
                 "stages/generalist_pretrain.yaml sets it."
             )
@@ -194,7 +195,7 @@ class GeneralistPretrain(DomainExpertSFT):
         # never taught (the paper's generalist-only row)
         motion = dm.motion_step_sources(held_out=False) if hasattr(dm, "motion_step_sources") else []
         if motion:
-            raise ValueError(
+            raise ConfigError(
                 f"stage 0 never trains on robot motion steps (the domain expert's labels), but these training sources "
                 f"hold them: {motion}. Use general data only (data/default/shapes, data/default/maniskill/*/scenes)."
             )
@@ -214,7 +215,7 @@ class GeneralistPretrain(DomainExpertSFT):
         if not rows.any():
             return None
         if target.shape[1] != self.scene_head.out[-1].out_features:
-            raise ValueError(
+            raise DataError(
                 f"the scene quantities have {target.shape[1]} values, the scene head predicts "
                 f"{self.scene_head.out[-1].out_features}: regenerate the scene shards with this version "
                 "(`motvla data scenes`)"
@@ -280,7 +281,7 @@ class GeneralistPretrain(DomainExpertSFT):
         sd = checkpoint.get("state_dict")
         head = {k: sd.pop(k) for k in [k for k in sd or () if k.startswith(SCENE_HEAD)]}
         if bool(head) != (self.scene_head is not None):
-            raise ValueError(
+            raise CheckpointError(
                 "the checkpoint was trained "
                 + ("with" if head else "without")
                 + " the auxiliary scene head and this run "

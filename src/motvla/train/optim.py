@@ -7,6 +7,8 @@ from collections.abc import Iterable
 
 import torch
 
+from motvla.core.errors import ConfigError, DivergedError
+
 
 def adamw_warmup_cosine(
     params: Iterable[torch.nn.Parameter],
@@ -32,7 +34,7 @@ def adamw_warmup_cosine(
     )
     total = total_steps or (trainer_max_steps if trainer_max_steps > 0 else None)
     if total is None:
-        raise ValueError("set model.total_steps or trainer.max_steps: the cosine schedule needs a length")
+        raise ConfigError("set model.total_steps or trainer.max_steps: the cosine schedule needs a length")
 
     def lr_lambda(step: int) -> float:
         if step < warmup_steps:
@@ -51,7 +53,7 @@ def check_finite_loss(loss: torch.Tensor, step: int, batch_keys: list[str] | Non
         where = (
             f" (batch samples {batch_keys[:4]}{' ...' if len(batch_keys) > 4 else ''})" if batch_keys else ""
         )
-        raise FloatingPointError(
+        raise DivergedError(
             f"the training loss is {float(loss)} at step {step}{where}: non-finite data, or a learning rate too high "
             "for this model. Nothing was updated and the last checkpoint is intact; check the data "
             "(`motvla data inspect`), lower the learning rate, and resume with --ckpt_path last."
@@ -94,7 +96,7 @@ def check_finite_grads(
             bad = ["(in another process's shard)"]
     if not bad:
         return
-    raise FloatingPointError(
+    raise DivergedError(
         f"the gradients of {len(bad)} parameter(s) hold NaN or inf at step {step}{_sample_list(batch_keys)}, "
         f"first {bad[:5]}{' ...' if len(bad) > 5 else ''} (the loss was finite): an overflow in the backward "
         "pass, non-finite data, or a learning rate too high for this model. The optimiser did not step and the "

@@ -37,6 +37,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from motvla.core.errors import ConfigError, MissingPathError
+
 STRATEGIES = ("ddp", "deepspeed_zero2", "deepspeed_zero3", "deepspeed_zero3_offload", "fsdp2")
 GiB = 1024**3
 
@@ -75,7 +77,7 @@ def parse_bytes(text: str) -> int:
     """``80GB``, ``80GiB``, ``141g``, ``24000MB`` -> bytes (GB read as GiB: what nvidia-smi reports)."""
     m = re.fullmatch(r"\s*([0-9.]+)\s*([kmgt]?)(i?b)?\s*", str(text).lower())
     if not m:
-        raise ValueError(f"--gpu-memory {text!r}: give a size such as 80GB or 141GiB")
+        raise ConfigError(f"--gpu-memory {text!r}: give a size such as 80GB or 141GiB")
     return int(float(m.group(1)) * 1024 ** "_kmgt".index(m.group(2) or "_"))
 
 
@@ -85,7 +87,9 @@ def load_stage(configs: list[str]) -> dict[str, Any]:
     import yaml
 
     if not configs:
-        raise ValueError("give the stage file: motvla plan --config stages/de_sft.yaml [--config <strategy>]")
+        raise ConfigError(
+            "give the stage file: motvla plan --config stages/de_sft.yaml [--config <strategy>]"
+        )
     merged: dict[str, Any] = {}
 
     def merge(a: dict, b: dict) -> dict:
@@ -96,7 +100,7 @@ def load_stage(configs: list[str]) -> dict[str, Any]:
     for c in configs:
         p = Path(c)
         if not p.is_file():
-            raise FileNotFoundError(f"no config file at {p}")
+            raise MissingPathError(f"no config file at {p}")
         merge(merged, yaml.safe_load(p.read_text()) or {})
     return merged
 
@@ -178,7 +182,7 @@ def count_stage1(model_args: dict[str, Any]) -> ModelCount:
 
     hp = {"preset": "debug", "variant": "expert", "lora_rank": 0, "lora_alpha": 16, **model_args}
     if any(hp.get(k) for k in ("generalist_dir", "bagel_dir", "init_dir")):
-        raise ValueError(
+        raise ConfigError(
             "motvla plan builds presets on the meta device; for a model directory, plan with the preset of the same "
             "shapes: --preset 7b (Qwen2.5-7B / BAGEL-7B-MoT), 0.5b (Qwen2.5-0.5B)"
         )
@@ -244,7 +248,7 @@ def per_gpu(m: ModelCount, strategy: str, n: int, precision: str, batch: int, se
         return PerGPU(2 * largest_layer * w, T * w // n, 0, act, act_ckpt)
     if strategy == "fsdp2":
         return PerGPU(P * w // n, T * w // n, T * 8 // n, act, act_ckpt)
-    raise ValueError(f"unknown strategy {strategy!r}; one of {', '.join(STRATEGIES)}")
+    raise ConfigError(f"unknown strategy {strategy!r}; one of {', '.join(STRATEGIES)}")
 
 
 def _with_preset(args: dict[str, Any], preset: str | None) -> dict[str, Any]:
@@ -277,7 +281,7 @@ def stage2_backbone(args: dict[str, Any], preset: str | None) -> ModelCount | No
         return count_stage1(
             {k: v for k, v in hp.items() if k in ("preset", "model_overrides", "variant", "trainable")}
         )
-    raise ValueError(
+    raise ConfigError(
         f"stage 2's h^DE width comes from its stage-1 backbone ({ckpt}), which is not there yet; plan with the "
         "backbone's preset: --preset 7b (MoTVLA-14B), 0.5b or debug"
     )
@@ -294,9 +298,9 @@ def plan(
     """The plan of the stage in ``configs`` on ``nodes`` x ``gpus``: printed as a table with a verdict per
     strategy, or as one JSON object ``{strategy: {params, grads, optimizer, activations, total}}`` in bytes."""
     if gpus < 1 or nodes < 1:
-        raise ValueError(f"--gpus and --nodes must be >= 1, got {gpus} and {nodes}")
+        raise ConfigError(f"--gpus and --nodes must be >= 1, got {gpus} and {nodes}")
     if gpus > MAX_GPUS_PER_NODE or gpus * nodes > MAX_GPUS:
-        raise ValueError(
+        raise ConfigError(
             f"--gpus {gpus} x --nodes {nodes}: more than {MAX_GPUS_PER_NODE} GPUs per node or {MAX_GPUS:,} in all is "
             "not a cluster a stage runs on (a typo?); --gpus is GPUs per node, --nodes the number of nodes"
         )
@@ -320,7 +324,7 @@ def plan(
             f"{dims['image_size']} px ({dims['source']}), h^DE {dims['hde']} ({dims['hde_dim']}-wide)"
         )
     else:
-        raise ValueError(
+        raise ConfigError(
             f"motvla plan covers the stages (motvla.train.de_sft.DomainExpertSFT, motvla.train.ae_dp."
             f"ActionExpertDP); {configs[0]} is {kind!r}"
         )
@@ -400,7 +404,7 @@ def named_strategy(strategy: Any, configs: list[str]) -> str | None:
             return _deepspeed_kind(init)
     else:
         name = repr(strategy)
-    raise ValueError(
+    raise ConfigError(
         f"the configs ({', '.join(configs)}) name the strategy {name}, which motvla plan cannot count; it plans "
         f"{', '.join(STRATEGIES)}: use one of configs/strategy/*.yaml"
     )
@@ -414,7 +418,7 @@ def _deepspeed_kind(init: dict[str, Any]) -> str:
         try:
             cfg = json.loads(Path(deepspeed_config_path(cfg)).read_text())
         except (OSError, json.JSONDecodeError) as e:
-            raise ValueError(f"cannot read the DeepSpeed config {cfg} of trainer.strategy ({e})") from e
+            raise ConfigError(f"cannot read the DeepSpeed config {cfg} of trainer.strategy ({e})") from e
     zero = (cfg or {}).get("zero_optimization") or {}
     stage = zero.get("stage", init.get("stage", 2))
     if stage == 3:
@@ -425,7 +429,7 @@ def _deepspeed_kind(init: dict[str, Any]) -> str:
         )
     if stage in (1, 2):
         return "deepspeed_zero2"
-    raise ValueError(
+    raise ConfigError(
         f"trainer.strategy's DeepSpeed ZeRO stage is {stage!r}; motvla plan counts stages 2 and 3"
     )
 

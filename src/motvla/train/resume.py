@@ -23,6 +23,8 @@ import warnings
 from collections.abc import Iterable
 from typing import Any
 
+from motvla.core.errors import CheckpointError
+
 STAGE_FILES = {"de_sft": "stages/de_sft.yaml", "ae_dp": "stages/ae_dp.yaml"}
 _MISSING = "<unset>"
 # Both stages' optimiser and schedule arguments (each stage adds its own training-only ones).
@@ -82,7 +84,7 @@ def check_stage(checkpoint: dict[str, Any], stage: str) -> None:
     """Raises if the checkpoint was written by the other stage (naming it and the file that resumes it)."""
     theirs = (checkpoint.get("motvla") or {}).get("stage")
     if theirs is not None and theirs != stage:
-        raise ValueError(
+        raise CheckpointError(
             f"this is a {theirs} checkpoint (`motvla fit --config {STAGE_FILES.get(theirs, theirs)}`), but the run "
             f"is the {stage} stage ({STAGE_FILES.get(stage, stage)}); resume it with its own stage file, or, to "
             "start stage 2 from a stage-1 checkpoint, set model.backbone_ckpt instead of --ckpt_path."
@@ -116,7 +118,7 @@ def check_resume(
     refused = [d for d in diffs if d[0] not in allowed]
     applied = [d for d in diffs if d[0] in allowed]
     if refused:
-        raise ValueError(
+        raise CheckpointError(
             f"resuming continues the run the checkpoint was written by, with its model arguments, but {len(refused)} "
             f"differ: {_listed(refused, 'model')}. Put them back (the run's config.yaml beside its logs has them), "
             "or start a new run without --ckpt_path to train with the new ones."
@@ -154,13 +156,13 @@ def check_same_policy(meta: dict[str, Any], ours: dict[str, Any]) -> None:
     (``meta``: the checkpoint's ``motvla`` section, ``ours``: this run's)."""
     for key in ("action_expert", "normalization", "state_keys"):
         if meta[key] != ours.get(key):
-            raise ValueError(
+            raise CheckpointError(
                 f"the checkpoint's {key} differs from this run's: checkpoint {_short(meta[key])} vs run "
                 f"{_short(ours.get(key))}. Resume with the same data and expert options."
             )
     theirs, ours = (meta.get("backbone") or {}), (ours.get("backbone") or {})
     if theirs.get("trained_hash") != ours.get("trained_hash"):
-        raise ValueError(
+        raise CheckpointError(
             f"the checkpoint was trained on another stage-1 backbone ({theirs.get('path')}, hash "
             f"{str(theirs.get('trained_hash'))[:12]}) than this run uses ({ours.get('path')}, hash "
             f"{str(ours.get('trained_hash'))[:12]}); use the same backbone_ckpt / feature cache."

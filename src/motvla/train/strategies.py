@@ -25,6 +25,8 @@ import torch
 from lightning.pytorch.strategies import DeepSpeedStrategy as _LightningDeepSpeed
 from lightning.pytorch.strategies import ModelParallelStrategy
 
+from motvla.core.errors import MissingPathError
+
 
 def _on_cpu() -> bool:
     return not torch.cuda.is_available()
@@ -246,7 +248,7 @@ def deepspeed_config_path(path: str | os.PathLike) -> str:
     repo = Path(__file__).resolve().parents[3] / p
     if repo.is_file():
         return str(repo)
-    raise FileNotFoundError(
+    raise MissingPathError(
         f"no DeepSpeed config at {p} (nor at {repo}); pass the path of a JSON file such as configs/deepspeed/zero3.json"
     )
 

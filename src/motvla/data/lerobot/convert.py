@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from motvla.core.errors import ConfigError
 from motvla.core.files import replace_dir, write_json_atomic
 from motvla.data.lerobot.media import SOURCE_STAMP, LeRobotDatasetError
 from motvla.data.lerobot.reading import LeRobotDataset
@@ -26,7 +27,7 @@ def refuse_overlap(src: Path, out: Path, src_name: str) -> None:
     s, o = src.resolve(), out.resolve()
     if o == s or o.is_relative_to(s) or s.is_relative_to(o):
         rel = "is" if o == s else "is inside" if o.is_relative_to(s) else "contains"
-        raise ValueError(
+        raise ConfigError(
             f"--out {out} {rel} the input {src_name} {src}; writing there would replace or mix into the "
             "input: pass an --out outside it"
         )
@@ -108,32 +109,32 @@ def convert(
     rewritten); after an in-place edit of the dataset, or with other settings, ``out`` is rebuilt.
     """
     if isinstance(vqa_stride, bool) or not isinstance(vqa_stride, int) or vqa_stride < 1:
-        raise ValueError(
+        raise ConfigError(
             f"--vqa_stride must be an integer >= 1 (one robot VQA sample every N frames), got {vqa_stride}"
         )
     if image_size is not None and image_size < 1:
-        raise ValueError(
+        raise ConfigError(
             f"--image_size must be >= 1 (or left out to keep the frames' size), got {image_size}"
         )
     if val_episodes is not None and val_episodes < 0:
-        raise ValueError(f"--val_episodes must be >= 0, got {val_episodes}")
+        raise ConfigError(f"--val_episodes must be >= 0, got {val_episodes}")
     ds = LeRobotDataset(repo_dir)
     out = Path(out)
     refuse_overlap(ds.root, out, "dataset")
     cam = camera or (ds.cameras[0] if ds.cameras else None)
     if cam is None:
-        raise ValueError(
+        raise LeRobotDatasetError(
             f"{repo_dir} has no camera feature (features: {sorted(ds.features)}); motvla needs frames"
         )
     if cam not in ds.cameras:
-        raise ValueError(f"--camera {cam!r} is not one of the dataset's cameras {ds.cameras}")
+        raise ConfigError(f"--camera {cam!r} is not one of the dataset's cameras {ds.cameras}")
     for k in (state_key, action_key, env_state_key):
         if k is not None and k not in ds.features:
-            raise ValueError(f"{k!r} is not a feature of {repo_dir}; its features: {sorted(ds.features)}")
+            raise ConfigError(f"{k!r} is not a feature of {repo_dir}; its features: {sorted(ds.features)}")
     n = len(ds)
     n_val = val_episodes if val_episodes is not None else max(1, round(0.1 * n)) if n > 1 else 0
     if not 0 <= n_val < n:
-        raise ValueError(f"--val_episodes {n_val} leaves no training episodes of {n}")
+        raise ConfigError(f"--val_episodes {n_val} leaves no training episodes of {n}")
     settings = {"camera": cam, "state_key": state_key, "action_key": action_key, "env_state_key": env_state_key,
                 "image_size": image_size, "val_episodes": n_val, "vqa_stride": vqa_stride}  # fmt: skip
     files = source_stamp(ds.root)

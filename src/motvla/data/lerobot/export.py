@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from motvla.core.errors import ConfigError, DataError
 from motvla.core.files import replace_dir, write_json_atomic
 from motvla.data.lerobot.convert import refuse_overlap
 from motvla.data.lerobot.media import INDEX_COLUMNS, encode_png, encode_video, require_extra
@@ -44,14 +45,14 @@ def export(
     pa, pq, _ = require_extra()
     out = Path(out)
     if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not math.isfinite(fps) or fps <= 0:
-        raise ValueError(f"--fps must be the frame rate of the episodes (a number > 0), got {fps}")
+        raise ConfigError(f"--fps must be the frame rate of the episodes (a number > 0), got {fps}")
     refuse_overlap(Path(ep_dir), out, "episode shard set")
     cam = "observation.images.base"
 
     def build(out: Path) -> None:
         eps = list(read_episodes(ep_dir))
         if not eps:
-            raise ValueError(f"{ep_dir} holds no episodes")
+            raise DataError(f"{ep_dir} holds no episodes")
         tasks: dict[str, int] = {}
         subtasks: dict[str, int] = {}
         data_cols: dict[str, list] = {

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from motvla.core.errors import DataError
+from motvla.core.errors import DataError, MissingExtraError, MissingPathError
 
 log = logging.getLogger("motvla.data.lerobot")
 
@@ -45,7 +45,7 @@ def require_extra():
         import pyarrow
         import pyarrow.parquet
     except ImportError as e:
-        raise ImportError(
+        raise MissingExtraError(
             f"LeRobot datasets need the lerobot extra: pip install -e '.[lerobot]' ({e})"
         ) from e
     return pyarrow, pyarrow.parquet, av
@@ -157,9 +157,9 @@ def decode_video(path: Path, times: np.ndarray, fps: float, where: str | None = 
     episode in errors)."""
     _, _, av = require_extra()
     if not Path(path).is_file():
-        raise FileNotFoundError(f"the video {path} is missing")
+        raise MissingPathError(f"the video {path} is missing")
     if not (math.isfinite(fps) and fps > 0):
-        raise ValueError(f"decode_video needs fps > 0, got {fps}")
+        raise LeRobotDatasetError(f"decode_video needs fps > 0, got {fps}")
     times = np.asarray(times, np.float64)
     where = where or str(path)
     half = 0.5 / fps
@@ -227,7 +227,7 @@ def encode_video(frames: np.ndarray, path: Path, fps: float, vcodec: str = "libs
     path.parent.mkdir(parents=True, exist_ok=True)
     H, W = frames.shape[1:3]
     if H % 2 or W % 2:
-        raise ValueError(f"yuv420p video needs even frame sides, got {W}x{H}")
+        raise DataError(f"yuv420p video needs even frame sides, got {W}x{H}")
     with av.open(str(path), "w") as container:
         stream = container.add_stream(vcodec, rate=Fraction(fps).limit_denominator(1000),
                                       options={"g": "2", "crf": "30"} if "av1" in vcodec else {"g": "2"})  # fmt: skip

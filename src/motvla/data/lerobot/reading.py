@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from motvla.core.errors import ConfigError, MissingPathError
 from motvla.data.lerobot.media import (
     PATH_FIELDS,
     SUPPORTED_VERSIONS,
@@ -52,7 +53,7 @@ class LeRobotDataset:
         self.root = Path(root)
         info_path = self.root / "meta" / "info.json"
         if not info_path.is_file():
-            raise FileNotFoundError(
+            raise MissingPathError(
                 f"{self.root} is not a LeRobot dataset: it has no meta/info.json (pass the dataset's root directory, "
                 "the one with meta/, data/ and videos/)"
             )
@@ -65,7 +66,7 @@ class LeRobotDataset:
         where = str(info_path)
         self.version = str(need(self.info, "codebase_version", where))
         if self.version not in SUPPORTED_VERSIONS:
-            raise ValueError(
+            raise LeRobotDatasetError(
                 f"{self.root} is a LeRobot {self.version} dataset; this reader knows {SUPPORTED_VERSIONS} (convert it "
                 "with LeRobot's own converter first)"
             )
@@ -108,7 +109,7 @@ class LeRobotDataset:
         path = self.root / "meta" / f"{what}.parquet"
         if not path.is_file():
             alt = f" or meta/{what}.jsonl" if self.version == "v2.1" else ""
-            raise FileNotFoundError(
+            raise MissingPathError(
                 f"{self.root} has no meta/{what}.parquet{alt}: the dataset is incomplete (re-download it)"
             )
         try:
@@ -122,7 +123,7 @@ class LeRobotDataset:
         idx = t.column(f"{name}_index").to_pylist()
         text_cols = [c for c in t.column_names if c != f"{name}_index"]
         if len(text_cols) != 1:
-            raise ValueError(
+            raise LeRobotDatasetError(
                 f"meta/{what}.parquet has columns {t.column_names}; expected {name}_index and the text"
             )
         return dict(zip((int(i) for i in idx), t.column(text_cols[0]).to_pylist(), strict=True))
@@ -133,7 +134,7 @@ class LeRobotDataset:
         if self.version == "v2.1":
             path = self.root / "meta" / "episodes.jsonl"
             if not path.is_file():
-                raise FileNotFoundError(
+                raise MissingPathError(
                     f"{self.root} has no meta/episodes.jsonl: the dataset is incomplete (re-download it)"
                 )
             rows = list(read_jsonl(path))
@@ -146,7 +147,7 @@ class LeRobotDataset:
                     raise LeRobotDatasetError(f"{f} cannot be read as parquet ({e}); re-download it") from e
                 rows.extend((r, f"{f} row {i}") for i, r in enumerate(t.to_pylist()))
         if not rows:
-            raise ValueError(f"{self.root}/meta/episodes holds no episode metadata")
+            raise LeRobotDatasetError(f"{self.root}/meta/episodes holds no episode metadata")
         seen: dict[int, str] = {}
         self._where: dict[int, str] = {}
         for r, where in rows:
@@ -205,7 +206,7 @@ class LeRobotDataset:
         e_idx = int(ep["episode_index"])
         path = self._data_path(ep)
         if not path.is_file():
-            raise FileNotFoundError(f"episode {e_idx}'s data file {path} is missing")
+            raise MissingPathError(f"episode {e_idx}'s data file {path} is missing")
         try:
             table = pq.read_table(path)
         except pa.ArrowException as e:
@@ -227,7 +228,9 @@ class LeRobotDataset:
             table = table.filter(pc.equal(table.column("episode_index"), e_idx))
         n = table.num_rows
         if n != int(ep["length"]):
-            raise ValueError(f"episode {e_idx} has {n} rows in {path}, its metadata says {ep['length']}")
+            raise LeRobotDatasetError(
+                f"episode {e_idx} has {n} rows in {path}, its metadata says {ep['length']}"
+            )
         where = f"{path}: episode {e_idx}"
         check_frame_indices(table.column("frame_index").to_numpy(zero_copy_only=False), where)
         ts = table.column("timestamp").to_numpy(zero_copy_only=False).astype(np.float64)
@@ -257,7 +260,7 @@ class LeRobotDataset:
             if key in images:
                 continue
             if self.features.get(key, {}).get("dtype") != "video":
-                raise ValueError(f"{key!r} is not a camera of this dataset; its cameras: {self.cameras}")
+                raise ConfigError(f"{key!r} is not a camera of this dataset; its cameras: {self.cameras}")
             start = float(ep.get(f"videos/{key}/from_timestamp") or 0.0)
             end = ep.get(f"videos/{key}/to_timestamp")
             if end is not None and abs(float(end) - start - n / self.fps) > 1.0 / self.fps:

@@ -25,6 +25,8 @@ from typing import Any
 import lightning as L
 import torch
 
+from motvla.core.errors import MissingExtraError
+
 _PR_SET_PDEATHSIG = 1
 _patch_lock = threading.Lock()
 
@@ -93,7 +95,7 @@ class CaptionScorer:
             from pycocoevalcap.cider.cider import Cider
             from pycocoevalcap.tokenizer.ptbtokenizer import PTBTokenizer
         except ImportError as e:
-            raise ImportError(
+            raise MissingExtraError(
                 f"reasoning metrics need pycocoevalcap: pip install -e '.[metrics]' ({e})"
             ) from e
         self.tokenizer = PTBTokenizer()

@@ -21,6 +21,7 @@ from typing import Any
 import lightning as L
 import numpy as np
 
+from motvla.core.errors import ConfigError
 from motvla.sim.demos import EVAL_SEED_START
 from motvla.sim.rollout import eval_seeds
 
@@ -71,7 +72,7 @@ class RolloutEvaluation(L.Callback):
         self.video_fps = video_fps
         self.progress = progress
         if tag is not None and (not tag or not tag.replace("_", "").replace("-", "").isalnum()):
-            raise ValueError(
+            raise ConfigError(
                 f"tag must be letters, digits, '-' or '_' (it names metrics and files), got {tag!r}"
             )
         self.tag = tag
