@@ -175,6 +175,17 @@ def test_video_path_and_v21_templates_are_restricted(made, tmp_path):
         ValueError, match=r"video_path .* attribute access in the field \{video_key\.__init__"
     ):
         LeRobotDataset(ds).episode(0)
+    # a video placed outside the dataset (which the old reader decoded) is not reached
+    outside = tmp_path / "outside" / "observation.images.base" / "chunk-000"
+    outside.mkdir(parents=True)
+    shutil.copy(next((ds / "videos").rglob("*.mp4")), outside / "file-000.mp4")
+    for template, message in (
+        ("../outside/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4", r"leads out of the dataset's root"),
+        (str(tmp_path / "outside") + "/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4", r"gives the absolute path"),
+    ):  # fmt: skip
+        _edit_info(ds, video_path=template)
+        with pytest.raises(ValueError, match=r"video_path .*" + message):
+            LeRobotDataset(ds).episode(0)
     write_v21_dataset(
         tmp_path / "towel", n=1, T=4
     )  # v2.1 fills {episode_chunk}, {episode_index}: v3.0's {chunk_index} is unknown
