@@ -203,7 +203,7 @@ def single_process(tmp_path_factory):
 
 @pytest.mark.distributed
 @pytest.mark.parametrize("strategy", STRATEGIES)
-def test_two_processes_train_like_one_on_the_same_global_batch(strategy, single_process, tmp_path):
+def test_two_processes_train_like_one_on_the_same_global_batch(strategy, single_process, tmp_path_factory):
     """6 steps on the same 6 global batches of 8 (2 x 4 on two processes), fp32: the held-out loss afterwards.
 
     Measured: 9.5465 on one process, 9.5489 under every strategy (the four agree to 1e-6). They differ from
@@ -215,10 +215,35 @@ def test_two_processes_train_like_one_on_the_same_global_batch(strategy, single_
         pytest.importorskip(
             "deepspeed", reason="the deepspeed extra (scripts/setup.sh installs it by default)"
         )
-    got = _fixed_batch_fit(strategy, 2, tmp_path)
+    got = _fixed_on_2(tmp_path_factory, strategy)
     want = single_process["held_out_loss"]
     assert abs(got["held_out_loss"] - want) / want < 0.005, (strategy, got["held_out_loss"], want)
     assert got["train_losses"][-1] < got["train_losses"][0]
+
+
+def _fixed_on_2(tmp_path_factory, strategy: str) -> dict:
+    """:func:`_fixed_batch_fit` on 2 processes under ``strategy``, run once per test run (ZeRO-3's is read by two
+    tests)."""
+    d = build_once(tmp_path_factory, f"fixed-{strategy}", lambda d: _fixed_batch_fit(strategy, 2, d))
+    return json.loads((d / f"{strategy}.json").read_text())
+
+
+@pytest.mark.distributed
+def test_zero3_with_optimizer_offload_starts_and_trains_as_zero3(tmp_path_factory):
+    """configs/strategy/deepspeed_zero3_offload.yaml (parameters and optimizer state offloaded to the CPU): the
+    stages hand DeepSpeed its own CPU Adam there (a torch optimizer is refused by DeepSpeed's engine for an
+    offloaded optimizer, so this fragment could not start before #35), and the 6 fixed batches on 2 processes give
+    ZeRO-3's training and held-out losses. CPU Adam computes the AdamW update in its own fused C++ loop: the
+    losses may differ in rounding only; 1e-4 relative is 100x what fp32 rounding over 6 steps makes and still
+    fails an update that differs in kind (no weight decay: 4e-4 on the held-out loss here; one step fewer:
+    3%)."""
+    pytest.importorskip("deepspeed", reason="the deepspeed extra (scripts/setup.sh installs it by default)")
+    got = _fixed_on_2(tmp_path_factory, "deepspeed_zero3_offload")
+    want = _fixed_on_2(tmp_path_factory, "deepspeed_zero3")
+    assert got["optimizer"] == "DeepSpeedCPUAdam" and want["optimizer"] == "AdamW", (got, want)
+    for a, b in zip(got["train_losses"], want["train_losses"], strict=True):
+        assert abs(a - b) <= 1e-4 * abs(b), (got["train_losses"], want["train_losses"])
+    assert abs(got["held_out_loss"] - want["held_out_loss"]) <= 1e-4 * want["held_out_loss"], (got, want)
 
 
 def _cut_and_resume(d: Path, strategy: str, stage: str, stage1: Path, features: Path, rollout: bool) -> None:

@@ -168,7 +168,7 @@ def test_flex_block_mask_matches_dense_sdpa():
     dense = torch.nn.functional.scaled_dot_product_attention(
         q, k, v, attn_mask=dense_mask(lay), enable_gqa=True
     )
-    flex = flex_attention(q, k, v, block_mask=block_mask(lay), enable_gqa=True)
+    flex = flex_attention(q, k, v, block_mask=block_mask(lay).block_mask, enable_gqa=True)
     assert torch.allclose(dense, flex, atol=1e-5)
     # the mask_mod itself is the single source: evaluating it gives the dense mask
     mod = segment_mask_mod(lay)

@@ -84,5 +84,8 @@ if __name__ == "__main__":
     with torch.no_grad():
         batch = {k: v.to(module.device) if torch.is_tensor(v) else v for k, v in dm.held_out.items()}
         loss, _ = module._fast_loss(batch)
+    opt = trainer.optimizers[0]
+    inner = getattr(opt, "optimizer", opt)  # DeepSpeed wraps the stage's optimizer in its ZeRO optimizer
     if trainer.is_global_zero:
-        Path(out).write_text(json.dumps({"held_out_loss": float(loss), "train_losses": rec.losses}))
+        record = {"held_out_loss": float(loss), "train_losses": rec.losses, "optimizer": type(inner).__name__}
+        Path(out).write_text(json.dumps(record))

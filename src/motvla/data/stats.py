@@ -160,3 +160,35 @@ class Normalizer:
     def unnormalize(self, y: np.ndarray, what: str = "array") -> np.ndarray:
         self._check(y, what)
         return ((y + 1) / 2 * self.scale + self.lo).astype(np.float32)
+
+
+def manifest_dirs(spec: str) -> list[str]:
+    """The shard-set directories of a source (a directory, or the directories of its shards' paths)."""
+    if os.path.isdir(spec):
+        return [spec]
+    dirs = sorted({os.path.dirname(u) for u in shard_urls(spec)})
+    return [d for d in dirs if os.path.isfile(os.path.join(d, "manifest.json"))]
+
+
+def merged_state_stats(dirs: list[str]) -> dict[str, list[float]] | None:
+    """Per-dimension min / max of the robot state over the shard sets in ``dirs`` whose manifests record them
+    (robot VQA manifests carry their episodes' ``state_stats``), merged; None if none does. Non-finite ones are
+    refused, naming the manifest; sets of different widths (two robots) too."""
+    found = []
+    for d in dirs:
+        st = load_manifest(d).get("state_stats")
+        if st is not None:
+            check_finite_stats(st, f"{d}/manifest.json state_stats")
+            found.append((d, st))
+    if not found:
+        return None
+    dims = {len(st["min"]) for _, st in found}
+    if len(dims) > 1:
+        raise DataError(
+            "the training sources' robot states have different widths "
+            f"{ {d: len(st['min']) for d, st in found} }; stage 1 reads one state layout (one robot)."
+        )
+    return {
+        "min": np.min([st["min"] for _, st in found], 0).tolist(),
+        "max": np.max([st["max"] for _, st in found], 0).tolist(),
+    }

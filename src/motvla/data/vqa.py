@@ -25,7 +25,7 @@ from typing import Any, Literal
 import lightning as L
 import numpy as np
 
-from motvla.core.errors import ConfigError, DataError
+from motvla.core.errors import ConfigError
 from motvla.data.formats import BadSample, VQASample
 from motvla.data.pipeline import (
     PAD_KEY,
@@ -38,14 +38,16 @@ from motvla.data.pipeline import (
     trainer_epoch,
 )
 from motvla.data.shards import load_manifest, shard_counts, shard_urls
+from motvla.data.stats import manifest_dirs, merged_state_stats
 from motvla.data.vqa_batch import (  # noqa: F401 - IGNORE, batch_layout, collate_vqa: the batch API
     IGNORE,
     Collate,
+    auto_buckets,
     batch_layout,
     collate_vqa,
     unpack_batch,
 )
-from motvla.model.config import MoTVLAConfig, PromptFormat
+from motvla.model.config import MoTVLAConfig, PromptFormat, compiles_attention
 from motvla.model.prompting import IMAGE_PLACEHOLDER, EncodedPrompt, PromptEncoder, load_tokenizer
 from motvla.model.vision import resize_image
 
@@ -212,16 +214,6 @@ class VQAEncoder:
         }
 
 
-def _manifest_dirs(spec: str) -> list[str]:
-    """The shard-set directories of a source (a directory, or the directories of its shards' paths)."""
-    import os
-
-    if os.path.isdir(spec):
-        return [spec]
-    dirs = sorted({os.path.dirname(u) for u in shard_urls(spec)})
-    return [d for d in dirs if os.path.isfile(os.path.join(d, "manifest.json"))]
-
-
 STANDALONE = {
     "image_size": 32,
     "num_image_tokens": 16,
@@ -283,6 +275,7 @@ class VQADataModule(L.LightningDataModule):
         state_dim: int | None = None,
         prompt_format: PromptFormat | None = None,
         answer_mode: Literal["sample", "slow"] = "sample",
+        length_buckets: list[int] | Literal["auto"] | None = "auto",
     ) -> None:
         """
         Args:
@@ -317,11 +310,21 @@ class VQADataModule(L.LightningDataModule):
                 directory, ``chatml`` for presets); stage 1 refuses a mismatch.
             answer_mode: ``sample``: each sample's own mode (``fast``: decoded by the queries, ``slow``: dialogue);
                 ``slow``: every answer as generalist dialogue, next-token targets (stage 0).
+            length_buckets: pad each batch to the first of these lengths that holds its longest row, so that a
+                compiled attention kernel meets a few lengths, not one per batch; ``auto``: powers of two from 64 to
+                ``max_tokens`` where the model compiles its attention (flex on a GPU, or ``compile_attention``),
+                else none; ``null``: none (each batch padded to its longest row).
         """
         super().__init__()
         self.save_hyperparameters()
         if samples_per_epoch is None and resample:
             raise ConfigError("samples_per_epoch=None (one pass over the shards) needs resample=False")
+        if isinstance(length_buckets, list) and not all(
+            isinstance(e, int) and e >= 1 for e in length_buckets
+        ):
+            raise ConfigError(
+                f"length_buckets must be lengths >= 1 (tokens), 'auto' or null; got {length_buckets}"
+            )
         self.train_sources = list(train)
         self.val_sources = list(val or [])
         self.tokenizer = None
@@ -355,6 +358,7 @@ class VQADataModule(L.LightningDataModule):
                     f"it from the model) or set it to {v!r}."
                 )
         self.model_settings = theirs
+        self.compiled_attention = compiles_attention(config, self._device_type())
         if self.tokenizer is not None:
             self._build_encoder()
 
@@ -378,35 +382,28 @@ class VQADataModule(L.LightningDataModule):
         0 never trains on."""
         found = []
         for src in [*self.train_sources, *(self.val_sources if held_out else [])]:
-            if any("episodes" in load_manifest(d) for d in _manifest_dirs(src.shards)):
+            if any("episodes" in load_manifest(d) for d in manifest_dirs(src.shards)):
                 found.append(str(src.shards))
         return found
 
     def state_stats(self) -> dict[str, list[float]] | None:
         """Per-dimension min / max of the robot state over the training sources that record them (robot VQA
-        manifests carry their episodes' ``state_stats``), merged; None if none does. Non-finite ones are refused,
-        naming the manifest."""
-        from motvla.model.state import check_finite_stats
+        manifests carry their episodes' ``state_stats``), merged; None if none does
+        (:func:`motvla.data.stats.merged_state_stats`)."""
+        return merged_state_stats([d for src in self.train_sources for d in manifest_dirs(src.shards)])
 
-        found = []
-        for src in self.train_sources:
-            for d in _manifest_dirs(src.shards):
-                st = load_manifest(d).get("state_stats")
-                if st is not None:
-                    check_finite_stats(st, f"{d}/manifest.json state_stats")
-                    found.append((d, st))
-        if not found:
-            return None
-        dims = {len(st["min"]) for _, st in found}
-        if len(dims) > 1:
-            raise DataError(
-                "the training sources' robot states have different widths "
-                f"{ {d: len(st['min']) for d, st in found} }; stage 1 reads one state layout (one robot)."
+    def buckets(self) -> list[int] | None:
+        """The batches' padded lengths (``length_buckets`` resolved), or None: each batch its longest row."""
+        b = self.hparams.length_buckets
+        if b == "auto":
+            return (
+                auto_buckets(self.hparams.max_tokens) if getattr(self, "compiled_attention", False) else None
             )
-        return {
-            "min": np.min([st["min"] for _, st in found], 0).tolist(),
-            "max": np.max([st["max"] for _, st in found], 0).tolist(),
-        }
+        return sorted(b) if b else None
+
+    def _device_type(self) -> str:
+        t = getattr(self, "trainer", None)
+        return t.strategy.root_device.type if t is not None else "cpu"
 
     def _rank(self) -> tuple[int, int]:
         t = getattr(self, "trainer", None)
@@ -464,7 +461,7 @@ class VQADataModule(L.LightningDataModule):
             dataset,
             batch_size=batch_size,
             num_workers=nw,
-            collate_fn=Collate(self.encoder.prompts.pad_id),
+            collate_fn=Collate(self.encoder.prompts.pad_id, self.buckets()),
             finalize=unpack_batch,
             epoch=trainer_epoch(self),
             persistent_workers=False,

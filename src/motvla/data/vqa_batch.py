@@ -4,6 +4,7 @@ the pipe), :func:`unpack_batch` in the main process."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -16,8 +17,31 @@ IGNORE = -100
 """The target of positions that carry no loss."""
 
 
-def pack_batch(samples: list[dict[str, Any]], pad_id: int) -> dict[str, Any]:
-    """The worker's half of :func:`collate_vqa`: the batch in few bytes, to cross the worker's pipe.
+def bucket_length(longest: int, buckets: Sequence[int] | None) -> int:
+    """The padded length of a batch whose longest row is ``longest``: the first bucket edge that holds it (the
+    edges ascending), so that a compiled attention kernel sees a few sequence lengths and not one per batch; the
+    longest row itself without buckets or past the last edge."""
+    for edge in buckets or ():
+        if edge >= longest:
+            return edge
+    return longest
+
+
+def auto_buckets(max_tokens: int, smallest: int = 64) -> list[int]:
+    """Powers of two from ``smallest`` up to ``max_tokens`` (which is the last edge): at most
+    ``log2(max_tokens / smallest) + 1`` lengths, a row padded by less than 2x."""
+    edges, e = [], smallest
+    while e < max_tokens:
+        edges.append(e)
+        e *= 2
+    return [*edges, max_tokens]
+
+
+def pack_batch(
+    samples: list[dict[str, Any]], pad_id: int, buckets: Sequence[int] | None = None
+) -> dict[str, Any]:
+    """The worker's half of :func:`collate_vqa`: the batch in few bytes, to cross the worker's pipe. ``buckets``:
+    pad the rows to the first of these lengths that holds the longest (:func:`bucket_length`).
 
     Token ids, segments and RoPE positions as int32 (positions are carried: a prompt format may give an image
     one position), images as (N, 3, S, S) uint8, and the row and label lengths in place of ``valid`` and
@@ -28,7 +52,7 @@ def pack_batch(samples: list[dict[str, Any]], pad_id: int) -> dict[str, Any]:
     fast = [s["mode"] == "fast" for s in samples]
     n_labels = [0 if f else len(s["answer_ids"]) for s, f in zip(samples, fast, strict=True)]
     lens = [len(s["enc"].ids) + n for s, n in zip(samples, n_labels, strict=True)]
-    T = max(lens)
+    T = bucket_length(max(lens), buckets)
     # Each row is [padding, prompt, answer (slow samples: labels, in the prompt's last segment, causal)]:
     # the rows' pieces, joined by one concatenate per array.
     pad = np.full(T, pad_id, dtype=np.int32)
@@ -125,7 +149,9 @@ def unpack_batch(packed: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def collate_vqa(samples: list[dict[str, Any]], pad_id: int) -> dict[str, Any]:
+def collate_vqa(
+    samples: list[dict[str, Any]], pad_id: int, buckets: Sequence[int] | None = None
+) -> dict[str, Any]:
     """Collates :class:`VQAEncoder` examples into a batch of numpy arrays (``Loader`` makes them tensors).
 
     Rows are left-padded. A fast sample's row is its prompt, its answer + EOS the query targets; a slow
@@ -133,7 +159,7 @@ def collate_vqa(samples: list[dict[str, Any]], pad_id: int) -> dict[str, Any]:
     segment, causal). The data module runs the two halves of this in the worker and in the main
     process (:func:`pack_batch`, :func:`unpack_batch`); the batch is the same.
     """
-    return unpack_batch(pack_batch(samples, pad_id))
+    return unpack_batch(pack_batch(samples, pad_id, buckets))
 
 
 def batch_layout(batch: dict[str, Any]) -> TokenLayout:
@@ -144,8 +170,8 @@ def batch_layout(batch: dict[str, Any]) -> TokenLayout:
 class Collate:
     """The worker's half of :func:`collate_vqa` (the loader's ``finalize`` is the other)."""
 
-    def __init__(self, pad_id: int) -> None:
-        self.pad_id = pad_id
+    def __init__(self, pad_id: int, buckets: Sequence[int] | None = None) -> None:
+        self.pad_id, self.buckets = pad_id, buckets
 
     def __call__(self, samples):
-        return pack_batch(samples, self.pad_id)
+        return pack_batch(samples, self.pad_id, self.buckets)

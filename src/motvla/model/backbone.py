@@ -30,9 +30,9 @@ from torch import nn
 from transformers.models.qwen2.modeling_qwen2 import Qwen2RMSNorm, Qwen2RotaryEmbedding
 
 from motvla.core.errors import CheckpointError, ConfigError
-from motvla.model.config import MoTVLAConfig
+from motvla.model.config import MoTVLAConfig, compiles_attention
 from motvla.model.layers import KV, MoTLayer, attend
-from motvla.model.masks import TokenLayout, append_layout, block_mask, dense_mask
+from motvla.model.masks import TokenLayout, append_layout, block_mask, dense_mask, layout_key
 from motvla.model.prompting import IMAGE_PLACEHOLDER
 from motvla.model.state import StateEncoder
 from motvla.model.vision import VisionTower
@@ -238,13 +238,24 @@ class MoTBackbone(nn.Module):
     # ------------------------------------------------------------------ core computation
 
     def _mask(self, layout: TokenLayout, q_offset: int, rows: int):
+        device = layout.segment.device.type
         backend = self.config.attn_backend
         if backend == "auto":
-            backend = "flex" if layout.segment.device.type == "cuda" else "sdpa"
+            backend = "flex" if device == "cuda" else "sdpa"
         # Single-token decode steps are cheaper with a dense row than with a block mask.
-        if backend == "flex" and rows > 1:
-            return block_mask(layout, q_offset)
-        return dense_mask(layout, q_offset)
+        if backend != "flex" or rows == 1:
+            return dense_mask(layout, q_offset)
+        compiled = compiles_attention(self.config, device)
+        if torch.is_grad_enabled():  # training: every batch's layout is new
+            return block_mask(layout, q_offset, compiled)
+        # acting and reasoning meet the same layouts again (one prompt per episode): build each block mask once
+        key = layout_key(layout, q_offset)
+        cache = self.__dict__.setdefault("_block_masks", {})
+        if key not in cache:
+            if len(cache) >= 8:
+                cache.pop(next(iter(cache)))
+            cache[key] = block_mask(layout, q_offset, compiled)
+        return cache[key]
 
     def embed(self, input_ids: torch.Tensor, pixel_values: torch.Tensor | None = None) -> torch.Tensor:
         """Token embeddings (B, T, D) with the vision tower's tokens written at the image-pad positions."""

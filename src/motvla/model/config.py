@@ -20,6 +20,15 @@ PromptFormat = Literal["chatml", "chat_template", "bagel"]
 PROMPT_FORMATS = ("chatml", "chat_template", "bagel")
 
 
+def compiles_attention(config: Any, device_type: str) -> bool:
+    """Whether a model of ``config`` runs compiled flex attention on ``device_type`` (``cuda``, ``cpu``): flex is
+    the backend there (``attn_backend`` flex, or auto on CUDA) and the kernel is compiled (always on CUDA; off it
+    with ``compile_attention``)."""
+    backend = config.attn_backend
+    flex = backend == "flex" or (backend == "auto" and device_type == "cuda")
+    return flex and (device_type == "cuda" or bool(getattr(config, "compile_attention", False)))
+
+
 @dataclass
 class VisionConfig:
     """SigLIP vision tower (transformers ``SiglipVisionModel``) and the connector into the LLM width."""
@@ -125,6 +134,9 @@ class MoTVLAConfig:
     attn_backend: AttnBackend = "auto"
     """``sdpa``: dense bool mask (CPU and GPU); ``flex``: flex-attention block mask (forward-only on CPU);
     ``auto``: flex on CUDA, sdpa elsewhere."""
+    compile_attention: bool = False
+    """Compile flex attention (``torch.compile``, one graph per sequence length: see the data modules'
+    ``length_buckets``) off CUDA too, forward only there; on CUDA flex is always compiled (the fused kernel)."""
 
     def __post_init__(self) -> None:
         if isinstance(self.vision, dict):

@@ -83,12 +83,13 @@ class MoTLayer(nn.Module):
 def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask) -> torch.Tensor:
     """Attention of q (B, H, T, d) over k, v (B, G, S, d) -> (B, T, H*d).
 
-    ``mask`` is a dense bool (B, 1, T, S) tensor (SDPA) or a flex-attention ``BlockMask``.
+    ``mask`` is a dense bool (B, 1, T, S) tensor (SDPA) or a :class:`~motvla.model.masks.FlexMask` (flex
+    attention, compiled or eager).
     """
     if isinstance(mask, torch.Tensor):
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, enable_gqa=True)
     else:
-        out = _flex(q, k, v, block_mask=mask, enable_gqa=True)
+        out = _flex(q, k, v, block_mask=mask.block_mask, enable_gqa=True, compiled=mask.compiled)
     B, H, T, d = out.shape
     return out.transpose(1, 2).reshape(B, T, H * d)
 
@@ -96,12 +97,13 @@ def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask) -> torch.Ten
 _FLEX = None
 
 
-def _flex(q: torch.Tensor, *args, **kwargs):
+def _flex(q: torch.Tensor, *args, compiled: bool = True, **kwargs):
     from torch.nn.attention.flex_attention import flex_attention
 
-    if q.device.type != "cuda":
+    if not compiled:
         return flex_attention(q, *args, **kwargs)  # eager: a forward-only reference off the GPU
     global _FLEX
     if _FLEX is None:
-        _FLEX = torch.compile(flex_attention, dynamic=False)  # the fused kernel, compiled once
+        # the fused kernel: one graph per shape (the data modules' length buckets keep the shapes few)
+        _FLEX = torch.compile(flex_attention, dynamic=False)
     return _FLEX(q, *args, **kwargs)

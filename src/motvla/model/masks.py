@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
@@ -93,14 +94,33 @@ def dense_mask(layout: TokenLayout, q_offset: int = 0) -> torch.Tensor:
     return mod(b, torch.zeros((), dtype=torch.long, device=dev), q, k)
 
 
-def block_mask(layout: TokenLayout, q_offset: int = 0):
+@dataclass(frozen=True)
+class FlexMask:
+    """A flex-attention ``BlockMask`` and whether the kernel runs compiled (:func:`motvla.model.layers.attend`)."""
+
+    block_mask: Any
+    compiled: bool
+
+
+def block_mask(layout: TokenLayout, q_offset: int = 0, compiled: bool = False) -> FlexMask:
     """flex-attention ``BlockMask`` from :func:`segment_mask_mod` (same semantics as :func:`dense_mask`)."""
     from torch.nn.attention.flex_attention import create_block_mask
 
     B, T = layout.shape
-    return create_block_mask(
+    bm = create_block_mask(
         segment_mask_mod(layout, q_offset), B, None, T - q_offset, T, device=layout.segment.device
     )
+    return FlexMask(bm, compiled)
+
+
+def layout_key(layout: TokenLayout, q_offset: int) -> tuple:
+    """A key equal for equal layouts (shape, offset and every token's segment, mode, validity and position): the
+    block-mask cache's."""
+    import hashlib
+
+    parts = (layout.segment, layout.causal, layout.valid, layout.position_ids)
+    h = hashlib.sha1(b"".join(t.detach().to("cpu", torch.int64).numpy().tobytes() for t in parts)).hexdigest()
+    return (*layout.shape, q_offset, str(layout.segment.device), h)
 
 
 def append_layout(layout: TokenLayout, n: int, *, causal: bool, new_segment: bool) -> TokenLayout:

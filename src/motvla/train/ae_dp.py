@@ -35,7 +35,7 @@ from motvla.model.config import overrides_dict
 from motvla.model.diffusion import Sampler, denoise, sample_scheduler, scheduler_config, train_scheduler
 from motvla.model.ema import ShardedEMA, full_weights
 from motvla.train.augment import random_shift
-from motvla.train.optim import adamw_warmup_cosine, check_finite_grads, check_finite_loss
+from motvla.train.optim import adamw_warmup_cosine, check_finite_grads, check_finite_loss, offloads_optimizer
 from motvla.train.policy_spec import stage2_spec
 from motvla.train.resume import OPTIMIZER_ARGS, check_resume, check_same_policy, schedule_total
 
@@ -456,6 +456,7 @@ class ActionExpertDP(L.LightningModule):
             total_steps=hp.total_steps,
             min_lr_ratio=hp.min_lr_ratio,
             trainer_max_steps=self.trainer.max_steps,
+            cpu_adam=offloads_optimizer(self.trainer.strategy),
         )
 
     # ------------------------------------------------------------------ checkpoints

@@ -39,7 +39,7 @@ from motvla.model import MoTVLA
 from motvla.model.config import BackboneOverrides, Preset, overrides_dict
 from motvla.model.losses import head_cross_entropy
 from motvla.train.freezing import keep_frozen_in_eval, set_trainable
-from motvla.train.optim import adamw_warmup_cosine, check_finite_grads, check_finite_loss
+from motvla.train.optim import adamw_warmup_cosine, check_finite_grads, check_finite_loss, offloads_optimizer
 from motvla.train.records import fast_records, slow_records
 from motvla.train.resume import OPTIMIZER_ARGS, check_resume, schedule_total
 
@@ -454,6 +454,7 @@ class DomainExpertSFT(L.LightningModule):
             total_steps=hp.total_steps,
             min_lr_ratio=hp.min_lr_ratio,
             trainer_max_steps=self.trainer.max_steps,
+            cpu_adam=offloads_optimizer(self.trainer.strategy),
         )
 
     # ------------------------------------------------------------------ checkpoints

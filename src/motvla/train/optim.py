@@ -1,4 +1,6 @@
-"""The optimiser both stages use: AdamW (no weight decay on vectors) with linear warm-up then cosine decay."""
+"""The optimiser both stages use: AdamW (no weight decay on vectors) with linear warm-up then cosine decay; under a
+DeepSpeed configuration that offloads the optimizer, DeepSpeed's own CPU Adam in AdamW mode (the pairing its engine
+requires: it refuses a torch optimizer there)."""
 
 from __future__ import annotations
 
@@ -7,7 +9,7 @@ from collections.abc import Iterable
 
 import torch
 
-from motvla.core.errors import ConfigError, DivergedError
+from motvla.core.errors import ConfigError, DivergedError, MissingExtraError
 
 
 def adamw_warmup_cosine(
@@ -20,17 +22,21 @@ def adamw_warmup_cosine(
     total_steps: int | None,
     min_lr_ratio: float,
     trainer_max_steps: int = -1,
+    cpu_adam: bool = False,
 ) -> dict:
     """Lightning's ``configure_optimizers`` dict: the schedule decays to ``min_lr_ratio * lr`` over ``total_steps``
-    (default: the trainer's ``max_steps``), stepped per optimiser step."""
+    (default: the trainer's ``max_steps``), stepped per optimiser step. ``cpu_adam``: DeepSpeed's CPU Adam (AdamW
+    mode, the same update) instead of torch's, for a ZeRO configuration that offloads the optimizer
+    (:func:`offloads_optimizer`)."""
     params = list(params)
     # by the whole shape: a ZeRO-3 partition's tensor is flat and empty, its ds_shape the parameter's
     decay = [p for p in params if len(getattr(p, "ds_shape", p.shape)) >= 2]
     no_decay = [p for p in params if len(getattr(p, "ds_shape", p.shape)) < 2]
-    opt = torch.optim.AdamW(
-        [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
-        lr=lr,
-        betas=tuple(betas),
+    groups = [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    opt = (
+        deepspeed_cpu_adam(groups, lr, tuple(betas))
+        if cpu_adam
+        else torch.optim.AdamW(groups, lr=lr, betas=tuple(betas))
     )
     total = total_steps or (trainer_max_steps if trainer_max_steps > 0 else None)
     if total is None:
@@ -44,6 +50,39 @@ def adamw_warmup_cosine(
 
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda)
     return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+
+def offloads_optimizer(strategy: object) -> bool:
+    """Whether ``strategy`` is DeepSpeed's with the optimizer offloaded (``zero_optimization.offload_optimizer``
+    on ``cpu`` or ``nvme``: the JSON file's or Lightning's ``offload_optimizer`` argument, which fills the same
+    key)."""
+    config = getattr(strategy, "config", None)
+    if not isinstance(config, dict):  # only DeepSpeed's strategy has a DeepSpeed config
+        return False
+    offload = (config.get("zero_optimization") or {}).get("offload_optimizer") or {}
+    return isinstance(offload, dict) and offload.get("device") in ("cpu", "nvme")
+
+
+def deepspeed_cpu_adam(groups: list[dict], lr: float, betas: tuple[float, float]) -> torch.optim.Optimizer:
+    """DeepSpeed's CPU Adam in AdamW mode (decoupled weight decay, as ``torch.optim.AdamW``). Its C++ op is
+    compiled on first use (about a minute, g++ and ninja) and cached in ``TORCH_EXTENSIONS_DIR``; where it cannot
+    be built the error says how to fix it."""
+    try:
+        from deepspeed.ops.adam import DeepSpeedCPUAdam
+
+        return DeepSpeedCPUAdam(groups, lr=lr, betas=betas, adamw_mode=True)
+    except ImportError as e:
+        raise MissingExtraError(
+            f"the DeepSpeed configuration offloads the optimizer, which needs DeepSpeed's CPU Adam ({e}): install "
+            "the deepspeed extra (pip install -e '.[deepspeed]')"
+        ) from e
+    except Exception as e:  # the op's JIT build (a compiler, ninja or a header missing)
+        raise ConfigError(
+            "the DeepSpeed configuration offloads the optimizer, which needs DeepSpeed's CPU Adam op, and it could "
+            f"not be built here ({type(e).__name__}: {e}). Install a C++ compiler and ninja (apt-get install -y g++ "
+            "ninja-build; pip install ninja) and rerun (the op is built once, into TORCH_EXTENSIONS_DIR), or use a "
+            "strategy without optimizer offload (configs/strategy/deepspeed_zero3.yaml)."
+        ) from e
 
 
 def check_finite_loss(loss: torch.Tensor, step: int, batch_keys: list[str] | None = None) -> None:
