@@ -283,11 +283,11 @@ def test_architecture_is_typed_in_the_yaml(tmp_path, monkeypatch, capsys):
 
 
 def test_preset_literal_names_every_preset():
-    """One Literal (motvla.core.presets) names the presets the model builds, for the stages and every command."""
+    """One Literal (motvla.core.names) names the presets the model builds, for the stages and every command."""
     import typing
 
     from motvla.cli import commands, deploy
-    from motvla.core.presets import Preset
+    from motvla.core.names import Preset
     from motvla.model import config
 
     assert set(typing.get_args(Preset)) == set(config.PRESETS)

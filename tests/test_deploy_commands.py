@@ -10,7 +10,8 @@ import torch
 from PIL import Image
 
 from motvla import MoTVLA
-from motvla.cli.deploy import Chat, act, chat
+from motvla.cli.chat import Chat, chat
+from motvla.cli.deploy import act
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +55,7 @@ def test_the_chat_command_reads_turns_and_commands(model, monkeypatch, capsys, t
     lines = ["/image " + str(tmp_path / "wrong.png"), "/image " + str(tmp_path / "f.png"), "hello", "/tokens",
              "/reset", "/image nowhere.png", "/exit"]  # fmt: skip
     monkeypatch.setattr("sys.stdin", io.StringIO("\n".join(lines) + "\n"))
-    monkeypatch.setattr("motvla.cli.deploy._chat_model", lambda m, p, force=False: model)
+    monkeypatch.setattr("motvla.cli.chat._chat_model", lambda *args: model)
     chat(max_new_tokens=4)
     out = capsys.readouterr().out
     assert f"the vision encoder takes {s}x{s}: pass --resize true" in out

@@ -48,6 +48,7 @@ def quiet_benign_warnings() -> None:
 
 def commands_map() -> dict:
     """name -> (function, required arguments positional?) or a nested group ``{name: ..., "_help": str}``."""
+    from motvla.cli import chat as ch
     from motvla.cli import commands as c
     from motvla.cli import data as d
     from motvla.cli import deploy as dep
@@ -77,7 +78,7 @@ def commands_map() -> dict:
         "export": (c.export, False),
         "plan": (c.plan, False),
         "serve": (dep.serve, False),
-        "chat": (dep.chat, False),
+        "chat": (ch.chat, False),
         "act": (dep.act, False),
         "bench": (dep.bench, False),
         "data": data,

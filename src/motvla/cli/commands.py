@@ -12,20 +12,32 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from motvla.core.errors import ConfigError, DataError, MissingPathError
-from motvla.core.presets import Preset
+from motvla.core.names import DType, Preset
+
+if TYPE_CHECKING:
+    import numpy as np
 
 
-def load_model(checkpoint: str | None, preset: Preset, force: bool = False):
+def load_model(
+    checkpoint: str | None, preset: Preset, force: bool = False, device: str = "cpu", dtype: str = "fp32"
+):
     """A save_pretrained directory, a stage-1 checkpoint (a ``.ckpt`` file, or the directory a sharding strategy
-    writes: its backbone), or a random preset."""
+    writes: its backbone), or a random preset; on ``device`` in ``dtype`` (:mod:`motvla.inference.placement`)."""
+    from motvla.inference.placement import placement
+
+    place = placement(device, dtype)  # a device that is not there is named before anything is built
+    return place.place(_built_model(checkpoint, preset, force, place))
+
+
+def _built_model(checkpoint: str | None, preset: Preset, force: bool, place):
     from motvla import MoTVLA
     from motvla.inference.checkpoints import load_stage1, sharded_format
 
     if checkpoint and (checkpoint.endswith(".ckpt") or sharded_format(checkpoint)):
-        return load_stage1(checkpoint)[0]
+        return load_stage1(checkpoint, place=place)[0]
     if checkpoint:
         if not Path(checkpoint).is_dir():
             raise MissingPathError(
@@ -38,6 +50,25 @@ def load_model(checkpoint: str | None, preset: Preset, force: bool = False):
     # a preset bigger than the memory would be killed by the kernel with no message
     check_memory(preset_bytes(preset), f"--preset {preset} (built in fp32)", force)
     return MoTVLA.from_preset(preset)
+
+
+def read_image(path: str, size: int | None = None) -> np.ndarray:
+    """An image file as (H, W, 3) uint8; resized to ``size`` (PIL bicubic, as the VQA loader does) if given."""
+    import numpy as np
+    from PIL import Image, UnidentifiedImageError
+
+    if not Path(path).is_file():
+        raise MissingPathError(f"no image file at {path}")
+    try:
+        with Image.open(path) as im:
+            img = np.asarray(im.convert("RGB"))
+    except (UnidentifiedImageError, OSError) as e:
+        raise DataError(f"{path} is not an image file PIL can read ({e})") from e
+    if size is not None and img.shape[:2] != (size, size):
+        from motvla.model.vision import resize_image
+
+        img = resize_image(img, size)
+    return img
 
 
 def _demo_image(size: int):
@@ -101,6 +132,8 @@ def reason(
     max_new_tokens: int = 16,
     state: str | None = None,
     force: bool = False,
+    device: str = "auto",
+    dtype: DType = "auto",
 ) -> None:
     """Fast (domain expert, one forward) or slow (generalist, autoregressive) reasoning on one prompt.
 
@@ -114,8 +147,10 @@ def reason(
         state: comma-separated robot state for the fast-reasoning state token (models with state_dim > 0);
             write --state=-0.1,0.2 when the first value is negative.
         force: build a preset even where there is too little memory for it (otherwise refused, with the numbers).
+        device: where the model reasons: auto (this process's GPU, else the CPU), cpu, cuda, cuda:N.
+        dtype: what it computes in: auto (bf16 where the device has it natively, else fp32), fp32, bf16, fp16.
     """
-    model = load_model(checkpoint, preset, force).eval()
+    model = load_model(checkpoint, preset, force, device, dtype).eval()
     images = None
     if image:
         if not Path(image).is_file():

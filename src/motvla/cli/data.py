@@ -7,6 +7,7 @@ import time
 from typing import Literal
 
 from motvla.core.errors import ConfigError
+from motvla.core.names import DType
 
 
 def _summary(m: dict) -> None:
@@ -349,7 +350,7 @@ def cache_features(
     out: str,
     batch_size: int = 64,
     device: str = "auto",
-    dtype: Literal["float32", "bfloat16"] = "float32",
+    dtype: DType = "float32",
     conditioning: Literal["domain_expert", "generalist"] = "domain_expert",
     prompts: Literal["first", "all"] = "first",
 ) -> None:
@@ -364,7 +365,8 @@ def cache_features(
         out: the feature-cache directory to write.
         batch_size: frames per fast-reasoning batch.
         device: where the backbone reasons: auto (this process's GPU, else the CPU), cpu, cuda:0, ...
-        dtype: what the backbone reasons in: float32, or bfloat16 (half the memory; h^DE within bf16 rounding).
+        dtype: what the backbone reasons in: float32 (fp32), bfloat16 (bf16: half the memory; h^DE within bf16
+            rounding), float16, or auto (bf16 where the device has it natively, else fp32).
         conditioning: domain_expert (h^DE of a stage-1 checkpoint), or generalist (the generalist-only baseline,
             "Bagel w/ DP": the hidden states of a stage-0 checkpoint's generalist at the prompt's last positions).
         prompts: first (h^DE with each episode's canonical task prompt) or all (one per paraphrase: P times the

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Literal
 
 from motvla.core.errors import ConfigError, MissingPathError
+from motvla.core.names import DType
 
 
 def evaluate(
@@ -28,6 +29,8 @@ def evaluate(
     steer: bool = False,
     training_seeds: bool = False,
     token: str | None = None,
+    device: str = "auto",
+    dtype: DType = "auto",
 ) -> list[dict]:
     """Closed-loop success of a stage-2 checkpoint on unseen ManiSkill seeds (success_once / success_at_end).
 
@@ -57,6 +60,8 @@ def evaluate(
         training_seeds: play the demos' own seeds (``seed_start`` from 0) instead of unseen ones: whether a
             policy solves the scenes it was trained on (a correctness check; the figure to report is unseen seeds).
         token: a served policy's shared token (default ``$MOTVLA_SERVE_TOKEN``).
+        device: where each worker's policy acts: auto (this process's GPU, else the CPU), cpu, cuda, cuda:N.
+        dtype: what it computes in: auto (bf16 where the device has it natively, else fp32), fp32, bf16, fp16.
     """
     arguments = dict(locals())  # the evaluation's config.yaml (read back with --config)
     if workers < 1:
@@ -96,7 +101,7 @@ def evaluate(
             (Path(out) / "config.yaml").write_text(yaml.safe_dump(arguments, sort_keys=False))
         return _evaluate(checkpoints, env, episodes, seed_start, max_steps, n_action_steps, reason_every,
                          sampler, num_inference_steps, backbone_ckpt, videos, out, workers, steer,
-                         training_seeds, token)  # fmt: skip
+                         training_seeds, token, device, dtype)  # fmt: skip
 
 
 def _is_url(checkpoint: str) -> bool:
@@ -120,6 +125,8 @@ def _evaluate(
     steer: bool = False,
     training_seeds: bool = False,
     token: str | None = None,
+    device: str = "auto",
+    dtype: str = "auto",
 ) -> list[dict]:
     # No process-wide autograd switch: Policy.act and its reasoning run under no_grad themselves.
     from functools import partial
@@ -151,6 +158,8 @@ def _evaluate(
                     reason_every=reason_every,
                     sampler=sampler,
                     num_inference_steps=num_inference_steps,
+                    device=device,
+                    dtype=dtype,
                 )
             policy = load()  # here too: a bad checkpoint fails before any worker starts
             if pool is None and workers > 1:

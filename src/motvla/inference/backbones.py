@@ -8,13 +8,15 @@ from pathlib import Path
 from typing import Any
 
 from motvla.core.errors import CheckpointError
+from motvla.inference.placement import Placement
 
-LOADED: dict[tuple[str, str], Any] = {}
-"""Stage-1 backbones loaded in this process, by (checkpoint, stage): policies on one backbone share it."""
+LOADED: dict[tuple[str, str, str], Any] = {}
+"""Stage-1 backbones loaded in this process, by (checkpoint, stage, placement): policies on one backbone share it."""
 
 
-def exported_backbone(path: Path, trained_hash: str | None):
-    """The stage-1 backbone an exported policy directory holds, checked against the hash the policy recorded."""
+def exported_backbone(path: Path, trained_hash: str | None, place: Placement | None = None):
+    """The stage-1 backbone an exported policy directory holds, checked against the hash the policy recorded (on
+    the weights as stored), then placed (``place``: device and dtype; default the CPU in fp32)."""
     from motvla.inference.checkpoints import trained_fingerprint
     from motvla.model import MoTVLA, loading
 
@@ -26,7 +28,7 @@ def exported_backbone(path: Path, trained_hash: str | None):
             f"the exported backbone {path} holds other weights (hash {got[:12]}) than the policy was trained with "
             f"({trained_hash[:12]}); export the policy again."
         )
-    return model
+    return place.place(model) if place is not None else model
 
 
 def check_backbone_dir(path: Path):
@@ -73,12 +75,15 @@ def check_backbone_dir(path: Path):
     return plan
 
 
-def load_backbone(path: str, trained_hash: str | None, stage: str = "de_sft"):
+def load_backbone(path: str, trained_hash: str | None, stage: str = "de_sft", place: Placement | None = None):
+    """The stage-1 backbone of checkpoint ``path`` (once per process and placement), checked against the hash the
+    policy recorded."""
     from motvla.inference.checkpoints import load_stage1
 
-    if (path, stage) not in LOADED:
-        LOADED[(path, stage)] = load_stage1(path, stage=stage)
-    model, meta = LOADED[(path, stage)]
+    key = (path, stage, str(place or ""))
+    if key not in LOADED:
+        LOADED[key] = load_stage1(path, stage=stage, place=place)
+    model, meta = LOADED[key]
     if trained_hash is not None and meta["trained_hash"] != trained_hash:
         raise CheckpointError(
             f"the stage-1 checkpoint {path} holds other weights (hash {meta['trained_hash'][:12]}) than the backbone "

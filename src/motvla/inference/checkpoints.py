@@ -41,6 +41,7 @@ from motvla.inference.fingerprints import (  # noqa: F401
     recorded_kind,
     trained_fingerprint,
 )
+from motvla.inference.placement import Placement
 from motvla.model import MoTVLA
 from motvla.model.backbone import EXPERT_SIDE, component_of
 from motvla.model.config import overrides_dict
@@ -185,11 +186,17 @@ def check_trained_keys(want: set[str], have: set[str]) -> None:
         )
 
 
-def load_stage1(path: str | os.PathLike, stage: str = "de_sft") -> tuple[MoTVLA, dict[str, Any]]:
+def load_stage1(
+    path: str | os.PathLike, stage: str = "de_sft", place: Placement | None = None
+) -> tuple[MoTVLA, dict[str, Any]]:
     """The backbone of a stage-1 checkpoint (or, with ``stage="generalist_pretrain"``, of stage 0's): the frozen
     base rebuilt from its recorded source, checked against the recorded fingerprint, with the trained tensors
-    loaded. Returns (model in eval mode, the checkpoint's ``motvla`` section + ``path``, ``global_step`` and
-    ``trained_hash``, the fingerprint of the loaded backbone)."""
+    loaded, then placed (``place``: device and dtype, :mod:`motvla.inference.placement`; default the CPU in fp32).
+    Returns (model in eval mode, the checkpoint's ``motvla`` section + ``path``, ``global_step`` and
+    ``trained_hash``, the fingerprint of the loaded backbone, taken in the stored precision before the cast).
+
+    The backbone is built in fp32 on the CPU first and then moved (its fingerprints are of the stored weights):
+    a 7B base needs that memory on the host once (it is not yet built straight onto the device)."""
     p = Path(path)
     config = STAGE_CONFIGS[stage]
     if not p.exists():
@@ -231,6 +238,8 @@ def load_stage1(path: str | os.PathLike, stage: str = "de_sft") -> tuple[MoTVLA,
         "global_step": ckpt.get("global_step"),
         "trained_hash": trained_fingerprint(model),
     }
+    if place is not None:
+        model = place.place(model)
     return model, {**meta, **ref}
 
 

@@ -32,6 +32,7 @@ import torch
 from motvla.core.errors import CheckpointError, ConfigError, DataError, MissingPathError
 from motvla.data.stats import Normalizer
 from motvla.inference.backbones import exported_backbone, load_backbone
+from motvla.inference.placement import Placement, placement
 from motvla.inference.spec import BackboneRef, PolicySpec
 from motvla.model.action_expert import ActionExpert
 from motvla.model.diffusion import denoise, sample_scheduler
@@ -115,16 +116,23 @@ class Policy:
         self.scheduler = sample_scheduler(spec.scheduler, spec.sampler, spec.num_inference_steps)
         self.reason_every = spec.reason_every or spec.n_action_steps
         self.seed = seed
-        self.device = next(expert.parameters()).device
+        first = next(expert.parameters())
+        self.device, self.dtype = first.device, first.dtype  # where and in what the expert was placed
         self.timings: dict[str, list[float]] = {"reason": [], "denoise": []}
         self.reset()
 
     # ------------------------------------------------------------------ construction
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, backbone_ckpt: str | None = None, **overrides: Any) -> Policy:
+    def from_checkpoint(
+        cls, path: str | Path, backbone_ckpt: str | None = None, *, device: str | None = None,
+        dtype: str | None = None, **overrides: Any,
+    ) -> Policy:  # fmt: skip
         """A policy from a stage-2 checkpoint (EMA weights); the backbone is loaded from the recorded stage-1
-        checkpoint (or ``backbone_ckpt``)."""
+        checkpoint (or ``backbone_ckpt``). ``device`` / ``dtype``: where and in what it acts
+        (:func:`motvla.inference.placement.placement`: ``auto``, ``cuda:0``, ``bf16``, ...); neither given: the
+        CPU in fp32."""
+        place = _placement(device, dtype)
         from motvla.inference.checkpoints import read_checkpoint
 
         p = Path(path)
@@ -141,9 +149,9 @@ class Policy:
             spec = PolicySpec.from_dict(meta, str(p / POLICY_CONFIG)).replace(**overrides)
             backbone = None
             if spec.reasons and backbone_ckpt is None:
-                backbone = exported_backbone(p / spec.backbone.path, spec.backbone.trained_hash)
+                backbone = exported_backbone(p / spec.backbone.path, spec.backbone.trained_hash, place)
             return cls.from_spec(spec, meta["ema_state_dict"], backbone=backbone, backbone_ckpt=backbone_ckpt,
-                                 seed=seed or 0)  # fmt: skip
+                                 seed=seed or 0, place=place)  # fmt: skip
         # a sharded directory (DeepSpeed, FSDP2) holds the whole EMA weights in its checkpoint dict
         ckpt = read_checkpoint(p, weights=False)
         meta = ckpt.get("motvla")
@@ -152,7 +160,7 @@ class Policy:
                 f"{p} is not a stage-2 (ae_dp) checkpoint; pass one written by `motvla fit --config stages/ae_dp.yaml`"
             )
         return cls.from_meta(
-            meta, backbone_ckpt=backbone_ckpt, where=f"{p} (its 'motvla' section)", **overrides
+            meta, backbone_ckpt=backbone_ckpt, where=f"{p} (its 'motvla' section)", place=place, **overrides
         )
 
     @classmethod
@@ -166,20 +174,22 @@ class Policy:
     @classmethod
     def from_meta(
         cls, meta: dict[str, Any], backbone=None, backbone_ckpt: str | None = None, where: str = "the checkpoint",
-        **overrides: Any,
+        place: Placement | None = None, **overrides: Any,
     ) -> Policy:  # fmt: skip
         """A policy from a checkpoint's ``motvla`` section (its spec and ``ema_state_dict``); ``overrides``: spec
-        fields to change (None: keep), e.g. ``n_action_steps``."""
+        fields to change (None: keep), e.g. ``n_action_steps``; ``place``: as :meth:`from_spec`."""
         seed = overrides.pop("seed", None)
         spec = PolicySpec.from_dict(meta, where).replace(**overrides)
         return cls.from_spec(spec, meta["ema_state_dict"], backbone=backbone, backbone_ckpt=backbone_ckpt,
-                             seed=seed or 0)  # fmt: skip
+                             seed=seed or 0, place=place)  # fmt: skip
 
     @classmethod
     def from_spec(cls, spec: PolicySpec, weights: dict[str, torch.Tensor], backbone=None,
-                  backbone_ckpt: str | None = None, seed: int = 0) -> Policy:  # fmt: skip
+                  backbone_ckpt: str | None = None, seed: int = 0, place: Placement | None = None) -> Policy:  # fmt: skip
         """A policy from its spec and the action expert's weights; the backbone is loaded from the spec's reference
-        (or ``backbone_ckpt``) unless given."""
+        (or ``backbone_ckpt``) unless given. ``place``: the device and dtype of the expert and of a backbone
+        loaded here (a given backbone stays where it is: the rollout callback shares the training module's);
+        default the CPU in fp32."""
         from motvla.model.action_expert import check_weights_match
 
         config = spec.action_expert
@@ -197,14 +207,20 @@ class Policy:
             if ref is None:
                 raise CheckpointError("the checkpoint records no stage-1 backbone; pass backbone_ckpt")
             recorded = spec.backbone or BackboneRef(path=ref)
-            backbone = load_backbone(ref, recorded.trained_hash, recorded.stage)
+            backbone = load_backbone(ref, recorded.trained_hash, recorded.stage, place)
+        if place is not None:
+            expert = place.place(expert)
         return cls(expert.eval(), spec, backbone, seed=seed)
 
     @classmethod
-    def from_module(cls, module, weights: dict[str, Any] | None = None, **overrides: Any) -> Policy:
+    def from_module(
+        cls, module, weights: dict[str, Any] | None = None, place: Placement | None = None, **overrides: Any
+    ) -> Policy:
         """A policy from a live :class:`motvla.train.ae_dp.ActionExpertDP` (EMA weights; used by the rollout
         callback). ``weights``: the module's :meth:`~motvla.train.ae_dp.ActionExpertDP.ema_weights`, gathered by
-        every process when the expert is sharded (this then runs on one process only)."""
+        every process when the expert is sharded (this then runs on one process only). ``place``: where the
+        policy acts (the callback: the module's device, the run's precision); the module's own backbone is shared
+        as it is, a sharded one is reloaded whole onto ``place``."""
         from motvla.model.ema import is_sharded
 
         weights = weights if weights is not None else module.ema_weights()
@@ -213,7 +229,7 @@ class Policy:
         # a backbone partitioned over the processes is reloaded whole from its checkpoint
         if backbone is not None and is_sharded(backbone):
             backbone = None
-        return cls.from_meta(meta, backbone=backbone, **overrides)
+        return cls.from_meta(meta, backbone=backbone, place=place, **overrides)
 
     def fork(self) -> Policy:
         """A policy sharing this one's model (expert, backbone, statistics, settings) with its own episode state
@@ -368,6 +384,13 @@ class Policy:
 
             images = resize_frames(np.asarray(image)[None], self.backbone.config.vision.image_size)
         return self.backbone.slow_reason(prompt, images=images, max_new_tokens=max_new_tokens).text[0]
+
+
+def _placement(device: str | None, dtype: str | None) -> Placement | None:
+    """The placement ``device`` / ``dtype`` name; None (the CPU in fp32) when neither is given."""
+    if device is None and dtype is None:
+        return None
+    return placement(device or "auto", dtype or "auto")
 
 
 def accepted_range(stats: dict[str, list[float]]) -> tuple[np.ndarray, np.ndarray]:

@@ -13,7 +13,7 @@ from typing import Any, Literal
 from transformers import Qwen2Config, SiglipVisionConfig
 
 from motvla.core.errors import ConfigError
-from motvla.core.presets import Preset  # noqa: F401 - the names of PRESETS (a test keeps the two equal)
+from motvla.core.names import Preset  # noqa: F401 - the names of PRESETS (a test keeps the two equal)
 
 AttnBackend = Literal["auto", "sdpa", "flex"]
 PromptFormat = Literal["chatml", "chat_template", "bagel"]

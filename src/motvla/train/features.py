@@ -127,8 +127,7 @@ def cache_features(
         raise ConfigError(f"prompts must be one of {list(PROMPTS)}, got {prompts!r}")
     if conditioning not in CONDITIONINGS:
         raise ConfigError(f"conditioning must be one of {list(CONDITIONINGS)}, got {conditioning!r}")
-    if dtype not in _DTYPES:
-        raise ConfigError(f"dtype must be one of {sorted(_DTYPES)}, got {dtype!r}")
+    dtype = _cache_dtype(device, dtype)
     src = Path(episodes)
     manifest = load_manifest(src)
     if manifest.get("format") != EPISODE_FORMAT:
@@ -154,7 +153,20 @@ def cache_features(
         )
 
 
-_DTYPES = ("float32", "bfloat16")
+_DTYPES = ("float32", "bfloat16", "float16")
+
+
+def _cache_dtype(device: str, dtype: str) -> str:
+    """The dtype a cache records (torch's name: ``float32``, ``bfloat16``, ``float16``) for ``--dtype`` (``auto``,
+    ``fp32``, ``bf16``, ... as every inference command spells them)."""
+    from motvla.inference.placement import placement
+
+    name = str(placement(device, dtype).dtype).removeprefix("torch.")
+    if name not in _DTYPES:
+        raise ConfigError(
+            f"dtype must be one of auto, fp32, bf16, fp16 (or {', '.join(_DTYPES)}), got {dtype!r}"
+        )
+    return name
 
 
 def launch_part() -> tuple[int, int]:
@@ -164,16 +176,6 @@ def launch_part() -> tuple[int, int]:
         if r in os.environ and w in os.environ:
             return int(os.environ[r]), int(os.environ[w])
     return 0, 1
-
-
-def _device(device: str):
-    import torch
-
-    if device != "auto":
-        return torch.device(device)
-    if torch.cuda.is_available():
-        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)) % torch.cuda.device_count())
-    return torch.device("cpu")
 
 
 def _cache(
@@ -189,13 +191,12 @@ def _cache(
     conditioning: str,
     prompts: str = "first",
 ) -> dict[str, Any] | None:
-    import torch
 
     from motvla.inference.checkpoints import backbone_ref, load_stage1
+    from motvla.inference.placement import placement
 
     stage = "generalist_pretrain" if conditioning == "generalist" else "de_sft"
-    backbone, meta = load_stage1(backbone_ckpt, stage=stage)
-    backbone = backbone.to(_device(device), getattr(torch, dtype))
+    backbone, meta = load_stage1(backbone_ckpt, stage=stage, place=placement(device, dtype))
     features = {
         "dtype": dtype,
         "hde_dim": backbone.config.hidden_size,

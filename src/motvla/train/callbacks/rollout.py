@@ -20,6 +20,7 @@ from typing import Any
 
 import lightning as L
 import numpy as np
+import torch
 
 from motvla.core.errors import ConfigError
 from motvla.sim.demos import EVAL_SEED_START
@@ -71,6 +72,8 @@ class RolloutEvaluation(L.Callback):
         self.video_episodes = video_episodes
         self.video_fps = video_fps
         self.progress = progress
+        self.last_policy: dict[str, str] | None = None
+        """Where the last rollout's policy acted (``{"expert": "cpu torch.bfloat16", "backbone": ...}``)."""
         if tag is not None and (not tag or not tag.replace("_", "").replace("-", "").isalnum()):
             raise ConfigError(
                 f"tag must be letters, digits, '-' or '_' (it names metrics and files), got {tag!r}"
@@ -99,8 +102,14 @@ class RolloutEvaluation(L.Callback):
         env_id = self.env_id or pl_module.spec.env_id
         was_training = pl_module.training
         pl_module.eval()
+        policy = None
         try:
-            policy = Policy.from_module(pl_module, weights, n_action_steps=self.n_action_steps)
+            policy = Policy.from_module(
+                pl_module,
+                weights,
+                place=rollout_placement(trainer, pl_module),
+                n_action_steps=self.n_action_steps,
+            )
             res = rollout(
                 policy,
                 env_id,
@@ -115,6 +124,10 @@ class RolloutEvaluation(L.Callback):
             return None
         finally:
             pl_module.train(was_training)
+            self.last_policy = _describe(policy)
+            del policy  # its expert copy (and a reloaded sharded backbone) is freed before training goes on
+            if torch.cuda.is_available():
+                torch.cuda.empty_cache()
         step = trainer.global_step
         prefix = f"rollout/{env_id}" + (f"/{self.tag}" if self.tag else "")
         metrics = {
@@ -215,3 +228,22 @@ class RolloutEvaluation(L.Callback):
             self.evaluate(trainer, pl_module)
         if trainer.is_global_zero and self.history:
             self.plot_curve(trainer)
+
+
+def rollout_placement(trainer: L.Trainer, pl_module):
+    """Where the rollout's policy acts: the training module's device, in the run's precision (``bf16-mixed``:
+    bf16), not rank 0's CPU in fp32."""
+    from motvla.inference.placement import Placement, precision_dtype
+
+    return Placement(pl_module.device, precision_dtype(trainer.precision))
+
+
+def _describe(policy) -> dict[str, str] | None:
+    """Where the last rollout's policy acted (read by tests and shown nowhere else)."""
+    if policy is None:
+        return None
+    out = {"expert": f"{policy.device} {policy.dtype}"}
+    if policy.backbone is not None:
+        p = next(policy.backbone.parameters())
+        out["backbone"] = f"{p.device} {p.dtype}"
+    return out
