@@ -13,6 +13,7 @@ nav:
   - The visual policy: visual_policy.md
   - Stages: stages.md
   - Scale-out: scale_out.md
+  - On a GPU: gpu.md
   - Deployment: deployment.md
   - Data format: data_format.md
   - Loading real weights: loading_weights.md

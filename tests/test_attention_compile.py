@@ -89,7 +89,7 @@ def test_compiled_flex_forward_compiles_once_per_bucket_and_equals_sdpa():
     """20 batches of 2 rows of varying length (about 40 to 120 tokens, 18 distinct longest rows) through the compiled
     flex forward on CPU (``compile_attention``; forward only: flex has no CPU backward): the graphs compiled are at
     most the buckets met (dynamo's counters), where one per length was compiled before, and every output equals
-    SDPA's. fp32 tolerance: 1e-4 (the two kernels sum in different orders; measured below 1e-5)."""
+    SDPA's. fp32 tolerance: 1e-4 relative (the two kernels sum in different orders)."""
     import torch._dynamo
     from torch._dynamo.utils import counters
 

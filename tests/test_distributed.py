@@ -233,10 +233,10 @@ def test_zero3_with_optimizer_offload_starts_and_trains_as_zero3(tmp_path_factor
     """configs/strategy/deepspeed_zero3_offload.yaml (parameters and optimizer state offloaded to the CPU): the
     stages hand DeepSpeed its own CPU Adam there (a torch optimizer is refused by DeepSpeed's engine for an
     offloaded optimizer, so this fragment could not start before #35), and the 6 fixed batches on 2 processes give
-    ZeRO-3's training and held-out losses. CPU Adam computes the AdamW update in its own fused C++ loop: the
-    losses may differ in rounding only; 1e-4 relative is 100x what fp32 rounding over 6 steps makes and still
-    fails an update that differs in kind (no weight decay: 4e-4 on the held-out loss here; one step fewer:
-    3%)."""
+    ZeRO-3's training and held-out losses. CPU Adam computes the AdamW update in its own fused C++ loop, so the
+    losses may differ in rounding only: measured, the 6 training losses equal and the held-out loss 1e-7 apart
+    (relative). 1e-4 leaves room for other CPUs' vector widths; the 6 steps move the held-out loss by 25%, so an
+    update that differs in kind (another learning rate, betas or decay) shows far beyond it."""
     pytest.importorskip("deepspeed", reason="the deepspeed extra (scripts/setup.sh installs it by default)")
     got = _fixed_on_2(tmp_path_factory, "deepspeed_zero3_offload")
     want = _fixed_on_2(tmp_path_factory, "deepspeed_zero3")
