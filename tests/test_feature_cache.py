@@ -110,8 +110,8 @@ def test_feature_cache_in_bfloat16_is_the_float32_cache_within_bf16_rounding(dat
     cache_features(stage1, data / "train", tmp_path / "bf16", progress=False)  # float32 over the bf16 cache
     assert json.loads((tmp_path / "bf16" / ".features-backbone.json").read_text())["dtype"] == "float32"
     assert torch.equal(hde(tmp_path / "bf16"), a)
-    with pytest.raises(ValueError, match="dtype must be one of"):
-        cache_features(stage1, data / "train", tmp_path / "x", progress=False, dtype="float16")
+    with pytest.raises(ValueError, match=r"--dtype 'int8': use one of auto, fp32, bf16, fp16"):
+        cache_features(stage1, data / "train", tmp_path / "x", progress=False, dtype="int8")
 
 
 def test_feature_cache_shared_by_processes_is_the_one_process_cache(stage1, tmp_path):
