@@ -103,7 +103,9 @@ def _p99_ms(c: RemotePolicy, obs: list[dict], deadline_s: float) -> float:
 
 
 # The attacker: another process (as a remote client is), sending the nested-empty-arrays request as fast as it is
-# answered while told "go", idle after "pause"; at "stop" it prints how many replies it got and the first one.
+# answered while told "go"; after "spin" it sends nothing and keeps one core busy instead (the unloaded baseline's
+# control: the machine is shared the same way, only the server's work on the attack is gone); at "stop" it prints
+# how many replies it got and the first one.
 _ATTACKER = r"""
 import json, struct, sys, threading
 from websockets.sync.client import connect
@@ -117,7 +119,7 @@ def control():
     for line in sys.stdin:
         if line.strip() == "go":
             go.set()
-        elif line.strip() == "pause":
+        elif line.strip() == "spin":
             go.clear()
         else:
             break
@@ -131,7 +133,8 @@ with connect(url, max_size=None, compression=None, open_timeout=10) as ws:
     ws.recv()  # the metadata
     print("ready", flush=True)
     while True:
-        go.wait()
+        while not go.is_set():
+            pass  # spin: one core busy, as while attacking
         if stop.is_set():
             break
         ws.send(attack)
@@ -148,8 +151,11 @@ def test_another_clients_p99_step_stays_within_2x_while_one_sends_nested_empty_a
 
     The attacker is another process, as a remote client is (in this process its sending thread would compete with
     the server for the interpreter lock, which a remote one does not). It still shares this machine's 2 cores with
-    the server, and the other test worker may be busy, so the pair of measurements is taken up to 3 times: a busy
-    machine can only slow a round, never hide a stall."""
+    the server: attacking, it and the server's reading of its frames keep about one core busy, which on 2 cores with
+    another test worker slowed the victim 3-7x in CI with nothing stalled. So the unloaded baseline is taken while
+    the attacker keeps one core busy without sending: both measurements share the machine alike, and what differs
+    is the server's work on the attack. The pair is taken up to 3 times: a busy machine can only slow a round,
+    never hide a stall."""
     import json
     import subprocess
     import sys
@@ -168,7 +174,7 @@ def test_another_clients_p99_step_stays_within_2x_while_one_sends_nested_empty_a
         try:
             assert attacker.stdout.readline().strip() == "ready"
             for _ in range(3):
-                say("pause")
+                say("spin")
                 time.sleep(0.05)
                 unloaded = _p99_ms(victim, obs, 30)
                 say("go")
