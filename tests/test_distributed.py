@@ -15,7 +15,15 @@ import torch
 import yaml
 
 from helpers.models import fast_hidden, tiny_siglip_dir
-from helpers.multi_process import EXT_DIR, HELPERS_DIR, fit_on_2, procedural_stage1_yaml
+from helpers.multi_process import (
+    EXT_DIR,
+    HELPERS_DIR,
+    fit_on_2,
+    procedural_stage1_yaml,
+    report_callback,
+    reports,
+    strategy_run,
+)
 from helpers.shared import build_once
 from helpers.stages import ROOT, stage2_yaml
 
@@ -39,49 +47,20 @@ def _stage2_yaml(tmp_path, features: Path, stage1: Path, steps: int) -> Path:
     return cfg
 
 
-def _strategy_run(tmp_path, strategy: str, steps: int = 4, cfg: Path | None = None) -> list[dict]:
-    """A stage file (stage 1's by default) for ``steps`` steps on 2 CPU processes under the strategy fragment;
-    returns each rank's :class:`shard_report.ShardReport`."""
-    cfg = cfg or procedural_stage1_yaml(tmp_path, steps)
-    c = yaml.safe_load(cfg.read_text())
-    c["trainer"]["callbacks"].append(_report_callback(tmp_path))
-    c["trainer"]["max_steps"] = steps
-    cfg.write_text(yaml.safe_dump(c))
-    extra = [f"--config={ROOT / 'configs' / 'strategy' / f'{strategy}.yaml'}"]
-    if strategy == "deepspeed_zero3":
-        # the shipped file keeps parameters under 1e5 elements whole on every process (DeepSpeed's default);
-        # all of the debug preset's are that small, so partition every one to see the split
-        ds = json.loads((ROOT / "configs" / "deepspeed" / "zero3.json").read_text())
-        ds["zero_optimization"]["stage3_param_persistence_threshold"] = 0
-        (tmp_path / "zero3.json").write_text(json.dumps(ds))
-        extra.append(f"--trainer.strategy.init_args.config={tmp_path / 'zero3.json'}")
-    env = {**os.environ, "PYTHONPATH": str(HELPERS_DIR), "TORCH_EXTENSIONS_DIR": str(EXT_DIR)}
-    argv = [sys.executable, "-m", "motvla.cli", "fit", "--config", str(cfg), *extra]
-    argv += ["--trainer.accelerator=cpu", "--trainer.devices=2"]
-    r = subprocess.run(argv, capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)
-    assert r.returncode == 0, r.stderr[-5000:]
-    return _reports(tmp_path)
-
-
-def _report_callback(run: Path) -> dict:
-    """The :class:`shard_report.ShardReport` entry of a stage file, writing ``run/report/rank<k>.json``."""
-    return {"class_path": "shard_report.ShardReport", "init_args": {"out": str(run / "report")}}
-
-
-def _reports(run: Path) -> list[dict]:
-    """Each rank's :class:`shard_report.ShardReport` of the run in ``run``."""
-    return [json.loads((run / "report" / f"rank{k}.json").read_text()) for k in range(2)]
-
-
 @pytest.mark.distributed
 @pytest.mark.parametrize("strategy", STRATEGIES)
-def test_stage1_trains_under_each_strategy_fragment(strategy, tmp_path):
+def test_stage1_trains_under_each_strategy_fragment(strategy, tmp_path_factory):
+    """Stage 1 on 2 processes under each fragment's strategy (the fixed-batch runs that
+    :func:`test_two_processes_train_like_one_on_the_same_global_batch` compares; the fragments through `motvla fit`
+    and a stage file: stage 0's and stage 2's strategy tests): what each process holds, and ZeRO's checkpoint
+    directory consolidated as DeepSpeed's zero_to_fp32 does."""
     if strategy.startswith("deepspeed"):
         pytest.importorskip(
             "deepspeed", reason="the deepspeed extra (scripts/setup.sh installs it by default)"
         )
-    a, b = _strategy_run(tmp_path, strategy)
-    assert a["global_step"] == b["global_step"] == 4
+    run = _fixed_dir(tmp_path_factory, strategy)
+    a, b = reports(run)
+    assert a["global_step"] == b["global_step"] == 6
     total, trainable = a["total_params"], a["trainable_params"]
     assert 0 < trainable < total
     # AdamW keeps two moments per trainable element, none for the frozen generalist (it holds 99% of the
@@ -97,34 +76,34 @@ def test_stage1_trains_under_each_strategy_fragment(strategy, tmp_path):
         assert a["local_params"] == b["local_params"] == total
     assert all(map(math.isfinite, a["losses"] + b["losses"]))
     if strategy in ("deepspeed_zero3", "fsdp2"):
-        _planner_agrees(tmp_path, strategy, a)
+        _planner_agrees(_fixed_on_2(tmp_path_factory, strategy)["model_args"], strategy, a)
     if strategy.startswith("deepspeed"):
-        _consolidates_as_zero_to_fp32(tmp_path / "ckpt" / "last.ckpt")
+        _consolidates_as_zero_to_fp32(run / "ckpt" / "last.ckpt")
 
 
 @pytest.mark.distributed
 @pytest.mark.parametrize(
     "strategy",
-    ["deepspeed_zero2", *(pytest.param(s, marks=RESUMED) for s in ("ddp", "deepspeed_zero3", "fsdp2"))],
+    ["ddp", "deepspeed_zero2", *(pytest.param(s, marks=RESUMED) for s in ("deepspeed_zero3", "fsdp2"))],
 )
 def test_stage2_trains_under_each_strategy_fragment(strategy, stage1, features, tmp_path_factory, tmp_path):
     """Stage 2 (the action expert over a feature cache) under each fragment: the expert's parameters and AdamW
     moments split in two under ZeRO-3 / FSDP2 (moments also under ZeRO-2), and the checkpoint's EMA weights
     (gathered whole from the shards) are the same on both processes and resume under another strategy.
 
-    Under DDP, ZeRO-3 and FSDP2 what is measured is the resumed half of the cut-and-resume runs (steps 3-4, after
-    the optimizer and the shards were restored from step 2's checkpoint), which the resume comparison runs anyway;
-    ZeRO-2, which that comparison does not run, trains 4 steps of its own."""
+    Under ZeRO-3 and FSDP2 what is measured is the resumed half of the cut-and-resume runs (steps 3-4, after the
+    optimizer and the shards were restored from step 2's checkpoint), which the resume comparison runs anyway;
+    DDP and ZeRO-2, which that comparison does not run, train 4 steps of their own."""
     if strategy.startswith("deepspeed"):
         pytest.importorskip(
             "deepspeed", reason="the deepspeed extra (scripts/setup.sh installs it by default)"
         )
-    if strategy == "deepspeed_zero2":
+    if strategy in ("ddp", "deepspeed_zero2"):
         run = tmp_path
-        a, b = _strategy_run(tmp_path, strategy, cfg=_stage2_yaml(tmp_path, features, stage1, 4))
+        a, b = strategy_run(tmp_path, strategy, cfg=_stage2_yaml(tmp_path, features, stage1, 4))
     else:
         run = _resumed(tmp_path_factory, strategy, stage1, features) / "ae_dp"
-        a, b = _reports(run)
+        a, b = reports(run)
     assert a["global_step"] == b["global_step"] == 4
     total, trainable = a["total_params"], a["trainable_params"]
     assert trainable == total  # the action expert trains whole
@@ -170,13 +149,12 @@ def _consolidates_as_zero_to_fp32(ckpt: Path) -> None:
         assert got[k].dtype == v.dtype and got[k].shape == v.shape and torch.equal(got[k], v), k
 
 
-def _planner_agrees(tmp_path, strategy: str, measured: dict) -> None:
-    """`motvla plan` for the same stage file, strategy, 2 GPUs and the precision the run used: its parameter and
-    optimizer bytes per process within 10% of what a process held (the issue's bound)."""
+def _planner_agrees(model_args: dict, strategy: str, measured: dict) -> None:
+    """`motvla plan` for the same stage-1 model arguments, strategy, 2 GPUs and the precision the run used: its
+    parameter and optimizer bytes per process within 10% of what a process held (the issue's bound)."""
     from motvla.train.plan import count_stage1, per_gpu
 
-    cfg = yaml.safe_load(next(tmp_path.glob("de_sft-*.yaml")).read_text())
-    m = count_stage1(cfg["model"]["init_args"])
+    m = count_stage1(model_args)
     g = per_gpu(m, strategy, 2, measured["precision"], batch=4, seq=512)
     moments = g.optimizer - g.master  # what torch's AdamW holds (DeepSpeed keeps its fp32 copy elsewhere)
     assert abs(g.params - measured["local_param_bytes"]) <= 0.1 * measured["local_param_bytes"], (g, measured)
@@ -221,11 +199,15 @@ def test_two_processes_train_like_one_on_the_same_global_batch(strategy, single_
     assert got["train_losses"][-1] < got["train_losses"][0]
 
 
+def _fixed_dir(tmp_path_factory, strategy: str) -> Path:
+    """The directory of :func:`_fixed_batch_fit` on 2 processes under ``strategy``, run once per test run (read by
+    the strategy test, the comparison with one process and, ZeRO-3's, the offload test)."""
+    return build_once(tmp_path_factory, f"fixed-{strategy}", lambda d: _fixed_batch_fit(strategy, 2, d))
+
+
 def _fixed_on_2(tmp_path_factory, strategy: str) -> dict:
-    """:func:`_fixed_batch_fit` on 2 processes under ``strategy``, run once per test run (ZeRO-3's is read by two
-    tests)."""
-    d = build_once(tmp_path_factory, f"fixed-{strategy}", lambda d: _fixed_batch_fit(strategy, 2, d))
-    return json.loads((d / f"{strategy}.json").read_text())
+    """What rank 0 of :func:`_fixed_dir`'s run wrote (losses, held-out loss, optimizer, model arguments)."""
+    return json.loads((_fixed_dir(tmp_path_factory, strategy) / f"{strategy}.json").read_text())
 
 
 @pytest.mark.distributed
@@ -262,7 +244,7 @@ def _cut_and_resume(d: Path, strategy: str, stage: str, stage1: Path, features: 
 
     cfg = procedural_stage1_yaml(d, 4) if stage == "de_sft" else _stage2_yaml(d, features, stage1, 4)
     c = yaml.safe_load(cfg.read_text())
-    c["trainer"]["callbacks"].append(_report_callback(d))
+    c["trainer"]["callbacks"].append(report_callback(d))
     if stage == "ae_dp":
         c["trainer"]["limit_val_batches"] = None
     cfg.write_text(yaml.safe_dump(c))
@@ -285,11 +267,11 @@ def _cut_and_resume(d: Path, strategy: str, stage: str, stage1: Path, features: 
 
 def _resumed(tmp_path_factory, strategy: str, stage1: Path, features: Path) -> Path:
     """Both stages cut and resumed under ``strategy`` (:func:`_cut_and_resume`: ``<dir>/de_sft``, ``<dir>/ae_dp``),
-    run once per test run: the resume comparison, stage 2's strategy test (DDP, ZeRO-3, FSDP2) and the rollout
-    under sharding all read these runs (12 launches of 2 processes instead of 19)."""
+    run once per test run under ZeRO-3 and FSDP2: the resume comparison, stage 2's strategy test and the rollout
+    under sharding all read these runs (8 launches of 2 processes instead of 12)."""
     import importlib.util
 
-    rollout = strategy != "ddp" and importlib.util.find_spec("mani_skill") is not None
+    rollout = importlib.util.find_spec("mani_skill") is not None
 
     def build(d: Path) -> None:
         for stage in ("de_sft", "ae_dp"):
@@ -425,7 +407,7 @@ def test_stage1_from_a_weight_directory_trains_built_into_the_shards(strategy, t
     c["model"]["init_args"]["trainable"] = ["expert", "queries", "connector"]
     c["data"]["init_args"]["tokenizer_dir"] = hp["generalist_dir"]
     cfg.write_text(yaml.safe_dump(c))
-    a, b = _strategy_run(tmp_path, strategy, cfg=cfg)
+    a, b = strategy_run(tmp_path, strategy, cfg=cfg)
     assert a["global_step"] == b["global_step"] == 4
     assert a["built_into_shards"] and b["built_into_shards"]
     total, trainable = a["total_params"], a["trainable_params"]
@@ -452,7 +434,7 @@ def test_stage2_rolls_out_on_maniskill_at_fit_end_under_sharded_strategies(
         )
     pytest.importorskip("mani_skill", reason="the sim extra (scripts/setup.sh installs it by default)")
     run = _resumed(tmp_path_factory, strategy, stage1, features) / "ae_dp"
-    a, b = _reports(run)
+    a, b = reports(run)
     assert a["global_step"] == b["global_step"] == 4
     rows = [r for f in run.rglob("metrics.csv") for r in csv.DictReader(f.open())]
     logged = [r for r in rows if r.get("rollout/PickCube-v1/success_once")]
@@ -484,7 +466,7 @@ def test_stage0_trains_the_generalist_side_under_each_strategy_fragment(strategy
     c["model"]["init_args"].update(lr=3e-3, warmup_steps=1, total_steps=8)
     cfg = tmp_path / "generalist_pretrain.yaml"
     cfg.write_text(yaml.safe_dump(c))
-    a, b = _strategy_run(tmp_path, strategy, cfg=cfg)
+    a, b = strategy_run(tmp_path, strategy, cfg=cfg)
     assert a["global_step"] == b["global_step"] == 4
     total, trainable = a["total_params"], a["trainable_params"]
     assert 0 < trainable < total  # the expert's side is frozen

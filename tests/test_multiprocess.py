@@ -13,7 +13,14 @@ import torch
 import yaml
 
 from helpers.artifacts import write_episodes
-from helpers.multi_process import HELPERS_DIR, fit_on_2, procedural_stage1_yaml
+from helpers.multi_process import (
+    HELPERS_DIR,
+    fit_on_2,
+    procedural_stage1_yaml,
+    reported_yaml,
+    reports,
+    strategy_run,
+)
 from helpers.stages import ROOT, stage1_yaml, stage2_yaml
 from motvla.data import write_shards
 from motvla.data.formats import VQA_FORMAT
@@ -112,23 +119,114 @@ def test_a_wedged_collective_ends_with_a_message_instead_of_hanging():
 # ------------------------------------------------------------------------ #15: launchers
 
 
-@pytest.mark.distributed
-def test_torchrun_launches_a_stage_as_lightning_does(tmp_path):
-    """`torchrun --nproc-per-node 2 -m motvla.cli fit ...`: Lightning takes the ranks from torchrun's environment
-    (no second launch of its own) and the run trains both ranks to the last step."""
+def _free_port() -> str:
+    """A free port for a rendezvous (torchrun's "0" is not one port for every rank)."""
     import socket
 
-    cfg = procedural_stage1_yaml(tmp_path, 2)
-    with socket.socket() as s:  # torchrun's rendezvous port (its "0" is not a free port for both ranks)
+    with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        port = str(s.getsockname()[1])
-    argv = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", port,
-            "-m", "motvla.cli", "fit", "--config", str(cfg), f"--config={ROOT / 'configs/strategy/ddp.yaml'}",
-            "--trainer.accelerator=cpu", "--trainer.devices=2"]  # fmt: skip
-    env = {**os.environ, "MOTVLA_COLLECTIVE_TIMEOUT": "120"}
-    r = subprocess.run(argv, capture_output=True, text=True, timeout=300, cwd=tmp_path, env=env)
-    assert r.returncode == 0, r.stderr[-4000:]
-    assert torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=True)["global_step"] == 2
+        return str(s.getsockname()[1])
+
+
+def _launched(procs: list, logs: list[Path]) -> None:
+    """Waits for every process (its output in its log file: pipes read one by one could fill and stall the
+    other), asserting each ended well."""
+    for p, log in zip(procs, logs, strict=True):
+        assert p.wait(timeout=300) == 0, log.read_text()[-4000:]
+
+
+# srun as SLURM runs a job step: SLURM_NTASKS tasks, SLURM_NTASKS_PER_NODE on each node, each with its ranks in
+# SLURM_PROCID / SLURM_NODEID / SLURM_LOCALID (the "nodes" here are one machine, as their shared filesystem is)
+_FAKE_SRUN = """#!/bin/bash
+while [[ "$1" == --* ]]; do shift; done
+pids=()
+for ((t = 0; t < SLURM_NTASKS; t++)); do
+  SLURM_PROCID=$t SLURM_NODEID=$((t / SLURM_NTASKS_PER_NODE)) SLURM_LOCALID=$((t % SLURM_NTASKS_PER_NODE)) "$@" &
+  pids+=($!)
+done
+rc=0
+for p in "${pids[@]}"; do wait "$p" || rc=$?; done
+exit $rc
+"""
+
+
+def _sbatch(run: Path, cfg: Path, nodes: int, tasks_per_node: int, *extra: str, restart: int = 0) -> None:
+    """scripts/slurm_fit.sbatch in ``run`` as SLURM runs a job of ``nodes`` x ``tasks_per_node`` (its environment,
+    the fake srun above on PATH), training ``cfg`` on CPU under DDP."""
+    bindir = run / "bin"
+    bindir.mkdir(exist_ok=True)
+    (bindir / "srun").write_text(_FAKE_SRUN)
+    (bindir / "python").write_text(f'#!/bin/bash\nexec {sys.executable} "$@"\n')  # this venv's
+    for f in ("srun", "python"):
+        (bindir / f).chmod(0o755)
+    n = nodes * tasks_per_node
+    env = {**os.environ, "PATH": f"{bindir}:{os.environ['PATH']}", "PYTHONPATH": str(HELPERS_DIR),
+           "SLURM_JOB_ID": "4242", "SLURM_JOB_NAME": "motvla", "SLURM_JOB_NUM_NODES": str(nodes),
+           "SLURM_NNODES": str(nodes), "SLURM_NTASKS": str(n), "SLURM_NTASKS_PER_NODE": str(tasks_per_node),
+           "SLURM_NODELIST": "127.0.0.1", "SLURM_RESTART_COUNT": str(restart), "MASTER_PORT": _free_port(),
+           "MOTVLA_COLLECTIVE_TIMEOUT": "120", "WANDB_MODE": "offline", "WANDB_SILENT": "true"}  # fmt: skip
+    argv = ["bash", str(ROOT / "scripts" / "slurm_fit.sbatch"), str(cfg),
+            f"--config={ROOT / 'configs/strategy/ddp.yaml'}", "--trainer.accelerator=cpu", *extra]  # fmt: skip
+    log = run / f"sbatch-{nodes}x{tasks_per_node}.log"
+    with log.open("w") as out:
+        _launched([subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, cwd=run, env=env)], [log])
+
+
+def _as_one_node_of_two(run: Path, base: list[dict], launcher: str) -> list[dict]:
+    """The ranks of a 2-node run read the samples one node of 2 processes reads (shards split by global rank and
+    loader worker: each rank its own) and train to its losses; returns the run's reports."""
+    got = reports(run)
+    for g, w in zip(got, base, strict=True):
+        assert g["world_size"] == 2 and g["global_step"] == 2, (launcher, g)
+        assert g["batches"] == w["batches"], launcher
+        # measured: equal bit for bit (the same 2 ranks and the same gloo all-reduce, however they are placed)
+        assert g["losses"] == w["losses"], (launcher, g["losses"], w["losses"])
+    assert not set(got[0]["batches"]) & set(got[1]["batches"])  # each rank its own samples
+    return got
+
+
+@pytest.mark.distributed
+def test_two_nodes_on_the_loopback_train_as_one_node_of_two_and_resume_on_one(tmp_path):
+    """Stage 1 as 2 nodes x 1 process over the loopback, launched by torchrun on each "node" (``--nnodes 2
+    --node-rank 0|1``) and by scripts/slurm_fit.sbatch through a fake srun (``--trainer.num_nodes 2`` from the job's
+    node count): the same samples per rank and the same losses as 1 node x 2 processes, 2 steps each, and the
+    2-node checkpoint resumes as a job requeued on 1 node of 2 tasks (``--ckpt_path last``) to its new last step."""
+    (tmp_path / "one_node").mkdir()
+    base = strategy_run(tmp_path / "one_node", "ddp", steps=2)
+
+    torchrun = tmp_path / "torchrun"
+    torchrun.mkdir()
+    cfg, port = reported_yaml(torchrun, 2), _free_port()
+    env = {**os.environ, "PYTHONPATH": str(HELPERS_DIR), "MOTVLA_COLLECTIVE_TIMEOUT": "120"}
+    procs, logs = [], []
+    for node in (0, 1):
+        argv = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "2", "--nproc-per-node", "1",
+                "--node-rank", str(node), "--master-addr", "127.0.0.1", "--master-port", port,
+                "-m", "motvla.cli", "fit", "--config", str(cfg), f"--config={ROOT / 'configs/strategy/ddp.yaml'}",
+                "--trainer.accelerator=cpu", "--trainer.devices=1", "--trainer.num_nodes=2"]  # fmt: skip
+        logs.append(torchrun / f"node{node}.log")
+        with logs[-1].open("w") as out:
+            procs.append(subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, cwd=torchrun, env=env))
+    _launched(procs, logs)
+    _as_one_node_of_two(torchrun, base, "torchrun")
+
+    slurm = tmp_path / "slurm"
+    slurm.mkdir()
+    cfg = reported_yaml(slurm, 2)
+    c = yaml.safe_load(cfg.read_text())  # the shipped W&B logger (offline): the script names the job's group
+    c["trainer"]["logger"] = yaml.safe_load((ROOT / "stages" / "de_sft.yaml").read_text())["trainer"][
+        "logger"
+    ]
+    c["trainer"]["logger"]["init_args"]["save_dir"] = str(slurm)
+    cfg.write_text(yaml.safe_dump(c))
+    _sbatch(slurm, cfg, nodes=2, tasks_per_node=1)
+    _as_one_node_of_two(slurm, base, "slurm_fit.sbatch")
+    assert torch.load(slurm / "ckpt" / "last.ckpt", weights_only=True)["global_step"] == 2
+
+    _sbatch(slurm, cfg, 1, 2, "--trainer.max_steps=4", restart=1)  # requeued on one node
+    resumed = reports(slurm)
+    assert [r["global_step"] for r in resumed] == [4, 4] and all(len(r["losses"]) == 2 for r in resumed)
+    assert torch.load(slurm / "ckpt" / "last.ckpt", weights_only=True)["global_step"] == 4
 
 
 def test_the_slurm_script_passes_its_job_to_motvla_fit(tmp_path):

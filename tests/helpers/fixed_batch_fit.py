@@ -4,7 +4,9 @@ strategy fragment, so the losses can be compared.
 ``python fixed_batch_fit.py <strategy fragment or "single"> <devices> <out.json>``: 6 steps of the debug preset
 (fp32, state token off) on 6 fixed global batches of 8 procedural VQA samples; on 2 processes rank r trains on
 samples r, r + 2, ... of each. Afterwards every process computes the fast-path loss of one fixed held-out batch
-(all 16 samples, the same on every process), and rank 0 writes it with the per-step training losses.
+(all 16 samples, the same on every process), and rank 0 writes it with the per-step training losses. Every rank
+also writes its :class:`shard_report.ShardReport` to ``<out's directory>/report/rank<k>.json`` (what it holds under
+the strategy), and a run under a DeepSpeed fragment saves its checkpoint directory to ``<out's directory>/ckpt``.
 """
 
 import importlib
@@ -16,6 +18,7 @@ from pathlib import Path
 import lightning as L
 import torch
 import yaml
+from shard_report import ShardReport
 
 from motvla.data.pipeline import to_torch
 from motvla.data.procedural import procedural_sample
@@ -25,6 +28,7 @@ from motvla.train.de_sft import DomainExpertSFT
 
 ROOT = Path(__file__).parents[2]
 STEPS, GLOBAL_BATCH = 6, 8
+MODEL_ARGS = {"model_overrides": {"state_dim": 0}, "lr": 1e-3, "warmup_steps": 1, "total_steps": STEPS}
 
 
 def strategy(name: str):
@@ -34,10 +38,15 @@ def strategy(name: str):
     module, cls = spec["class_path"].rsplit(".", 1)
     kwargs = dict(spec.get("init_args") or {})
     if "config" in kwargs:  # the loader yields ready batches, so DeepSpeed cannot read the batch size off it
-        kwargs["config"] = {
-            **json.loads((ROOT / kwargs["config"]).read_text()),
-            "train_micro_batch_size_per_gpu": GLOBAL_BATCH // 2,
-        }
+        ds = json.loads((ROOT / kwargs["config"]).read_text())
+        kwargs["config"] = {**ds, "train_micro_batch_size_per_gpu": GLOBAL_BATCH // 2}
+        if ds["zero_optimization"].get("stage") == 3:
+            # the shipped files keep parameters under 1e5 elements whole on every process (DeepSpeed's default);
+            # all of the debug preset's are that small, so partition every one to see the split
+            kwargs["config"]["zero_optimization"] = {
+                **ds["zero_optimization"],
+                "stage3_param_persistence_threshold": 0,
+            }
     return getattr(importlib.import_module(module), cls)(**kwargs)
 
 
@@ -72,14 +81,17 @@ if __name__ == "__main__":
     name, devices, out = sys.argv[1], int(sys.argv[2]), sys.argv[3]
     L.seed_everything(0)
     dm = FixedBatches()
-    module = DomainExpertSFT(model_overrides={"state_dim": 0}, lr=1e-3, warmup_steps=1, total_steps=STEPS)
+    module = DomainExpertSFT(**MODEL_ARGS)
     rec = Recorder()
     trainer = L.Trainer(
         accelerator="cpu", devices=devices, strategy=strategy(name), max_steps=STEPS, precision="32-true",
         logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
-        num_sanity_val_steps=0, limit_val_batches=0, callbacks=[rec], use_distributed_sampler=False,
+        num_sanity_val_steps=0, limit_val_batches=0, callbacks=[rec, ShardReport(str(Path(out).parent / "report"))],
+        use_distributed_sampler=False,
     )  # fmt: skip
     trainer.fit(module, datamodule=dm)
+    if name.startswith("deepspeed"):
+        trainer.save_checkpoint(Path(out).parent / "ckpt" / "last.ckpt")
     module.eval()
     with torch.no_grad():
         batch = {k: v.to(module.device) if torch.is_tensor(v) else v for k, v in dm.held_out.items()}
@@ -87,5 +99,6 @@ if __name__ == "__main__":
     opt = trainer.optimizers[0]
     inner = getattr(opt, "optimizer", opt)  # DeepSpeed wraps the stage's optimizer in its ZeRO optimizer
     if trainer.is_global_zero:
-        record = {"held_out_loss": float(loss), "train_losses": rec.losses, "optimizer": type(inner).__name__}
+        record = {"held_out_loss": float(loss), "train_losses": rec.losses, "optimizer": type(inner).__name__,
+                  "model_args": MODEL_ARGS}  # fmt: skip
         Path(out).write_text(json.dumps(record))

@@ -343,10 +343,14 @@ class Mixture(IterableDataset):
         run = (self.seed, self.base_seed, self.epoch)
         for i, p in enumerate(self.pipelines):
             # stages before the split over ranks and workers (the shard list's shuffle) must draw the same on
-            # every process; those after it, each its own
+            # every process; those after it, each its own. Resampled shards are each rank's and worker's own draw
+            # from the start: with one seed for the stages after it, ranks that drew the same shard (always, from
+            # a one-shard set) read the same samples in the same order
             shared = True
             for j, stage in enumerate(getattr(p, "pipeline", ())):
                 if stage is wds.split_by_node or stage is wds.split_by_worker:
+                    shared = False
+                if isinstance(stage, wds.ResampledShards):
                     shared = False
                 own = (*run, self.rank, worker, i, j)  # ints only: hash() of a str differs per process
                 if isinstance(stage, wds.ResampledShards):

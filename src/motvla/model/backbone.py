@@ -109,6 +109,7 @@ class MoTBackbone(nn.Module):
         # recompute each trained layer's activations in backward instead of keeping them (a training setting,
         # not part of the model: the stages set it from their ``activation_checkpointing`` option)
         self.activation_checkpointing = False
+        self._block_masks: dict = {}  # acting's and reasoning's block masks by layout (:meth:`_mask`)
         qcfg = config.to_qwen2()
         D = config.hidden_size
         self.embed_tokens = nn.Embedding(config.vocab_size, D)
@@ -250,7 +251,7 @@ class MoTBackbone(nn.Module):
             return block_mask(layout, q_offset, compiled)
         # acting and reasoning meet the same layouts again (one prompt per episode): build each block mask once
         key = layout_key(layout, q_offset)
-        cache = self.__dict__.setdefault("_block_masks", {})
+        cache = self._block_masks
         if key not in cache:
             if len(cache) >= 8:
                 cache.pop(next(iter(cache)))
