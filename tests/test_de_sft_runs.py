@@ -149,9 +149,9 @@ def test_state_token_reads_the_motion_step_from_the_robot_state(robot, tmp_path)
         torch.manual_seed(0)
         module = DomainExpertSFT(lr=3e-3, warmup_steps=5, model_overrides={"state_dim": state_dim})
         trainer = make_trainer(
-            tmp_path / str(state_dim), 120, limit_val_batches=1, plugins=[AtomicCheckpointIO()]
+            tmp_path / str(state_dim), 60, limit_val_batches=1, plugins=[AtomicCheckpointIO()]
         )
-        trainer.fit(module, datamodule=_robot_dm(robot, state_dim, samples_per_epoch=120 * 16))
+        trainer.fit(module, datamodule=_robot_dm(robot, state_dim, samples_per_epoch=60 * 16))
         scores[state_dim] = _exact_match(module)
         if state_dim:
             groups = module.model.parameter_groups()
@@ -159,7 +159,8 @@ def test_state_token_reads_the_motion_step_from_the_robot_state(robot, tmp_path)
             assert groups["state"]
     # The step is state[0] > 0 (two equally likely answers) and the images are blank, so an expert without the
     # state guesses: exact match ~0.5, and 0.65 is 2.4 standard deviations above that on 64 samples. 0.85 is
-    # far outside guessing: the state token read the rule. (Measured: 0.94 and 0.41.)
+    # far outside guessing: the state token read the rule. (Measured, 60 steps each: 0.94 and 0.41; 120 steps gave
+    # the same, 0.94 and 0.41.)
     assert scores[STATE_DIM] >= 0.85 and scores[0] <= 0.65, scores
     ckpt = next((tmp_path / str(STATE_DIM)).rglob("*.ckpt"))
     model, meta = load_stage1(ckpt)

@@ -359,34 +359,44 @@ def _weight_dirs(tmp_path, kind: str, tokenizer) -> dict:
 
 @pytest.mark.distributed
 @pytest.mark.parametrize(
-    "strategy,kind",
-    [("fsdp2", k) for k in ("qwen2+siglip", "bagel", "init_dir")]
-    + [("zero3", "qwen2+siglip"), ("zero3", "bagel")],
+    "strategy,kinds",
+    [("fsdp2", ("qwen2+siglip", "bagel", "init_dir")), ("zero3", ("qwen2+siglip", "bagel"))],
+    ids=("fsdp2", "zero3"),
 )
-def test_weight_directories_load_into_the_shards_as_the_whole_build(strategy, kind, tokenizer, tmp_path):
+def test_weight_directories_load_into_the_shards_as_the_whole_build(strategy, kinds, tokenizer, tmp_path):
     """FSDP2: built on the meta device, sharded, then filled from the files tensor by tensor; ZeRO-3: built inside
     deepspeed.zero.Init (partitioned as made), then each partition written. Either way the expert is mirrored part
-    by part and the parameters the files lack are drawn per name: each process holds half of the model, and its
-    part is exactly the whole build's (same files, same init_seed), buffers included."""
+    by part and the parameters the files lack are drawn per name: for each kind of weight directory, each process
+    holds half of the model, and its part is exactly the whole build's (same files, same init_seed), buffers
+    included. One launch builds every kind."""
     if strategy == "zero3":
         pytest.importorskip(
             "deepspeed", reason="the deepspeed extra (scripts/setup.sh installs it by default)"
         )
-    hp = _weight_dirs(tmp_path, kind, tokenizer)
+    hps = {}
+    for kind in kinds:
+        (tmp_path / kind).mkdir()
+        hps[kind] = _weight_dirs(tmp_path / kind, kind, tokenizer)
     out = tmp_path / "report.json"
     env = {**os.environ, "TORCH_EXTENSIONS_DIR": str(EXT_DIR)}
     r = subprocess.run(
-        [sys.executable, str(HELPERS_DIR / "sharded_build.py"), strategy, str(out), json.dumps(hp)],
+        [sys.executable, str(HELPERS_DIR / "sharded_build.py"), strategy, str(out), json.dumps(hps)],
         capture_output=True, text=True, timeout=300, cwd=tmp_path, env=env,
     )  # fmt: skip
     assert r.returncode == 0, r.stderr[-5000:]
-    for rep in json.loads(out.read_text()):
-        assert rep["sharded"], rep
-        held = rep["held"]
-        # padding to even shards: the 5% margin
-        assert 0.45 * held["total_params"] <= held["local_params"] <= 0.55 * held["total_params"], rep
-        assert rep["max_diff"] == 0.0, rep
-        assert rep["buffers_equal"], rep
+    got = json.loads(out.read_text())
+    assert sorted(got) == sorted(kinds)
+    for kind, reps in got.items():
+        for rep in reps:
+            assert rep["sharded"], (kind, rep)
+            held = rep["held"]
+            # padding to even shards: the 5% margin
+            assert 0.45 * held["total_params"] <= held["local_params"] <= 0.55 * held["total_params"], (
+                kind,
+                rep,
+            )
+            assert rep["max_diff"] == 0.0, (kind, rep)
+            assert rep["buffers_equal"], (kind, rep)
 
 
 @pytest.mark.distributed
@@ -443,10 +453,12 @@ def test_stage2_rolls_out_on_maniskill_at_fit_end_under_sharded_strategies(
 
 
 @pytest.mark.distributed
-@pytest.mark.parametrize("strategy", STRATEGIES)
-def test_stage0_trains_the_generalist_side_under_each_strategy_fragment(strategy, tmp_path):
-    """Stage 0 (stages/generalist_pretrain.yaml) on 2 processes under each fragment: the generalist side trains
-    (next-token loss through the generalist alone), AdamW's moments for it split in two under ZeRO and FSDP2."""
+@pytest.mark.parametrize("strategy", ("deepspeed_zero3", "fsdp2"))
+def test_stage0_trains_the_generalist_side_under_the_sharding_fragments(strategy, tmp_path):
+    """Stage 0 (stages/generalist_pretrain.yaml) on 2 processes under the fragments that shard the parameters: the
+    generalist side trains (next-token loss through the generalist alone), AdamW's moments for it split in two.
+    DDP and ZeRO-2 hand the stage's trained set to the same code as stage 1's (its strategy test), so they are
+    not run again here."""
     if strategy.startswith("deepspeed"):
         pytest.importorskip(
             "deepspeed", reason="the deepspeed extra (scripts/setup.sh installs it by default)"

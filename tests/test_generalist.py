@@ -257,12 +257,12 @@ def test_the_auxiliary_scene_loss_trains_the_vision_side_and_stays_out_of_the_ba
     assert all(params[n].grad is None for n in (*groups["expert"], *groups["queries"]))
     module.zero_grad()
     before = _scene_loss_of(module, dm)
-    trainer = make_trainer(tmp_path, 30, limit_val_batches=1, val_check_interval=30, plugins=[AtomicCheckpointIO()],
+    trainer = make_trainer(tmp_path, 15, limit_val_batches=1, val_check_interval=15, plugins=[AtomicCheckpointIO()],
                            callbacks=[_last_checkpoint(tmp_path)])  # fmt: skip
     trainer.fit(module, datamodule=dm)
     assert set(module.trainable_names) == {*groups["generalist"], *groups["vision"], *groups["connector"]}
-    # the untrained head predicts near zero where the quantities' means are not (the gripper 1-3 dm up): 30 steps
-    # take the held-out loss well below its start (measured 0.57 from 0.78)
+    # the untrained head predicts near zero where the quantities' means are not (the gripper 1-3 dm up): 15 steps
+    # take the held-out loss well below its start (measured 0.57 from 0.78, as 30 steps did)
     after = _scene_loss_of(module, dm)
     assert after < 0.85 * before, (after, before)
 
@@ -273,7 +273,7 @@ def test_the_auxiliary_scene_loss_trains_the_vision_side_and_stays_out_of_the_ba
     stage1 = DomainExpertSFT(preset=None, generalist_ckpt=str(tmp_path / "ckpt" / "last.ckpt"))
     stage1.configure_model()  # stage 1 starts from it
     # resuming keeps the head (it continues); a run without the head refuses the checkpoint, naming the setting
-    make_trainer(tmp_path, 32, limit_val_batches=0, plugins=[AtomicCheckpointIO()]).fit(
+    make_trainer(tmp_path, 17, limit_val_batches=0, plugins=[AtomicCheckpointIO()]).fit(
         GeneralistPretrain(lr=3e-3, warmup_steps=5, scene_loss_weight=1.0), datamodule=_scene_dm(seen_scenes),
         ckpt_path=tmp_path / "ckpt" / "last.ckpt",
     )  # fmt: skip

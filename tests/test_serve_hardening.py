@@ -103,7 +103,7 @@ def _p99_ms(c: RemotePolicy, obs: list[dict], deadline_s: float) -> float:
 
 
 # The attacker: another process (as a remote client is), sending the nested-empty-arrays request as fast as it is
-# answered while told "go"; after "spin" it sends nothing and keeps one core busy instead (the unloaded baseline's
+# answered while told "go" (saying "hit" at the first reply); after "spin" it sends nothing and keeps one core busy instead (the unloaded baseline's
 # control: the machine is shared the same way, only the server's work on the attack is gone); at "stop" it prints
 # how many replies it got and the first one.
 _ATTACKER = r"""
@@ -128,17 +128,22 @@ def control():
 
 
 threading.Thread(target=control, daemon=True).start()
-replies = []
+replies, hit = [], False
 with connect(url, max_size=None, compression=None, open_timeout=10) as ws:
     ws.recv()  # the metadata
     print("ready", flush=True)
     while True:
-        while not go.is_set():
-            pass  # spin: one core busy, as while attacking
+        if not go.is_set():
+            while not go.is_set():
+                pass  # spin: one core busy, as while attacking
+            hit = False
         if stop.is_set():
             break
         ws.send(attack)
         replies.append(ws.recv(timeout=60))
+        if not hit:  # the attack is under way: the measurement may start
+            print("hit", flush=True)
+            hit = True
 print(json.dumps({"replies": len(replies), "first": replies[0] if replies else None}), flush=True)
 """
 
@@ -178,7 +183,7 @@ def test_another_clients_p99_step_stays_within_2x_while_one_sends_nested_empty_a
                 time.sleep(0.05)
                 unloaded = _p99_ms(victim, obs, 30)
                 say("go")
-                time.sleep(0.05)
+                assert attacker.stdout.readline().strip() == "hit"  # measured while the attack is running
                 loaded = _p99_ms(victim, obs, deadline_s=4)
                 rounds.append((unloaded, loaded))
                 if loaded <= 2 * unloaded:
@@ -188,7 +193,8 @@ def test_another_clients_p99_step_stays_within_2x_while_one_sends_nested_empty_a
     got = json.loads(out.strip().splitlines()[-1])
     unloaded, loaded = rounds[-1]
     assert loaded <= 2 * unloaded, f"p99 step ms (unloaded, under attack) per round: {rounds}"
-    assert got["replies"] >= 10, f"{got['replies']} attack requests answered"  # the attack did run
+    # the attack ran: each round was measured after its first reply (a loaded machine may answer few in a round)
+    assert got["replies"] >= len(rounds), f"{got['replies']} attack requests answered"
     assert "msgpack objects" in got["first"], got["first"]  # each refused by the bound, named
 
 
