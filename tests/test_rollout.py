@@ -127,3 +127,27 @@ def test_parallel_rollout_gives_the_episodes_of_one_process():
     assert len(two["videos"]) == 1 and np.array_equal(two["videos"][0], one["videos"][0])
     with pytest.raises(FileNotFoundError, match="no stage-2 checkpoint"):
         parallel_rollout(_failing_policy, "PickCube-v1", seeds[:2], workers=2, threads=1, progress=False)
+
+
+def test_the_rollout_callback_of_a_bf16_run_acts_in_bf16_on_the_runs_backbone(data, stage1, tmp_path):
+    """A bf16-mixed stage-2 fit (online h^DE) with the rollout callback: the policy it builds at the end of the fit
+    acts in bf16 on the training module's device, sharing the run's own backbone as that holds it (fp32 parameters
+    under bf16-mixed: shared, not copied), and the rollout runs without an error (the bf16 expert takes the fp32
+    backbone's h^DE). Before #35 it was built in fp32 on the CPU whatever the run's precision."""
+    import yaml
+
+    from helpers.stages import stage2_trainer, stage2_yaml
+    from motvla.data.episodes import EpisodeDataModule
+    from motvla.train.ae_dp import ActionExpertDP
+    from motvla.train.callbacks.rollout import RolloutEvaluation
+
+    c = yaml.safe_load(stage2_yaml(tmp_path, data, stage1, 1).read_text())
+    module = ActionExpertDP(**{**c["model"]["init_args"], "num_inference_steps": 2})
+    cb = RolloutEvaluation(
+        num_episodes=1, max_steps=4, every_n_validations=0, video_episodes=0, progress=False
+    )
+    trainer = stage2_trainer(tmp_path, 1, precision="bf16-mixed", limit_val_batches=0, callbacks=[cb])
+    trainer.fit(module, datamodule=EpisodeDataModule(**c["data"]["init_args"]))
+    assert cb.last_policy == {"expert": "cpu torch.bfloat16", "backbone": "cpu torch.float32"}, cb.last_policy
+    assert cb.history and cb.history[-1]["errors"] == 0, cb.history
+    assert next(module.expert.parameters()).dtype == torch.float32  # the trained expert is left as it was
