@@ -29,7 +29,7 @@ def load_model(
     from motvla.inference.placement import placement
 
     place = placement(device, dtype)  # a device that is not there is named before anything is built
-    return place.place(_built_model(checkpoint, preset, force, place))
+    return _built_model(checkpoint, preset, force, place)
 
 
 def _built_model(checkpoint: str | None, preset: Preset, force: bool, place):
@@ -44,12 +44,12 @@ def _built_model(checkpoint: str | None, preset: Preset, force: bool, place):
                 f"no model directory at {checkpoint}; pass a MoTVLA.save_pretrained directory or a stage-1 "
                 "checkpoint file (runs/de_sft/checkpoints/last.ckpt)."
             )
-        return MoTVLA.from_pretrained(checkpoint)
+        return place.place(MoTVLA.from_pretrained(checkpoint))
     from motvla.inference.bench import check_memory, preset_bytes
 
     # a preset bigger than the memory would be killed by the kernel with no message
     check_memory(preset_bytes(preset), f"--preset {preset} (built in fp32)", force)
-    return MoTVLA.from_preset(preset)
+    return place.place(MoTVLA.from_preset(preset))
 
 
 def read_image(path: str, size: int | None = None) -> np.ndarray:

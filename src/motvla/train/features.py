@@ -127,7 +127,7 @@ def cache_features(
         raise ConfigError(f"prompts must be one of {list(PROMPTS)}, got {prompts!r}")
     if conditioning not in CONDITIONINGS:
         raise ConfigError(f"conditioning must be one of {list(CONDITIONINGS)}, got {conditioning!r}")
-    dtype = _cache_dtype(device, dtype)
+    place, dtype = _cache_placement(device, dtype)
     src = Path(episodes)
     manifest = load_manifest(src)
     if manifest.get("format") != EPISODE_FORMAT:
@@ -146,7 +146,7 @@ def cache_features(
             batch_size,
             progress,
             (rank, world),
-            device,
+            place,
             dtype,
             conditioning,
             prompts,
@@ -156,17 +156,19 @@ def cache_features(
 _DTYPES = ("float32", "bfloat16", "float16")
 
 
-def _cache_dtype(device: str, dtype: str) -> str:
-    """The dtype a cache records (torch's name: ``float32``, ``bfloat16``, ``float16``) for ``--dtype`` (``auto``,
-    ``fp32``, ``bf16``, ... as every inference command spells them)."""
+def _cache_placement(device: str, dtype: str):
+    """Where the backbone reasons (:func:`motvla.inference.placement.placement` of ``--device`` / ``--dtype``, as
+    every inference command spells them) and the dtype the cache records for it (torch's name: ``float32``,
+    ``bfloat16``, ``float16``)."""
     from motvla.inference.placement import placement
 
-    name = str(placement(device, dtype).dtype).removeprefix("torch.")
+    place = placement(device, dtype)
+    name = str(place.dtype).removeprefix("torch.")
     if name not in _DTYPES:
         raise ConfigError(
             f"dtype must be one of auto, fp32, bf16, fp16 (or {', '.join(_DTYPES)}), got {dtype!r}"
         )
-    return name
+    return place, name
 
 
 def launch_part() -> tuple[int, int]:
@@ -186,17 +188,15 @@ def _cache(
     batch_size: int,
     progress: bool,
     part: tuple[int, int],
-    device: str,
+    place,
     dtype: str,
     conditioning: str,
     prompts: str = "first",
 ) -> dict[str, Any] | None:
-
     from motvla.inference.checkpoints import backbone_ref, load_stage1
-    from motvla.inference.placement import placement
 
     stage = "generalist_pretrain" if conditioning == "generalist" else "de_sft"
-    backbone, meta = load_stage1(backbone_ckpt, stage=stage, place=placement(device, dtype))
+    backbone, meta = load_stage1(backbone_ckpt, stage=stage, place=place)
     features = {
         "dtype": dtype,
         "hde_dim": backbone.config.hidden_size,
