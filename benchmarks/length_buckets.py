@@ -89,9 +89,6 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--buckets", default="64,128,256,512", help="bucket edges (tokens), comma-separated")
     a = ap.parse_args()
-    import torch
-
-    torch.set_num_threads(torch.get_num_threads())
     shards = a.shards or _shards(256)
     edges = [int(e) for e in a.buckets.split(",")]
     base = measure(shards, a.batch_size, a.steps, None)

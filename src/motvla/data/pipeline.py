@@ -348,9 +348,11 @@ class Mixture(IterableDataset):
             # a one-shard set) read the same samples in the same order
             shared = True
             for j, stage in enumerate(getattr(p, "pipeline", ())):
-                if stage is wds.split_by_node or stage is wds.split_by_worker:
-                    shared = False
-                if isinstance(stage, wds.ResampledShards):
+                if (
+                    stage is wds.split_by_node
+                    or stage is wds.split_by_worker
+                    or isinstance(stage, wds.ResampledShards)
+                ):
                     shared = False
                 own = (*run, self.rank, worker, i, j)  # ints only: hash() of a str differs per process
                 if isinstance(stage, wds.ResampledShards):
