@@ -19,6 +19,7 @@ from motvla.data import write_shards
 from motvla.data.formats import VQA_FORMAT, VQASample
 from motvla.data.vqa import IGNORE, batch_layout
 from motvla.inference.checkpoints import load_stage1
+from motvla.inference.placement import Placement
 from motvla.train.checkpointing import AtomicCheckpointIO
 from motvla.train.de_sft import DomainExpertSFT
 
@@ -385,6 +386,17 @@ def test_a_base_read_from_files_is_fingerprinted_from_its_files(shapes, hf_qwen2
     trainer.save_checkpoint(ckpt)
     model, meta = load_stage1(ckpt)
     assert meta["base_hash"] == module.base_hash
+    # built for a device in bf16 (on the meta device, then each stored tensor cast into place): the CPU build's
+    # weights cast, the head still tied, and the same hashes (taken on the stored fp32 tensors, read again)
+    bf16 = Placement(torch.device("cpu"), torch.bfloat16)
+    placed, placed_meta = load_stage1(ckpt, place=bf16)
+    assert placed_meta["trained_hash"] == meta["trained_hash"]
+    want, got = model.state_dict(), placed.state_dict()
+    assert got.keys() == want.keys()
+    for k, v in want.items():
+        assert got[k].dtype == (torch.bfloat16 if v.is_floating_point() else v.dtype), k
+        assert torch.equal(got[k], v.to(got[k].dtype)), k
+    assert placed.lm_head.weight is placed.embed_tokens.weight
     # a checkpoint from before file fingerprints: its tensor hash is compared with the tensors
     old = safe_load(ckpt)  # a module trained from Python records its data Sources
     trained = set(old["motvla"]["trainable"])
@@ -393,6 +405,7 @@ def test_a_base_read_from_files_is_fingerprinted_from_its_files(shapes, hf_qwen2
     )
     torch.save(old, tmp_path / "old.ckpt")
     load_stage1(tmp_path / "old.ckpt")
+    load_stage1(tmp_path / "old.ckpt", place=bf16)  # the frozen bytes read again for the hash
     # one weight changed in the file (same size): another base
     w = next(base.glob("*.safetensors"))
     data = bytearray(w.read_bytes())

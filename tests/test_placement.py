@@ -163,3 +163,33 @@ def test_the_rollout_policy_acts_in_the_runs_precision_on_the_modules_device():
     meta = read_checkpoint(FIXTURES / "stage2.ckpt")["motvla"]
     policy = Policy.from_meta(meta, backbone_ckpt=str(FIXTURES / "stage1.ckpt"), place=place)
     assert _floating(policy.expert) == {torch.bfloat16} and _floating(policy.backbone) == {torch.bfloat16}
+
+
+def test_the_7b_base_is_built_for_a_device_without_an_fp32_copy_on_the_host():
+    """MoTVLA-14B (the ``7b`` preset, BAGEL-shaped: 14.6B parameters, 58 GB in fp32) built for a device in bf16 the
+    way ``load_stage1`` builds a base from weight directories (DeviceBuild), on the meta device with the files'
+    tensors stood in by meta tensors (tests/helpers/meta_7b_build.py, in its own process). Every parameter ends on
+    the device in bf16, and what the host computes stays small: the tensors the files leave out and the buffers
+    computed at build (queries, the state token, BAGEL's 70x70 position table; measured 0.56 GB, 1% of the fp32
+    backbone) and the peak resident memory grows by 0.4 GB. The bounds (5% of the fp32 backbone, 3 GiB) leave room
+    for those parts while a build that materialised the backbone on the host in fp32 would compute all 58 GB;
+    the process's data segment is capped at 12 GiB so that such a build fails here rather than swap the machine."""
+    import resource
+    import subprocess
+    import sys
+
+    cap = 12 << 30
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_DATA, (cap, cap))
+
+    helper = Path(__file__).parent / "helpers" / "meta_7b_build.py"
+    run = subprocess.run(
+        [sys.executable, str(helper)], capture_output=True, text=True, preexec_fn=limit, timeout=300
+    )
+    assert run.returncode == 0, run.stderr[-3000:]
+    got = json.loads(run.stdout.strip().splitlines()[-1])
+    assert got["used"] and got["parameters"] > 14e9
+    assert got["param_devices"] == ["meta"] and got["float_dtypes"] == ["torch.bfloat16"]
+    assert got["computed_cpu_bytes"] < 0.05 * got["fp32_backbone_bytes"], got
+    assert got["peak_rss_after"] - got["peak_rss_before"] < 3 << 30, got

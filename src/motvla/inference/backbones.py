@@ -16,19 +16,27 @@ LOADED: dict[tuple[str, str, str], Any] = {}
 
 def exported_backbone(path: Path, trained_hash: str | None, place: Placement | None = None):
     """The stage-1 backbone an exported policy directory holds, checked against the hash the policy recorded (on
-    the weights as stored), then placed (``place``: device and dtype; default the CPU in fp32)."""
-    from motvla.inference.checkpoints import trained_fingerprint
+    the weights as stored), built straight onto ``place``'s device in its dtype
+    (:class:`motvla.inference.placement.DeviceBuild`; default the CPU in fp32)."""
+    from motvla.inference.checkpoints import fingerprint, trained_fingerprint
+    from motvla.inference.placement import DeviceBuild
     from motvla.model import MoTVLA, loading
 
     plan = check_backbone_dir(path)  # what from_pretrained would build, checked against the files first
-    model = loading.build(MoTVLA, plan).eval().requires_grad_(False)
-    got = trained_fingerprint(model)
+    build = DeviceBuild(place) if place is not None and plan.lora_dir is None else None
+    model = loading.build(MoTVLA, plan, build).eval().requires_grad_(False)
+    if (
+        build is not None
+    ):  # built on the device: the stored tensors read again one at a time (fp32, as stored)
+        got = fingerprint((f"model.{k}", v) for k, v in build.stored_state(sorted(build.build_dtypes)))
+    else:
+        got = trained_fingerprint(model)
     if trained_hash is not None and got != trained_hash:
         raise CheckpointError(
             f"the exported backbone {path} holds other weights (hash {got[:12]}) than the policy was trained with "
             f"({trained_hash[:12]}); export the policy again."
         )
-    return place.place(model) if place is not None else model
+    return place.place(model) if place is not None and build is None else model
 
 
 def check_backbone_dir(path: Path):

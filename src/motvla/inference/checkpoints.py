@@ -41,7 +41,7 @@ from motvla.inference.fingerprints import (  # noqa: F401
     recorded_kind,
     trained_fingerprint,
 )
-from motvla.inference.placement import Placement
+from motvla.inference.placement import DeviceBuild, Placement
 from motvla.model import MoTVLA
 from motvla.model.backbone import EXPERT_SIDE, component_of
 from motvla.model.config import overrides_dict
@@ -195,8 +195,11 @@ def load_stage1(
     Returns (model in eval mode, the checkpoint's ``motvla`` section + ``path``, ``global_step`` and
     ``trained_hash``, the fingerprint of the loaded backbone, taken in the stored precision before the cast).
 
-    The backbone is built in fp32 on the CPU first and then moved (its fingerprints are of the stored weights):
-    a 7B base needs that memory on the host once (it is not yet built straight onto the device)."""
+    With ``place``, a base read from weight directories is built straight onto the device in the dtype
+    (:class:`motvla.inference.placement.DeviceBuild`: on the meta device, then each tensor of the files read and
+    cast into place; no fp32 copy on the host), and its fingerprints are taken by reading the stored tensors again
+    one at a time, so they are those of a CPU build. A preset, the ``scratch`` variant and LoRA (adapters attach to
+    a whole model) are built on the CPU in fp32 and then moved."""
     p = Path(path)
     config = STAGE_CONFIGS[stage]
     if not p.exists():
@@ -214,12 +217,21 @@ def load_stage1(
             f"of `motvla fit --config {config}`."
         )
     hp = ckpt["hyper_parameters"]
-    model = build_stage1_backbone(hp)
+    build = DeviceBuild(place) if place is not None else None
+    model = build_stage1_backbone(hp, sharding=build)
+    on_device = build is not None and build.used  # else built on the CPU in fp32: moved at the end
     trained = set(meta["trainable"])
     base_hash = None
     if hp.get("variant", "expert") != "generalist":
+        kind = recorded_kind(meta.get("base_hash"))
         frozen = [(n, q) for n, q in model.named_parameters() if n not in trained]
-        base_hash = base_fingerprint(hp, frozen, recorded_kind(meta.get("base_hash")))
+        if on_device and kind == "tensors":  # an older checkpoint hashed the frozen bytes: read them again
+            frozen = build.stored_state([n for n, _ in frozen])
+        elif on_device:  # names, shapes and the dtype they are stored in
+            frozen = [
+                (n, torch.empty(q.shape, dtype=build.build_dtypes[n], device="meta")) for n, q in frozen
+            ]
+        base_hash = base_fingerprint(hp, frozen, kind)
     check_stage1(meta, model, base_hash, stage1_source(hp), stage)
     # the backbone's tensors are the `model.` ones (stage 0 also keeps its auxiliary scene head, for resuming)
     sd = {
@@ -233,12 +245,13 @@ def load_stage1(
     _, unexpected = model.load_state_dict(sd, strict=False)  # the frozen base is already in place
     assert not unexpected, unexpected  # check_trained_keys ran first
     model = model.eval().requires_grad_(False)
-    ref = {
-        "path": str(p.resolve()),
-        "global_step": ckpt.get("global_step"),
-        "trained_hash": trained_fingerprint(model),
-    }
-    if place is not None:
+    if on_device:  # the weights as stored (fp32), read again tensor by tensor: the hash a CPU build gives
+        stored = build.stored_state(sorted(build.build_dtypes), override=sd)
+        trained_hash = fingerprint((f"model.{k}", v) for k, v in stored)
+    else:
+        trained_hash = trained_fingerprint(model)
+    ref = {"path": str(p.resolve()), "global_step": ckpt.get("global_step"), "trained_hash": trained_hash}
+    if place is not None and not on_device:
         model = place.place(model)
     return model, {**meta, **ref}
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +20,7 @@ MODEL_SOURCES = (*SOURCES, "generalist_ckpt")
 """Every model source besides a preset (``generalist_ckpt``: a stage-0 checkpoint, fingerprinted from its tensors)."""
 
 
-def fingerprint(named_tensors: list[tuple[str, torch.Tensor]]) -> str:
+def fingerprint(named_tensors: Iterable[tuple[str, torch.Tensor]]) -> str:
     """sha256 over the names, shapes, dtypes and bytes of tensors (the frozen base's identity)."""
     h = hashlib.sha256()
     for name, t in named_tensors:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
@@ -88,6 +89,103 @@ def placement(device: str | torch.device = "auto", dtype: str | torch.dtype = "a
     return Placement(d, resolve_dtype(dtype, d))
 
 
+class DeviceBuild:
+    """How :func:`motvla.model.loading.build` builds a whole model straight onto ``place``'s device in its dtype:
+    parameters made on the meta device (buffers for real), cast there (nothing allocated), made empty on the
+    device, then filled from the files one tensor at a time (each read on the CPU in its stored dtype, then copied
+    and cast into place). No fp32 copy of the model ever exists on the CPU: the largest host allocation is one
+    tensor of the files, or one the files leave out (queries, a connector) drawn on the CPU.
+
+    It remembers what each state tensor was filled from (:attr:`stored`), so the fingerprint of the weights as
+    they would be stored (fp32, what a CPU build holds) is taken afterwards by reading them again one at a time
+    (:func:`motvla.inference.fingerprints.fingerprint`, from :meth:`stored_state`): a checkpoint's recorded hashes
+    stay the same whatever device and dtype the model is built for."""
+
+    def __init__(self, place: Placement) -> None:
+        self.device, self.dtype = place.device, place.dtype
+        self.used = False
+        self.stored: dict[str, Any] = {}
+        """State name -> a callable giving the tensor as a CPU build in fp32 holds it."""
+        self.build_dtypes: dict[str, torch.dtype] = {}
+        self._buffers: dict[str, torch.Tensor] = {}
+
+    def context(self):
+        from motvla.model.loading import params_on_meta
+
+        self.used = True
+        return params_on_meta()
+
+    def place(self, model: torch.nn.Module) -> None:
+        self.build_dtypes = {k: v.dtype for k, v in model.state_dict(keep_vars=True).items()}
+        self._buffers = {n: b.detach().clone() for n, b in model.named_buffers()}  # computed at build (RoPE)
+        ties = _ties(model)
+        model.to(dtype=self.dtype)  # parameters on meta: nothing is allocated; floating buffers cast
+        model.to_empty(
+            device=self.device
+        )  # each tensor empty on the device, in the dtype (unties: retied below)
+        for name, first in ties:
+            owner, _, attr = name.rpartition(".")
+            setattr(model.get_submodule(owner) if owner else model, attr, model.get_parameter(first))
+        with torch.no_grad():
+            for n, b in model.named_buffers():
+                b.copy_(self._buffers[n])
+
+    @staticmethod
+    def local(p: torch.Tensor) -> torch.Tensor:
+        return p
+
+    def write(self, param: torch.Tensor, value: Any) -> None:
+        """``value`` (a tensor, or a LazyTensor read here in its stored dtype) copied into ``param``: moved and cast
+        on the way."""
+        full = value.load() if hasattr(value, "load") else value
+        param.copy_(full)
+
+    def built(
+        self, model: torch.nn.Module, plan: Any, seed: int, mirrored: list[str], unloaded: list[str]
+    ) -> None:
+        """Records what each state tensor came from (see :attr:`stored`): the files, a draw by name
+        (:meth:`motvla.model.backbone.MoTBackbone.init_tensor`, repeatable), a mirrored generalist tensor, a buffer
+        computed at build; tied names share their first name's."""
+        from motvla.model.loading import mirror_source
+
+        w, buffers = plan.weights, self._buffers
+        stored: dict[str, Any] = {}
+        for n in buffers:
+            stored[n] = (lambda v=w[n]: v.load()) if n in w else (lambda b=buffers[n]: b)
+        for n in w:
+            if n not in stored:
+                stored[n] = lambda v=w[n]: v.load() if hasattr(v, "load") else v
+        for n in unloaded:
+            stored[n] = lambda n=n: model.init_tensor(n, seed)
+        for n in mirrored:
+            stored[n] = stored[mirror_source(n)]
+        for name, first in _ties(model):
+            stored[name] = stored[first]
+        self.stored = stored
+
+    def stored_state(self, names: list[str], override: dict[str, torch.Tensor] | None = None):
+        """``(name, tensor)`` for each of ``names`` in order, each read (or drawn) again on the CPU and cast to the
+        dtype a CPU build holds it in: the weights as :func:`motvla.inference.fingerprints.fingerprint` hashes
+        them, one tensor in memory at a time. ``override``: tensors loaded over the build (a checkpoint's trained
+        ones)."""
+        override = override or {}
+        for n in names:
+            t = override[n] if n in override else self.stored[n]()
+            yield n, t.detach().to("cpu", self.build_dtypes[n])
+
+
+def _ties(model: torch.nn.Module) -> list[tuple[str, str]]:
+    """(name, first name) for each parameter name that is another's (a tied output head)."""
+    first: dict[int, str] = {}
+    out = []
+    for n, p in model.named_parameters(remove_duplicate=False):
+        if id(p) in first:
+            out.append((n, first[id(p)]))
+        else:
+            first[id(p)] = n
+    return out
+
+
 def precision_dtype(precision: str | int | None) -> torch.dtype:
     """The floating dtype a Lightning precision computes in (``bf16-mixed`` and ``bf16-true``: bf16; ``16-mixed``:
     fp16; ``32-true`` and the rest: fp32): what a run's rollout policy acts in."""
@@ -103,6 +201,7 @@ __all__ = [
     "CPU_FP32",
     "DTYPES",
     "DType",
+    "DeviceBuild",
     "Placement",
     "placement",
     "precision_dtype",

@@ -399,6 +399,8 @@ def build(cls: type[MoTVLA], plan: BuildPlan, sharding: Any = None) -> MoTVLA:
                 model.get_parameter(name).copy_(model.init_tensor(name, seed))
     else:
         _fill_parts(model, plan, sharding, loaded, mirrored, unloaded, seed)
+        if hasattr(sharding, "built"):  # a build that keeps what each tensor was filled from (DeviceBuild)
+            sharding.built(model, plan, seed, mirrored, unloaded)
     if plan.lora_dir is not None:
         lora.load_adapter(model, plan.lora_dir)
         if plan.merge_lora:
