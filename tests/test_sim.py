@@ -15,12 +15,18 @@ def _maniskill():
     pytest.importorskip("mani_skill", reason="ManiSkill is an optional extra: pip install -e '.[sim]'")
 
 
+# The first seed worth planning per task (measured 2026-12-22: PegInsertionSide-v1's seeds 0-5 fail to plan or to
+# replay, or plan in 86 s where seed 6 takes 41 s; the others succeed at seed 0): what the demo test checks is a
+# successful demo's contents, not how many seeds the planner needs
+FIRST_SEED = {"PegInsertionSide-v1": 6}
+
+
 def _first_demo(env_id, tries=8):
     from motvla.data.shards import Skip
     from motvla.sim.demos import demo_episode
 
     reasons = []
-    for i in range(tries):
+    for i in range(FIRST_SEED.get(env_id, 0), FIRST_SEED.get(env_id, 0) + tries):
         ep = demo_episode(i, env_id=env_id, seed_start=0, image_size=32)
         if not isinstance(ep, Skip):
             return ep

@@ -92,7 +92,7 @@ def stage2_trainer(root, max_steps, **kw):
 
 
 def stage2_datamodule(train, val=None, **kw):
-    """An episode data module over ``train`` (and ``val``): batches of 8 windows of 2 observations and 4 actions,
+    """An episode data module over ``train`` (and ``val``; either a list for a mixture of tasks): batches of 8 windows of 2 observations and 4 actions,
     32 windows an epoch, in this process; ``kw`` overrides those and sets the others."""
     kw = {
         "batch_size": 8,
@@ -102,7 +102,11 @@ def stage2_datamodule(train, val=None, **kw):
         "action_horizon": 4,
         **kw,
     }
-    return EpisodeDataModule(str(train), None if val is None else str(val), **kw)
+
+    def spec(x):  # a shard set, or a list of them (a mixture of tasks)
+        return x if isinstance(x, list) or x is None else str(x)
+
+    return EpisodeDataModule(spec(train), spec(val), **kw)
 
 
 def stage2_yaml(tmp_path, data, stage1, max_steps, name="ae_dp.yaml", **model):

@@ -20,7 +20,9 @@ horizon, ``D_s`` / ``D_a`` state / action dims, ``Q`` queries, ``D`` model width
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import lightning as L
@@ -34,6 +36,7 @@ from motvla.data.pipeline import (
     HeldOutShare,
     Loader,
     Mixture,
+    Source,
     shard_pipeline,
     trainer_epoch,
 )
@@ -66,7 +69,15 @@ class WindowCutter:
         state_keys: tuple[str, ...] = ("state",),
         prompt_choice: str = "random",
         aux_keys: tuple[str, ...] = (),
+        task: int = 0,
+        state_width: int | None = None,
+        action_width: int | None = None,
+        aux_width: int | None = None,
+        robot_width: int | None = None,
     ) -> None:
+        self.task = task
+        self.state_width, self.action_width, self.aux_width = state_width, action_width, aux_width
+        self.robot_width = robot_width
         self.state_keys = tuple(state_keys)
         self.aux_keys = tuple(aux_keys)
         self.prompt_choice = prompt_choice
@@ -90,10 +101,18 @@ class WindowCutter:
     def __call__(self, episodes: Iterator[Episode]) -> Iterator[dict[str, Any]]:
         for ep in episodes:
             state = self._concat(ep, self.state_keys, "state_keys")
-            aux = self._concat(ep, self.aux_keys, "aux_keys") if self.aux_keys else None
+            aux = (
+                _pad_last(self._concat(ep, self.aux_keys, "aux_keys"), self.aux_width)
+                if self.aux_keys
+                else None
+            )
             actions = (
                 self.action_norm.normalize(ep.actions, "episode actions") if self.action_norm else ep.actions
             )
+            state = _pad_last(state, self.state_width)
+            real = actions.shape[1]
+            actions = _pad_last(actions, self.action_width)
+            dims = np.arange(actions.shape[1]) < real  # the task's own action dimensions (the rest: padding)
             T = len(ep.state)
             per_prompt = ep.hde is not None and ep.hde.ndim == 4  # a cache with every paraphrase's h^DE
             for t in range(T):
@@ -103,6 +122,8 @@ class WindowCutter:
                     "state": state[obs],
                     "actions": actions[act],
                     "action_mask": mask,
+                    "action_dims": dims,
+                    "task": self.task,
                     "task_prompt": ep.task_prompts[p],
                     "step_text": ep.step_texts[int(ep.step[t])],
                     "key": ep.key,
@@ -111,13 +132,20 @@ class WindowCutter:
                 if self.use_rgb:
                     w["rgb"] = ep.rgb[obs]
                     w["frame"] = ep.rgb[t]
-                    w["robot_state"] = ep.state[t]
+                    w["robot_state"] = _pad_last(ep.state[t][None], self.robot_width)[0]
                 if aux is not None:
                     w["aux"] = aux[obs]
                 if self.use_hde:  # the h^DE of the window's own wording where the cache has every one
                     w["hde"] = ep.hde[p, t] if per_prompt else ep.hde[t]
                     w["hde_mask"] = ep.hde_mask[p, t] if per_prompt else ep.hde_mask[t]
                 yield w
+
+
+def _pad_last(x: np.ndarray, width: int | None) -> np.ndarray:
+    """``x`` (T, d) with zeros appended to ``width`` columns (a task narrower than the widest of a mixture)."""
+    if width is None or x.shape[1] == width:
+        return x
+    return np.concatenate([x, np.zeros((x.shape[0], width - x.shape[1]), x.dtype)], axis=1)
 
 
 def pad_window(window: dict[str, Any]) -> dict[str, Any]:
@@ -170,8 +198,8 @@ class EpisodeDataModule(L.LightningDataModule):
 
     def __init__(
         self,
-        train: str,
-        val: str | None = None,
+        train: str | list[Source],
+        val: str | list[Source] | None = None,
         obs_horizon: int = 5,
         action_horizon: int = 16,
         use_rgb: bool = True,
@@ -187,12 +215,18 @@ class EpisodeDataModule(L.LightningDataModule):
         resample: bool = True,
         max_bad_fraction: float = 0.01,
         seed: int = 0,
+        normalization: Literal["per_task", "joint"] = "per_task",
     ) -> None:
         """
         Args:
-            train: episode shard set (a directory with a manifest holding normalisation statistics).
-            val: held-out episode shard set for validation, ``motvla test`` and ``motvla predict``, normalised with
-                ``train``'s statistics (default: none, no validation).
+            train: episode shard set (a directory with a manifest holding normalisation statistics), or several,
+                one per task, with sampling weights (``[{shards: DIR, weight: 1.0, name: TASK}, ...]``; default
+                name: the manifest's ``env_id``): one action expert over every task, the paper's multitask
+                recipe. Tasks whose state or action widths differ are padded with zeros to the widest; each
+                window's ``action_dims`` marks its task's own action dimensions, and the loss counts only those.
+            val: held-out episode shard set(s) for validation, ``motvla test`` and ``motvla predict``: one per
+                training task (the same names, or the same order), normalised with that task's statistics
+                (default: none, no validation).
             obs_horizon: H_I, observation frames per window (the paper: 5).
             action_horizon: H_A, actions per window.
             use_rgb: windows carry their frames (``rgb``, ``frame``, ``robot_state``); false decodes no images (an
@@ -222,6 +256,9 @@ class EpisodeDataModule(L.LightningDataModule):
             max_bad_fraction: largest share of bad episodes (undecodable, truncated shards) skipped with a
                 warning, per worker; more stops the run with an error naming them (0.01: 1%).
             seed: seed of the shard draws, shuffle and prompt choice (each training process adds its rank).
+            normalization: with several tasks, ``per_task`` (each task scaled to [-1, 1] by its own statistics:
+                the default, so that a task with small motions is not squeezed by another's large ones) or
+                ``joint`` (one set over every task's frames, which needs equal widths). One task: its own.
         """
         super().__init__()
         self.save_hyperparameters()
@@ -247,74 +284,127 @@ class EpisodeDataModule(L.LightningDataModule):
             raise ConfigError(
                 "aux_keys targets are normalised with the manifest's statistics: set normalize: true"
             )
+        if normalization not in ("per_task", "joint"):
+            raise ConfigError(f"normalization must be 'per_task' or 'joint', got {normalization!r}")
+        self.train_sources = _sources(train, "data.train")
+        self.val_sources = _sources(val, "data.val") if val is not None else None
+        self.tasks: list[Task] = []
         self.state_norm: dict[str, Normalizer] | None = None
         self.action_norm: Normalizer | None = None
 
     @property
     def state_dim(self) -> int:
-        """Width of the concatenated state vector (after :meth:`setup`)."""
-        return sum(len(self.stats[k]["min"]) for k in self.state_keys)
+        """Width of the concatenated state vector (after :meth:`setup`): the widest task's."""
+        return max(t.state_width(self.state_keys) for t in self.tasks)
 
     @property
     def aux_dim(self) -> int:
         """Width of the ``aux`` target (after :meth:`setup`); 0 without ``aux_keys``."""
-        return sum(len(self.stats[k]["min"]) for k in self.aux_keys)
+        return max(t.state_width(self.aux_keys) for t in self.tasks) if self.aux_keys else 0
+
+    @property
+    def action_dim(self) -> int:
+        """Width of the action vector (after :meth:`setup`): the widest task's."""
+        return max(t.action_dim for t in self.tasks)
 
     def setup(self, stage: str | None = None) -> None:
-        manifest = load_manifest(self.hparams.train)
-        self.manifest = manifest
-        if manifest.get("format") != EPISODE_FORMAT:
-            raise DataError(f"{self.hparams.train} holds {manifest.get('format')!r} shards, not episodes.")
-        stats = manifest.get("stats")
-        if self.hparams.normalize:
-            if stats is None:
-                raise DataError(
-                    f"{self.hparams.train}/manifest.json has no normalisation statistics; run "
-                    f"`motvla data stats {self.hparams.train}` first (or set normalize: false)."
-                )
-            keys = tuple(dict.fromkeys((*self.state_keys, *self.aux_keys)))
-            missing = [k for k in keys if k not in stats]
-            if missing:
-                raise DataError(
-                    f"{self.hparams.train}/manifest.json has no statistics for {missing}; the episodes were "
-                    f"written without them or before they were computed: run `motvla data stats {self.hparams.train}`."
-                )
-            where = f"{self.hparams.train}/manifest.json stats."  # non-finite statistics are refused, named
-            self.state_norm = {k: Normalizer(stats[k], where=where + k) for k in keys}
-            self.action_norm = Normalizer(stats["actions"], where=where + "actions")
-        self.stats = stats
-        if self.hparams.val is not None:
-            self._check_val_agrees(manifest)
+        hp = self.hparams
+        keys = tuple(dict.fromkeys((*self.state_keys, *self.aux_keys)))
+        tasks = [_task(src, keys, hp.normalize) for src in self.train_sources]
+        names = [t.name for t in tasks]
+        if len(set(names)) < len(names):
+            raise ConfigError(
+                f"data.train names the tasks {names}: each needs its own name (give the sources `name:`)"
+            )
+        self._check_tasks_agree(tasks)
+        if hp.normalize and hp.normalization == "joint" and len(tasks) > 1:
+            joint = _joint_stats([t.stats for t in tasks], (*keys, "actions"), names)
+            for t in tasks:
+                t.stats = joint
+        if hp.normalize:
+            for t in tasks:
+                where = f"{t.shards}/manifest.json stats."  # non-finite statistics are refused, named
+                t.state_norm = {k: Normalizer(t.stats[k], where=where + k) for k in keys}
+                t.action_norm = Normalizer(t.stats["actions"], where=where + "actions")
+        self.tasks = tasks
+        # one task's manifest, statistics and normalisers (what a single-task run has always read)
+        self.manifest, self.stats = tasks[0].manifest, tasks[0].stats
+        self.state_norm, self.action_norm = tasks[0].state_norm, tasks[0].action_norm
+        if self.val_sources is not None:
+            self.val_tasks = self._pair_val(tasks)
+            for t, v in zip(tasks, self.val_tasks, strict=True):
+                self._check_val_agrees(t, v)
 
     # What the model is built from in the training set's manifest and the held-out set must share.
     _SHARED = ("format", "image_size", "control_mode", "camera")
+    # What every task of a mixture must share: one expert sees them all.
+    _SHARED_BY_TASKS = ("image_size", "camera")
 
-    def _check_val_agrees(self, train: dict[str, Any]) -> None:
+    def _check_tasks_agree(self, tasks: list[Task]) -> None:
+        first = tasks[0]
+        for t in tasks[1:]:
+            for k in self._SHARED_BY_TASKS:
+                if k == "image_size" and not self.hparams.use_rgb:
+                    continue
+                a, b = first.manifest.get(k), t.manifest.get(k)
+                if a is not None and b is not None and a != b:
+                    raise DataError(
+                        f"the tasks of data.train differ in {k}: {first.name} ({first.shards}) has {a!r}, {t.name} "
+                        f"({t.shards}) {b!r}; one action expert sees every task alike (record them alike)."
+                    )
+            if self.hparams.use_hde:
+                fa, fb = first.manifest.get("features") or {}, t.manifest.get("features") or {}
+                for k in ("hde_dim", "num_queries", "backbone"):
+                    if fa.get(k) != fb.get(k):
+                        raise DataError(
+                            f"the feature caches of the tasks {first.name} and {t.name} differ in {k} "
+                            f"({fa.get(k)!r} vs {fb.get(k)!r}): cache every task with the same stage-1 checkpoint."
+                        )
+
+    def _pair_val(self, tasks: list[Task]) -> list[Task]:
+        """The held-out set of each training task: by name where the held-out sources are named or recorded (their
+        manifest's ``env_id``), else in order."""
+        val = self.val_sources
+        if len(val) != len(tasks):
+            raise ConfigError(
+                f"data.val has {len(val)} shard set(s) but data.train {len(tasks)} task(s): give one held-out set "
+                "per task (or none)."
+            )
+        keys = tuple(dict.fromkeys((*self.state_keys, *self.aux_keys)))
+        held = [_task(src, keys, normalize=False) for src in val]
+        if len(tasks) == 1:
+            return held
+        by_name = {h.name: h for h in held}
+        if set(by_name) == {t.name for t in tasks}:
+            return [by_name[t.name] for t in tasks]
+        return held
+
+    def _check_val_agrees(self, task: Task, held: Task) -> None:
         """The held-out episodes are normalised with the training set's statistics and fed to a model built from
         it: every size and setting they share must agree (both named), or validation fails deep in the model."""
         hp = self.hparams
-        val = load_manifest(hp.val)
+        train, val = task.manifest, held.manifest
         for k in self._SHARED:
             if k == "image_size" and not hp.use_rgb:
                 continue
             if k in train and k in val and train[k] != val[k]:
                 raise DataError(
-                    f"data.val ({hp.val}) has {k} {val[k]!r} but data.train ({hp.train}) has {train[k]!r}; "
+                    f"data.val ({held.shards}) has {k} {val[k]!r} but data.train ({task.shards}) has {train[k]!r}; "
                     "validate on episodes recorded like the training ones (regenerate one of them)."
                 )
         ts, vs = train.get("stats") or {}, val.get("stats") or {}
         for k in (*self.state_keys, "actions"):
             if k in ts and k in vs and len(ts[k]["min"]) != len(vs[k]["min"]):
                 raise DataError(
-                    f"data.val ({hp.val}) has {k} of width {len(vs[k]['min'])} but data.train ({hp.train}) "
+                    f"data.val ({held.shards}) has {k} of width {len(vs[k]['min'])} but data.train ({task.shards}) "
                     f"{len(ts[k]['min'])}: another robot or action space; validate on episodes of the same one."
                 )
         if hp.use_hde:
             tf, vf = train.get("features"), val.get("features")
             if vf is None:
                 raise DataError(
-                    f"data.use_hde reads the feature cache, but data.val ({hp.val}) holds none; write it with "
-                    f"`motvla data cache-features --checkpoint <stage-1 ckpt> --shards <val episodes> --out {hp.val}`."
+                    f"data.use_hde reads the feature cache, but data.val ({held.shards}) holds none; write it with "
+                    f"`motvla data cache-features --checkpoint <stage-1 ckpt> --shards <val episodes> --out {held.shards}`."
                 )
             for k in ("hde_dim", "num_queries", "backbone"):
                 if tf is not None and tf.get(k) != vf.get(k):
@@ -323,46 +413,69 @@ class EpisodeDataModule(L.LightningDataModule):
                         f"{vf.get(k)!r}): cache both with the same stage-1 checkpoint."
                     )
 
-    def _dataset(self, spec: str, train: bool) -> Mixture:
+    def _dataset(self, train: bool) -> Mixture:
         hp = self.hparams
         t = getattr(self, "trainer", None)
         rank, world = (t.global_rank, t.world_size) if t is not None else (0, 1)
-        cutter = WindowCutter(
-            hp.obs_horizon,
-            hp.action_horizon,
-            self.state_norm,
-            self.action_norm,
-            hp.use_rgb,
-            hp.use_hde,
-            hp.seed + rank
-            if train
-            else hp.seed,  # held-out windows: the same on every process (HeldOutShare)
-            self.state_keys,
-            hp.prompt_choice,
-            self.aux_keys,
+        many = len(self.tasks) > 1
+        widths = (
+            (
+                self.state_dim,
+                self.action_dim,
+                self.aux_dim or None,
+                max(t.state_width(("state",)) for t in self.tasks),
+            )
+            if many
+            else (None, None, None, None)
         )
-        decode = _DecodeEpisode(
-            hp.use_rgb,
-            hp.use_hde,
-            {k: n.dim for k, n in self.state_norm.items()} if self.state_norm else None,
-            self.action_norm.dim if self.action_norm else None,
-        )
-        pipe = shard_pipeline(
-            shard_urls(spec, EPISODE_FORMAT),
-            tracker=BadDataTracker(hp.max_bad_fraction, min_samples=10, name=str(spec)),
-            decode=decode,
-            resample=hp.resample and train,
-            shuffle_buffer=hp.shuffle_buffer if train else 0,
-            seed=hp.seed + (rank if hp.resample and train else 0),
-            post=[cutter],
-            expected=shard_counts(spec),
-            held_out=None if train else HeldOutShare(rank, world, pad_window),
-        )
+        pipes = []
+        for i, (task, src) in enumerate(
+            zip(self.tasks, self.train_sources if train else self.val_tasks, strict=True)
+        ):
+            spec = src.shards
+            cutter = WindowCutter(
+                hp.obs_horizon,
+                hp.action_horizon,
+                task.state_norm,
+                task.action_norm,
+                hp.use_rgb,
+                hp.use_hde,
+                # held-out windows: the same on every process (HeldOutShare); each task's prompts its own draw
+                (hp.seed + rank if train else hp.seed) + 7919 * i,
+                self.state_keys,
+                hp.prompt_choice,
+                self.aux_keys,
+                task=i,
+                state_width=widths[0],
+                action_width=widths[1],
+                aux_width=widths[2],
+                robot_width=widths[3],
+            )
+            decode = _DecodeEpisode(
+                hp.use_rgb,
+                hp.use_hde,
+                {k: n.dim for k, n in task.state_norm.items()} if task.state_norm else None,
+                task.action_norm.dim if task.action_norm else None,
+            )
+            pipes.append(
+                shard_pipeline(
+                    shard_urls(spec, EPISODE_FORMAT),
+                    tracker=BadDataTracker(hp.max_bad_fraction, min_samples=10, name=str(spec)),
+                    decode=decode,
+                    resample=hp.resample and train,
+                    shuffle_buffer=hp.shuffle_buffer if train else 0,
+                    seed=hp.seed + (rank if hp.resample and train else 0) + 7919 * i,
+                    post=[cutter],
+                    expected=shard_counts(spec),
+                    held_out=None if train else HeldOutShare(rank, world, pad_window),
+                )
+            )
         n = hp.samples_per_epoch if train else None
         if n is not None:
             unit = hp.batch_size * max(1, hp.num_workers)
             n = max(unit, n // unit * unit)
-        return Mixture([pipe], [1.0], n, seed=hp.seed, world_size=world, rank=rank)
+        weights = [s.weight for s in self.train_sources] if train else [1.0] * len(pipes)
+        return Mixture(pipes, weights, n, seed=hp.seed, world_size=world, rank=rank)
 
     def _loader(self, ds) -> Loader:
         nw = self.hparams.num_workers
@@ -376,10 +489,10 @@ class EpisodeDataModule(L.LightningDataModule):
         )
 
     def train_dataloader(self) -> Loader:
-        return self._loader(self._dataset(self.hparams.train, train=True))
+        return self._loader(self._dataset(train=True))
 
     def val_dataloader(self) -> Loader | list:
-        return [] if self.hparams.val is None else self._loader(self._dataset(self.hparams.val, train=False))
+        return [] if self.val_sources is None else self._loader(self._dataset(train=False))
 
     def test_dataloader(self) -> Loader:
         """The held-out episodes (``val``), every window once (``motvla test``)."""
@@ -390,8 +503,82 @@ class EpisodeDataModule(L.LightningDataModule):
         return self._held_out("predict")
 
     def _held_out(self, what: str) -> Loader:
-        if self.hparams.val is None:
+        if self.val_sources is None:
             raise ConfigError(
                 f"`motvla {what}` reads the held-out episodes, but data.val is not set; set data.val."
             )
         return self.val_dataloader()
+
+
+@dataclass
+class Task:
+    """One task of the stage-2 mixture: its shard set, manifest and the statistics its windows are scaled by."""
+
+    name: str
+    shards: str
+    manifest: dict[str, Any]
+    stats: dict[str, Any] | None
+    state_norm: dict[str, Normalizer] | None = None
+    action_norm: Normalizer | None = None
+
+    @property
+    def action_dim(self) -> int:
+        return len(self.manifest["stats"]["actions"]["min"])
+
+    def state_width(self, keys: tuple[str, ...]) -> int:
+        return sum(len(self.manifest["stats"][k]["min"]) for k in keys)
+
+
+def _sources(spec: str | list[Any], option: str) -> list[Source]:
+    if isinstance(spec, str | os.PathLike):
+        return [Source(str(spec))]
+    out = [
+        s if isinstance(s, Source) else Source(**s) if isinstance(s, dict) else Source(str(s)) for s in spec
+    ]
+    if not out:
+        raise ConfigError(f"{option} is an empty list: give at least one episode shard set")
+    return out
+
+
+def _task(src: Source, keys: tuple[str, ...], normalize: bool) -> Task:
+    """A shard set's manifest, checked: episodes, and (with ``normalize``) statistics for ``keys`` and the actions."""
+    manifest = load_manifest(src.shards)
+    if manifest.get("format") != EPISODE_FORMAT:
+        raise DataError(f"{src.shards} holds {manifest.get('format')!r} shards, not episodes.")
+    stats = manifest.get("stats")
+    if normalize:
+        if stats is None:
+            raise DataError(
+                f"{src.shards}/manifest.json has no normalisation statistics; run "
+                f"`motvla data stats {src.shards}` first (or set normalize: false)."
+            )
+        missing = [k for k in (*keys, "actions") if k not in stats]
+        if missing:
+            raise DataError(
+                f"{src.shards}/manifest.json has no statistics for {missing}; the episodes were "
+                f"written without them or before they were computed: run `motvla data stats {src.shards}`."
+            )
+    name = src.name or manifest.get("env_id") or os.path.basename(os.path.normpath(src.shards))
+    return Task(str(name), src.shards, manifest, stats)
+
+
+def _joint_stats(per_task: list[dict[str, Any]], keys: tuple[str, ...], names: list[str]) -> dict[str, Any]:
+    """One set of statistics over every task (``normalization: joint``): per dimension the smallest minimum and the
+    largest maximum (what the scaling reads, exact); mean and std the tasks' equal-weight mixture (informative)."""
+    out: dict[str, Any] = {}
+    for k in keys:
+        widths = {len(s[k]["min"]) for s in per_task}
+        if len(widths) > 1:
+            raise ConfigError(
+                f"normalization: joint scales every task by one set of statistics, but the tasks {names} have "
+                f"{k} of widths {[len(s[k]['min']) for s in per_task]}; use normalization: per_task."
+            )
+        lo = np.min([s[k]["min"] for s in per_task], axis=0)
+        hi = np.max([s[k]["max"] for s in per_task], axis=0)
+        entry = {"min": lo.tolist(), "max": hi.tolist()}
+        if all("mean" in s[k] and "std" in s[k] for s in per_task):
+            mean = np.mean([s[k]["mean"] for s in per_task], axis=0)
+            second = np.mean([np.square(s[k]["std"]) + np.square(s[k]["mean"]) for s in per_task], axis=0)
+            entry.update(mean=mean.tolist(), std=np.sqrt(np.maximum(second - mean**2, 0)).tolist())
+        out[k] = entry
+    return out

@@ -33,7 +33,7 @@ from motvla.core.errors import CheckpointError, ConfigError, DataError, MissingP
 from motvla.data.stats import Normalizer
 from motvla.inference.backbones import exported_backbone, load_backbone
 from motvla.inference.placement import Placement, placement
-from motvla.inference.spec import BackboneRef, PolicySpec
+from motvla.inference.spec import BackboneRef, PolicySpec, TaskSpec
 from motvla.model.action_expert import ActionExpert
 from motvla.model.diffusion import denoise, sample_scheduler
 
@@ -110,9 +110,7 @@ class Policy:
         self.spec = spec
         self.expert = expert.eval()
         self.backbone = backbone
-        self.state_norm = {k: Normalizer(spec.normalization[k]) for k in spec.state_keys}
-        self.state_bounds = {k: accepted_range(spec.normalization[k]) for k in spec.state_keys}
-        self.action_norm = Normalizer(spec.normalization["actions"])
+        self._set_task(spec.task())
         self.scheduler = sample_scheduler(spec.scheduler, spec.sampler, spec.num_inference_steps)
         self.reason_every = spec.reason_every or spec.n_action_steps
         self.seed = seed
@@ -241,11 +239,25 @@ class Policy:
 
     # ------------------------------------------------------------------ action mode
 
-    def reset(self, task_prompt: str | None = None, seed: int | None = None) -> None:
-        """Starts an episode: empties the windows and the action queue; ``task_prompt`` defaults to the canonical one."""
-        if task_prompt is None and self.spec.reasons and not self.spec.task_prompts:
+    def _set_task(self, task: TaskSpec) -> None:
+        """Acts for ``task``: its statistics scale the observations and actions (its state padded to the expert's
+        width, its actions the first ``task.action_dim`` of the expert's)."""
+        self.task = task
+        keys = self.spec.state_keys
+        self.state_norm = {k: Normalizer(task.normalization[k]) for k in keys}
+        self.state_bounds = {k: accepted_range(task.normalization[k]) for k in keys}
+        self.action_norm = Normalizer(task.normalization["actions"])
+
+    def reset(self, task_prompt: str | None = None, seed: int | None = None, task: str | None = None) -> None:
+        """Starts an episode: empties the windows and the action queue. ``task_prompt`` defaults to the task's
+        canonical one. A multitask policy acts for the task named by ``task``, else the one whose prompts hold
+        ``task_prompt``, else its first (:meth:`~motvla.inference.spec.PolicySpec.task`)."""
+        if self.spec.tasks or task is not None:
+            self._set_task(self.spec.task(task, task_prompt))
+        prompts = self.task.task_prompts
+        if task_prompt is None and self.spec.reasons and not prompts:
             raise ConfigError("no task prompt: pass reset(task_prompt=...)")
-        self.task_prompt = task_prompt or (self.spec.task_prompts[0] if self.spec.task_prompts else "")
+        self.task_prompt = task_prompt or (prompts[0] if prompts else "")
         self.states: deque = deque(maxlen=self.expert.config.obs_horizon)
         self.frames: deque = deque(maxlen=self.expert.config.obs_horizon)
         self.queue: deque = deque()
@@ -288,7 +300,13 @@ class Policy:
                     f"{k!r} (units, order, the state keys {self.spec.state_keys})."
                 )
             parts.append(y)
-        return np.concatenate(parts)
+        state = np.concatenate(parts)
+        width = self.expert.config.state_dim  # a narrower task of a multitask policy: zeros after its own
+        return (
+            state
+            if len(state) == width
+            else np.concatenate([state, np.zeros(width - len(state), state.dtype)])
+        )
 
     def _check_rgb(self, rgb) -> np.ndarray:
         rgb = np.asarray(rgb)
@@ -347,6 +365,7 @@ class Policy:
         if c.target_parts:
             self.choices.append(self.expert.last_choice[0].float().cpu().numpy())  # set by encode_condition
         chunk = denoise(self.expert, self.scheduler, cond, cond_mask, self.generator)[0].float().cpu().numpy()
+        chunk = chunk[:, : self.task.action_dim]  # a narrower task's own dimensions (the rest were padding)
         self.timings["denoise"].append(time.perf_counter() - t0)
         fix = "no action was taken. The action expert's weights hold NaN / inf, or it diverged on this observation."
         check_finite(chunk, "the denoised action chunk", fix)

@@ -9,9 +9,10 @@ is the one place where the defaults for what older checkpoints did not record li
 refused key by key before anything is allocated (:class:`~motvla.core.errors.CheckpointError` naming the file and
 the key).
 
-Room to grow: the multitask action expert will add a list of tasks (each with its env, action space, prompts and
-statistics) and real-time chunking an execution mode; each is a new field here with its default for the specs
-written before it, and nothing else reads a policy's description.
+A multitask policy (one action expert over several tasks) lists its tasks (``tasks``: each with its env, action
+space, prompts and statistics); the top-level fields are its first task's. Room to grow: real-time chunking an
+execution mode; each is a new field here with its default for the specs written before it, and nothing else reads a
+policy's description.
 """
 
 from __future__ import annotations
@@ -42,7 +43,8 @@ times the largest in use is room for any real schedule and refuses a corrupt ``1
 UNRECORDED = "unrecorded"
 """``camera`` of a spec written before the demo camera was recorded: rollouts cannot check it."""
 DEFAULT_N_ACTION_STEPS = 8
-"""Actions executed per denoised chunk when the spec records none (stage-2 checkpoints before export)."""
+"""Actions executed per denoised chunk when the spec records none (stage-2 checkpoints before export); a chunk
+shorter than that executes whole."""
 PROVENANCE = ("stage", "exported_from", "ema_state_dict", "schedule_total")
 """Keys beside the spec in a checkpoint's ``motvla`` section or a ``policy.json``: not part of what the policy is."""
 
@@ -65,6 +67,31 @@ class BackboneRef:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """One task of a multitask policy (one action expert trained over several tasks' demos): what its observations
+    and actions are scaled by and where it runs. Its state is padded with zeros to the expert's ``state_dim`` and
+    its actions are the first ``action_dim`` of the expert's (a mixture pads narrower tasks to the widest)."""
+
+    name: str
+    normalization: dict[str, dict[str, list[float]]]
+    env_id: str | None = None
+    control_mode: str | None = None
+    task_prompts: tuple[str, ...] = ()
+    camera: dict[str, Any] | str | None = UNRECORDED
+    scene: dict[str, Any] | None = None
+    extra_layout: dict[str, Any] | None = None
+
+    @property
+    def action_dim(self) -> int:
+        return len(self.normalization["actions"]["min"])
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["task_prompts"] = list(self.task_prompts)
+        return d
 
 
 @dataclass(frozen=True)
@@ -99,6 +126,9 @@ class PolicySpec:
     n_action_steps: int = DEFAULT_N_ACTION_STEPS
     reason_every: int | None = None
     """Environment steps between fast-reasoning calls (None: once per chunk)."""
+    tasks: tuple[TaskSpec, ...] = ()
+    """A multitask policy's tasks (the top-level fields are the first one's); empty: one task, the top-level
+    fields (every spec written before multitask training)."""
     extras: dict[str, Any] = field(default_factory=dict, compare=False)
     """Keys of a newer spec this version does not know: kept, so that a re-export loses nothing."""
 
@@ -145,7 +175,8 @@ class PolicySpec:
             raise fail("conditioning", f"is {conditioning!r}; expected one of {list(CONDITIONING)}")
         if hde == "none" and cfg.hde_dim is not None:
             raise fail("hde", f"is 'none' but action_expert.hde_dim is {cfg.hde_dim}: the expert reads h^DE")
-        norm = _normalization(meta["normalization"], list(keys), cfg, fail)
+        tasks = _tasks(meta.get("tasks"), list(keys), cfg, fail)
+        norm = _normalization(meta["normalization"], list(keys), cfg, fail, padded=bool(tasks))
         sampler = meta.get("sampler", "ddim")
         if sampler not in SAMPLERS:
             raise fail("sampler", f"is {sampler!r}; expected 'ddim' or 'ddpm'")
@@ -198,8 +229,9 @@ class PolicySpec:
             task_prompts=tuple(prompts or ()),
             sampler=sampler,
             num_inference_steps=steps,
-            n_action_steps=DEFAULT_N_ACTION_STEPS if k is None else k,
+            n_action_steps=min(DEFAULT_N_ACTION_STEPS, cfg.action_horizon) if k is None else k,
             reason_every=r,
+            tasks=tasks,
             extras=copy.deepcopy(extras),
         )
 
@@ -227,6 +259,7 @@ class PolicySpec:
             "camera": copy.deepcopy(self.camera),
             "scene": copy.deepcopy(self.scene),
             "extra_layout": copy.deepcopy(self.extra_layout),
+            **({"tasks": [t.to_dict() for t in self.tasks]} if self.tasks else {}),
         }
 
     def replace(self, **changes: Any) -> PolicySpec:
@@ -279,6 +312,34 @@ class PolicySpec:
     def state_dims(self) -> dict[str, int]:
         return {k: len(self.normalization[k]["min"]) for k in self.state_keys}
 
+    @property
+    def task_names(self) -> tuple[str, ...]:
+        return tuple(t.name for t in self.tasks)
+
+    def task(self, name: str | None = None, prompt: str | None = None) -> TaskSpec:
+        """The task a policy acts for: the one named, else the one whose prompts hold ``prompt``, else (one task, or
+        no choice given) the first. A single-task spec's one task is its top-level fields. Raises
+        :class:`~motvla.core.errors.ConfigError` naming the tasks when neither picks one of several."""
+        own = self.tasks or (
+            TaskSpec(self.env_id or "task", self.normalization, self.env_id, self.control_mode, self.task_prompts,
+                     self.camera, self.scene, self.extra_layout),
+        )  # fmt: skip
+        if name is not None:
+            for t in own:
+                if name in (t.name, t.env_id):
+                    return t
+            raise ConfigError(f"this policy has no task {name!r}; its tasks are {[t.name for t in own]}")
+        if prompt is not None and len(own) > 1:
+            hits = [t for t in own if prompt in t.task_prompts]
+            if len(hits) == 1:
+                return hits[0]
+            raise ConfigError(
+                f"the prompt {prompt!r} is none of this multitask policy's task prompts: name the task "
+                f"(one of {[t.name for t in own]}) or use one of its prompts "
+                f"({ {t.name: list(t.task_prompts[:1]) for t in own} })"
+            )
+        return own[0]
+
 
 # ---------------------------------------------------------------------- the checks from_dict makes
 
@@ -316,7 +377,36 @@ def _check_schedule_builds(sched: dict[str, Any], sampler: str, fail) -> None:
             raise fail(key, f"is not a schedule diffusers' {cls.__name__} builds ({e})") from e
 
 
-def _normalization(norm: Any, keys: list[str], cfg: ActionExpertConfig, fail) -> dict[str, Any]:
+def _tasks(tasks: Any, keys: list[str], cfg: ActionExpertConfig, fail) -> tuple[TaskSpec, ...]:
+    if tasks is None:
+        return ()
+    if not isinstance(tasks, list) or not tasks or not all(isinstance(t, dict) for t in tasks):
+        raise fail("tasks", f"is {tasks!r}; expected a non-empty list of task objects or null")
+    out = []
+    for i, t in enumerate(tasks):
+        name = t.get("name")
+        if not isinstance(name, str) or not name:
+            raise fail(f"tasks[{i}].name", f"is {name!r}; expected a non-empty string")
+
+        def task_fail(key: str, problem: str, i=i) -> CheckpointError:
+            return fail(f"tasks[{i}].{key.removeprefix('tasks.')}", problem)
+
+        norm = _normalization(t.get("normalization"), keys, cfg, task_fail, padded=True)
+        prompts = t.get("task_prompts") or []
+        if not isinstance(prompts, list | tuple) or not all(isinstance(x, str) for x in prompts):
+            raise fail(f"tasks[{i}].task_prompts", f"is {prompts!r}; expected a list of strings")
+        known = {f.name for f in dataclasses.fields(TaskSpec)}
+        out.append(TaskSpec(**{**{k: copy.deepcopy(v) for k, v in t.items() if k in known},
+                               "normalization": copy.deepcopy(norm), "task_prompts": tuple(prompts)}))  # fmt: skip
+    names = [t.name for t in out]
+    if len(set(names)) < len(names):
+        raise fail("tasks", f"names the tasks {names}: each needs its own name")
+    return tuple(out)
+
+
+def _normalization(
+    norm: Any, keys: list[str], cfg: ActionExpertConfig, fail, padded: bool = False
+) -> dict[str, Any]:
     if not isinstance(norm, dict):
         raise fail("normalization", f"is a JSON {type(norm).__name__}, not an object")
     widths = {}
@@ -336,9 +426,10 @@ def _normalization(norm: Any, keys: list[str], cfg: ActionExpertConfig, fail) ->
             raise fail(f"normalization.{key}", f"has {len(st['min'])} min but {len(st['max'])} max values")
         widths[key] = len(st["min"])
     state_width = sum(widths[x] for x in keys)
-    if state_width != cfg.state_dim:
+    # a multitask policy's narrower tasks are padded to the expert's widths
+    if state_width != cfg.state_dim and not (padded and state_width < cfg.state_dim):
         raise fail("normalization", f"gives the state keys {keys} {state_width} values in all but action_expert.state_dim is {cfg.state_dim}")  # fmt: skip
-    if widths["actions"] != cfg.action_dim:
+    if widths["actions"] != cfg.action_dim and not (padded and widths["actions"] < cfg.action_dim):
         raise fail("normalization.actions", f"has {widths['actions']} values but action_expert.action_dim is {cfg.action_dim}")  # fmt: skip
     return norm
 

@@ -48,6 +48,17 @@ RESUME_FREE = ("sampler", "num_inference_steps", "open_loop_batches", "backbone_
 TRAINING_ARGS = (*OPTIMIZER_ARGS, "ema_decay", "ema_power")
 
 
+def action_weights(batch: dict[str, Any], dtype: torch.dtype) -> torch.Tensor:
+    """(B, H_A, D_a) weights of the action entries a loss counts: the window's real actions (``action_mask``) in
+    its task's own dimensions (``action_dims``; a task narrower than the widest of a mixture is padded with zeros
+    that count for nothing). A batch without ``action_dims`` counts every dimension."""
+    mask = batch["action_mask"].to(dtype)[..., None]
+    dims = batch.get("action_dims")
+    if dims is None:
+        return mask.expand(*mask.shape[:2], batch["actions"].shape[-1])
+    return mask * dims.to(dtype)[:, None, :]
+
+
 class ActionExpertDP(L.LightningModule):
     """Diffusion-policy training of the action expert over a frozen MoTVLA reasoning backbone."""
 
@@ -122,6 +133,9 @@ class ActionExpertDP(L.LightningModule):
         self.noise_scheduler = train_scheduler(self.sched_config)
         sample_scheduler(self.sched_config, sampler, num_inference_steps)  # validates the options now
         self.expert: ActionExpert | None = None
+        self.task_names: list[
+            str
+        ] = []  # the data's tasks (configure_model): a mixture logs each one's held-out loss
         self.backbone = None
         self._ema: ShardedEMA | None = None
         self._ema_loaded: tuple[dict[str, torch.Tensor], int] | None = None  # from a checkpoint, until built
@@ -168,18 +182,22 @@ class ActionExpertDP(L.LightningModule):
                     "hde: cache reads h^DE from the episode shards: set data.use_hde: true and point data.train at "
                     "the output of `motvla data cache-features`."
                 )
-            cache = dm.manifest.get("features")
-            if cache is None:
-                from motvla.data.making import STAGE1_CKPT, cache_features_command
+            for (
+                task
+            ) in dm.tasks:  # every task's episodes must be a cache (they agree: the data module checks)
+                if task.manifest.get("features") is None:
+                    from motvla.data.making import STAGE1_CKPT, cache_features_command
 
-                env, split = dm.manifest.get("env_id", "ENV"), dm.manifest.get("split", "train")
-                command = cache_features_command(
-                    f"runs/features/{env}/{split}", str(dh.train), hp.backbone_ckpt or STAGE1_CKPT
-                )
-                raise DataError(
-                    f"{dh.train} holds no feature cache (its manifest has no 'features' entry); write one with "
-                    f"`{command}` (and the same for the val episodes), then point data.train / data.val at them."
-                )
+                    env, split = task.manifest.get("env_id", "ENV"), task.manifest.get("split", "train")
+                    command = cache_features_command(
+                        f"runs/features/{env}/{split}", task.shards, hp.backbone_ckpt or STAGE1_CKPT
+                    )
+                    raise DataError(
+                        f"{task.shards} holds no feature cache (its manifest has no 'features' entry); write one "
+                        f"with `{command}` (and the same for the val episodes), then point data.train / data.val at "
+                        "them."
+                    )
+            cache = dm.manifest["features"]
             hde_dim, num_queries = cache["hde_dim"], cache["num_queries"]
             ref = cache["backbone"]
             conditioning = cache.get("conditioning", "domain_expert")
@@ -200,7 +218,7 @@ class ActionExpertDP(L.LightningModule):
         if hp.random_shift and not use_images:
             raise ConfigError("random_shift augments the frames: it needs expert.use_images: true")
         derived = {
-            "action_dim": (len(dm.stats["actions"]["min"]), "the data's actions"),
+            "action_dim": (dm.action_dim, "the data's actions (the widest task's)"),
             "state_dim": (dm.state_dim, "the data's state (data.state_keys)"),
             "action_horizon": (dh.action_horizon, "data.action_horizon"),
             "obs_horizon": (dh.obs_horizon, "data.obs_horizon"),
@@ -231,6 +249,7 @@ class ActionExpertDP(L.LightningModule):
             from motvla.train.strategies import shard_action_expert
 
             shard_action_expert(self.expert, self._device_mesh)
+        self.task_names = [t.name for t in getattr(dm, "tasks", [])]
         self.spec = stage2_spec(dm, cfg, self.sched_config, hp, conditioning, ref, backbone_image)
         self.meta = {"stage": "ae_dp", **self.spec.to_dict()}  # what a checkpoint records beside the weights
 
@@ -298,10 +317,11 @@ class ActionExpertDP(L.LightningModule):
         out = self.expert(noisy, k, return_aux=aux, **self.observation(batch))
         pred = (out[0] if aux else out).float()
         target = noise if self.hparams.prediction_type == "epsilon" else actions
-        mask = batch["action_mask"].to(pred.dtype)[..., None]
-        loss = (F.mse_loss(pred, target, reduction="none") * mask).sum() / (
-            mask.sum() * pred.shape[-1]
-        ).clamp(min=1)
+        mask = action_weights(batch, pred.dtype)
+        per_row = (F.mse_loss(pred, target, reduction="none") * mask).flatten(1).sum(1)
+        weight = mask.flatten(1).sum(1)
+        loss = per_row.sum() / weight.sum().clamp(min=1)
+        self._rows = (per_row.detach(), weight)  # per task, in _objective
         if not aux:
             return loss, None
         err = F.mse_loss(out[1].float(), batch["aux"].float(), reduction="none")
@@ -319,6 +339,15 @@ class ActionExpertDP(L.LightningModule):
         that runs with and without the aux loss compare on ``denoise_loss``)."""
         loss, aux_loss = self._loss(batch, generator)
         sync = stage != "train"
+        if (
+            sync and len(self.task_names) > 1 and "task" in batch
+        ):  # each task's denoising loss, every task each batch
+            per_row, weight = self._rows
+            real = ~torch.tensor([is_pad(k) for k in batch["key"]], device=per_row.device)
+            for i, name in enumerate(self.task_names):
+                sel = batch["task"].to(per_row.device) == i
+                self.log(f"{stage}/{name}/loss", per_row[sel].sum() / weight[sel].sum().clamp(min=1),
+                         batch_size=int((sel & real).sum()), sync_dist=True)  # fmt: skip
         if aux_loss is not None:
             self.log(f"{stage}/denoise_loss", loss, batch_size=batch_size, sync_dist=sync)
             self.log(f"{stage}/aux_loss", aux_loss, batch_size=batch_size, sync_dist=sync)
@@ -439,9 +468,9 @@ class ActionExpertDP(L.LightningModule):
 
     def open_loop_mse(self, batch, expert=None, generator=None) -> torch.Tensor:
         pred = self.sample(batch, expert, generator)
-        mask = batch["action_mask"].to(pred.dtype)[..., None]
+        mask = action_weights(batch, pred.dtype)
         err = (pred - batch["actions"].float()) ** 2 * mask
-        return err.sum() / (mask.sum() * pred.shape[-1]).clamp(min=1)
+        return err.sum() / mask.sum().clamp(min=1)
 
     # ------------------------------------------------------------------ optimisation
 

@@ -33,6 +33,27 @@ def stage2_spec(dm, cfg, scheduler: dict[str, Any], hp, conditioning: str, backb
             "camera": manifest.get("camera", UNRECORDED),
             "scene": manifest.get("scene") or None,
             "extra_layout": manifest["extra_layout"] if "extra" in dm.state_keys else None,
+            "tasks": _tasks(dm) if len(getattr(dm, "tasks", ())) > 1 else None,
         },
         "stage 2's policy (from the data's manifest and the model options)",
     )
+
+
+def _tasks(dm) -> list[dict[str, Any]]:
+    """Each task of a stage-2 mixture as a :class:`motvla.inference.spec.TaskSpec` records it."""
+    out = []
+    for t in dm.tasks:
+        m = t.manifest
+        out.append(
+            {
+                "name": t.name,
+                "normalization": {k: t.stats[k] for k in (*dm.state_keys, "actions")},
+                "env_id": m.get("env_id"),
+                "control_mode": m.get("control_mode"),
+                "task_prompts": list(m.get("prompts") or []),
+                "camera": m.get("camera", UNRECORDED),
+                "scene": m.get("scene") or None,
+                "extra_layout": m["extra_layout"] if "extra" in dm.state_keys else None,
+            }
+        )
+    return out
