@@ -340,20 +340,22 @@ def test_sigterm_ends_a_run_after_saving_its_step(shapes, tmp_path):
     c["trainer"]["val_check_interval"] = 10000
     c["model"]["init_args"]["total_steps"] = 100000
     cfg.write_text(yaml.safe_dump(c))
-    p = subprocess.Popen(
-        [sys.executable, "-m", "motvla.cli", "fit", "--config", str(cfg)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        cwd=tmp_path,
-    )
+    log = tmp_path / "stderr.log"
+    with log.open("w") as out:
+        p = subprocess.Popen([sys.executable, "-m", "motvla.cli", "fit", "--config", str(cfg)],
+                             stdout=subprocess.DEVNULL, stderr=out, text=True, cwd=tmp_path)  # fmt: skip
     lock = tmp_path / "ckpt" / ".motvla.lock"  # taken when fitting starts
+    # Lightning installs its SIGTERM handler just after the callbacks' setup, whose checkpoint callback warns about
+    # its (locked, so non-empty) directory: waiting for that warning, not a fixed time after the lock, is what a
+    # loaded machine needs (it showed exit -15, the signal before the handler, 5 s after the lock appeared)
     deadline = time.time() + 120
-    while not lock.exists() and time.time() < deadline and p.poll() is None:
+    while "exists and is not empty" not in log.read_text() and time.time() < deadline and p.poll() is None:
         time.sleep(0.5)
-    time.sleep(5)  # some training steps
+    assert lock.exists(), log.read_text()[-3000:]
+    time.sleep(5)  # the handler installed, some training steps run
     p.send_signal(signal.SIGTERM)
-    _, err = p.communicate(timeout=120)
+    p.wait(timeout=120)
+    err = log.read_text()
     assert p.returncode == 143, err[-3000:]
     ck = read_checkpoint(tmp_path / "ckpt" / "last.ckpt")
     assert ck["global_step"] > 0

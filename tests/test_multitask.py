@@ -121,65 +121,121 @@ def test_the_masked_loss_is_the_task_loss_over_its_own_dimensions(two_tasks):
 
 
 PROMPTS = {"near": "Reach the near cube.", "far": "Reach the far cube."}
+WIDTH = {"near": 2, "far": 1}  # state and action dimensions: "far" is the narrower task, padded in the mixture
+OFFSET = {"near": 0.0, "far": 10.0}
 
 
 @pytest.fixture(scope="module")
-def same_scaled_actions(tmp_path_factory):
+def near_far(tmp_path_factory):
     """Two tasks of the same observations (states ramping over the episode) whose actions are the same ramp in
-    their own units: "near" from 0 to 1, "far" from 10 to 11. Scaled by each task's own statistics (the default,
-    ``per_task``) the expert's targets are the same for both; only the task's statistics, which the policy picks by
-    the prompt, tell the two apart. Returns (directory, ramp)."""
+    their own units: "near" 2-D from 0 to 1, "far" 1-D from 10 to 11 (its state 1-D too). Scaled by each task's own
+    statistics (the default, ``per_task``) the expert's targets are the same for both in the dimensions they share;
+    only the task's statistics and width, which the policy picks by the prompt, tell them apart. One action expert
+    trained on both for 200 steps; returns (its ``motvla`` checkpoint section, the ramp)."""
     import json
 
+    from helpers.stages import stage2_trainer
     from motvla.data import Episode, compute_episode_stats, write_shards
     from motvla.data.formats import EPISODE_FORMAT
+    from motvla.train.ae_dp import ActionExpertDP
 
     d = tmp_path_factory.mktemp("near_far")
     T = 8
     ramp = np.linspace(0, 1, T, dtype=np.float32)[:, None].repeat(2, 1)
-    for name, offset in (("near", 0.0), ("far", 10.0)):
-        eps = [Episode(key=f"{name}-{i}", rgb=np.zeros((T, 8, 8, 3), np.uint8), state=ramp.copy(), actions=ramp + offset,
-                       step=np.zeros(T, np.int64), step_texts=["Move."], task_prompts=[PROMPTS[name]],
-                       env_id=f"{name}-v1", control_mode="pd_ee_delta_pos", seed=i, success=True)
+    for name in ("near", "far"):
+        w = WIDTH[name]
+        eps = [Episode(key=f"{name}-{i}", rgb=np.zeros((T, 8, 8, 3), np.uint8), state=ramp[:, :w].copy(),
+                       actions=ramp[:, :w] + OFFSET[name], step=np.zeros(T, np.int64), step_texts=["Move."],
+                       task_prompts=[PROMPTS[name]], env_id=f"{name}-v1", control_mode="pd_ee_delta_pos", seed=i,
+                       success=True)
                for i in range(2)]  # fmt: skip
         write_shards(d / name, lambda i, eps=eps: eps[i], 2, fmt=EPISODE_FORMAT, progress=False)
         compute_episode_stats(d / name, progress=False)
         m = json.loads((d / name / "manifest.json").read_text())
         m.update(env_id=f"{name}-v1", prompts=[PROMPTS[name]])  # as the demo writer records them
         (d / name / "manifest.json").write_text(json.dumps(m))
-    return d, ramp
-
-
-def test_a_multitask_policy_acts_in_the_units_of_the_task_its_prompt_names(same_scaled_actions, tmp_path):
-    """One action expert trained on both tasks: its checkpoint's spec lists them (names, prompts, statistics), and
-    a policy reset with a task's prompt (or its name) acts in that task's units: on the same observation, "near"'s
-    chunk near 0-0.4 and "far"'s near 10-10.4. After 200 steps each chunk is near its own task's
-    demo actions (measured: 0.05 mean absolute); the bound 0.3 is under a third of the actions' range, while the other task's
-    actions are 10 away. A prompt of neither task is refused, naming the tasks."""
-    from helpers.stages import stage2_trainer
-    from motvla.inference.policy import Policy
-    from motvla.inference.spec import PolicySpec
-    from motvla.train.ae_dp import ActionExpertDP
-
-    d, ramp = same_scaled_actions
     dm = stage2_datamodule([str(d / "near"), str(d / "far")], use_rgb=False, batch_size=16,
                            samples_per_epoch=16 * 20)  # fmt: skip
     module = ActionExpertDP(hde="none", backbone_ckpt=None, use_ema=False, lr=3e-3, warmup_steps=1,
                             total_steps=200, expert={**TINY_EXPERT, "use_images": False})  # fmt: skip
-    stage2_trainer(tmp_path, 200, limit_val_batches=0).fit(module, datamodule=dm)
-    meta = {**module.meta, "ema_state_dict": module.ema_weights()}
+    stage2_trainer(d / "run", 200, limit_val_batches=0).fit(module, datamodule=dm)
+    return {**module.meta, "ema_state_dict": module.ema_weights()}, ramp
+
+
+def _error(chunk, ramp, name):
+    return float(np.abs(chunk - (ramp[:4, : WIDTH[name]] + OFFSET[name])).mean())
+
+
+def test_a_multitask_policy_acts_in_the_units_of_the_task_its_prompt_names(near_far):
+    """The checkpoint's spec lists both tasks (names, prompts, statistics) and reads back whole; a policy reset with
+    a task's prompt (or its name) acts in that task's units and width: on the same observation, "near"'s chunk is 2-D
+    near 0-0.4 and "far"'s 1-D near 10-10.4. Measured: 0.05 (mean absolute) from each task's own demo actions; the
+    bound 0.3 is under a third of the actions' range, while the other task's actions are 10 away. A prompt of
+    neither task is refused, naming the tasks."""
+    from motvla.inference.policy import Policy
+    from motvla.inference.spec import PolicySpec
+
+    meta, ramp = near_far
     spec = PolicySpec.from_dict(meta, "the run")
     assert spec.task_names == ("near-v1", "far-v1") and spec.task(prompt=PROMPTS["far"]).name == "far-v1"
+    assert spec.action_expert.action_dim == 2 and spec.task("far-v1").action_dim == 1
     assert PolicySpec.from_dict(spec.to_dict(), "its dict") == spec  # written and read back whole
     policy = Policy.from_meta(meta)
-    for name, offset, how in (
-        ("near", 0.0, {"task_prompt": PROMPTS["near"]}),
-        ("far", 10.0, {"task": "far-v1"}),
-    ):
+    for name, how in (("near", {"task_prompt": PROMPTS["near"]}), ("far", {"task": "far-v1"})):
         policy.reset(seed=0, **how)
         assert policy.task.name == f"{name}-v1"
-        policy.act({"state": ramp[0]})
-        err = float(np.abs(policy.last_chunk - (ramp[:4] + offset)).mean())
-        assert err < 0.3, (name, err, policy.last_chunk)
+        policy.act({"state": ramp[0, : WIDTH[name]]})
+        assert policy.last_chunk.shape == (4, WIDTH[name])
+        assert _error(policy.last_chunk, ramp, name) < 0.3, (name, policy.last_chunk)
     with pytest.raises(ConfigError, match=r"none of this multitask policy's task prompts.*near-v1"):
         policy.reset(task_prompt="Dance.")
+
+
+def test_a_served_multitask_policy_lists_its_tasks_and_the_prompt_picks_one(near_far):
+    """``motvla serve``'s server over the same policy: its metadata lists the tasks; a client reset with a task's
+    prompt (or its name) gets that task's actions, in its width; an unknown prompt is an error reply and the
+    connection goes on."""
+    from motvla.inference.policy import Policy
+    from motvla.serving import PolicyServer, RemotePolicy, ServerError, ServerThread
+
+    meta, ramp = near_far
+    with ServerThread(PolicyServer(Policy.from_meta(meta), port=0)) as url, RemotePolicy(url) as remote:
+        assert [t["name"] for t in remote.metadata["tasks"]] == ["near-v1", "far-v1"]
+        for name, how in (("far", {"task_prompt": PROMPTS["far"]}), ("near", {"task": "near-v1"})):
+            remote.reset(seed=0, **how)
+            assert remote.task == f"{name}-v1"
+            action = remote.act({"state": ramp[0, : WIDTH[name]]})
+            assert action.shape == (WIDTH[name],) and abs(float(action[0]) - OFFSET[name]) < 0.3, (name, action)
+        with pytest.raises(ServerError, match="none of this multitask policy's task prompts"):
+            remote.reset(task_prompt="Dance.")
+        remote.reset(task_prompt=PROMPTS["near"])  # the connection goes on
+
+
+@pytest.mark.sim
+def test_motvla_evaluate_rolls_a_multitask_policy_out_on_each_of_its_tasks(tmp_path):
+    """An exported two-task policy (PickCube-v1 and StackCube-v1, untrained) evaluated without ``--env``: one result
+    per task, each episode reset with its own task's prompt (so with its statistics), in ManiSkill; ``--env`` of a
+    task it was not trained on is refused, naming its tasks."""
+    import dataclasses
+
+    from helpers.serving import untrained_pickcube_policy
+    from motvla.cli.evaluate import evaluate
+    from motvla.inference.export import save_policy
+    from motvla.inference.policy import Policy
+    from motvla.sim.tasks import task
+
+    base = untrained_pickcube_policy(use_images=False)
+    d = base.spec.to_dict()
+    d["tasks"] = [{"name": env, "env_id": env, "control_mode": "pd_ee_delta_pos",
+                   "normalization": d["normalization"], "task_prompts": list(task(env).prompts)}
+                  for env in ("PickCube-v1", "StackCube-v1")]  # fmt: skip
+    from motvla.inference.spec import PolicySpec
+
+    spec = PolicySpec.from_dict(d, "a two-task spec")
+    policy = Policy(base.expert, dataclasses.replace(spec), seed=0)
+    save_policy(policy, tmp_path / "policy")
+    res = evaluate(str(tmp_path / "policy"), episodes=1, max_steps=4, out=str(tmp_path / "ev"))
+    assert [r["env_id"] for r in res] == ["PickCube-v1", "StackCube-v1"]
+    assert all(r["episodes"] == 1 and r["errors"] == 0 and r["env_steps"] == 4 for r in res), res
+    with pytest.raises(ConfigError, match=r"no task on PegInsertionSide-v1.*PickCube-v1"):
+        evaluate(str(tmp_path / "policy"), env=["PegInsertionSide-v1"], episodes=1, max_steps=2)

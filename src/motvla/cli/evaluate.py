@@ -164,12 +164,14 @@ def _evaluate(
             policy = load()  # here too: a bad checkpoint fails before any worker starts
             if pool is None and workers > 1:
                 pool = make_pool(workers)
-            recorded = None if policy.spec is None else policy.spec.env_id
-            if not env and recorded is None:
+            recorded = (
+                [] if policy.spec is None else policy.spec.task_env_ids()
+            )  # every task of a multitask one
+            if not env and not recorded:
                 raise ConfigError(
                     f"{checkpoint} records no task (another openpi server's policy): pass --env ENV_ID"
                 )
-            envs = env or [recorded]
+            envs = env or recorded
             if steer and not all(task(e).targets for e in envs):
                 raise ConfigError(
                     f"--steer needs language-steered tasks (with targets, e.g. PickCubeChoice-v1); {envs} has "

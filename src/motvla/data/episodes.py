@@ -20,15 +20,14 @@ horizon, ``D_s`` / ``D_a`` state / action dims, ``Q`` queries, ``D`` model width
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterator
-from dataclasses import dataclass
 from typing import Any, Literal
 
 import lightning as L
 import numpy as np
 
 from motvla.core.errors import ConfigError, DataError
+from motvla.data.episode_tasks import Task, check_tasks_agree, joint_stats, pad_last, read_task, sources_of
 from motvla.data.formats import EPISODE_FORMAT, BadSample, Episode
 from motvla.data.pipeline import (
     PAD_KEY,
@@ -40,7 +39,7 @@ from motvla.data.pipeline import (
     shard_pipeline,
     trainer_epoch,
 )
-from motvla.data.shards import load_manifest, shard_counts, shard_urls
+from motvla.data.shards import shard_counts, shard_urls
 from motvla.data.stats import Normalizer
 
 
@@ -102,16 +101,16 @@ class WindowCutter:
         for ep in episodes:
             state = self._concat(ep, self.state_keys, "state_keys")
             aux = (
-                _pad_last(self._concat(ep, self.aux_keys, "aux_keys"), self.aux_width)
+                pad_last(self._concat(ep, self.aux_keys, "aux_keys"), self.aux_width)
                 if self.aux_keys
                 else None
             )
             actions = (
                 self.action_norm.normalize(ep.actions, "episode actions") if self.action_norm else ep.actions
             )
-            state = _pad_last(state, self.state_width)
+            state = pad_last(state, self.state_width)
             real = actions.shape[1]
-            actions = _pad_last(actions, self.action_width)
+            actions = pad_last(actions, self.action_width)
             dims = np.arange(actions.shape[1]) < real  # the task's own action dimensions (the rest: padding)
             T = len(ep.state)
             per_prompt = ep.hde is not None and ep.hde.ndim == 4  # a cache with every paraphrase's h^DE
@@ -132,20 +131,13 @@ class WindowCutter:
                 if self.use_rgb:
                     w["rgb"] = ep.rgb[obs]
                     w["frame"] = ep.rgb[t]
-                    w["robot_state"] = _pad_last(ep.state[t][None], self.robot_width)[0]
+                    w["robot_state"] = pad_last(ep.state[t][None], self.robot_width)[0]
                 if aux is not None:
                     w["aux"] = aux[obs]
                 if self.use_hde:  # the h^DE of the window's own wording where the cache has every one
                     w["hde"] = ep.hde[p, t] if per_prompt else ep.hde[t]
                     w["hde_mask"] = ep.hde_mask[p, t] if per_prompt else ep.hde_mask[t]
                 yield w
-
-
-def _pad_last(x: np.ndarray, width: int | None) -> np.ndarray:
-    """``x`` (T, d) with zeros appended to ``width`` columns (a task narrower than the widest of a mixture)."""
-    if width is None or x.shape[1] == width:
-        return x
-    return np.concatenate([x, np.zeros((x.shape[0], width - x.shape[1]), x.dtype)], axis=1)
 
 
 def pad_window(window: dict[str, Any]) -> dict[str, Any]:
@@ -286,8 +278,8 @@ class EpisodeDataModule(L.LightningDataModule):
             )
         if normalization not in ("per_task", "joint"):
             raise ConfigError(f"normalization must be 'per_task' or 'joint', got {normalization!r}")
-        self.train_sources = _sources(train, "data.train")
-        self.val_sources = _sources(val, "data.val") if val is not None else None
+        self.train_sources = sources_of(train, "data.train")
+        self.val_sources = sources_of(val, "data.val") if val is not None else None
         self.tasks: list[Task] = []
         self.state_norm: dict[str, Normalizer] | None = None
         self.action_norm: Normalizer | None = None
@@ -310,15 +302,15 @@ class EpisodeDataModule(L.LightningDataModule):
     def setup(self, stage: str | None = None) -> None:
         hp = self.hparams
         keys = tuple(dict.fromkeys((*self.state_keys, *self.aux_keys)))
-        tasks = [_task(src, keys, hp.normalize) for src in self.train_sources]
+        tasks = [read_task(src, keys, hp.normalize) for src in self.train_sources]
         names = [t.name for t in tasks]
         if len(set(names)) < len(names):
             raise ConfigError(
                 f"data.train names the tasks {names}: each needs its own name (give the sources `name:`)"
             )
-        self._check_tasks_agree(tasks)
+        check_tasks_agree(tasks, self.hparams.use_rgb, self.hparams.use_hde)
         if hp.normalize and hp.normalization == "joint" and len(tasks) > 1:
-            joint = _joint_stats([t.stats for t in tasks], (*keys, "actions"), names)
+            joint = joint_stats([t.stats for t in tasks], (*keys, "actions"), names)
             for t in tasks:
                 t.stats = joint
         if hp.normalize:
@@ -337,29 +329,6 @@ class EpisodeDataModule(L.LightningDataModule):
 
     # What the model is built from in the training set's manifest and the held-out set must share.
     _SHARED = ("format", "image_size", "control_mode", "camera")
-    # What every task of a mixture must share: one expert sees them all.
-    _SHARED_BY_TASKS = ("image_size", "camera")
-
-    def _check_tasks_agree(self, tasks: list[Task]) -> None:
-        first = tasks[0]
-        for t in tasks[1:]:
-            for k in self._SHARED_BY_TASKS:
-                if k == "image_size" and not self.hparams.use_rgb:
-                    continue
-                a, b = first.manifest.get(k), t.manifest.get(k)
-                if a is not None and b is not None and a != b:
-                    raise DataError(
-                        f"the tasks of data.train differ in {k}: {first.name} ({first.shards}) has {a!r}, {t.name} "
-                        f"({t.shards}) {b!r}; one action expert sees every task alike (record them alike)."
-                    )
-            if self.hparams.use_hde:
-                fa, fb = first.manifest.get("features") or {}, t.manifest.get("features") or {}
-                for k in ("hde_dim", "num_queries", "backbone"):
-                    if fa.get(k) != fb.get(k):
-                        raise DataError(
-                            f"the feature caches of the tasks {first.name} and {t.name} differ in {k} "
-                            f"({fa.get(k)!r} vs {fb.get(k)!r}): cache every task with the same stage-1 checkpoint."
-                        )
 
     def _pair_val(self, tasks: list[Task]) -> list[Task]:
         """The held-out set of each training task: by name where the held-out sources are named or recorded (their
@@ -371,7 +340,7 @@ class EpisodeDataModule(L.LightningDataModule):
                 "per task (or none)."
             )
         keys = tuple(dict.fromkeys((*self.state_keys, *self.aux_keys)))
-        held = [_task(src, keys, normalize=False) for src in val]
+        held = [read_task(src, keys, normalize=False) for src in val]
         if len(tasks) == 1:
             return held
         by_name = {h.name: h for h in held}
@@ -508,77 +477,3 @@ class EpisodeDataModule(L.LightningDataModule):
                 f"`motvla {what}` reads the held-out episodes, but data.val is not set; set data.val."
             )
         return self.val_dataloader()
-
-
-@dataclass
-class Task:
-    """One task of the stage-2 mixture: its shard set, manifest and the statistics its windows are scaled by."""
-
-    name: str
-    shards: str
-    manifest: dict[str, Any]
-    stats: dict[str, Any] | None
-    state_norm: dict[str, Normalizer] | None = None
-    action_norm: Normalizer | None = None
-
-    @property
-    def action_dim(self) -> int:
-        return len(self.manifest["stats"]["actions"]["min"])
-
-    def state_width(self, keys: tuple[str, ...]) -> int:
-        return sum(len(self.manifest["stats"][k]["min"]) for k in keys)
-
-
-def _sources(spec: str | list[Any], option: str) -> list[Source]:
-    if isinstance(spec, str | os.PathLike):
-        return [Source(str(spec))]
-    out = [
-        s if isinstance(s, Source) else Source(**s) if isinstance(s, dict) else Source(str(s)) for s in spec
-    ]
-    if not out:
-        raise ConfigError(f"{option} is an empty list: give at least one episode shard set")
-    return out
-
-
-def _task(src: Source, keys: tuple[str, ...], normalize: bool) -> Task:
-    """A shard set's manifest, checked: episodes, and (with ``normalize``) statistics for ``keys`` and the actions."""
-    manifest = load_manifest(src.shards)
-    if manifest.get("format") != EPISODE_FORMAT:
-        raise DataError(f"{src.shards} holds {manifest.get('format')!r} shards, not episodes.")
-    stats = manifest.get("stats")
-    if normalize:
-        if stats is None:
-            raise DataError(
-                f"{src.shards}/manifest.json has no normalisation statistics; run "
-                f"`motvla data stats {src.shards}` first (or set normalize: false)."
-            )
-        missing = [k for k in (*keys, "actions") if k not in stats]
-        if missing:
-            raise DataError(
-                f"{src.shards}/manifest.json has no statistics for {missing}; the episodes were "
-                f"written without them or before they were computed: run `motvla data stats {src.shards}`."
-            )
-    name = src.name or manifest.get("env_id") or os.path.basename(os.path.normpath(src.shards))
-    return Task(str(name), src.shards, manifest, stats)
-
-
-def _joint_stats(per_task: list[dict[str, Any]], keys: tuple[str, ...], names: list[str]) -> dict[str, Any]:
-    """One set of statistics over every task (``normalization: joint``): per dimension the smallest minimum and the
-    largest maximum (what the scaling reads, exact); mean and std the tasks' equal-weight mixture (informative)."""
-    out: dict[str, Any] = {}
-    for k in keys:
-        widths = {len(s[k]["min"]) for s in per_task}
-        if len(widths) > 1:
-            raise ConfigError(
-                f"normalization: joint scales every task by one set of statistics, but the tasks {names} have "
-                f"{k} of widths {[len(s[k]['min']) for s in per_task]}; use normalization: per_task."
-            )
-        lo = np.min([s[k]["min"] for s in per_task], axis=0)
-        hi = np.max([s[k]["max"] for s in per_task], axis=0)
-        entry = {"min": lo.tolist(), "max": hi.tolist()}
-        if all("mean" in s[k] and "std" in s[k] for s in per_task):
-            mean = np.mean([s[k]["mean"] for s in per_task], axis=0)
-            second = np.mean([np.square(s[k]["std"]) + np.square(s[k]["mean"]) for s in per_task], axis=0)
-            entry.update(mean=mean.tolist(), std=np.sqrt(np.maximum(second - mean**2, 0)).tolist())
-        out[k] = entry
-    return out

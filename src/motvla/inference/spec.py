@@ -316,6 +316,23 @@ class PolicySpec:
     def task_names(self) -> tuple[str, ...]:
         return tuple(t.name for t in self.tasks)
 
+    def task_env_ids(self) -> list[str]:
+        """The environments the policy was trained on: every task's (a multitask policy), else its own (or none)."""
+        if self.tasks:
+            return [t.env_id for t in self.tasks if t.env_id]
+        return [self.env_id] if self.env_id else []
+
+    def for_task(self, name: str) -> PolicySpec:
+        """This spec as the single-task spec of its task ``name`` (a task name or env id): the top-level fields
+        that task's (what a rollout reads: control mode, camera, scene, prompts, statistics). A single-task spec
+        is returned as it is when ``name`` is its task or env."""
+        if not self.tasks:
+            return self
+        t = self.task(name)
+        return dataclasses.replace(self, env_id=t.env_id, control_mode=t.control_mode, normalization=t.normalization,
+                                   task_prompts=t.task_prompts, camera=t.camera, scene=t.scene,
+                                   extra_layout=t.extra_layout, tasks=())  # fmt: skip
+
     def task(self, name: str | None = None, prompt: str | None = None) -> TaskSpec:
         """The task a policy acts for: the one named, else the one whose prompts hold ``prompt``, else (one task, or
         no choice given) the first. A single-task spec's one task is its top-level fields. Raises

@@ -69,3 +69,14 @@ def denoise(
         eps = expert(x, t.to(cond.device), cond, cond_mask).float()
         x = scheduler.step(eps, t, x, generator=generator).prev_sample
     return x
+
+
+def action_weights(batch: dict, dtype: torch.dtype) -> torch.Tensor:
+    """(B, H_A, D_a) weights of the action entries a loss counts: the window's real actions (``action_mask``) in
+    its task's own dimensions (``action_dims``; a task narrower than the widest of a mixture is padded with zeros
+    that count for nothing). A batch without ``action_dims`` counts every dimension."""
+    mask = batch["action_mask"].to(dtype)[..., None]
+    dims = batch.get("action_dims")
+    if dims is None:
+        return mask.expand(*mask.shape[:2], batch["actions"].shape[-1])
+    return mask * dims.to(dtype)[:, None, :]

@@ -148,10 +148,14 @@ class RemotePolicy:
             )
         return reply
 
-    def reset(self, task_prompt: str | None = None, seed: int | None = None) -> None:
+    def reset(self, task_prompt: str | None = None, seed: int | None = None, task: str | None = None) -> None:
+        """Starts an episode on the server: ``task_prompt`` (a multitask policy's prompt also picks its task) or
+        ``task`` (a task's name) as :meth:`motvla.inference.policy.Policy.reset` takes them."""
         r = self._call({"type": "reset", **({"prompt": task_prompt} if task_prompt else {}),
-                        **({"seed": int(seed)} if seed is not None else {})})  # fmt: skip
+                        **({"seed": int(seed)} if seed is not None else {}),
+                        **({"task": task} if task else {})})  # fmt: skip
         self.task_prompt = r["prompt"]
+        self.task = r.get("task")  # the task the server's policy acts for (a server before tasks: None)
         self._needs_image = bool(r["needs_image"])
         self.reasoning = None
 
@@ -164,6 +168,8 @@ class RemotePolicy:
         r = self._call(req)
         actions = r.get("actions")
         d = self.metadata.get("action_dim")  # an openpi server need not say
+        if self.spec is not None and self.spec.tasks and getattr(self, "task", None):
+            d = self.spec.task(self.task).action_dim  # a multitask policy answers in its task's dimensions
         if (
             not isinstance(actions, np.ndarray)
             or actions.dtype.kind not in "fiu"

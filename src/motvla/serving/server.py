@@ -136,7 +136,8 @@ class PolicyServer:
 
     # ------------------------------------------------------------------ requests (run in a worker thread)
 
-    def _observation(self, req: dict[str, Any]) -> dict[str, Any]:
+    def _observation(self, req: dict[str, Any], policy=None) -> dict[str, Any]:
+        policy = policy or self.policy  # the session's (a multitask policy's task is the session's)
         obs: dict[str, Any] = {}
         known = self._known()
         for k, v in req.items():
@@ -149,7 +150,15 @@ class PolicyServer:
             if ours in obs:
                 raise RequestError(f"the observation gives {ours!r} twice (under two names)")
             obs[ours] = v
-        for k in self.policy.spec.state_keys:
+        widths = {k: n.dim for k, n in policy.state_norm.items()}
+        prompt = obs.get("prompt")
+        if policy.spec.tasks and isinstance(prompt, str) and prompt != policy.task_prompt:
+            try:  # the prompt switches the task: the state is that task's
+                norm = policy.spec.task(prompt=prompt).normalization
+            except ValueError as e:
+                raise RequestError(str(e)) from e
+            widths = {k: len(norm[k]["min"]) for k in policy.spec.state_keys}
+        for k in policy.spec.state_keys:
             if k not in obs:
                 continue
             v = obs[k]
@@ -158,7 +167,7 @@ class PolicyServer:
             a = np.asarray(v)
             if a.dtype.kind not in "fiu":
                 raise RequestError(f"{k!r} must be a numeric array, got dtype {a.dtype}")
-            want = self.policy.state_norm[k].dim
+            want = widths[k]
             if a.size != want:
                 raise RequestError(f"{k!r} has {a.size} values ({list(a.shape)}), the policy's has {want}")
             if a.ndim != 1:
@@ -206,11 +215,14 @@ class PolicyServer:
             raise RequestError(
                 f"unknown request type {kind!r}: infer (the default), reset, dialogue or metadata"
             )
-        obs = self._observation(req)
         p = session.policy
+        obs = self._observation(req, p)
         prompt = obs.pop("prompt", None)
-        if prompt is not None and prompt != p.task_prompt:
-            p.reset(task_prompt=prompt, seed=session.seed)
+        if prompt is not None and prompt != p.task_prompt:  # a multitask policy: the prompt picks the task
+            try:
+                p.reset(task_prompt=prompt, seed=session.seed)
+            except ValueError as e:
+                raise RequestError(str(e)) from e
         missing = [k for k in p.spec.state_keys if k not in obs]
         if missing:
             raise RequestError(
@@ -243,24 +255,26 @@ class PolicyServer:
         return out
 
     def _reset(self, session: _Session, req: dict[str, Any]) -> dict[str, Any]:
-        unknown = set(req) - {"prompt", "seed"}
+        unknown = set(req) - {"prompt", "seed", "task"}
         if unknown:
-            raise RequestError(f"a reset takes 'prompt' and 'seed', not {sorted(unknown)}")
-        prompt, seed = req.get("prompt"), req.get("seed")
-        if prompt is not None and not isinstance(prompt, str):
-            raise RequestError("'prompt' must be a string")
+            raise RequestError(f"a reset takes 'prompt', 'seed' and 'task', not {sorted(unknown)}")
+        prompt, seed, task = req.get("prompt"), req.get("seed"), req.get("task")
+        for key, value in (("prompt", prompt), ("task", task)):
+            if value is not None and not isinstance(value, str):
+                raise RequestError(f"'{key}' must be a string")
         if seed is not None and (
             not isinstance(seed, int | np.integer) or isinstance(seed, bool) or seed < 0
         ):
             raise RequestError(f"'seed' must be an integer >= 0, got {seed!r}")
         try:
-            session.policy.reset(task_prompt=prompt, seed=None if seed is None else int(seed))
+            session.policy.reset(task_prompt=prompt, seed=None if seed is None else int(seed), task=task)
         except ValueError as e:
             raise RequestError(str(e)) from e
         session.seed = None if seed is None else int(seed)
         return {
             "ok": True,
             "prompt": session.policy.task_prompt,
+            "task": session.policy.task.name,
             "needs_image": bool(session.policy.needs_image()),
         }
 

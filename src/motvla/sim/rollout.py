@@ -31,7 +31,8 @@ from motvla.sim.tasks import task
 
 class RolloutSpec(Protocol):
     """What a rollout reads of a policy's description (:class:`motvla.inference.spec.PolicySpec` has it all): the
-    task and camera it was trained on, the scene, and what it observes."""
+    task and camera it was trained on, the scene, and what it observes. A multitask ``PolicySpec`` also has
+    ``tasks`` (read with ``getattr``: a spec without it is one task's), and the rollout reads its env's task's."""
 
     env_id: str | None
     control_mode: str | None
@@ -180,6 +181,18 @@ def rollout(
     spec = task(env_id)
     max_steps = max_steps or spec.eval_steps
     trained = policy.spec  # None: a policy that records nothing (another openpi server's)
+    task_prompt = None
+    if trained is not None and getattr(
+        trained, "tasks", ()
+    ):  # a multitask policy: this env's task, by its prompt
+        if env_id not in trained.task_env_ids():
+            raise ConfigError(
+                f"this multitask policy has no task on {env_id}; its tasks are on {trained.task_env_ids()}"
+            )
+        trained = trained.for_task(env_id)
+        task_prompt = trained.task_prompts[0] if trained.task_prompts else None
+        if task_prompt is None:
+            raise CheckpointError(f"the multitask policy's task {env_id} records no prompt to name it by")
     image_size = image_size or (trained and trained.image_size) or 64
     control_mode = control_mode or (trained and trained.control_mode) or spec.control_mode
     make = make or make_env
@@ -226,6 +239,8 @@ def rollout(
             if spec.targets:  # the prompt names the episode's target
                 res.target = env.unwrapped.target
                 policy.reset(task_prompt=spec.texts(res.target)[1][0], seed=seed)
+            elif task_prompt is not None:  # a multitask policy's task, by its prompt
+                policy.reset(task_prompt=task_prompt, seed=seed)
             else:
                 policy.reset(seed=seed)
             low, high = env.action_space.low, env.action_space.high

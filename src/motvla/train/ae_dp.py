@@ -26,13 +26,20 @@ import lightning as L
 import torch
 import torch.nn.functional as F
 
-from motvla.core.errors import CheckpointError, ConfigError, DataError
+from motvla.core.errors import CheckpointError, ConfigError
 from motvla.data.pipeline import is_pad, real_count
 from motvla.inference.checkpoints import backbone_ref, load_stage1
 from motvla.inference.frames import hde_features
 from motvla.model.action_expert import ActionExpert, ActionExpertConfig, ActionExpertOverrides
 from motvla.model.config import overrides_dict
-from motvla.model.diffusion import Sampler, denoise, sample_scheduler, scheduler_config, train_scheduler
+from motvla.model.diffusion import (
+    Sampler,
+    action_weights,
+    denoise,
+    sample_scheduler,
+    scheduler_config,
+    train_scheduler,
+)
 from motvla.model.ema import ShardedEMA, full_weights
 from motvla.train.augment import random_shift
 from motvla.train.optim import adamw_warmup_cosine, check_finite_grads, check_finite_loss, offloads_optimizer
@@ -46,17 +53,6 @@ HdeSource = Literal["online", "cache", "none"]
 RESUME_FREE = ("sampler", "num_inference_steps", "open_loop_batches", "backbone_ckpt")
 # The optimiser, schedule and EMA: free when a checkpoint is tested or predicted from, fixed when training resumes.
 TRAINING_ARGS = (*OPTIMIZER_ARGS, "ema_decay", "ema_power")
-
-
-def action_weights(batch: dict[str, Any], dtype: torch.dtype) -> torch.Tensor:
-    """(B, H_A, D_a) weights of the action entries a loss counts: the window's real actions (``action_mask``) in
-    its task's own dimensions (``action_dims``; a task narrower than the widest of a mixture is padded with zeros
-    that count for nothing). A batch without ``action_dims`` counts every dimension."""
-    mask = batch["action_mask"].to(dtype)[..., None]
-    dims = batch.get("action_dims")
-    if dims is None:
-        return mask.expand(*mask.shape[:2], batch["actions"].shape[-1])
-    return mask * dims.to(dtype)[:, None, :]
 
 
 class ActionExpertDP(L.LightningModule):
@@ -182,22 +178,9 @@ class ActionExpertDP(L.LightningModule):
                     "hde: cache reads h^DE from the episode shards: set data.use_hde: true and point data.train at "
                     "the output of `motvla data cache-features`."
                 )
-            for (
-                task
-            ) in dm.tasks:  # every task's episodes must be a cache (they agree: the data module checks)
-                if task.manifest.get("features") is None:
-                    from motvla.data.making import STAGE1_CKPT, cache_features_command
+            from motvla.train.features import feature_cache
 
-                    env, split = task.manifest.get("env_id", "ENV"), task.manifest.get("split", "train")
-                    command = cache_features_command(
-                        f"runs/features/{env}/{split}", task.shards, hp.backbone_ckpt or STAGE1_CKPT
-                    )
-                    raise DataError(
-                        f"{task.shards} holds no feature cache (its manifest has no 'features' entry); write one "
-                        f"with `{command}` (and the same for the val episodes), then point data.train / data.val at "
-                        "them."
-                    )
-            cache = dm.manifest["features"]
+            cache = feature_cache(dm, hp.backbone_ckpt)
             hde_dim, num_queries = cache["hde_dim"], cache["num_queries"]
             ref = cache["backbone"]
             conditioning = cache.get("conditioning", "domain_expert")
@@ -325,9 +308,7 @@ class ActionExpertDP(L.LightningModule):
         if not aux:
             return loss, None
         err = F.mse_loss(out[1].float(), batch["aux"].float(), reduction="none")
-        rows = (
-            batch["action_mask"].any(-1).to(err.dtype)
-        )  # a padded row (held-out padding) has no real action
+        rows = batch["action_mask"].any(-1).to(err.dtype)  # a padded row (held-out padding): no real action
         per_row = err.reshape(B, -1).mean(-1)
         return loss, (per_row * rows).sum() / rows.sum().clamp(min=1)
 
@@ -339,9 +320,7 @@ class ActionExpertDP(L.LightningModule):
         that runs with and without the aux loss compare on ``denoise_loss``)."""
         loss, aux_loss = self._loss(batch, generator)
         sync = stage != "train"
-        if (
-            sync and len(self.task_names) > 1 and "task" in batch
-        ):  # each task's denoising loss, every task each batch
+        if sync and len(self.task_names) > 1 and "task" in batch:  # each task's loss, every task each batch
             per_row, weight = self._rows
             real = ~torch.tensor([is_pad(k) for k in batch["key"]], device=per_row.device)
             for i, name in enumerate(self.task_names):

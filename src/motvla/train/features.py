@@ -271,3 +271,23 @@ def _invalidate_stale(out: Path, ref: dict[str, Any]) -> None:
             f.unlink(missing_ok=True)
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(stamp, ref)
+
+
+def feature_cache(dm, backbone_ckpt: str | None) -> dict:
+    """The ``features`` entry of the feature cache stage 2's episodes are (``hde: cache``): every task's episodes must
+    be one (the data module checks that they agree), else a :class:`~motvla.core.errors.DataError` gives the
+    `motvla data cache-features` command that writes it."""
+    from motvla.core.errors import DataError
+    from motvla.data.making import STAGE1_CKPT, cache_features_command
+
+    for task in dm.tasks:
+        if task.manifest.get("features") is None:
+            env, split = task.manifest.get("env_id", "ENV"), task.manifest.get("split", "train")
+            command = cache_features_command(
+                f"runs/features/{env}/{split}", task.shards, backbone_ckpt or STAGE1_CKPT
+            )
+            raise DataError(
+                f"{task.shards} holds no feature cache (its manifest has no 'features' entry); write one with "
+                f"`{command}` (and the same for the val episodes), then point data.train / data.val at them."
+            )
+    return dm.manifest["features"]

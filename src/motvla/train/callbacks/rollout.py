@@ -85,11 +85,11 @@ class RolloutEvaluation(L.Callback):
         self.history: list[dict[str, Any]] = []
         self._disabled: str | None = None
 
-    def evaluate(self, trainer: L.Trainer, pl_module) -> dict[str, Any] | None:
+    def evaluate(self, trainer: L.Trainer, pl_module) -> dict[str, Any] | list[dict[str, Any]] | None:
         from motvla.inference.policy import Policy
         from motvla.model.ema import is_sharded
         from motvla.sim.env import SimulatorUnavailable
-        from motvla.sim.rollout import format_results, rollout
+        from motvla.sim.rollout import rollout
 
         if trainer.sanity_checking:
             return None
@@ -99,10 +99,12 @@ class RolloutEvaluation(L.Callback):
             weights = pl_module.ema_weights()
         if self._disabled or not trainer.is_global_zero:
             return None
-        env_id = self.env_id or pl_module.spec.env_id
+        # the task (default: the training episodes'; a multitask policy's: each of its tasks in turn)
+        env_ids = [self.env_id] if self.env_id else (pl_module.spec.task_env_ids() or [pl_module.spec.env_id])
         was_training = pl_module.training
         pl_module.eval()
         policy = None
+        results = []
         try:
             policy = Policy.from_module(
                 pl_module,
@@ -110,14 +112,17 @@ class RolloutEvaluation(L.Callback):
                 place=rollout_placement(trainer, pl_module),
                 n_action_steps=self.n_action_steps,
             )
-            res = rollout(
-                policy,
-                env_id,
-                eval_seeds(self.num_episodes, self.seed_start, self.training_seeds),
-                max_steps=self.max_steps,
-                video_episodes=self.video_episodes,
-                progress=self.progress,
-            )
+            for env_id in env_ids:
+                results.append(
+                    rollout(
+                        policy,
+                        env_id,
+                        eval_seeds(self.num_episodes, self.seed_start, self.training_seeds),
+                        max_steps=self.max_steps,
+                        video_episodes=self.video_episodes,
+                        progress=self.progress,
+                    )
+                )
         except SimulatorUnavailable as e:
             self._disabled = str(e)
             warnings.warn(f"rollout evaluation disabled: {e}", stacklevel=2)
@@ -128,6 +133,14 @@ class RolloutEvaluation(L.Callback):
             del policy  # its expert copy (and a reloaded sharded backbone) is freed before training goes on
             if torch.cuda.is_available():
                 torch.cuda.empty_cache()
+        for env_id, res in zip(env_ids, results, strict=True):
+            self._report(trainer, env_id, res)
+        return results[0] if len(results) == 1 else results
+
+    def _report(self, trainer: L.Trainer, env_id: str, res: dict[str, Any]) -> None:
+        """One task's rollout: its metrics and videos to every logger, its row of the curve, its table printed."""
+        from motvla.sim.rollout import format_results
+
         step = trainer.global_step
         prefix = f"rollout/{env_id}" + (f"/{self.tag}" if self.tag else "")
         metrics = {
@@ -161,7 +174,6 @@ class RolloutEvaluation(L.Callback):
             f"\n[rollout @ step {step}{' ' + self.tag if self.tag else ''}]\n{format_results([res])}",
             flush=True,
         )
-        return res
 
     def curve_path(self, trainer: L.Trainer) -> Path:
         return Path(trainer.default_root_dir) / f"rollout_curve{'_' + self.tag if self.tag else ''}.jsonl"
@@ -185,10 +197,12 @@ class RolloutEvaluation(L.Callback):
         path = self.curve_path(trainer)
         if not path.exists():
             return None
-        rows = {
-            r["step"]: r for r in map(json.loads, path.read_text().splitlines()) if r
+        rows: dict[tuple[str, int], dict[str, Any]] = {
+            (r.get("env_id", ""), r["step"]): r for r in map(json.loads, path.read_text().splitlines()) if r
         }  # a rerun step: last
-        rows = [rows[s] for s in sorted(rows)]
+        by_env: dict[str, list[dict[str, Any]]] = {}
+        for key in sorted(rows):
+            by_env.setdefault(key[0], []).append(rows[key])
         try:
             import matplotlib
 
@@ -197,17 +211,23 @@ class RolloutEvaluation(L.Callback):
         except ImportError:
             return None
         fig, ax = plt.subplots(figsize=(6, 3.5))
-        steps = [r["step"] for r in rows]
-        ax.plot(steps, [r["success_once"] for r in rows], "o-", label="success_once")
-        ax.fill_between(
-            steps, [r["success_once_ci"][0] for r in rows], [r["success_once_ci"][1] for r in rows], alpha=0.2
-        )
-        ax.plot(steps, [r["success_at_end"] for r in rows], "s--", label="success_at_end")
+        many = len(by_env) > 1  # a multitask policy: one pair of curves per task
+        for env, env_rows in by_env.items():
+            steps = [r["step"] for r in env_rows]
+            label = f"{env} " if many else ""
+            line = ax.plot(steps, [r["success_once"] for r in env_rows], "o-", label=f"{label}success_once")[
+                0
+            ]
+            ax.fill_between(steps, [r["success_once_ci"][0] for r in env_rows],
+                            [r["success_once_ci"][1] for r in env_rows], alpha=0.2, color=line.get_color())  # fmt: skip
+            ax.plot(steps, [r["success_at_end"] for r in env_rows], "s--", color=line.get_color(),
+                    label=f"{label}success_at_end")  # fmt: skip
+        last = next(iter(by_env.values()))[-1]
         ax.set(
             xlabel="training step",
             ylabel="success",
             ylim=(0, 1),
-            title=f"{rows[-1]['env_id']} ({self.tag or 'unseen seeds'}, {rows[-1]['episodes']} episodes)",
+            title=f"{', '.join(by_env)} ({self.tag or 'unseen seeds'}, {last['episodes']} episodes)",
         )
         ax.legend()
         fig.tight_layout()
