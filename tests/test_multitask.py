@@ -121,7 +121,10 @@ def test_the_masked_loss_is_the_task_loss_over_its_own_dimensions(two_tasks):
 
 
 PROMPTS = {"near": "Reach the near cube.", "far": "Reach the far cube."}
-WIDTH = {"near": 2, "far": 1}  # state and action dimensions: "far" is the narrower task, padded in the mixture
+WIDTH = {
+    "near": 2,
+    "far": 1,
+}  # state and action dimensions: "far" is the narrower task, padded in the mixture
 OFFSET = {"near": 0.0, "far": 10.0}
 
 
@@ -205,7 +208,10 @@ def test_a_served_multitask_policy_lists_its_tasks_and_the_prompt_picks_one(near
             remote.reset(seed=0, **how)
             assert remote.task == f"{name}-v1"
             action = remote.act({"state": ramp[0, : WIDTH[name]]})
-            assert action.shape == (WIDTH[name],) and abs(float(action[0]) - OFFSET[name]) < 0.3, (name, action)
+            assert action.shape == (WIDTH[name],) and abs(float(action[0]) - OFFSET[name]) < 0.3, (
+                name,
+                action,
+            )
         with pytest.raises(ServerError, match="none of this multitask policy's task prompts"):
             remote.reset(task_prompt="Dance.")
         remote.reset(task_prompt=PROMPTS["near"])  # the connection goes on
