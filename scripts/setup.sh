@@ -20,9 +20,11 @@ if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
 fi
 echo "[setup] installing motvla[$EXTRAS] into $VENV (first run: about a minute)"
 "$VENV/bin/python" -m pip install -q --upgrade "pip==26.3" 2>/dev/null || true
-# --no-compile: no bytecode for the ~100k files installed; each module is compiled once, when first imported
-"$VENV/bin/python" -m pip install -q --no-compile "torch==2.13.0"
+# Bytecode is compiled at install (pip's default): where PYTHONDONTWRITEBYTECODE is set (this machine), a module
+# without it is compiled again by every process that imports it (measured: --no-compile cut set-up 187 -> 79 s
+# and cost the default suite 598 -> 729 s)
+"$VENV/bin/python" -m pip install -q "torch==2.13.0"
 # requirements.lock pins every transitive dependency to the versions that resolved together here.
-"$VENV/bin/python" -m pip install -q --no-compile -c requirements.lock -e ".[$EXTRAS]"
+"$VENV/bin/python" -m pip install -q -c requirements.lock -e ".[$EXTRAS]"
 "$VENV/bin/python" -m pip check
 echo "$want" > "$stamp"
