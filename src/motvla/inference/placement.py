@@ -120,9 +120,8 @@ class DeviceBuild:
         self._buffers = {n: b.detach().clone() for n, b in model.named_buffers()}  # computed at build (RoPE)
         ties = _ties(model)
         model.to(dtype=self.dtype)  # parameters on meta: nothing is allocated; floating buffers cast
-        model.to_empty(
-            device=self.device
-        )  # each tensor empty on the device, in the dtype (unties: retied below)
+        # each tensor empty on the device, in the dtype (to_empty unties tied parameters: retied below)
+        model.to_empty(device=self.device)
         for name, first in ties:
             owner, _, attr = name.rpartition(".")
             setattr(model.get_submodule(owner) if owner else model, attr, model.get_parameter(first))
